@@ -1,0 +1,46 @@
+"""nfcodec: video as a stream of neural fields, one LoRA update per frame.
+
+    >>> import nfcodec
+    >>> with nfcodec.open("clip.nfv") as stream:
+    ...     first = stream[0]                      # (H, W, 3) uint8 RGB
+    ...     big = stream.frame(0, size=(640, 360))  # any resolution
+"""
+
+__version__ = "0.1.0"
+
+from .decoder import Stream, open  # noqa: E402,A004
+from .encoder import PRESETS, Encoder, encode_file  # noqa: E402
+from .errors import (  # noqa: E402
+    CorruptRecordError,
+    FrameNotFoundError,
+    MediaError,
+    MissingFileError,
+    NfcodecError,
+    NonFiniteWeightsError,
+    NotAStreamError,
+    OutputExistsError,
+    SettingsError,
+    StreamError,
+    TruncatedStreamError,
+    UnsupportedVersionError,
+)
+
+__all__ = [
+    "PRESETS",
+    "CorruptRecordError",
+    "Encoder",
+    "FrameNotFoundError",
+    "MediaError",
+    "MissingFileError",
+    "NfcodecError",
+    "NonFiniteWeightsError",
+    "NotAStreamError",
+    "OutputExistsError",
+    "SettingsError",
+    "Stream",
+    "StreamError",
+    "TruncatedStreamError",
+    "UnsupportedVersionError",
+    "encode_file",
+    "open",
+]

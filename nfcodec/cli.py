@@ -1,0 +1,278 @@
+"""The ``nfcodec`` command: ``encode``, ``play`` and ``info``.
+
+Every failure the package expects ends in one line on stderr,
+``nfcodec: error: ...``, and a non-zero exit status: 1 for a bad file or
+stream, 2 for a bad option, 130 when interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import click
+
+from . import __version__
+from .decoder import Stream
+from .decoder import open as open_stream
+from .encoder import PRESETS, EncodeSummary, FrameReport, encode_file, with_steps
+from .errors import NfcodecError, OutputExistsError, SettingsError
+from .field import DEVICES
+from .format import VERSION
+from .format.records import MODES
+from .media import fit_size, parse_size, parse_start, show_in_window, window_unavailable, write_video, write_y4m
+
+
+class _Cli(click.Group):
+    """A click group that turns every expected failure into one line and an exit status."""
+
+    def main(self, args: Any = None, prog_name: str | None = None, **extra: Any) -> Any:
+        extra.pop("standalone_mode", None)
+        try:
+            status = super().main(args, prog_name or "nfcodec", standalone_mode=False, **extra)
+        except click.UsageError as exc:
+            hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
+            _fail(f"{exc.format_message()}{hint}", 2)
+        except SettingsError as exc:
+            _fail(str(exc), 2)
+        except NfcodecError as exc:
+            _fail(str(exc), 1)
+        except (KeyboardInterrupt, click.Abort):
+            _fail("interrupted", 130)
+        except click.ClickException as exc:
+            _fail(exc.format_message(), exc.exit_code)
+        sys.exit(status if isinstance(status, int) else 0)
+
+
+def _fail(message: str, status: int) -> None:
+    click.echo(f"nfcodec: error: {message}", err=True)
+    sys.exit(status)
+
+
+def _size_option(value: str | None) -> tuple[int | None, int | None]:
+    return (None, None) if value is None else parse_size(value)
+
+
+@click.group(cls=_Cli, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="nfcodec")
+def cli() -> None:
+    """Video as neural fields: an I-frame network, then a LoRA update per frame."""
+
+
+# -- encode -------------------------------------------------------------------
+
+
+class _Progress:
+    """One status line on a terminal (redrawn), or a line per frame elsewhere."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+        self.began = time.perf_counter()
+
+    def __call__(self, report: FrameReport, total: int | None) -> None:
+        if self.quiet:
+            return
+        done = report.frame + 1
+        elapsed = time.perf_counter() - self.began
+        of = f"/{total}" if total else ""
+        eta = _clock(elapsed / done * (total - done)) if total else "?"
+        bar = ""
+        if total:
+            filled = round(24 * done / total)
+            bar = "[" + "#" * filled + "-" * (24 - filled) + "] "
+        line = (
+            f"{bar}frame {done}{of} {report.kind[0].upper()} {report.psnr:5.2f} dB "
+            f"{report.bytes:>7} B {report.steps:>5} steps  elapsed {_clock(elapsed)}  left {eta}"
+        )
+        if self.tty:
+            click.echo("\r\x1b[2K" + line, err=True, nl=total is not None and done >= total)
+        else:
+            click.echo(line, err=True)
+
+    def finish(self) -> None:
+        if self.tty and not self.quiet:
+            click.echo("", err=True)
+
+
+def _clock(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 60}:{seconds % 60:02d}"
+
+
+def _mean(values: list[int]) -> str:
+    return f"{sum(values) / len(values):.0f}" if values else "-"
+
+
+def _print_summary(output: str, summary: EncodeSummary) -> None:
+    click.echo(
+        f"{output}: {summary.frames} frames, {summary.total_bytes} bytes "
+        f"({len(summary.iframe_bytes)} I-frames, {_mean(summary.iframe_bytes)} B each; "
+        f"{len(summary.pframe_bytes)} P-frames, {_mean(summary.pframe_bytes)} B each); "
+        f"PSNR mean {summary.mean_psnr:.2f} dB, min {summary.min_psnr:.2f} dB; "
+        f"encoded in {summary.seconds:.1f} s ({summary.seconds / summary.frames:.2f} s/frame)"
+    )
+
+
+@cli.command()
+@click.argument("source", metavar="CLIP")
+@click.option("-o", "--output", help="Stream to write [default: CLIP with the suffix .nfv].")
+@click.option("--rank", type=click.IntRange(1, 4096), default=16, show_default=True, help="LoRA rank of each P-frame.")
+@click.option("--mode", type=click.Choice(MODES), default="sequential", show_default=True,
+              help="sequential: each P-frame adapts the previous frame; independent: frame 1's network.")
+@click.option("--preset", type=click.Choice(sorted(PRESETS)), default="default", show_default=True,
+              help="Network size and training schedule.")
+@click.option("--size", help="Resize to WxH; W or xH alone keeps the aspect ratio.")
+@click.option("--start", default="0", show_default=True, help="First frame: a frame number (12) or seconds (1.5s).")
+@click.option("--frames", type=click.IntRange(min=1), help="Encode at most this many frames.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed; the same seed gives the same stream.")
+@click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
+@click.option("--iframe-steps", type=click.IntRange(min=1), help="Override the preset's I-frame step budget.")
+@click.option("--pframe-steps", type=click.IntRange(min=1), help="Override the preset's P-frame step budget.")
+@click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
+def encode(source: str, output: str | None, rank: int, mode: str, preset: str, size: str | None, start: str,
+           frames: int | None, seed: int, device: str, iframe_steps: int | None, pframe_steps: int | None,
+           force: bool, quiet: bool) -> None:
+    """Encode a video file (anything FFmpeg reads) into an .nfv stream."""
+    output = output or os.path.splitext(source)[0] + ".nfv"
+    progress = _Progress(quiet)
+    try:
+        summary = encode_file(
+            source,
+            output,
+            preset=with_steps(PRESETS[preset], iframe_steps, pframe_steps),
+            mode=mode,
+            rank=rank,
+            size=_size_option(size),
+            start=parse_start(start),
+            frames=frames,
+            seed=seed,
+            device=device,
+            overwrite=force,
+            on_frame=progress,
+        )
+    finally:
+        progress.finish()
+    _print_summary(output, summary)
+
+
+# -- play ---------------------------------------------------------------------
+
+
+@cli.command()
+@click.argument("stream_path", metavar="STREAM")
+@click.option("-o", "--output", help="Write a video file instead (.mp4, .mkv, ... through PyAV; .y4m as YUV4MPEG2).")
+@click.option("--size", help="Render at WxH (the field is continuous); W or xH alone keeps the aspect ratio.")
+@click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
+@click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists.")
+def play(stream_path: str, output: str | None, size: str | None, device: str, force: bool) -> None:
+    """Play a stream: a window, a YUV4MPEG2 pipe (| ffplay -) or a video file (-o)."""
+    if output is not None and os.path.exists(output) and not force:
+        raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)")
+    with open_stream(stream_path, device=device) as stream:
+        render = fit_size((stream.width, stream.height), _size_option(size))
+        frames = stream.frames(render)
+        if output is not None:
+            if output.lower().endswith(".y4m"):
+                with open(output, "wb") as out:
+                    count = write_y4m(out, frames, stream.fps)
+            else:
+                count = write_video(output, frames, stream.fps)
+            click.echo(f"{output}: wrote {count} frames at {render[0]}x{render[1]}, {float(stream.fps):g} fps", err=True)
+        elif not sys.stdout.isatty():
+            _play_to_pipe(frames, stream)
+        else:
+            _play_on_terminal(frames, stream, stream_path)
+
+
+def _play_to_pipe(frames: Any, stream: Stream) -> None:
+    try:
+        write_y4m(sys.stdout.buffer, frames, stream.fps)
+    except BrokenPipeError:  # the player quit: that is the end of playback, not an error
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+
+
+def _play_on_terminal(frames: Any, stream: Stream, stream_path: str) -> None:
+    reason = window_unavailable()
+    if reason is None:
+        show_in_window(frames, stream.fps, os.path.basename(stream_path))
+        return
+    began = time.perf_counter()
+    count = sum(1 for _ in frames)
+    seconds = time.perf_counter() - began
+    click.echo(
+        f"nfcodec: no window to play in: {reason}. Decoded all {count} frames instead "
+        f"({seconds:.2f} s, {count / max(seconds, 1e-9):.0f} fps) and showed nothing. To watch: "
+        f"'nfcodec play {stream_path} | ffplay -', or write a file with '-o out.mp4'.",
+        err=True,
+    )
+
+
+# -- info -----------------------------------------------------------------------
+
+
+def describe(stream: Stream) -> dict[str, Any]:
+    """Everything ``info`` reports, as plain JSON-ready values."""
+    header = stream.header
+    records: dict[str, dict[str, int]] = {}
+    for entry in stream.index:
+        kind = records.setdefault(entry.kind, {"count": 0, "bytes": 0})
+        kind["count"] += 1
+        kind["bytes"] += entry.size
+    arch = header.architecture
+    bitrate = stream.size_bytes * 8 / stream.duration if len(stream) else math.nan
+    return {
+        "file": stream.name,
+        "format_version": VERSION,
+        "encoder": header.encoder,
+        "complete": stream.complete,
+        "width": header.width,
+        "height": header.height,
+        "fps": f"{header.fps[0]}/{header.fps[1]}",
+        "frames": len(stream),
+        "duration_s": round(stream.duration, 6),
+        "mode": header.mode,
+        "rank": header.rank,
+        "dtype": header.dtype,
+        "architecture": {**arch.to_body(), "parameters": arch.parameter_count()},
+        "bytes": stream.size_bytes,
+        "records": records,
+        "bitrate_bps": round(bitrate, 1),
+        "bits_per_pixel": round(stream.size_bytes * 8 / max(len(stream) * header.width * header.height, 1), 4),
+    }
+
+
+@cli.command()
+@click.argument("stream_path", metavar="STREAM")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object, for scripts.")
+def info(stream_path: str, as_json: bool) -> None:
+    """Describe a stream: header, frames, bytes per record kind, bitrate."""
+    with open_stream(stream_path, device="cpu") as stream:
+        facts = describe(stream)
+    if as_json:
+        click.echo(json.dumps(facts, indent=2))
+        return
+    arch = facts["architecture"]
+    click.echo(f"{facts['file']}: nfcodec stream, format version {facts['format_version']} ({facts['encoder']})")
+    click.echo(f"  video      {facts['width']}x{facts['height']}, {facts['fps']} fps, {facts['frames']} frames, {facts['duration_s']:.2f} s")
+    click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, {facts['dtype']} weights")
+    click.echo(
+        f"  network    frequency encoding L={arch['frequencies']}, {arch['hidden_layers']} x {arch['hidden_width']} ReLU, "
+        f"{arch['parameters']} parameters"
+    )
+    for kind, stats in facts["records"].items():
+        click.echo(f"  {kind:<10} {stats['count']} records, {stats['bytes']} bytes ({stats['bytes'] / stats['count']:.0f} B each)")
+    click.echo(f"  total      {facts['bytes']} bytes, {facts['bitrate_bps'] / 1000:.1f} kbit/s, {facts['bits_per_pixel']} bit/pixel")
+    if not facts["complete"]:
+        click.echo("  note       no index: the stream is unfinished (still being written, or its encoder stopped)")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    cli()

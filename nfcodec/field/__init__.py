@@ -1,0 +1,22 @@
+"""The neural field and its LoRA updates (torch)."""
+
+from .device import DEVICES, resolve_device
+from .encoding import frequency_encoding, grid_features, pixel_grid
+from .lora import LoRA, adapted_mlp, init_lora, merge
+from .network import NeuralField, init_weights, mlp, to_uint8
+
+__all__ = [
+    "DEVICES",
+    "LoRA",
+    "NeuralField",
+    "adapted_mlp",
+    "frequency_encoding",
+    "grid_features",
+    "init_lora",
+    "init_weights",
+    "merge",
+    "mlp",
+    "pixel_grid",
+    "resolve_device",
+    "to_uint8",
+]

@@ -1,0 +1,41 @@
+"""Pixel coordinates and their frequency encoding γ (paper, section 3)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import torch
+
+
+def pixel_grid(width: int, height: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """Pixel-centre coordinates of a ``width`` x ``height`` frame, in [-1, 1].
+
+    Returns a (height * width, 2) float32 tensor of (x, y) in row-major pixel
+    order: x grows to the right, y grows downwards, and pixel (i, j) sits at
+    x = (2 j + 1) / width - 1, y = (2 i + 1) / height - 1.
+    """
+    xs = (torch.arange(width, dtype=torch.float32, device=device) * 2 + 1) / width - 1
+    ys = (torch.arange(height, dtype=torch.float32, device=device) * 2 + 1) / height - 1
+    y, x = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([x.reshape(-1), y.reshape(-1)], dim=1)
+
+
+def frequency_encoding(coords: torch.Tensor, frequencies: int) -> torch.Tensor:
+    """γ(p) = (sin(2^k p_d), cos(2^k p_d)) for every coordinate d and octave k < L.
+
+    ``coords`` is (N, D); the result is (N, 2 D L): first all sines, then all
+    cosines, each block ordered by coordinate, then octave.
+    """
+    octaves = 2.0 ** torch.arange(frequencies, dtype=torch.float32, device=coords.device)
+    phases = (coords[:, :, None] * octaves).reshape(coords.shape[0], -1)
+    return torch.cat([torch.sin(phases), torch.cos(phases)], dim=1)
+
+
+@lru_cache(maxsize=8)
+def grid_features(width: int, height: int, frequencies: int, device: torch.device) -> torch.Tensor:
+    """γ of every pixel centre of a frame size, computed once per size and kept.
+
+    The encoding depends on the size alone, so every frame of a stream (and
+    the encoder's training) shares it. Callers must not modify the result.
+    """
+    return frequency_encoding(pixel_grid(width, height, device), frequencies)

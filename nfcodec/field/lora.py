@@ -1,0 +1,84 @@
+"""Low-rank updates of a field's layers (paper, section 4), named as peft names them.
+
+Every linear layer i carries factors ``lora_A[i]`` (r x (in + 1)) and
+``lora_B[i]`` ((out) x r); its update is ``delta_weight(i) = lora_B[i] @ lora_A[i] / r``
+on the (out, in + 1) weight whose last column is the bias.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import NonFiniteWeightsError
+
+
+@dataclass
+class LoRA:
+    """The LoRA factors of one frame, one pair per layer, all of rank ``rank``."""
+
+    lora_A: list[torch.Tensor]
+    lora_B: list[torch.Tensor]
+    rank: int
+
+    @property
+    def scaling(self) -> float:
+        """The update's scale, 1 / r (paper, section 6)."""
+        return 1.0 / self.rank
+
+    def delta_weight(self, layer: int) -> torch.Tensor:
+        """ΔW of ``layer``: (B @ A) / r, in the order SPEC.md fixes for exact decoding."""
+        return (self.lora_B[layer] @ self.lora_A[layer]) / self.rank
+
+    def parameters(self) -> list[torch.Tensor]:
+        """All factor tensors, for an optimizer."""
+        return [*self.lora_A, *self.lora_B]
+
+    def parameter_count(self) -> int:
+        """Number of stored factor values."""
+        return sum(t.numel() for t in self.parameters())
+
+
+def init_lora(weights: list[torch.Tensor], rank: int, generator: torch.Generator) -> LoRA:
+    """Fresh factors for ``weights``: A ~ N(0, 1/d_in), B = 0, so ΔW starts at 0.
+
+    Drawn on the CPU from ``generator`` so an encode is reproducible on any device.
+    """
+    lora_A, lora_B = [], []
+    for w in weights:
+        out_features, in_features = w.shape
+        d_in = in_features - 1
+        a = torch.randn(rank, in_features, generator=generator) / math.sqrt(d_in)
+        lora_A.append(a.to(w.device).requires_grad_())
+        lora_B.append(torch.zeros(out_features, rank, device=w.device, requires_grad=True))
+    return LoRA(lora_A, lora_B, rank)
+
+
+def adapted_mlp(weights: list[torch.Tensor], lora: LoRA, features: torch.Tensor) -> torch.Tensor:
+    """The MLP with ``lora`` applied, without forming W + ΔW (for training).
+
+    Each layer computes x W^T + ((x A^T) B^T) / r, so the backward pass
+    needs only rank-r products for the factors' gradients and none for the
+    frozen W: about a third less work per step than through merged weights.
+    """
+    x = features
+    last = len(weights) - 1
+    for i, w in enumerate(weights):
+        a, b = lora.lora_A[i], lora.lora_B[i]
+        low = torch.addmm(a[:, -1], x, a[:, :-1].t())
+        x = torch.addmm(torch.addmm(w[:, -1], x, w[:, :-1].t()), low, (b / lora.rank).t())
+        if i < last:
+            x = torch.relu_(x)
+    return x
+
+
+def merge(weights: list[torch.Tensor], lora: LoRA, where: str = "update") -> list[torch.Tensor]:
+    """Fold ``lora`` into ``weights`` for good; refuse a result that is not finite."""
+    with torch.no_grad():
+        merged = [w + lora.delta_weight(i) for i, w in enumerate(weights)]
+    for i, w in enumerate(merged):
+        if not bool(torch.isfinite(w).all()):
+            raise NonFiniteWeightsError(f"{where}: merging layer {i} gives non-finite weights")
+    return merged

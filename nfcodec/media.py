@@ -1,0 +1,219 @@
+"""Media I/O: reading clips and writing video through PyAV, YUV4MPEG2 to pipes,
+and an OpenCV window. Frames are (H, W, 3) uint8 RGB numpy arrays throughout.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import BinaryIO, Iterable, Iterator
+
+import av
+import numpy as np
+
+from .errors import MediaError, MissingFileError, SettingsError
+
+
+@dataclass(frozen=True)
+class ClipInfo:
+    """What a source clip is: native size, frame rate and (estimated) frame count."""
+
+    width: int
+    height: int
+    fps: Fraction
+    frames: int | None
+
+
+def parse_size(text: str) -> tuple[int | None, int | None]:
+    """``"WxH"``, ``"Wx"`` / ``"W"`` (width only) or ``"xH"`` (height only)."""
+    match = re.fullmatch(r"\s*(\d*)\s*(?:[xX]\s*(\d*))?\s*", text)
+    if not match or not (match.group(1) or match.group(2)):
+        raise SettingsError(f"size {text!r}: expected WxH, W or xH in pixels, e.g. 128x72")
+    width = int(match.group(1)) if match.group(1) else None
+    height = int(match.group(2)) if match.group(2) else None
+    for value in (width, height):
+        if value is not None and not 1 <= value <= 1 << 15:
+            raise SettingsError(f"size {text!r}: each side must be between 1 and 32768 pixels")
+    return width, height
+
+
+def fit_size(native: tuple[int, int], wanted: tuple[int | None, int | None]) -> tuple[int, int]:
+    """The output size for ``wanted``; a missing side keeps the native aspect ratio."""
+    width, height = wanted
+    if width is None and height is None:
+        return native
+    if width is None:
+        width = max(1, round(native[0] * height / native[1]))
+    if height is None:
+        height = max(1, round(native[1] * width / native[0]))
+    return width, height
+
+
+def parse_start(text: str) -> int | float:
+    """A start point: ``"12"`` is frame 12, ``"1.5s"`` is 1.5 seconds in."""
+    match = re.fullmatch(r"\s*(\d+)\s*|\s*(\d+(?:\.\d*)?|\.\d+)\s*s\s*", text)
+    if not match:
+        raise SettingsError(f"start {text!r}: expected a frame number (12) or seconds (1.5s)")
+    return int(match.group(1)) if match.group(1) else float(match.group(2))
+
+
+def _open_input(path: str) -> av.container.InputContainer:
+    if not os.path.exists(path):
+        raise MissingFileError(f"{path}: no such file")
+    try:
+        container = av.open(path, "r")
+    except (av.FFmpegError, OSError, ValueError) as exc:
+        raise MediaError(f"{path}: not a video FFmpeg can read ({exc.__class__.__name__}: {exc})") from None
+    if not container.streams.video:
+        container.close()
+        raise MediaError(f"{path}: has no video stream")
+    return container
+
+
+def probe(path: str) -> ClipInfo:
+    """Size, frame rate and frame count of the first video stream of ``path``."""
+    with _open_input(path) as container:
+        stream = container.streams.video[0]
+        fps = stream.average_rate or stream.guessed_rate or Fraction(25)
+        frames = stream.frames or None
+        if frames is None and stream.duration is not None and stream.time_base is not None:
+            frames = round(float(stream.duration * stream.time_base * fps)) or None
+        return ClipInfo(stream.codec_context.width, stream.codec_context.height, Fraction(fps), frames)
+
+
+def read_frames(
+    path: str,
+    size: tuple[int, int] | None = None,
+    start: int | float = 0,
+    count: int | None = None,
+) -> Iterator[np.ndarray]:
+    """Decode frames of ``path`` as RGB, resized to ``size`` = (width, height) with
+    area averaging. ``start`` is a frame number (int) or seconds (float);
+    ``count`` limits how many frames are yielded."""
+    if count is not None and count <= 0:
+        return
+    with _open_input(path) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        fps = stream.average_rate or stream.guessed_rate or Fraction(25)
+        first = start if isinstance(start, int) else round(start * float(fps))
+        yielded = 0
+        try:
+            for index, frame in enumerate(container.decode(stream)):
+                if index < first:
+                    continue
+                if size is None:
+                    image = frame.to_ndarray(format="rgb24")
+                else:
+                    image = frame.reformat(width=size[0], height=size[1], format="rgb24", interpolation="AREA").to_ndarray()
+                yield image
+                yielded += 1
+                if count is not None and yielded >= count:
+                    return
+        except av.FFmpegError as exc:
+            raise MediaError(f"{path}: decoding failed after {yielded} frames ({exc})") from None
+
+
+def to_video_frame(image: np.ndarray, pts: int, fps: Fraction) -> av.VideoFrame:
+    """An ``av.VideoFrame`` (rgb24) of ``image``, stamped ``pts`` in a 1/fps time base."""
+    frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+    frame.pts = pts
+    frame.time_base = 1 / Fraction(fps)
+    return frame
+
+
+def _video_codec() -> str:
+    for name in ("libx264", "h264", "mpeg4"):
+        if name in av.codecs_available:
+            try:
+                av.codec.Codec(name, "w")
+                return name
+            except av.FFmpegError:
+                continue
+    raise MediaError("this FFmpeg build has no H.264 or MPEG-4 encoder to write video with")
+
+
+def write_video(path: str, frames: Iterable[np.ndarray], fps: Fraction) -> int:
+    """Write ``frames`` to a video file (H.264 in yuv420p where available); return the count.
+
+    Odd frame sizes are padded by one edge pixel, as 4:2:0 needs even sides.
+    """
+    try:
+        container = av.open(path, "w")
+    except (av.FFmpegError, OSError, ValueError) as exc:
+        raise MediaError(f"{path}: cannot write a video here ({exc})") from None
+    count = 0
+    with container:
+        stream = None
+        for image in frames:
+            if stream is None:
+                stream = container.add_stream(_video_codec(), rate=Fraction(fps))
+                stream.width = image.shape[1] + image.shape[1] % 2
+                stream.height = image.shape[0] + image.shape[0] % 2
+                stream.pix_fmt = "yuv420p"
+                if stream.codec_context.name == "libx264":
+                    stream.options = {"crf": "16", "preset": "medium"}
+            padded = np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)), mode="edge")
+            for packet in stream.encode(to_video_frame(padded, count, fps)):
+                container.mux(packet)
+            count += 1
+        if stream is not None:
+            for packet in stream.encode():
+                container.mux(packet)
+    return count
+
+
+def write_y4m(out: BinaryIO, frames: Iterable[np.ndarray], fps: Fraction) -> int:
+    """Write ``frames`` as YUV4MPEG2 (4:4:4, BT.601 limited range) to ``out``; return the count.
+
+    This is what ``ffplay -`` and ``ffmpeg -i -`` read from a pipe.
+    """
+    fps = Fraction(fps)
+    count = 0
+    for image in frames:
+        if count == 0:
+            h, w = image.shape[:2]
+            out.write(f"YUV4MPEG2 W{w} H{h} F{fps.numerator}:{fps.denominator} Ip A1:1 C444 XCOLORRANGE=LIMITED\n".encode())
+        planes = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(format="yuv444p").to_ndarray()
+        out.write(b"FRAME\n")
+        out.write(np.ascontiguousarray(planes).tobytes())
+        out.flush()
+        count += 1
+    return count
+
+
+def window_unavailable() -> str | None:
+    """Why no OpenCV window can open here, or ``None`` when one can."""
+    import cv2
+
+    if os.name == "posix" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display (DISPLAY is not set)"
+    try:
+        cv2.namedWindow("nfcodec", cv2.WINDOW_AUTOSIZE)
+        cv2.destroyWindow("nfcodec")
+    except cv2.error:
+        return "the installed OpenCV has no GUI support (a -headless build)"
+    return None
+
+
+def show_in_window(frames: Iterable[np.ndarray], fps: Fraction, title: str) -> int:
+    """Play ``frames`` in an OpenCV window at ``fps``; q or Esc stops. Returns frames shown."""
+    import cv2
+
+    period = 1.0 / float(fps)
+    shown = 0
+    deadline = time.perf_counter()
+    try:
+        for image in frames:
+            cv2.imshow(title, np.ascontiguousarray(image[:, :, ::-1]))
+            deadline += period
+            wait = max(1, int((deadline - time.perf_counter()) * 1000))
+            shown += 1
+            if cv2.waitKey(wait) & 0xFF in (ord("q"), 27):
+                break
+    finally:
+        cv2.destroyAllWindows()
+    return shown

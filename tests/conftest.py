@@ -1,0 +1,45 @@
+"""Shared fixtures: sample clips and small streams encoded once per session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nfcodec.encoder import PRESETS, Encoder, with_steps
+from nfcodec.media import read_frames
+
+SAMPLES = Path(__file__).resolve().parent.parent / "samples"
+SYNTHETIC = SAMPLES / "synthetic_64x48.mp4"
+BBB_CALM = SAMPLES / "bbb_calm_128x72.mp4"
+BBB_ACTION = SAMPLES / "bbb_action_128x72.mp4"
+
+#: A network and schedule small enough for tests that check behaviour, not quality.
+TINY = with_steps(PRESETS["draft"], iframe_steps=60, pframe_steps=8)
+
+
+def encode_frames(path: Path, frames: list[np.ndarray], mode: str = "sequential", rank: int = 4, seed: int = 0,
+                  preset=TINY) -> list:
+    """Encode ``frames`` into ``path`` with the Python API; return the frame reports."""
+    h, w = frames[0].shape[:2]
+    with open(path, "wb") as file:
+        encoder = Encoder(file, width=w, height=h, fps=(24, 1), preset=preset, mode=mode, rank=rank, seed=seed,
+                          device="cpu")
+        reports = [encoder.encode(f) for f in frames]
+        encoder.close()
+    return reports
+
+
+@pytest.fixture(scope="session")
+def synthetic_frames() -> list[np.ndarray]:
+    """The first six frames of the synthetic sample, at 32x24."""
+    return list(read_frames(str(SYNTHETIC), size=(32, 24), count=6))
+
+
+@pytest.fixture(scope="session", params=["sequential", "independent"])
+def tiny_stream(request, tmp_path_factory, synthetic_frames) -> Path:
+    """A six-frame stream of the synthetic clip in each mode."""
+    path = tmp_path_factory.mktemp("streams") / f"tiny_{request.param}.nfv"
+    encode_frames(path, synthetic_frames, mode=request.param)
+    return path

@@ -1,0 +1,150 @@
+"""The nfcodec command: encode, info, play, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import av
+import pytest
+from click.testing import CliRunner
+
+import nfcodec
+from nfcodec.cli import cli
+
+from .conftest import SYNTHETIC
+
+FAST = ["--preset", "draft", "--iframe-steps", "40", "--pframe-steps", "5", "--size", "32x24", "--frames", "4"]
+
+
+def run(*args: str):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def encoded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "clip.nfv"
+    result = run("encode", SYNTHETIC, "-o", out, "--rank", "4", *FAST)
+    assert result.exit_code == 0, result.output
+    return out, result
+
+
+def test_encode_prints_progress_and_summary(encoded):
+    out, result = encoded
+    assert "frame 4/4" in result.output
+    assert "4 frames" in result.output and "PSNR mean" in result.output
+    with nfcodec.open(out) as stream:
+        assert len(stream) == 4 and stream.width == 32 and stream.fps == 24
+
+
+def test_encode_defaults_the_output_name(tmp_path):
+    clip = tmp_path / "clip.mp4"
+    clip.write_bytes(SYNTHETIC.read_bytes())
+    result = run("encode", clip, "--quiet", *FAST)
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "clip.nfv").exists() and "frame 1" not in result.output
+
+
+def test_encode_independent_with_start(tmp_path):
+    out = tmp_path / "i.nfv"
+    result = run("encode", SYNTHETIC, "-o", out, "--mode", "independent", "--start", "10", *FAST)
+    assert result.exit_code == 0, result.output
+    with nfcodec.open(out) as stream:
+        assert stream.mode == "independent" and [e.ref for e in stream.index] == [None, 0, 0, 0]
+
+
+def test_info_text_and_json(encoded):
+    out, _ = encoded
+    text = run("info", out)
+    assert text.exit_code == 0 and "32x24" in text.output and "pframe" in text.output and "kbit/s" in text.output
+    facts = json.loads(run("info", out, "--json").output)
+    assert facts["frames"] == 4 and facts["mode"] == "sequential" and facts["rank"] == 4
+    assert facts["records"]["iframe"]["count"] == 1 and facts["records"]["pframe"]["count"] == 3
+    assert facts["bytes"] == out.stat().st_size
+    assert facts["bitrate_bps"] == pytest.approx(out.stat().st_size * 8 / (4 / 24), rel=1e-3)
+
+
+def test_play_to_a_video_file(encoded, tmp_path):
+    out, _ = encoded
+    video = tmp_path / "out.mp4"
+    result = run("play", out, "-o", video)
+    assert result.exit_code == 0, result.output
+    with av.open(str(video)) as container:
+        assert len(list(container.decode(video=0))) == 4
+    again = run("play", out, "-o", video)
+    assert again.exit_code == 1 and "already exists" in again.output
+    assert run("play", out, "-o", video, "--force", "--size", "64x").exit_code == 0
+    with av.open(str(video)) as container:
+        assert container.streams.video[0].width == 64
+
+
+def test_play_to_a_pipe_writes_y4m(encoded):
+    out, _ = encoded
+    result = CliRunner().invoke(cli, ["play", str(out)])
+    assert result.exit_code == 0
+    assert result.stdout_bytes.startswith(b"YUV4MPEG2 W32 H24 F24:1")
+    assert result.stdout_bytes.count(b"FRAME\n") == 4
+
+
+def test_play_on_a_terminal_without_a_window_says_so(encoded):
+    """stdout a real pseudo-terminal, no DISPLAY: play decodes everything and explains."""
+    import pty
+
+    out, _ = encoded
+    leader, follower = pty.openpty()
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env["PYTHONPATH"] = os.getcwd()
+    proc = subprocess.run([sys.executable, "-m", "nfcodec", "play", str(out)], stdout=follower,
+                          stderr=subprocess.PIPE, text=True, env=env, timeout=120)
+    os.close(follower)
+    os.close(leader)
+    assert proc.returncode == 0
+    assert "no window to play in" in proc.stderr and "Decoded all 4 frames" in proc.stderr
+    assert "| ffplay -" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "args, status, message",
+    [
+        (["info", "missing.nfv"], 1, "missing.nfv: no such file"),
+        (["play", "missing.nfv"], 1, "no such file"),
+        (["info", SYNTHETIC], 1, "not an .nfv stream"),
+        (["encode", "missing.mp4"], 1, "missing.mp4: no such file"),
+        (["encode", SYNTHETIC, "--rank", "0"], 2, "--rank"),
+        (["encode", SYNTHETIC, "--size", "big"], 2, "size 'big'"),
+        (["encode", SYNTHETIC, "--mode", "sideways"], 2, "--mode"),
+        (["encode", SYNTHETIC, "--start", "later"], 2, "start 'later'"),
+        (["frobnicate"], 2, "No such command"),
+    ],
+)
+def test_errors_are_one_line(args, status, message, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = run(*args)
+    assert result.exit_code == status, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("nfcodec: error: ") and message in lines[0], result.output
+
+
+def test_unreadable_video_and_existing_output(tmp_path, encoded):
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"\x00" * 500)
+    result = run("encode", junk, "-o", tmp_path / "j.nfv")
+    assert result.exit_code == 1 and "not a video FFmpeg can read" in result.output
+    assert not (tmp_path / "j.nfv").exists()
+    out, _ = encoded
+    before = out.read_bytes()
+    result = run("encode", SYNTHETIC, "-o", out, *FAST)
+    assert result.exit_code == 1 and "already exists" in result.output
+    assert out.read_bytes() == before
+
+
+def test_console_script_errors_without_traceback(tmp_path):
+    bad = tmp_path / "bad.nfv"
+    bad.write_bytes(b"\x89NFV\r\n\x1a\n\x01\x00\x00\x00NFRC\xff\xff\xff\x7f\x00\x00\x00\x00")
+    proc = subprocess.run([sys.executable, "-m", "nfcodec", "info", str(bad)], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": os.getcwd()})
+    assert proc.returncode == 1
+    assert proc.stderr.startswith("nfcodec: error: ") and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1

@@ -1,0 +1,106 @@
+"""The encoder: I-frame and LoRA fits, modes, determinism, progressive writing, quality."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import nfcodec
+from nfcodec.encoder import PRESETS, Encoder, psnr, with_steps
+from nfcodec.errors import SettingsError
+from nfcodec.media import read_frames
+
+from .conftest import BBB_CALM, TINY, encode_frames
+
+
+def test_same_seed_gives_the_same_bytes(tmp_path, synthetic_frames):
+    a, b, c = tmp_path / "a.nfv", tmp_path / "b.nfv", tmp_path / "c.nfv"
+    encode_frames(a, synthetic_frames[:3], seed=7)
+    encode_frames(b, synthetic_frames[:3], seed=7)
+    encode_frames(c, synthetic_frames[:3], seed=8)
+    assert a.read_bytes() == b.read_bytes()
+    assert a.read_bytes() != c.read_bytes()
+
+
+@pytest.mark.parametrize("mode, refs", [("sequential", [0, 1, 2]), ("independent", [0, 0, 0])])
+def test_modes_choose_the_reference(tmp_path, synthetic_frames, mode, refs):
+    path = tmp_path / "s.nfv"
+    encode_frames(path, synthetic_frames[:4], mode=mode, rank=3)
+    with nfcodec.open(path) as stream:
+        assert stream.mode == mode
+        assert [e.kind for e in stream.index] == ["iframe", "pframe", "pframe", "pframe"]
+        assert [e.ref for e in stream.index[1:]] == refs
+        assert stream.header.rank == 3
+
+
+def test_sequential_frame_k_is_a_rank_r_times_k_update_of_the_base(tmp_path, synthetic_frames):
+    path = tmp_path / "s.nfv"
+    encode_frames(path, synthetic_frames[:4], rank=2)
+    with nfcodec.open(path, device="cpu") as stream:
+        base = stream.weights(0)[1].clone()
+        for k in (1, 2, 3):
+            delta = stream.weights(k)[1] - base  # hidden layer, 32 x 33
+            assert torch.linalg.matrix_rank(delta).item() <= 2 * k
+
+
+def test_encoder_reports_the_psnr_the_decoder_gives(tmp_path, synthetic_frames):
+    path = tmp_path / "s.nfv"
+    reports = encode_frames(path, synthetic_frames[:3])
+    with nfcodec.open(path) as stream:
+        for report, source in zip(reports, synthetic_frames):
+            assert report.psnr == pytest.approx(psnr(stream[report.frame], source))
+            assert report.bytes == stream.index[report.frame].size
+
+
+def test_each_frame_is_on_disk_when_encoded(tmp_path, synthetic_frames):
+    path = tmp_path / "live.nfv"
+    with open(path, "wb") as file:
+        encoder = Encoder(file, width=32, height=24, fps=(24, 1), preset=TINY, rank=4, device="cpu")
+        for k, image in enumerate(synthetic_frames[:3]):
+            encoder.encode(image)
+            with nfcodec.open(path) as partial:
+                assert len(partial) == k + 1 and not partial.complete
+                partial[k]
+        encoder.close()
+    with nfcodec.open(path) as stream:
+        assert stream.complete and len(stream) == 3
+
+
+def test_encoder_rejects_frames_of_the_wrong_size(tmp_path, synthetic_frames):
+    with open(tmp_path / "x.nfv", "wb") as file:
+        encoder = Encoder(file, width=16, height=16, fps=(24, 1), preset=TINY, device="cpu")
+        with pytest.raises(SettingsError, match="expected a \\(16, 16, 3\\) uint8 image"):
+            encoder.encode(synthetic_frames[0])
+
+
+@pytest.mark.parametrize("kwargs", [{"mode": "bidirectional"}, {"rank": 0}, {"device": "tpu"}])
+def test_encoder_rejects_bad_settings(tmp_path, kwargs):
+    with open(tmp_path / "x.nfv", "wb") as file, pytest.raises(SettingsError):
+        Encoder(file, width=16, height=16, fps=(24, 1), preset=TINY, **kwargs)
+
+
+def test_with_steps_replaces_budgets():
+    preset = with_steps(PRESETS["default"], iframe_steps=10, pframe_steps=5)
+    assert preset.iframe.max_steps == 10 and preset.iframe.min_steps == 10
+    assert preset.pframe.max_steps == 5 and preset.architecture == PRESETS["default"].architecture
+    with pytest.raises(SettingsError):
+        with_steps(preset, iframe_steps=0)
+
+
+def test_paper_preset_is_the_papers_video_network():
+    arch = PRESETS["paper"].architecture
+    assert (arch.hidden_width, arch.hidden_layers, arch.frequencies) == (256, 6, 10)
+    assert PRESETS["paper"].pframe.lr == 5e-3 and PRESETS["paper"].iframe.lr == 1e-4
+
+
+def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path):
+    """The README's claim on a shorter run: 4 frames of the calm BBB sample, rank 16."""
+    frames = list(read_frames(str(BBB_CALM), count=4))
+    path = tmp_path / "bbb.nfv"
+    encode_frames(path, frames, rank=16, preset=PRESETS["default"])
+    with nfcodec.open(path) as stream:
+        scores = [psnr(decoded, source) for decoded, source in zip(stream, frames)]
+    assert len(scores) == 4
+    assert np.mean(scores) >= 30.0, scores
+    assert min(scores) >= 29.0, scores

@@ -1,0 +1,103 @@
+"""The neural field: coordinates, frequency encoding, the MLP and LoRA maths."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from nfcodec.errors import NonFiniteWeightsError
+from nfcodec.field import (
+    LoRA,
+    NeuralField,
+    adapted_mlp,
+    frequency_encoding,
+    init_lora,
+    init_weights,
+    merge,
+    mlp,
+    pixel_grid,
+)
+from nfcodec.format import Architecture
+
+ARCH = Architecture(frequencies=3, hidden_width=16, hidden_layers=2)
+
+
+def _weights(seed: int = 0) -> list[torch.Tensor]:
+    return init_weights(ARCH, torch.Generator().manual_seed(seed), torch.device("cpu"))
+
+
+def test_pixel_grid_holds_pixel_centres_in_row_major_order():
+    grid = pixel_grid(4, 2)
+    assert grid.shape == (8, 2)
+    torch.testing.assert_close(grid[0], torch.tensor([-0.75, -0.5]))
+    torch.testing.assert_close(grid[3], torch.tensor([0.75, -0.5]))
+    torch.testing.assert_close(grid[4], torch.tensor([-0.75, 0.5]))
+    assert grid.abs().max() < 1
+
+
+def test_frequency_encoding_layout():
+    coords = torch.tensor([[0.3, -0.2]])
+    gamma = frequency_encoding(coords, 3)
+    assert gamma.shape == (1, 12)
+    phases = [0.3, 0.6, 1.2, -0.2, -0.4, -0.8]
+    expected = [math.sin(p) for p in phases] + [math.cos(p) for p in phases]
+    torch.testing.assert_close(gamma[0], torch.tensor(expected))
+
+
+def test_init_weights_has_the_architecture_shapes_and_is_seeded():
+    weights = _weights()
+    assert [tuple(w.shape) for w in weights] == ARCH.layer_shapes()
+    assert all(torch.equal(a, b) for a, b in zip(weights, _weights()))
+    assert not torch.equal(weights[0], _weights(1)[0])
+
+
+def test_mlp_applies_bias_column_and_relu():
+    w1 = torch.tensor([[1.0, -1.0, 0.5]])  # y = relu(x0 - x1 + 0.5)
+    w2 = torch.tensor([[2.0, 1.0]])  # z = 2 y + 1
+    out = mlp([w1, w2], torch.tensor([[1.0, 0.0], [0.0, 2.0]]))
+    torch.testing.assert_close(out, torch.tensor([[4.0], [1.0]]))
+
+
+def test_lora_starts_as_no_change_with_scaled_gaussian_A():
+    weights = _weights()
+    lora = init_lora(weights, 8, torch.Generator().manual_seed(0))
+    assert all(torch.count_nonzero(lora.delta_weight(i)) == 0 for i in range(len(weights)))
+    assert [tuple(a.shape) for a in lora.lora_A] == [(8, i) for _, i in ARCH.layer_shapes()]
+    assert [tuple(b.shape) for b in lora.lora_B] == [(o, 8) for o, _ in ARCH.layer_shapes()]
+    big = init_lora([torch.zeros(4, 4097)], 64, torch.Generator().manual_seed(0))
+    assert abs(big.lora_A[0].std().item() - 1 / 64) < 1e-3
+    assert lora.scaling == 1 / 8
+
+
+def test_delta_weight_is_B_A_over_r():
+    a = torch.tensor([[1.0, 2.0, 3.0]])
+    b = torch.tensor([[2.0], [4.0]])
+    lora = LoRA([a], [b], 2)
+    torch.testing.assert_close(lora.delta_weight(0), torch.tensor([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]]))
+
+
+def test_adapted_mlp_equals_the_mlp_of_merged_weights():
+    weights = _weights()
+    g = torch.Generator().manual_seed(1)
+    lora = LoRA([torch.randn(4, i, generator=g) for _, i in ARCH.layer_shapes()],
+                [torch.randn(o, 4, generator=g) for o, _ in ARCH.layer_shapes()], 4)
+    features = frequency_encoding(pixel_grid(5, 3), ARCH.frequencies)
+    torch.testing.assert_close(adapted_mlp(weights, lora, features), mlp(merge(weights, lora), features))
+
+
+def test_merge_refuses_non_finite_results():
+    weights = _weights()
+    lora = init_lora(weights, 2, torch.Generator().manual_seed(0))
+    lora.lora_B[1] = torch.full_like(lora.lora_B[1], math.inf)
+    with pytest.raises(NonFiniteWeightsError, match="layer 1"):
+        merge(weights, lora, "frame 3")
+
+
+def test_render_size_and_range():
+    field = NeuralField(ARCH, _weights())
+    image = field.render(7, 5)
+    assert image.shape == (5, 7, 3) and image.dtype.name == "uint8"
+    colours = field.query(torch.tensor([[0.0, 0.0]]))
+    assert colours.shape == (1, 3)

@@ -1,0 +1,187 @@
+"""The stream format: records, framing, checksums, index and the scan fallback."""
+
+from __future__ import annotations
+
+import io
+import struct
+
+import msgpack
+import numpy as np
+import pytest
+
+from nfcodec.errors import CorruptRecordError, NotAStreamError, TruncatedStreamError, UnsupportedVersionError
+from nfcodec.format import Architecture, Header, IFrame, PFrame, StreamReader, StreamWriter
+from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD
+from nfcodec.format.tensors import decode_tensor, encode_tensor
+
+ARCH = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
+HEADER = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, architecture=ARCH, encoder="test")
+
+
+def _rng_layers(rng, shapes):
+    return [rng.standard_normal(shape).astype(np.float32) for shape in shapes]
+
+
+def make_stream(frames: int = 4, close: bool = True) -> tuple[bytes, list]:
+    """A small valid stream: an I-frame, then P-frames each on the previous one."""
+    rng = np.random.default_rng(0)
+    shapes = ARCH.layer_shapes()
+    records = [IFrame(0, _rng_layers(rng, shapes))]
+    for k in range(1, frames):
+        records.append(PFrame(k, k - 1, 2, _rng_layers(rng, [(2, i) for _, i in shapes]),
+                              _rng_layers(rng, [(o, 2) for o, _ in shapes])))
+    buffer = io.BytesIO()
+    writer = StreamWriter(buffer, HEADER)
+    for record in records:
+        writer.write_frame(record)
+    if close:
+        writer.close()
+    return buffer.getvalue(), records
+
+
+def test_architecture_shapes_put_bias_last():
+    assert ARCH.encoded_features == 8
+    assert ARCH.layer_shapes() == [(4, 9), (3, 5)]
+    assert ARCH.parameter_count() == 4 * 9 + 3 * 5
+
+
+def test_round_trip_through_the_index():
+    data, records = make_stream()
+    reader = StreamReader(io.BytesIO(data), "mem")
+    assert reader.complete
+    assert reader.header == HEADER
+    assert [(e.frame, e.kind, e.ref) for e in reader.entries] == [(0, "iframe", None), (1, "pframe", 0),
+                                                                (2, "pframe", 1), (3, "pframe", 2)]
+    for record in records:
+        back = reader.read_frame(record.frame)
+        assert type(back) is type(record)
+        for name in ("layers",) if isinstance(record, IFrame) else ("lora_A", "lora_B"):
+            for a, b in zip(getattr(back, name), getattr(record, name)):
+                np.testing.assert_array_equal(a, b)
+
+
+def test_stream_starts_with_magic_and_version_and_ends_with_footer():
+    data, _ = make_stream()
+    assert data[:8] == MAGIC and struct.unpack("<I", data[8:12]) == (1,)
+    offset, magic = FOOTER.unpack(data[-FOOTER.size:])
+    assert magic == b"NFVINDEX"
+    assert data[offset:offset + 4] == b"NFRC"
+
+
+def test_index_entries_point_at_their_records():
+    data, _ = make_stream()
+    reader = StreamReader(io.BytesIO(data), "mem")
+    for entry in reader.entries:
+        sync, length, _ = RECORD_HEAD.unpack(data[entry.offset:entry.offset + RECORD_HEAD.size])
+        assert sync == b"NFRC" and RECORD_HEAD.size + length == entry.size
+
+
+def test_unfinished_stream_is_read_by_scanning():
+    data, _ = make_stream(close=False)
+    reader = StreamReader(io.BytesIO(data), "mem")
+    assert not reader.complete
+    assert len(reader.entries) == 4
+    complete = StreamReader(io.BytesIO(make_stream()[0]), "mem")
+    assert reader.entries == complete.entries
+
+
+def test_stream_cut_inside_a_record_keeps_the_frames_before():
+    data, _ = make_stream(close=False)
+    reader = StreamReader(io.BytesIO(data), "mem")
+    cut = reader.entries[2].offset + 10
+    partial = StreamReader(io.BytesIO(data[:cut]), "mem")
+    assert [e.frame for e in partial.entries] == [0, 1]
+
+
+def test_bad_magic_is_not_a_stream():
+    with pytest.raises(NotAStreamError, match="not an .nfv stream"):
+        StreamReader(io.BytesIO(b"RIFF\x00\x00\x00\x00WAVEfmt "), "x.wav")
+    with pytest.raises(NotAStreamError):
+        StreamReader(io.BytesIO(b""), "empty")
+
+
+def test_unsupported_version():
+    data = bytearray(make_stream()[0])
+    data[8:12] = struct.pack("<I", 99)
+    with pytest.raises(UnsupportedVersionError, match="version 99"):
+        StreamReader(io.BytesIO(bytes(data)), "mem")
+
+
+def test_checksum_mismatch_names_the_frame():
+    data = bytearray(make_stream()[0])
+    entry = StreamReader(io.BytesIO(bytes(data)), "mem").entries[2]
+    data[entry.offset + entry.size - 3] ^= 0x01
+    reader = StreamReader(io.BytesIO(bytes(data)), "mem")
+    with pytest.raises(CorruptRecordError, match="frame 2.*checksum"):
+        reader.read_frame(2)
+
+
+def test_truncated_header():
+    data = make_stream()[0]
+    with pytest.raises(TruncatedStreamError):
+        StreamReader(io.BytesIO(data[:PREAMBLE.size + 20]), "mem")
+
+
+def test_tensor_round_trip_and_float16():
+    array = np.arange(6, dtype=np.float32).reshape(2, 3) / 7
+    np.testing.assert_array_equal(decode_tensor(encode_tensor(array), "t"), array)
+    half = decode_tensor(encode_tensor(array, "float16"), "t")
+    np.testing.assert_allclose(half, array, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "tensor",
+    [
+        {"dtype": "float64", "shape": [1], "data": b"\x00" * 8},
+        {"dtype": "float32", "shape": [2, 2], "data": b"\x00" * 12},
+        {"dtype": "float32", "shape": [-1], "data": b""},
+        {"dtype": "float32", "shape": [1 << 20, 1 << 20], "data": b""},
+        {"dtype": "float32", "shape": "2", "data": b"\x00" * 8},
+        {"dtype": "float32", "shape": [1], "data": "text"},
+        [1, 2, 3],
+    ],
+)
+def test_malformed_tensors_are_rejected(tensor):
+    with pytest.raises(CorruptRecordError):
+        decode_tensor(tensor, "t")
+
+
+def test_record_with_wrong_shapes_is_rejected():
+    body = IFrame(0, [np.zeros((4, 9), np.float32), np.zeros((3, 4), np.float32)]).to_body("float32")
+    with pytest.raises(CorruptRecordError, match="shape"):
+        IFrame.from_body(body, HEADER, "frame 0")
+
+
+def test_non_finite_weights_are_rejected():
+    body = IFrame(0, [np.full((4, 9), np.nan, np.float32), np.zeros((3, 5), np.float32)]).to_body("float32")
+    with pytest.raises(CorruptRecordError, match="finite"):
+        IFrame.from_body(body, HEADER, "frame 0")
+
+
+def test_pframe_reference_must_be_earlier():
+    data, records = make_stream(2)
+    body = records[1].to_body("float32")
+    body["ref"] = 1
+    with pytest.raises(CorruptRecordError, match="ref"):
+        PFrame.from_body(body, HEADER, "frame 1")
+
+
+def test_garbage_body_is_a_corrupt_record():
+    from nfcodec.format.container import pack_record
+
+    header = pack_record(HEADER.to_body())
+    junk = b"\xc1\xc1\xc1"
+    import zlib
+
+    record = RECORD_HEAD.pack(b"NFRC", len(junk), zlib.crc32(junk)) + junk
+    data = PREAMBLE.pack(MAGIC, 1) + header + record
+    with pytest.raises(CorruptRecordError, match="msgpack"):
+        StreamReader(io.BytesIO(data), "mem")
+
+
+def test_bodies_are_plain_msgpack():
+    data, _ = make_stream(1)
+    _, length, _ = RECORD_HEAD.unpack(data[PREAMBLE.size:PREAMBLE.size + RECORD_HEAD.size])
+    start = PREAMBLE.size + RECORD_HEAD.size
+    body = msgpack.unpackb(data[start:start + length])
+    assert body["type"] == "header" and body["fps"] == [30000, 1001]
