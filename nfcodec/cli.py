@@ -20,7 +20,7 @@ from . import __version__
 from .decoder import Stream
 from .decoder import open as open_stream
 from .encoder import PRESETS, EncodeSummary, FrameReport, encode_file, with_steps
-from .errors import NfcodecError, OutputExistsError, SettingsError
+from .errors import NfcodecError, OutputExistsError, SettingsError, StreamError
 from .field import DEVICES
 from .format import VERSION
 from .format.records import MODES
@@ -73,11 +73,12 @@ class _Progress:
         self.quiet = quiet
         self.tty = sys.stderr.isatty()
         self.began = time.perf_counter()
+        self.frames = 0
 
     def __call__(self, report: FrameReport, total: int | None) -> None:
+        self.frames = done = report.frame + 1
         if self.quiet:
             return
-        done = report.frame + 1
         elapsed = time.perf_counter() - self.began
         of = f"/{total}" if total else ""
         eta = _clock(elapsed / done * (total - done)) if total else "?"
@@ -156,8 +157,11 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
             overwrite=force,
             on_frame=progress,
         )
-    finally:
+    except KeyboardInterrupt:
         progress.finish()
+        kept = f"{output} keeps {progress.frames} finished frame(s)" if progress.frames else "nothing was kept"
+        _fail(f"interrupted; {kept}", 130)
+    progress.finish()
     _print_summary(output, summary)
 
 
@@ -175,6 +179,8 @@ def play(stream_path: str, output: str | None, size: str | None, device: str, fo
     if output is not None and os.path.exists(output) and not force:
         raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)")
     with open_stream(stream_path, device=device) as stream:
+        if len(stream) == 0:
+            raise StreamError(f"{stream_path}: holds no complete frame to play")
         render = fit_size((stream.width, stream.height), _size_option(size))
         frames = stream.frames(render)
         if output is not None:

@@ -18,7 +18,7 @@ import av
 import numpy as np
 import torch
 
-from .errors import FrameNotFoundError, MissingFileError, SettingsError
+from .errors import FrameNotFoundError, MediaError, MissingFileError, SettingsError
 from .field import LoRA, NeuralField, merge, resolve_device
 from .format import Header, IFrame, IndexEntry, StreamReader
 from .media import to_video_frame
@@ -41,6 +41,8 @@ class Stream:
                 raise MissingFileError(f"{self.name}: no such file") from None
             except IsADirectoryError:
                 raise MissingFileError(f"{self.name}: is a directory, not a stream file") from None
+            except OSError as exc:
+                raise MediaError(f"{self.name}: cannot open ({exc.strerror})") from None
             self._owns_file = True
         else:
             self.name = getattr(source, "name", "<stream>")

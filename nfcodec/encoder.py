@@ -20,7 +20,7 @@ import torch
 
 from . import __version__
 from .errors import MediaError, OutputExistsError, SettingsError
-from .field import LoRA, NeuralField, adapted_mlp, grid_features, init_lora, init_weights, merge, mlp, resolve_device
+from .field import LoRA, NeuralField, adapted_mlp, grid_features, init_lora, init_weights, keep_freed_memory, merge, mlp, resolve_device
 from .format import Architecture, Header, IFrame, PFrame, StreamWriter
 from .format.records import MAX_RANK, MODES
 from .media import fit_size, probe, read_frames
@@ -67,8 +67,8 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "default",
             Architecture(frequencies=10, hidden_width=128, hidden_layers=4),
-            Schedule(lr=2e-3, max_steps=1200, min_steps=300, tolerance=5e-4),
-            Schedule(lr=1.5e-2, max_steps=80, min_steps=25, tolerance=2e-3),
+            Schedule(lr=2e-3, max_steps=1000, min_steps=300, tolerance=5e-4),
+            Schedule(lr=1.5e-2, max_steps=70, min_steps=25, tolerance=2e-3),
             "width 128, 4 hidden layers, L = 10: low-res clips in minutes on a CPU",
         ),
         Preset(
@@ -227,6 +227,7 @@ class Encoder:
         self.preset = preset
         self.seed = seed
         self.device = resolve_device(device)
+        keep_freed_memory()
         self.header = Header(
             width=width,
             height=height,

@@ -148,3 +148,30 @@ def test_console_script_errors_without_traceback(tmp_path):
     assert proc.returncode == 1
     assert proc.stderr.startswith("nfcodec: error: ") and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_interrupted_encode_keeps_finished_frames(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "cut.nfv"
+    args = [sys.executable, "-m", "nfcodec", "encode", str(SYNTHETIC), "-o", str(out), "--preset", "draft",
+            "--size", "32x24", "--iframe-steps", "20", "--pframe-steps", "100000", "-q"]
+    proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            with nfcodec.open(out) as stream:
+                if len(stream) >= 1:
+                    break
+        except nfcodec.NfcodecError:
+            pass
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "interrupted" in stderr and "keeps 1 finished frame(s)" in stderr and "Traceback" not in stderr
+    with nfcodec.open(out) as stream:
+        assert len(stream) == 1 and not stream.complete
+        assert stream[0].shape == (24, 32, 3)
+    assert run("info", out).exit_code == 0

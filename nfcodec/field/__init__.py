@@ -1,6 +1,6 @@
 """The neural field and its LoRA updates (torch)."""
 
-from .device import DEVICES, resolve_device
+from .device import DEVICES, keep_freed_memory, resolve_device
 from .encoding import frequency_encoding, grid_features, pixel_grid
 from .lora import LoRA, adapted_mlp, init_lora, merge
 from .network import NeuralField, init_weights, mlp, to_uint8
@@ -14,6 +14,7 @@ __all__ = [
     "grid_features",
     "init_lora",
     "init_weights",
+    "keep_freed_memory",
     "merge",
     "mlp",
     "pixel_grid",

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import ctypes
+import sys
+from functools import lru_cache
+
 import torch
 
 from ..errors import SettingsError
@@ -18,3 +22,24 @@ def resolve_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise SettingsError("device cuda: no CUDA device is available to PyTorch")
     return torch.device(name)
+
+
+@lru_cache(maxsize=None)
+def keep_freed_memory() -> bool:
+    """Ask glibc to keep freed large blocks for reuse instead of unmapping them.
+
+    Training allocates and frees the same few megabyte-sized activations every
+    step; by default glibc returns each to the kernel and the next step pays
+    page faults to get it back, which costs about a fifth of the encode time on
+    a CPU. This raises glibc's mmap and trim thresholds to 1 GiB for the whole
+    process (the effect PyTorch's CPU tuning guide gets from jemalloc or
+    tcmalloc). Returns whether the setting took; elsewhere than glibc it does nothing.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(libc.mallopt(m_mmap_threshold, 1 << 30)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
