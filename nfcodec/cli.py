@@ -124,9 +124,10 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("-o", "--output", help="Stream to write [default: CLIP with the suffix .nfv].")
 @click.option("--rank", type=click.IntRange(1, 4096), default=16, show_default=True, help="LoRA rank of each P-frame.")
 @click.option("--mode", type=click.Choice(MODES), default="sequential", show_default=True,
-              help="sequential: each P-frame adapts the previous frame; independent: frame 1's network.")
+              help="sequential: each P-frame adapts the previous frame; independent: the first frame's network.")
 @click.option("--preset", type=click.Choice(sorted(PRESETS)), default="default", show_default=True,
-              help="Network size and training schedule.")
+              help="Network size and training schedule: "
+              + "; ".join(f"{p.name}: {p.description}" for p in PRESETS.values()) + ".")
 @click.option("--size", help="Resize to WxH; W or xH alone keeps the aspect ratio.")
 @click.option("--start", default="0", show_default=True, help="First frame: a frame number (12) or seconds (1.5s).")
 @click.option("--frames", type=click.IntRange(min=1), help="Encode at most this many frames.")

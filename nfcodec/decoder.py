@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from .errors import FrameNotFoundError, MediaError, MissingFileError, SettingsError
-from .field import LoRA, NeuralField, merge, resolve_device
+from .field import LoRA, NeuralField, frame_extent, merge, resolve_device
 from .format import Header, IFrame, IndexEntry, StreamReader
 from .media import to_video_frame
 
@@ -92,6 +92,11 @@ class Stream:
         return self.header.mode
 
     @property
+    def extent(self) -> tuple[float, float]:
+        """Half-extent (x, y) of the frame in field coordinates."""
+        return frame_extent(self.width, self.height)
+
+    @property
     def duration(self) -> float:
         """Length in seconds."""
         return len(self) / float(self.fps)
@@ -153,8 +158,9 @@ class Stream:
         return weights
 
     def field(self, k: int) -> NeuralField:
-        """Frame k as a neural field, to query at any (x, y) in [-1, 1]."""
-        return NeuralField(self.header.architecture, self.weights(k))
+        """Frame k as a neural field, to query at any (x, y); the frame spans
+        ``stream.extent`` (its longer side [-1, 1])."""
+        return NeuralField(self.header.architecture, self.weights(k), self.extent)
 
     # -- frames ------------------------------------------------------------
 

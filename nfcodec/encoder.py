@@ -20,7 +20,19 @@ import torch
 
 from . import __version__
 from .errors import MediaError, OutputExistsError, SettingsError
-from .field import LoRA, NeuralField, adapted_mlp, grid_features, init_lora, init_weights, keep_freed_memory, merge, mlp, resolve_device
+from .field import (
+    LoRA,
+    NeuralField,
+    adapted_mlp,
+    frame_extent,
+    grid_features,
+    init_lora,
+    init_weights,
+    keep_freed_memory,
+    merge,
+    mlp,
+    resolve_device,
+)
 from .format import Architecture, Header, IFrame, PFrame, StreamWriter
 from .format.records import MAX_RANK, MODES
 from .media import fit_size, probe, read_frames
@@ -62,20 +74,22 @@ PRESETS: dict[str, Preset] = {
             Architecture(frequencies=8, hidden_width=32, hidden_layers=2),
             Schedule(lr=5e-3, max_steps=300, min_steps=50),
             Schedule(lr=1e-2, max_steps=40, min_steps=10),
-            "tiny network, few steps: previews and tests",
+            "tiny network, few steps, for previews and tests",
         ),
         Preset(
             "default",
             Architecture(frequencies=10, hidden_width=128, hidden_layers=4),
             Schedule(lr=2e-3, max_steps=1000, min_steps=300, tolerance=5e-4),
             Schedule(lr=1.5e-2, max_steps=70, min_steps=25, tolerance=2e-3),
-            "width 128, 4 hidden layers, L = 10: low-res clips in minutes on a CPU",
+            "width 128, 4 hidden layers, L = 10, for low-res clips in minutes on a CPU",
         ),
         Preset(
             "paper",
             Architecture(frequencies=10, hidden_width=256, hidden_layers=6),
-            Schedule(lr=1e-4, max_steps=30000, min_steps=1000, patience=250, tolerance=1e-4, final_lr=1.0, batch_size=1 << 18),
-            Schedule(lr=5e-3, max_steps=30000, min_steps=1000, patience=250, tolerance=1e-4, final_lr=1.0, batch_size=1 << 18),
+            Schedule(lr=1e-4, max_steps=30000, min_steps=1000, patience=250, tolerance=1e-4, final_lr=1.0,
+                     batch_size=1 << 18),
+            Schedule(lr=5e-3, max_steps=30000, min_steps=1000, patience=250, tolerance=1e-4, final_lr=1.0,
+                     batch_size=1 << 18),
             "the paper's video setup: width 256, 6 hidden layers, L = 10, its learning rates",
         ),
     )
@@ -238,7 +252,8 @@ class Encoder:
             encoder=f"nfcodec {__version__}",
         )
         self._writer = StreamWriter(file, self.header)
-        self._features = grid_features(width, height, preset.architecture.frequencies, self.device)
+        self._extent = frame_extent(width, height)
+        self._features = grid_features(width, height, self._extent, preset.architecture.frequencies, self.device)
         self._base: list[torch.Tensor] | None = None
         self._previous: list[torch.Tensor] | None = None
 
@@ -274,7 +289,7 @@ class Encoder:
             )
         entry = self._writer.write_frame(record)
         self._previous = weights
-        decoded = NeuralField(self.header.architecture, weights).render(w, h)
+        decoded = NeuralField(self.header.architecture, weights, self._extent).render(w, h)
         return FrameReport(frame, record.type, psnr(decoded, image), entry.size, steps, time.perf_counter() - start)
 
     def close(self) -> None:

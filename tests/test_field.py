@@ -12,6 +12,7 @@ from nfcodec.field import (
     LoRA,
     NeuralField,
     adapted_mlp,
+    frame_extent,
     frequency_encoding,
     init_lora,
     init_weights,
@@ -35,6 +36,14 @@ def test_pixel_grid_holds_pixel_centres_in_row_major_order():
     torch.testing.assert_close(grid[3], torch.tensor([0.75, -0.5]))
     torch.testing.assert_close(grid[4], torch.tensor([-0.75, 0.5]))
     assert grid.abs().max() < 1
+
+
+def test_frame_extent_keeps_pixels_square():
+    assert frame_extent(128, 72) == (1.0, 0.5625)
+    assert frame_extent(50, 100) == (0.5, 1.0)
+    grid = pixel_grid(128, 72, frame_extent(128, 72))
+    steps = grid[1] - grid[0], grid[128] - grid[0]
+    assert steps[0][0].item() == pytest.approx(steps[1][1].item())
 
 
 def test_frequency_encoding_layout():
@@ -101,3 +110,13 @@ def test_render_size_and_range():
     assert image.shape == (5, 7, 3) and image.dtype.name == "uint8"
     colours = field.query(torch.tensor([[0.0, 0.0]]))
     assert colours.shape == (1, 3)
+
+
+def test_large_renderings_encode_tile_by_tile_to_the_same_pixels(monkeypatch):
+    import nfcodec.field.network as network
+
+    field = NeuralField(ARCH, _weights(), frame_extent(40, 30))
+    cached = field.render(40, 30)
+    monkeypatch.setattr(network, "CACHED_PIXELS", 0)
+    monkeypatch.setattr(network, "RENDER_TILE", 100)
+    assert (field.render(40, 30) == cached).all()

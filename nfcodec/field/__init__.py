@@ -1,7 +1,7 @@
 """The neural field and its LoRA updates (torch)."""
 
 from .device import DEVICES, keep_freed_memory, resolve_device
-from .encoding import frequency_encoding, grid_features, pixel_grid
+from .encoding import frame_extent, frequency_encoding, grid_features, pixel_grid
 from .lora import LoRA, adapted_mlp, init_lora, merge
 from .network import NeuralField, init_weights, mlp, to_uint8
 
@@ -10,6 +10,7 @@ __all__ = [
     "LoRA",
     "NeuralField",
     "adapted_mlp",
+    "frame_extent",
     "frequency_encoding",
     "grid_features",
     "init_lora",

@@ -7,15 +7,32 @@ from functools import lru_cache
 import torch
 
 
-def pixel_grid(width: int, height: int, device: torch.device | str = "cpu") -> torch.Tensor:
-    """Pixel-centre coordinates of a ``width`` x ``height`` frame, in [-1, 1].
+def frame_extent(width: int, height: int) -> tuple[float, float]:
+    """Half-extent (x, y) of a frame in field coordinates: the longer side spans
+    [-1, 1], the shorter one the same length per pixel, so a frequency means the
+    same thing along both axes."""
+    longer = max(width, height)
+    return width / longer, height / longer
 
-    Returns a (height * width, 2) float32 tensor of (x, y) in row-major pixel
-    order: x grows to the right, y grows downwards, and pixel (i, j) sits at
-    x = (2 j + 1) / width - 1, y = (2 i + 1) / height - 1.
+
+def pixel_grid(
+    width: int,
+    height: int,
+    extent: tuple[float, float] = (1.0, 1.0),
+    device: torch.device | str = "cpu",
+    rows: range | None = None,
+) -> torch.Tensor:
+    """Pixel-centre coordinates of a ``width`` x ``height`` rendering of a frame
+    whose half-extent is ``extent`` (see :func:`frame_extent`).
+
+    Returns a (len(rows) * width, 2) float32 tensor of (x, y) in row-major pixel
+    order (all rows by default): x grows to the right, y grows downwards, and
+    pixel (i, j) sits at x = ((2 j + 1) / width - 1) * extent[0],
+    y = ((2 i + 1) / height - 1) * extent[1].
     """
-    xs = (torch.arange(width, dtype=torch.float32, device=device) * 2 + 1) / width - 1
-    ys = (torch.arange(height, dtype=torch.float32, device=device) * 2 + 1) / height - 1
+    rows = range(height) if rows is None else rows
+    xs = ((torch.arange(width, dtype=torch.float32, device=device) * 2 + 1) / width - 1) * extent[0]
+    ys = ((torch.arange(rows.start, rows.stop, dtype=torch.float32, device=device) * 2 + 1) / height - 1) * extent[1]
     y, x = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([x.reshape(-1), y.reshape(-1)], dim=1)
 
@@ -31,11 +48,13 @@ def frequency_encoding(coords: torch.Tensor, frequencies: int) -> torch.Tensor:
     return torch.cat([torch.sin(phases), torch.cos(phases)], dim=1)
 
 
-@lru_cache(maxsize=8)
-def grid_features(width: int, height: int, frequencies: int, device: torch.device) -> torch.Tensor:
-    """γ of every pixel centre of a frame size, computed once per size and kept.
+@lru_cache(maxsize=4)
+def grid_features(
+    width: int, height: int, extent: tuple[float, float], frequencies: int, device: torch.device
+) -> torch.Tensor:
+    """γ of every pixel centre of a rendering size, computed once per size and kept.
 
     The encoding depends on the size alone, so every frame of a stream (and
     the encoder's training) shares it. Callers must not modify the result.
     """
-    return frequency_encoding(pixel_grid(width, height, device), frequencies)
+    return frequency_encoding(pixel_grid(width, height, extent, device), frequencies)

@@ -12,10 +12,13 @@ import numpy as np
 import torch
 
 from ..format import Architecture
-from .encoding import frequency_encoding, grid_features
+from .encoding import frequency_encoding, grid_features, pixel_grid
 
-#: Pixels evaluated at once when rendering; bounds memory at any resolution.
+#: Pixels evaluated at once when rendering (whole rows); bounds memory at any resolution.
 RENDER_TILE = 1 << 15
+#: Renderings up to this many pixels keep their encoded grid for the next frame;
+#: larger ones encode each tile as they go, so memory stays bounded.
+CACHED_PIXELS = 1 << 18
 
 
 def init_weights(architecture: Architecture, generator: torch.Generator, device: torch.device) -> list[torch.Tensor]:
@@ -42,13 +45,18 @@ def mlp(weights: list[torch.Tensor], features: torch.Tensor) -> torch.Tensor:
 class NeuralField:
     """A field with fixed weights, queried at any coordinates or rendered at any size.
 
-    Coordinates are (x, y) in [-1, 1]; colours are RGB in [0, 1] (unclamped
-    from :meth:`query`, clamped and rounded to uint8 by :meth:`render`).
+    The frame covers x in [-extent[0], extent[0]] and y in [-extent[1], extent[1]]
+    (the longer side spans [-1, 1], see :func:`frame_extent`); colours are RGB
+    in [0, 1] (unclamped from :meth:`query`, clamped and rounded to uint8 by
+    :meth:`render`).
     """
 
-    def __init__(self, architecture: Architecture, weights: list[torch.Tensor]) -> None:
+    def __init__(
+        self, architecture: Architecture, weights: list[torch.Tensor], extent: tuple[float, float] = (1.0, 1.0)
+    ) -> None:
         self.architecture = architecture
         self.weights = weights
+        self.extent = extent
 
     @property
     def device(self) -> torch.device:
@@ -61,14 +69,23 @@ class NeuralField:
             return mlp(self.weights, features)
 
     def render(self, width: int, height: int) -> np.ndarray:
-        """The frame at ``width`` x ``height`` as an (H, W, 3) uint8 RGB array."""
-        features = grid_features(width, height, self.architecture.frequencies, self.device)
-        out = torch.empty(features.shape[0], 3, dtype=torch.uint8, device=self.device)
+        """The whole frame sampled at ``width`` x ``height`` pixel centres, as an
+        (H, W, 3) uint8 RGB array."""
+        cached = width * height <= CACHED_PIXELS
+        if cached:
+            features = grid_features(width, height, self.extent, self.architecture.frequencies, self.device)
+        out = torch.empty(height, width, 3, dtype=torch.uint8, device=self.device)
+        step = max(1, RENDER_TILE // width)
         with torch.no_grad():
-            for start in range(0, features.shape[0], RENDER_TILE):
-                rgb = mlp(self.weights, features[start : start + RENDER_TILE])
-                out[start : start + RENDER_TILE] = to_uint8(rgb)
-        return out.reshape(height, width, 3).cpu().numpy()
+            for top in range(0, height, step):
+                rows = range(top, min(top + step, height))
+                if cached:
+                    tile = features[top * width : rows.stop * width]
+                else:
+                    coords = pixel_grid(width, height, self.extent, self.device, rows)
+                    tile = frequency_encoding(coords, self.architecture.frequencies)
+                out[rows.start : rows.stop] = to_uint8(mlp(self.weights, tile)).reshape(len(rows), width, 3)
+        return out.cpu().numpy()
 
 
 def to_uint8(rgb: torch.Tensor) -> torch.Tensor:
