@@ -83,3 +83,17 @@ def test_y4m_stream():
     header, rest = data.split(b"\n", 1)
     assert header == b"YUV4MPEG2 W16 H8 F24:1 Ip A1:1 C444 XCOLORRANGE=LIMITED"
     assert rest.count(b"FRAME\n") >= 2 and len(rest) == 2 * (6 + 3 * 16 * 8)
+
+
+def test_ffmpeg_reads_our_y4m(tmp_path):
+    """FFmpeg's own YUV4MPEG2 demuxer (through PyAV) reads what `play` writes to pipes."""
+    frames = list(read_frames(str(SYNTHETIC), size=(32, 24), count=3))
+    path = tmp_path / "out.y4m"
+    with open(path, "wb") as out:
+        write_y4m(out, frames, 24)
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        assert stream.average_rate == 24 and stream.format.name == "yuv444p"
+        decoded = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+    assert len(decoded) == 3
+    assert np.abs(decoded[1].astype(int) - frames[1].astype(int)).mean() < 3
