@@ -125,14 +125,6 @@ class Stream:
             raise FrameNotFoundError(f"{self.name}: frame {k} out of range, the stream has {n} frames")
         return int(k) % n
 
-    def _chain(self, k: int) -> list[int]:
-        """Frames from k's I-frame to k, following each P-frame's reference."""
-        chain = [k]
-        entries = self._reader.entries
-        while entries[chain[-1]].kind != IFrame.type:
-            chain.append(entries[chain[-1]].ref)
-        return chain[::-1]
-
     def _keyframe(self, k: int) -> list[torch.Tensor]:
         if k not in self._keyframes:
             record = self._reader.read_frame(k)
@@ -140,13 +132,25 @@ class Stream:
         return self._keyframes[k]
 
     def weights(self, k: int) -> list[torch.Tensor]:
-        """Layer weights of frame k, each (out, in + 1) with the bias last."""
+        """Layer weights of frame k, each (out, in + 1) with the bias last.
+
+        Follows references back from k to the nearest frame whose weights are
+        known (the last frame decoded, when it is on k's chain, else the
+        I-frame), then adds the updates forward in chain order (SPEC.md, section 4).
+        """
         k = self._frame_number(k)
-        chain = self._chain(k)
-        start, weights = 0, self._keyframe(chain[0])
-        if self._cached is not None and self._cached[0] in chain:
-            start, weights = chain.index(self._cached[0]), self._cached[1]
-        for frame in chain[start + 1 :]:
+        entries = self._reader.entries
+        pending = [k]
+        while True:
+            frame = pending[-1]
+            if self._cached is not None and self._cached[0] == frame:
+                weights = self._cached[1]
+                break
+            if entries[frame].kind == IFrame.type:
+                weights = self._keyframe(frame)
+                break
+            pending.append(entries[frame].ref)
+        for frame in reversed(pending[:-1]):
             record = self._reader.read_frame(frame)
             lora = LoRA(
                 [torch.from_numpy(a).to(self.device) for a in record.lora_A],

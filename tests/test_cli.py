@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -155,8 +156,9 @@ def test_interrupted_encode_keeps_finished_frames(tmp_path):
     import time
 
     out = tmp_path / "cut.nfv"
-    args = [sys.executable, "-m", "nfcodec", "encode", str(SYNTHETIC), "-o", str(out), "--preset", "draft",
-            "--size", "32x24", "--iframe-steps", "20", "--pframe-steps", "100000", "-q"]
+    # default network at 128x96: a quick I-frame, then P-frames of about a second each
+    args = [sys.executable, "-m", "nfcodec", "encode", str(SYNTHETIC), "-o", str(out), "--size", "128x96",
+            "--iframe-steps", "20", "-q"]
     proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
@@ -169,9 +171,10 @@ def test_interrupted_encode_keeps_finished_frames(tmp_path):
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 130
-    assert "interrupted" in stderr and "keeps 1 finished frame(s)" in stderr and "Traceback" not in stderr
+    assert proc.returncode == 130, stderr
+    kept = re.search(r"interrupted; .* keeps (\d+) finished frame\(s\)", stderr)
+    assert kept and "Traceback" not in stderr, stderr
     with nfcodec.open(out) as stream:
-        assert len(stream) == 1 and not stream.complete
-        assert stream[0].shape == (24, 32, 3)
+        assert len(stream) == int(kept.group(1)) >= 1 and not stream.complete
+        assert stream[-1].shape == (96, 128, 3)
     assert run("info", out).exit_code == 0

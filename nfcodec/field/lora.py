@@ -36,10 +36,6 @@ class LoRA:
         """All factor tensors, for an optimizer."""
         return [*self.lora_A, *self.lora_B]
 
-    def parameter_count(self) -> int:
-        """Number of stored factor values."""
-        return sum(t.numel() for t in self.parameters())
-
 
 def init_lora(weights: list[torch.Tensor], rank: int, generator: torch.Generator) -> LoRA:
     """Fresh factors for ``weights``: A ~ N(0, 1/d_in), B = 0, so ΔW starts at 0.

@@ -109,11 +109,6 @@ class Header:
     dtype: str = "float32"
     encoder: str = ""
 
-    @property
-    def frame_rate(self) -> float:
-        """Frames per second as a float."""
-        return self.fps[0] / self.fps[1]
-
     def to_body(self) -> dict[str, Any]:
         return {
             "type": self.type,
