@@ -159,7 +159,9 @@ def test_interrupted_encode_keeps_finished_frames(tmp_path):
     # default network at 128x96: a quick I-frame, then P-frames of about a second each
     args = [sys.executable, "-m", "nfcodec", "encode", str(SYNTHETIC), "-o", str(out), "--size", "128x96",
             "--iframe-steps", "20", "-q"]
-    proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+    # a shell without job control starts background jobs with SIGINT ignored; give the child Python's default
+    proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.default_int_handler))
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:
