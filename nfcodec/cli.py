@@ -73,12 +73,11 @@ class _Progress:
         self.quiet = quiet
         self.tty = sys.stderr.isatty()
         self.began = time.perf_counter()
-        self.frames = 0
 
     def __call__(self, report: FrameReport, total: int | None) -> None:
-        self.frames = done = report.frame + 1
         if self.quiet:
             return
+        done = report.frame + 1
         elapsed = time.perf_counter() - self.began
         of = f"/{total}" if total else ""
         eta = _clock(elapsed / done * (total - done)) if total else "?"
@@ -98,6 +97,15 @@ class _Progress:
     def finish(self) -> None:
         if self.tty and not self.quiet:
             click.echo("", err=True)
+
+
+def _frames_on_disk(path: str) -> int:
+    """How many complete frames the stream file at ``path`` holds (0 if none or unreadable)."""
+    try:
+        with open_stream(path, device="cpu") as stream:
+            return len(stream)
+    except NfcodecError:
+        return 0
 
 
 def _clock(seconds: float) -> str:
@@ -160,8 +168,8 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
         )
     except KeyboardInterrupt:
         progress.finish()
-        kept = f"{output} keeps {progress.frames} finished frame(s)" if progress.frames else "nothing was kept"
-        _fail(f"interrupted; {kept}", 130)
+        kept = _frames_on_disk(output)
+        _fail(f"interrupted; {output} keeps {kept} finished frame(s)" if kept else "interrupted; nothing was kept", 130)
     progress.finish()
     _print_summary(output, summary)
 
@@ -250,6 +258,7 @@ def describe(stream: Stream) -> dict[str, Any]:
         "architecture": {**arch.to_body(), "parameters": arch.parameter_count()},
         "bytes": stream.size_bytes,
         "records": records,
+        "overhead_bytes": stream.size_bytes - sum(kind["bytes"] for kind in records.values()),
         "bitrate_bps": round(bitrate, 1),
         "bits_per_pixel": round(stream.size_bytes * 8 / max(len(stream) * header.width * header.height, 1), 4),
     }
@@ -275,6 +284,7 @@ def info(stream_path: str, as_json: bool) -> None:
     )
     for kind, stats in facts["records"].items():
         click.echo(f"  {kind:<10} {stats['count']} records, {stats['bytes']} bytes ({stats['bytes'] / stats['count']:.0f} B each)")
+    click.echo(f"  overhead   {facts['overhead_bytes']} bytes (preamble, header, index, footer)")
     click.echo(f"  total      {facts['bytes']} bytes, {facts['bitrate_bps'] / 1000:.1f} kbit/s, {facts['bits_per_pixel']} bit/pixel")
     if not facts["complete"]:
         click.echo("  note       no index: the stream is unfinished (still being written, or its encoder stopped)")

@@ -370,6 +370,7 @@ def encode_file(
         raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)") from None
     except OSError as exc:
         raise MediaError(f"{output}: cannot write the stream here ({exc.strerror})") from None
+    encoder = None
     try:
         with file:
             encoder = Encoder(file, width=width, height=height, fps=fps, preset=preset, mode=mode, rank=rank, seed=seed, device=device)
@@ -382,7 +383,7 @@ def encode_file(
             encoder.close()
             total_bytes = file.tell()
     except BaseException:
-        if not reports:  # nothing worth keeping; frames already written stay readable
+        if encoder is None or encoder.frames == 0:  # nothing worth keeping; written frames stay readable
             os.remove(output)
         raise
     return EncodeSummary(

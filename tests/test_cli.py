@@ -64,6 +64,8 @@ def test_info_text_and_json(encoded):
     assert facts["frames"] == 4 and facts["mode"] == "sequential" and facts["rank"] == 4
     assert facts["records"]["iframe"]["count"] == 1 and facts["records"]["pframe"]["count"] == 3
     assert facts["bytes"] == out.stat().st_size
+    frame_bytes = facts["records"]["iframe"]["bytes"] + facts["records"]["pframe"]["bytes"]
+    assert 0 < facts["overhead_bytes"] == facts["bytes"] - frame_bytes
     assert facts["bitrate_bps"] == pytest.approx(out.stat().st_size * 8 / (4 / 24), rel=1e-3)
 
 

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 import nfcodec
-from nfcodec.encoder import PRESETS, Encoder, psnr, with_steps
+from nfcodec.encoder import PRESETS, Encoder, encode_file, psnr, with_steps
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
-from .conftest import BBB_CALM, TINY, encode_frames
+from .conftest import BBB_CALM, SYNTHETIC, TINY, encode_frames
 
 
 def test_same_seed_gives_the_same_bytes(tmp_path, synthetic_frames):
@@ -104,3 +104,26 @@ def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path):
     assert len(scores) == 4
     assert np.mean(scores) >= 30.0, scores
     assert min(scores) >= 29.0, scores
+
+
+def test_interrupt_right_after_a_frame_is_written_keeps_it(tmp_path, monkeypatch):
+    """The window between a record reaching the disk and encode() returning must not lose it."""
+    original = Encoder.encode
+
+    def encode_then_interrupt(self, image):
+        original(self, image)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Encoder, "encode", encode_then_interrupt)
+    out = tmp_path / "cut.nfv"
+    with pytest.raises(KeyboardInterrupt):
+        encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), device="cpu")
+    with nfcodec.open(out) as stream:
+        assert len(stream) == 1
+
+
+def test_failure_before_any_frame_leaves_no_file(tmp_path):
+    out = tmp_path / "none.nfv"
+    with pytest.raises(nfcodec.MediaError, match="no frames"):
+        encode_file(str(SYNTHETIC), str(out), preset=TINY, start=1000, device="cpu")
+    assert not out.exists()
