@@ -127,3 +127,31 @@ def test_failure_before_any_frame_leaves_no_file(tmp_path):
     with pytest.raises(nfcodec.MediaError, match="no frames"):
         encode_file(str(SYNTHETIC), str(out), preset=TINY, start=1000, device="cpu")
     assert not out.exists()
+
+
+def test_random_batches_train_and_are_seeded(synthetic_frames):
+    from dataclasses import replace
+
+    from nfcodec.encoder import fit_base, frame_generator
+    from nfcodec.field import frame_extent, grid_features, mlp
+
+    arch = TINY.architecture
+    features = grid_features(32, 24, frame_extent(32, 24), arch.frequencies, torch.device("cpu"))
+    target = torch.from_numpy(synthetic_frames[0]).reshape(-1, 3).float() / 255
+    schedule = replace(TINY.iframe, max_steps=60, min_steps=60, batch_size=64)
+    first, steps = fit_base(features, target, arch, schedule, frame_generator(0, 0))
+    again, _ = fit_base(features, target, arch, schedule, frame_generator(0, 0))
+    untrained, _ = fit_base(features, target, arch, replace(schedule, max_steps=1, min_steps=1), frame_generator(0, 0))
+    assert steps == 60 and all(torch.equal(a, b) for a, b in zip(first, again))
+    loss = lambda w: torch.mean((mlp(w, features) - target) ** 2).item()  # noqa: E731
+    assert loss(first) < 0.5 * loss(untrained)
+
+
+def test_paper_preset_encodes(tmp_path, synthetic_frames):
+    preset = with_steps(PRESETS["paper"], iframe_steps=3, pframe_steps=3)
+    frames = [f[:12, :16].copy() for f in synthetic_frames[:2]]
+    path = tmp_path / "paper.nfv"
+    encode_frames(path, frames, rank=16, preset=preset)
+    with nfcodec.open(path) as stream:
+        assert stream.header.architecture.hidden_width == 256 and len(stream) == 2
+        assert stream[1].shape == (12, 16, 3)
