@@ -152,25 +152,26 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
     output = output or os.path.splitext(source)[0] + ".nfv"
     progress = _Progress(quiet)
     try:
-        summary = encode_file(
-            source,
-            output,
-            preset=with_steps(PRESETS[preset], iframe_steps, pframe_steps),
-            mode=mode,
-            rank=rank,
-            size=_size_option(size),
-            start=parse_start(start),
-            frames=frames,
-            seed=seed,
-            device=device,
-            overwrite=force,
-            on_frame=progress,
-        )
+        try:
+            summary = encode_file(
+                source,
+                output,
+                preset=with_steps(PRESETS[preset], iframe_steps, pframe_steps),
+                mode=mode,
+                rank=rank,
+                size=_size_option(size),
+                start=parse_start(start),
+                frames=frames,
+                seed=seed,
+                device=device,
+                overwrite=force,
+                on_frame=progress,
+            )
+        finally:
+            progress.finish()
     except KeyboardInterrupt:
-        progress.finish()
         kept = _frames_on_disk(output)
         _fail(f"interrupted; {output} keeps {kept} finished frame(s)" if kept else "interrupted; nothing was kept", 130)
-    progress.finish()
     _print_summary(output, summary)
 
 

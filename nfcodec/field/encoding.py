@@ -54,7 +54,8 @@ def grid_features(
 ) -> torch.Tensor:
     """γ of every pixel centre of a rendering size, computed once per size and kept.
 
-    The encoding depends on the size alone, so every frame of a stream (and
-    the encoder's training) shares it. Callers must not modify the result.
+    The encoding depends only on the size and the frame's extent, so every
+    frame of a stream (and the encoder's training) shares it. Callers must not
+    modify the result.
     """
     return frequency_encoding(pixel_grid(width, height, extent, device), frequencies)
