@@ -15,12 +15,13 @@ import time
 from typing import Any
 
 import click
+import numpy as np
 
 from . import __version__
 from .decoder import Stream
 from .decoder import open as open_stream
-from .encoder import PRESETS, EncodeSummary, FrameReport, encode_file, with_steps
-from .errors import NfcodecError, OutputExistsError, SettingsError, StreamError
+from .encoder import PRESETS, EncodeSummary, FrameReport, encode_file, partial_path, with_steps
+from .errors import CorruptRecordError, MissingFileError, NfcodecError, OutputExistsError, SettingsError, StreamError
 from .field import DEVICES
 from .format import VERSION
 from .format.records import MODES
@@ -118,18 +119,21 @@ def _mean(values: list[int]) -> str:
 
 
 def _print_summary(output: str, summary: EncodeSummary) -> None:
+    resumed = f" (resumed at frame {summary.resumed_at}; figures for the frames encoded now)" if summary.resumed_at else ""
+    encoded = max(summary.frames - summary.resumed_at, 1)
     click.echo(
-        f"{output}: {summary.frames} frames, {summary.total_bytes} bytes "
+        f"{output}: {summary.frames} frames, {summary.total_bytes} bytes{resumed} "
         f"({len(summary.iframe_bytes)} I-frames, {_mean(summary.iframe_bytes)} B each; "
         f"{len(summary.pframe_bytes)} P-frames, {_mean(summary.pframe_bytes)} B each); "
         f"PSNR mean {summary.mean_psnr:.2f} dB, min {summary.min_psnr:.2f} dB; "
-        f"encoded in {summary.seconds:.1f} s ({summary.seconds / summary.frames:.2f} s/frame)"
+        f"encoded in {summary.seconds:.1f} s ({summary.seconds / encoded:.2f} s/frame)",
+        err=output == "<stdout>",
     )
 
 
 @cli.command()
 @click.argument("source", metavar="CLIP")
-@click.option("-o", "--output", help="Stream to write [default: CLIP with the suffix .nfv].")
+@click.option("-o", "--output", help="Stream to write, or - for stdout [default: CLIP with the suffix .nfv].")
 @click.option("--rank", type=click.IntRange(1, 4096), default=16, show_default=True, help="LoRA rank of each P-frame.")
 @click.option("--mode", type=click.Choice(MODES), default="sequential", show_default=True,
               help="sequential: each P-frame adapts the previous frame; independent: the first frame's network.")
@@ -139,23 +143,35 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--size", help="Resize to WxH; W or xH alone keeps the aspect ratio.")
 @click.option("--start", default="0", show_default=True, help="First frame: a frame number (12) or seconds (1.5s).")
 @click.option("--frames", type=click.IntRange(min=1), help="Encode at most this many frames.")
+@click.option("--keyint", type=click.IntRange(min=1), help="Start a new I-frame every N frames [default: only the first].")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed; the same seed gives the same stream.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
 @click.option("--iframe-steps", type=click.IntRange(min=1), help="Override the preset's I-frame step budget.")
 @click.option("--pframe-steps", type=click.IntRange(min=1), help="Override the preset's P-frame step budget.")
-@click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists.")
+@click.option("--resume", is_flag=True, help="Continue the unfinished encode of OUTPUT (same settings) after its last frame.")
+@click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
 def encode(source: str, output: str | None, rank: int, mode: str, preset: str, size: str | None, start: str,
-           frames: int | None, seed: int, device: str, iframe_steps: int | None, pframe_steps: int | None,
-           force: bool, quiet: bool) -> None:
-    """Encode a video file (anything FFmpeg reads) into an .nfv stream."""
+           frames: int | None, keyint: int | None, seed: int, device: str, iframe_steps: int | None,
+           pframe_steps: int | None, resume: bool, force: bool, quiet: bool) -> None:
+    """Encode a video file (anything FFmpeg reads) into an .nfv stream.
+
+    The stream is written to OUTPUT.part, every frame on disk as soon as it is
+    encoded, and renamed to OUTPUT when finished. If the encode stops, OUTPUT.part
+    plays every finished frame and --resume continues it.
+    """
     output = output or os.path.splitext(source)[0] + ".nfv"
+    if output == "-":
+        if resume:
+            raise SettingsError("--resume needs an output file, not stdout")
+        if sys.stdout.isatty():
+            raise SettingsError("refusing to write a binary stream to a terminal; pipe it or pass -o FILE")
     progress = _Progress(quiet)
     try:
         try:
             summary = encode_file(
                 source,
-                output,
+                sys.stdout.buffer if output == "-" else output,
                 preset=with_steps(PRESETS[preset], iframe_steps, pframe_steps),
                 mode=mode,
                 rank=rank,
@@ -164,35 +180,59 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
                 frames=frames,
                 seed=seed,
                 device=device,
+                keyint=keyint,
                 overwrite=force,
+                resume=resume,
                 on_frame=progress,
             )
         finally:
             progress.finish()
     except KeyboardInterrupt:
-        kept = _frames_on_disk(output)
-        _fail(f"interrupted; {output} keeps {kept} finished frame(s)" if kept else "interrupted; nothing was kept", 130)
-    _print_summary(output, summary)
+        if output == "-":
+            _fail("interrupted", 130)
+        part = partial_path(output)
+        kept = _frames_on_disk(part)
+        _fail(f"interrupted; {part} keeps {kept} finished frame(s): add --resume to continue" if kept
+              else "interrupted; nothing was kept", 130)
+    _print_summary("<stdout>" if output == "-" else output, summary)
 
 
 # -- play ---------------------------------------------------------------------
+
+
+#: How long ``play --follow`` waits for the stream file to appear.
+FOLLOW_WAIT_S = 30.0
 
 
 @cli.command()
 @click.argument("stream_path", metavar="STREAM")
 @click.option("-o", "--output", help="Write a video file instead (.mp4, .mkv, ... through PyAV; .y4m as YUV4MPEG2).")
 @click.option("--size", help="Render at WxH (the field is continuous); W or xH alone keeps the aspect ratio.")
+@click.option("--follow", is_flag=True, help="Play a stream that is still being encoded, frame by frame as frames land.")
+@click.option("--strict", is_flag=True, help="Stop at the first damaged frame instead of showing the last good one.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
 @click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists.")
-def play(stream_path: str, output: str | None, size: str | None, device: str, force: bool) -> None:
-    """Play a stream: a window, a YUV4MPEG2 pipe (| ffplay -) or a video file (-o)."""
+def play(stream_path: str, output: str | None, size: str | None, follow: bool, strict: bool, device: str,
+         force: bool) -> None:
+    """Play a stream: a window, a YUV4MPEG2 pipe (| ffplay -) or a video file (-o).
+
+    STREAM may be - to read the stream from stdin. Damaged frames are reported
+    and replaced by the last good frame, unless --strict.
+    """
     if output is not None and os.path.exists(output) and not force:
         raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)")
-    with open_stream(stream_path, device=device) as stream:
-        if len(stream) == 0:
-            raise StreamError(f"{stream_path}: holds no complete frame to play")
+    if stream_path == "-":
+        if follow:
+            raise SettingsError("--follow reads a file; a pipe on stdin is already read as it arrives")
+        source: Any = sys.stdin.buffer
+    else:
+        source = _follow_path(stream_path) if follow else stream_path
+    with open_stream(source, device=device, follow=follow) as stream:
+        if not stream.has_frame(0):
+            raise StreamError(f"{stream.name}: holds no complete frame to play")
         render = fit_size((stream.width, stream.height), _size_option(size))
-        frames = stream.frames(render)
+        damaged: list[int] = []
+        frames = _concealed(stream, render, strict, damaged)
         if output is not None:
             if output.lower().endswith(".y4m"):
                 with open(output, "wb") as out:
@@ -204,6 +244,53 @@ def play(stream_path: str, output: str | None, size: str | None, device: str, fo
             _play_to_pipe(frames, stream)
         else:
             _play_on_terminal(frames, stream, stream_path)
+    if damaged:
+        click.echo(
+            f"nfcodec: warning: {len(damaged)} frame(s) could not be decoded ({_ranges(damaged)}); "
+            "each was shown as the last good frame (--strict stops instead)",
+            err=True,
+        )
+
+
+def _follow_path(path: str) -> str:
+    """The file to follow for ``path``: the stream itself once finished, else the
+    encoder's partial file; waits a while for either to appear."""
+    deadline = time.monotonic() + FOLLOW_WAIT_S
+    while True:
+        for candidate in (path, partial_path(path)):
+            if os.path.exists(candidate):
+                return candidate
+        if time.monotonic() > deadline:
+            raise MissingFileError(f"{path}: no such file, and no encode of it appeared within {FOLLOW_WAIT_S:g} s")
+        time.sleep(0.1)
+
+
+def _concealed(stream: Stream, size: tuple[int, int], strict: bool, damaged: list[int]) -> Any:
+    """Frames of ``stream`` at ``size``; a frame that cannot be decoded is
+    reported, added to ``damaged`` and replaced by the last good one (black if
+    none), or raises when ``strict``."""
+    last = np.zeros((size[1], size[0], 3), np.uint8)
+    for k in stream.frame_numbers():
+        try:
+            last = stream.frame(k, size)
+        except CorruptRecordError as exc:
+            if strict:
+                raise
+            if k in stream.damaged:  # its own record is bad; frames built on it are only counted
+                click.echo(f"nfcodec: warning: {exc}", err=True)
+            damaged.append(k)
+        yield last
+
+
+def _ranges(frames: list[int]) -> str:
+    """``[3, 4, 5, 9]`` as ``"3-5, 9"``."""
+    spans: list[list[int]] = []
+    for k in frames:
+        if spans and spans[-1][1] == k - 1:
+            spans[-1][1] = k
+        else:
+            spans.append([k, k])
+    return ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in spans)
 
 
 def _play_to_pipe(frames: Any, stream: Stream) -> None:
@@ -262,15 +349,21 @@ def describe(stream: Stream) -> dict[str, Any]:
         "overhead_bytes": stream.size_bytes - sum(kind["bytes"] for kind in records.values()),
         "bitrate_bps": round(bitrate, 1),
         "bits_per_pixel": round(stream.size_bytes * 8 / max(len(stream) * header.width * header.height, 1), 4),
+        "keyframes": [entry.frame for entry in stream.index if entry.kind == "iframe"],
+        "damaged_frames": sorted(stream.damaged),
+        "note": stream.note,
     }
 
 
 @cli.command()
 @click.argument("stream_path", metavar="STREAM")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object, for scripts.")
-def info(stream_path: str, as_json: bool) -> None:
+@click.option("--check", is_flag=True, help="Also read and verify every frame record, to list damaged frames.")
+def info(stream_path: str, as_json: bool, check: bool) -> None:
     """Describe a stream: header, frames, bytes per record kind, bitrate."""
     with open_stream(stream_path, device="cpu") as stream:
+        if check:
+            stream.check()
         facts = describe(stream)
     if as_json:
         click.echo(json.dumps(facts, indent=2))
@@ -287,7 +380,14 @@ def info(stream_path: str, as_json: bool) -> None:
         click.echo(f"  {kind:<10} {stats['count']} records, {stats['bytes']} bytes ({stats['bytes'] / stats['count']:.0f} B each)")
     click.echo(f"  overhead   {facts['overhead_bytes']} bytes (preamble, header, index, footer)")
     click.echo(f"  total      {facts['bytes']} bytes, {facts['bitrate_bps'] / 1000:.1f} kbit/s, {facts['bits_per_pixel']} bit/pixel")
-    if not facts["complete"]:
+    click.echo(f"  keyframes  {_ranges(facts['keyframes'])}")
+    if facts["damaged_frames"]:
+        click.echo(f"  damaged    frames {_ranges(facts['damaged_frames'])} (and the frames built on them)")
+    elif check:
+        click.echo("  checked    every frame record is intact")
+    if facts["note"]:
+        click.echo(f"  note       {facts['note']}")
+    elif not facts["complete"]:
         click.echo("  note       no index: the stream is unfinished (still being written, or its encoder stopped)")
 
 

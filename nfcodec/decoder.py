@@ -5,6 +5,11 @@ update of every P-frame on the path from that I-frame to k (SPEC.md,
 "Decoding"). Seeking to frame k reads and sums those factors; it renders
 nothing but frame k. Front-to-back decoding takes the same sums one frame at
 a time, so both give bit-identical frames.
+
+A damaged frame fails alone with :class:`CorruptRecordError`, and so does
+every frame whose chain passes through it, up to the next I-frame. Streams
+read from a pipe, or followed while an encoder writes them, are read front to
+back as their records arrive.
 """
 
 from __future__ import annotations
@@ -18,9 +23,9 @@ import av
 import numpy as np
 import torch
 
-from .errors import FrameNotFoundError, MediaError, MissingFileError, SettingsError
+from .errors import CorruptRecordError, FrameNotFoundError, MediaError, MissingFileError, NonFiniteWeightsError, SettingsError
 from .field import LoRA, NeuralField, frame_extent, merge, resolve_device
-from .format import Header, IFrame, IndexEntry, StreamReader
+from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader
 from .media import to_video_frame
 
 
@@ -30,9 +35,15 @@ class Stream:
     Use it like a PyAV container: as a context manager, ``len(stream)``,
     iteration, ``stream[k]`` for random access (negative k counts from the end).
     Frames are (H, W, 3) uint8 RGB numpy arrays.
+
+    ``source`` is a path or a binary file object; a non-seekable one (a pipe)
+    is read front to back. With ``follow`` the file may still be growing: its
+    frames are read as they land, and iteration ends when the encoder has
+    finished it (or stopped). For such live streams ``len()`` counts the
+    frames read so far.
     """
 
-    def __init__(self, source: str | os.PathLike | BinaryIO, device: str = "auto") -> None:
+    def __init__(self, source: str | os.PathLike | BinaryIO, device: str = "auto", *, follow: bool = False) -> None:
         if isinstance(source, (str, os.PathLike)):
             self.name = os.fspath(source)
             try:
@@ -49,12 +60,12 @@ class Stream:
             self._file = source
             self._owns_file = False
         try:
-            self._reader = StreamReader(self._file, self.name)
+            self._reader = StreamReader(self._file, self.name, follow=follow)
         except BaseException:
             self.close()
             raise
         self.device = resolve_device(device)
-        self._keyframes: dict[int, list[torch.Tensor]] = {}
+        self._keyframe_cache: tuple[int, list[torch.Tensor]] | None = None
         self._cached: tuple[int, list[torch.Tensor]] | None = None
 
     # -- what the stream is ------------------------------------------------
@@ -73,6 +84,17 @@ class Stream:
     def complete(self) -> bool:
         """Whether the stream ends with its index (False while still being written)."""
         return self._reader.complete
+
+    @property
+    def damaged(self) -> dict[int, str]:
+        """Frames found damaged so far, each with the reason (frames that only
+        depend on a damaged one are not listed)."""
+        return dict(self._reader.damage)
+
+    @property
+    def note(self) -> str | None:
+        """Why the index was not used or reading stopped early, if it was."""
+        return self._reader.note
 
     @property
     def width(self) -> int:
@@ -109,6 +131,21 @@ class Stream:
     def __len__(self) -> int:
         return len(self._reader.entries)
 
+    def has_frame(self, k: int) -> bool:
+        """Whether frame k (>= 0) exists; on a live stream, waits until it has
+        arrived or the stream has ended."""
+        return self._reader.ensure(k)
+
+    def check(self) -> dict[int, str]:
+        """Read and verify every frame record (checksums, shapes, values) without
+        rendering; return the damaged frames with their reasons."""
+        for k in self.frame_numbers():
+            try:
+                self._reader.read_frame(k)
+            except CorruptRecordError:
+                pass
+        return self.damaged
+
     def __repr__(self) -> str:
         return (
             f"<nfcodec.Stream {self.name!r} {self.width}x{self.height} {len(self)} frames "
@@ -120,16 +157,23 @@ class Stream:
     def _frame_number(self, k: int) -> int:
         if not isinstance(k, (int, np.integer)) or isinstance(k, bool):
             raise TypeError(f"frame numbers are integers, got {type(k).__name__}")
+        k = int(k)
+        if k < 0:
+            while self._reader.scan_next():
+                pass
+        elif self.has_frame(k):
+            return k
         n = len(self)
         if not -n <= k < n:
             raise FrameNotFoundError(f"{self.name}: frame {k} out of range, the stream has {n} frames")
-        return int(k) % n
+        return k % n
 
     def _keyframe(self, k: int) -> list[torch.Tensor]:
-        if k not in self._keyframes:
+        """Weights of I-frame k; the last one read is kept, as most frames need it again."""
+        if self._keyframe_cache is None or self._keyframe_cache[0] != k:
             record = self._reader.read_frame(k)
-            self._keyframes[k] = [torch.from_numpy(w).to(self.device) for w in record.layers]
-        return self._keyframes[k]
+            self._keyframe_cache = (k, [torch.from_numpy(w).to(self.device) for w in record.layers])
+        return self._keyframe_cache[1]
 
     def weights(self, k: int) -> list[torch.Tensor]:
         """Layer weights of frame k, each (out, in + 1) with the bias last.
@@ -141,23 +185,35 @@ class Stream:
         k = self._frame_number(k)
         entries = self._reader.entries
         pending = [k]
-        while True:
-            frame = pending[-1]
-            if self._cached is not None and self._cached[0] == frame:
-                weights = self._cached[1]
-                break
-            if entries[frame].kind == IFrame.type:
-                weights = self._keyframe(frame)
-                break
-            pending.append(entries[frame].ref)
-        for frame in reversed(pending[:-1]):
-            record = self._reader.read_frame(frame)
-            lora = LoRA(
-                [torch.from_numpy(a).to(self.device) for a in record.lora_A],
-                [torch.from_numpy(b).to(self.device) for b in record.lora_B],
-                record.rank,
-            )
-            weights = merge(weights, lora, f"{self.name}: frame {frame}")
+        frame = k
+        try:
+            while True:
+                if self._cached is not None and self._cached[0] == frame:
+                    weights = self._cached[1]
+                    break
+                if entries[frame].kind == IFrame.type:
+                    weights = self._keyframe(frame)
+                    break
+                if entries[frame].kind == DAMAGED:
+                    self._reader.read_frame(frame)  # raises with the reason
+                frame = entries[frame].ref
+                pending.append(frame)
+            for frame in reversed(pending[:-1]):
+                record = self._reader.read_frame(frame)
+                lora = LoRA(
+                    [torch.from_numpy(a).to(self.device) for a in record.lora_A],
+                    [torch.from_numpy(b).to(self.device) for b in record.lora_B],
+                    record.rank,
+                )
+                try:
+                    weights = merge(weights, lora, f"{self.name}: frame {frame}")
+                except NonFiniteWeightsError as exc:
+                    self._reader.damage[frame] = str(exc)
+                    raise CorruptRecordError(str(exc)) from None
+        except CorruptRecordError as exc:
+            if frame == k:
+                raise
+            raise CorruptRecordError(f"{self.name}: frame {k} depends on damaged frame {frame}: {exc}") from None
         self._cached = (k, weights)
         return weights
 
@@ -188,9 +244,18 @@ class Stream:
         return self.frames()
 
     def frames(self, size: tuple[int, int] | None = None) -> Iterator[np.ndarray]:
-        """Every frame front to back, rendered at ``size``."""
-        for k in range(len(self)):
+        """Every frame front to back, rendered at ``size``; a damaged frame raises
+        :class:`CorruptRecordError` (use :meth:`frame` per index to carry on past it)."""
+        for k in self.frame_numbers():
             yield self.frame(k, size)
+
+    def frame_numbers(self) -> Iterator[int]:
+        """0, 1, 2, ... for as long as the stream has frames; on a live stream,
+        waits for each to arrive."""
+        k = 0
+        while self.has_frame(k):
+            yield k
+            k += 1
 
     def av_frame(self, k: int, size: tuple[int, int] | None = None) -> av.VideoFrame:
         """Frame k as an ``av.VideoFrame`` (rgb24) with ``pts = k`` in a 1/fps time base."""
@@ -198,7 +263,7 @@ class Stream:
 
     def av_frames(self, size: tuple[int, int] | None = None) -> Iterator[av.VideoFrame]:
         """Every frame front to back as ``av.VideoFrame``, for PyAV pipelines."""
-        for k in range(len(self)):
+        for k in self.frame_numbers():
             yield self.av_frame(k, size)
 
     # -- lifetime ------------------------------------------------------------
@@ -215,6 +280,7 @@ class Stream:
         self.close()
 
 
-def open(source: str | os.PathLike | BinaryIO, device: str = "auto") -> Stream:  # noqa: A001 - mirrors av.open
-    """Open an .nfv stream from a path or a seekable binary file object."""
-    return Stream(source, device)
+def open(source: str | os.PathLike | BinaryIO, device: str = "auto", *, follow: bool = False) -> Stream:  # noqa: A001
+    """Open an .nfv stream from a path or a binary file object (seekable or not);
+    ``follow`` reads a file that an encoder is still writing (see :class:`Stream`)."""
+    return Stream(source, device, follow=follow)

@@ -9,17 +9,19 @@ rebuild from the stream, so encoder and decoder never drift apart.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
 from dataclasses import dataclass, replace
-from typing import BinaryIO, Callable
+from typing import Any, BinaryIO, Callable
 
 import numpy as np
 import torch
 
 from . import __version__
-from .errors import MediaError, OutputExistsError, SettingsError
+from .decoder import Stream
+from .errors import MediaError, NotAStreamError, OutputExistsError, SettingsError, StreamError, TruncatedStreamError
 from .field import (
     LoRA,
     NeuralField,
@@ -33,7 +35,7 @@ from .field import (
     mlp,
     resolve_device,
 )
-from .format import Architecture, Header, IFrame, PFrame, StreamWriter
+from .format import DAMAGED, Architecture, Header, IFrame, PFrame, StreamWriter, hold_writer_lock
 from .format.records import MAX_RANK, MODES
 from .media import fit_size, probe, read_frames
 
@@ -217,8 +219,14 @@ class Encoder:
     """Encodes frames one at a time into an .nfv stream written to ``file``.
 
     Each call of :meth:`encode` fits one frame, writes its record (flushed to
-    ``file`` at once) and returns a :class:`FrameReport`; :meth:`close` writes
-    the index.
+    ``file`` at once, and fsynced with ``durable``) and returns a
+    :class:`FrameReport`; :meth:`close` writes the index. With ``keyint`` N,
+    every N-th frame is an I-frame, so seeking and damage stop there.
+
+    ``resume`` continues a partial stream that ``file`` holds (opened for
+    reading and writing): the settings must be the ones it was started with,
+    and encoding goes on after its last intact frame, from the networks the
+    decoder rebuilds, so the result equals an uninterrupted encode.
     """
 
     def __init__(
@@ -233,13 +241,20 @@ class Encoder:
         rank: int = 16,
         seed: int = 0,
         device: str = "auto",
+        keyint: int | None = None,
+        settings: dict[str, Any] | None = None,
+        durable: bool = False,
+        resume: Stream | None = None,
     ) -> None:
         if mode not in MODES:
             raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         if not 1 <= rank <= MAX_RANK:
             raise SettingsError(f"rank must be in [1, {MAX_RANK}], got {rank}")
+        if keyint is not None and keyint < 1:
+            raise SettingsError(f"keyint must be at least 1, got {keyint}")
         self.preset = preset
         self.seed = seed
+        self.keyint = keyint
         self.device = resolve_device(device)
         keep_freed_memory()
         self.header = Header(
@@ -250,17 +265,58 @@ class Encoder:
             rank=rank,
             architecture=preset.architecture,
             encoder=f"nfcodec {__version__}",
+            settings={
+                "preset": preset.name,
+                "iframe_steps": preset.iframe.max_steps,
+                "pframe_steps": preset.pframe.max_steps,
+                "seed": seed,
+                "keyint": keyint or 0,
+                **(settings or {}),
+            },
         )
-        self._writer = StreamWriter(file, self.header)
         self._extent = frame_extent(width, height)
         self._features = grid_features(width, height, self._extent, preset.architecture.frequencies, self.device)
-        self._base: list[torch.Tensor] | None = None
+        self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
+        if resume is None:
+            self._writer = StreamWriter(file, self.header, durable=durable)
+        else:
+            self._writer = self._continue(file, resume, durable)
+
+    def _continue(self, file: BinaryIO, stream: Stream, durable: bool) -> StreamWriter:
+        """Cut ``file`` after the last intact frame of ``stream`` and take up its networks."""
+        differences = _header_differences(stream.header, self.header)
+        if differences:
+            raise SettingsError(f"{stream.name}: cannot resume with other settings ({'; '.join(differences)})")
+        entries = stream.index
+        intact = next((k for k, e in enumerate(entries) if e.kind == DAMAGED), len(entries))
+        while intact > 0:
+            try:
+                self._previous = stream.weights(intact - 1)
+                break
+            except StreamError:  # damaged where only decoding could tell: resume before it
+                intact -= 1
+        if intact == 0:
+            raise StreamError(f"{stream.name}: holds no intact frame to resume from")
+        key = max(k for k in range(intact) if entries[k].kind == IFrame.type)
+        self._key = (key, stream.weights(key))
+        end = entries[intact - 1].offset + entries[intact - 1].size
+        file.truncate(end)
+        file.seek(end)
+        return StreamWriter.continuing(file, self.header, entries[:intact], durable=durable)
 
     @property
     def frames(self) -> int:
-        """Number of frames written so far."""
+        """Number of frames in the stream so far."""
         return len(self._writer.entries)
+
+    @property
+    def bytes_written(self) -> int:
+        """Size of the stream so far, in bytes (whole, once closed)."""
+        return self._writer.size
+
+    def _starts_group(self, frame: int) -> bool:
+        return self._key is None or (self.keyint is not None and frame % self.keyint == 0)
 
     def encode(self, image: np.ndarray) -> FrameReport:
         """Fit and write the next frame; ``image`` is (H, W, 3) uint8 RGB at the stream size."""
@@ -271,13 +327,15 @@ class Encoder:
         frame = self.frames
         generator = frame_generator(self.seed, frame)
         target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
-        if self._base is None:
+        if self._starts_group(frame):
             weights, steps = fit_base(self._features, target, self.header.architecture, self.preset.iframe, generator)
             record: IFrame | PFrame = IFrame(frame, [t.cpu().numpy() for t in weights])
-            self._base = weights
+            self._key = (frame, weights)
         else:
-            reference = self._previous if self.header.mode == "sequential" else self._base
-            ref = frame - 1 if self.header.mode == "sequential" else 0
+            assert self._key is not None and self._previous is not None
+            sequential = self.header.mode == "sequential"
+            reference = self._previous if sequential else self._key[1]
+            ref = frame - 1 if sequential else self._key[0]
             lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator)
             weights = merge(reference, lora, f"frame {frame}")
             record = PFrame(
@@ -297,6 +355,18 @@ class Encoder:
         self._writer.close()
 
 
+def _header_differences(found: Header, wanted: Header) -> list[str]:
+    """What differs between a partial stream's header and the one asked for, in words."""
+    differences = []
+    for name in ("width", "height", "fps", "mode", "rank", "architecture", "dtype", "encoder"):
+        if getattr(found, name) != getattr(wanted, name):
+            differences.append(f"{name} is {getattr(found, name)}, asked for {getattr(wanted, name)}")
+    for key in sorted(set(found.settings) | set(wanted.settings)):
+        if found.settings.get(key) != wanted.settings.get(key):
+            differences.append(f"{key} is {found.settings.get(key)!r}, asked for {wanted.settings.get(key)!r}")
+    return differences
+
+
 def with_steps(preset: Preset, iframe_steps: int | None = None, pframe_steps: int | None = None) -> Preset:
     """``preset`` with its step budgets replaced where given."""
     iframe, pframe = preset.iframe, preset.pframe
@@ -312,7 +382,8 @@ def with_steps(preset: Preset, iframe_steps: int | None = None, pframe_steps: in
 
 @dataclass(frozen=True)
 class EncodeSummary:
-    """The totals of an encode, as the CLI prints them."""
+    """The totals of an encode, as the CLI prints them (``resumed_at`` > 0 when
+    an encode was resumed: the lists then cover only the frames encoded now)."""
 
     frames: int
     total_bytes: int
@@ -320,6 +391,7 @@ class EncodeSummary:
     pframe_bytes: list[int]
     psnr: list[float]
     seconds: float
+    resumed_at: int = 0
 
     @property
     def mean_psnr(self) -> float:
@@ -330,9 +402,18 @@ class EncodeSummary:
         return float(np.min(self.psnr)) if self.psnr else math.nan
 
 
+def partial_path(output: str) -> str:
+    """Where an encode writes ``output`` until it finishes: ``output + ".part"``.
+
+    A finished stream only ever appears under its final name by an atomic
+    rename, so a crash never leaves a broken file there.
+    """
+    return output + ".part"
+
+
 def encode_file(
     source: str,
-    output: str,
+    output: str | BinaryIO,
     *,
     preset: Preset,
     mode: str = "sequential",
@@ -342,16 +423,22 @@ def encode_file(
     frames: int | None = None,
     seed: int = 0,
     device: str = "auto",
+    keyint: int | None = None,
     overwrite: bool = False,
+    resume: bool = False,
     on_frame: Callable[[FrameReport, int | None], None] | None = None,
 ) -> EncodeSummary:
     """Encode the video file ``source`` into the stream file ``output``.
 
     Frames are read through PyAV and resized to ``size`` (a missing side
-    keeps the aspect ratio). Each frame is on disk as soon as it is encoded;
-    ``on_frame(report, total)`` is called after each (``total`` may be None
-    when the clip's length is unknown). An existing ``output`` is refused
-    unless ``overwrite``.
+    keeps the aspect ratio). The stream is written to :func:`partial_path`
+    with every frame fsynced as it is encoded, then renamed to ``output``;
+    ``on_frame(report, total)`` is called after each frame (``total`` may be
+    None when the clip's length is unknown). An existing ``output`` is
+    refused unless ``overwrite``. With ``resume`` an existing partial stream
+    is continued from its last intact frame (the settings must match); without
+    one the encode starts afresh. ``output`` may also be a binary file object
+    (e.g. stdout), written straight through, without resume.
     """
     if frames is not None and frames < 1:
         raise SettingsError(f"frames must be at least 1, got {frames}")
@@ -361,36 +448,96 @@ def encode_file(
     total = info.frames - first if info.frames is not None else None
     if frames is not None:
         total = frames if total is None else min(frames, total)
-    fps = (info.fps.numerator, info.fps.denominator)
+    settings = {"source": os.path.basename(source), "start": first, "frames": frames or 0}
     began = time.perf_counter()
-    reports: list[FrameReport] = []
-    try:
-        file = open(output, "wb" if overwrite else "xb")
-    except FileExistsError:
-        raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)") from None
-    except OSError as exc:
-        raise MediaError(f"{output}: cannot write the stream here ({exc.strerror})") from None
-    encoder = None
-    try:
-        with file:
-            encoder = Encoder(file, width=width, height=height, fps=fps, preset=preset, mode=mode, rank=rank, seed=seed, device=device)
-            for image in read_frames(source, (width, height), start, frames):
+
+    def run(file: BinaryIO, partial: Stream | None, durable: bool) -> tuple[Encoder, list[FrameReport]]:
+        encoder = Encoder(
+            file, width=width, height=height, fps=(info.fps.numerator, info.fps.denominator), preset=preset,
+            mode=mode, rank=rank, seed=seed, device=device, keyint=keyint, settings=settings, durable=durable,
+            resume=partial,
+        )
+        state.append(encoder)
+        count = None if frames is None else frames - encoder.frames
+        reports: list[FrameReport] = []
+        if count is None or count > 0:
+            for image in read_frames(source, (width, height), first + encoder.frames, count):
                 reports.append(encoder.encode(image))
                 if on_frame is not None:
                     on_frame(reports[-1], total)
-            if not reports:
-                raise MediaError(f"{source}: no frames to encode from start {start}")
-            encoder.close()
-            total_bytes = file.tell()
-    except BaseException:
-        if encoder is None or encoder.frames == 0:  # nothing worth keeping; written frames stay readable
-            os.remove(output)
-        raise
+        if encoder.frames == 0:
+            raise MediaError(f"{source}: no frames to encode from start {start}")
+        encoder.close()
+        return encoder, reports
+
+    state: list[Encoder] = []
+    if isinstance(output, (str, os.PathLike)):
+        encoder, reports = _encode_to_path(os.fspath(output), overwrite, resume, device, run, state)
+    else:
+        encoder, reports = run(output, None, False)
     return EncodeSummary(
-        frames=len(reports),
-        total_bytes=total_bytes,
+        frames=encoder.frames,
+        total_bytes=encoder.bytes_written,
         iframe_bytes=[r.bytes for r in reports if r.kind == IFrame.type],
         pframe_bytes=[r.bytes for r in reports if r.kind == PFrame.type],
         psnr=[r.psnr for r in reports],
         seconds=time.perf_counter() - began,
+        resumed_at=encoder.frames - len(reports),
     )
+
+
+def _encode_to_path(
+    output: str,
+    overwrite: bool,
+    resume: bool,
+    device: str,
+    run: Callable[[BinaryIO, Stream | None, bool], tuple[Encoder, list[FrameReport]]],
+    state: list[Encoder],
+) -> tuple[Encoder, list[FrameReport]]:
+    """Run an encode into ``output``'s partial file under its writer lock, then
+    rename it into place; an interrupted encode keeps every finished frame there."""
+    part = partial_path(output)
+    if os.path.exists(output) and not overwrite:
+        raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)")
+    unfinished = os.path.exists(part)
+    if unfinished and not (resume or overwrite):
+        raise OutputExistsError(
+            f"{part}: an unfinished encode of {output} is there; pass --resume to continue it or --force to start over"
+        )
+    try:
+        file = os.fdopen(os.open(part, os.O_RDWR | os.O_CREAT, 0o644), "r+b")
+    except OSError as exc:
+        raise MediaError(f"{part}: cannot write the stream here ({exc.strerror})") from None
+    with file:
+        if not hold_writer_lock(file):
+            raise OutputExistsError(f"{part}: another nfcodec encode is writing it")
+        partial = _open_partial(part, device) if unfinished and resume else None
+        if partial is None:
+            file.truncate(0)
+        try:
+            with partial or contextlib.nullcontext():
+                encoder, reports = run(file, partial, True)
+        except BaseException:
+            if partial is None and (not state or state[-1].frames == 0):  # nothing worth keeping
+                os.remove(part)
+            raise
+        os.fsync(file.fileno())
+        os.replace(part, output)
+    return encoder, reports
+
+
+def _open_partial(part: str, device: str) -> Stream | None:
+    """The partial stream to resume, or None when it holds no intact frame (its
+    encoder died before finishing one), so the encode starts afresh."""
+    try:
+        stream = Stream(part, device=device)
+    except TruncatedStreamError:  # killed while writing its header
+        return None
+    except NotAStreamError:
+        if os.path.getsize(part) == 0:
+            return None
+        raise
+    if len(stream) == 0:
+        stream.close()
+        return None
+    return stream

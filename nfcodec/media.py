@@ -148,21 +148,23 @@ def write_video(path: str, frames: Iterable[np.ndarray], fps: Fraction) -> int:
     count = 0
     with container:
         stream = None
-        for image in frames:
-            if stream is None:
-                stream = container.add_stream(_video_codec(), rate=Fraction(fps))
-                stream.width = image.shape[1] + image.shape[1] % 2
-                stream.height = image.shape[0] + image.shape[0] % 2
-                stream.pix_fmt = "yuv420p"
-                if stream.codec_context.name == "libx264":
-                    stream.options = {"crf": "16", "preset": "medium"}
-            padded = np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)), mode="edge")
-            for packet in stream.encode(to_video_frame(padded, count, fps)):
-                container.mux(packet)
-            count += 1
-        if stream is not None:
-            for packet in stream.encode():
-                container.mux(packet)
+        try:
+            for image in frames:
+                if stream is None:
+                    stream = container.add_stream(_video_codec(), rate=Fraction(fps))
+                    stream.width = image.shape[1] + image.shape[1] % 2
+                    stream.height = image.shape[0] + image.shape[0] % 2
+                    stream.pix_fmt = "yuv420p"
+                    if stream.codec_context.name == "libx264":
+                        stream.options = {"crf": "16", "preset": "medium"}
+                padded = np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)), mode="edge")
+                for packet in stream.encode(to_video_frame(padded, count, fps)):
+                    container.mux(packet)
+                count += 1
+        finally:  # also when the frames stop on an error: keep what was written playable
+            if stream is not None:
+                for packet in stream.encode():
+                    container.mux(packet)
     return count
 
 

@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import av
 import pytest
@@ -153,6 +154,22 @@ def test_console_script_errors_without_traceback(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
+def wait_for_frames(path: Path, count: int, timeout: float = 60) -> None:
+    """Wait until the stream file at ``path`` holds ``count`` finished frames."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with nfcodec.open(path) as stream:
+                if len(stream) >= count:
+                    return
+        except nfcodec.NfcodecError:
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"{path} did not reach {count} frames")
+
+
 def test_interrupted_encode_keeps_finished_frames(tmp_path):
     import signal
     import time
@@ -164,21 +181,128 @@ def test_interrupted_encode_keeps_finished_frames(tmp_path):
     # a shell without job control starts background jobs with SIGINT ignored; give the child Python's default
     proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()},
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.default_int_handler))
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            with nfcodec.open(out) as stream:
-                if len(stream) >= 1:
-                    break
-        except nfcodec.NfcodecError:
-            pass
-        time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
+    part = Path(f"{out}.part")
+    try:
+        wait_for_frames(part, 1)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
     assert proc.returncode == 130, stderr
-    kept = re.search(r"interrupted; .* keeps (\d+) finished frame\(s\)", stderr)
+    kept = re.search(r"interrupted; .*cut.nfv.part keeps (\d+) finished frame\(s\): add --resume", stderr)
     assert kept and "Traceback" not in stderr, stderr
-    with nfcodec.open(out) as stream:
+    assert not out.exists()
+    with nfcodec.open(part) as stream:
         assert len(stream) == int(kept.group(1)) >= 1 and not stream.complete
         assert stream[-1].shape == (96, 128, 3)
-    assert run("info", out).exit_code == 0
+    assert run("info", part).exit_code == 0
+    again = run("encode", SYNTHETIC, "-o", out)
+    assert again.exit_code == 1 and "pass --resume to continue it or --force" in again.output
+
+
+SLOW_ENCODE = ["--preset", "draft", "--size", "96x72", "--iframe-steps", "100", "--pframe-steps", "150",
+               "--frames", "6", "--keyint", "4", "-q"]
+
+
+def nfcodec_process(*args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "nfcodec", *map(str, args)],
+                            env={**os.environ, "PYTHONPATH": os.getcwd()}, **kwargs)
+
+
+def test_killed_encode_resumes_to_the_same_stream(tmp_path):
+    import signal
+
+    whole = tmp_path / "whole.nfv"
+    assert run("encode", SYNTHETIC, "-o", whole, *SLOW_ENCODE).exit_code == 0
+    out = tmp_path / "killed.nfv"
+    part = Path(f"{out}.part")
+    proc = nfcodec_process("encode", SYNTHETIC, "-o", out, *SLOW_ENCODE, stderr=subprocess.DEVNULL)
+    try:
+        wait_for_frames(part, 2)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    with nfcodec.open(part) as stream:
+        kept = len(stream)
+        assert 2 <= kept < 6 and not stream.complete
+        stream[-1]
+    followed = run("play", "--follow", out, "-o", tmp_path / "kept.y4m")  # no writer left: plays what is there
+    assert followed.exit_code == 0 and (tmp_path / "kept.y4m").read_bytes().count(b"FRAME\n") == kept
+    resumed = run("encode", SYNTHETIC, "-o", out, *SLOW_ENCODE, "--resume")
+    assert resumed.exit_code == 0, resumed.output
+    assert f"resumed at frame {kept}" in resumed.output
+    assert out.read_bytes() == whole.read_bytes()
+
+
+def test_play_reads_a_stream_from_stdin(encoded, tmp_path):
+    encoded, _ = encoded
+    out = tmp_path / "piped.y4m"
+    with open(encoded, "rb") as stdin:
+        proc = subprocess.run([sys.executable, "-m", "nfcodec", "play", "-", "-o", str(out)], stdin=stdin,
+                              capture_output=True, env={**os.environ, "PYTHONPATH": os.getcwd()}, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    with nfcodec.open(encoded) as stream:
+        expected = len(stream)
+    assert out.read_bytes().count(b"FRAME\n") == expected
+
+
+def test_encode_to_stdout_pipes_into_play(tmp_path):
+    out = tmp_path / "piped.y4m"
+    encoder = nfcodec_process("encode", SYNTHETIC, "-o", "-", "--preset", "draft", "--size", "32x24",
+                              "--iframe-steps", "30", "--pframe-steps", "5", "--frames", "4", "-q",
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    player = nfcodec_process("play", "-", "-o", out, stdin=encoder.stdout, stderr=subprocess.PIPE)
+    encoder.stdout.close()
+    assert player.wait(timeout=120) == 0 and encoder.wait(timeout=120) == 0, player.stderr.read()
+    assert "4 frames" in encoder.stderr.read().decode()
+    assert out.read_bytes().count(b"FRAME\n") == 4
+
+
+def test_follow_plays_a_stream_while_it_is_encoded(tmp_path):
+    import time
+
+    stream_path = tmp_path / "live.nfv"
+    shown = tmp_path / "live.y4m"
+    player = nfcodec_process("play", "--follow", stream_path, "-o", shown, stderr=subprocess.PIPE)
+    encoder = nfcodec_process("encode", SYNTHETIC, "-o", stream_path, *SLOW_ENCODE, stderr=subprocess.PIPE)
+    part = Path(f"{stream_path}.part")
+    try:
+        shown_before_the_end = False
+        while encoder.poll() is None:
+            played = shown.read_bytes().count(b"FRAME\n") if shown.exists() else 0
+            try:
+                with nfcodec.open(part) as partial:
+                    unfinished = not partial.complete
+            except nfcodec.NfcodecError:  # not there yet, or already renamed to live.nfv
+                unfinished = False
+            shown_before_the_end |= played >= 1 and unfinished
+            time.sleep(0.05)
+        assert encoder.returncode == 0, encoder.stderr.read()
+        assert player.wait(timeout=60) == 0, player.stderr.read()
+    finally:
+        player.kill()
+        encoder.kill()
+    assert shown_before_the_end
+    assert shown.read_bytes().count(b"FRAME\n") == 6
+
+
+def test_play_conceals_a_damaged_frame_or_stops_with_strict(tmp_path, encoded):
+    encoded, _ = encoded
+    with nfcodec.open(encoded) as stream:
+        entry = stream.index[1]
+        frames = len(stream)
+    damaged = tmp_path / "damaged.nfv"
+    data = bytearray(encoded.read_bytes())
+    data[entry.offset + entry.size - 2] ^= 0xFF
+    damaged.write_bytes(bytes(data))
+    played = run("play", damaged, "-o", tmp_path / "out.y4m")
+    assert played.exit_code == 0
+    assert "frame 1 at byte" in played.output and "checksum mismatch" in played.output
+    assert f"{frames - 1} frame(s) could not be decoded (1-{frames - 1})" in played.output
+    assert (tmp_path / "out.y4m").read_bytes().count(b"FRAME\n") == frames
+    strict = run("play", damaged, "--strict", "-o", tmp_path / "strict.y4m")
+    assert strict.exit_code == 1 and "checksum mismatch" in strict.output
+    assert (tmp_path / "strict.y4m").read_bytes().count(b"FRAME\n") == 1
+    checked = run("info", damaged, "--check")
+    assert checked.exit_code == 0 and "damaged    frames 1 " in checked.output

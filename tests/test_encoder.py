@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
 
 import nfcodec
-from nfcodec.encoder import PRESETS, Encoder, encode_file, psnr, with_steps
+from nfcodec.encoder import PRESETS, Encoder, encode_file, partial_path, psnr, with_steps
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
@@ -118,7 +120,8 @@ def test_interrupt_right_after_a_frame_is_written_keeps_it(tmp_path, monkeypatch
     out = tmp_path / "cut.nfv"
     with pytest.raises(KeyboardInterrupt):
         encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), device="cpu")
-    with nfcodec.open(out) as stream:
+    assert not out.exists()
+    with nfcodec.open(partial_path(str(out))) as stream:
         assert len(stream) == 1
 
 
@@ -126,7 +129,69 @@ def test_failure_before_any_frame_leaves_no_file(tmp_path):
     out = tmp_path / "none.nfv"
     with pytest.raises(nfcodec.MediaError, match="no frames"):
         encode_file(str(SYNTHETIC), str(out), preset=TINY, start=1000, device="cpu")
-    assert not out.exists()
+    assert not out.exists() and not os.path.exists(partial_path(str(out)))
+
+
+def interrupt_after(monkeypatch, frames: int) -> None:
+    """Make the encoder stop with KeyboardInterrupt once ``frames`` frames are written."""
+    original = Encoder.encode
+
+    def encode(self, image):
+        if self.frames == frames:
+            raise KeyboardInterrupt
+        return original(self, image)
+
+    monkeypatch.setattr(Encoder, "encode", encode)
+
+
+@pytest.mark.parametrize("mode,keyint", [("sequential", None), ("sequential", 2), ("independent", 2)])
+def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch, mode, keyint):
+    settings = dict(preset=TINY, size=(32, 24), frames=5, mode=mode, keyint=keyint, seed=3, device="cpu")
+    whole = tmp_path / "whole" / "clip.nfv"
+    whole.parent.mkdir()
+    encode_file(str(SYNTHETIC), str(whole), **settings)
+    out = tmp_path / "clip.nfv"
+    with monkeypatch.context() as patch:
+        interrupt_after(patch, 3)
+        with pytest.raises(KeyboardInterrupt):
+            encode_file(str(SYNTHETIC), str(out), **settings)
+    part = partial_path(str(out))
+    with open(part, "ab") as file:  # the encoder died while writing the next record
+        file.write(b"NFRC\x00\x10\x00\x00")
+    summary = encode_file(str(SYNTHETIC), str(out), resume=True, **settings)
+    assert summary.resumed_at == 3 and summary.frames == 5 and len(summary.psnr) == 2
+    assert out.read_bytes() == whole.read_bytes()
+    assert not os.path.exists(part)
+
+
+def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, monkeypatch):
+    out = tmp_path / "clip.nfv"
+    with monkeypatch.context() as patch:
+        interrupt_after(patch, 2)
+        with pytest.raises(KeyboardInterrupt):
+            encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), rank=4, device="cpu")
+    with pytest.raises(nfcodec.SettingsError, match="rank is 4, asked for 8"):
+        encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), rank=8, resume=True, device="cpu")
+    with pytest.raises(nfcodec.OutputExistsError, match="--resume"):
+        encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), rank=4, device="cpu")
+    with nfcodec.open(partial_path(str(out))) as stream:
+        assert len(stream) == 2
+
+
+def test_a_forced_encode_leaves_the_finished_stream_until_it_finishes(tmp_path, monkeypatch):
+    out = tmp_path / "clip.nfv"
+    encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), frames=3, device="cpu")
+    finished = out.read_bytes()
+    with pytest.raises(nfcodec.OutputExistsError):
+        encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), frames=3, resume=True, device="cpu")
+    with monkeypatch.context() as patch:
+        interrupt_after(patch, 1)
+        with pytest.raises(KeyboardInterrupt):
+            encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(16, 12), overwrite=True, device="cpu")
+    assert out.read_bytes() == finished
+    encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(16, 12), frames=2, overwrite=True, device="cpu")
+    with nfcodec.open(out) as stream:
+        assert (stream.width, len(stream)) == (16, 2)
 
 
 def test_random_batches_train_and_are_seeded(synthetic_frames):

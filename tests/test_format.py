@@ -166,7 +166,7 @@ def test_pframe_reference_must_be_earlier():
         PFrame.from_body(body, HEADER, "frame 1")
 
 
-def test_garbage_body_is_a_corrupt_record():
+def test_garbage_body_is_a_damaged_record():
     from nfcodec.format.container import pack_record
 
     header = pack_record(HEADER.to_body())
@@ -174,9 +174,10 @@ def test_garbage_body_is_a_corrupt_record():
     import zlib
 
     record = RECORD_HEAD.pack(b"NFRC", len(junk), zlib.crc32(junk)) + junk
-    data = PREAMBLE.pack(MAGIC, 1) + header + record
+    reader = StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 1) + header + record), "mem")
+    assert reader.entries == [] and "msgpack" in reader.note
     with pytest.raises(CorruptRecordError, match="msgpack"):
-        StreamReader(io.BytesIO(data), "mem")
+        StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 1) + record), "mem")
 
 
 def test_bodies_are_plain_msgpack():

@@ -14,8 +14,9 @@ import torch
 from ..format import Architecture
 from .encoding import frequency_encoding, grid_features, pixel_grid
 
-#: Pixels evaluated at once when rendering (whole rows); bounds memory at any resolution.
-RENDER_TILE = 1 << 15
+#: Activation floats one rendering tile may hold (pixels x widest layer): 16 MiB,
+#: so memory stays bounded at any resolution and any network width.
+RENDER_TILE = 1 << 22
 #: Renderings up to this many pixels keep their encoded grid for the next frame;
 #: larger ones encode each tile as they go, so memory stays bounded.
 CACHED_PIXELS = 1 << 18
@@ -71,21 +72,25 @@ class NeuralField:
     def render(self, width: int, height: int) -> np.ndarray:
         """The whole frame sampled at ``width`` x ``height`` pixel centres, as an
         (H, W, 3) uint8 RGB array."""
-        cached = width * height <= CACHED_PIXELS
+        pixels = width * height
+        cached = pixels <= CACHED_PIXELS
         if cached:
             features = grid_features(width, height, self.extent, self.architecture.frequencies, self.device)
-        out = torch.empty(height, width, 3, dtype=torch.uint8, device=self.device)
-        step = max(1, RENDER_TILE // width)
+        out = torch.empty(pixels, 3, dtype=torch.uint8, device=self.device)
+        widest = max(max(shape) for shape in self.architecture.layer_shapes())
+        step = max(1, RENDER_TILE // widest)
         with torch.no_grad():
-            for top in range(0, height, step):
-                rows = range(top, min(top + step, height))
+            for first in range(0, pixels, step):
+                last = min(first + step, pixels)
                 if cached:
-                    tile = features[top * width : rows.stop * width]
+                    tile = features[first:last]
                 else:
+                    rows = range(first // width, (last - 1) // width + 1)
                     coords = pixel_grid(width, height, self.extent, self.device, rows)
-                    tile = frequency_encoding(coords, self.architecture.frequencies)
-                out[rows.start : rows.stop] = to_uint8(mlp(self.weights, tile)).reshape(len(rows), width, 3)
-        return out.cpu().numpy()
+                    tile = frequency_encoding(coords[first - rows.start * width : last - rows.start * width],
+                                              self.architecture.frequencies)
+                out[first:last] = to_uint8(mlp(self.weights, tile))
+        return out.reshape(height, width, 3).cpu().numpy()
 
 
 def to_uint8(rgb: torch.Tensor) -> torch.Tensor:

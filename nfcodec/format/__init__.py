@@ -3,11 +3,13 @@
 This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
-from .container import MAGIC, VERSION, StreamReader, StreamWriter
+from .container import DAMAGED, MAGIC, VERSION, StreamReader, StreamWriter
+from .sources import hold_writer_lock, writer_active
 from .records import Architecture, Header, IFrame, IndexEntry, PFrame
 from .tensors import DTYPES
 
 __all__ = [
+    "DAMAGED",
     "DTYPES",
     "MAGIC",
     "VERSION",
@@ -18,4 +20,6 @@ __all__ = [
     "PFrame",
     "StreamReader",
     "StreamWriter",
+    "hold_writer_lock",
+    "writer_active",
 ]

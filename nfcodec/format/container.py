@@ -8,15 +8,16 @@ Layout (SPEC.md, "File layout")::
 
 The first record is the header, then one record per frame in frame order,
 then the index. A stream that is still being written (or whose writer died)
-has no index and no footer; the reader then scans the records front to back.
+has no index and no footer; the reader then scans the records front to back,
+stepping over damaged records by searching for the next intact one.
 """
 
 from __future__ import annotations
 
-import io
+import os
 import struct
 import zlib
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Iterable
 
 import msgpack
 
@@ -28,6 +29,7 @@ from ..errors import (
     UnsupportedVersionError,
 )
 from .records import Header, IFrame, Index, IndexEntry, PFrame
+from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
 VERSION = 1
@@ -38,6 +40,12 @@ FOOTER_MAGIC = b"NFVINDEX"
 FOOTER = struct.Struct("<Q8s")
 #: Largest record body a reader accepts, whatever the length field says.
 MAX_RECORD_BYTES = 1 << 28
+#: Index kind of a frame whose record was lost to damage (never written to a stream).
+DAMAGED = "damaged"
+#: No frame record is smaller than this, so a damaged run of n bytes hides at most n // 32 frames.
+MIN_FRAME_RECORD = 32
+#: Body bytes a reader may checksum while searching for intact records after damage.
+RESYNC_BUDGET = 1 << 30
 
 FrameRecord = IFrame | PFrame
 
@@ -62,20 +70,45 @@ class StreamWriter:
     """Writes an .nfv stream progressively: each record is flushed when written.
 
     ``file`` is any binary file object, seekable or not; ``close()`` writes
-    the index and footer (it does not close ``file``).
+    the index and footer (it does not close ``file``). With ``durable`` each
+    record is also fsynced, so it survives a power cut, not only a crash.
     """
 
-    def __init__(self, file: BinaryIO, header: Header) -> None:
+    def __init__(self, file: BinaryIO, header: Header, *, durable: bool = False) -> None:
         self._file = file
+        self._durable = durable
         self.header = header
         self.entries: list[IndexEntry] = []
         self._offset = 0
         self._write(PREAMBLE.pack(MAGIC, VERSION))
         self._write(pack_record(header.to_body()))
 
+    @classmethod
+    def continuing(cls, file: BinaryIO, header: Header, entries: Iterable[IndexEntry], *, durable: bool = False) -> "StreamWriter":
+        """A writer that appends to a partial stream already in ``file``.
+
+        ``file`` must hold the header and the records of ``entries`` (at least
+        one) and nothing after them; writing goes on at its current end.
+        """
+        writer = cls.__new__(cls)
+        writer._file, writer._durable, writer.header = file, durable, header
+        writer.entries = list(entries)
+        if not writer.entries:
+            raise StreamError("a continued stream needs at least one frame already written")
+        last = writer.entries[-1]
+        writer._offset = last.offset + last.size
+        return writer
+
+    @property
+    def size(self) -> int:
+        """Bytes of the stream written so far."""
+        return self._offset
+
     def _write(self, data: bytes) -> None:
         self._file.write(data)
         self._file.flush()
+        if self._durable:
+            os.fsync(self._file.fileno())
         self._offset += len(data)
 
     def write_frame(self, record: FrameRecord) -> IndexEntry:
@@ -93,108 +126,212 @@ class StreamWriter:
     def close(self) -> None:
         """Write the index record and the footer that points at it."""
         offset = self._offset
-        self._write(pack_record(Index(self.entries).to_body()))
-        self._write(FOOTER.pack(offset, FOOTER_MAGIC))
+        self._write(pack_record(Index(self.entries).to_body()) + FOOTER.pack(offset, FOOTER_MAGIC))
 
 
 class StreamReader:
     """Reads the header, the index (or a scan of the records) and frame records.
 
-    ``file`` must be a seekable binary file object; ``name`` labels errors.
-    ``complete`` tells whether the stream ended with an index and footer.
+    ``file`` is a binary file object. A seekable one is read through its
+    index when it has a usable one, else scanned front to back at once; a
+    non-seekable one (pipe, socket) is scanned lazily, record by record, as
+    frames are asked for. With ``follow`` the file is one an encoder may still
+    be writing: reads wait for its bytes while the writer lives.
+
+    ``entries`` holds one entry per frame found so far; frames lost to damage
+    have kind :data:`DAMAGED` and their reason in ``damage``. ``complete``
+    tells whether the stream's index has been reached.
     """
 
-    def __init__(self, file: BinaryIO, name: str) -> None:
-        self._file = file
+    def __init__(self, file: BinaryIO, name: str, *, follow: bool = False) -> None:
         self.name = name
-        file.seek(0, io.SEEK_END)
-        self.size = file.tell()
+        seekable = is_seekable(file)
+        if follow and not seekable:
+            raise StreamError(f"{name}: only a file can be followed, not a pipe")
+        self._source = GrowingSource(file) if follow else FileSource(file) if seekable else PipeSource(file, name)
+        self.seekable = seekable
+        self.entries: list[IndexEntry] = []
+        self.damage: dict[int, str] = {}
+        self.complete = False
+        self.ended = False
+        #: Why the index was not used, or where reading stopped early; None when all is well.
+        self.note: str | None = None
+        self._recent: tuple[int, FrameRecord] | None = None
+        self._resync_budget = RESYNC_BUDGET
         self._read_preamble()
-        body, self._frames_start = self._read_body(PREAMBLE.size)
+        body, self._scan_offset = self._read_record(PREAMBLE.size, "header")
         self.header = Header.from_body(body, self._where(PREAMBLE.size, "header"))
-        index = self._read_index()
-        self.complete = index is not None
-        self.entries: list[IndexEntry] = index if index is not None else self._scan()
+        if isinstance(self._source, FileSource):
+            self._load_index()
+            while self.scan_next():
+                pass
+
+    @property
+    def size(self) -> int:
+        """Bytes of the stream seen so far (the whole file, for a file)."""
+        return self._source.size
+
+    def _add_note(self, text: str) -> None:
+        self.note = text if self.note is None else f"{self.note}; {text}"
 
     def _where(self, offset: int, what: str) -> str:
         return f"{self.name}: {what} at byte {offset}"
 
-    def _read_exact(self, offset: int, count: int, what: str) -> bytes:
-        if offset + count > self.size:
-            raise TruncatedStreamError(
-                f"{self._where(offset, what)}: needs {count} bytes, the file has {max(self.size - offset, 0)}"
-            )
-        self._file.seek(offset)
-        data = self._file.read(count)
-        if len(data) != count:
-            raise TruncatedStreamError(f"{self._where(offset, what)}: short read")
-        return data
-
     def _read_preamble(self) -> None:
-        if self.size < PREAMBLE.size:
-            head = self._read_exact(0, min(self.size, len(MAGIC)), "magic")
-            if not MAGIC.startswith(head) or not head:
-                raise NotAStreamError(f"{self.name}: not an .nfv stream (bad magic bytes)")
-            raise TruncatedStreamError(f"{self.name}: stream ends inside its preamble")
-        magic, version = PREAMBLE.unpack(self._read_exact(0, PREAMBLE.size, "preamble"))
-        if magic != MAGIC:
+        data = self._source.read(0, PREAMBLE.size)
+        if not data or not (data.startswith(MAGIC) or MAGIC.startswith(data)):
             raise NotAStreamError(f"{self.name}: not an .nfv stream (bad magic bytes)")
+        if len(data) < PREAMBLE.size:
+            raise TruncatedStreamError(f"{self.name}: stream ends inside its preamble")
+        version = PREAMBLE.unpack(data)[1]
         if version != VERSION:
             raise UnsupportedVersionError(f"{self.name}: format version {version}, this decoder reads {VERSION}")
 
-    def _read_body(self, offset: int, what: str = "record") -> tuple[Any, int]:
-        """Read, check and decode the record at ``offset``; return (body, end offset)."""
-        sync, length, crc = RECORD_HEAD.unpack(self._read_exact(offset, RECORD_HEAD.size, what))
+    def _read_record(self, offset: int, what: str) -> tuple[Any, int]:
+        """Read, check and decode the record at ``offset``; return (body, end offset).
+
+        The length field is checked against the cap and the bytes present
+        before the body is read, and the CRC before it is decoded.
+        """
+        head = self._source.read(offset, RECORD_HEAD.size)
+        if len(head) < RECORD_HEAD.size:
+            raise TruncatedStreamError(f"{self._where(offset, what)}: the stream ends inside the record head")
+        sync, length, crc = RECORD_HEAD.unpack(head)
         if sync != RECORD_SYNC:
             raise CorruptRecordError(f"{self._where(offset, what)}: expected record sync {RECORD_SYNC!r}")
         if length > MAX_RECORD_BYTES:
             raise CorruptRecordError(f"{self._where(offset, what)}: length {length} exceeds {MAX_RECORD_BYTES}")
-        payload = self._read_exact(offset + RECORD_HEAD.size, length, what)
+        payload = self._source.read(offset + RECORD_HEAD.size, length)
+        if len(payload) < length:
+            raise TruncatedStreamError(
+                f"{self._where(offset, what)}: needs {length} body bytes, the stream has {len(payload)}"
+            )
         if zlib.crc32(payload) != crc:
             raise CorruptRecordError(f"{self._where(offset, what)}: checksum mismatch")
         return unpack_body(payload, self._where(offset, what)), offset + RECORD_HEAD.size + length
 
-    def _read_index(self) -> list[IndexEntry] | None:
-        """Follow the footer to the index; ``None`` when the stream has no footer."""
-        if self.size < self._frames_start + FOOTER.size:
-            return None
-        offset, magic = FOOTER.unpack(self._read_exact(self.size - FOOTER.size, FOOTER.size, "footer"))
+    def _load_index(self) -> None:
+        """Take the entries from the index the footer points at, when it is intact."""
+        size = self._source.size
+        if size < self._scan_offset + FOOTER.size:
+            return
+        offset, magic = FOOTER.unpack(self._source.read(size - FOOTER.size, FOOTER.size))
         if magic != FOOTER_MAGIC:
-            return None
-        if not self._frames_start <= offset < self.size - FOOTER.size:
-            raise CorruptRecordError(f"{self.name}: footer points at byte {offset}, outside the records")
-        body, end = self._read_body(offset, "index")
-        if end != self.size - FOOTER.size:
-            raise CorruptRecordError(f"{self._where(offset, 'index')}: index does not end at the footer")
-        entries = Index.from_body(body, self._where(offset, "index")).entries
-        for entry in entries:
-            if not (self._frames_start <= entry.offset and entry.offset + entry.size <= offset):
-                raise CorruptRecordError(f"{self._where(offset, 'index')}: frame {entry.frame} lies outside the records")
-        return entries
+            return
+        try:
+            if not self._scan_offset <= offset < size - FOOTER.size:
+                raise CorruptRecordError(f"{self.name}: footer points at byte {offset}, outside the records")
+            body, end = self._read_record(offset, "index")
+            if end != size - FOOTER.size:
+                raise CorruptRecordError(f"{self._where(offset, 'index')}: index does not end at the footer")
+            entries = Index.from_body(body, self._where(offset, "index")).entries
+            for entry in entries:
+                if not (self._scan_offset <= entry.offset and entry.offset + entry.size <= offset):
+                    raise CorruptRecordError(f"{self._where(offset, 'index')}: frame {entry.frame} lies outside the records")
+        except StreamError as exc:
+            self._add_note(f"index unusable, frames found by scanning ({exc})")
+            return
+        self.entries, self.complete, self.ended = entries, True, True
 
-    def _scan(self) -> list[IndexEntry]:
-        """Rebuild the index by reading every frame record front to back.
+    # -- scanning ------------------------------------------------------------
 
-        Stops cleanly at the end of the file or at a record cut short by it,
-        so a stream still being written yields the frames complete so far.
+    def ensure(self, frame: int) -> bool:
+        """Scan until ``frame`` is known; False when the stream ends before it."""
+        while len(self.entries) <= frame and self.scan_next():
+            pass
+        return len(self.entries) > frame
+
+    def scan_next(self) -> bool:
+        """Find the next frame record; False when no more frames will come.
+
+        A record that is cut short, fails its checksum or does not parse is
+        stepped over: the scan goes on at the next intact record, and the
+        frames that the damaged bytes held are entered as :data:`DAMAGED`.
         """
-        entries: list[IndexEntry] = []
-        offset = self._frames_start
-        while offset < self.size:
+        damaged_from: int | None = None
+        reason = ""
+        while not self.ended:
+            offset = self._scan_offset
+            frame = len(self.entries)
             try:
-                body, end = self._read_body(offset, f"frame {len(entries)}")
-            except TruncatedStreamError:
-                break
+                body, end = self._read_record(offset, f"frame {frame}")
+            except StreamError as exc:
+                resumed = self._resync(offset + 1)
+                if resumed is None:
+                    self.ended = True
+                    if damaged_from is not None or not isinstance(exc, TruncatedStreamError):
+                        self._add_note(f"reading stopped at damage: {reason or exc}")
+                    return False
+                damaged_from = offset if damaged_from is None else damaged_from
+                reason = reason or str(exc)
+                self._scan_offset = resumed
+                continue
+            self._scan_offset = end
+            self._source.forget(end)
             if isinstance(body, dict) and body.get("type") == Index.type:
-                break
-            record = self._parse(body, offset, len(entries))
-            ref = record.ref if isinstance(record, PFrame) else None
-            entries.append(IndexEntry(record.frame, offset, record.type, ref, end - offset))
-            offset = end
-        return entries
+                self.complete = self.ended = True
+                return False
+            try:
+                record = self._parse(body, offset, None)
+                self._place(record, offset, end, damaged_from, reason)
+            except CorruptRecordError as exc:
+                damaged_from = offset if damaged_from is None else damaged_from
+                reason = reason or str(exc)
+                continue
+            return True
+        return False
 
-    def _parse(self, body: Any, offset: int, frame: int) -> FrameRecord:
-        where = self._where(offset, f"frame {frame}")
+    def _place(self, record: FrameRecord, offset: int, end: int, damaged_from: int | None, reason: str) -> None:
+        """Enter ``record`` after any frames the damage before it must have held."""
+        frame = len(self.entries)
+        hidden = 0 if damaged_from is None else (offset - damaged_from) // MIN_FRAME_RECORD
+        if not frame <= record.frame <= frame + hidden:
+            raise CorruptRecordError(
+                f"{self._where(offset, 'record')}: says frame {record.frame}, expected frame {frame}"
+                + (f" to {frame + hidden}" if hidden else "")
+            )
+        for lost in range(frame, record.frame):
+            self.entries.append(IndexEntry(lost, damaged_from or offset, DAMAGED, None, offset - (damaged_from or offset)))
+            self.damage[lost] = f"{self.name}: frame {lost} is damaged ({reason})"
+        ref = record.ref if isinstance(record, PFrame) else None
+        self.entries.append(IndexEntry(record.frame, offset, record.type, ref, end - offset))
+        self._recent = (record.frame, record)
+
+    def _resync(self, start: int) -> int | None:
+        """Offset of the first intact record at or after ``start``; None if there is none."""
+        position = start
+        while self._resync_budget > 0:
+            data = self._source.read(position, CHUNK)
+            found = data.find(RECORD_SYNC)
+            if found < 0:
+                if len(data) < CHUNK:
+                    return None
+                position += len(data) - len(RECORD_SYNC) + 1
+                self._source.forget(position)
+                continue
+            candidate = position + found
+            if self._intact(candidate):
+                return candidate
+            position = candidate + 1
+        self._add_note("gave up searching for intact records after damage (search budget spent)")
+        return None
+
+    def _intact(self, offset: int) -> bool:
+        """Whether a record with a valid length and checksum starts at ``offset``."""
+        head = self._source.read(offset, RECORD_HEAD.size)
+        if len(head) < RECORD_HEAD.size:
+            return False
+        sync, length, crc = RECORD_HEAD.unpack(head)
+        if length > MAX_RECORD_BYTES:
+            return False
+        self._resync_budget -= length + RECORD_HEAD.size
+        payload = self._source.read(offset + RECORD_HEAD.size, length)
+        return len(payload) == length and zlib.crc32(payload) == crc
+
+    # -- frames ----------------------------------------------------------------
+
+    def _parse(self, body: Any, offset: int, frame: int | None) -> FrameRecord:
+        where = self._where(offset, f"frame {frame}" if frame is not None else "frame record")
         kind = body.get("type") if isinstance(body, dict) else None
         if kind == IFrame.type:
             record: FrameRecord = IFrame.from_body(body, self.header, where)
@@ -202,16 +339,33 @@ class StreamReader:
             record = PFrame.from_body(body, self.header, where)
         else:
             raise CorruptRecordError(f"{where}: expected an iframe or pframe record, got {kind!r}")
-        if record.frame != frame:
+        if frame is not None and record.frame != frame:
             raise CorruptRecordError(f"{where}: record says frame {record.frame}")
         return record
 
     def read_frame(self, frame: int) -> FrameRecord:
-        """Read and validate the record of ``frame`` (0-based)."""
+        """Read and validate the record of ``frame`` (0-based).
+
+        Raises :class:`CorruptRecordError` for a damaged frame, and remembers
+        it; on a non-seekable stream only the frame scanned last can be read.
+        """
+        if frame in self.damage:
+            raise CorruptRecordError(self.damage[frame])
+        if self._recent is not None and self._recent[0] == frame:
+            return self._recent[1]
+        if not self.seekable:
+            raise StreamError(
+                f"{self.name}: frame {frame} has gone by in this non-seekable stream; "
+                "read it front to back, or open a file to seek"
+            )
         entry = self.entries[frame]
-        body, end = self._read_body(entry.offset, f"frame {frame}")
-        record = self._parse(body, entry.offset, frame)
-        ref = record.ref if isinstance(record, PFrame) else None
-        if record.type != entry.kind or ref != entry.ref or end - entry.offset != entry.size:
-            raise CorruptRecordError(f"{self._where(entry.offset, f'frame {frame}')}: record disagrees with the index")
+        try:
+            body, end = self._read_record(entry.offset, f"frame {frame}")
+            record = self._parse(body, entry.offset, frame)
+            ref = record.ref if isinstance(record, PFrame) else None
+            if record.type != entry.kind or ref != entry.ref or end - entry.offset != entry.size:
+                raise CorruptRecordError(f"{self._where(entry.offset, f'frame {frame}')}: record disagrees with the index")
+        except StreamError as exc:
+            self.damage[frame] = str(exc)
+            raise
         return record

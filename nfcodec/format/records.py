@@ -19,6 +19,7 @@ from .tensors import DTYPES, decode_tensor, encode_tensor
 MODES = ("sequential", "independent")
 KINDS = ("iframe", "pframe")
 MAX_DIMENSION = 1 << 15
+MAX_PIXELS = 1 << 26
 MAX_LAYERS = 64
 MAX_WIDTH = 1 << 14
 MAX_FREQUENCIES = 32
@@ -34,6 +35,11 @@ def _int(body: dict, key: str, where: str, low: int, high: int) -> int:
     value = body.get(key)
     _expect(type(value) is int and low <= value <= high, where, f"{key!r} an integer in [{low}, {high}], got {value!r}")
     return value
+
+
+def _name_in(value: Any, names: Any) -> bool:
+    """Whether ``value`` is one of the strings ``names`` (any other type is simply not)."""
+    return isinstance(value, str) and value in names
 
 
 def _body(obj: Any, kind: str, keys: set[str], where: str) -> dict:
@@ -108,9 +114,11 @@ class Header:
     architecture: Architecture
     dtype: str = "float32"
     encoder: str = ""
+    #: How the encoder was set up (preset, seed, ...): informational, used to resume an encode.
+    settings: dict[str, Any] = field(default_factory=dict)
 
     def to_body(self) -> dict[str, Any]:
-        return {
+        body = {
             "type": self.type,
             "width": self.width,
             "height": self.height,
@@ -121,6 +129,9 @@ class Header:
             "dtype": self.dtype,
             "encoder": self.encoder,
         }
+        if self.settings:
+            body["settings"] = dict(self.settings)
+        return body
 
     @classmethod
     def from_body(cls, obj: Any, where: str) -> "Header":
@@ -132,18 +143,29 @@ class Header:
             where,
             f"fps as [numerator, denominator] of positive integers, got {fps!r}",
         )
-        _expect(body["mode"] in MODES, where, f"mode in {MODES}, got {body['mode']!r}")
-        _expect(body["dtype"] in DTYPES, where, f"dtype in {sorted(DTYPES)}, got {body['dtype']!r}")
+        _expect(_name_in(body["mode"], MODES), where, f"mode in {MODES}, got {body['mode']!r}")
+        _expect(_name_in(body["dtype"], DTYPES), where, f"dtype in {sorted(DTYPES)}, got {body['dtype']!r}")
         _expect(isinstance(body["encoder"], str), where, "encoder as a string")
+        settings = body.get("settings", {})
+        _expect(
+            isinstance(settings, dict)
+            and all(isinstance(k, str) and (v is None or isinstance(v, (bool, int, float, str))) for k, v in settings.items()),
+            where,
+            "settings as a map of names to plain values",
+        )
+        width = _int(body, "width", where, 1, MAX_DIMENSION)
+        height = _int(body, "height", where, 1, MAX_DIMENSION)
+        _expect(width * height <= MAX_PIXELS, where, f"at most {MAX_PIXELS} pixels a frame, got {width}x{height}")
         return cls(
-            width=_int(body, "width", where, 1, MAX_DIMENSION),
-            height=_int(body, "height", where, 1, MAX_DIMENSION),
+            width=width,
+            height=height,
             fps=(fps[0], fps[1]),
             mode=body["mode"],
             rank=_int(body, "rank", where, 1, MAX_RANK),
             architecture=Architecture.from_body(body["architecture"], f"{where}, architecture"),
             dtype=body["dtype"],
             encoder=body["encoder"],
+            settings=settings,
         )
 
 
@@ -250,7 +272,7 @@ class Index:
             _expect(frame == i and type(frame) is int, here, f"frame {i}")
             _expect(type(offset) is int and offset >= 0, here, "a non-negative offset")
             _expect(type(size) is int and size > 0, here, "a positive record size")
-            _expect(kind in KINDS, here, f"kind in {KINDS}")
+            _expect(_name_in(kind, KINDS), here, f"kind in {KINDS}")
             if kind == "iframe":
                 _expect(ref is None, here, "no reference for an I-frame")
             else:

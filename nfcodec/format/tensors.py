@@ -41,7 +41,7 @@ def decode_tensor(obj: Any, where: str) -> np.ndarray:
     if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
         raise CorruptRecordError(f"{where}: expected a tensor map with dtype, shape and data")
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    if dtype not in DTYPES:
+    if not isinstance(dtype, str) or dtype not in DTYPES:
         raise CorruptRecordError(f"{where}: unknown tensor dtype {dtype!r}")
     if (
         not isinstance(shape, list)

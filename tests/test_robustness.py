@@ -1,0 +1,184 @@
+"""Reading damaged, cut, hostile and live streams; crash-safe and resumable encoding."""
+
+from __future__ import annotations
+
+import io
+import random
+import time
+
+import numpy as np
+import pytest
+
+import nfcodec
+from nfcodec.encoder import Encoder, Preset, Schedule
+from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
+from nfcodec.format import Architecture
+from nfcodec.format.container import PREAMBLE, RECORD_HEAD
+
+from .fuzz import Pipe, mutate, read_everything, records
+
+#: A network of 99 weights: a whole stream is about 2 kB, so every byte offset can be tried.
+MICRO = Preset("micro", Architecture(frequencies=2, hidden_width=8, hidden_layers=1),
+               Schedule(lr=1e-2, max_steps=20), Schedule(lr=1e-2, max_steps=5), "tests only")
+
+
+def encode_micro(frames: list[np.ndarray], mode: str = "sequential", keyint: int | None = 3) -> bytes:
+    buffer = io.BytesIO()
+    encoder = Encoder(buffer, width=8, height=6, fps=(24, 1), preset=MICRO, mode=mode, rank=2, keyint=keyint,
+                      device="cpu")
+    for frame in frames:
+        encoder.encode(frame)
+    encoder.close()
+    return buffer.getvalue()
+
+
+@pytest.fixture(scope="module")
+def micro_frames(synthetic_frames) -> list[np.ndarray]:
+    return [np.ascontiguousarray(f[::4, ::4]) for f in synthetic_frames] + [synthetic_frames[0][1::4, ::4]]
+
+
+@pytest.fixture(scope="module")
+def micro(micro_frames) -> bytes:
+    """Seven frames, sequential, I-frames at 0, 3 and 6."""
+    return encode_micro(micro_frames)
+
+
+def decode_all(data: bytes | io.RawIOBase) -> list[np.ndarray]:
+    source = io.BytesIO(data) if isinstance(data, bytes) else data
+    with nfcodec.open(source, device="cpu") as stream:
+        return list(stream)
+
+
+def flip(data: bytes, offset: int, bit: int = 0) -> bytes:
+    damaged = bytearray(data)
+    damaged[offset] ^= 1 << bit
+    return bytes(damaged)
+
+
+def test_keyframes_every_n_frames_are_in_the_index(micro):
+    with nfcodec.open(io.BytesIO(micro), device="cpu") as stream:
+        assert [(e.kind, e.ref) for e in stream.index] == [
+            ("iframe", None), ("pframe", 0), ("pframe", 1), ("iframe", None), ("pframe", 3), ("pframe", 4),
+            ("iframe", None)]
+        assert stream.header.settings["keyint"] == 3
+
+
+def test_independent_p_frames_refer_to_their_own_keyframe(micro_frames):
+    data = encode_micro(micro_frames, mode="independent")
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert [e.ref for e in stream.index] == [None, 0, 0, None, 3, 3, None]
+
+
+def test_seeking_starts_at_the_nearest_keyframe(micro, monkeypatch):
+    with nfcodec.open(io.BytesIO(micro), device="cpu") as stream:
+        reference = list(stream)
+        read = []
+        original = stream._reader.read_frame
+        monkeypatch.setattr(stream._reader, "read_frame", lambda k: read.append(k) or original(k))
+        stream._cached = None
+        np.testing.assert_array_equal(stream[5], reference[5])
+        assert read == [3, 4, 5]
+
+
+def test_truncation_at_every_offset_keeps_every_complete_frame(micro):
+    spans = records(micro)
+    header_end = spans[0][0] + spans[0][1]
+    ends = [offset + size for offset, size in spans[1:8]]
+    index_end = spans[8][0] + spans[8][1]
+    reference = decode_all(micro)
+    for cut in range(len(micro) + 1):
+        data = micro[:cut]
+        if cut < header_end:
+            with pytest.raises(StreamError):
+                nfcodec.open(io.BytesIO(data), device="cpu")
+            continue
+        with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+            complete = sum(end <= cut for end in ends)
+            assert len(stream) == complete, cut
+            assert stream.complete == (cut >= index_end)  # the index record holds all a reader needs
+            if complete:
+                np.testing.assert_array_equal(stream[complete - 1], reference[complete - 1])
+
+
+@pytest.mark.parametrize("indexed", [True, False])
+def test_a_damaged_p_frame_fails_only_up_to_the_next_keyframe(micro, indexed):
+    spans = records(micro)
+    offset, size = spans[2]  # frame 1
+    data = flip(micro, offset + size - 5)
+    if not indexed:
+        data = data[: spans[8][0]]  # drop the index: the reader must scan past the damage
+    reference = decode_all(micro)
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert len(stream) == 7
+        for k in range(7):
+            if k in (1, 2):
+                with pytest.raises(CorruptRecordError, match=f"frame {k}" + (" depends on damaged frame 1" if k == 2 else "")):
+                    stream[k]
+            else:
+                np.testing.assert_array_equal(stream[k], reference[k])
+        assert list(stream.damaged) == [1]
+
+
+def test_bit_flips_anywhere_in_a_frame_record_are_detected(micro):
+    offset, size = records(micro)[5]  # frame 4
+    rng = random.Random(7)
+    for position in rng.sample(range(offset, offset + size), 60):
+        data = flip(micro, position, rng.randrange(8))
+        with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+            with pytest.raises(CorruptRecordError, match="frame 4"):
+                stream.check() and stream[4]
+                stream[4]
+
+
+def test_a_damaged_index_falls_back_to_scanning(micro):
+    offset, size = records(micro)[8]
+    data = flip(micro, offset + size - 3)
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert len(stream) == 7 and not stream.complete and "index unusable" in stream.note
+        np.testing.assert_array_equal(np.stack(list(stream)), np.stack(decode_all(micro)))
+
+
+def test_a_lost_record_is_entered_as_damaged(micro):
+    spans = records(micro)
+    offset, size = spans[5]  # frame 4 vanishes, the scan finds frame 5 next
+    data = micro[:offset] + bytes(size) + micro[offset + size : spans[8][0]]
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert [e.kind for e in stream.index][3:7] == ["iframe", "damaged", "pframe", "iframe"]
+        with pytest.raises(CorruptRecordError, match="frame 5 depends on damaged frame 4"):
+            stream[5]
+        assert stream[6].shape == (6, 8, 3)
+
+
+def test_a_non_seekable_source_is_read_front_to_back(micro):
+    frames = decode_all(Pipe(micro))
+    np.testing.assert_array_equal(np.stack(frames), np.stack(decode_all(micro)))
+    with nfcodec.open(Pipe(micro), device="cpu") as stream:
+        stream[3]
+        with pytest.raises(StreamError, match="non-seekable"):
+            stream[1]
+
+
+def test_fuzzed_streams_raise_only_nfcodec_errors(micro):
+    rng = random.Random(2026)
+    tried = 0
+    began = time.perf_counter()
+    while tried < 5000:
+        data = mutate(rng, micro)
+        for source in (io.BytesIO(data), Pipe(data)) if tried % 10 == 0 else (io.BytesIO(data),):
+            try:
+                read_everything(source)
+            except NfcodecError:
+                pass
+        tried += 1
+    assert time.perf_counter() - began < 120
+
+
+def test_hostile_lengths_are_refused_before_allocating(micro):
+    spans = records(micro)
+    offset = spans[1][0]
+    head = RECORD_HEAD.pack(b"NFRC", 2**28, 0)
+    data = micro[:offset] + head + b"\x00" * 64
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert len(stream) == 0
+    with pytest.raises(StreamError):
+        nfcodec.open(io.BytesIO(micro[:PREAMBLE.size] + RECORD_HEAD.pack(b"NFRC", 2**32 - 1, 0)), device="cpu")
