@@ -157,7 +157,7 @@ def kills(trials: int, seed: int, workdir: str) -> dict:
     for trial in range(trials):
         out = os.path.join(workdir, f"killed{trial}.nfv")
         proc = subprocess.Popen(command(out), env=env, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        time.sleep(rng.uniform(0.0, duration))
+        time.sleep(rng.uniform(0.4, 1.0) * duration)  # the first ~40% is Python and torch starting up
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         try:
