@@ -6,7 +6,7 @@
     ...     big = stream.frame(0, size=(640, 360))  # any resolution
 """
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 from .decoder import Stream, open  # noqa: E402,A004
 from .encoder import PRESETS, Encoder, encode_file  # noqa: E402

@@ -18,12 +18,12 @@ import click
 import numpy as np
 
 from . import __version__
+from .bench.commands import bench
 from .decoder import Stream
 from .decoder import open as open_stream
-from .encoder import PRESETS, EncodeSummary, FrameReport, encode_file, partial_path, with_steps
+from .encoder import DEFAULT_QUANT, PRESETS, QUANT_MODES, EncodeSummary, FrameReport, encode_file, partial_path, with_steps
 from .errors import CorruptRecordError, MissingFileError, NfcodecError, OutputExistsError, SettingsError, StreamError
 from .field import DEVICES
-from .format import VERSION
 from .format.records import MODES
 from .media import fit_size, parse_size, parse_start, show_in_window, window_unavailable, write_video, write_y4m
 
@@ -86,8 +86,9 @@ class _Progress:
         if total:
             filled = round(24 * done / total)
             bar = "[" + "#" * filled + "-" * (24 - filled) + "] "
+        rank = f" r{report.rank:<3}" if report.rank is not None else "     "
         line = (
-            f"{bar}frame {done}{of} {report.kind[0].upper()} {report.psnr:5.2f} dB "
+            f"{bar}frame {done}{of} {report.kind[0].upper()}{rank} {report.psnr:5.2f} dB "
             f"{report.bytes:>7} B {report.steps:>5} steps  elapsed {_clock(elapsed)}  left {eta}"
         )
         if self.tty:
@@ -143,6 +144,16 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--size", help="Resize to WxH; W or xH alone keeps the aspect ratio.")
 @click.option("--start", default="0", show_default=True, help="First frame: a frame number (12) or seconds (1.5s).")
 @click.option("--frames", type=click.IntRange(min=1), help="Encode at most this many frames.")
+@click.option("--quant", type=click.Choice(list(QUANT_MODES)), default=DEFAULT_QUANT, show_default=True,
+              help="How weights are stored: float32, float16, or integers with per-channel scales: int8; int6 and int4 "
+              "(8-bit I-frames, 6- or 4-bit P-frames). All but float32 are deflated.")
+@click.option("--target-psnr", type=click.FloatRange(1, 100), metavar="DB",
+              help="Rate control: per P-frame, the smallest rank (up to --rank) and fewest steps reaching DB; "
+              "a frame no P-frame can bring within 3 dB of it becomes an I-frame.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Fit this many independent groups of pictures at once (needs --keyint, or --mode independent).")
+@click.option("--backend", type=click.Choice(["process", "ray"]), default="process", show_default=True,
+              help="Where --jobs run: local processes, or Ray (pip install 'nfcodec[ray]'; RAY_ADDRESS picks a cluster).")
 @click.option("--keyint", type=click.IntRange(min=1), help="Start a new I-frame every N frames [default: only the first].")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed; the same seed gives the same stream.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
@@ -152,7 +163,8 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
 def encode(source: str, output: str | None, rank: int, mode: str, preset: str, size: str | None, start: str,
-           frames: int | None, keyint: int | None, seed: int, device: str, iframe_steps: int | None,
+           frames: int | None, quant: str, target_psnr: float | None, jobs: int, backend: str, keyint: int | None,
+           seed: int, device: str, iframe_steps: int | None,
            pframe_steps: int | None, resume: bool, force: bool, quiet: bool) -> None:
     """Encode a video file (anything FFmpeg reads) into an .nfv stream.
 
@@ -181,6 +193,10 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
                 seed=seed,
                 device=device,
                 keyint=keyint,
+                quant=quant,
+                target_psnr=target_psnr,
+                jobs=jobs,
+                backend=backend,
                 overwrite=force,
                 resume=resume,
                 on_frame=progress,
@@ -332,7 +348,7 @@ def describe(stream: Stream) -> dict[str, Any]:
     bitrate = stream.size_bytes * 8 / stream.duration if len(stream) else math.nan
     return {
         "file": stream.name,
-        "format_version": VERSION,
+        "format_version": stream.version,
         "encoder": header.encoder,
         "complete": stream.complete,
         "width": header.width,
@@ -342,7 +358,7 @@ def describe(stream: Stream) -> dict[str, Any]:
         "duration_s": round(stream.duration, 6),
         "mode": header.mode,
         "rank": header.rank,
-        "dtype": header.dtype,
+        "coding": header.coding.to_body(),
         "architecture": {**arch.to_body(), "parameters": arch.parameter_count()},
         "bytes": stream.size_bytes,
         "records": records,
@@ -371,7 +387,9 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
     arch = facts["architecture"]
     click.echo(f"{facts['file']}: nfcodec stream, format version {facts['format_version']} ({facts['encoder']})")
     click.echo(f"  video      {facts['width']}x{facts['height']}, {facts['fps']} fps, {facts['frames']} frames, {facts['duration_s']:.2f} s")
-    click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, {facts['dtype']} weights")
+    coding = facts["coding"]
+    click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, I-frames {coding['iframe']}, P-frames {coding['pframe']}, "
+               f"{coding['codec'] or 'uncompressed'}")
     click.echo(
         f"  network    frequency encoding L={arch['frequencies']}, {arch['hidden_layers']} x {arch['hidden_width']} ReLU, "
         f"{arch['parameters']} parameters"
@@ -389,6 +407,9 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
         click.echo(f"  note       {facts['note']}")
     elif not facts["complete"]:
         click.echo("  note       no index: the stream is unfinished (still being written, or its encoder stopped)")
+
+
+cli.add_command(bench)
 
 
 def main() -> None:

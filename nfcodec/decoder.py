@@ -86,6 +86,11 @@ class Stream:
         return self._reader.complete
 
     @property
+    def version(self) -> int:
+        """The stream's format version (SPEC.md, section 8)."""
+        return self._reader.version
+
+    @property
     def damaged(self) -> dict[int, str]:
         """Frames found damaged so far, each with the reason (frames that only
         depend on a damaged one are not listed)."""

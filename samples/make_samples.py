@@ -21,6 +21,7 @@ HERE = Path(__file__).resolve().parent
 BBB_CLIPS = {
     "bbb_calm_128x72.mp4": (76, 50, 128, 72),
     "bbb_action_128x72.mp4": (20, 50, 128, 72),
+    "bbb_long_128x72.mp4": (0, 120, 128, 72),
 }
 
 
@@ -40,10 +41,19 @@ def write(path: Path, frames: list[np.ndarray], fps: Fraction) -> None:
             out.mux(packet)
 
 
+#: name -> (first frame, frame count, left, top, side) of full-resolution square crops.
+BBB_CROPS = {
+    "bbb_crop_512x512.mp4": (76, 4, 384, 104, 512),
+}
+
+
 def bbb(source: str) -> None:
     with av.open(source) as container:
         fps = container.streams.video[0].average_rate
         decoded = list(container.decode(video=0))
+    for name, (first, count, left, top, side) in BBB_CROPS.items():
+        frames = [f.to_ndarray(format="rgb24")[top : top + side, left : left + side] for f in decoded[first : first + count]]
+        write(HERE / name, [np.ascontiguousarray(f) for f in frames], fps)
     for name, (first, count, width, height) in BBB_CLIPS.items():
         frames = [
             f.reformat(width=width, height=height, format="rgb24", interpolation="AREA").to_ndarray()

@@ -172,7 +172,6 @@ def wait_for_frames(path: Path, count: int, timeout: float = 60) -> None:
 
 def test_interrupted_encode_keeps_finished_frames(tmp_path):
     import signal
-    import time
 
     out = tmp_path / "cut.nfv"
     # default network at 128x96: a quick I-frame, then P-frames of about a second each

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 import nfcodec
-from nfcodec.encoder import PRESETS, Encoder, encode_file, partial_path, psnr, with_steps
+from nfcodec.encoder import PRESETS, QUANT_MODES, Encoder, encode_file, partial_path, psnr, with_steps
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
-from .conftest import BBB_CALM, SYNTHETIC, TINY, encode_frames
+from .conftest import BBB_CALM, SAMPLES, SYNTHETIC, TINY, encode_frames
 
 
 def test_same_seed_gives_the_same_bytes(tmp_path, synthetic_frames):
@@ -220,3 +220,75 @@ def test_paper_preset_encodes(tmp_path, synthetic_frames):
     with nfcodec.open(path) as stream:
         assert stream.header.architecture.hidden_width == 256 and len(stream) == 2
         assert stream[1].shape == (12, 16, 3)
+
+
+@pytest.mark.parametrize("quant", ["int6", "int4", "float16"])
+def test_quantised_streams_decode_to_the_networks_the_encoder_trained_against(tmp_path, synthetic_frames, quant,
+                                                                             monkeypatch):
+    """Each P-frame trains on top of the previous frame's *stored* network, so nothing drifts."""
+    references = []
+    original = Encoder.encode
+
+    def encode(self, image):
+        report = original(self, image)
+        references.append([w.clone() for w in self.fitter.previous])
+        return report
+
+    monkeypatch.setattr(Encoder, "encode", encode)
+    path = tmp_path / f"{quant}.nfv"
+    h, w = synthetic_frames[0].shape[:2]
+    with open(path, "wb") as file:
+        encoder = Encoder(file, width=w, height=h, fps=(24, 1), preset=TINY, rank=4, quant=quant, device="cpu")
+        reports = [encoder.encode(f) for f in synthetic_frames[:4]]
+        encoder.close()
+    with nfcodec.open(path, device="cpu") as stream:
+        assert stream.header.coding.pframe == QUANT_MODES[quant].pframe
+        for k in range(4):
+            assert all(torch.equal(a, b) for a, b in zip(stream.weights(k), references[k])), k
+            assert psnr(stream[k], synthetic_frames[k]) == reports[k].psnr
+
+
+def test_quantisation_keeps_quality_and_shrinks_the_stream(tmp_path, synthetic_frames):
+    sizes, scores = {}, {}
+    for quant in ("float32", "int6"):
+        path = tmp_path / f"{quant}.nfv"
+        h, w = synthetic_frames[0].shape[:2]
+        with open(path, "wb") as file:
+            encoder = Encoder(file, width=w, height=h, fps=(24, 1), preset=TINY, rank=4, quant=quant, device="cpu")
+            scores[quant] = np.mean([encoder.encode(f).psnr for f in synthetic_frames])
+            encoder.close()
+        sizes[quant] = path.stat().st_size
+    assert sizes["int6"] < sizes["float32"] / 2.5
+    assert scores["int6"] > scores["float32"] - 0.5
+
+
+def test_rate_control_reaches_its_target_with_the_fewest_bytes():
+    import io
+
+    calm = list(read_frames(str(BBB_CALM), (64, 36), 0, 4))
+    action = list(read_frames(str(SAMPLES / "bbb_action_128x72.mp4"), (64, 36), 0, 1))
+    frames = [calm[0], calm[1], calm[1], calm[2], calm[3], action[0]]  # a still frame, then a scene cut
+    preset = with_steps(PRESETS["draft"], 600, 200)
+    buffer = io.BytesIO()
+    # the I-frame reaches 25.9 dB: every P-frame must train on top of it to reach the target
+    encoder = Encoder(buffer, width=64, height=36, fps=(25, 1), preset=preset, rank=8, target_psnr=26.0, device="cpu")
+    reports = [encoder.encode(f) for f in frames]
+    encoder.close()
+    assert [r.kind for r in reports] == ["iframe"] + ["pframe"] * 4 + ["iframe"]
+    assert all(r.psnr >= 26.0 for r in reports[1:5]), [r.psnr for r in reports]
+    assert 0 < reports[1].steps < preset.pframe.max_steps  # stopped once the target was reached
+    assert reports[2].rank == 0 and reports[2].bytes < 100 and reports[2].steps == 0  # the still frame is free
+    assert reports[1].bytes > 10 * reports[2].bytes
+    buffer.seek(0)
+    with nfcodec.open(buffer, device="cpu") as stream:
+        assert [e.ref for e in stream.index] == [None, 0, 1, 2, 3, None]
+        assert [psnr(stream[k], frames[k]) for k in range(6)] == [r.psnr for r in reports]
+
+
+def test_large_frames_train_p_frames_on_random_batches():
+    pframe = PRESETS["default"].pframe
+    assert pframe.for_pixels(128 * 72) is pframe and pframe.for_pixels(128 * 72).batch_size is None
+    large = pframe.for_pixels(512 * 512)
+    assert large.batch_size == 1 << 14 and large.max_steps > pframe.max_steps
+    capped = with_steps(PRESETS["default"], pframe_steps=5).pframe
+    assert capped.max_steps == 5 and capped.for_pixels(512 * 512).max_steps == 5

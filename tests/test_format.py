@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from nfcodec.errors import CorruptRecordError, NotAStreamError, TruncatedStreamError, UnsupportedVersionError
-from nfcodec.format import Architecture, Header, IFrame, PFrame, StreamReader, StreamWriter
+from nfcodec.format import Architecture, Coding, Header, IFrame, PFrame, StreamReader, StreamWriter
 from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD
 from nfcodec.format.tensors import decode_tensor, encode_tensor
 
@@ -62,7 +62,7 @@ def test_round_trip_through_the_index():
 
 def test_stream_starts_with_magic_and_version_and_ends_with_footer():
     data, _ = make_stream()
-    assert data[:8] == MAGIC and struct.unpack("<I", data[8:12]) == (1,)
+    assert data[:8] == MAGIC and struct.unpack("<I", data[8:12]) == (2,)
     offset, magic = FOOTER.unpack(data[-FOOTER.size:])
     assert magic == b"NFVINDEX"
     assert data[offset:offset + 4] == b"NFRC"
@@ -147,20 +147,20 @@ def test_malformed_tensors_are_rejected(tensor):
 
 
 def test_record_with_wrong_shapes_is_rejected():
-    body = IFrame(0, [np.zeros((4, 9), np.float32), np.zeros((3, 4), np.float32)]).to_body("float32")
+    body = IFrame(0, [np.zeros((4, 9), np.float32), np.zeros((3, 4), np.float32)]).to_body(Coding())
     with pytest.raises(CorruptRecordError, match="shape"):
         IFrame.from_body(body, HEADER, "frame 0")
 
 
 def test_non_finite_weights_are_rejected():
-    body = IFrame(0, [np.full((4, 9), np.nan, np.float32), np.zeros((3, 5), np.float32)]).to_body("float32")
+    body = IFrame(0, [np.full((4, 9), np.nan, np.float32), np.zeros((3, 5), np.float32)]).to_body(Coding())
     with pytest.raises(CorruptRecordError, match="finite"):
         IFrame.from_body(body, HEADER, "frame 0")
 
 
 def test_pframe_reference_must_be_earlier():
     data, records = make_stream(2)
-    body = records[1].to_body("float32")
+    body = records[1].to_body(Coding())
     body["ref"] = 1
     with pytest.raises(CorruptRecordError, match="ref"):
         PFrame.from_body(body, HEADER, "frame 1")
@@ -186,3 +186,45 @@ def test_bodies_are_plain_msgpack():
     start = PREAMBLE.size + RECORD_HEAD.size
     body = msgpack.unpackb(data[start:start + length])
     assert body["type"] == "header" and body["fps"] == [30000, 1001]
+
+
+@pytest.mark.parametrize("fmt,axis,bound", [("float16", 0, 1e-3), ("int8", 0, 0.5 / 127), ("int8", 1, 0.5 / 127),
+                                            ("int6", 0, 0.5 / 31), ("int4", 1, 0.5 / 7)])
+@pytest.mark.parametrize("codec", [None, "deflate"])
+def test_quantised_tensors_round_trip_within_half_a_step(fmt, axis, bound, codec):
+    array = np.random.default_rng(3).standard_normal((6, 9)).astype(np.float32)
+    array[2] = 0.0  # an all-zero row or column must not divide by zero
+    obj = encode_tensor(array, fmt, axis, codec)
+    decoded = decode_tensor(msgpack.unpackb(msgpack.packb(obj)), "t")
+    peak = np.abs(array).max(axis=1 - axis, keepdims=True)
+    assert decoded.dtype == np.float32 and decoded.shape == array.shape
+    assert (np.abs(decoded - array) <= peak * bound * 1.0001 + 1e-7).all()
+    assert (decoded[2] == 0).all() if axis == 0 else True
+
+
+def test_deflated_data_must_inflate_to_exactly_the_declared_size():
+    import zlib
+
+    obj = encode_tensor(np.ones((4, 4), np.float32), "float32", codec="deflate")
+    bomb = dict(obj, data=zlib.compress(b"\0" * (1 << 24), 9, wbits=-15))
+    with pytest.raises(CorruptRecordError, match="inflate to exactly 64 bytes"):
+        decode_tensor(bomb, "t")
+    with pytest.raises(CorruptRecordError, match="deflate"):
+        decode_tensor(dict(obj, data=obj["data"][:-2]), "t")
+    with pytest.raises(CorruptRecordError, match="codec"):
+        decode_tensor(dict(obj, codec="lz4"), "t")
+    with pytest.raises(CorruptRecordError, match="scale"):
+        decode_tensor(dict(encode_tensor(np.ones((2, 2)), "int8"), scale=b"\0" * 4), "t")
+
+
+def test_version_1_streams_still_read():
+    data, records = make_stream(2, close=False)
+    body = dict(HEADER.to_body(), dtype="float32")
+    del body["coding"]
+    from nfcodec.format.container import pack_record
+
+    old = PREAMBLE.pack(MAGIC, 1) + pack_record(body)
+    header_end = PREAMBLE.size + RECORD_HEAD.size + RECORD_HEAD.unpack(data[12:24])[1]
+    reader = StreamReader(io.BytesIO(old + data[header_end:]), "v1")
+    assert reader.version == 1 and reader.header.coding == Coding("float32", "float32", None)
+    np.testing.assert_array_equal(reader.read_frame(1).lora_A[0], records[1].lora_A[0])

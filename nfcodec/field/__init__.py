@@ -2,7 +2,7 @@
 
 from .device import DEVICES, keep_freed_memory, resolve_device
 from .encoding import frame_extent, frequency_encoding, grid_features, pixel_grid
-from .lora import LoRA, adapted_mlp, init_lora, merge
+from .lora import LoRA, adapted_mlp, factorize, init_lora, merge, truncate
 from .network import NeuralField, init_weights, mlp, to_uint8
 
 __all__ = [
@@ -10,6 +10,7 @@ __all__ = [
     "LoRA",
     "NeuralField",
     "adapted_mlp",
+    "factorize",
     "frame_extent",
     "frequency_encoding",
     "grid_features",
@@ -21,4 +22,5 @@ __all__ = [
     "pixel_grid",
     "resolve_device",
     "to_uint8",
+    "truncate",
 ]

@@ -29,8 +29,10 @@ class LoRA:
         return 1.0 / self.rank
 
     def delta_weight(self, layer: int) -> torch.Tensor:
-        """ΔW of ``layer``: (B @ A) / r, in the order SPEC.md fixes for exact decoding."""
-        return (self.lora_B[layer] @ self.lora_A[layer]) / self.rank
+        """ΔW of ``layer``: (B @ A) / r, in the order SPEC.md fixes for exact decoding
+        (zero for rank 0, a frame that repeats its reference)."""
+        product = self.lora_B[layer] @ self.lora_A[layer]
+        return product / self.rank if self.rank else product
 
     def parameters(self) -> list[torch.Tensor]:
         """All factor tensors, for an optimizer."""
@@ -78,3 +80,24 @@ def merge(weights: list[torch.Tensor], lora: LoRA, where: str = "update") -> lis
         if not bool(torch.isfinite(w).all()):
             raise NonFiniteWeightsError(f"{where}: merging layer {i} gives non-finite weights")
     return merged
+
+
+def factorize(delta: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Factors (A, B) of the best rank-``rank`` approximation of ``delta`` (truncated
+    SVD), with balanced scales A = √S·Vᵀ, B = U·√S·r, so that (B @ A) / r keeps the
+    top ``rank`` singular directions; zero directions pad a matrix narrower than the rank."""
+    with torch.no_grad():
+        u, s, vh = torch.linalg.svd(delta, full_matrices=False)
+        root = s[:rank].sqrt()
+        a, b = root[:, None] * vh[:rank], u[:, :rank] * root * rank
+        missing = rank - len(root)
+        if missing:
+            a = torch.cat([a, a.new_zeros(missing, a.shape[1])])
+            b = torch.cat([b, b.new_zeros(b.shape[0], missing)], dim=1)
+    return a, b
+
+
+def truncate(lora: LoRA, rank: int) -> LoRA:
+    """``lora`` cut to rank ``rank``, layer by layer, by :func:`factorize`."""
+    factors = [factorize(lora.delta_weight(i), rank) for i in range(len(lora.lora_A))]
+    return LoRA([a for a, _ in factors], [b for _, b in factors], rank)

@@ -3,23 +3,26 @@
 This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
-from .container import DAMAGED, MAGIC, VERSION, StreamReader, StreamWriter
+from .container import DAMAGED, MAGIC, READABLE_VERSIONS, VERSION, StreamReader, StreamWriter, as_stored
 from .sources import hold_writer_lock, writer_active
-from .records import Architecture, Header, IFrame, IndexEntry, PFrame
+from .records import Architecture, Coding, Header, IFrame, IndexEntry, PFrame
 from .tensors import DTYPES
 
 __all__ = [
     "DAMAGED",
     "DTYPES",
     "MAGIC",
+    "READABLE_VERSIONS",
     "VERSION",
     "Architecture",
+    "Coding",
     "Header",
     "IFrame",
     "IndexEntry",
     "PFrame",
     "StreamReader",
     "StreamWriter",
+    "as_stored",
     "hold_writer_lock",
     "writer_active",
 ]

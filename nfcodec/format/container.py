@@ -32,7 +32,9 @@ from .records import Header, IFrame, Index, IndexEntry, PFrame
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
-VERSION = 1
+VERSION = 2
+#: Versions this reader reads: 1 differs only in storing every tensor as one float dtype.
+READABLE_VERSIONS = (1, 2)
 PREAMBLE = struct.Struct("<8sI")
 RECORD_SYNC = b"NFRC"
 RECORD_HEAD = struct.Struct("<4sII")
@@ -56,6 +58,12 @@ def pack_record(body: dict[str, Any]) -> bytes:
     if len(payload) > MAX_RECORD_BYTES:
         raise StreamError(f"record of {len(payload)} bytes exceeds the cap of {MAX_RECORD_BYTES}")
     return RECORD_HEAD.pack(RECORD_SYNC, len(payload), zlib.crc32(payload)) + payload
+
+
+def as_stored(record: FrameRecord, header: Header) -> FrameRecord:
+    """``record`` exactly as a reader of a stream with ``header`` decodes it
+    (quantised and rounded as its coding stores it), without writing it."""
+    return type(record).from_body(record.to_body(header.coding), header, f"frame {record.frame} as stored")
 
 
 def unpack_body(payload: bytes, where: str) -> Any:
@@ -111,17 +119,23 @@ class StreamWriter:
             os.fsync(self._file.fileno())
         self._offset += len(data)
 
-    def write_frame(self, record: FrameRecord) -> IndexEntry:
-        """Append the next frame's record and return its index entry."""
+    def write_frame(self, record: FrameRecord) -> tuple[IndexEntry, FrameRecord]:
+        """Append the next frame's record, stored with the header's coding.
+
+        Returns its index entry and the record exactly as a reader will
+        decode it (quantised values included), for the encoder's next reference.
+        """
         expected = len(self.entries)
         if record.frame != expected:
             raise StreamError(f"frames must be written in order: expected frame {expected}, got {record.frame}")
-        data = pack_record(record.to_body(self.header.dtype))
+        body = record.to_body(self.header.coding)
+        decoded = type(record).from_body(body, self.header, f"frame {record.frame} as written")
+        data = pack_record(body)
         ref = record.ref if isinstance(record, PFrame) else None
         entry = IndexEntry(record.frame, self._offset, record.type, ref, len(data))
         self._write(data)
         self.entries.append(entry)
-        return entry
+        return entry, decoded
 
     def close(self) -> None:
         """Write the index record and the footer that points at it."""
@@ -184,8 +198,11 @@ class StreamReader:
         if len(data) < PREAMBLE.size:
             raise TruncatedStreamError(f"{self.name}: stream ends inside its preamble")
         version = PREAMBLE.unpack(data)[1]
-        if version != VERSION:
-            raise UnsupportedVersionError(f"{self.name}: format version {version}, this decoder reads {VERSION}")
+        self.version = version
+        if version not in READABLE_VERSIONS:
+            raise UnsupportedVersionError(
+                f"{self.name}: format version {version}, this decoder reads versions {', '.join(map(str, READABLE_VERSIONS))}"
+            )
 
     def _read_record(self, offset: int, what: str) -> tuple[Any, int]:
         """Read, check and decode the record at ``offset``; return (body, end offset).

@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..errors import CorruptRecordError
-from .tensors import DTYPES, decode_tensor, encode_tensor
+from .tensors import CODECS, decode_tensor, encode_tensor, is_tensor_format
 
 MODES = ("sequential", "independent")
 KINDS = ("iframe", "pframe")
@@ -102,6 +102,30 @@ class Architecture:
 
 
 @dataclass(frozen=True)
+class Coding:
+    """How a stream stores weights: the tensor format of I-frame weights and of
+    P-frame factors (``float32``, ``float16``, ``int2`` ... ``int8``), and the
+    codec that compresses tensor data (``"deflate"`` or ``None``)."""
+
+    iframe: str = "float32"
+    pframe: str = "float32"
+    codec: str | None = None
+
+    def to_body(self) -> dict[str, Any]:
+        return {"iframe": self.iframe, "pframe": self.pframe, "codec": self.codec}
+
+    @classmethod
+    def from_body(cls, obj: Any, where: str) -> "Coding":
+        _expect(isinstance(obj, dict), where, "a coding map")
+        for key in ("iframe", "pframe"):
+            _expect(isinstance(obj.get(key), str) and is_tensor_format(obj[key]), where,
+                    f"{key!r} a tensor format (float32, float16, int2 ... int8), got {obj.get(key)!r}")
+        codec = obj.get("codec")
+        _expect(codec is None or _name_in(codec, CODECS), where, f"codec nil or one of {CODECS}, got {codec!r}")
+        return cls(obj["iframe"], obj["pframe"], codec)
+
+
+@dataclass(frozen=True)
 class Header:
     """The first record: what a decoder needs before any frame."""
 
@@ -112,7 +136,7 @@ class Header:
     mode: str
     rank: int
     architecture: Architecture
-    dtype: str = "float32"
+    coding: Coding = Coding()
     encoder: str = ""
     #: How the encoder was set up (preset, seed, ...): informational, used to resume an encode.
     settings: dict[str, Any] = field(default_factory=dict)
@@ -126,7 +150,7 @@ class Header:
             "mode": self.mode,
             "rank": self.rank,
             "architecture": self.architecture.to_body(),
-            "dtype": self.dtype,
+            "coding": self.coding.to_body(),
             "encoder": self.encoder,
         }
         if self.settings:
@@ -135,8 +159,14 @@ class Header:
 
     @classmethod
     def from_body(cls, obj: Any, where: str) -> "Header":
-        keys = {"width", "height", "fps", "mode", "rank", "architecture", "dtype", "encoder"}
+        keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
+        if "coding" in body:
+            coding = Coding.from_body(body["coding"], f"{where}, coding")
+        else:  # format version 1: one float dtype for every tensor, uncompressed
+            dtype = body.get("dtype")
+            _expect(_name_in(dtype, ("float32", "float16")), where, f"coding, or a v1 dtype float32 or float16, got {dtype!r}")
+            coding = Coding(dtype, dtype, None)
         fps = body["fps"]
         _expect(
             isinstance(fps, list) and len(fps) == 2 and all(type(n) is int and 0 < n < 1 << 31 for n in fps),
@@ -144,7 +174,6 @@ class Header:
             f"fps as [numerator, denominator] of positive integers, got {fps!r}",
         )
         _expect(_name_in(body["mode"], MODES), where, f"mode in {MODES}, got {body['mode']!r}")
-        _expect(_name_in(body["dtype"], DTYPES), where, f"dtype in {sorted(DTYPES)}, got {body['dtype']!r}")
         _expect(isinstance(body["encoder"], str), where, "encoder as a string")
         settings = body.get("settings", {})
         _expect(
@@ -163,7 +192,7 @@ class Header:
             mode=body["mode"],
             rank=_int(body, "rank", where, 1, MAX_RANK),
             architecture=Architecture.from_body(body["architecture"], f"{where}, architecture"),
-            dtype=body["dtype"],
+            coding=coding,
             encoder=body["encoder"],
             settings=settings,
         )
@@ -188,8 +217,9 @@ class IFrame:
     frame: int
     layers: list[np.ndarray] = field(repr=False)
 
-    def to_body(self, dtype: str) -> dict[str, Any]:
-        return {"type": self.type, "frame": self.frame, "layers": [encode_tensor(w, dtype) for w in self.layers]}
+    def to_body(self, coding: Coding) -> dict[str, Any]:
+        layers = [encode_tensor(w, coding.iframe, 0, coding.codec) for w in self.layers]
+        return {"type": self.type, "frame": self.frame, "layers": layers}
 
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str) -> "IFrame":
@@ -204,7 +234,8 @@ class PFrame:
     """A predicted frame: LoRA factors per layer, applied on top of frame ``ref``.
 
     The layer update is ``lora_B @ lora_A / rank``; ``lora_A`` is (rank, in + 1)
-    and ``lora_B`` is (out, rank).
+    and ``lora_B`` is (out, rank). Rank 0 is no update: the frame repeats ``ref``.
+    Integer formats scale A per row and B per column, one scale per rank channel.
     """
 
     type: ClassVar[str] = "pframe"
@@ -214,14 +245,14 @@ class PFrame:
     lora_A: list[np.ndarray] = field(repr=False)
     lora_B: list[np.ndarray] = field(repr=False)
 
-    def to_body(self, dtype: str) -> dict[str, Any]:
+    def to_body(self, coding: Coding) -> dict[str, Any]:
         return {
             "type": self.type,
             "frame": self.frame,
             "ref": self.ref,
             "rank": self.rank,
-            "lora_A": [encode_tensor(a, dtype) for a in self.lora_A],
-            "lora_B": [encode_tensor(b, dtype) for b in self.lora_B],
+            "lora_A": [encode_tensor(a, coding.pframe, 0, coding.codec) for a in self.lora_A] if self.rank else [],
+            "lora_B": [encode_tensor(b, coding.pframe, 1, coding.codec) for b in self.lora_B] if self.rank else [],
         }
 
     @classmethod
@@ -229,8 +260,12 @@ class PFrame:
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
         frame = _int(body, "frame", where, 1, 1 << 40)
         ref = _int(body, "ref", where, 0, frame - 1)
-        rank = _int(body, "rank", where, 1, header.rank)
+        rank = _int(body, "rank", where, 0, header.rank)
         shapes = header.architecture.layer_shapes()
+        if rank == 0:  # a repeat of the reference: no factors at all
+            _expect(body["lora_A"] == [] and body["lora_B"] == [], where, "empty factor lists for rank 0")
+            return cls(frame, ref, 0, [np.zeros((0, i), np.float32) for _, i in shapes],
+                       [np.zeros((o, 0), np.float32) for o, _ in shapes])
         lora_A = _tensors(body["lora_A"], [(rank, i) for _, i in shapes], f"{where}, lora_A")
         lora_B = _tensors(body["lora_B"], [(o, rank) for o, _ in shapes], f"{where}, lora_B")
         return cls(frame=frame, ref=ref, rank=rank, lora_A=lora_A, lora_B=lora_B)

@@ -1,0 +1,179 @@
+"""``nfcodec bench``: the benchmarks as commands; each prints a table and can write files."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import click
+
+from ..media import parse_size
+from . import rd as rd_bench
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated integers, got {text!r}") from None
+
+
+@click.group()
+def bench() -> None:
+    """Measure nfcodec on this machine: rate-distortion, the paper's tables, speed."""
+
+
+@bench.command()
+@click.argument("clip")
+@click.option("--settings", default="int6:p28,int6:p30,int6:p32,int6:r16", show_default=True,
+              help="nfcodec settings, comma-separated: QUANT[:rRANK][:kKEYINT][:pTARGET_PSNR].")
+@click.option("--crf", "crfs", default=",".join(map(str, rd_bench.CRFS)), show_default=True,
+              help="CRF values for libx264 and libx265.")
+@click.option("--size", help="Resize to WxH first (all codecs see the same frames) [default: native].")
+@click.option("--start", type=int, default=0, show_default=True, help="First frame.")
+@click.option("--frames", type=int, default=50, show_default=True, help="Frames to encode.")
+@click.option("--preset", default="default", show_default=True, help="nfcodec preset.")
+@click.option("--csv", "csv_path", help="Write every point as CSV here.")
+@click.option("--png", "png_path", help="Draw the RD curves here (needs matplotlib: pip install 'nfcodec[plot]').")
+@click.option("--json", "json_path", help="Write the points and BD-rates as JSON here.")
+def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames: int, preset: str,
+       csv_path: str | None, png_path: str | None, json_path: str | None) -> None:
+    """Bytes per frame and PSNR of nfcodec against libx264 and libx265, and BD-rates."""
+    click.echo(f"{'codec':<9} {'setting':<14} {'bytes/frame':>11} {'PSNR mean':>9} {'min':>6} {'seconds':>8}")
+
+    def show(point: rd_bench.Point) -> None:
+        click.echo(f"{point.codec:<9} {point.setting:<14} {point.bytes_per_frame:>11.1f} {point.psnr_mean:>9.2f} "
+                   f"{point.psnr_min:>6.2f} {point.seconds:>8.1f}")
+
+    points = rd_bench.run(clip, [s for s in settings.split(",") if s], _ints(crfs),
+                          parse_size(size) if size else (None, None), start, frames, preset, on_point=show)
+    ours = [p for p in points if p.codec == "nfcodec"]
+    rates = {}
+    for codec in ("libx264", "libx265"):
+        rates[codec] = rd_bench.bd_rate([p for p in points if p.codec == codec], ours)
+        shown = "no PSNR overlap" if math.isnan(rates[codec]) else f"{rates[codec]:+.1f} %"
+        click.echo(f"BD-rate of nfcodec against {codec}: {shown} (bytes at equal PSNR; negative is smaller)")
+    if csv_path:
+        rd_bench.write_csv(csv_path, points)
+    if png_path and not rd_bench.plot(png_path, points, f"{os.path.basename(clip)}, {frames} frames"):
+        click.echo("matplotlib is not installed: no PNG drawn (pip install 'nfcodec[plot]')", err=True)
+    if json_path:
+        with open(json_path, "w") as file:
+            json.dump({"points": [p.row() for p in points], "bd_rate_percent": rates}, file, indent=2)
+
+
+@bench.command()
+@click.argument("clip")
+@click.option("--pair", default="0,40", show_default=True, help="Frames A,B of the image pair.")
+@click.option("--frames", type=int, default=100, show_default=True, help="Frames of the sequential run.")
+@click.option("--video-ranks", default="16", show_default=True, help="Ranks of the sequential runs, comma-separated.")
+@click.option("--network", default="default", show_default=True,
+              help="Preset whose network the image pair uses ('paper' is the paper's 340 k-parameter image network); "
+              "its base is fitted with the default preset's I-frame schedule.")
+@click.option("--steps", type=int, default=300, show_default=True, help="Step budget of each update of the image pair.")
+@click.option("--preset", default="default", show_default=True, help="Preset of the sequential runs.")
+@click.option("--skip-video", is_flag=True, help="Only the image-pair table.")
+@click.option("--json", "json_path", help="Write every figure as JSON here.")
+def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, steps: int, preset: str,
+          skip_video: bool, json_path: str | None) -> None:
+    """The paper's image-pair table (LoRA ranks, full fine-tuning, SVD of it) and its video drift figure."""
+    from ..encoder import PRESETS
+    from . import paper as paper_bench
+
+    from dataclasses import replace
+
+    first, second = _ints(pair)
+    pair_preset = replace(PRESETS[network], iframe=PRESETS["default"].iframe)
+    rows, base_psnr = paper_bench.image_pair(clip, first, second, pair_preset, steps)
+    arch = pair_preset.architecture
+    click.echo(f"image pair: frames {first} -> {second} of {os.path.basename(clip)}; network L={arch.frequencies}, "
+               f"{arch.hidden_layers} x {arch.hidden_width}, {arch.parameter_count()} parameters; base on A: {base_psnr:.2f} dB")
+    click.echo(f"{'method':<18} {'params':>8} {'% of FT':>8} {'PSNR':>7} {'steps':>6} {'s':>6}   paper (mean of 8 scenes)")
+    for row in rows:
+        key = "FT" if row.method == "full fine-tuning" else int(row.method.split("=")[1]) if row.method.startswith("LoRA") else None
+        ref = paper_bench.PAPER_TABLE.get(key)
+        theirs = f"{ref[0]:>8} {ref[1]:>5.1f} % {ref[2]:.1f} dB" if ref else ""
+        click.echo(f"{row.method:<18} {row.parameters:>8} {row.percent_of_full:>7.1f}% {row.psnr:>7.2f} {row.steps:>6} "
+                   f"{row.seconds:>6.1f}   {theirs}")
+    figures: dict = {"pair": [first, second], "base_psnr_on_A": base_psnr, "rows": [vars(r) for r in rows], "video": []}
+    if not skip_video:
+        click.echo(f"sequential video, {frames} frames of {os.path.basename(clip)} (the paper: 39.2 ± 1 dB at r=16 on 1080p footage)")
+        for rank in _ints(video_ranks):
+            run = paper_bench.sequence(clip, frames, rank, PRESETS[preset])
+            figures["video"].append(run)
+            click.echo(f"  r={rank:<3} {run['frames']} frames: PSNR {run['mean']:.2f} ± {run['std']:.2f} dB, first 10 "
+                       f"{run['first10']:.2f} dB, last 10 {run['last10']:.2f} dB (drift {run['last10'] - run['first10']:+.2f} dB), "
+                       f"{run['bytes']} bytes, {run['seconds']:.0f} s")
+    if json_path:
+        with open(json_path, "w") as file:
+            json.dump(figures, file, indent=2)
+
+
+@bench.command()
+@click.option("--clip", default="samples/bbb_calm_128x72.mp4", show_default=True, help="Clip for decoding and encoding.")
+@click.option("--long-clip", default="samples/bbb_long_128x72.mp4", show_default=True, help="100+ frames, for seeking.")
+@click.option("--race-clip", default="samples/bbb_crop_512x512.mp4", show_default=True,
+              help="Frames of 2^18+ pixels for the P-frame training race against the paper's loop.")
+@click.option("--presets", default="draft,default,paper", show_default=True)
+@click.option("--frames", type=int, default=6, show_default=True,
+              help="Frames encoded per preset (1 I + P); decoding uses the whole clip.")
+@click.option("--capped-steps", type=int, default=30, show_default=True,
+              help="Step cap for the paper preset's fits (its 30 000-step budget is for a GPU).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--skip-race", is_flag=True, help="Leave out the 512x512 training race (minutes on a CPU).")
+@click.option("--json", "json_path", help="Write every figure as JSON here.")
+def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, capped_steps: int, device: str,
+          skip_race: bool, json_path: str | None) -> None:
+    """Decode and encode speed as fractions of this machine's matmul ceiling, seeking, and the training race."""
+    import platform
+
+    import torch
+
+    from ..encoder import PRESETS, with_steps
+    from ..field import resolve_device
+    from ..media import read_frames
+    from . import speed as speed_bench
+
+    target = resolve_device(device)
+    name = torch.cuda.get_device_name(target) if target.type == "cuda" else f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+    ceiling = speed_bench.matmul_ceiling(target)
+    click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9)")
+    figures: dict = {"device": name, "ceiling_gflops": ceiling, "presets": {}}
+    clip_images = list(read_frames(clip))
+    images = clip_images[:frames]
+    h, w = images[0].shape[:2]
+    click.echo(f"{os.path.basename(clip)} at {w}x{h}:")
+    click.echo(f"{'preset':<8} {'decode fps':>10} {'render GFLOP/s':>15} {'of ceiling':>10}  "
+               f"{'I-frame s (steps)':>18} {'I GFLOP/s':>9} {'P-frame s (steps)':>18} {'P GFLOP/s':>9} {'P PSNR':>7}")
+    for preset_name in presets.split(","):
+        preset = PRESETS[preset_name]
+        fitted = with_steps(preset, capped_steps, capped_steps) if preset_name == "paper" else preset
+        dec = speed_bench.decoding(preset, clip_images, device)
+        enc = speed_bench.encoding(fitted, images, 16, device)
+        figures["presets"][preset_name] = {"decode": dec, "encode": enc, "capped": preset_name == "paper"}
+        cap = "*" if preset_name == "paper" else " "
+        click.echo(f"{preset_name:<8} {dec['fps']:>10.1f} {dec['gflops']:>15.1f} {dec['gflops'] / ceiling:>9.0%}  "
+                   f"{enc['iframe_s']:>9.2f} ({enc['iframe_steps']:>4}){cap} {enc['iframe_gflops'] / ceiling:>8.0%} "
+                   f"{enc['pframe_s']:>9.2f} ({enc['pframe_steps']:>5.0f}){cap} {enc['pframe_gflops'] / ceiling:>8.0%} "
+                   f"{enc['pframe_psnr']:>7.2f}")
+    if "paper" in presets.split(","):
+        click.echo(f"  * paper preset fits capped at {capped_steps} steps: its per-step rate, not its quality")
+    long_images = list(read_frames(long_clip, None, 0, 100))
+    seek = speed_bench.seeking(PRESETS["default"], long_images, device)
+    figures["seek"] = seek
+    click.echo(f"seek to frame {seek['frames'] - 1} of a {seek['frames']}-frame sequential stream (default preset), "
+               f"fresh open: {seek['seek_last_s'] * 1000:.1f} ms; rendering one frame: {seek['render_one_s'] * 1000:.1f} ms "
+               f"({seek['seek_last_s'] / seek['render_one_s']:.1f}x)")
+    if not skip_race:
+        race = speed_bench.training_race(race_clip, PRESETS["default"], 16, device)
+        figures["race"] = race
+        click.echo(
+            f"P-frame training race at {race['pixels']} pixels, default network, rank 16, to {race['goal_psnr']:.1f} dB: "
+            f"nfcodec {race['ours_s']:.1f} s ({race['ours_steps']} steps, {race['ours_psnr']:.2f} dB); paper's loop "
+            f"{race['paper_s']:.1f} s ({race['paper_steps']} steps, {race['paper_psnr']:.2f} dB"
+            f"{'' if race['paper_reached'] else ', not reached: stopped at the time cap'}): {race['speedup']:.1f}x"
+        )
+    if json_path:
+        with open(json_path, "w") as file:
+            json.dump(figures, file, indent=2)

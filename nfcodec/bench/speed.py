@@ -1,0 +1,213 @@
+"""Speed against the machine's ceiling: the float32 matmul rate.
+
+Training and rendering are dense matrix products, so the measured rate of a
+large float32 matmul on the device is the ceiling. FLOPs are counted from the
+network's shapes (a multiply-add is 2 FLOPs; ReLU, bias and the frequency
+encoding are left out, so the fractions slightly understate the work done):
+
+- rendering: 2·Σ in·out per pixel;
+- an I-frame step (every weight trained): 6·Σ in·out per pixel, less 2·in·out
+  for the first layer, whose input needs no gradient;
+- a P-frame step (frozen W, LoRA factors trained, the factored forward of
+  :func:`nfcodec.field.adapted_mlp`): 4·in·out + 6·r·(in + out) per layer,
+  less 2·in·out + 2·r·in for the first layer.
+
+The paper's training loop, for the side-by-side comparison, is its public
+code's: Adam at a constant 5e-3 on random batches of 2^18 pixels (drawn with
+replacement), 7000 warm-up steps before its patience-based stop can act.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import replace
+import statistics
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..decoder import open as open_stream
+from ..encoder import Encoder, Preset, fit_base, fit_lora, frame_generator, psnr, with_steps
+from ..field import LoRA, NeuralField, adapted_mlp, frame_extent, grid_features, init_lora, resolve_device
+from ..format import Architecture
+from ..media import read_frames
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _median_seconds(work: Callable[[], object], device: torch.device, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        began = time.perf_counter()
+        work()
+        _sync(device)
+        times.append(time.perf_counter() - began)
+    return statistics.median(times)
+
+
+def matmul_ceiling(device: torch.device, size: int = 2048, repeats: int = 9) -> float:
+    """GFLOP/s of a ``size``-square float32 matmul on ``device``: median of ``repeats``."""
+    a, b = (torch.randn(size, size, device=device) for _ in range(2))
+    a @ b  # warm-up
+    return 2 * size**3 / _median_seconds(lambda: a @ b, device, repeats) / 1e9
+
+
+def _layers(arch: Architecture) -> list[tuple[int, int]]:
+    return [(i - 1, o) for o, i in arch.layer_shapes()]  # (in, out) without the bias column
+
+
+def render_flops(arch: Architecture) -> float:
+    return sum(2 * i * o for i, o in _layers(arch))
+
+
+def iframe_step_flops(arch: Architecture) -> float:
+    layers = _layers(arch)
+    return sum(6 * i * o for i, o in layers) - 2 * layers[0][0] * layers[0][1]
+
+
+def pframe_step_flops(arch: Architecture, rank: int) -> float:
+    layers = _layers(arch)
+    first_in, first_out = layers[0]
+    return sum(4 * i * o + 6 * rank * (i + o) for i, o in layers) - 2 * first_in * first_out - 2 * rank * first_in
+
+
+def _quick_stream(preset: Preset, images: list[np.ndarray], device: str) -> io.BytesIO:
+    """A sequential rank-16 stream of ``images`` fitted with one step per frame:
+    decoding and seeking cost the same whatever the quality."""
+    height, width = images[0].shape[:2]
+    buffer = io.BytesIO()
+    encoder = Encoder(buffer, width=width, height=height, fps=(25, 1), preset=with_steps(preset, 1, 1), rank=16,
+                      device=device)
+    for image in images:
+        encoder.encode(image)
+    encoder.close()
+    return buffer
+
+
+def _reopen(buffer: io.BytesIO, device: str):
+    """A fresh :class:`~nfcodec.decoder.Stream` over the whole of ``buffer``: nothing cached."""
+    buffer.seek(0)
+    return open_stream(buffer, device=device)
+
+
+def decoding(preset: Preset, images: list[np.ndarray], device: str, repeats: int = 5) -> dict:
+    """Time front-to-back decoding of a stream of ``images`` at native size: frames/s and GFLOP/s of rendering."""
+    height, width = images[0].shape[:2]
+    buffer = _quick_stream(preset, images, device)
+    target = resolve_device(device)
+
+    def decode_all() -> None:
+        with _reopen(buffer, device) as stream:
+            for _ in stream:
+                pass
+
+    decode_all()  # warm-up: grid features cached, allocator primed
+    seconds = _median_seconds(decode_all, target, repeats)
+    fps = len(images) / seconds
+    return {"frames": len(images), "fps": fps, "gflops": fps * width * height * render_flops(preset.architecture) / 1e9}
+
+
+def encoding(preset: Preset, images: list[np.ndarray], rank: int, device: str) -> dict:
+    """Encode ``images`` (an I-frame, then P-frames): seconds per frame kind and training GFLOP/s."""
+    height, width = images[0].shape[:2]
+    encoder = Encoder(io.BytesIO(), width=width, height=height, fps=(25, 1), preset=preset, rank=rank, device=device)
+    reports = [encoder.encode(image) for image in images]
+    pixels = width * height
+    arch = preset.architecture
+    iframe, pframes = reports[0], reports[1:]
+    p_seconds = sum(r.seconds for r in pframes)
+    p_steps = sum(r.steps for r in pframes)
+    return {
+        "iframe_s": iframe.seconds, "iframe_steps": iframe.steps, "iframe_psnr": iframe.psnr,
+        "iframe_gflops": iframe.steps * pixels * iframe_step_flops(arch) / iframe.seconds / 1e9,
+        "pframe_s": p_seconds / len(pframes), "pframe_steps": p_steps / len(pframes),
+        "pframe_psnr": float(np.mean([r.psnr for r in pframes])),
+        "pframe_gflops": p_steps * pixels * pframe_step_flops(arch, rank) / p_seconds / 1e9,
+    }
+
+
+def seeking(preset: Preset, images: list[np.ndarray], device: str, repeats: int = 5) -> dict:
+    """Time to decode the last frame of a sequential stream of ``images`` from a
+    fresh open, against rendering one frame whose weights are known."""
+    height, width = images[0].shape[:2]
+    buffer = _quick_stream(preset, images, device)
+    target = resolve_device(device)
+
+    def seek() -> None:
+        with _reopen(buffer, device) as stream:
+            stream[-1]
+
+    seek()
+    with _reopen(buffer, device) as stream:
+        field = stream.field(len(images) - 1)
+        render = _median_seconds(lambda: field.render(width, height), target, repeats)
+    return {"frames": len(images), "seek_last_s": _median_seconds(seek, target, repeats), "render_one_s": render}
+
+
+def _paper_loop(features: torch.Tensor, target: torch.Tensor, weights: list[torch.Tensor], rank: int, goal: float,
+                evaluate: Callable[[LoRA], float], time_cap: float, generator: torch.Generator) -> tuple[float, int, float]:
+    """The paper's P-frame loop until its full-frame PSNR reaches ``goal`` or ``time_cap``
+    seconds of training pass. Returns (training seconds, steps, PSNR reached);
+    evaluations every 10 steps are not counted."""
+    lora = init_lora(weights, rank, generator)
+    optimizer = torch.optim.Adam(lora.parameters(), lr=5e-3)
+    trained, steps, reached = 0.0, 0, -math.inf
+    while trained < time_cap:
+        _sync(features.device)
+        began = time.perf_counter()
+        for _ in range(10):
+            rows = torch.randint(len(target), (1 << 18,), generator=generator).to(features.device)
+            loss = torch.mean((adapted_mlp(weights, lora, features[rows]) - target[rows]) ** 2)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        _sync(features.device)
+        trained += time.perf_counter() - began
+        steps += 10
+        reached = evaluate(lora)
+        if reached >= goal:
+            break
+    return trained, steps, reached
+
+
+def training_race(clip: str, preset: Preset, rank: int, device: str, base_steps: int = 150,
+                  cap_ratio: float = 12.0) -> dict:
+    """Time for one P-frame to reach a stated PSNR: nfcodec's fit against the paper's loop,
+    on the same two frames and base network, side by side. The paper's loop is
+    stopped after ``cap_ratio`` times nfcodec's time if it has not reached the PSNR."""
+    first, second = list(read_frames(clip, None, 0, 2))
+    height, width = first.shape[:2]
+    target_device = resolve_device(device)
+    extent = frame_extent(width, height)
+    arch = preset.architecture
+    features = grid_features(width, height, extent, arch.frequencies, target_device)
+
+    def target(image: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(image).reshape(-1, 3).to(target_device, torch.float32) / 255.0
+
+    base_schedule = replace(preset.iframe, max_steps=base_steps, min_steps=0, large=None)
+    base, _ = fit_base(features, target(first), arch, base_schedule, frame_generator(0, 0))
+
+    def evaluate(lora: LoRA) -> float:
+        with torch.no_grad():
+            merged = [w + lora.delta_weight(i) for i, w in enumerate(base)]
+        return psnr(NeuralField(arch, merged, extent).render(width, height), second)
+
+    ours_began = time.perf_counter()
+    lora, ours_steps = fit_lora(features, target(second), base, rank, preset.pframe, frame_generator(0, 1))
+    _sync(target_device)
+    ours_seconds = time.perf_counter() - ours_began
+    ours_psnr = evaluate(lora)
+    goal = math.floor(ours_psnr * 2) / 2  # the stated PSNR: what nfcodec reaches, rounded down to 0.5 dB
+    paper_seconds, paper_steps, paper_psnr = _paper_loop(features, target(second), base, rank, goal, evaluate,
+                                                         cap_ratio * ours_seconds, frame_generator(0, 1))
+    return {"pixels": width * height, "goal_psnr": goal, "ours_s": ours_seconds, "ours_steps": ours_steps,
+            "ours_psnr": ours_psnr, "paper_s": paper_seconds, "paper_steps": paper_steps, "paper_psnr": paper_psnr,
+            "paper_reached": paper_psnr >= goal, "speedup": paper_seconds / ours_seconds}

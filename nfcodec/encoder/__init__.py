@@ -1,0 +1,47 @@
+"""The encoder: fits an I-frame network, then one LoRA per P-frame, and writes the stream.
+
+:mod:`.fit` holds the schedules, presets and fits and decides each frame;
+:mod:`.stream` writes streams (crash-safe, resumable); :mod:`.jobs` runs
+independent groups of pictures in parallel, locally or on Ray.
+"""
+
+from .fit import (
+    DEFAULT_QUANT,
+    PRESETS,
+    QUANT_MODES,
+    SCENE_CUT_DB,
+    TARGET_MARGIN_DB,
+    FrameFitter,
+    FrameReport,
+    Preset,
+    Schedule,
+    fit_base,
+    fit_full,
+    fit_lora,
+    frame_generator,
+    psnr,
+    with_steps,
+)
+from .stream import EncodeSummary, Encoder, encode_file, partial_path
+
+__all__ = [
+    "DEFAULT_QUANT",
+    "PRESETS",
+    "QUANT_MODES",
+    "SCENE_CUT_DB",
+    "TARGET_MARGIN_DB",
+    "EncodeSummary",
+    "Encoder",
+    "FrameFitter",
+    "FrameReport",
+    "Preset",
+    "Schedule",
+    "encode_file",
+    "fit_base",
+    "fit_full",
+    "fit_lora",
+    "frame_generator",
+    "partial_path",
+    "psnr",
+    "with_steps",
+]

@@ -1,0 +1,386 @@
+"""Fitting frames: schedules, presets, the three fits, and the per-frame decisions.
+
+An I-frame is a fresh network overfit to its frame (:func:`fit_base`); a P-frame
+is LoRA factors trained on its reference network (:func:`fit_lora`).
+:class:`FrameFitter` decides which a frame is (group starts, rate control,
+scene cuts) and always fits against the network a decoder rebuilds from the
+stored records, so encoder and decoder never drift apart.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..errors import SettingsError
+from ..field import (
+    LoRA,
+    NeuralField,
+    adapted_mlp,
+    frame_extent,
+    grid_features,
+    init_lora,
+    init_weights,
+    merge,
+    mlp,
+    truncate,
+)
+from ..format import Architecture, Coding, Header, IFrame, PFrame, as_stored
+
+FrameRecord = IFrame | PFrame
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """How one fit runs: Adam at ``lr`` with cosine decay to ``lr * final_lr``
+    over ``max_steps``, stopped early once the mean loss of a window of
+    ``patience`` steps improves on the window before by less than ``tolerance``
+    (relative), but never before ``min_steps``. ``batch_size`` pixels are drawn
+    at random per step; ``None`` trains on every pixel each step. ``large``,
+    when given, replaces this schedule for frames of more pixels than its
+    batch size (see :meth:`for_pixels`)."""
+
+    lr: float
+    max_steps: int
+    min_steps: int = 0
+    patience: int = 25
+    tolerance: float = 1e-3
+    final_lr: float = 0.05
+    batch_size: int | None = None
+    large: "Schedule | None" = None
+
+    def for_pixels(self, pixels: int) -> "Schedule":
+        """The schedule for a frame of ``pixels``: ``large`` once the frame outgrows its batches."""
+        if self.large is not None and self.large.batch_size is not None and pixels > self.large.batch_size:
+            return self.large
+        return self
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named architecture with the schedules that fit its I- and P-frames."""
+
+    name: str
+    architecture: Architecture
+    iframe: Schedule
+    pframe: Schedule
+    description: str
+
+
+PRESETS: dict[str, Preset] = {
+    preset.name: preset
+    for preset in (
+        Preset(
+            "draft",
+            Architecture(frequencies=8, hidden_width=32, hidden_layers=2),
+            Schedule(lr=5e-3, max_steps=300, min_steps=50),
+            Schedule(lr=1e-2, max_steps=40, min_steps=10),
+            "tiny network, few steps, for previews and tests",
+        ),
+        Preset(
+            "default",
+            Architecture(frequencies=10, hidden_width=128, hidden_layers=4),
+            Schedule(lr=2e-3, max_steps=1000, min_steps=300, tolerance=5e-4),
+            # Past 2^14 pixels, P-frames train on random batches of 2^14: at 512x512 that reached
+            # 24.5 dB in 13 s where 70 full-batch steps reached 22.5 dB in 110 s (README, "Speed").
+            Schedule(lr=1.5e-2, max_steps=70, min_steps=25, tolerance=2e-3,
+                     large=Schedule(lr=1e-2, max_steps=280, min_steps=25, tolerance=2e-3, batch_size=1 << 14)),
+            "width 128, 4 hidden layers, L = 10, for low-res clips in minutes on a CPU",
+        ),
+        Preset(
+            "paper",
+            Architecture(frequencies=10, hidden_width=256, hidden_layers=6),
+            Schedule(lr=1e-4, max_steps=30000, min_steps=1000, patience=250, tolerance=1e-4, final_lr=1.0,
+                     batch_size=1 << 18),
+            Schedule(lr=5e-3, max_steps=30000, min_steps=1000, patience=250, tolerance=1e-4, final_lr=1.0,
+                     batch_size=1 << 18),
+            "the paper's video setup: width 256, 6 hidden layers, L = 10, its learning rates",
+        ),
+    )
+}
+
+
+@dataclass(frozen=True)
+class FrameReport:
+    """What encoding one frame gave: its kind, quality, size and cost."""
+
+    frame: int
+    kind: str
+    psnr: float
+    bytes: int
+    steps: int
+    seconds: float
+    rank: int | None = None  #: a P-frame's rank (0: a repeat of its reference)
+
+
+#: Rate control trains P-frames to this much above the target: headroom that lets the
+#: SVD truncation to a smaller rank, and quantisation, still meet it (1 dB gave the
+#: fewest bytes on the calm sample of 0.3, 1 and 2 dB).
+TARGET_MARGIN_DB = 1.0
+#: Rate control makes a frame an I-frame when its best P-frame misses the target by more than this.
+SCENE_CUT_DB = 3.0
+
+
+def psnr(decoded: np.ndarray, source: np.ndarray) -> float:
+    """PSNR in dB between two uint8 images (infinite when they are equal)."""
+    mse = float(np.mean((decoded.astype(np.float64) - source.astype(np.float64)) ** 2))
+    return math.inf if mse == 0 else 10.0 * math.log10(255.0**2 / mse)
+
+
+def frame_generator(seed: int, frame: int) -> torch.Generator:
+    """The random source of one frame's fit: depends on the seed and the frame only,
+    so any frame can be re-encoded alone and give the same bytes."""
+    return torch.Generator().manual_seed(seed * 1_000_003 + frame)
+
+
+def _optimize(
+    params: list[torch.Tensor],
+    loss_of: Callable[[torch.Tensor | None], torch.Tensor],
+    pixels: int,
+    schedule: Schedule,
+    generator: torch.Generator,
+    device: torch.device,
+    target_loss: float | None = None,
+) -> int:
+    """Run Adam on ``params`` per ``schedule``; return the number of steps taken.
+
+    ``loss_of(rows)`` gives the loss on pixel rows ``rows`` (``None``: all pixels).
+    With ``target_loss`` the fit also stops as soon as a full-batch loss reaches it.
+    """
+    optimizer = torch.optim.Adam(params, lr=schedule.lr)
+    floor = schedule.lr * schedule.final_lr
+    batched = schedule.batch_size is not None and schedule.batch_size < pixels
+    window = torch.zeros((), device=device)
+    previous = math.inf
+    for step in range(schedule.max_steps):
+        progress = step / max(schedule.max_steps - 1, 1)
+        for group in optimizer.param_groups:
+            group["lr"] = floor + (schedule.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+        rows = torch.randint(pixels, (schedule.batch_size,), generator=generator).to(device) if batched else None
+        loss = loss_of(rows)
+        if target_loss is not None and rows is None and float(loss.detach()) <= target_loss:
+            return step
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        window += loss.detach()
+        if (step + 1) % schedule.patience == 0:
+            current = float(window) / schedule.patience
+            window.zero_()
+            if step + 1 >= schedule.min_steps and previous - current < schedule.tolerance * previous:
+                return step + 1
+            previous = current
+    return schedule.max_steps
+
+
+def _mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return torch.mean((prediction - target) ** 2)
+
+
+def _loss(forward: Callable[[torch.Tensor], torch.Tensor], features: torch.Tensor, target: torch.Tensor):
+    """The MSE of ``forward`` on all pixel rows, or on the rows asked for."""
+
+    def loss_of(rows: torch.Tensor | None) -> torch.Tensor:
+        if rows is None:
+            return _mse(forward(features), target)
+        return _mse(forward(features[rows]), target[rows])
+
+    return loss_of
+
+
+def fit_base(
+    features: torch.Tensor,
+    target: torch.Tensor,
+    architecture: Architecture,
+    schedule: Schedule,
+    generator: torch.Generator,
+) -> tuple[list[torch.Tensor], int]:
+    """Overfit a fresh network to ``target`` (N, 3) at encoded pixels ``features``.
+
+    Returns the layer weights and the number of steps taken.
+    """
+    return fit_full(features, target, init_weights(architecture, generator, features.device), schedule, generator)
+
+
+def fit_full(
+    features: torch.Tensor,
+    target: torch.Tensor,
+    weights: list[torch.Tensor],
+    schedule: Schedule,
+    generator: torch.Generator,
+) -> tuple[list[torch.Tensor], int]:
+    """Train every weight, starting from ``weights`` (left untouched), towards ``target``:
+    an I-frame fit from fresh weights, or the paper's full fine-tuning from a base."""
+    trained = [w.detach().clone().requires_grad_() for w in weights]
+    steps = _optimize(
+        trained, _loss(lambda x: mlp(trained, x), features, target), len(target), schedule.for_pixels(len(target)),
+        generator, features.device,
+    )
+    return [w.detach() for w in trained], steps
+
+
+def fit_lora(
+    features: torch.Tensor,
+    target: torch.Tensor,
+    weights: list[torch.Tensor],
+    rank: int,
+    schedule: Schedule,
+    generator: torch.Generator,
+    target_loss: float | None = None,
+) -> tuple[LoRA, int]:
+    """Train rank-``rank`` factors on every layer of the frozen ``weights`` towards ``target``
+    (stopping early once the MSE reaches ``target_loss``, when given).
+
+    Returns the factors and the number of steps taken.
+    """
+    lora = init_lora(weights, rank, generator)
+    steps = _optimize(
+        lora.parameters(),
+        _loss(lambda x: adapted_mlp(weights, lora, x), features, target),
+        len(target),
+        schedule.for_pixels(len(target)),
+        generator,
+        features.device,
+        target_loss,
+    )
+    return LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank), steps
+
+
+#: ``--quant`` modes: how I-frame weights and P-frame factors are stored (SPEC.md, "Tensor").
+#: Integer modes quantise with one scale per row (I-frames) or per rank channel (P-frames);
+#: every mode but float32 deflates the data. I-frames keep 8 bits in every integer mode:
+#: at 6 bits an I-frame cost about 1 dB on the samples, while P-frames lose nothing
+#: measurable at 6 bits and about 0.1 dB at 4 (README, "Weight coding").
+QUANT_MODES: dict[str, Coding] = {
+    "float32": Coding("float32", "float32", None),
+    "float16": Coding("float16", "float16", "deflate"),
+    "int8": Coding("int8", "int8", "deflate"),
+    "int6": Coding("int8", "int6", "deflate"),
+    "int4": Coding("int8", "int4", "deflate"),
+}
+DEFAULT_QUANT = "int6"
+
+
+def with_steps(preset: Preset, iframe_steps: int | None = None, pframe_steps: int | None = None) -> Preset:
+    """``preset`` with its step budgets replaced where given (for large frames too)."""
+    for steps in (iframe_steps, pframe_steps):
+        if steps is not None and steps < 1:
+            raise SettingsError(f"a step budget must be at least 1, got {steps}")
+
+    def budget(schedule: Schedule, steps: int | None) -> Schedule:
+        if steps is None:
+            return schedule
+        large = None if schedule.large is None else budget(schedule.large, steps)
+        return replace(schedule, max_steps=steps, min_steps=min(schedule.min_steps, steps), large=large)
+
+    return replace(preset, iframe=budget(preset.iframe, iframe_steps), pframe=budget(preset.pframe, pframe_steps))
+
+
+class FrameFitter:
+    """Fits the frames of a stream with ``header``, one after another.
+
+    A frame starts a group (an I-frame) when it is the first, when ``keyint``
+    says so, or when rate control finds that no update of the last network
+    comes within :data:`SCENE_CUT_DB` of ``target_psnr``; otherwise it is a
+    P-frame on its reference: the previous frame (sequential) or the group's
+    I-frame (independent). It keeps the decoded networks of the group's
+    I-frame and of the last frame, so it must be shown each frame's record as
+    stored (:meth:`take`), in order.
+    """
+
+    def __init__(self, header: Header, preset: "Preset", *, seed: int, keyint: int | None,
+                 target_psnr: float | None, device: torch.device) -> None:
+        self.header = header
+        self.preset = preset
+        self.seed = seed
+        self.keyint = keyint
+        self.target_psnr = target_psnr
+        self.device = device
+        self._extent = frame_extent(header.width, header.height)
+        self._features = grid_features(header.width, header.height, self._extent, header.architecture.frequencies,
+                                       device)
+        self.key: tuple[int, list[torch.Tensor]] | None = None
+        self.previous: list[torch.Tensor] | None = None
+
+    def fit(self, frame: int, image: np.ndarray) -> tuple[FrameRecord, int]:
+        """The record of ``frame`` (before storage) and the steps its fit took."""
+        target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
+        if self.key is None or (self.keyint is not None and frame % self.keyint == 0):
+            return self._fit_iframe(frame, target)
+        record, steps, score = self._fit_pframe(frame, target, image)
+        if self.target_psnr is not None and score < self.target_psnr - SCENE_CUT_DB:
+            candidate, more = self._fit_iframe(frame, target)  # a scene cut: no update of the last network fits
+            steps += more
+            if self.score(self._weights_of(as_stored(candidate, self.header)), image) > score:
+                record = candidate
+        return record, steps
+
+    def take(self, stored: FrameRecord) -> list[torch.Tensor]:
+        """Move on past ``stored`` (a record as a reader decodes it); return its network."""
+        weights = self._weights_of(stored)
+        if isinstance(stored, IFrame):
+            self.key = (stored.frame, weights)
+        self.previous = weights
+        return weights
+
+    def score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
+        """PSNR of the network ``weights`` rendered at the stream size, against ``image``."""
+        h, w = self.header.height, self.header.width
+        return psnr(NeuralField(self.header.architecture, weights, self._extent).render(w, h), image)
+
+    def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
+        weights, steps = fit_base(self._features, target, self.header.architecture, self.preset.iframe,
+                                  frame_generator(self.seed, frame))
+        return IFrame(frame, [t.cpu().numpy() for t in weights]), steps
+
+    def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
+        """The P-frame of ``frame``, its steps and (under rate control) its PSNR.
+
+        With a target PSNR: a frame the reference already explains costs a
+        rank-0 record; otherwise training stops once the target is reached,
+        and the record keeps the smallest rank (truncating the update by SVD)
+        whose stored form still reaches it.
+        """
+        assert self.key is not None
+        ref = frame - 1 if self.header.mode == "sequential" else self.key[0]
+        reference = self._reference_weights(ref)
+        generator = frame_generator(self.seed, frame)
+        if self.target_psnr is None:
+            lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator)
+            return self._pframe(frame, ref, lora), steps, math.nan
+        score = self.score(reference, image)
+        if score >= self.target_psnr:
+            return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
+        goal = 10 ** (-(self.target_psnr + TARGET_MARGIN_DB) / 10)
+        lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator, goal)
+        for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
+            record = self._pframe(frame, ref, truncate(lora, rank) if rank < lora.rank else lora)
+            score = self.score(self._weights_of(as_stored(record, self.header)), image)
+            if score >= self.target_psnr:
+                break
+        return record, steps, score
+
+    def _pframe(self, frame: int, ref: int, lora: LoRA) -> PFrame:
+        if lora.rank == 0:
+            return as_stored(PFrame(frame, ref, 0, [], []), self.header)
+        return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B])
+
+    def _reference_weights(self, ref: int) -> list[torch.Tensor]:
+        """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""
+        assert self.key is not None and self.previous is not None
+        return self.key[1] if ref == self.key[0] else self.previous
+
+    def _weights_of(self, record: FrameRecord) -> list[torch.Tensor]:
+        """The network a decoder builds from the stored ``record``."""
+        if isinstance(record, IFrame):
+            return self._tensors(record.layers)
+        lora = LoRA(self._tensors(record.lora_A), self._tensors(record.lora_B), record.rank)
+        return merge(self._reference_weights(record.ref), lora, f"frame {record.frame}")
+
+    def _tensors(self, arrays: list[np.ndarray]) -> list[torch.Tensor]:
+        """Stored (decoded) arrays as tensors on the fitter's device."""
+        return [torch.from_numpy(a).to(self.device) for a in arrays]

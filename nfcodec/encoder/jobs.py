@@ -1,0 +1,163 @@
+"""Parallel encoding: groups of pictures, or runs of independent P-frames, as jobs.
+
+A job holds everything a worker needs to fit consecutive frames without the
+rest of the stream: the header and settings, the frames, and, for a run of
+independent-mode P-frames, the I-frame network they build on. With ``--keyint``
+every group starts with an I-frame and depends on nothing before it; in
+independent mode without it, every P-frame depends on frame 0 only.
+
+Workers run the same :class:`FrameFitter` as a serial encode and return the
+records as fitted; the parent writes them in frame order through the same
+writer, so the stream is byte-identical to the serial one with the same seed.
+Workers are local processes (``backend="process"``) or Ray tasks
+(``backend="ray"``: a local Ray started on demand, or the cluster that
+``RAY_ADDRESS`` names).
+"""
+
+from __future__ import annotations
+
+import collections
+import itertools
+import multiprocessing
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+import torch
+
+from ..errors import SettingsError
+from ..field import resolve_device
+from ..format import Header, IFrame, as_stored
+from .fit import FrameFitter, FrameRecord, FrameReport, Preset
+
+BACKENDS = ("process", "ray")
+#: Independent-mode P-frames per job when there is no keyframe interval to group by.
+RUN_LENGTH = 8
+
+FittedFrame = tuple[FrameRecord, int, float, float]  # record, steps, PSNR, seconds
+
+
+@dataclass
+class Job:
+    """Consecutive frames ``first``, ``first + 1``, ... to fit on their own."""
+
+    header: Header
+    preset: Preset
+    seed: int
+    keyint: int | None
+    target_psnr: float | None
+    device: str
+    threads: int
+    first: int
+    images: list[np.ndarray]
+    base: IFrame | None = None  #: the stored I-frame that independent P-frames build on
+
+
+def run_job(job: Job) -> list[FittedFrame]:
+    """Fit the frames of ``job`` exactly as a serial encode would fit them."""
+    torch.set_num_threads(job.threads)
+    fitter = FrameFitter(job.header, job.preset, seed=job.seed, keyint=job.keyint, target_psnr=job.target_psnr,
+                         device=resolve_device(job.device))
+    if job.base is not None:
+        fitter.take(job.base)
+    fitted = []
+    for frame, image in enumerate(job.images, start=job.first):
+        began = time.perf_counter()
+        record, steps = fitter.fit(frame, image)
+        weights = fitter.take(as_stored(record, job.header))
+        fitted.append((record, steps, fitter.score(weights, image), time.perf_counter() - began))
+    return fitted
+
+
+def check_parallel(mode: str, keyint: int | None, target_psnr: float | None) -> None:
+    """Refuse settings whose frames do not split into independent jobs."""
+    if keyint is None and (mode == "sequential" or target_psnr is not None):
+        raise SettingsError(
+            "--jobs needs independent work: add --keyint N (each group of pictures is a job)"
+            + ("" if target_psnr is not None else ", or use --mode independent")
+        )
+
+
+class _Pool:
+    """Submits jobs to local processes or Ray; ``submit`` returns something ``result`` waits on."""
+
+    def __init__(self, workers: int, backend: str) -> None:
+        if backend not in BACKENDS:
+            raise SettingsError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        self.backend = backend
+        if backend == "ray":
+            try:
+                import ray
+            except ImportError:
+                raise SettingsError("the Ray backend needs Ray: pip install 'nfcodec[ray]'") from None
+            if not ray.is_initialized():
+                ray.init(address=os.environ.get("RAY_ADDRESS"), num_cpus=None if os.environ.get("RAY_ADDRESS") else workers,
+                         include_dashboard=False, log_to_driver=False, configure_logging=False)
+            self._ray = ray
+            self._task = ray.remote(num_cpus=1)(run_job)
+        else:
+            self._executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def submit(self, job: Job) -> Any:
+        return self._task.remote(job) if self.backend == "ray" else self._executor.submit(run_job, job)
+
+    def result(self, handle: Any) -> list[FittedFrame]:
+        return self._ray.get(handle) if self.backend == "ray" else handle.result()
+
+    def close(self) -> None:
+        if self.backend == "process":
+            self._executor.shutdown(cancel_futures=True)
+
+
+def encode_parallel(
+    encoder: Any,
+    images: Iterable[np.ndarray],
+    workers: int,
+    backend: str,
+    on_frame: Callable[[FrameReport], None],
+) -> None:
+    """Encode ``images`` as the next frames of ``encoder`` with ``workers`` jobs at a time.
+
+    Frames before the first job boundary (the rest of a resumed group, or
+    frame 0 in independent mode) are encoded here, serially.
+    """
+    fitter = encoder.fitter
+    check_parallel(encoder.header.mode, fitter.keyint, fitter.target_psnr)
+    frames = iter(images)
+    while not (fitter.keyint and encoder.frames % fitter.keyint == 0 or not fitter.keyint and fitter.key):
+        image = next(frames, None)
+        if image is None:
+            return
+        on_frame(encoder.encode(image))
+    base = None
+    if not fitter.keyint:
+        base = IFrame(fitter.key[0], [w.cpu().numpy() for w in fitter.key[1]])
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    pool = _Pool(workers, backend)
+    pending: collections.deque = collections.deque()
+    first = encoder.frames
+
+    def drain() -> None:
+        for record, steps, psnr, seconds in pool.result(pending.popleft()):
+            on_frame(encoder.write(record, steps, psnr, seconds))
+
+    try:
+        for batch in _batches(frames, fitter.keyint or RUN_LENGTH):
+            job = Job(encoder.header, fitter.preset, fitter.seed, fitter.keyint, fitter.target_psnr,
+                      str(fitter.device), threads, first, batch, base)
+            pending.append(pool.submit(job))
+            first += len(batch)
+            if len(pending) > 2 * workers:
+                drain()
+        while pending:
+            drain()
+    finally:
+        pool.close()
+
+
+def _batches(items: Iterator[np.ndarray], size: int) -> Iterator[list[np.ndarray]]:
+    while batch := list(itertools.islice(items, size)):
+        yield batch

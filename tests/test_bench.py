@@ -1,0 +1,88 @@
+"""The benchmarks: BD-rate arithmetic, and each command end to end on a tiny clip."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+from click.testing import CliRunner
+
+from nfcodec.bench.rd import Point, bd_rate, parse_setting
+from nfcodec.cli import cli
+from nfcodec.errors import SettingsError
+
+from .conftest import SYNTHETIC
+
+
+def curve(codec: str, rates: list[float], psnrs: list[float]) -> list[Point]:
+    return [Point(codec, str(r), 1, int(r), p, p, 0.0) for r, p in zip(rates, psnrs)]
+
+
+def test_bd_rate_of_a_curve_at_half_the_bytes_is_minus_50_percent():
+    reference = curve("x", [1000, 2000, 4000, 8000], [30, 33, 36, 39])
+    assert bd_rate(reference, reference) == pytest.approx(0.0, abs=1e-9)
+    assert bd_rate(reference, curve("y", [500, 1000, 2000, 4000], [30, 33, 36, 39])) == pytest.approx(-50.0, abs=1e-6)
+    assert bd_rate(reference, curve("y", [2000, 4000, 8000, 16000], [30, 33, 36, 39])) == pytest.approx(100.0, abs=1e-6)
+    assert math.isnan(bd_rate(reference, curve("y", [10, 20], [10, 12])))  # no common PSNR range
+    dominated = curve("y", [500, 1000, 2000, 4000, 3000], [30, 33, 36, 39, 31])  # 3000 B for 31 dB: never picked
+    assert bd_rate(reference, dominated) == pytest.approx(-50.0, abs=1e-6)
+
+
+def test_settings_parse_and_refuse_nonsense():
+    assert parse_setting("int6:r8:k10:p30") == ("int6:r8:k10:p30", {"quant": "int6", "rank": 8, "keyint": 10,
+                                                                     "target_psnr": 30.0})
+    with pytest.raises(SettingsError, match="QUANT"):
+        parse_setting("int6:x3")
+
+
+def test_bench_rd_prints_writes_and_compares(tmp_path):
+    args = ["bench", "rd", str(SYNTHETIC), "--frames", "3", "--size", "32x24", "--preset", "draft",
+            "--settings", "int6:r4,float32:r4,int6:p28", "--crf", "20,35,50",
+            "--csv", str(tmp_path / "rd.csv"), "--json", str(tmp_path / "rd.json")]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert "BD-rate of nfcodec against libx264" in result.output and "libx265" in result.output
+    rows = list(csv.DictReader(open(tmp_path / "rd.csv")))
+    assert [r["codec"] for r in rows] == ["nfcodec"] * 3 + ["libx264"] * 3 + ["libx265"] * 3
+    x264 = [float(r["psnr_mean"]) for r in rows if r["codec"] == "libx264"]
+    assert x264[0] > x264[1] > x264[2] > 15  # lower CRF, higher quality
+    ours = {r["setting"]: r for r in rows if r["codec"] == "nfcodec"}
+    assert float(ours["int6:r4"]["bytes_total"]) < float(ours["float32:r4"]["bytes_total"]) / 2
+    assert set(json.load(open(tmp_path / "rd.json"))["bd_rate_percent"]) == {"libx264", "libx265"}
+
+
+def test_bench_paper_runs_its_tables(tmp_path):
+    args = ["bench", "paper", str(SYNTHETIC), "--pair", "0,12", "--network", "draft", "--steps", "5",
+            "--preset", "draft", "--frames", "3", "--video-ranks", "1,2", "--json", str(tmp_path / "paper.json")]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    figures = json.load(open(tmp_path / "paper.json"))
+    methods = [row["method"] for row in figures["rows"]]
+    assert methods[:2] == ["base on B", "LoRA r=1"] and "full fine-tuning" in methods and "SVD of FT r=64" in methods
+    full = next(r for r in figures["rows"] if r["method"] == "full fine-tuning")
+    assert full["percent_of_full"] == 100.0
+    assert [run["rank"] for run in figures["video"]] == [1, 2] and figures["video"][0]["frames"] == 3
+
+
+def test_bench_speed_reports_against_the_ceiling(tmp_path):
+    args = ["bench", "speed", "--clip", str(SYNTHETIC), "--long-clip", str(SYNTHETIC), "--presets", "draft",
+            "--frames", "2", "--skip-race", "--device", "cpu", "--json", str(tmp_path / "speed.json")]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    figures = json.load(open(tmp_path / "speed.json"))
+    assert figures["ceiling_gflops"] > 0 and figures["device"].startswith("CPU")
+    draft = figures["presets"]["draft"]
+    assert draft["decode"]["frames"] == 24 and draft["decode"]["fps"] > 0
+    assert 0 < draft["encode"]["pframe_gflops"] < 2 * figures["ceiling_gflops"]
+    assert figures["seek"]["frames"] == 24 and figures["seek"]["seek_last_s"] > 0
+
+
+def test_training_race_states_a_psnr_both_loops_are_timed_to():
+    from nfcodec.bench.speed import training_race
+    from nfcodec.encoder import PRESETS
+
+    race = training_race(str(SYNTHETIC), PRESETS["draft"], 2, "cpu", base_steps=20, cap_ratio=2.0)
+    assert race["ours_psnr"] >= race["goal_psnr"] and race["pixels"] == 64 * 48
+    assert race["paper_s"] > 0 and race["speedup"] == pytest.approx(race["paper_s"] / race["ours_s"])
