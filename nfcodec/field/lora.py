@@ -25,8 +25,8 @@ class LoRA:
 
     @property
     def scaling(self) -> float:
-        """The update's scale, 1 / r (paper, section 6)."""
-        return 1.0 / self.rank
+        """The update's scale, 1 / r (paper, section 6); 0 for a rank-0 repeat."""
+        return 1.0 / self.rank if self.rank else 0.0
 
     def delta_weight(self, layer: int) -> torch.Tensor:
         """ΔW of ``layer``: (B @ A) / r, in the order SPEC.md fixes for exact decoding

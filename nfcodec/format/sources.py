@@ -34,8 +34,6 @@ def is_seekable(file: BinaryIO) -> bool:
 class FileSource:
     """A seekable file whose length does not change while it is read."""
 
-    live = False
-
     def __init__(self, file: BinaryIO) -> None:
         self._file = file
         file.seek(0, io.SEEK_END)
@@ -57,8 +55,6 @@ class PipeSource:
     Only bytes at or after the last :meth:`forget` point can be read, so a
     reader holds on to nothing but the record it is working on.
     """
-
-    live = False
 
     def __init__(self, file: BinaryIO, name: str) -> None:
         self._file = file
@@ -100,8 +96,6 @@ class GrowingSource:
     left, the data is final. Without lock support (Windows) the data is taken
     as final after ``idle_timeout`` seconds without growth.
     """
-
-    live = True
 
     def __init__(self, file: BinaryIO, poll: float = 0.05, idle_timeout: float = 60.0) -> None:
         self._file = file
