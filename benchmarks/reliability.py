@@ -18,13 +18,12 @@ import sys
 import time
 import tracemalloc
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+import nfcodec
+from nfcodec.encoder import PRESETS, encode_file, with_steps
+from nfcodec.format.container import PREAMBLE, RECORD_HEAD
+from nfcodec.testing import Pipe, mutate, read_everything, records
 
-import nfcodec  # noqa: E402
-from nfcodec.encoder import PRESETS, encode_file, with_steps  # noqa: E402
-from nfcodec.format.container import PREAMBLE, RECORD_HEAD  # noqa: E402
-from tests.fuzz import Pipe, mutate, read_everything, records  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def sample_stream(path: str) -> bytes:

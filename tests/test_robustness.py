@@ -14,8 +14,7 @@ from nfcodec.encoder import Encoder, Preset, Schedule
 from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
 from nfcodec.format import Architecture
 from nfcodec.format.container import PREAMBLE, RECORD_HEAD
-
-from .fuzz import Pipe, mutate, read_everything, records
+from nfcodec.testing import Pipe, mutate, read_everything, records
 
 #: A network of 99 weights: a whole stream is about 2 kB, so every byte offset can be tried.
 MICRO = Preset("micro", Architecture(frequencies=2, hidden_width=8, hidden_layers=1),

@@ -1,4 +1,6 @@
-"""Stream mutations for robustness tests and the reliability benchmark.
+"""Stream mutations for robustness tests and the reliability benchmark, the
+way ``numpy.testing`` serves numpy's tests: a helper module of the package that
+the package itself never imports (it needs the decoder, so it sits on top).
 
 :func:`mutate` damages a stream the ways storage and networks do (bit flips,
 cuts, lost or repeated spans) and the ways a hostile writer would (bodies
