@@ -174,10 +174,10 @@ def test_garbage_body_is_a_damaged_record():
     import zlib
 
     record = RECORD_HEAD.pack(b"NFRC", len(junk), zlib.crc32(junk)) + junk
-    reader = StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 1) + header + record), "mem")
+    reader = StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 2) + header + record), "mem")
     assert reader.entries == [] and "msgpack" in reader.note
     with pytest.raises(CorruptRecordError, match="msgpack"):
-        StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 1) + record), "mem")
+        StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 2) + record), "mem")
 
 
 def test_bodies_are_plain_msgpack():
@@ -228,3 +228,39 @@ def test_version_1_streams_still_read():
     reader = StreamReader(io.BytesIO(old + data[header_end:]), "v1")
     assert reader.version == 1 and reader.header.coding == Coding("float32", "float32", None)
     np.testing.assert_array_equal(reader.read_frame(1).lora_A[0], records[1].lora_A[0])
+
+
+def with_header(body: dict, version: int = 2) -> bytes:
+    """A stream of preamble ``version``, header ``body`` and the frames of :func:`make_stream`."""
+    from nfcodec.format.container import pack_record
+
+    data, _ = make_stream(2, close=False)
+    header_end = PREAMBLE.size + RECORD_HEAD.size + RECORD_HEAD.unpack(data[12:24])[1]
+    return PREAMBLE.pack(MAGIC, version) + pack_record(body) + data[header_end:]
+
+
+@pytest.mark.parametrize("key,value", [("in_features", 1), ("in_features", 3), ("out_features", 1),
+                                       ("out_features", 4), ("in_features", True)])
+def test_only_xy_to_rgb_fields_open(key, value):
+    body = HEADER.to_body()
+    body["architecture"] = dict(body["architecture"], **{key: value})
+    with pytest.raises(CorruptRecordError, match=f"header at byte 12, architecture: expected '{key}' [23] "):
+        StreamReader(io.BytesIO(with_header(body)), "mem")
+
+
+def test_a_version_1_preamble_needs_the_version_1_header():
+    with pytest.raises(CorruptRecordError, match="no 'coding' in a version 1 header"):
+        StreamReader(io.BytesIO(with_header(HEADER.to_body(), version=1)), "mem")
+    both = dict(HEADER.to_body(), dtype="float32")
+    with pytest.raises(CorruptRecordError, match="no 'coding' in a version 1 header"):
+        StreamReader(io.BytesIO(with_header(both, version=1)), "mem")
+
+
+def test_a_version_2_preamble_needs_the_version_2_header():
+    v1 = dict(HEADER.to_body(), dtype="float32")
+    del v1["coding"]
+    with pytest.raises(CorruptRecordError, match="no 'dtype' in a version 2 header"):
+        StreamReader(io.BytesIO(with_header(v1, version=2)), "mem")
+    del v1["dtype"]
+    with pytest.raises(CorruptRecordError, match="'coding' in a version 2 header"):
+        StreamReader(io.BytesIO(with_header(v1, version=2)), "mem")

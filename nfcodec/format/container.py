@@ -174,7 +174,7 @@ class StreamReader:
         self._resync_budget = RESYNC_BUDGET
         self._read_preamble()
         body, self._scan_offset = self._read_record(PREAMBLE.size, "header")
-        self.header = Header.from_body(body, self._where(PREAMBLE.size, "header"))
+        self.header = Header.from_body(body, self._where(PREAMBLE.size, "header"), self.version)
         if isinstance(self._source, FileSource):
             self._load_index()
             while self.scan_next():

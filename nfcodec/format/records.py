@@ -24,6 +24,9 @@ MAX_LAYERS = 64
 MAX_WIDTH = 1 << 14
 MAX_FREQUENCIES = 32
 MAX_RANK = 4096
+#: The only field SPEC.md defines maps (x, y) to (R, G, B).
+IN_FEATURES = 2
+OUT_FEATURES = 3
 
 
 def _expect(cond: bool, where: str, what: str) -> None:
@@ -35,6 +38,14 @@ def _int(body: dict, key: str, where: str, low: int, high: int) -> int:
     value = body.get(key)
     _expect(type(value) is int and low <= value <= high, where, f"{key!r} an integer in [{low}, {high}], got {value!r}")
     return value
+
+
+def _defined(body: dict, key: str, value: int, meaning: str, where: str) -> int:
+    """``body[key]``, which must be ``value``: the only one SPEC.md defines."""
+    got = body.get(key)
+    _expect(type(got) is int and got == value, where,
+            f"{key!r} {value} ({meaning}, the only field this format defines), got {got!r}")
+    return got
 
 
 def _name_in(value: Any, names: Any) -> bool:
@@ -89,6 +100,9 @@ class Architecture:
 
     @classmethod
     def from_body(cls, obj: Any, where: str) -> "Architecture":
+        """Validate an architecture map. Only the field SPEC.md defines, (x, y) to
+        RGB, is accepted: another ``in_features`` or ``out_features`` would open
+        and then fail deep inside rendering, so it is refused here, at open."""
         _expect(isinstance(obj, dict), where, "an architecture map")
         _expect(obj.get("encoding") == "frequency", where, "encoding 'frequency'")
         _expect(obj.get("activation") == "relu", where, "activation 'relu'")
@@ -96,8 +110,8 @@ class Architecture:
             frequencies=_int(obj, "frequencies", where, 1, MAX_FREQUENCIES),
             hidden_width=_int(obj, "hidden_width", where, 1, MAX_WIDTH),
             hidden_layers=_int(obj, "hidden_layers", where, 0, MAX_LAYERS),
-            in_features=_int(obj, "in_features", where, 1, 4),
-            out_features=_int(obj, "out_features", where, 1, 4),
+            in_features=_defined(obj, "in_features", IN_FEATURES, "(x, y) coordinates", where),
+            out_features=_defined(obj, "out_features", OUT_FEATURES, "RGB values", where),
         )
 
 
@@ -158,15 +172,12 @@ class Header:
         return body
 
     @classmethod
-    def from_body(cls, obj: Any, where: str) -> "Header":
+    def from_body(cls, obj: Any, where: str, version: int = 2) -> "Header":
+        """Validate a header body of format ``version`` (the preamble's): version 1
+        has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
-        if "coding" in body:
-            coding = Coding.from_body(body["coding"], f"{where}, coding")
-        else:  # format version 1: one float dtype for every tensor, uncompressed
-            dtype = body.get("dtype")
-            _expect(_name_in(dtype, ("float32", "float16")), where, f"coding, or a v1 dtype float32 or float16, got {dtype!r}")
-            coding = Coding(dtype, dtype, None)
+        coding = _coding(body, version, where)
         fps = body["fps"]
         _expect(
             isinstance(fps, list) and len(fps) == 2 and all(type(n) is int and 0 < n < 1 << 31 for n in fps),
@@ -196,6 +207,18 @@ class Header:
             encoder=body["encoder"],
             settings=settings,
         )
+
+
+def _coding(body: dict, version: int, where: str) -> Coding:
+    """The header's coding, in the form its format version has (SPEC.md, section 8)."""
+    if version == 1:  # one float dtype for every tensor, uncompressed
+        _expect("coding" not in body, where, "no 'coding' in a version 1 header (it has 'dtype')")
+        dtype = body.get("dtype")
+        _expect(_name_in(dtype, ("float32", "float16")), where, f"a version 1 'dtype' float32 or float16, got {dtype!r}")
+        return Coding(dtype, dtype, None)
+    _expect("dtype" not in body, where, f"no 'dtype' in a version {version} header (it has 'coding')")
+    _expect("coding" in body, where, f"'coding' in a version {version} header")
+    return Coding.from_body(body["coding"], f"{where}, coding")
 
 
 def _tensors(obj: Any, shapes: list[tuple[int, ...]], where: str) -> list[np.ndarray]:
