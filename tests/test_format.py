@@ -264,3 +264,42 @@ def test_a_version_2_preamble_needs_the_version_2_header():
     del v1["dtype"]
     with pytest.raises(CorruptRecordError, match="'coding' in a version 2 header"):
         StreamReader(io.BytesIO(with_header(v1, version=2)), "mem")
+
+
+def test_a_nil_codec_means_uncompressed():
+    array = np.arange(6, dtype=np.float32).reshape(2, 3)
+    obj = encode_tensor(array)
+    assert "codec" not in obj  # the writer leaves the key out
+    np.testing.assert_array_equal(decode_tensor(dict(obj, codec=None), "t"), array)
+
+
+def test_a_repeat_has_empty_factor_lists():
+    shapes = ARCH.layer_shapes()
+    repeat = PFrame(1, 0, 0, [np.zeros((0, i), np.float32) for _, i in shapes],
+                    [np.zeros((o, 0), np.float32) for o, _ in shapes])
+    body = repeat.to_body(Coding())
+    assert body["lora_A"] == [] and body["lora_B"] == []
+    back = PFrame.from_body(body, HEADER, "frame 1")
+    assert back.rank == 0 and [a.shape for a in back.lora_A] == [(0, i) for _, i in shapes]
+    zero_size = dict(body, lora_A=[encode_tensor(a) for a in repeat.lora_A],
+                     lora_B=[encode_tensor(b) for b in repeat.lora_B])
+    with pytest.raises(CorruptRecordError, match="empty factor lists for rank 0"):
+        PFrame.from_body(zero_size, HEADER, "frame 1")
+
+
+def test_zero_row_factors_are_rejected_at_rank_one_and_above():
+    _, records = make_stream(2)
+    body = records[1].to_body(Coding())
+    body["lora_A"][0] = encode_tensor(np.zeros((0, 9), np.float32))
+    with pytest.raises(CorruptRecordError, match=r"lora_A\[0\]: expected shape \[2, 9\], got \[0, 9\]"):
+        PFrame.from_body(body, HEADER, "frame 1")
+
+
+@pytest.mark.parametrize("change", [{"mode": "bidirectional"}, {"mode": None},
+                                    {"coding": {"iframe": "int9", "pframe": "int6", "codec": "deflate"}},
+                                    {"coding": {"iframe": "int8", "pframe": "bfloat16", "codec": None}},
+                                    {"coding": {"iframe": "int8", "pframe": "int6", "codec": "zstd"}}])
+def test_mode_and_coding_must_be_listed_values(change):
+    body = dict(HEADER.to_body(), **change)
+    with pytest.raises(CorruptRecordError, match="mode in|tensor format|codec nil"):
+        Header.from_body(body, "header")
