@@ -193,13 +193,14 @@ def test_bodies_are_plain_msgpack():
 @pytest.mark.parametrize("codec", [None, "deflate"])
 def test_quantised_tensors_round_trip_within_half_a_step(fmt, axis, bound, codec):
     array = np.random.default_rng(3).standard_normal((6, 9)).astype(np.float32)
-    array[2] = 0.0  # an all-zero row or column must not divide by zero
+    zero = (2, slice(None)) if axis == 0 else (slice(None), 2)
+    array[zero] = 0.0  # an all-zero row or column (one scale's elements) must not divide by zero
     obj = encode_tensor(array, fmt, axis, codec)
     decoded = decode_tensor(msgpack.unpackb(msgpack.packb(obj)), "t")
     peak = np.abs(array).max(axis=1 - axis, keepdims=True)
     assert decoded.dtype == np.float32 and decoded.shape == array.shape
     assert (np.abs(decoded - array) <= peak * bound * 1.0001 + 1e-7).all()
-    assert (decoded[2] == 0).all() if axis == 0 else True
+    assert (decoded[zero] == 0).all() and np.isfinite(decoded).all()
 
 
 def test_deflated_data_must_inflate_to_exactly_the_declared_size():
@@ -303,3 +304,53 @@ def test_mode_and_coding_must_be_listed_values(change):
     body = dict(HEADER.to_body(), **change)
     with pytest.raises(CorruptRecordError, match="mode in|tensor format|codec nil"):
         Header.from_body(body, "header")
+
+
+def test_deflated_data_must_end_at_its_final_block():
+    import zlib
+
+    obj = encode_tensor(np.ones((4, 4), np.float32), "float32", codec="deflate")
+    np.testing.assert_array_equal(decode_tensor(obj, "t"), np.ones((4, 4), np.float32))
+    with pytest.raises(CorruptRecordError, match="inflate to exactly 64 bytes"):
+        decode_tensor(dict(obj, data=obj["data"] + b"\0"), "t")  # a byte after the final block
+    flushed = zlib.compressobj(9, zlib.DEFLATED, -15)
+    unfinished = flushed.compress(np.ones((4, 4), "<f4").tobytes()) + flushed.flush(zlib.Z_SYNC_FLUSH)
+    assert len(zlib.decompressobj(-15).decompress(unfinished)) == 64
+    with pytest.raises(CorruptRecordError, match="inflate to exactly 64 bytes"):
+        decode_tensor(dict(obj, data=unfinished), "t")  # all 64 bytes, but no final block
+
+
+def int8_tensor(q: list[list[int]], scale: list[float], axis: int = 0) -> dict:
+    """An int8 tensor map of elements ``q`` with float32 ``scale`` along ``axis``."""
+    return {"dtype": "int8", "shape": [len(q), len(q[0])], "data": np.array(q, np.int8).tobytes(),
+            "scale": np.array(scale, "<f4").tobytes(), "scale_axis": axis}
+
+
+def test_int8_accepts_negative_and_zero_scales_and_minus_128():
+    decoded = decode_tensor(int8_tensor([[-128, 1], [127, -1], [5, -128]], [-0.5, 2.0, 0.0]), "t")
+    np.testing.assert_array_equal(decoded, np.array([[64.0, -0.5], [254.0, -2.0], [0.0, 0.0]], np.float32))
+
+
+@pytest.mark.parametrize("change,message", [
+    ({"scale": None}, "needs scale bytes and a scale_axis"),
+    ({"scale_axis": None}, "needs scale bytes and a scale_axis"),
+    ({"scale_axis": -1}, "needs scale bytes and a scale_axis"),
+    ({"scale_axis": 2}, "needs scale bytes and a scale_axis"),
+    ({"scale_axis": True}, "needs scale bytes and a scale_axis"),
+    ({"scale_axis": False}, "needs scale bytes and a scale_axis"),
+    ({"scale": np.array([1.0, np.inf], "<f4").tobytes()}, "scales must be finite"),
+    ({"scale": np.array([1.0], "<f4").tobytes()}, "2 scales need 8 bytes"),
+])
+def test_int8_needs_a_valid_scale_and_axis(change, message):
+    obj = {k: v for k, v in dict(int8_tensor([[1, 2], [3, 4]], [1.0, 1.0]), **change).items() if v is not None}
+    with pytest.raises(CorruptRecordError, match=message):
+        decode_tensor(obj, "t")
+
+
+def test_int8_values_that_overflow_float32_are_rejected():
+    big = float(np.finfo(np.float32).max)
+    assert decode_tensor(int8_tensor([[1, 0], [-1, 0]], [big, 1.0]), "t")[0, 0] == np.float32(big)
+    with pytest.raises(CorruptRecordError, match="must be finite in float32"):
+        decode_tensor(int8_tensor([[2, 0], [1, 0]], [big, 1.0]), "t")  # 2 x 3.4e38 is finite, but not in float32
+    with pytest.raises(CorruptRecordError, match="must be finite in float32"):
+        decode_tensor(int8_tensor([[1, 0], [-128, 0]], [1.0, -big]), "t")

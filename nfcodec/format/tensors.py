@@ -121,7 +121,11 @@ def decode_tensor(obj: Any, where: str) -> np.ndarray:
         raise CorruptRecordError(f"{where}: shape {shape} of {dtype} needs {size} bytes, found {len(data)}")
     array = np.frombuffer(data, dtype=DTYPES[dtype]).reshape(shape).astype(np.float32)
     if dtype == "int8":
-        array *= _scale(obj, shape, where)
+        with np.errstate(over="ignore"):  # a finite q x scale beyond float32's range is inf: refused below
+            array *= _scale(obj, shape, where)
+        if not np.isfinite(array).all():
+            raise CorruptRecordError(f"{where}: int8 values times their scales must be finite in float32 "
+                                     f"(at most {float(np.finfo(np.float32).max):.6g} in magnitude)")
     elif "scale" in obj or "scale_axis" in obj:
         raise CorruptRecordError(f"{where}: a {dtype} tensor has no scale")
     return array
