@@ -7,6 +7,8 @@ cuts, lost or repeated spans) and the ways a hostile writer would (bodies
 rewritten with absurd values and a fresh, valid checksum, so the parser under
 the CRC is exercised too). :func:`read_everything` then drives the decoder
 through the whole stream; a test asserts that only nfcodec's own errors come out.
+:func:`spec_weights` and :func:`spec_render` decode a frame from SPEC.md alone, in
+numpy, to check that the text and the reference decoder agree.
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ import zlib
 from typing import Any, BinaryIO
 
 import msgpack
+import numpy as np
 
 import nfcodec
+from nfcodec.format import Header, StreamReader
 from nfcodec.format.container import PREAMBLE, RECORD_HEAD
 
 #: Values a hostile body may put anywhere.
@@ -126,3 +130,51 @@ def read_everything(source: BinaryIO) -> int:
             except nfcodec.CorruptRecordError:
                 pass
     return decoded
+
+
+# -- a second decoder, written from SPEC.md alone ---------------------------------
+
+
+def spec_axis(count: int, half_extent: float) -> np.ndarray:
+    """Pixel-centre coordinates along one axis of a rendering ``count`` pixels
+    long, in the float32 arithmetic SPEC.md section 3.1 pins down, one rounding per step."""
+    f32 = np.float32
+    v = np.arange(count, dtype=f32) * f32(2)
+    v = v + f32(1)
+    v = v / f32(count)
+    v = v - f32(1)
+    return v * f32(half_extent)
+
+
+def spec_weights(reader: StreamReader, frame: int) -> list[np.ndarray]:
+    """Layer weights of ``frame`` by SPEC.md section 4, in numpy float32: the I-frame's
+    layers, then each update (B @ A) / r of the chain, in chain order."""
+    chain = [frame]
+    while reader.entries[chain[-1]].kind != "iframe":
+        chain.append(reader.entries[chain[-1]].ref)
+    weights = [w.copy() for w in reader.read_frame(chain.pop()).layers]
+    for k in reversed(chain):
+        record = reader.read_frame(k)
+        if record.rank:
+            weights = [w + (b @ a) / np.float32(record.rank) for w, a, b in zip(weights, record.lora_A, record.lora_B)]
+    return weights
+
+
+def spec_render(header: Header, weights: list[np.ndarray], width: int, height: int,
+                dtype: type = np.float64) -> np.ndarray:
+    """Render a frame by SPEC.md section 3 as an (H, W, 3) uint8 array: float32
+    coordinates and phases as pinned there, then sin, cos and the MLP in ``dtype``."""
+    longer = max(header.width, header.height)
+    xs = spec_axis(width, header.width / longer)
+    ys = spec_axis(height, header.height / longer)
+    coords = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2)
+    octaves = np.float32(2) ** np.arange(header.architecture.frequencies, dtype=np.float32)
+    phases = (coords[:, :, None] * octaves).reshape(len(coords), -1).astype(dtype)
+    h = np.concatenate([np.sin(phases), np.cos(phases)], axis=1)
+    for i, w in enumerate(weights):
+        w = w.astype(dtype)
+        h = h @ w[:, :-1].T + w[:, -1]
+        if i < len(weights) - 1:
+            h = np.maximum(h, 0)
+    pixels = np.rint(np.clip(h, 0, 1) * dtype(255)).astype(np.uint8)
+    return pixels.reshape(height, width, 3)

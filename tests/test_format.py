@@ -354,3 +354,40 @@ def test_int8_values_that_overflow_float32_are_rejected():
         decode_tensor(int8_tensor([[2, 0], [1, 0]], [big, 1.0]), "t")  # 2 x 3.4e38 is finite, but not in float32
     with pytest.raises(CorruptRecordError, match="must be finite in float32"):
         decode_tensor(int8_tensor([[1, 0], [-128, 0]], [1.0, -big]), "t")
+
+
+
+# -- SPEC.md section 3: a decoder written from the text agrees with nfcodec's --------------
+
+
+@pytest.mark.parametrize("width,height", [(32, 24), (128, 72), (333, 777), (7, 3), (1, 1), (32768, 2)])
+def test_spec_coordinate_arithmetic_is_the_reference_bit_for_bit(width, height):
+    from nfcodec.field import frame_extent, pixel_grid
+    from nfcodec.testing import spec_axis
+
+    extent = frame_extent(width, height)
+    for w, h in [(width, height), (2 * width + 1, height // 2 + 1)]:
+        grid = pixel_grid(w, h, extent).numpy()
+        assert grid[:w, 0].tobytes() == spec_axis(w, extent[0]).tobytes()
+        assert grid[::w, 1].tobytes() == spec_axis(h, extent[1]).tobytes()
+
+
+def test_a_decoder_written_from_the_spec_renders_within_the_stated_tolerance(tiny_stream):
+    import nfcodec
+    from nfcodec.testing import spec_render, spec_weights
+
+    differing = pixels = 0
+    with open(tiny_stream, "rb") as file, nfcodec.open(tiny_stream, device="cpu") as stream:
+        reader = StreamReader(file, str(tiny_stream))
+        for k in range(len(stream)):
+            ours = spec_weights(reader, k)
+            for mine, theirs in zip(ours, stream.weights(k)):
+                theirs = theirs.numpy()
+                ulp = np.spacing(np.abs(theirs).max())
+                assert np.abs(mine - theirs).max() <= ulp, f"frame {k}"
+            for size in [(stream.width, stream.height), (2 * stream.width, 2 * stream.height)]:
+                delta = np.abs(spec_render(stream.header, ours, *size).astype(int) - stream.frame(k, size).astype(int))
+                assert delta.max() <= 1, f"frame {k} at {size}"
+                differing += int((delta.max(axis=2) > 0).sum())
+                pixels += size[0] * size[1]
+    assert differing <= pixels // 1000
