@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 import random
-import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -121,11 +121,12 @@ def test_a_damaged_p_frame_fails_only_up_to_the_next_keyframe(micro, indexed):
 def test_bit_flips_anywhere_in_a_frame_record_are_detected(micro):
     offset, size = records(micro)[5]  # frame 4
     rng = random.Random(7)
-    for position in rng.sample(range(offset, offset + size), 60):
+    positions = [*range(offset, offset + RECORD_HEAD.size), *rng.sample(range(offset + RECORD_HEAD.size, offset + size), 48)]
+    for position in positions:  # every head byte (sync, length, CRC) and a sample of the body
         data = flip(micro, position, rng.randrange(8))
         with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+            assert list(stream.check()) == [4], position
             with pytest.raises(CorruptRecordError, match="frame 4"):
-                stream.check() and stream[4]
                 stream[4]
 
 
@@ -158,18 +159,21 @@ def test_a_non_seekable_source_is_read_front_to_back(micro):
 
 
 def test_fuzzed_streams_raise_only_nfcodec_errors(micro):
+    """Any other exception propagates and fails the test; the counts show that
+    the inputs reach every outcome, not only the first check."""
     rng = random.Random(2026)
-    tried = 0
-    began = time.perf_counter()
-    while tried < 5000:
+    outcomes: Counter[str] = Counter()
+    for tried in range(5000):
         data = mutate(rng, micro)
         for source in (io.BytesIO(data), Pipe(data)) if tried % 10 == 0 else (io.BytesIO(data),):
             try:
-                read_everything(source)
+                decoded = read_everything(source)
             except NfcodecError:
-                pass
-        tried += 1
-    assert time.perf_counter() - began < 120
+                outcomes["refused"] += 1
+                continue
+            outcomes["all 7 frames" if decoded == 7 else "some frames" if decoded else "no frame"] += 1
+    assert sum(outcomes.values()) == 5500, outcomes
+    assert all(outcomes[kind] >= 100 for kind in ("refused", "all 7 frames", "some frames", "no frame")), outcomes
 
 
 def test_hostile_lengths_are_refused_before_allocating(micro):

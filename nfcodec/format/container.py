@@ -365,6 +365,8 @@ class StreamReader:
 
         Raises :class:`CorruptRecordError` for a damaged frame, and remembers
         it; on a non-seekable stream only the frame scanned last can be read.
+        A record the index places inside the file that cannot be read whole
+        (its length field damaged) is damaged too, not a truncated stream.
         """
         if frame in self.damage:
             raise CorruptRecordError(self.damage[frame])
@@ -384,5 +386,7 @@ class StreamReader:
                 raise CorruptRecordError(f"{self._where(entry.offset, f'frame {frame}')}: record disagrees with the index")
         except StreamError as exc:
             self.damage[frame] = str(exc)
-            raise
+            if isinstance(exc, CorruptRecordError):
+                raise
+            raise CorruptRecordError(str(exc)) from None
         return record
