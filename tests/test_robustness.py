@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import io
 import random
+import struct
+import zlib
 from collections import Counter
 
+import msgpack
 import numpy as np
 import pytest
 
 import nfcodec
 from nfcodec.encoder import Encoder, Preset, Schedule
 from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
-from nfcodec.format import Architecture
-from nfcodec.format.container import PREAMBLE, RECORD_HEAD
+from nfcodec.format import Architecture, Header, IFrame, PFrame, StreamWriter
+from nfcodec.format.container import MIN_FRAME_RECORD, PREAMBLE, RECORD_HEAD
 from nfcodec.testing import Pipe, mutate, read_everything, records
 
 #: A network of 99 weights: a whole stream is about 2 kB, so every byte offset can be tried.
@@ -46,6 +49,25 @@ def decode_all(data: bytes | io.RawIOBase) -> list[np.ndarray]:
     source = io.BytesIO(data) if isinstance(data, bytes) else data
     with nfcodec.open(source, device="cpu") as stream:
         return list(stream)
+
+
+def handmade(mode: str, frames: int = 5, close: bool = True) -> bytes:
+    """A stream built with the format layer alone (no encoder): frame 0 an I-frame
+    of small random weights, then rank-2 P-frames on frame 0 (independent) or
+    on the frame before (sequential)."""
+    rng = np.random.default_rng(5)
+    shapes = MICRO.architecture.layer_shapes()
+    header = Header(width=8, height=6, fps=(24, 1), mode=mode, rank=2, architecture=MICRO.architecture, encoder="test")
+    buffer = io.BytesIO()
+    writer = StreamWriter(buffer, header)
+    writer.write_frame(IFrame(0, [rng.normal(0, 0.3, s).astype(np.float32) for s in shapes]))
+    for k in range(1, frames):
+        writer.write_frame(PFrame(k, k - 1 if mode == "sequential" else 0, 2,
+                                  [rng.normal(0, 0.3, (2, i)).astype(np.float32) for _, i in shapes],
+                                  [rng.normal(0, 0.3, (o, 2)).astype(np.float32) for o, _ in shapes]))
+    if close:
+        writer.close()
+    return buffer.getvalue()
 
 
 def flip(data: bytes, offset: int, bit: int = 0) -> bytes:
@@ -142,11 +164,89 @@ def test_a_lost_record_is_entered_as_damaged(micro):
     spans = records(micro)
     offset, size = spans[5]  # frame 4 vanishes, the scan finds frame 5 next
     data = micro[:offset] + bytes(size) + micro[offset + size : spans[8][0]]
+    reference = decode_all(micro)
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
         assert [e.kind for e in stream.index][3:7] == ["iframe", "damaged", "pframe", "iframe"]
         with pytest.raises(CorruptRecordError, match="frame 5 depends on damaged frame 4"):
             stream[5]
-        assert stream[6].shape == (6, 8, 3)
+        np.testing.assert_array_equal(stream[6], reference[6])
+
+
+@pytest.mark.parametrize("mode", ["independent", "sequential"])
+@pytest.mark.parametrize("how", ["removed", "zeroed"])
+def test_a_missing_record_costs_only_its_frame_and_dependants(mode, how):
+    intact = handmade(mode, close=False)
+    spans = records(intact)
+    offset, size = spans[3]  # frame 2: gone without a trace, or a run of zero bytes
+    data = intact[:offset] + (b"" if how == "removed" else bytes(size)) + intact[offset + size :]
+    reference = decode_all(intact)
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert [e.kind for e in stream.index] == ["iframe", "pframe", "damaged", "pframe", "pframe"]
+        reason = (f"frame 2 is missing: frame 3 follows frame 1 at byte {offset}" if how == "removed"
+                  else "frame 2 is damaged")
+        assert reason in stream.damaged[2] and list(stream.damaged) == [2]
+        for k in (0, 1):
+            np.testing.assert_array_equal(stream[k], reference[k])
+        with pytest.raises(CorruptRecordError, match="frame 2"):
+            stream[2]
+        for k in (3, 4):
+            if mode == "independent":  # frames 3 and 4 build on frame 0 only
+                np.testing.assert_array_equal(stream[k], reference[k])
+            else:
+                with pytest.raises(CorruptRecordError, match=f"frame {k} depends on damaged frame 2"):
+                    stream[k]
+
+
+def test_a_frame_number_beyond_the_bytes_read_is_damage():
+    intact = handmade("independent", close=False)
+    spans = records(intact)
+    offset, size = spans[3]  # frame 2 claims to be frame 10^6: more frames than could fit before it
+    body = msgpack.unpackb(intact[offset + RECORD_HEAD.size : offset + size])
+    body["frame"] = 10**6
+    payload = msgpack.packb(body, use_bin_type=True)
+    data = intact[:offset] + RECORD_HEAD.pack(b"NFRC", len(payload), zlib.crc32(payload)) + payload + intact[offset + size :]
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert len(stream) == 5 and list(stream.damaged) == [2]
+        assert f"at most {offset // MIN_FRAME_RECORD} frames fit before byte {offset}" in stream.damaged[2]
+        assert len(stream) <= len(data) // MIN_FRAME_RECORD
+
+
+@pytest.mark.parametrize("footer", ["intact", "cut"])
+def test_a_damaged_last_frame_is_reported(footer):
+    intact = handmade("sequential")
+    offset, size = records(intact)[5]  # frame 4, the last
+    data = flip(intact, offset + size - 3)
+    if footer == "cut":
+        data = data[: -struct.calcsize("<Q8s")]  # the scan resyncs onto the intact index
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert len(stream) == 5 and stream.complete
+        assert list(stream.check()) == [4]
+        with pytest.raises(CorruptRecordError, match="frame 4.*checksum"):
+            stream[4]
+        np.testing.assert_array_equal(stream[3], decode_all(intact)[3])
+
+
+def test_a_missing_last_frame_is_taken_from_the_index():
+    intact = handmade("sequential")
+    spans = records(intact)
+    offset, size = spans[5]  # frame 4 removed cleanly, footer cut: only the index knows of it
+    data = (intact[:offset] + intact[offset + size :])[: -struct.calcsize("<Q8s")]
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert len(stream) == 5 and list(stream.damaged) == [4]
+        assert f"the index at byte {offset} lists 5 frames, the scan found 4" in stream.damaged[4]
+
+
+def test_damage_before_an_index_that_disagrees_costs_one_frame():
+    intact = handmade("sequential")
+    spans = records(intact)
+    index_offset, index_size = spans[6]
+    body = msgpack.unpackb(intact[index_offset + RECORD_HEAD.size : index_offset + index_size])
+    body["entries"] = [[k, 0, 1, "iframe", None] for k in range(9)]  # sizes that match no record found
+    payload = msgpack.packb(body, use_bin_type=True)
+    offset, size = spans[5]
+    data = flip(intact[:index_offset], offset + size - 3) + RECORD_HEAD.pack(b"NFRC", len(payload), zlib.crc32(payload)) + payload
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        assert len(stream) == 5 and list(stream.damaged) == [4] and stream.complete
 
 
 def test_a_non_seekable_source_is_read_front_to_back(micro):

@@ -44,9 +44,10 @@ FOOTER = struct.Struct("<Q8s")
 MAX_RECORD_BYTES = 1 << 28
 #: Index kind of a frame whose record was lost to damage (never written to a stream).
 DAMAGED = "damaged"
-#: No frame record is smaller than this, so a damaged run of n bytes hides at most n // 32 frames.
+#: A bound below the smallest frame record (a rank-0 P-frame, 59 bytes): frame n of a stream
+#: starts at byte 32 * n or later, so a reader never holds more entries than bytes read / 32.
 MIN_FRAME_RECORD = 32
-#: Body bytes a reader may checksum while searching for intact records after damage.
+#: Bytes (heads and claimed bodies) one reader may checksum while resynchronising, over all resyncs.
 RESYNC_BUDGET = 1 << 30
 
 FrameRecord = IFrame | PFrame
@@ -263,7 +264,8 @@ class StreamReader:
 
         A record that is cut short, fails its checksum or does not parse is
         stepped over: the scan goes on at the next intact record, and the
-        frames that the damaged bytes held are entered as :data:`DAMAGED`.
+        frames before it that were not found (their records damaged or
+        missing) are entered as :data:`DAMAGED`.
         """
         damaged_from: int | None = None
         reason = ""
@@ -286,6 +288,7 @@ class StreamReader:
             self._scan_offset = end
             self._source.forget(end)
             if isinstance(body, dict) and body.get("type") == Index.type:
+                self._enter_unlisted(body, offset, damaged_from, reason)
                 self.complete = self.ended = True
                 return False
             try:
@@ -299,20 +302,64 @@ class StreamReader:
         return False
 
     def _place(self, record: FrameRecord, offset: int, end: int, damaged_from: int | None, reason: str) -> None:
-        """Enter ``record`` after any frames the damage before it must have held."""
+        """Enter ``record`` after the frames between the last one found and it,
+        whose records were damaged or are missing (SPEC.md, section 6).
+
+        Frame numbers never go back, and frame n starts at byte 32 n or later
+        (:data:`MIN_FRAME_RECORD`), so hostile frame numbers cannot make the
+        entries outgrow the bytes read; a record breaking either rule is damaged.
+        """
         frame = len(self.entries)
-        hidden = 0 if damaged_from is None else (offset - damaged_from) // MIN_FRAME_RECORD
-        if not frame <= record.frame <= frame + hidden:
+        if record.frame < frame:
             raise CorruptRecordError(
-                f"{self._where(offset, 'record')}: says frame {record.frame}, expected frame {frame}"
-                + (f" to {frame + hidden}" if hidden else "")
+                f"{self._where(offset, 'record')}: says frame {record.frame}, expected frame {frame} or later"
             )
-        for lost in range(frame, record.frame):
-            self.entries.append(IndexEntry(lost, damaged_from or offset, DAMAGED, None, offset - (damaged_from or offset)))
-            self.damage[lost] = f"{self.name}: frame {lost} is damaged ({reason})"
+        if record.frame > offset // MIN_FRAME_RECORD:
+            raise CorruptRecordError(
+                f"{self._where(offset, 'record')}: says frame {record.frame}, but at most "
+                f"{offset // MIN_FRAME_RECORD} frames fit before byte {offset}"
+            )
+        after = f"frame {frame - 1}" if frame else "the header"
+        missing = f"frame {record.frame} follows {after} at byte {offset}"
+        self._enter_lost(record.frame, damaged_from, offset, reason, missing)
         ref = record.ref if isinstance(record, PFrame) else None
         self.entries.append(IndexEntry(record.frame, offset, record.type, ref, end - offset))
         self._recent = (record.frame, record)
+
+    def _enter_lost(self, stop: int, damaged_from: int | None, offset: int, reason: str, missing: str) -> None:
+        """Enter the frames before ``stop`` not yet found as :data:`DAMAGED`: lost in
+        the damaged run from ``damaged_from`` to ``offset`` (for ``reason``), or, with
+        no damaged run, missing from the file (as ``missing`` tells)."""
+        start = offset if damaged_from is None else damaged_from
+        for lost in range(len(self.entries), stop):
+            self.entries.append(IndexEntry(lost, start, DAMAGED, None, offset - start))
+            self.damage[lost] = (f"{self.name}: frame {lost} is missing: {missing}" if damaged_from is None
+                                 else f"{self.name}: frame {lost} is damaged ({reason})")
+
+    def _enter_unlisted(self, body: Any, offset: int, damaged_from: int | None, reason: str) -> None:
+        """At the index the scan found, enter the frames it did not find as damaged.
+
+        The index says how many frames there are when it parses and agrees
+        with the frames found (kind, reference and size); else a damaged run
+        before it held, as far as can be told, one frame: the last one.
+        So a damaged or missing last frame is reported, not silently dropped.
+        """
+        found = self.entries
+        try:
+            listed = Index.from_body(body, self._where(offset, "index")).entries
+        except CorruptRecordError:
+            listed = None
+        agrees = (
+            listed is not None
+            and len(found) <= len(listed) <= offset // MIN_FRAME_RECORD + 1
+            and all(e.kind == DAMAGED or (e.kind, e.ref, e.size) == (i.kind, i.ref, i.size) for e, i in zip(found, listed))
+        )
+        if agrees:
+            stop = len(listed)
+        else:
+            stop = len(found) + (damaged_from is not None)
+        missing = f"the index at byte {offset} lists {stop} frames, the scan found {len(found)}"
+        self._enter_lost(stop, damaged_from, offset, reason, missing)
 
     def _resync(self, start: int) -> int | None:
         """Offset of the first intact record at or after ``start``; None if there is none."""
