@@ -19,7 +19,7 @@ import time
 import tracemalloc
 
 import nfcodec
-from nfcodec.encoder import PRESETS, encode_file, with_steps
+from nfcodec.encoder import EncodeSettings, encode_file
 from nfcodec.format.container import PREAMBLE, RECORD_HEAD
 from nfcodec.testing import Pipe, mutate, read_everything, records
 
@@ -27,9 +27,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def sample_stream(path: str) -> bytes:
-    preset = with_steps(PRESETS["draft"], 150, 20)
-    encode_file(os.path.join(ROOT, "samples", "bbb_calm_128x72.mp4"), path, preset=preset, frames=12, keyint=6,
-                rank=8, device="cpu", overwrite=True)
+    settings = EncodeSettings(preset="draft", rank=8, keyint=6, iframe_steps=150, pframe_steps=20)
+    encode_file(os.path.join(ROOT, "samples", "bbb_calm_128x72.mp4"), path, settings, frames=12, device="cpu",
+                overwrite=True)
     with open(path, "rb") as file:
         return file.read()
 

@@ -6,10 +6,9 @@
     ...     big = stream.frame(0, size=(640, 360))  # any resolution
 """
 
-__version__ = "0.3.0"
-
+from .version import __version__
 from .decoder import Stream, open  # noqa: E402,A004
-from .encoder import PRESETS, Encoder, encode_file  # noqa: E402
+from .encoder import PRESETS, EncodeSettings, Encoder, encode_file  # noqa: E402
 from .errors import (  # noqa: E402
     CorruptRecordError,
     FrameNotFoundError,
@@ -28,6 +27,7 @@ from .errors import (  # noqa: E402
 __all__ = [
     "PRESETS",
     "CorruptRecordError",
+    "EncodeSettings",
     "Encoder",
     "FrameNotFoundError",
     "MediaError",
@@ -41,6 +41,7 @@ __all__ = [
     "StreamError",
     "TruncatedStreamError",
     "UnsupportedVersionError",
+    "__version__",
     "encode_file",
     "open",
 ]

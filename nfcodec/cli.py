@@ -17,14 +17,15 @@ from typing import Any
 import click
 import numpy as np
 
-from . import __version__
+from .version import __version__
 from .bench.commands import bench
-from .decoder import Stream
+from .decoder import Stream, count_frames
 from .decoder import open as open_stream
-from .encoder import DEFAULT_QUANT, PRESETS, QUANT_MODES, EncodeSummary, FrameReport, encode_file, partial_path, with_steps
+from .encoder import PRESETS, QUANT_MODES, EncodeSettings, EncodeSummary, FrameReport, encode_file, partial_path
+from .encoder.jobs import BACKENDS
 from .errors import CorruptRecordError, MissingFileError, NfcodecError, OutputExistsError, SettingsError, StreamError
 from .field import DEVICES
-from .format.records import MODES
+from .format.records import MAX_RANK, MODES
 from .media import fit_size, parse_size, parse_start, show_in_window, window_unavailable, write_video, write_y4m
 
 
@@ -101,15 +102,6 @@ class _Progress:
             click.echo("", err=True)
 
 
-def _frames_on_disk(path: str) -> int:
-    """How many complete frames the stream file at ``path`` holds (0 if none or unreadable)."""
-    try:
-        with open_stream(path, device="cpu") as stream:
-            return len(stream)
-    except NfcodecError:
-        return 0
-
-
 def _clock(seconds: float) -> str:
     seconds = int(round(seconds))
     return f"{seconds // 60}:{seconds % 60:02d}"
@@ -120,6 +112,9 @@ def _mean(values: list[int]) -> str:
 
 
 def _print_summary(output: str, summary: EncodeSummary) -> None:
+    if summary.already_finished:
+        click.echo(f"{output}: already finished ({summary.frames} frames, {summary.total_bytes} bytes); nothing to resume")
+        return
     resumed = f" (resumed at frame {summary.resumed_at}; figures for the frames encoded now)" if summary.resumed_at else ""
     encoded = max(summary.frames - summary.resumed_at, 1)
     click.echo(
@@ -135,30 +130,34 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @cli.command()
 @click.argument("source", metavar="CLIP")
 @click.option("-o", "--output", help="Stream to write, or - for stdout [default: CLIP with the suffix .nfv].")
-@click.option("--rank", type=click.IntRange(1, 4096), default=16, show_default=True, help="LoRA rank of each P-frame.")
-@click.option("--mode", type=click.Choice(MODES), default="sequential", show_default=True,
+@click.option("--rank", type=int, default=EncodeSettings.rank, show_default=True,
+              help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}.")
+@click.option("--mode", type=click.Choice(MODES), default=EncodeSettings.mode, show_default=True,
               help="sequential: each P-frame adapts the previous frame; independent: the first frame's network.")
-@click.option("--preset", type=click.Choice(sorted(PRESETS)), default="default", show_default=True,
+@click.option("--preset", type=click.Choice(sorted(PRESETS)), default=EncodeSettings.preset, show_default=True,
               help="Network size and training schedule: "
               + "; ".join(f"{p.name}: {p.description}" for p in PRESETS.values()) + ".")
 @click.option("--size", help="Resize to WxH; W or xH alone keeps the aspect ratio.")
 @click.option("--start", default="0", show_default=True, help="First frame: a frame number (12) or seconds (1.5s).")
-@click.option("--frames", type=click.IntRange(min=1), help="Encode at most this many frames.")
-@click.option("--quant", type=click.Choice(list(QUANT_MODES)), default=DEFAULT_QUANT, show_default=True,
+@click.option("--frames", type=int, help="Encode at most this many frames.")
+@click.option("--quant", type=click.Choice(list(QUANT_MODES)), default=EncodeSettings.quant, show_default=True,
               help="How weights are stored: float32, float16, or integers with per-channel scales: int8; int6 and int4 "
               "(8-bit I-frames, 6- or 4-bit P-frames). All but float32 are deflated.")
-@click.option("--target-psnr", type=click.FloatRange(1, 100), metavar="DB",
-              help="Rate control: per P-frame, the smallest rank (up to --rank) and fewest steps reaching DB; "
-              "a frame no P-frame can bring within 3 dB of it becomes an I-frame.")
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Fit this many independent groups of pictures at once (needs --keyint, or --mode independent).")
-@click.option("--backend", type=click.Choice(["process", "ray"]), default="process", show_default=True,
+@click.option("--target-psnr", type=float, metavar="DB",
+              help="Rate control (1 to 100 dB): per P-frame, the smallest rank (up to --rank) and fewest steps "
+              "reaching DB; a frame no P-frame can bring within 3 dB of it becomes an I-frame.")
+@click.option("--jobs", type=int, default=1, show_default=True,
+              help="Fit this many independent groups of pictures at once (needs --keyint, or --mode independent); "
+              "the stream is the same as with one.")
+@click.option("--backend", type=click.Choice(BACKENDS), default="process", show_default=True,
               help="Where --jobs run: local processes, or Ray (pip install 'nfcodec[ray]'; RAY_ADDRESS picks a cluster).")
-@click.option("--keyint", type=click.IntRange(min=1), help="Start a new I-frame every N frames [default: only the first].")
-@click.option("--seed", type=int, default=0, show_default=True, help="Random seed; the same seed gives the same stream.")
+@click.option("--keyint", type=int, help="Start a new I-frame every N frames [default: only the first].")
+@click.option("--seed", type=int, default=EncodeSettings.seed, show_default=True,
+              help="Random seed (0 to 2^32 - 1). The same seed and settings give the same stream on this machine, "
+              "whatever --jobs or the thread count.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
-@click.option("--iframe-steps", type=click.IntRange(min=1), help="Override the preset's I-frame step budget.")
-@click.option("--pframe-steps", type=click.IntRange(min=1), help="Override the preset's P-frame step budget.")
+@click.option("--iframe-steps", type=int, help="Override the preset's I-frame step budget.")
+@click.option("--pframe-steps", type=int, help="Override the preset's P-frame step budget.")
 @click.option("--resume", is_flag=True, help="Continue the unfinished encode of OUTPUT (same settings) after its last frame.")
 @click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
@@ -178,23 +177,24 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
             raise SettingsError("--resume needs an output file, not stdout")
         if sys.stdout.isatty():
             raise SettingsError("refusing to write a binary stream to a terminal; pipe it or pass -o FILE")
+    try:
+        settings = EncodeSettings(preset=preset, mode=mode, rank=rank, quant=quant, keyint=keyint,
+                                  target_psnr=target_psnr, seed=seed, iframe_steps=iframe_steps,
+                                  pframe_steps=pframe_steps)
+    except SettingsError as exc:
+        option = f"--{exc.setting.replace('_', '-')}" if exc.setting else "an option"
+        raise SettingsError(f"invalid value for {option}: {exc}") from None
     progress = _Progress(quiet)
     try:
         try:
             summary = encode_file(
                 source,
                 sys.stdout.buffer if output == "-" else output,
-                preset=with_steps(PRESETS[preset], iframe_steps, pframe_steps),
-                mode=mode,
-                rank=rank,
+                settings,
                 size=_size_option(size),
                 start=parse_start(start),
                 frames=frames,
-                seed=seed,
                 device=device,
-                keyint=keyint,
-                quant=quant,
-                target_psnr=target_psnr,
                 jobs=jobs,
                 backend=backend,
                 overwrite=force,
@@ -207,7 +207,7 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
         if output == "-":
             _fail("interrupted", 130)
         part = partial_path(output)
-        kept = _frames_on_disk(part)
+        kept = count_frames(part)
         _fail(f"interrupted; {part} keeps {kept} finished frame(s): add --resume to continue" if kept
               else "interrupted; nothing was kept", 130)
     _print_summary("<stdout>" if output == "-" else output, summary)
@@ -248,7 +248,13 @@ def play(stream_path: str, output: str | None, size: str | None, follow: bool, s
             raise StreamError(f"{stream.name}: holds no complete frame to play")
         render = fit_size((stream.width, stream.height), _size_option(size))
         damaged: list[int] = []
-        frames = _concealed(stream, render, strict, damaged)
+
+        def report(k: int, error: CorruptRecordError) -> None:
+            if k in stream.damaged:  # its own record is bad; frames built on it are only counted
+                click.echo(f"nfcodec: warning: {error}", err=True)
+            damaged.append(k)
+
+        frames = stream.frames(render, conceal=not strict, on_damage=report)
         if output is not None:
             if output.lower().endswith(".y4m"):
                 with open(output, "wb") as out:
@@ -279,23 +285,6 @@ def _follow_path(path: str) -> str:
         if time.monotonic() > deadline:
             raise MissingFileError(f"{path}: no such file, and no encode of it appeared within {FOLLOW_WAIT_S:g} s")
         time.sleep(0.1)
-
-
-def _concealed(stream: Stream, size: tuple[int, int], strict: bool, damaged: list[int]) -> Any:
-    """Frames of ``stream`` at ``size``; a frame that cannot be decoded is
-    reported, added to ``damaged`` and replaced by the last good one (black if
-    none), or raises when ``strict``."""
-    last = np.zeros((size[1], size[0], 3), np.uint8)
-    for k in stream.frame_numbers():
-        try:
-            last = stream.frame(k, size)
-        except CorruptRecordError as exc:
-            if strict:
-                raise
-            if k in stream.damaged:  # its own record is bad; frames built on it are only counted
-                click.echo(f"nfcodec: warning: {exc}", err=True)
-            damaged.append(k)
-        yield last
 
 
 def _ranges(frames: list[int]) -> str:
@@ -336,41 +325,6 @@ def _play_on_terminal(frames: Any, stream: Stream, stream_path: str) -> None:
 # -- info -----------------------------------------------------------------------
 
 
-def describe(stream: Stream) -> dict[str, Any]:
-    """Everything ``info`` reports, as plain JSON-ready values."""
-    header = stream.header
-    records: dict[str, dict[str, int]] = {}
-    for entry in stream.index:
-        kind = records.setdefault(entry.kind, {"count": 0, "bytes": 0})
-        kind["count"] += 1
-        kind["bytes"] += entry.size
-    arch = header.architecture
-    bitrate = stream.size_bytes * 8 / stream.duration if len(stream) else math.nan
-    return {
-        "file": stream.name,
-        "format_version": stream.version,
-        "encoder": header.encoder,
-        "complete": stream.complete,
-        "width": header.width,
-        "height": header.height,
-        "fps": f"{header.fps[0]}/{header.fps[1]}",
-        "frames": len(stream),
-        "duration_s": round(stream.duration, 6),
-        "mode": header.mode,
-        "rank": header.rank,
-        "coding": header.coding.to_body(),
-        "architecture": {**arch.to_body(), "parameters": arch.parameter_count()},
-        "bytes": stream.size_bytes,
-        "records": records,
-        "overhead_bytes": stream.size_bytes - sum(kind["bytes"] for kind in records.values()),
-        "bitrate_bps": round(bitrate, 1),
-        "bits_per_pixel": round(stream.size_bytes * 8 / max(len(stream) * header.width * header.height, 1), 4),
-        "keyframes": [entry.frame for entry in stream.index if entry.kind == "iframe"],
-        "damaged_frames": sorted(stream.damaged),
-        "note": stream.note,
-    }
-
-
 @cli.command()
 @click.argument("stream_path", metavar="STREAM")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object, for scripts.")
@@ -380,7 +334,7 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
     with open_stream(stream_path, device="cpu") as stream:
         if check:
             stream.check()
-        facts = describe(stream)
+        facts = stream.describe()
     if as_json:
         click.echo(json.dumps(facts, indent=2))
         return

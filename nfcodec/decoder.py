@@ -15,16 +15,25 @@ back as their records arrive.
 from __future__ import annotations
 
 import io
+import math
 import os
 from fractions import Fraction
-from typing import BinaryIO, Iterator
+from typing import Any, BinaryIO, Callable, Iterator
 
 import av
 import numpy as np
 import torch
 
-from .errors import CorruptRecordError, FrameNotFoundError, MediaError, MissingFileError, NonFiniteWeightsError, SettingsError
-from .field import LoRA, NeuralField, frame_extent, merge, resolve_device
+from .errors import (
+    CorruptRecordError,
+    FrameNotFoundError,
+    MediaError,
+    MissingFileError,
+    NfcodecError,
+    NonFiniteWeightsError,
+    SettingsError,
+)
+from .field import NeuralField, frame_extent, rebuild, resolve_device
 from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader
 from .media import to_video_frame
 
@@ -176,8 +185,7 @@ class Stream:
     def _keyframe(self, k: int) -> list[torch.Tensor]:
         """Weights of I-frame k; the last one read is kept, as most frames need it again."""
         if self._keyframe_cache is None or self._keyframe_cache[0] != k:
-            record = self._reader.read_frame(k)
-            self._keyframe_cache = (k, [torch.from_numpy(w).to(self.device) for w in record.layers])
+            self._keyframe_cache = (k, rebuild(self._reader.read_frame(k), None, self.device))
         return self._keyframe_cache[1]
 
     def weights(self, k: int) -> list[torch.Tensor]:
@@ -205,13 +213,8 @@ class Stream:
                 pending.append(frame)
             for frame in reversed(pending[:-1]):
                 record = self._reader.read_frame(frame)
-                lora = LoRA(
-                    [torch.from_numpy(a).to(self.device) for a in record.lora_A],
-                    [torch.from_numpy(b).to(self.device) for b in record.lora_B],
-                    record.rank,
-                )
                 try:
-                    weights = merge(weights, lora, f"{self.name}: frame {frame}")
+                    weights = rebuild(record, weights, self.device, f"{self.name}: frame {frame}")
                 except NonFiniteWeightsError as exc:
                     self._reader.damage[frame] = str(exc)
                     raise CorruptRecordError(str(exc)) from None
@@ -248,11 +251,34 @@ class Stream:
     def __iter__(self) -> Iterator[np.ndarray]:
         return self.frames()
 
-    def frames(self, size: tuple[int, int] | None = None) -> Iterator[np.ndarray]:
-        """Every frame front to back, rendered at ``size``; a damaged frame raises
-        :class:`CorruptRecordError` (use :meth:`frame` per index to carry on past it)."""
+    def frames(
+        self,
+        size: tuple[int, int] | None = None,
+        *,
+        conceal: bool = False,
+        on_damage: Callable[[int, CorruptRecordError], None] | None = None,
+    ) -> Iterator[np.ndarray]:
+        """Every frame front to back, rendered at ``size``.
+
+        A damaged frame raises :class:`CorruptRecordError`, unless ``conceal``:
+        then the last good frame (black before any) stands in for it, as a
+        player shows it, and ``on_damage(k, error)`` hears of it. Whether frame
+        k's own record is bad or it only depends on a damaged frame,
+        :attr:`damaged` tells.
+        """
+        last = None
         for k in self.frame_numbers():
-            yield self.frame(k, size)
+            try:
+                last = self.frame(k, size)
+            except CorruptRecordError as exc:
+                if not conceal:
+                    raise
+                if on_damage is not None:
+                    on_damage(k, exc)
+                if last is None:
+                    width, height = self._size(size)
+                    last = np.zeros((height, width, 3), np.uint8)
+            yield last
 
     def frame_numbers(self) -> Iterator[int]:
         """0, 1, 2, ... for as long as the stream has frames; on a live stream,
@@ -270,6 +296,43 @@ class Stream:
         """Every frame front to back as ``av.VideoFrame``, for PyAV pipelines."""
         for k in self.frame_numbers():
             yield self.av_frame(k, size)
+
+    # -- statistics ------------------------------------------------------------
+
+    def describe(self) -> dict[str, Any]:
+        """What ``nfcodec info`` reports: header, frames, bytes per record kind,
+        bitrate, keyframes and damage, as plain JSON-ready values."""
+        header = self.header
+        records: dict[str, dict[str, int]] = {}
+        for entry in self.index:
+            kind = records.setdefault(entry.kind, {"count": 0, "bytes": 0})
+            kind["count"] += 1
+            kind["bytes"] += entry.size
+        arch = header.architecture
+        bitrate = self.size_bytes * 8 / self.duration if len(self) else math.nan
+        return {
+            "file": self.name,
+            "format_version": self.version,
+            "encoder": header.encoder,
+            "complete": self.complete,
+            "width": header.width,
+            "height": header.height,
+            "fps": f"{header.fps[0]}/{header.fps[1]}",
+            "frames": len(self),
+            "duration_s": round(self.duration, 6),
+            "mode": header.mode,
+            "rank": header.rank,
+            "coding": header.coding.to_body(),
+            "architecture": {**arch.to_body(), "parameters": arch.parameter_count()},
+            "bytes": self.size_bytes,
+            "records": records,
+            "overhead_bytes": self.size_bytes - sum(kind["bytes"] for kind in records.values()),
+            "bitrate_bps": round(bitrate, 1),
+            "bits_per_pixel": round(self.size_bytes * 8 / max(len(self) * header.width * header.height, 1), 4),
+            "keyframes": [entry.frame for entry in self.index if entry.kind == IFrame.type],
+            "damaged_frames": sorted(self.damaged),
+            "note": self.note,
+        }
 
     # -- lifetime ------------------------------------------------------------
 
@@ -289,3 +352,12 @@ def open(source: str | os.PathLike | BinaryIO, device: str = "auto", *, follow: 
     """Open an .nfv stream from a path or a binary file object (seekable or not);
     ``follow`` reads a file that an encoder is still writing (see :class:`Stream`)."""
     return Stream(source, device, follow=follow)
+
+
+def count_frames(path: str | os.PathLike) -> int:
+    """How many complete frames the stream file at ``path`` holds (0 when none, or unreadable)."""
+    try:
+        with Stream(path, device="cpu") as stream:
+            return len(stream)
+    except NfcodecError:
+        return 0

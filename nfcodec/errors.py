@@ -51,7 +51,12 @@ class MediaError(NfcodecError, OSError):
 
 
 class SettingsError(NfcodecError, ValueError):
-    """An option or setting is out of range or inconsistent."""
+    """An option or setting is out of range or inconsistent; ``setting`` names
+    it when it is one of :class:`~nfcodec.encoder.EncodeSettings`' fields."""
+
+    def __init__(self, message: str, setting: str | None = None) -> None:
+        super().__init__(message)
+        self.setting = setting
 
 
 class NonFiniteWeightsError(NfcodecError, ArithmeticError):

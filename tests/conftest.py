@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nfcodec.encoder import PRESETS, Encoder, with_steps
+from dataclasses import replace
+
+from nfcodec.encoder import EncodeSettings, Encoder
 from nfcodec.media import read_frames
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
@@ -16,16 +18,15 @@ BBB_CALM = SAMPLES / "bbb_calm_128x72.mp4"
 BBB_ACTION = SAMPLES / "bbb_action_128x72.mp4"
 
 #: A network and schedule small enough for tests that check behaviour, not quality.
-TINY = with_steps(PRESETS["draft"], iframe_steps=60, pframe_steps=8)
+TINY = EncodeSettings(preset="draft", rank=4, iframe_steps=60, pframe_steps=8)
 
 
-def encode_frames(path: Path, frames: list[np.ndarray], mode: str = "sequential", rank: int = 4, seed: int = 0,
-                  preset=TINY) -> list:
-    """Encode ``frames`` into ``path`` with the Python API; return the frame reports."""
+def encode_frames(path: Path, frames: list[np.ndarray], settings: EncodeSettings = TINY, **changes) -> list:
+    """Encode ``frames`` into ``path`` with the Python API under ``settings`` with
+    ``changes`` (e.g. ``mode="independent"``); return the frame reports."""
     h, w = frames[0].shape[:2]
     with open(path, "wb") as file:
-        encoder = Encoder(file, width=w, height=h, fps=(24, 1), preset=preset, mode=mode, rank=rank, seed=seed,
-                          device="cpu")
+        encoder = Encoder(file, replace(settings, **changes), width=w, height=h, fps=(24, 1), device="cpu")
         reports = [encoder.encode(f) for f in frames]
         encoder.close()
     return reports

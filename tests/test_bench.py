@@ -11,6 +11,7 @@ from click.testing import CliRunner
 
 from nfcodec.bench.rd import Point, bd_rate, parse_setting
 from nfcodec.cli import cli
+from nfcodec.encoder import EncodeSettings
 from nfcodec.errors import SettingsError
 
 from .conftest import SYNTHETIC
@@ -31,8 +32,11 @@ def test_bd_rate_of_a_curve_at_half_the_bytes_is_minus_50_percent():
 
 
 def test_settings_parse_and_refuse_nonsense():
-    assert parse_setting("int6:r8:k10:p30") == ("int6:r8:k10:p30", {"quant": "int6", "rank": 8, "keyint": 10,
-                                                                     "target_psnr": 30.0})
+    codec = parse_setting("int6:r8:k10:p30", "draft")
+    assert codec.setting == "int6:r8:k10:p30"
+    assert codec.settings == EncodeSettings(preset="draft", quant="int6", rank=8, keyint=10, target_psnr=30.0)
+    with pytest.raises(SettingsError, match="rank must be"):
+        parse_setting("int6:r0")
     with pytest.raises(SettingsError, match="QUANT"):
         parse_setting("int6:x3")
 

@@ -18,6 +18,9 @@ from nfcodec.cli import cli
 
 from .conftest import SYNTHETIC
 
+#: The checkout whose nfcodec the subprocesses run, wherever pytest was started.
+ROOT = Path(__file__).resolve().parent.parent
+
 FAST = ["--preset", "draft", "--iframe-steps", "40", "--pframe-steps", "5", "--size", "32x24", "--frames", "4"]
 
 
@@ -99,7 +102,7 @@ def test_play_on_a_terminal_without_a_window_says_so(encoded):
     out, _ = encoded
     leader, follower = pty.openpty()
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    env["PYTHONPATH"] = os.getcwd()
+    env["PYTHONPATH"] = str(ROOT)
     proc = subprocess.run([sys.executable, "-m", "nfcodec", "play", str(out)], stdout=follower,
                           stderr=subprocess.PIPE, text=True, env=env, timeout=120)
     os.close(follower)
@@ -144,11 +147,22 @@ def test_unreadable_video_and_existing_output(tmp_path, encoded):
     assert out.read_bytes() == before
 
 
+def test_resume_on_a_finished_stream_says_so_and_succeeds(encoded):
+    out, _ = encoded
+    before = out.read_bytes()
+    result = run("encode", SYNTHETIC, "-o", out, "--rank", "4", *FAST, "--resume")
+    assert result.exit_code == 0, result.output
+    assert "already finished (4 frames" in result.output and "nothing to resume" in result.output
+    result = run("encode", SYNTHETIC, "-o", out, "--rank", "8", *FAST, "--resume")
+    assert result.exit_code == 2 and "finished stream with other settings (rank is 4, asked for 8)" in result.output
+    assert out.read_bytes() == before
+
+
 def test_console_script_errors_without_traceback(tmp_path):
     bad = tmp_path / "bad.nfv"
     bad.write_bytes(b"\x89NFV\r\n\x1a\n\x01\x00\x00\x00NFRC\xff\xff\xff\x7f\x00\x00\x00\x00")
     proc = subprocess.run([sys.executable, "-m", "nfcodec", "info", str(bad)], capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": os.getcwd()})
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert proc.returncode == 1
     assert proc.stderr.startswith("nfcodec: error: ") and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -178,7 +192,7 @@ def test_interrupted_encode_keeps_finished_frames(tmp_path):
     args = [sys.executable, "-m", "nfcodec", "encode", str(SYNTHETIC), "-o", str(out), "--size", "128x96",
             "--iframe-steps", "20", "-q"]
     # a shell without job control starts background jobs with SIGINT ignored; give the child Python's default
-    proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()},
+    proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.default_int_handler))
     part = Path(f"{out}.part")
     try:
@@ -205,7 +219,7 @@ SLOW_ENCODE = ["--preset", "draft", "--size", "96x72", "--iframe-steps", "100", 
 
 def nfcodec_process(*args: str, **kwargs) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "nfcodec", *map(str, args)],
-                            env={**os.environ, "PYTHONPATH": os.getcwd()}, **kwargs)
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, **kwargs)
 
 
 def test_killed_encode_resumes_to_the_same_stream(tmp_path):
@@ -239,7 +253,7 @@ def test_play_reads_a_stream_from_stdin(encoded, tmp_path):
     out = tmp_path / "piped.y4m"
     with open(encoded, "rb") as stdin:
         proc = subprocess.run([sys.executable, "-m", "nfcodec", "play", "-", "-o", str(out)], stdin=stdin,
-                              capture_output=True, env={**os.environ, "PYTHONPATH": os.getcwd()}, timeout=120)
+                              capture_output=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
     assert proc.returncode == 0, proc.stderr
     with nfcodec.open(encoded) as stream:
         expected = len(stream)

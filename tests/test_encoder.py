@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 import nfcodec
-from nfcodec.encoder import PRESETS, QUANT_MODES, Encoder, encode_file, partial_path, psnr, with_steps
+from nfcodec.encoder import PRESETS, QUANT_MODES, EncodeSettings, Encoder, Schedule, encode_file, partial_path, psnr, with_steps
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
@@ -58,7 +59,7 @@ def test_encoder_reports_the_psnr_the_decoder_gives(tmp_path, synthetic_frames):
 def test_each_frame_is_on_disk_when_encoded(tmp_path, synthetic_frames):
     path = tmp_path / "live.nfv"
     with open(path, "wb") as file:
-        encoder = Encoder(file, width=32, height=24, fps=(24, 1), preset=TINY, rank=4, device="cpu")
+        encoder = Encoder(file, TINY, width=32, height=24, fps=(24, 1), device="cpu")
         for k, image in enumerate(synthetic_frames[:3]):
             encoder.encode(image)
             with nfcodec.open(path) as partial:
@@ -71,15 +72,55 @@ def test_each_frame_is_on_disk_when_encoded(tmp_path, synthetic_frames):
 
 def test_encoder_rejects_frames_of_the_wrong_size(tmp_path, synthetic_frames):
     with open(tmp_path / "x.nfv", "wb") as file:
-        encoder = Encoder(file, width=16, height=16, fps=(24, 1), preset=TINY, device="cpu")
+        encoder = Encoder(file, TINY, width=16, height=16, fps=(24, 1), device="cpu")
         with pytest.raises(SettingsError, match="expected a \\(16, 16, 3\\) uint8 image"):
             encoder.encode(synthetic_frames[0])
 
 
-@pytest.mark.parametrize("kwargs", [{"mode": "bidirectional"}, {"rank": 0}, {"device": "tpu"}])
-def test_encoder_rejects_bad_settings(tmp_path, kwargs):
-    with open(tmp_path / "x.nfv", "wb") as file, pytest.raises(SettingsError):
-        Encoder(file, width=16, height=16, fps=(24, 1), preset=TINY, **kwargs)
+@pytest.mark.parametrize("kwargs, message", [
+    ({"mode": "bidirectional"}, "mode must be one of"), ({"rank": 0}, "rank must be an integer in \\[1, 4096\\]"),
+    ({"rank": True}, "rank must be"), ({"keyint": 0}, "keyint must be an integer at least 1"),
+    ({"quant": "int3"}, "quant must be one of"), ({"target_psnr": float("nan")}, "target_psnr must be"),
+    ({"target_psnr": 101}, "target_psnr must be"), ({"seed": -1}, "seed must be"), ({"preset": "huge"}, "preset must be"),
+    ({"iframe_steps": 0}, "iframe_steps must be"),
+])
+def test_settings_are_validated_once_when_made(kwargs, message):
+    with pytest.raises(SettingsError, match=message):
+        EncodeSettings(**kwargs)
+
+
+def test_the_encoder_refuses_an_unknown_device(tmp_path):
+    with open(tmp_path / "x.nfv", "wb") as file, pytest.raises(SettingsError, match="device must be one of"):
+        Encoder(file, TINY, width=16, height=16, fps=(24, 1), device="tpu")
+
+
+def test_settings_travel_through_the_header_and_back():
+    for settings in (TINY, EncodeSettings(), EncodeSettings(preset="paper", mode="independent", rank=3, quant="float16",
+                                                            keyint=5, target_psnr=31.5, seed=9, pframe_steps=7)):
+        header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
+        assert EncodeSettings.from_header(header) == settings
+        assert "quant" not in header.settings and header.coding == settings.coding  # stored once, as the coding
+    assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
+
+
+def test_a_step_budget_equal_to_the_presets_is_no_override():
+    same = EncodeSettings(iframe_steps=PRESETS["default"].iframe.max_steps)
+    assert same == EncodeSettings() and same.iframe_steps is None
+
+
+def test_the_group_rule():
+    assert [EncodeSettings(keyint=3).starts_group(k) for k in range(7)] == [True, False, False, True, False, False, True]
+    assert [EncodeSettings().starts_group(k) for k in range(3)] == [True, False, False]
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"patience": 0}, "patience must be at least 1"), ({"lr": 0.0}, "lr must be a positive"),
+    ({"min_steps": 20}, "min_steps must be in"), ({"final_lr": 2.0}, "final_lr must be"),
+    ({"batch_size": 0}, "batch_size must be"), ({"large": Schedule(lr=1.0, max_steps=3)}, "needs a batch_size"),
+])
+def test_schedules_are_validated(changes, message):
+    with pytest.raises(SettingsError, match=message):
+        Schedule(**{"lr": 1e-2, "max_steps": 10, **changes})
 
 
 def test_with_steps_replaces_budgets():
@@ -90,17 +131,11 @@ def test_with_steps_replaces_budgets():
         with_steps(preset, iframe_steps=0)
 
 
-def test_paper_preset_is_the_papers_video_network():
-    arch = PRESETS["paper"].architecture
-    assert (arch.hidden_width, arch.hidden_layers, arch.frequencies) == (256, 6, 10)
-    assert PRESETS["paper"].pframe.lr == 5e-3 and PRESETS["paper"].iframe.lr == 1e-4
-
-
 def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path):
     """The README's claim on a shorter run: 4 frames of the calm BBB sample, rank 16."""
     frames = list(read_frames(str(BBB_CALM), count=4))
     path = tmp_path / "bbb.nfv"
-    encode_frames(path, frames, rank=16, preset=PRESETS["default"])
+    encode_frames(path, frames, EncodeSettings(rank=16))
     with nfcodec.open(path) as stream:
         scores = [psnr(decoded, source) for decoded, source in zip(stream, frames)]
     assert len(scores) == 4
@@ -119,7 +154,7 @@ def test_interrupt_right_after_a_frame_is_written_keeps_it(tmp_path, monkeypatch
     monkeypatch.setattr(Encoder, "encode", encode_then_interrupt)
     out = tmp_path / "cut.nfv"
     with pytest.raises(KeyboardInterrupt):
-        encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), device="cpu")
+        encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), device="cpu")
     assert not out.exists()
     with nfcodec.open(partial_path(str(out))) as stream:
         assert len(stream) == 1
@@ -128,7 +163,7 @@ def test_interrupt_right_after_a_frame_is_written_keeps_it(tmp_path, monkeypatch
 def test_failure_before_any_frame_leaves_no_file(tmp_path):
     out = tmp_path / "none.nfv"
     with pytest.raises(nfcodec.MediaError, match="no frames"):
-        encode_file(str(SYNTHETIC), str(out), preset=TINY, start=1000, device="cpu")
+        encode_file(str(SYNTHETIC), str(out), TINY, start=1000, device="cpu")
     assert not out.exists() and not os.path.exists(partial_path(str(out)))
 
 
@@ -146,22 +181,25 @@ def interrupt_after(monkeypatch, frames: int) -> None:
 
 @pytest.mark.parametrize("mode,keyint", [("sequential", None), ("sequential", 2), ("independent", 2)])
 def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch, mode, keyint):
-    settings = dict(preset=TINY, size=(32, 24), frames=5, mode=mode, keyint=keyint, seed=3, device="cpu")
+    settings = replace(TINY, mode=mode, keyint=keyint, seed=3)
+    options = dict(size=(32, 24), frames=5, device="cpu")
     whole = tmp_path / "whole" / "clip.nfv"
     whole.parent.mkdir()
-    encode_file(str(SYNTHETIC), str(whole), **settings)
+    encode_file(str(SYNTHETIC), str(whole), settings, **options)
     out = tmp_path / "clip.nfv"
     with monkeypatch.context() as patch:
         interrupt_after(patch, 3)
         with pytest.raises(KeyboardInterrupt):
-            encode_file(str(SYNTHETIC), str(out), **settings)
+            encode_file(str(SYNTHETIC), str(out), settings, **options)
     part = partial_path(str(out))
     with open(part, "ab") as file:  # the encoder died while writing the next record
         file.write(b"NFRC\x00\x10\x00\x00")
-    summary = encode_file(str(SYNTHETIC), str(out), resume=True, **settings)
+    summary = encode_file(str(SYNTHETIC), str(out), settings, resume=True, **options)
     assert summary.resumed_at == 3 and summary.frames == 5 and len(summary.psnr) == 2
     assert out.read_bytes() == whole.read_bytes()
     assert not os.path.exists(part)
+    again = encode_file(str(SYNTHETIC), str(out), settings, resume=True, **options)  # finished: nothing to do
+    assert again.already_finished and again.frames == 5 and out.read_bytes() == whole.read_bytes()
 
 
 def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, monkeypatch):
@@ -169,41 +207,43 @@ def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, mo
     with monkeypatch.context() as patch:
         interrupt_after(patch, 2)
         with pytest.raises(KeyboardInterrupt):
-            encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), rank=4, device="cpu")
+            encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), device="cpu")
     with pytest.raises(nfcodec.SettingsError, match="rank is 4, asked for 8"):
-        encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), rank=8, resume=True, device="cpu")
+        encode_file(str(SYNTHETIC), str(out), replace(TINY, rank=8), size=(32, 24), resume=True, device="cpu")
+    with pytest.raises(nfcodec.SettingsError, match="width is 32, asked for 16"):
+        encode_file(str(SYNTHETIC), str(out), TINY, size=(16, 12), resume=True, device="cpu")
     with pytest.raises(nfcodec.OutputExistsError, match="--resume"):
-        encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), rank=4, device="cpu")
+        encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), device="cpu")
     with nfcodec.open(partial_path(str(out))) as stream:
         assert len(stream) == 2
 
 
 def test_a_forced_encode_leaves_the_finished_stream_until_it_finishes(tmp_path, monkeypatch):
     out = tmp_path / "clip.nfv"
-    encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), frames=3, device="cpu")
+    encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), frames=3, device="cpu")
     finished = out.read_bytes()
     with pytest.raises(nfcodec.OutputExistsError):
-        encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(32, 24), frames=3, resume=True, device="cpu")
+        encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), frames=3, device="cpu")
+    with pytest.raises(nfcodec.SettingsError, match="is a finished stream with other settings"):
+        encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), frames=2, resume=True, device="cpu")
     with monkeypatch.context() as patch:
         interrupt_after(patch, 1)
         with pytest.raises(KeyboardInterrupt):
-            encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(16, 12), overwrite=True, device="cpu")
+            encode_file(str(SYNTHETIC), str(out), TINY, size=(16, 12), overwrite=True, device="cpu")
     assert out.read_bytes() == finished
-    encode_file(str(SYNTHETIC), str(out), preset=TINY, size=(16, 12), frames=2, overwrite=True, device="cpu")
+    encode_file(str(SYNTHETIC), str(out), TINY, size=(16, 12), frames=2, overwrite=True, device="cpu")
     with nfcodec.open(out) as stream:
         assert (stream.width, len(stream)) == (16, 2)
 
 
 def test_random_batches_train_and_are_seeded(synthetic_frames):
-    from dataclasses import replace
-
     from nfcodec.encoder import fit_base, frame_generator
     from nfcodec.field import frame_extent, grid_features, mlp
 
-    arch = TINY.architecture
+    arch = TINY.fits.architecture
     features = grid_features(32, 24, frame_extent(32, 24), arch.frequencies, torch.device("cpu"))
     target = torch.from_numpy(synthetic_frames[0]).reshape(-1, 3).float() / 255
-    schedule = replace(TINY.iframe, max_steps=60, min_steps=60, batch_size=64)
+    schedule = replace(TINY.fits.iframe, max_steps=60, min_steps=60, batch_size=64)
     first, steps = fit_base(features, target, arch, schedule, frame_generator(0, 0))
     again, _ = fit_base(features, target, arch, schedule, frame_generator(0, 0))
     untrained, _ = fit_base(features, target, arch, replace(schedule, max_steps=1, min_steps=1), frame_generator(0, 0))
@@ -213,10 +253,9 @@ def test_random_batches_train_and_are_seeded(synthetic_frames):
 
 
 def test_paper_preset_encodes(tmp_path, synthetic_frames):
-    preset = with_steps(PRESETS["paper"], iframe_steps=3, pframe_steps=3)
     frames = [f[:12, :16].copy() for f in synthetic_frames[:2]]
     path = tmp_path / "paper.nfv"
-    encode_frames(path, frames, rank=16, preset=preset)
+    encode_frames(path, frames, EncodeSettings(preset="paper", iframe_steps=3, pframe_steps=3))
     with nfcodec.open(path) as stream:
         assert stream.header.architecture.hidden_width == 256 and len(stream) == 2
         assert stream[1].shape == (12, 16, 3)
@@ -238,7 +277,7 @@ def test_quantised_streams_decode_to_the_networks_the_encoder_trained_against(tm
     path = tmp_path / f"{quant}.nfv"
     h, w = synthetic_frames[0].shape[:2]
     with open(path, "wb") as file:
-        encoder = Encoder(file, width=w, height=h, fps=(24, 1), preset=TINY, rank=4, quant=quant, device="cpu")
+        encoder = Encoder(file, replace(TINY, quant=quant), width=w, height=h, fps=(24, 1), device="cpu")
         reports = [encoder.encode(f) for f in synthetic_frames[:4]]
         encoder.close()
     with nfcodec.open(path, device="cpu") as stream:
@@ -254,7 +293,7 @@ def test_quantisation_keeps_quality_and_shrinks_the_stream(tmp_path, synthetic_f
         path = tmp_path / f"{quant}.nfv"
         h, w = synthetic_frames[0].shape[:2]
         with open(path, "wb") as file:
-            encoder = Encoder(file, width=w, height=h, fps=(24, 1), preset=TINY, rank=4, quant=quant, device="cpu")
+            encoder = Encoder(file, replace(TINY, quant=quant), width=w, height=h, fps=(24, 1), device="cpu")
             scores[quant] = np.mean([encoder.encode(f).psnr for f in synthetic_frames])
             encoder.close()
         sizes[quant] = path.stat().st_size
@@ -268,15 +307,15 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     calm = list(read_frames(str(BBB_CALM), (64, 36), 0, 4))
     action = list(read_frames(str(SAMPLES / "bbb_action_128x72.mp4"), (64, 36), 0, 1))
     frames = [calm[0], calm[1], calm[1], calm[2], calm[3], action[0]]  # a still frame, then a scene cut
-    preset = with_steps(PRESETS["draft"], 600, 200)
+    settings = EncodeSettings(preset="draft", rank=8, target_psnr=26.0, iframe_steps=600, pframe_steps=200)
     buffer = io.BytesIO()
     # the I-frame reaches 25.9 dB: every P-frame must train on top of it to reach the target
-    encoder = Encoder(buffer, width=64, height=36, fps=(25, 1), preset=preset, rank=8, target_psnr=26.0, device="cpu")
+    encoder = Encoder(buffer, settings, width=64, height=36, fps=(25, 1), device="cpu")
     reports = [encoder.encode(f) for f in frames]
     encoder.close()
     assert [r.kind for r in reports] == ["iframe"] + ["pframe"] * 4 + ["iframe"]
     assert all(r.psnr >= 26.0 for r in reports[1:5]), [r.psnr for r in reports]
-    assert 0 < reports[1].steps < preset.pframe.max_steps  # stopped once the target was reached
+    assert 0 < reports[1].steps < settings.fits.pframe.max_steps  # stopped once the target was reached
     assert reports[2].rank == 0 and reports[2].bytes < 100 and reports[2].steps == 0  # the still frame is free
     assert reports[1].bytes > 10 * reports[2].bytes
     buffer.seek(0)

@@ -104,12 +104,17 @@ def test_merge_refuses_non_finite_results():
         merge(weights, lora, "frame 3")
 
 
-def test_render_size_and_range():
-    field = NeuralField(ARCH, _weights())
+def test_render_clamps_to_0_255_and_rounds_half_to_even():
+    weights = _weights()
+    weights[-1] = torch.zeros_like(weights[-1])
+    weights[-1][:, -1] = torch.tensor([1.7, -0.4, 0.5])  # the output biases: above, below and inside [0, 1]
+    field = NeuralField(ARCH, weights)
     image = field.render(7, 5)
     assert image.shape == (5, 7, 3) and image.dtype.name == "uint8"
-    colours = field.query(torch.tensor([[0.0, 0.0]]))
-    assert colours.shape == (1, 3)
+    assert (image[..., 0] == 255).all() and (image[..., 1] == 0).all()
+    assert (image[..., 2] == 128).all()  # 0.5 * 255 = 127.5 rounds half to even
+    colours = field.query(torch.tensor([[0.0, 0.0], [0.3, -0.2]]))
+    assert torch.allclose(colours, torch.tensor([[1.7, -0.4, 0.5]] * 2))  # query does not clamp
 
 
 def test_large_renderings_encode_tile_by_tile_to_the_same_pixels(monkeypatch):

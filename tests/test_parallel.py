@@ -1,29 +1,39 @@
-"""Parallel encoding: --jobs N and the Ray backend write the serial encode's bytes."""
+"""Parallel encoding and thread counts: --jobs N, the Ray backend and any thread count write the serial bytes."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
 import pytest
+import torch
 from click.testing import CliRunner
 
 from nfcodec.cli import cli
-from nfcodec.encoder import encode_file
+from nfcodec.encoder import PRESETS, Encoder, encode_file
 from nfcodec.errors import SettingsError
+from nfcodec.field import fit_threads, frame_extent, grid_features, init_weights, mlp
+from nfcodec.media import read_frames
 
-from .conftest import SYNTHETIC, TINY
+from .conftest import BBB_CALM, SYNTHETIC, TINY
 
-SETTINGS = dict(preset=TINY, size=(32, 24), frames=7, seed=5, device="cpu")
+OPTIONS = dict(size=(32, 24), frames=7, device="cpu")
 
 
-def encode(path, **options) -> bytes:
-    encode_file(str(SYNTHETIC), str(path), **SETTINGS, **options)
+def encode(path: Path, jobs: int = 1, backend: str = "process", resume: bool = False, **changes) -> bytes:
+    encode_file(str(SYNTHETIC), str(path), replace(TINY, seed=5, **changes), jobs=jobs, backend=backend,
+                resume=resume, **OPTIONS)
     return path.read_bytes()
 
 
-@pytest.mark.parametrize("options", [dict(mode="sequential", keyint=3), dict(mode="independent"),
+@pytest.mark.parametrize("changes", [dict(mode="sequential", keyint=3), dict(mode="independent"),
                                      dict(mode="sequential", keyint=2, target_psnr=30.0)])
-def test_jobs_write_the_serial_bytes(tmp_path, options):
-    serial = encode(tmp_path / "serial.nfv", **options)
-    assert encode(tmp_path / "jobs.nfv", jobs=2, **options) == serial
+def test_jobs_write_the_serial_bytes(tmp_path, changes):
+    serial = encode(tmp_path / "serial.nfv", **changes)
+    assert encode(tmp_path / "jobs.nfv", jobs=2, **changes) == serial
 
 
 def test_the_ray_backend_writes_the_serial_bytes(tmp_path):
@@ -38,10 +48,8 @@ def test_the_ray_backend_writes_the_serial_bytes(tmp_path):
 
 
 def test_resumed_parallel_encode_finishes_the_group_then_splits(tmp_path, monkeypatch):
-    from nfcodec.encoder import Encoder
-
-    serial = encode(tmp_path / "serial" / "clip.nfv" if (tmp_path / "serial").mkdir() is None else None,
-                    mode="sequential", keyint=3)
+    (tmp_path / "serial").mkdir()
+    serial = encode(tmp_path / "serial" / "clip.nfv", mode="sequential", keyint=3)
     original = Encoder.encode
 
     def stop_after_four(self, image):
@@ -63,3 +71,62 @@ def test_work_that_does_not_split_is_refused(tmp_path):
         encode(tmp_path / "x.nfv", mode="independent", target_psnr=30.0, jobs=2)
     result = CliRunner().invoke(cli, ["encode", str(SYNTHETIC), "-o", str(tmp_path / "y.nfv"), "--jobs", "2"])
     assert result.exit_code == 2 and "--keyint" in result.output
+
+
+def test_fits_run_on_the_machines_thread_count_whatever_the_caller_set(tmp_path, monkeypatch):
+    """The mechanism behind reproducible bytes: every fit sees fit_threads() threads."""
+    import nfcodec.encoder.fit as fit
+
+    seen = []
+    original = fit._mse
+
+    def spy(prediction, target):
+        seen.append(torch.get_num_threads())
+        return original(prediction, target)
+
+    monkeypatch.setattr(fit, "_mse", spy)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1 if fit_threads() > 1 else 2)
+    try:
+        encode(tmp_path / "x.nfv", mode="independent")
+        assert torch.get_num_threads() == (1 if fit_threads() > 1 else 2)  # the caller's count is restored
+    finally:
+        torch.set_num_threads(before)
+    assert seen and set(seen) == {fit_threads()}
+
+
+#: The default preset (no --preset) on frames of 128x96 pixels: a loss over 3 x 12 288 values, past PyTorch's
+#: 32 768-element grain, is summed in per-thread parts, so one thread and two can round it differently.
+BIG = ["--size", "128x96", "--frames", "4", "--mode", "independent", "--rank", "4", "--seed", "2",
+       "--iframe-steps", "12", "--pframe-steps", "6"]
+
+
+def _losses_with(threads: int) -> list[float]:
+    """The default network's loss on a 128x96 frame from 16 random starts, on ``threads`` threads."""
+    arch = PRESETS["default"].architecture
+    image = next(read_frames(str(BBB_CALM), (128, 96), 0, 1))
+    target = torch.from_numpy(image).reshape(-1, 3).float() / 255
+    features = grid_features(128, 96, frame_extent(128, 96), arch.frequencies, torch.device("cpu"))
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        starts = (init_weights(arch, torch.Generator().manual_seed(s), torch.device("cpu")) for s in range(16))
+        return [torch.mean((mlp(w, features) - target) ** 2).item() for w in starts]
+    finally:
+        torch.set_num_threads(before)
+
+
+def _cli_encode(out: Path, threads: int | None, *extra: str) -> bytes:
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
+    subprocess.run([sys.executable, "-m", "nfcodec", "encode", str(BBB_CALM), "-o", str(out), "-q", *BIG, *extra],
+                   env=env, check=True, capture_output=True, timeout=600)
+    return out.read_bytes()
+
+
+def test_the_default_preset_writes_the_same_bytes_at_any_thread_count_and_jobs(tmp_path):
+    assert _losses_with(1) != _losses_with(2), "the frames are too small for the threads to split the work"
+    default = _cli_encode(tmp_path / "default.nfv", None)
+    assert _cli_encode(tmp_path / "one.nfv", 1) == default
+    assert _cli_encode(tmp_path / "jobs.nfv", None, "--jobs", "2") == default

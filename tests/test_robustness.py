@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import nfcodec
-from nfcodec.encoder import Encoder, Preset, Schedule
+from nfcodec.encoder import PRESETS, EncodeSettings, Encoder, Preset, Schedule
 from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
 from nfcodec.format import Architecture, Header, IFrame, PFrame, StreamWriter
 from nfcodec.format.container import MIN_FRAME_RECORD, PREAMBLE, RECORD_HEAD
@@ -24,10 +24,13 @@ MICRO = Preset("micro", Architecture(frequencies=2, hidden_width=8, hidden_layer
                Schedule(lr=1e-2, max_steps=20), Schedule(lr=1e-2, max_steps=5), "tests only")
 
 
+PRESETS.setdefault(MICRO.name, MICRO)  # settings name their preset: the tests' one joins the table
+
+
 def encode_micro(frames: list[np.ndarray], mode: str = "sequential", keyint: int | None = 3) -> bytes:
     buffer = io.BytesIO()
-    encoder = Encoder(buffer, width=8, height=6, fps=(24, 1), preset=MICRO, mode=mode, rank=2, keyint=keyint,
-                      device="cpu")
+    settings = EncodeSettings(preset=MICRO.name, mode=mode, rank=2, keyint=keyint)
+    encoder = Encoder(buffer, settings, width=8, height=6, fps=(24, 1), device="cpu")
     for frame in frames:
         encoder.encode(frame)
     encoder.close()

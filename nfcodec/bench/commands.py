@@ -78,10 +78,10 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
 def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, steps: int, preset: str,
           skip_video: bool, json_path: str | None) -> None:
     """The paper's image-pair table (LoRA ranks, full fine-tuning, SVD of it) and its video drift figure."""
-    from ..encoder import PRESETS
-    from . import paper as paper_bench
-
     from dataclasses import replace
+
+    from ..encoder import PRESETS, EncodeSettings
+    from . import paper as paper_bench
 
     first, second = _ints(pair)
     pair_preset = replace(PRESETS[network], iframe=PRESETS["default"].iframe)
@@ -100,7 +100,7 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
     if not skip_video:
         click.echo(f"sequential video, {frames} frames of {os.path.basename(clip)} (the paper: 39.2 ± 1 dB at r=16 on 1080p footage)")
         for rank in _ints(video_ranks):
-            run = paper_bench.sequence(clip, frames, rank, PRESETS[preset])
+            run = paper_bench.sequence(clip, frames, EncodeSettings(preset=preset, rank=rank, quant="float32"))
             figures["video"].append(run)
             click.echo(f"  r={rank:<3} {run['frames']} frames: PSNR {run['mean']:.2f} ± {run['std']:.2f} dB, first 10 "
                        f"{run['first10']:.2f} dB, last 10 {run['last10']:.2f} dB (drift {run['last10'] - run['first10']:+.2f} dB), "
@@ -130,7 +130,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
 
     import torch
 
-    from ..encoder import PRESETS, with_steps
+    from ..encoder import PRESETS, EncodeSettings
     from ..field import resolve_device
     from ..media import read_frames
     from . import speed as speed_bench
@@ -147,10 +147,10 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     click.echo(f"{'preset':<8} {'decode fps':>10} {'render GFLOP/s':>15} {'of ceiling':>10}  "
                f"{'I-frame s (steps)':>18} {'I GFLOP/s':>9} {'P-frame s (steps)':>18} {'P GFLOP/s':>9} {'P PSNR':>7}")
     for preset_name in presets.split(","):
-        preset = PRESETS[preset_name]
-        fitted = with_steps(preset, capped_steps, capped_steps) if preset_name == "paper" else preset
-        dec = speed_bench.decoding(preset, clip_images, device)
-        enc = speed_bench.encoding(fitted, images, 16, device)
+        capped = capped_steps if preset_name == "paper" else None
+        settings = EncodeSettings(preset=preset_name, rank=16, iframe_steps=capped, pframe_steps=capped)
+        dec = speed_bench.decoding(preset_name, clip_images, device)
+        enc = speed_bench.encoding(settings, images, device)
         figures["presets"][preset_name] = {"decode": dec, "encode": enc, "capped": preset_name == "paper"}
         cap = "*" if preset_name == "paper" else " "
         click.echo(f"{preset_name:<8} {dec['fps']:>10.1f} {dec['gflops']:>15.1f} {dec['gflops'] / ceiling:>9.0%}  "
@@ -160,7 +160,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     if "paper" in presets.split(","):
         click.echo(f"  * paper preset fits capped at {capped_steps} steps: its per-step rate, not its quality")
     long_images = list(read_frames(long_clip, None, 0, 100))
-    seek = speed_bench.seeking(PRESETS["default"], long_images, device)
+    seek = speed_bench.seeking("default", long_images, device)
     figures["seek"] = seek
     click.echo(f"seek to frame {seek['frames'] - 1} of a {seek['frames']}-frame sequential stream (default preset), "
                f"fresh open: {seek['seek_last_s'] * 1000:.1f} ms; rendering one frame: {seek['render_one_s'] * 1000:.1f} ms "

@@ -90,19 +90,16 @@ def image_pair(clip: str, first: int, second: int, preset: Preset, steps: int = 
     return rows, base_psnr
 
 
-def sequence(clip: str, frames: int, rank: int, preset: Preset, quant: str = "float32", seed: int = 0,
-             device: str = "auto") -> dict:
-    """A sequential encode of ``frames`` frames at a fixed rank: per-frame PSNR and drift."""
+def sequence(clip: str, frames: int, settings: EncodeSettings, device: str = "auto") -> dict:
+    """A sequential encode of ``frames`` frames under ``settings`` (a fixed rank): per-frame PSNR and drift."""
     images = list(read_frames(clip, None, 0, frames))
     height, width = images[0].shape[:2]
     began = time.perf_counter()
-    encoder = Encoder(io.BytesIO(), width=width, height=height, fps=(25, 1), preset=preset, rank=rank, quant=quant,
-                      seed=seed, device=device)
+    encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device=device)
     scores = [encoder.encode(image).psnr for image in images]
     return {
-        "rank": rank, "frames": len(scores), "psnr": [round(s, 3) for s in scores],
+        "rank": settings.rank, "frames": len(scores), "psnr": [round(s, 3) for s in scores],
         "mean": float(np.mean(scores)), "std": float(np.std(scores)),
         "first10": float(np.mean(scores[:10])), "last10": float(np.mean(scores[-10:])),
         "bytes": encoder.bytes_written, "seconds": time.perf_counter() - began,
     }
-

@@ -1,11 +1,11 @@
 """Rate-distortion: bytes per frame and PSNR of nfcodec settings against libx264 and libx265.
 
 Every codec sees the same frames: the clip decoded by FFmpeg and resized with
-area averaging to one size. PSNR is RGB, of each decoded frame against those
-source frames. x264 and x265 run through PyAV at several CRF values (preset
-medium, 4:2:0, their usual use); their bytes are the coded packets plus the
-codec's extradata. nfcodec's bytes are the whole stream, header and index
-included. BD-rate (Bjøntegaard) compares the curves over the PSNR range they share.
+area averaging to one size. Each is a :class:`Codec` (:class:`Nfcodec`,
+:class:`X26x` for libx264 and libx265 through PyAV at several CRF values,
+preset medium, 4:2:0, their usual use) and is measured by one function,
+:func:`measure`: bytes are everything the codec wrote, and PSNR is RGB, of
+each decoded frame against those source frames. BD-rate (Bjøntegaard) compares the curves over the PSNR range they share.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from fractions import Fraction
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Protocol
 
 import av
 import numpy as np
 
 from ..decoder import open as open_stream
-from ..encoder import PRESETS, Encoder, psnr
+from ..encoder import EncodeSettings, Encoder, psnr
 from ..errors import MediaError, SettingsError
 from ..media import fit_size, probe, read_frames
 
@@ -62,56 +62,93 @@ def source_frames(clip: str, size: tuple[int | None, int | None], start: int, fr
     return images, info.fps
 
 
-def nfcodec_point(images: list[np.ndarray], fps: Fraction, setting: str, preset: str = "default",
-                  seed: int = 0, **options) -> Point:
-    """Encode ``images`` with nfcodec (``options`` as for :class:`Encoder`) and measure the decoded stream."""
-    height, width = images[0].shape[:2]
-    buffer = io.BytesIO()
-    began = time.perf_counter()
-    encoder = Encoder(buffer, width=width, height=height, fps=(fps.numerator, fps.denominator),
-                      preset=PRESETS[preset], seed=seed, **options)
-    for image in images:
-        encoder.encode(image)
-    encoder.close()
-    seconds = time.perf_counter() - began
-    buffer.seek(0)
-    with open_stream(buffer) as stream:
-        scores = [psnr(decoded, image) for decoded, image in zip(stream, images)]
-    return Point("nfcodec", setting, len(images), len(buffer.getvalue()), float(np.mean(scores)), float(np.min(scores)),
-                 seconds)
+@dataclass(frozen=True)
+class Encoded:
+    """What a codec made of the frames: every byte it wrote, the frames it
+    decodes back (RGB, at the source size) and the seconds the encode took."""
+
+    size: int
+    decoded: list[np.ndarray]
+    seconds: float
 
 
-def video_codec_point(images: list[np.ndarray], fps: Fraction, codec: str, crf: int) -> Point:
-    """Encode ``images`` with ``codec`` (libx264 / libx265) at ``crf`` and measure its decoded frames."""
-    if codec not in av.codecs_available:
-        raise MediaError(f"this FFmpeg build has no {codec} encoder")
-    height, width = images[0].shape[:2]
-    encoder = av.CodecContext.create(codec, "w")
-    encoder.width, encoder.height = width + width % 2, height + height % 2
-    encoder.pix_fmt = "yuv420p"
-    encoder.time_base = 1 / Fraction(fps)
-    encoder.framerate = Fraction(fps)
-    encoder.options = {"crf": str(crf), "preset": "medium", **({"x265-params": "log-level=error:info=0"} if codec == "libx265" else {})}
-    began = time.perf_counter()
-    packets = []
-    for k, image in enumerate(images):
-        padded = np.pad(image, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge")
-        frame = av.VideoFrame.from_ndarray(padded, format="rgb24").reformat(format="yuv420p")
-        frame.pts = k
-        packets.extend(encoder.encode(frame))
-    packets.extend(encoder.encode(None))
-    seconds = time.perf_counter() - began
-    size = sum(p.size for p in packets) + len(encoder.extradata or b"")
-    decoder = av.CodecContext.create(codec.removeprefix("lib").replace("x264", "h264").replace("x265", "hevc"), "r")
-    decoder.extradata = encoder.extradata
-    decoded = []
-    for packet in packets:
-        decoded.extend(decoder.decode(packet))
-    decoded.extend(decoder.decode(None))
-    scores = [psnr(f.to_ndarray(format="rgb24")[:height, :width], image) for f, image in zip(decoded, images)]
-    if len(scores) != len(images):
-        raise MediaError(f"{codec}: decoded {len(scores)} of {len(images)} frames")
-    return Point(codec, f"crf {crf}", len(images), size, float(np.mean(scores)), float(np.min(scores)), seconds)
+class Codec(Protocol):
+    """A codec at one setting, as the benchmarks measure it."""
+
+    name: str
+    setting: str
+
+    def encode(self, images: list[np.ndarray], fps: Fraction) -> Encoded:
+        """Encode ``images`` at ``fps``, then decode what was written."""
+        ...
+
+
+class Nfcodec:
+    """nfcodec under ``settings``; its bytes are the whole stream, header and index included."""
+
+    name = "nfcodec"
+
+    def __init__(self, settings: EncodeSettings, setting: str, device: str = "auto") -> None:
+        self.settings, self.setting, self.device = settings, setting, device
+
+    def encode(self, images: list[np.ndarray], fps: Fraction) -> Encoded:
+        height, width = images[0].shape[:2]
+        buffer = io.BytesIO()
+        began = time.perf_counter()
+        encoder = Encoder(buffer, self.settings, width=width, height=height, fps=(fps.numerator, fps.denominator),
+                          device=self.device)
+        for image in images:
+            encoder.encode(image)
+        encoder.close()
+        seconds = time.perf_counter() - began
+        buffer.seek(0)
+        with open_stream(buffer, device=self.device) as stream:
+            decoded = list(stream)
+        return Encoded(len(buffer.getvalue()), decoded, seconds)
+
+
+class X26x:
+    """libx264 or libx265 through PyAV at one CRF (preset medium, 4:2:0); its bytes
+    are the coded packets plus the codec's extradata."""
+
+    def __init__(self, name: str, crf: int) -> None:
+        if name not in av.codecs_available:
+            raise MediaError(f"this FFmpeg build has no {name} encoder")
+        self.name, self.crf, self.setting = name, crf, f"crf {crf}"
+
+    def encode(self, images: list[np.ndarray], fps: Fraction) -> Encoded:
+        height, width = images[0].shape[:2]
+        encoder = av.CodecContext.create(self.name, "w")
+        encoder.width, encoder.height = width + width % 2, height + height % 2
+        encoder.pix_fmt = "yuv420p"
+        encoder.time_base = 1 / Fraction(fps)
+        encoder.framerate = Fraction(fps)
+        quiet = {"x265-params": "log-level=error:info=0"} if self.name == "libx265" else {}
+        encoder.options = {"crf": str(self.crf), "preset": "medium", **quiet}
+        began = time.perf_counter()
+        packets = []
+        for k, image in enumerate(images):
+            padded = np.pad(image, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge")
+            frame = av.VideoFrame.from_ndarray(padded, format="rgb24").reformat(format="yuv420p")
+            frame.pts = k
+            packets.extend(encoder.encode(frame))
+        packets.extend(encoder.encode(None))
+        seconds = time.perf_counter() - began
+        decoder = av.CodecContext.create({"libx264": "h264", "libx265": "hevc"}[self.name], "r")
+        decoder.extradata = encoder.extradata
+        frames = [f for packet in [*packets, None] for f in decoder.decode(packet)]
+        decoded = [f.to_ndarray(format="rgb24")[:height, :width] for f in frames]
+        return Encoded(sum(p.size for p in packets) + len(encoder.extradata or b""), decoded, seconds)
+
+
+def measure(codec: Codec, images: list[np.ndarray], fps: Fraction) -> Point:
+    """Encode ``images`` with ``codec`` and score what it decodes, frame by frame, against them."""
+    encoded = codec.encode(images, fps)
+    if len(encoded.decoded) != len(images):
+        raise MediaError(f"{codec.name} {codec.setting}: decoded {len(encoded.decoded)} of {len(images)} frames")
+    scores = [psnr(decoded, image) for decoded, image in zip(encoded.decoded, images)]
+    return Point(codec.name, codec.setting, len(images), encoded.size, float(np.mean(scores)), float(np.min(scores)),
+                 encoded.seconds)
 
 
 def bd_rate(reference: list[Point], test: list[Point]) -> float:
@@ -148,25 +185,21 @@ def pareto(points: list[Point]) -> list[Point]:
     return front
 
 
-def parse_setting(text: str) -> tuple[str, dict]:
-    """``"int8:r16"``, ``"float16:r4:k10"`` or ``"int6:p30"``: quant mode, then rank (r),
-    keyframe interval (k) or target PSNR (p) in any order."""
+def parse_setting(text: str, preset: str = "default", device: str = "auto") -> Nfcodec:
+    """``"int8:r16"``, ``"float16:r4:k10"`` or ``"int6:p30"``: nfcodec with quant mode
+    QUANT, then rank (r), keyframe interval (k) or target PSNR (p) in any order."""
     parts = text.split(":")
     options: dict = {"quant": parts[0]}
+    names = {"r": ("rank", int), "k": ("keyint", int), "p": ("target_psnr", float)}
     for part in parts[1:]:
-        key, value = part[:1], part[1:]
+        name, kind = names.get(part[:1], (None, None))
         try:
-            if key == "r":
-                options["rank"] = int(value)
-            elif key == "k":
-                options["keyint"] = int(value)
-            elif key == "p":
-                options["target_psnr"] = float(value)
-            else:
+            if name is None:
                 raise ValueError
+            options[name] = kind(part[1:])
         except ValueError:
             raise SettingsError(f"setting {text!r}: expected QUANT[:rN][:kN][:pDB], e.g. int8:r16") from None
-    return text, options
+    return Nfcodec(EncodeSettings(preset=preset, **options), text, device)
 
 
 def run(clip: str, settings: Iterable[str], crfs: Iterable[int], size: tuple[int | None, int | None],
@@ -174,17 +207,13 @@ def run(clip: str, settings: Iterable[str], crfs: Iterable[int], size: tuple[int
         on_point: Callable[[Point], None] | None = None) -> list[Point]:
     """Measure every setting of nfcodec and every CRF of ``codecs`` on the same frames."""
     images, fps = source_frames(clip, size, start, frames)
+    contenders: list[Codec] = [parse_setting(text, preset) for text in settings]
+    contenders += [X26x(name, crf) for name in codecs for crf in crfs]
     points = []
-    for text in settings:
-        name, options = parse_setting(text)
-        points.append(nfcodec_point(images, fps, name, preset, **options))
+    for codec in contenders:
+        points.append(measure(codec, images, fps))
         if on_point:
             on_point(points[-1])
-    for codec in codecs:
-        for crf in crfs:
-            points.append(video_codec_point(images, fps, codec, crf))
-            if on_point:
-                on_point(points[-1])
     return points
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..decoder import open as open_stream
-from ..encoder import Encoder, Preset, fit_base, fit_lora, frame_generator, psnr, with_steps
+from ..encoder import PRESETS, EncodeSettings, Encoder, Preset, fit_base, fit_lora, frame_generator, psnr
 from ..field import LoRA, NeuralField, adapted_mlp, frame_extent, grid_features, init_lora, resolve_device
 from ..format import Architecture
 from ..media import read_frames
@@ -78,13 +78,13 @@ def pframe_step_flops(arch: Architecture, rank: int) -> float:
     return sum(4 * i * o + 6 * rank * (i + o) for i, o in layers) - 2 * first_in * first_out - 2 * rank * first_in
 
 
-def _quick_stream(preset: Preset, images: list[np.ndarray], device: str) -> io.BytesIO:
-    """A sequential rank-16 stream of ``images`` fitted with one step per frame:
+def _quick_stream(preset: str, images: list[np.ndarray], device: str) -> io.BytesIO:
+    """A sequential rank-16 stream of ``images`` (network of ``preset``) fitted with one step per frame:
     decoding and seeking cost the same whatever the quality."""
     height, width = images[0].shape[:2]
     buffer = io.BytesIO()
-    encoder = Encoder(buffer, width=width, height=height, fps=(25, 1), preset=with_steps(preset, 1, 1), rank=16,
-                      device=device)
+    encoder = Encoder(buffer, EncodeSettings(preset=preset, rank=16, iframe_steps=1, pframe_steps=1),
+                      width=width, height=height, fps=(25, 1), device=device)
     for image in images:
         encoder.encode(image)
     encoder.close()
@@ -97,7 +97,7 @@ def _reopen(buffer: io.BytesIO, device: str):
     return open_stream(buffer, device=device)
 
 
-def decoding(preset: Preset, images: list[np.ndarray], device: str, repeats: int = 5) -> dict:
+def decoding(preset: str, images: list[np.ndarray], device: str, repeats: int = 5) -> dict:
     """Time front-to-back decoding of a stream of ``images`` at native size: frames/s and GFLOP/s of rendering."""
     height, width = images[0].shape[:2]
     buffer = _quick_stream(preset, images, device)
@@ -111,16 +111,16 @@ def decoding(preset: Preset, images: list[np.ndarray], device: str, repeats: int
     decode_all()  # warm-up: grid features cached, allocator primed
     seconds = _median_seconds(decode_all, target, repeats)
     fps = len(images) / seconds
-    return {"frames": len(images), "fps": fps, "gflops": fps * width * height * render_flops(preset.architecture) / 1e9}
+    return {"frames": len(images), "fps": fps, "gflops": fps * width * height * render_flops(PRESETS[preset].architecture) / 1e9}
 
 
-def encoding(preset: Preset, images: list[np.ndarray], rank: int, device: str) -> dict:
-    """Encode ``images`` (an I-frame, then P-frames): seconds per frame kind and training GFLOP/s."""
+def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str) -> dict:
+    """Encode ``images`` (an I-frame, then P-frames) under ``settings``: seconds per frame kind and training GFLOP/s."""
     height, width = images[0].shape[:2]
-    encoder = Encoder(io.BytesIO(), width=width, height=height, fps=(25, 1), preset=preset, rank=rank, device=device)
+    encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device=device)
     reports = [encoder.encode(image) for image in images]
     pixels = width * height
-    arch = preset.architecture
+    arch, rank = settings.fits.architecture, settings.rank
     iframe, pframes = reports[0], reports[1:]
     p_seconds = sum(r.seconds for r in pframes)
     p_steps = sum(r.steps for r in pframes)
@@ -133,7 +133,7 @@ def encoding(preset: Preset, images: list[np.ndarray], rank: int, device: str) -
     }
 
 
-def seeking(preset: Preset, images: list[np.ndarray], device: str, repeats: int = 5) -> dict:
+def seeking(preset: str, images: list[np.ndarray], device: str, repeats: int = 5) -> dict:
     """Time to decode the last frame of a sequential stream of ``images`` from a
     fresh open, against rendering one frame whose weights are known."""
     height, width = images[0].shape[:2]

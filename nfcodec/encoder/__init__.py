@@ -1,14 +1,13 @@
 """The encoder: fits an I-frame network, then one LoRA per P-frame, and writes the stream.
 
-:mod:`.fit` holds the schedules, presets and fits and decides each frame;
-:mod:`.stream` writes streams (crash-safe, resumable); :mod:`.jobs` runs
-independent groups of pictures in parallel, locally or on Ray.
+:mod:`.settings` holds :class:`EncodeSettings`, the one value that decides an
+encode; :mod:`.fit` holds the schedules, presets and fits and decides each
+frame; :mod:`.stream` writes streams (crash-safe, resumable); :mod:`.jobs`
+runs independent groups of pictures in parallel, locally or on Ray.
 """
 
 from .fit import (
-    DEFAULT_QUANT,
     PRESETS,
-    QUANT_MODES,
     SCENE_CUT_DB,
     TARGET_MARGIN_DB,
     FrameFitter,
@@ -22,6 +21,7 @@ from .fit import (
     psnr,
     with_steps,
 )
+from .settings import DEFAULT_QUANT, QUANT_MODES, EncodeSettings
 from .stream import EncodeSummary, Encoder, encode_file, partial_path
 
 __all__ = [
@@ -30,6 +30,7 @@ __all__ = [
     "QUANT_MODES",
     "SCENE_CUT_DB",
     "TARGET_MARGIN_DB",
+    "EncodeSettings",
     "EncodeSummary",
     "Encoder",
     "FrameFitter",

@@ -9,9 +9,10 @@ stored records, so encoder and decoder never drift apart.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
@@ -25,11 +26,15 @@ from ..field import (
     grid_features,
     init_lora,
     init_weights,
-    merge,
     mlp,
+    rebuild,
+    reproducible_threads,
     truncate,
 )
-from ..format import Architecture, Coding, Header, IFrame, PFrame, as_stored
+from ..format import Architecture, Header, IFrame, PFrame, as_stored
+
+if TYPE_CHECKING:
+    from .settings import EncodeSettings
 
 FrameRecord = IFrame | PFrame
 
@@ -52,6 +57,27 @@ class Schedule:
     final_lr: float = 0.05
     batch_size: int | None = None
     large: "Schedule | None" = None
+
+    def __post_init__(self) -> None:
+        problems = []
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            problems.append(f"lr must be a positive number, got {self.lr!r}")
+        if not 1 <= self.max_steps:
+            problems.append(f"max_steps must be at least 1, got {self.max_steps!r}")
+        if not 0 <= self.min_steps <= self.max_steps:
+            problems.append(f"min_steps must be in [0, max_steps = {self.max_steps}], got {self.min_steps!r}")
+        if not 1 <= self.patience:
+            problems.append(f"patience must be at least 1 step, got {self.patience!r}")
+        if not (math.isfinite(self.tolerance) and self.tolerance >= 0):
+            problems.append(f"tolerance must be a number >= 0, got {self.tolerance!r}")
+        if not 0 <= self.final_lr <= 1:
+            problems.append(f"final_lr must be a fraction in [0, 1], got {self.final_lr!r}")
+        if self.batch_size is not None and not 1 <= self.batch_size:
+            problems.append(f"batch_size must be at least 1 pixel, got {self.batch_size!r}")
+        if self.large is not None and self.large.batch_size is None:
+            problems.append("a large-frame schedule needs a batch_size: it applies to frames of more pixels")
+        if problems:
+            raise SettingsError("schedule: " + "; ".join(problems))
 
     def for_pixels(self, pixels: int) -> "Schedule":
         """The schedule for a frame of ``pixels``: ``large`` once the frame outgrows its batches."""
@@ -250,21 +276,6 @@ def fit_lora(
     return LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank), steps
 
 
-#: ``--quant`` modes: how I-frame weights and P-frame factors are stored (SPEC.md, "Tensor").
-#: Integer modes quantise with one scale per row (I-frames) or per rank channel (P-frames);
-#: every mode but float32 deflates the data. I-frames keep 8 bits in every integer mode:
-#: at 6 bits an I-frame cost about 1 dB on the samples, while P-frames lose nothing
-#: measurable at 6 bits and about 0.1 dB at 4 (README, "Weight coding").
-QUANT_MODES: dict[str, Coding] = {
-    "float32": Coding("float32", "float32", None),
-    "float16": Coding("float16", "float16", "deflate"),
-    "int8": Coding("int8", "int8", "deflate"),
-    "int6": Coding("int8", "int6", "deflate"),
-    "int4": Coding("int8", "int4", "deflate"),
-}
-DEFAULT_QUANT = "int6"
-
-
 def with_steps(preset: Preset, iframe_steps: int | None = None, pframe_steps: int | None = None) -> Preset:
     """``preset`` with its step budgets replaced where given (for large frames too)."""
     for steps in (iframe_steps, pframe_steps):
@@ -280,61 +291,88 @@ def with_steps(preset: Preset, iframe_steps: int | None = None, pframe_steps: in
     return replace(preset, iframe=budget(preset.iframe, iframe_steps), pframe=budget(preset.pframe, pframe_steps))
 
 
-class FrameFitter:
-    """Fits the frames of a stream with ``header``, one after another.
+def _with_reproducible_threads(method: Callable) -> Callable:
+    """Run ``method`` under :func:`~nfcodec.field.reproducible_threads`."""
 
-    A frame starts a group (an I-frame) when it is the first, when ``keyint``
-    says so, or when rate control finds that no update of the last network
-    comes within :data:`SCENE_CUT_DB` of ``target_psnr``; otherwise it is a
-    P-frame on its reference: the previous frame (sequential) or the group's
-    I-frame (independent). It keeps the decoded networks of the group's
-    I-frame and of the last frame, so it must be shown each frame's record as
-    stored (:meth:`take`), in order.
+    @functools.wraps(method)
+    def wrapper(*args, **kwargs):
+        with reproducible_threads():
+            return method(*args, **kwargs)
+
+    return wrapper
+
+
+class FrameFitter:
+    """Fits the frames of a stream with ``header`` under ``settings``, one after another.
+
+    A frame starts a group (an I-frame) when ``settings.starts_group`` says so,
+    or when rate control finds that no update of the last network comes
+    within :data:`SCENE_CUT_DB` of the target PSNR; otherwise it is a P-frame
+    on its reference: the previous frame (sequential) or the group's I-frame
+    (independent). It keeps the decoded networks of the group's I-frame and
+    of the last frame, so it must be shown each frame's record as stored
+    (:meth:`take`), in order. Its tensor maths run on a fixed number of
+    threads (:func:`~nfcodec.field.fit_threads`), so its records do not
+    depend on the caller's thread settings.
     """
 
-    def __init__(self, header: Header, preset: "Preset", *, seed: int, keyint: int | None,
-                 target_psnr: float | None, device: torch.device) -> None:
+    def __init__(self, header: Header, settings: EncodeSettings, device: torch.device) -> None:
         self.header = header
-        self.preset = preset
-        self.seed = seed
-        self.keyint = keyint
-        self.target_psnr = target_psnr
+        self.settings = settings
+        self.preset = settings.fits
         self.device = device
         self._extent = frame_extent(header.width, header.height)
         self._features = grid_features(header.width, header.height, self._extent, header.architecture.frequencies,
                                        device)
-        self.key: tuple[int, list[torch.Tensor]] | None = None
-        self.previous: list[torch.Tensor] | None = None
+        self._key: tuple[int, list[torch.Tensor]] | None = None
+        self._previous: list[torch.Tensor] | None = None
 
+    @property
+    def key(self) -> tuple[int, list[torch.Tensor]] | None:
+        """The current group's I-frame: its number and decoded network (None before frame 0)."""
+        return self._key
+
+    @property
+    def previous(self) -> list[torch.Tensor] | None:
+        """The decoded network of the last frame taken (None before frame 0)."""
+        return self._previous
+
+    @_with_reproducible_threads
     def fit(self, frame: int, image: np.ndarray) -> tuple[FrameRecord, int]:
         """The record of ``frame`` (before storage) and the steps its fit took."""
         target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
-        if self.key is None or (self.keyint is not None and frame % self.keyint == 0):
+        if self._key is None or self.settings.starts_group(frame):
             return self._fit_iframe(frame, target)
         record, steps, score = self._fit_pframe(frame, target, image)
-        if self.target_psnr is not None and score < self.target_psnr - SCENE_CUT_DB:
+        target_psnr = self.settings.target_psnr
+        if target_psnr is not None and score < target_psnr - SCENE_CUT_DB:
             candidate, more = self._fit_iframe(frame, target)  # a scene cut: no update of the last network fits
             steps += more
-            if self.score(self._weights_of(as_stored(candidate, self.header)), image) > score:
+            if self._score(self._weights_of(as_stored(candidate, self.header)), image) > score:
                 record = candidate
         return record, steps
 
+    @_with_reproducible_threads
     def take(self, stored: FrameRecord) -> list[torch.Tensor]:
         """Move on past ``stored`` (a record as a reader decodes it); return its network."""
         weights = self._weights_of(stored)
         if isinstance(stored, IFrame):
-            self.key = (stored.frame, weights)
-        self.previous = weights
+            self._key = (stored.frame, weights)
+        self._previous = weights
         return weights
 
+    @_with_reproducible_threads
     def score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
         """PSNR of the network ``weights`` rendered at the stream size, against ``image``."""
+        return self._score(weights, image)
+
+    def _score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
         h, w = self.header.height, self.header.width
         return psnr(NeuralField(self.header.architecture, weights, self._extent).render(w, h), image)
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
         weights, steps = fit_base(self._features, target, self.header.architecture, self.preset.iframe,
-                                  frame_generator(self.seed, frame))
+                                  frame_generator(self.settings.seed, frame))
         return IFrame(frame, [t.cpu().numpy() for t in weights]), steps
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
@@ -345,22 +383,23 @@ class FrameFitter:
         and the record keeps the smallest rank (truncating the update by SVD)
         whose stored form still reaches it.
         """
-        assert self.key is not None
-        ref = frame - 1 if self.header.mode == "sequential" else self.key[0]
+        assert self._key is not None
+        ref = frame - 1 if self.header.mode == "sequential" else self._key[0]
         reference = self._reference_weights(ref)
-        generator = frame_generator(self.seed, frame)
-        if self.target_psnr is None:
+        generator = frame_generator(self.settings.seed, frame)
+        target_psnr = self.settings.target_psnr
+        if target_psnr is None:
             lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator)
             return self._pframe(frame, ref, lora), steps, math.nan
-        score = self.score(reference, image)
-        if score >= self.target_psnr:
+        score = self._score(reference, image)
+        if score >= target_psnr:
             return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
-        goal = 10 ** (-(self.target_psnr + TARGET_MARGIN_DB) / 10)
+        goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
         lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator, goal)
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
             record = self._pframe(frame, ref, truncate(lora, rank) if rank < lora.rank else lora)
-            score = self.score(self._weights_of(as_stored(record, self.header)), image)
-            if score >= self.target_psnr:
+            score = self._score(self._weights_of(as_stored(record, self.header)), image)
+            if score >= target_psnr:
                 break
         return record, steps, score
 
@@ -371,16 +410,10 @@ class FrameFitter:
 
     def _reference_weights(self, ref: int) -> list[torch.Tensor]:
         """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""
-        assert self.key is not None and self.previous is not None
-        return self.key[1] if ref == self.key[0] else self.previous
+        assert self._key is not None and self._previous is not None
+        return self._key[1] if ref == self._key[0] else self._previous
 
     def _weights_of(self, record: FrameRecord) -> list[torch.Tensor]:
         """The network a decoder builds from the stored ``record``."""
-        if isinstance(record, IFrame):
-            return self._tensors(record.layers)
-        lora = LoRA(self._tensors(record.lora_A), self._tensors(record.lora_B), record.rank)
-        return merge(self._reference_weights(record.ref), lora, f"frame {record.frame}")
-
-    def _tensors(self, arrays: list[np.ndarray]) -> list[torch.Tensor]:
-        """Stored (decoded) arrays as tensors on the fitter's device."""
-        return [torch.from_numpy(a).to(self.device) for a in arrays]
+        reference = None if isinstance(record, IFrame) else self._reference_weights(record.ref)
+        return rebuild(record, reference, self.device, f"frame {record.frame}")

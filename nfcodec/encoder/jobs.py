@@ -6,9 +6,10 @@ independent-mode P-frames, the I-frame network they build on. With ``--keyint``
 every group starts with an I-frame and depends on nothing before it; in
 independent mode without it, every P-frame depends on frame 0 only.
 
-Workers run the same :class:`FrameFitter` as a serial encode and return the
-records as fitted; the parent writes them in frame order through the same
-writer, so the stream is byte-identical to the serial one with the same seed.
+Workers run the same :class:`FrameFitter` as a serial encode, on as many
+threads (:func:`~nfcodec.field.fit_threads`), and return the records as
+fitted; the parent writes them in frame order through the same writer, so the
+stream is byte-identical to the serial one with the same settings.
 Workers are local processes (``backend="process"``) or Ray tasks
 (``backend="ray"``: a local Ray started on demand, or the cluster that
 ``RAY_ADDRESS`` names).
@@ -26,12 +27,12 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
-import torch
 
 from ..errors import SettingsError
 from ..field import resolve_device
 from ..format import Header, IFrame, as_stored
-from .fit import FrameFitter, FrameRecord, FrameReport, Preset
+from .fit import FrameFitter, FrameRecord, FrameReport
+from .settings import EncodeSettings
 
 BACKENDS = ("process", "ray")
 #: Independent-mode P-frames per job when there is no keyframe interval to group by.
@@ -45,12 +46,8 @@ class Job:
     """Consecutive frames ``first``, ``first + 1``, ... to fit on their own."""
 
     header: Header
-    preset: Preset
-    seed: int
-    keyint: int | None
-    target_psnr: float | None
+    settings: EncodeSettings
     device: str
-    threads: int
     first: int
     images: list[np.ndarray]
     base: IFrame | None = None  #: the stored I-frame that independent P-frames build on
@@ -58,9 +55,7 @@ class Job:
 
 def run_job(job: Job) -> list[FittedFrame]:
     """Fit the frames of ``job`` exactly as a serial encode would fit them."""
-    torch.set_num_threads(job.threads)
-    fitter = FrameFitter(job.header, job.preset, seed=job.seed, keyint=job.keyint, target_psnr=job.target_psnr,
-                         device=resolve_device(job.device))
+    fitter = FrameFitter(job.header, job.settings, resolve_device(job.device))
     if job.base is not None:
         fitter.take(job.base)
     fitted = []
@@ -72,12 +67,12 @@ def run_job(job: Job) -> list[FittedFrame]:
     return fitted
 
 
-def check_parallel(mode: str, keyint: int | None, target_psnr: float | None) -> None:
+def check_parallel(settings: EncodeSettings) -> None:
     """Refuse settings whose frames do not split into independent jobs."""
-    if keyint is None and (mode == "sequential" or target_psnr is not None):
+    if settings.keyint is None and (settings.mode == "sequential" or settings.target_psnr is not None):
         raise SettingsError(
             "--jobs needs independent work: add --keyint N (each group of pictures is a job)"
-            + ("" if target_psnr is not None else ", or use --mode independent")
+            + ("" if settings.target_psnr is not None else ", or use --mode independent")
         )
 
 
@@ -122,20 +117,20 @@ def encode_parallel(
     """Encode ``images`` as the next frames of ``encoder`` with ``workers`` jobs at a time.
 
     Frames before the first job boundary (the rest of a resumed group, or
-    frame 0 in independent mode) are encoded here, serially.
+    frame 0 in independent mode) are encoded here, serially. The settings
+    must split (:func:`check_parallel`).
     """
     fitter = encoder.fitter
-    check_parallel(encoder.header.mode, fitter.keyint, fitter.target_psnr)
+    settings: EncodeSettings = fitter.settings
     frames = iter(images)
-    while not (fitter.keyint and encoder.frames % fitter.keyint == 0 or not fitter.keyint and fitter.key):
+    while not (settings.starts_group(encoder.frames) if settings.keyint else fitter.key is not None):
         image = next(frames, None)
         if image is None:
             return
         on_frame(encoder.encode(image))
     base = None
-    if not fitter.keyint:
+    if not settings.keyint:
         base = IFrame(fitter.key[0], [w.cpu().numpy() for w in fitter.key[1]])
-    threads = max(1, (os.cpu_count() or 1) // workers)
     pool = _Pool(workers, backend)
     pending: collections.deque = collections.deque()
     first = encoder.frames
@@ -145,9 +140,8 @@ def encode_parallel(
             on_frame(encoder.write(record, steps, psnr, seconds))
 
     try:
-        for batch in _batches(frames, fitter.keyint or RUN_LENGTH):
-            job = Job(encoder.header, fitter.preset, fitter.seed, fitter.keyint, fitter.target_psnr,
-                      str(fitter.device), threads, first, batch, base)
+        for batch in _batches(frames, settings.keyint or RUN_LENGTH):
+            job = Job(encoder.header, settings, str(fitter.device), first, batch, base)
             pending.append(pool.submit(job))
             first += len(batch)
             if len(pending) > 2 * workers:

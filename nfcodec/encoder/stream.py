@@ -5,7 +5,6 @@ spreads independent groups of pictures over workers (:mod:`.jobs`).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import time
@@ -14,15 +13,21 @@ from typing import Any, BinaryIO, Callable
 
 import numpy as np
 
-from .. import __version__
-from ..decoder import Stream
-from ..errors import MediaError, NotAStreamError, OutputExistsError, SettingsError, StreamError, TruncatedStreamError
+from ..errors import (
+    MediaError,
+    NonFiniteWeightsError,
+    NotAStreamError,
+    OutputExistsError,
+    SettingsError,
+    StreamError,
+    TruncatedStreamError,
+)
 from ..field import keep_freed_memory, resolve_device
-from ..format import DAMAGED, Header, IFrame, PFrame, StreamWriter, hold_writer_lock
-from ..format.records import MAX_RANK, MODES
+from ..format import DAMAGED, Header, IFrame, PFrame, StreamReader, StreamWriter, hold_writer_lock
 from ..media import fit_size, probe, read_frames
-from .fit import DEFAULT_QUANT, QUANT_MODES, FrameFitter, FrameRecord, FrameReport, Preset
+from .fit import FrameFitter, FrameRecord, FrameReport
 from .jobs import check_parallel, encode_parallel
+from .settings import CLIP_KEYS, EncodeSettings
 
 
 class Encoder:
@@ -30,93 +35,71 @@ class Encoder:
 
     Each call of :meth:`encode` fits one frame (:class:`FrameFitter`), writes
     its record (flushed to ``file`` at once, and fsynced with ``durable``) and
-    returns a :class:`FrameReport`; :meth:`close` writes the index. With
-    ``keyint`` N, every N-th frame is an I-frame, so seeking and damage stop
-    there; ``quant`` picks how weights are stored (:data:`QUANT_MODES`);
-    ``target_psnr`` turns on rate control.
+    returns a :class:`FrameReport`; :meth:`close` writes the index.
+    ``settings`` decide every byte; ``clip`` says what was read to make the
+    stream (:data:`~.settings.CLIP_KEYS`, recorded in the header); ``device``
+    is where the fits run.
 
     ``resume`` continues a partial stream that ``file`` holds (opened for
-    reading and writing): the settings must be the ones it was started with,
-    and encoding goes on after its last intact frame, from the networks the
-    decoder rebuilds, so the result equals an uninterrupted encode.
+    reading and writing), read through ``resume``: the settings must be the
+    ones it was started with, and encoding goes on after its last intact
+    frame, from the networks rebuilt from its records, so the result equals an
+    uninterrupted encode.
     """
 
     def __init__(
         self,
         file: BinaryIO,
+        settings: EncodeSettings,
         *,
         width: int,
         height: int,
         fps: tuple[int, int],
-        preset: Preset,
-        mode: str = "sequential",
-        rank: int = 16,
-        seed: int = 0,
+        clip: dict[str, Any] | None = None,
         device: str = "auto",
-        keyint: int | None = None,
-        quant: str = DEFAULT_QUANT,
-        target_psnr: float | None = None,
-        settings: dict[str, Any] | None = None,
         durable: bool = False,
-        resume: Stream | None = None,
+        resume: StreamReader | None = None,
     ) -> None:
-        if mode not in MODES:
-            raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-        if not 1 <= rank <= MAX_RANK:
-            raise SettingsError(f"rank must be in [1, {MAX_RANK}], got {rank}")
-        if keyint is not None and keyint < 1:
-            raise SettingsError(f"keyint must be at least 1, got {keyint}")
-        if quant not in QUANT_MODES:
-            raise SettingsError(f"quant must be one of {', '.join(QUANT_MODES)}, got {quant!r}")
         keep_freed_memory()
-        self.header = Header(
-            width=width,
-            height=height,
-            fps=fps,
-            mode=mode,
-            rank=rank,
-            architecture=preset.architecture,
-            coding=QUANT_MODES[quant],
-            encoder=f"nfcodec {__version__}",
-            settings={
-                "quant": quant,
-                "preset": preset.name,
-                "iframe_steps": preset.iframe.max_steps,
-                "pframe_steps": preset.pframe.max_steps,
-                "seed": seed,
-                "keyint": keyint or 0,
-                "target_psnr": target_psnr,
-                **(settings or {}),
-            },
-        )
-        self.fitter = FrameFitter(self.header, preset, seed=seed, keyint=keyint, target_psnr=target_psnr,
-                                  device=resolve_device(device))
+        self.settings = settings
+        self.header = settings.to_header(width, height, fps, clip)
+        self.fitter = FrameFitter(self.header, settings, resolve_device(device))
         if resume is None:
             self._writer = StreamWriter(file, self.header, durable=durable)
         else:
             self._writer = self._continue(file, resume, durable)
 
-    def _continue(self, file: BinaryIO, stream: Stream, durable: bool) -> StreamWriter:
-        """Cut ``file`` after the last intact frame of ``stream`` and take up its networks."""
-        differences = _header_differences(stream.header, self.header)
+    def _continue(self, file: BinaryIO, reader: StreamReader, durable: bool) -> StreamWriter:
+        """Cut ``file`` after the last intact frame that ``reader`` finds and take up its networks."""
+        differences = _header_differences(reader.header, self.header)
         if differences:
-            raise SettingsError(f"{stream.name}: cannot resume with other settings ({'; '.join(differences)})")
-        entries = stream.index
+            raise SettingsError(f"{reader.name}: cannot resume with other settings ({'; '.join(differences)})")
+        entries = reader.entries
         intact = next((k for k, e in enumerate(entries) if e.kind == DAMAGED), len(entries))
         while intact > 0:
-            try:
-                self.fitter.previous = stream.weights(intact - 1)
+            failed = self._replay(reader, intact)
+            if failed is None:
                 break
-            except StreamError:  # damaged where only decoding could tell: resume before it
-                intact -= 1
+            intact = failed  # damaged where only decoding could tell: resume before it
         if intact == 0:
-            raise StreamError(f"{stream.name}: holds no intact frame to resume from")
-        key = max(k for k in range(intact) if entries[k].kind == IFrame.type)
-        self.fitter.key = (key, stream.weights(key))
+            raise StreamError(f"{reader.name}: holds no intact frame to resume from")
         end = entries[intact - 1].offset + entries[intact - 1].size
         file.truncate(end)
         file.seek(end)
         return StreamWriter.continuing(file, self.header, entries[:intact], durable=durable)
+
+    def _replay(self, reader: StreamReader, intact: int) -> int | None:
+        """Show the fitter the records of the group before frame ``intact``, in order,
+        as the interrupted encode showed them; return the first frame whose record
+        fails to decode (None when all do)."""
+        entries = reader.entries
+        key = max(k for k in range(intact) if entries[k].kind == IFrame.type)
+        for frame in range(key, intact):
+            try:
+                self.fitter.take(reader.read_frame(frame))
+            except (StreamError, NonFiniteWeightsError):
+                return frame
+        return None
 
     @property
     def frames(self) -> int:
@@ -155,21 +138,32 @@ class Encoder:
 
 
 def _header_differences(found: Header, wanted: Header) -> list[str]:
-    """What differs between a partial stream's header and the one asked for, in words."""
-    differences = []
-    for name in ("width", "height", "fps", "mode", "rank", "architecture", "coding", "encoder"):
-        if getattr(found, name) != getattr(wanted, name):
-            differences.append(f"{name} is {getattr(found, name)}, asked for {getattr(wanted, name)}")
-    for key in sorted(set(found.settings) | set(wanted.settings)):
-        if found.settings.get(key) != wanted.settings.get(key):
-            differences.append(f"{key} is {found.settings.get(key)!r}, asked for {wanted.settings.get(key)!r}")
-    return differences
+    """What differs between a partial stream's header and the one asked for, in words:
+    the frame size and rate, the encoder, the clip, and the settings (compared as
+    :class:`EncodeSettings` values)."""
+    differences = [
+        f"{name} is {getattr(found, name)}, asked for {getattr(wanted, name)}"
+        for name in ("width", "height", "fps", "architecture", "encoder")
+        if getattr(found, name) != getattr(wanted, name)
+    ]
+    differences += [
+        f"{key} is {found.settings.get(key)!r}, asked for {wanted.settings.get(key)!r}"
+        for key in CLIP_KEYS
+        if found.settings.get(key) != wanted.settings.get(key)
+    ]
+    try:
+        recorded = EncodeSettings.from_header(found)
+    except SettingsError as exc:
+        return [*differences, str(exc)]
+    return differences + recorded.differences(EncodeSettings.from_header(wanted))
 
 
 @dataclass(frozen=True)
 class EncodeSummary:
     """The totals of an encode, as the CLI prints them (``resumed_at`` > 0 when
-    an encode was resumed: the lists then cover only the frames encoded now)."""
+    an encode was resumed: the lists then cover only the frames encoded now;
+    ``already_finished`` when a resume found the stream finished, with nothing
+    left to encode)."""
 
     frames: int
     total_bytes: int
@@ -178,6 +172,7 @@ class EncodeSummary:
     psnr: list[float]
     seconds: float
     resumed_at: int = 0
+    already_finished: bool = False
 
     @property
     def mean_psnr(self) -> float:
@@ -188,72 +183,58 @@ class EncodeSummary:
         return float(np.min(self.psnr)) if self.psnr else math.nan
 
 
-def partial_path(output: str) -> str:
-    """Where an encode writes ``output`` until it finishes: ``output + ".part"``.
-
-    A finished stream only ever appears under its final name by an atomic
-    rename, so a crash never leaves a broken file there.
-    """
-    return output + ".part"
-
-
 def encode_file(
     source: str,
-    output: str | BinaryIO,
+    output: str | os.PathLike | BinaryIO,
+    settings: EncodeSettings,
     *,
-    preset: Preset,
-    mode: str = "sequential",
-    rank: int = 16,
     size: tuple[int | None, int | None] = (None, None),
     start: int | float = 0,
     frames: int | None = None,
-    seed: int = 0,
     device: str = "auto",
-    keyint: int | None = None,
-    quant: str = DEFAULT_QUANT,
-    target_psnr: float | None = None,
     jobs: int = 1,
     backend: str = "process",
     overwrite: bool = False,
     resume: bool = False,
     on_frame: Callable[[FrameReport, int | None], None] | None = None,
 ) -> EncodeSummary:
-    """Encode the video file ``source`` into the stream file ``output``.
+    """Encode the video file ``source`` into the stream file ``output`` under ``settings``.
 
-    Frames are read through PyAV and resized to ``size`` (a missing side
+    Frames are read through PyAV from frame ``start`` (or ``start`` seconds,
+    a float), at most ``frames`` of them, resized to ``size`` (a missing side
     keeps the aspect ratio). The stream is written to :func:`partial_path`
     with every frame fsynced as it is encoded, then renamed to ``output``;
     ``on_frame(report, total)`` is called after each frame (``total`` may be
     None when the clip's length is unknown). An existing ``output`` is
     refused unless ``overwrite``. With ``resume`` an existing partial stream
     is continued from its last intact frame (the settings must match); without
-    one the encode starts afresh. ``output`` may also be a binary file object
-    (e.g. stdout), written straight through, without resume. With ``jobs`` > 1
-    independent groups of pictures are fitted by that many workers at once
-    (local processes, or Ray with ``backend="ray"``; see :mod:`.jobs`), and
-    the stream is the same, byte for byte.
+    one the encode starts afresh, and a finished ``output`` with the same
+    settings is left as it is (``already_finished``). ``output`` may also be
+    a binary file object (e.g. stdout), written straight through, without
+    resume. With ``jobs`` > 1 independent groups of pictures are fitted by
+    that many workers at once (local processes, or Ray with
+    ``backend="ray"``; see :mod:`.jobs`), and the stream is the same, byte for
+    byte.
     """
-    if frames is not None and frames < 1:
-        raise SettingsError(f"frames must be at least 1, got {frames}")
-    if jobs < 1:
-        raise SettingsError(f"jobs must be at least 1, got {jobs}")
+    if frames is not None and (isinstance(frames, bool) or not isinstance(frames, int) or frames < 1):
+        raise SettingsError(f"frames must be an integer of at least 1, got {frames!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise SettingsError(f"jobs must be an integer of at least 1, got {jobs!r}")
     if jobs > 1:
-        check_parallel(mode, keyint, target_psnr)
+        check_parallel(settings)
     info = probe(source)
     width, height = fit_size((info.width, info.height), size)
+    fps = (info.fps.numerator, info.fps.denominator)
     first = start if isinstance(start, int) else round(start * float(info.fps))
     total = info.frames - first if info.frames is not None else None
     if frames is not None:
         total = frames if total is None else min(frames, total)
-    settings = {"source": os.path.basename(source), "start": first, "frames": frames or 0}
+    clip = {"source": os.path.basename(source), "start": first, "frames": frames or 0}
     began = time.perf_counter()
 
-    def run(file: BinaryIO, partial: Stream | None, durable: bool) -> tuple[Encoder, list[FrameReport]]:
-        encoder = Encoder(
-            file, width=width, height=height, fps=(info.fps.numerator, info.fps.denominator), preset=preset,
-            mode=mode, rank=rank, seed=seed, device=device, keyint=keyint, quant=quant, target_psnr=target_psnr,
-            settings=settings, durable=durable, resume=partial,
-        )
+    def run(file: BinaryIO, partial: StreamReader | None, durable: bool) -> tuple[Encoder, list[FrameReport]]:
+        encoder = Encoder(file, settings, width=width, height=height, fps=fps, clip=clip, device=device,
+                          durable=durable, resume=partial)
         state.append(encoder)
         count = None if frames is None else frames - encoder.frames
         reports: list[FrameReport] = []
@@ -276,10 +257,13 @@ def encode_file(
         return encoder, reports
 
     state: list[Encoder] = []
-    if isinstance(output, (str, os.PathLike)):
-        encoder, reports = _encode_to_path(os.fspath(output), overwrite, resume, device, run, state)
-    else:
+    if not isinstance(output, (str, os.PathLike)):
         encoder, reports = run(output, None, False)
+    else:
+        path = os.fspath(output)
+        if resume and os.path.exists(path) and not os.path.exists(partial_path(path)) and not overwrite:
+            return _finished(path, settings.to_header(width, height, fps, clip))
+        encoder, reports = _encode_to_path(path, overwrite, resume, run, state)
     return EncodeSummary(
         frames=encoder.frames,
         total_bytes=encoder.bytes_written,
@@ -291,12 +275,45 @@ def encode_file(
     )
 
 
+def _finished(output: str, wanted: Header) -> EncodeSummary:
+    """The summary of resuming ``output``, a finished stream: nothing to do when it
+    was encoded with the settings of ``wanted``; refused when it was not."""
+    with _open_file(output, "rb") as file:
+        reader = StreamReader(file, output)
+        differences = _header_differences(reader.header, wanted)
+        if differences:
+            raise SettingsError(f"{output}: is a finished stream with other settings ({'; '.join(differences)}); "
+                                "pass --force to encode it again")
+        if not reader.complete:
+            raise StreamError(f"{output}: has no index, so it is not a finished stream; "
+                              "rename it to its .part name to resume it")
+        return EncodeSummary(len(reader.entries), reader.size, [], [], [], 0.0, len(reader.entries), True)
+
+
+def partial_path(output: str) -> str:
+    """Where an encode writes ``output`` until it finishes: ``output + ".part"``.
+
+    A finished stream only ever appears under its final name by an atomic
+    rename, so a crash never leaves a broken file there.
+    """
+    return output + ".part"
+
+
+def _open_file(path: str, mode: str) -> BinaryIO:
+    """``path`` opened in binary ``mode``; a failure is a :class:`MediaError` naming it."""
+    try:
+        if "+" in mode:
+            return os.fdopen(os.open(path, os.O_RDWR | os.O_CREAT, 0o644), mode)
+        return open(path, mode)
+    except OSError as exc:
+        raise MediaError(f"{path}: cannot open the stream here ({exc.strerror})") from None
+
+
 def _encode_to_path(
     output: str,
     overwrite: bool,
     resume: bool,
-    device: str,
-    run: Callable[[BinaryIO, Stream | None, bool], tuple[Encoder, list[FrameReport]]],
+    run: Callable[[BinaryIO, StreamReader | None, bool], tuple[Encoder, list[FrameReport]]],
     state: list[Encoder],
 ) -> tuple[Encoder, list[FrameReport]]:
     """Run an encode into ``output``'s partial file under its writer lock, then
@@ -309,19 +326,15 @@ def _encode_to_path(
         raise OutputExistsError(
             f"{part}: an unfinished encode of {output} is there; pass --resume to continue it or --force to start over"
         )
-    try:
-        file = os.fdopen(os.open(part, os.O_RDWR | os.O_CREAT, 0o644), "r+b")
-    except OSError as exc:
-        raise MediaError(f"{part}: cannot write the stream here ({exc.strerror})") from None
-    with file:
+    with _open_file(part, "r+b") as file:
         if not hold_writer_lock(file):
             raise OutputExistsError(f"{part}: another nfcodec encode is writing it")
-        partial = _open_partial(part, device) if unfinished and resume else None
+        partial = _open_partial(file, part) if unfinished and resume else None
         if partial is None:
             file.truncate(0)
+            file.seek(0)
         try:
-            with partial or contextlib.nullcontext():
-                encoder, reports = run(file, partial, True)
+            encoder, reports = run(file, partial, True)
         except BaseException:
             if partial is None and (not state or state[-1].frames == 0):  # nothing worth keeping
                 os.remove(part)
@@ -331,18 +344,15 @@ def _encode_to_path(
     return encoder, reports
 
 
-def _open_partial(part: str, device: str) -> Stream | None:
-    """The partial stream to resume, or None when it holds no intact frame (its
-    encoder died before finishing one), so the encode starts afresh."""
+def _open_partial(file: BinaryIO, part: str) -> StreamReader | None:
+    """A reader of the partial stream to resume, or None when it holds no intact
+    frame (its encoder died before finishing one), so the encode starts afresh."""
     try:
-        stream = Stream(part, device=device)
+        reader = StreamReader(file, part)
     except TruncatedStreamError:  # killed while writing its header
         return None
     except NotAStreamError:
         if os.path.getsize(part) == 0:
             return None
         raise
-    if len(stream) == 0:
-        stream.close()
-        return None
-    return stream
+    return reader if reader.entries else None

@@ -1,7 +1,8 @@
 """The neural field and its LoRA updates (torch)."""
 
-from .device import DEVICES, keep_freed_memory, resolve_device
+from .device import DEVICES, fit_threads, keep_freed_memory, reproducible_threads, resolve_device
 from .encoding import frame_extent, frequency_encoding, grid_features, pixel_grid
+from .frames import rebuild
 from .lora import LoRA, adapted_mlp, factorize, init_lora, merge, truncate
 from .network import NeuralField, init_weights, mlp, to_uint8
 
@@ -11,6 +12,7 @@ __all__ = [
     "NeuralField",
     "adapted_mlp",
     "factorize",
+    "fit_threads",
     "frame_extent",
     "frequency_encoding",
     "grid_features",
@@ -20,6 +22,8 @@ __all__ = [
     "merge",
     "mlp",
     "pixel_grid",
+    "rebuild",
+    "reproducible_threads",
     "resolve_device",
     "to_uint8",
     "truncate",

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import ctypes
+import os
 import sys
+from contextlib import contextmanager
 from functools import lru_cache
+from typing import Iterator
 
 import torch
 
@@ -43,3 +46,34 @@ def keep_freed_memory() -> bool:
         return False
     m_trim_threshold, m_mmap_threshold = -1, -3
     return bool(libc.mallopt(m_mmap_threshold, 1 << 30)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+
+
+@lru_cache(maxsize=None)
+def fit_threads() -> int:
+    """The intra-op thread count of every encoder computation: the CPUs this process may run on.
+
+    A float reduction that PyTorch or the BLAS splits across threads adds its
+    parts in an order that depends on the thread count, so the same fit run
+    with another count can round differently and end in other bytes. Fixing
+    the count per machine, whatever ``OMP_NUM_THREADS``,
+    ``torch.set_num_threads`` or ``--jobs`` say, makes a seed reproduce a
+    stream on that machine.
+    """
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@contextmanager
+def reproducible_threads() -> Iterator[None]:
+    """Run the block with :func:`fit_threads` intra-op threads, then restore the count."""
+    before = torch.get_num_threads()
+    wanted = fit_threads()
+    if before != wanted:
+        torch.set_num_threads(wanted)
+    try:
+        yield
+    finally:
+        if before != wanted:
+            torch.set_num_threads(before)

@@ -1,0 +1,167 @@
+"""The settings of an encode: one frozen, validated value that every stage takes whole.
+
+:class:`EncodeSettings` holds everything that decides a stream's bytes besides
+the frames themselves (the preset, mode, rank, storage, groups of pictures,
+rate control, seed and step budgets). It is checked once, when it is made,
+and it is written to the stream header and read back from it
+(:meth:`EncodeSettings.to_header`, :meth:`EncodeSettings.from_header`), so a
+resumed encode can compare what it is asked for with what the stream holds.
+Runtime knobs that do not change the bytes (device, jobs, backend) are not
+settings: they are passed beside it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+from ..errors import SettingsError
+from ..format import Coding, Header
+from ..format.records import MAX_RANK, MODES
+from ..version import __version__
+from .fit import PRESETS, Preset, with_steps
+
+#: ``--quant`` modes: how I-frame weights and P-frame factors are stored (SPEC.md, "Tensor").
+#: Integer modes quantise with one scale per row (I-frames) or per rank channel (P-frames);
+#: every mode but float32 deflates the data. I-frames keep 8 bits in every integer mode:
+#: at 6 bits an I-frame cost about 1 dB on the samples, while P-frames lose nothing
+#: measurable at 6 bits and about 0.1 dB at 4 (README, "Weight coding").
+QUANT_MODES: dict[str, Coding] = {
+    "float32": Coding("float32", "float32", None),
+    "float16": Coding("float16", "float16", "deflate"),
+    "int8": Coding("int8", "int8", "deflate"),
+    "int6": Coding("int8", "int6", "deflate"),
+    "int4": Coding("int8", "int4", "deflate"),
+}
+DEFAULT_QUANT = "int6"
+#: Seeds are 32-bit: each frame's generator is seeded with ``seed * 1_000_003 + frame``.
+MAX_SEED = (1 << 32) - 1
+#: The header ``settings`` keys that describe the clip an encode read, not how it coded it.
+CLIP_KEYS = ("source", "start", "frames")
+
+
+@dataclass(frozen=True)
+class EncodeSettings:
+    """How frames are coded: the same settings and frames give the same stream.
+
+    ``preset`` names a :data:`PRESETS` entry (network and schedules);
+    ``iframe_steps`` / ``pframe_steps`` replace its step budgets (None: the
+    preset's; a budget equal to the preset's is no change and is stored as
+    None). ``mode`` picks each P-frame's reference, ``rank`` is the largest
+    LoRA rank, ``quant`` a :data:`QUANT_MODES` entry, ``keyint`` N starts a
+    group of pictures every N frames (None: only frame 0), ``target_psnr``
+    turns on rate control, and ``seed`` makes the fits' random draws.
+    """
+
+    preset: str = "default"
+    mode: str = "sequential"
+    rank: int = 16
+    quant: str = DEFAULT_QUANT
+    keyint: int | None = None
+    target_psnr: float | None = None
+    seed: int = 0
+    iframe_steps: int | None = None
+    pframe_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise SettingsError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}", "preset")
+        if self.mode not in MODES:
+            raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}", "mode")
+        _check_int("rank", self.rank, 1, MAX_RANK)
+        if self.quant not in QUANT_MODES:
+            raise SettingsError(f"quant must be one of {', '.join(QUANT_MODES)}, got {self.quant!r}", "quant")
+        if self.keyint is not None:
+            _check_int("keyint", self.keyint, 1, None)
+        if self.target_psnr is not None:
+            target = self.target_psnr
+            if isinstance(target, bool) or not isinstance(target, (int, float)) or not 1 <= target <= 100:
+                raise SettingsError(f"target_psnr must be a number of dB in [1, 100], got {target!r}", "target_psnr")
+            object.__setattr__(self, "target_psnr", float(target))
+        _check_int("seed", self.seed, 0, MAX_SEED)
+        preset = PRESETS[self.preset]
+        for name, default in (("iframe_steps", preset.iframe.max_steps), ("pframe_steps", preset.pframe.max_steps)):
+            steps = getattr(self, name)
+            if steps is not None:
+                _check_int(name, steps, 1, None)
+                if steps == default:
+                    object.__setattr__(self, name, None)
+
+    @property
+    def coding(self) -> Coding:
+        """How the stream stores weights under :attr:`quant`."""
+        return QUANT_MODES[self.quant]
+
+    @property
+    def fits(self) -> Preset:
+        """The preset with its step budgets as these settings ask."""
+        return with_steps(PRESETS[self.preset], self.iframe_steps, self.pframe_steps)
+
+    def starts_group(self, frame: int) -> bool:
+        """Whether ``frame`` is an I-frame by the group rule: the first frame and,
+        with a keyframe interval N, every N-th frame (rate control may add more)."""
+        return frame == 0 or self.keyint is not None and frame % self.keyint == 0
+
+    def to_header(self, width: int, height: int, fps: tuple[int, int], clip: dict[str, Any] | None = None) -> Header:
+        """The header of a stream these settings encode at ``width`` x ``height``.
+
+        Mode, rank and coding have header fields of their own; the rest goes to
+        ``settings`` (SPEC.md, "Header record"), together with ``clip``: what
+        was read to make the stream (:data:`CLIP_KEYS`).
+        """
+        fits = self.fits
+        return Header(
+            width=width,
+            height=height,
+            fps=fps,
+            mode=self.mode,
+            rank=self.rank,
+            architecture=fits.architecture,
+            coding=self.coding,
+            encoder=f"nfcodec {__version__}",
+            settings={
+                "preset": self.preset,
+                "iframe_steps": fits.iframe.max_steps,
+                "pframe_steps": fits.pframe.max_steps,
+                "seed": self.seed,
+                "keyint": self.keyint or 0,
+                "target_psnr": self.target_psnr,
+                **(clip or {}),
+            },
+        )
+
+    @classmethod
+    def from_header(cls, header: Header, where: str = "stream") -> "EncodeSettings":
+        """The settings a stream records in ``header``, as :meth:`to_header` wrote them."""
+        recorded = header.settings
+        coding = [name for name, value in QUANT_MODES.items() if value == header.coding]
+        missing = [key for key in ("preset", "seed", "keyint", "iframe_steps", "pframe_steps") if key not in recorded]
+        if missing or not coding:
+            lacks = f"settings {', '.join(missing)}" if missing else f"a --quant mode for coding {header.coding}"
+            raise SettingsError(f"{where}: was not written by this nfcodec encoder (its header lacks {lacks})")
+        return cls(
+            preset=recorded["preset"],
+            mode=header.mode,
+            rank=header.rank,
+            quant=coding[0],
+            keyint=recorded["keyint"] or None,
+            target_psnr=recorded.get("target_psnr"),
+            seed=recorded["seed"],
+            iframe_steps=recorded["iframe_steps"],
+            pframe_steps=recorded["pframe_steps"],
+        )
+
+    def differences(self, other: "EncodeSettings") -> list[str]:
+        """What ``other`` sets differently, in words (empty when they are equal)."""
+        return [
+            f"{f.name} is {getattr(self, f.name)!r}, asked for {getattr(other, f.name)!r}"
+            for f in fields(self)
+            if getattr(self, f.name) != getattr(other, f.name)
+        ]
+
+
+def _check_int(name: str, value: Any, low: int, high: int | None) -> None:
+    """Refuse ``value`` unless it is an integer in [low, high] (no upper bound when None)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
+        bounds = f"[{low}, {high}]" if high is not None else f"at least {low}"
+        raise SettingsError(f"{name} must be an integer {'in ' if high is not None else ''}{bounds}, got {value!r}", name)
