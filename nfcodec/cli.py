@@ -237,13 +237,10 @@ def play(stream_path: str, output: str | None, size: str | None, follow: bool, s
     """
     if output is not None and os.path.exists(output) and not force:
         raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)")
-    if stream_path == "-":
-        if follow:
-            raise SettingsError("--follow reads a file; a pipe on stdin is already read as it arrives")
-        source: Any = sys.stdin.buffer
-    else:
-        source = _follow_path(stream_path) if follow else stream_path
-    with open_stream(source, device=device, follow=follow) as stream:
+    if stream_path == "-" and follow:
+        raise SettingsError("--follow reads a file; a pipe on stdin is already read as it arrives")
+    source: Any = sys.stdin.buffer if stream_path == "-" else stream_path
+    with open_stream(source, device=device, follow=follow, wait=FOLLOW_WAIT_S if follow else 0.0) as stream:
         if not stream.has_frame(0):
             raise StreamError(f"{stream.name}: holds no complete frame to play")
         render = fit_size((stream.width, stream.height), _size_option(size))
@@ -272,19 +269,6 @@ def play(stream_path: str, output: str | None, size: str | None, follow: bool, s
             "each was shown as the last good frame (--strict stops instead)",
             err=True,
         )
-
-
-def _follow_path(path: str) -> str:
-    """The file to follow for ``path``: the stream itself once finished, else the
-    encoder's partial file; waits a while for either to appear."""
-    deadline = time.monotonic() + FOLLOW_WAIT_S
-    while True:
-        for candidate in (path, partial_path(path)):
-            if os.path.exists(candidate):
-                return candidate
-        if time.monotonic() > deadline:
-            raise MissingFileError(f"{path}: no such file, and no encode of it appeared within {FOLLOW_WAIT_S:g} s")
-        time.sleep(0.1)
 
 
 def _ranges(frames: list[int]) -> str:

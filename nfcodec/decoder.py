@@ -17,6 +17,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import time
 from fractions import Fraction
 from typing import Any, BinaryIO, Callable, Iterator
 
@@ -34,7 +35,7 @@ from .errors import (
     SettingsError,
 )
 from .field import NeuralField, frame_extent, rebuild, resolve_device
-from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader
+from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader, partial_path
 from .media import to_video_frame
 
 
@@ -49,12 +50,14 @@ class Stream:
     is read front to back. With ``follow`` the file may still be growing: its
     frames are read as they land, and iteration ends when the encoder has
     finished it (or stopped). For such live streams ``len()`` counts the
-    frames read so far.
+    frames read so far. A followed path that does not exist yet is looked
+    for, with its encoder's partial file (``NAME.part``), for ``wait`` seconds.
     """
 
-    def __init__(self, source: str | os.PathLike | BinaryIO, device: str = "auto", *, follow: bool = False) -> None:
+    def __init__(self, source: str | os.PathLike | BinaryIO, device: str = "auto", *, follow: bool = False,
+                 wait: float = 0.0) -> None:
         if isinstance(source, (str, os.PathLike)):
-            self.name = os.fspath(source)
+            self.name = _followed_path(os.fspath(source), wait) if follow else os.fspath(source)
             try:
                 self._file: BinaryIO = io.open(self.name, "rb")
             except FileNotFoundError:
@@ -348,10 +351,26 @@ class Stream:
         self.close()
 
 
-def open(source: str | os.PathLike | BinaryIO, device: str = "auto", *, follow: bool = False) -> Stream:  # noqa: A001
+def open(source: str | os.PathLike | BinaryIO, device: str = "auto", *, follow: bool = False,  # noqa: A001
+         wait: float = 0.0) -> Stream:
     """Open an .nfv stream from a path or a binary file object (seekable or not);
-    ``follow`` reads a file that an encoder is still writing (see :class:`Stream`)."""
-    return Stream(source, device, follow=follow)
+    ``follow`` reads a file that an encoder is still writing, waiting up to
+    ``wait`` seconds for it to appear (see :class:`Stream`)."""
+    return Stream(source, device, follow=follow, wait=wait)
+
+
+def _followed_path(path: str, wait: float) -> str:
+    """The file to follow for ``path``: the stream itself once finished, else its
+    encoder's partial file; looked for until ``wait`` seconds have passed."""
+    deadline = time.monotonic() + wait
+    while True:
+        for candidate in (path, partial_path(path)):
+            if os.path.exists(candidate):
+                return candidate
+        if time.monotonic() >= deadline:
+            within = f", and no encode of it appeared within {wait:g} s" if wait > 0 else ", nor its partial file"
+            raise MissingFileError(f"{path}: no such file{within}")
+        time.sleep(0.1)
 
 
 def count_frames(path: str | os.PathLike) -> int:

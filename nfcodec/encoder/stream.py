@@ -23,7 +23,7 @@ from ..errors import (
     TruncatedStreamError,
 )
 from ..field import keep_freed_memory, resolve_device
-from ..format import DAMAGED, Header, IFrame, PFrame, StreamReader, StreamWriter, hold_writer_lock
+from ..format import DAMAGED, Header, IFrame, PFrame, StreamReader, StreamWriter, hold_writer_lock, partial_path
 from ..media import fit_size, probe, read_frames
 from .fit import FrameFitter, FrameRecord, FrameReport
 from .jobs import check_parallel, encode_parallel
@@ -288,15 +288,6 @@ def _finished(output: str, wanted: Header) -> EncodeSummary:
             raise StreamError(f"{output}: has no index, so it is not a finished stream; "
                               "rename it to its .part name to resume it")
         return EncodeSummary(len(reader.entries), reader.size, [], [], [], 0.0, len(reader.entries), True)
-
-
-def partial_path(output: str) -> str:
-    """Where an encode writes ``output`` until it finishes: ``output + ".part"``.
-
-    A finished stream only ever appears under its final name by an atomic
-    rename, so a crash never leaves a broken file there.
-    """
-    return output + ".part"
 
 
 def _open_file(path: str, mode: str) -> BinaryIO:

@@ -4,7 +4,7 @@ This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
 from .container import DAMAGED, MAGIC, READABLE_VERSIONS, VERSION, StreamReader, StreamWriter, as_stored
-from .sources import hold_writer_lock, writer_active
+from .sources import hold_writer_lock, partial_path, writer_active
 from .records import Architecture, Coding, Header, IFrame, IndexEntry, PFrame
 from .tensors import DTYPES
 
@@ -24,5 +24,6 @@ __all__ = [
     "StreamWriter",
     "as_stored",
     "hold_writer_lock",
+    "partial_path",
     "writer_active",
 ]

@@ -138,6 +138,13 @@ def _try_lock(file: BinaryIO, kind: int) -> bool:
     return True
 
 
+def partial_path(output: str) -> str:
+    """Where an encoder writes the stream ``output`` until it finishes: ``output + ".part"``
+    (SPEC.md, section 5). A finished stream only ever appears under its final name,
+    by an atomic rename, so a crash never leaves a broken file there."""
+    return output + ".part"
+
+
 def hold_writer_lock(file: BinaryIO) -> bool:
     """Take the exclusive advisory lock that marks ``file`` as being written.
 
