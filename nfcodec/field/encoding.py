@@ -31,9 +31,11 @@ def pixel_grid(
     y = ((2 i + 1) / height - 1) * extent[1].
     """
     rows = range(height) if rows is None else rows
-    xs = ((torch.arange(width, dtype=torch.float32, device=device) * 2 + 1) / width - 1) * extent[0]
-    ys = ((torch.arange(rows.start, rows.stop, dtype=torch.float32, device=device) * 2 + 1) / height - 1) * extent[1]
-    y, x = torch.meshgrid(ys, xs, indexing="ij")
+    # On the CPU, where a division is a division: CUDA divides by a Python number as a
+    # multiplication by its reciprocal, one rounding off SPEC.md's arithmetic (section 3).
+    xs = ((torch.arange(width, dtype=torch.float32) * 2 + 1) / width - 1) * extent[0]
+    ys = ((torch.arange(rows.start, rows.stop, dtype=torch.float32) * 2 + 1) / height - 1) * extent[1]
+    y, x = torch.meshgrid(ys.to(device), xs.to(device), indexing="ij")
     return torch.stack([x.reshape(-1), y.reshape(-1)], dim=1)
 
 

@@ -32,7 +32,8 @@ class LoRA:
         """ΔW of ``layer``: (B @ A) / r, in the order SPEC.md fixes for exact decoding
         (zero for rank 0, a frame that repeats its reference)."""
         product = self.lora_B[layer] @ self.lora_A[layer]
-        return product / self.rank if self.rank else product
+        # r as a tensor on the product's device: CUDA would multiply by 1/r for a Python number
+        return product / product.new_tensor(float(self.rank)) if self.rank else product
 
     def parameters(self) -> list[torch.Tensor]:
         """All factor tensors, for an optimizer."""
