@@ -6,9 +6,8 @@
     ...     big = stream.frame(0, size=(640, 360))  # any resolution
 """
 
-from .version import __version__
 from .decoder import Stream, open  # noqa: E402,A004
-from .encoder import PRESETS, EncodeSettings, Encoder, encode_file  # noqa: E402
+from .encoder import PRESETS, Encoder, EncodeSettings, encode_file  # noqa: E402
 from .errors import (  # noqa: E402
     CorruptRecordError,
     FrameNotFoundError,
@@ -23,6 +22,7 @@ from .errors import (  # noqa: E402
     TruncatedStreamError,
     UnsupportedVersionError,
 )
+from .version import __version__
 
 __all__ = [
     "PRESETS",

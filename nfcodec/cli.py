@@ -8,25 +8,23 @@ stream, 2 for a bad option, 130 when interrupted.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
 from typing import Any
 
 import click
-import numpy as np
 
-from .version import __version__
 from .bench.commands import bench
 from .decoder import Stream, count_frames
 from .decoder import open as open_stream
 from .encoder import PRESETS, QUANT_MODES, EncodeSettings, EncodeSummary, FrameReport, encode_file, partial_path
 from .encoder.jobs import BACKENDS
-from .errors import CorruptRecordError, MissingFileError, NfcodecError, OutputExistsError, SettingsError, StreamError
+from .errors import CorruptRecordError, NfcodecError, OutputExistsError, SettingsError, StreamError
 from .field import DEVICES
 from .format.records import MAX_RANK, MODES
 from .media import fit_size, parse_size, parse_start, show_in_window, window_unavailable, write_video, write_y4m
+from .version import __version__
 
 
 class _Cli(click.Group):
@@ -324,7 +322,8 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
         return
     arch = facts["architecture"]
     click.echo(f"{facts['file']}: nfcodec stream, format version {facts['format_version']} ({facts['encoder']})")
-    click.echo(f"  video      {facts['width']}x{facts['height']}, {facts['fps']} fps, {facts['frames']} frames, {facts['duration_s']:.2f} s")
+    click.echo(f"  video      {facts['width']}x{facts['height']}, {facts['fps']} fps, {facts['frames']} frames, "
+               f"{facts['duration_s']:.2f} s")
     coding = facts["coding"]
     click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, I-frames {coding['iframe']}, P-frames {coding['pframe']}, "
                f"{coding['codec'] or 'uncompressed'}")
@@ -333,9 +332,11 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
         f"{arch['parameters']} parameters"
     )
     for kind, stats in facts["records"].items():
-        click.echo(f"  {kind:<10} {stats['count']} records, {stats['bytes']} bytes ({stats['bytes'] / stats['count']:.0f} B each)")
+        each = stats["bytes"] / stats["count"]
+        click.echo(f"  {kind:<10} {stats['count']} records, {stats['bytes']} bytes ({each:.0f} B each)")
     click.echo(f"  overhead   {facts['overhead_bytes']} bytes (preamble, header, index, footer)")
-    click.echo(f"  total      {facts['bytes']} bytes, {facts['bitrate_bps'] / 1000:.1f} kbit/s, {facts['bits_per_pixel']} bit/pixel")
+    click.echo(f"  total      {facts['bytes']} bytes, {facts['bitrate_bps'] / 1000:.1f} kbit/s, "
+               f"{facts['bits_per_pixel']} bit/pixel")
     click.echo(f"  keyframes  {_ranges(facts['keyframes'])}")
     if facts["damaged_frames"]:
         click.echo(f"  damaged    frames {_ranges(facts['damaged_frames'])} (and the frames built on them)")

@@ -18,8 +18,9 @@ import io
 import math
 import os
 import time
+from collections.abc import Callable, Iterator
 from fractions import Fraction
-from typing import Any, BinaryIO, Callable, Iterator
+from typing import Any, BinaryIO
 
 import av
 import numpy as np
@@ -344,7 +345,7 @@ class Stream:
         if self._owns_file and not self._file.closed:
             self._file.close()
 
-    def __enter__(self) -> "Stream":
+    def __enter__(self) -> Stream:
         return self
 
     def __exit__(self, *exc: object) -> None:

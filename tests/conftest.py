@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from dataclasses import replace
-
-from nfcodec.encoder import EncodeSettings, Encoder
+from nfcodec.encoder import Encoder, EncodeSettings
 from nfcodec.media import read_frames
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import nfcodec
-from nfcodec.encoder import PRESETS, QUANT_MODES, EncodeSettings, Encoder, Schedule, encode_file, partial_path, psnr, with_steps
+from nfcodec.encoder import PRESETS, QUANT_MODES, Encoder, EncodeSettings, Schedule, encode_file, partial_path, psnr, with_steps
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 

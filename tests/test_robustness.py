@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import nfcodec
-from nfcodec.encoder import PRESETS, EncodeSettings, Encoder, Preset, Schedule
+from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Preset, Schedule
 from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
 from nfcodec.format import Architecture, Header, IFrame, PFrame, StreamWriter
 from nfcodec.format.container import MIN_FRAME_RECORD, PREAMBLE, RECORD_HEAD

@@ -91,19 +91,22 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
                f"{arch.hidden_layers} x {arch.hidden_width}, {arch.parameter_count()} parameters; base on A: {base_psnr:.2f} dB")
     click.echo(f"{'method':<18} {'params':>8} {'% of FT':>8} {'PSNR':>7} {'steps':>6} {'s':>6}   paper (mean of 8 scenes)")
     for row in rows:
-        key = "FT" if row.method == "full fine-tuning" else int(row.method.split("=")[1]) if row.method.startswith("LoRA") else None
+        rank = int(row.method.split("=")[1]) if row.method.startswith("LoRA") else None
+        key = "FT" if row.method == "full fine-tuning" else rank
         ref = paper_bench.PAPER_TABLE.get(key)
         theirs = f"{ref[0]:>8} {ref[1]:>5.1f} % {ref[2]:.1f} dB" if ref else ""
         click.echo(f"{row.method:<18} {row.parameters:>8} {row.percent_of_full:>7.1f}% {row.psnr:>7.2f} {row.steps:>6} "
                    f"{row.seconds:>6.1f}   {theirs}")
     figures: dict = {"pair": [first, second], "base_psnr_on_A": base_psnr, "rows": [vars(r) for r in rows], "video": []}
     if not skip_video:
-        click.echo(f"sequential video, {frames} frames of {os.path.basename(clip)} (the paper: 39.2 ± 1 dB at r=16 on 1080p footage)")
+        click.echo(f"sequential video, {frames} frames of {os.path.basename(clip)} "
+                   "(the paper: 39.2 ± 1 dB at r=16 on 1080p footage)")
         for rank in _ints(video_ranks):
             run = paper_bench.sequence(clip, frames, EncodeSettings(preset=preset, rank=rank, quant="float32"))
             figures["video"].append(run)
             click.echo(f"  r={rank:<3} {run['frames']} frames: PSNR {run['mean']:.2f} ± {run['std']:.2f} dB, first 10 "
-                       f"{run['first10']:.2f} dB, last 10 {run['last10']:.2f} dB (drift {run['last10'] - run['first10']:+.2f} dB), "
+                       f"{run['first10']:.2f} dB, last 10 {run['last10']:.2f} dB "
+                       f"(drift {run['last10'] - run['first10']:+.2f} dB), "
                        f"{run['bytes']} bytes, {run['seconds']:.0f} s")
     if json_path:
         with open(json_path, "w") as file:
@@ -131,12 +134,13 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     import torch
 
     from ..encoder import PRESETS, EncodeSettings
-    from ..field import resolve_device
+    from ..field import fit_threads, resolve_device
     from ..media import read_frames
     from . import speed as speed_bench
 
     target = resolve_device(device)
-    name = torch.cuda.get_device_name(target) if target.type == "cuda" else f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+    cpu = f"CPU ({platform.processor() or platform.machine()}, {fit_threads()} threads)"
+    name = torch.cuda.get_device_name(target) if target.type == "cuda" else cpu
     ceiling = speed_bench.matmul_ceiling(target)
     click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9)")
     figures: dict = {"device": name, "ceiling_gflops": ceiling, "presets": {}}

@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ..encoder import EncodeSettings, Encoder, Preset, Schedule, fit_base, fit_full, fit_lora, frame_generator, psnr
+from ..encoder import Encoder, EncodeSettings, Preset, Schedule, fit_base, fit_full, fit_lora, frame_generator, psnr
 from ..field import LoRA, NeuralField, factorize, frame_extent, grid_features, merge
 from ..media import read_frames
 

@@ -14,15 +14,16 @@ import csv
 import io
 import math
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from fractions import Fraction
-from typing import Callable, Iterable, Protocol
+from typing import Protocol
 
 import av
 import numpy as np
 
 from ..decoder import open as open_stream
-from ..encoder import EncodeSettings, Encoder, psnr
+from ..encoder import Encoder, EncodeSettings, psnr
 from ..errors import MediaError, SettingsError
 from ..media import fit_size, probe, read_frames
 

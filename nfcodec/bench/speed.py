@@ -21,16 +21,16 @@ from __future__ import annotations
 
 import io
 import math
-from dataclasses import replace
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import torch
 
 from ..decoder import open as open_stream
-from ..encoder import PRESETS, EncodeSettings, Encoder, Preset, fit_base, fit_lora, frame_generator, psnr
+from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, fit_base, fit_lora, frame_generator, psnr
 from ..field import LoRA, NeuralField, adapted_mlp, frame_extent, grid_features, init_lora, resolve_device
 from ..format import Architecture
 from ..media import read_frames

@@ -22,7 +22,7 @@ from .fit import (
     with_steps,
 )
 from .settings import DEFAULT_QUANT, QUANT_MODES, EncodeSettings
-from .stream import EncodeSummary, Encoder, encode_file, partial_path
+from .stream import Encoder, EncodeSummary, encode_file, partial_path
 
 __all__ = [
     "DEFAULT_QUANT",

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -56,7 +57,7 @@ class Schedule:
     tolerance: float = 1e-3
     final_lr: float = 0.05
     batch_size: int | None = None
-    large: "Schedule | None" = None
+    large: Schedule | None = None
 
     def __post_init__(self) -> None:
         problems = []
@@ -79,7 +80,7 @@ class Schedule:
         if problems:
             raise SettingsError("schedule: " + "; ".join(problems))
 
-    def for_pixels(self, pixels: int) -> "Schedule":
+    def for_pixels(self, pixels: int) -> Schedule:
         """The schedule for a frame of ``pixels``: ``large`` once the frame outgrows its batches."""
         if self.large is not None and self.large.batch_size is not None and pixels > self.large.batch_size:
             return self.large

@@ -131,7 +131,7 @@ class EncodeSettings:
         )
 
     @classmethod
-    def from_header(cls, header: Header, where: str = "stream") -> "EncodeSettings":
+    def from_header(cls, header: Header, where: str = "stream") -> EncodeSettings:
         """The settings a stream records in ``header``, as :meth:`to_header` wrote them."""
         recorded = header.settings
         coding = [name for name, value in QUANT_MODES.items() if value == header.coding]
@@ -151,7 +151,7 @@ class EncodeSettings:
             pframe_steps=recorded["pframe_steps"],
         )
 
-    def differences(self, other: "EncodeSettings") -> list[str]:
+    def differences(self, other: EncodeSettings) -> list[str]:
         """What ``other`` sets differently, in words (empty when they are equal)."""
         return [
             f"{f.name} is {getattr(self, f.name)!r}, asked for {getattr(other, f.name)!r}"

@@ -5,9 +5,9 @@ from __future__ import annotations
 import ctypes
 import os
 import sys
+from collections.abc import Iterator
 from contextlib import contextmanager
-from functools import lru_cache
-from typing import Iterator
+from functools import cache
 
 import torch
 
@@ -27,7 +27,7 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-@lru_cache(maxsize=None)
+@cache
 def keep_freed_memory() -> bool:
     """Ask glibc to keep freed large blocks for reuse instead of unmapping them.
 
@@ -48,7 +48,7 @@ def keep_freed_memory() -> bool:
     return bool(libc.mallopt(m_mmap_threshold, 1 << 30)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
 
 
-@lru_cache(maxsize=None)
+@cache
 def fit_threads() -> int:
     """The intra-op thread count of every encoder computation: the CPUs this process may run on.
 

@@ -4,8 +4,8 @@ This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
 from .container import DAMAGED, MAGIC, READABLE_VERSIONS, VERSION, StreamReader, StreamWriter, as_stored
-from .sources import hold_writer_lock, partial_path, writer_active
 from .records import Architecture, Coding, Header, IFrame, IndexEntry, PFrame
+from .sources import hold_writer_lock, partial_path, writer_active
 from .tensors import DTYPES
 
 __all__ = [

@@ -17,7 +17,8 @@ from __future__ import annotations
 import os
 import struct
 import zlib
-from typing import Any, BinaryIO, Iterable
+from collections.abc import Iterable
+from typing import Any, BinaryIO
 
 import msgpack
 
@@ -93,7 +94,7 @@ class StreamWriter:
         self._write(pack_record(header.to_body()))
 
     @classmethod
-    def continuing(cls, file: BinaryIO, header: Header, entries: Iterable[IndexEntry], *, durable: bool = False) -> "StreamWriter":
+    def continuing(cls, file: BinaryIO, header: Header, entries: Iterable[IndexEntry], *, durable: bool = False) -> StreamWriter:
         """A writer that appends to a partial stream already in ``file``.
 
         ``file`` must hold the header and the records of ``entries`` (at least

@@ -99,7 +99,7 @@ class Architecture:
         }
 
     @classmethod
-    def from_body(cls, obj: Any, where: str) -> "Architecture":
+    def from_body(cls, obj: Any, where: str) -> Architecture:
         """Validate an architecture map. Only the field SPEC.md defines, (x, y) to
         RGB, is accepted: another ``in_features`` or ``out_features`` would open
         and then fail deep inside rendering, so it is refused here, at open."""
@@ -129,7 +129,7 @@ class Coding:
         return {"iframe": self.iframe, "pframe": self.pframe, "codec": self.codec}
 
     @classmethod
-    def from_body(cls, obj: Any, where: str) -> "Coding":
+    def from_body(cls, obj: Any, where: str) -> Coding:
         _expect(isinstance(obj, dict), where, "a coding map")
         for key in ("iframe", "pframe"):
             _expect(isinstance(obj.get(key), str) and is_tensor_format(obj[key]), where,
@@ -172,7 +172,7 @@ class Header:
         return body
 
     @classmethod
-    def from_body(cls, obj: Any, where: str, version: int = 2) -> "Header":
+    def from_body(cls, obj: Any, where: str, version: int = 2) -> Header:
         """Validate a header body of format ``version`` (the preamble's): version 1
         has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
@@ -245,7 +245,7 @@ class IFrame:
         return {"type": self.type, "frame": self.frame, "layers": layers}
 
     @classmethod
-    def from_body(cls, obj: Any, header: Header, where: str) -> "IFrame":
+    def from_body(cls, obj: Any, header: Header, where: str) -> IFrame:
         body = _body(obj, cls.type, {"frame", "layers"}, where)
         frame = _int(body, "frame", where, 0, 1 << 40)
         layers = _tensors(body["layers"], header.architecture.layer_shapes(), f"{where}, layers")
@@ -279,7 +279,7 @@ class PFrame:
         }
 
     @classmethod
-    def from_body(cls, obj: Any, header: Header, where: str) -> "PFrame":
+    def from_body(cls, obj: Any, header: Header, where: str) -> PFrame:
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
         frame = _int(body, "frame", where, 1, 1 << 40)
         ref = _int(body, "ref", where, 0, frame - 1)
@@ -318,7 +318,7 @@ class Index:
         return {"type": self.type, "entries": rows}
 
     @classmethod
-    def from_body(cls, obj: Any, where: str) -> "Index":
+    def from_body(cls, obj: Any, where: str) -> Index:
         body = _body(obj, cls.type, {"entries"}, where)
         rows = body["entries"]
         _expect(isinstance(rows, list), where, "entries as a list")
