@@ -24,16 +24,15 @@ MICRO = Preset("micro", Architecture(frequencies=2, hidden_width=8, hidden_layer
                Schedule(lr=1e-2, max_steps=20), Schedule(lr=1e-2, max_steps=5), "tests only")
 
 
-PRESETS.setdefault(MICRO.name, MICRO)  # settings name their preset: the tests' one joins the table
-
-
 def encode_micro(frames: list[np.ndarray], mode: str = "sequential", keyint: int | None = 3) -> bytes:
     buffer = io.BytesIO()
-    settings = EncodeSettings(preset=MICRO.name, mode=mode, rank=2, keyint=keyint)
-    encoder = Encoder(buffer, settings, width=8, height=6, fps=(24, 1), device="cpu")
-    for frame in frames:
-        encoder.encode(frame)
-    encoder.close()
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(PRESETS, MICRO.name, MICRO)  # settings name their preset: the tests' one joins the table
+        settings = EncodeSettings(preset=MICRO.name, mode=mode, rank=2, keyint=keyint)
+        encoder = Encoder(buffer, settings, width=8, height=6, fps=(24, 1), device="cpu")
+        for frame in frames:
+            encoder.encode(frame)
+        encoder.close()
     return buffer.getvalue()
 
 
