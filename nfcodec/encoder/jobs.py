@@ -36,6 +36,11 @@ from .fit import FrameFitter, FrameRecord, FrameReport
 from .settings import EncodeSettings
 
 BACKENDS = ("process", "ray")
+#: The environment workers start in. Each runs fit_threads() threads, so workers together run
+#: more threads than there are cores; OpenMP threads that spin while they wait would take the
+#: cores from the other workers' threads. On 2 cores, 12 frames with --jobs 2 took 2.6x the
+#: serial time with spinning threads and 1.1x with passive ones (README, "Speed").
+WORKER_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE"}
 #: Independent-mode P-frames per job when there is no keyframe interval to group by.
 RUN_LENGTH = 8
 
@@ -93,8 +98,13 @@ class _Pool:
                 ray.init(address=os.environ.get("RAY_ADDRESS"), num_cpus=None if os.environ.get("RAY_ADDRESS") else workers,
                          include_dashboard=False, log_to_driver=False, configure_logging=False)
             self._ray = ray
-            self._task = ray.remote(num_cpus=1)(run_job)
+            environment = {name: os.environ.get(name, value) for name, value in WORKER_ENVIRONMENT.items()}
+            self._task = ray.remote(num_cpus=1, runtime_env={"env_vars": environment})(run_job)
         else:
+            # spawned workers copy os.environ as they start, which may be at any submit
+            self._saved = {name: os.environ.get(name) for name in WORKER_ENVIRONMENT}
+            for name, value in WORKER_ENVIRONMENT.items():
+                os.environ.setdefault(name, value)
             self._executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
 
     def submit(self, job: Job) -> Any:
@@ -106,6 +116,11 @@ class _Pool:
     def close(self) -> None:
         if self.backend == "process":
             self._executor.shutdown(cancel_futures=True)
+            for name, value in self._saved.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
 
 
 def encode_parallel(
