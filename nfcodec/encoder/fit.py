@@ -9,7 +9,6 @@ stored records, so encoder and decoder never drift apart.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -292,17 +291,6 @@ def with_steps(preset: Preset, iframe_steps: int | None = None, pframe_steps: in
     return replace(preset, iframe=budget(preset.iframe, iframe_steps), pframe=budget(preset.pframe, pframe_steps))
 
 
-def _with_reproducible_threads(method: Callable) -> Callable:
-    """Run ``method`` under :func:`~nfcodec.field.reproducible_threads`."""
-
-    @functools.wraps(method)
-    def wrapper(*args, **kwargs):
-        with reproducible_threads():
-            return method(*args, **kwargs)
-
-    return wrapper
-
-
 class FrameFitter:
     """Fits the frames of a stream with ``header`` under ``settings``, one after another.
 
@@ -338,7 +326,7 @@ class FrameFitter:
         """The decoded network of the last frame taken (None before frame 0)."""
         return self._previous
 
-    @_with_reproducible_threads
+    @reproducible_threads()
     def fit(self, frame: int, image: np.ndarray) -> tuple[FrameRecord, int]:
         """The record of ``frame`` (before storage) and the steps its fit took."""
         target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
@@ -353,7 +341,7 @@ class FrameFitter:
                 record = candidate
         return record, steps
 
-    @_with_reproducible_threads
+    @reproducible_threads()
     def take(self, stored: FrameRecord) -> list[torch.Tensor]:
         """Move on past ``stored`` (a record as a reader decodes it); return its network."""
         weights = self._weights_of(stored)
@@ -362,7 +350,7 @@ class FrameFitter:
         self._previous = weights
         return weights
 
-    @_with_reproducible_threads
+    @reproducible_threads()
     def score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
         """PSNR of the network ``weights`` rendered at the stream size, against ``image``."""
         return self._score(weights, image)

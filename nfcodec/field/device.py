@@ -67,7 +67,8 @@ def fit_threads() -> int:
 
 @contextmanager
 def reproducible_threads() -> Iterator[None]:
-    """Run the block with :func:`fit_threads` intra-op threads, then restore the count."""
+    """Run the block (or, as a decorator, each call) with :func:`fit_threads` intra-op
+    threads, then restore the count."""
     before = torch.get_num_threads()
     wanted = fit_threads()
     if before != wanted:
