@@ -20,8 +20,9 @@ import tracemalloc
 
 import nfcodec
 from nfcodec.encoder import EncodeSettings, encode_file
-from nfcodec.format.container import PREAMBLE, RECORD_HEAD
-from nfcodec.testing import Pipe, mutate, read_everything, records
+from nfcodec.format import Architecture, Coding, Header
+from nfcodec.format.container import PREAMBLE, pack_record
+from nfcodec.testing import Pipe, fake_head, mutate, read_everything, records
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -60,7 +61,7 @@ def hostile_inputs(stream: bytes) -> list[tuple[str, bytes]]:
     def record(body: bytes, length: int | None = None) -> bytes:
         import zlib
 
-        return RECORD_HEAD.pack(b"NFRC", len(body) if length is None else length, zlib.crc32(body)) + body
+        return fake_head(3, len(body) if length is None else length, zlib.crc32(body)) + body
 
     import msgpack
 
@@ -68,22 +69,26 @@ def hostile_inputs(stream: bytes) -> list[tuple[str, bytes]]:
         return record(msgpack.packb(obj, use_bin_type=True))
 
     big_tensor = {"dtype": "float32", "shape": [1 << 14, 1 << 14], "data": b"\0" * 16}
+    v2 = Header(8, 8, (1, 1), "sequential", 1, Architecture(1, 1 << 14, 1), coding=Coding())
+    v2_head = PREAMBLE.pack(b"\x89NFV\r\n\x1a\n", 2) + pack_record(v2.to_body(), 2)
     return [
-        ("record length 2^28, 64 bytes present", head + RECORD_HEAD.pack(b"NFRC", 1 << 28, 0) + b"\0" * 64),
-        ("record length 2^32-1", head + RECORD_HEAD.pack(b"NFRC", (1 << 32) - 1, 0)),
+        ("record length 2^28-1, 64 bytes present", head + fake_head(3, (1 << 28) - 1, 0) + b"\0" * 64),
+        ("record length of 5 LEB128 bytes", head + fake_head(3, (1 << 32) - 1, 0)),
         ("msgpack array of 2^32-1 items in 5 bytes", head + record(b"\xdd\xff\xff\xff\xff")),
         ("msgpack map of 2^32-1 pairs in 5 bytes", head + record(b"\xdf\xff\xff\xff\xff")),
         ("bin of 2^32-1 bytes declared", head + record(b"\xc6\xff\xff\xff\xff")),
-        ("tensor declaring 2^28 floats", head + packed({"type": "iframe", "frame": 0, "layers": [big_tensor] * 3})),
+        ("version 2 tensor declaring 2^28 floats", v2_head + packed({"type": "iframe", "frame": 0, "layers": [big_tensor] * 3})),
+        ("coded I-frame: every peak 2^15, 4 words of code", head + packed([0, 0, b"\x10\x80\x80\x02\xff" * 64, b"\1" * 16])),
+        ("coded P-frame: the header's rank, no code", head + packed([1, 1, 1, 8, b"\x10\x01\x80" * 64, b""])),
         ("header: 32768x2048 frames of a 16384-wide network",
-         PREAMBLE.pack(b"\x89NFV\r\n\x1a\n", 1) + packed({
+         PREAMBLE.pack(b"\x89NFV\r\n\x1a\n", 3) + packed({
              "type": "header", "width": 32768, "height": 2048, "fps": [1, 1], "mode": "sequential", "rank": 4096,
              "architecture": {"encoding": "frequency", "activation": "relu", "frequencies": 32,
                               "hidden_width": 1 << 14, "hidden_layers": 64, "in_features": 2, "out_features": 3},
-             "dtype": "float32", "encoder": "x"})),
+             "encoder": "x"})),
         ("index of 10^6 entries pointing nowhere",
-         head + packed({"type": "index", "entries": [[i, 0, 1, "pframe", 0] for i in range(10**6)]})),
-        ("2^20 fake record heads", head + RECORD_HEAD.pack(b"NFRC", 1 << 20, 0) * (1 << 20)),
+         head + packed([2, [[0, 1, 1] for i in range(10**6)]])),
+        ("2^20 fake record heads", head + fake_head(3, 1 << 20, 0) * (1 << 20)),
     ]
 
 

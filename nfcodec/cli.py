@@ -18,7 +18,7 @@ import click
 from .bench.commands import bench
 from .decoder import Stream, count_frames
 from .decoder import open as open_stream
-from .encoder import PRESETS, QUANT_MODES, EncodeSettings, EncodeSummary, FrameReport, encode_file, partial_path
+from .encoder import PRESETS, EncodeSettings, EncodeSummary, FrameReport, encode_file, partial_path
 from .encoder.jobs import BACKENDS
 from .errors import CorruptRecordError, NfcodecError, OutputExistsError, SettingsError, StreamError
 from .field import DEVICES
@@ -138,9 +138,9 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--size", help="Resize to WxH; W or xH alone keeps the aspect ratio.")
 @click.option("--start", default="0", show_default=True, help="First frame: a frame number (12) or seconds (1.5s).")
 @click.option("--frames", type=int, help="Encode at most this many frames.")
-@click.option("--quant", type=click.Choice(list(QUANT_MODES)), default=EncodeSettings.quant, show_default=True,
-              help="How weights are stored: float32, float16, or integers with per-channel scales: int8; int6 and int4 "
-              "(8-bit I-frames, 6- or 4-bit P-frames). All but float32 are deflated.")
+@click.option("--lambda", "rd_lambda", type=float, default=EncodeSettings.rd_lambda, show_default=True,
+              help="Bytes against quality, 0 to 1: every fit minimises MSE + LAMBDA x bits per pixel "
+              "(colours in [0, 1]). Larger: smaller streams, lower PSNR; 0: quality only.")
 @click.option("--target-psnr", type=float, metavar="DB",
               help="Rate control (1 to 100 dB): per P-frame, the smallest rank (up to --rank) and fewest steps "
               "reaching DB; a frame no P-frame can bring within 3 dB of it becomes an I-frame.")
@@ -160,7 +160,7 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
 def encode(source: str, output: str | None, rank: int, mode: str, preset: str, size: str | None, start: str,
-           frames: int | None, quant: str, target_psnr: float | None, jobs: int, backend: str, keyint: int | None,
+           frames: int | None, rd_lambda: float, target_psnr: float | None, jobs: int, backend: str, keyint: int | None,
            seed: int, device: str, iframe_steps: int | None,
            pframe_steps: int | None, resume: bool, force: bool, quiet: bool) -> None:
     """Encode a video file (anything FFmpeg reads) into an .nfv stream.
@@ -176,11 +176,11 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
         if sys.stdout.isatty():
             raise SettingsError("refusing to write a binary stream to a terminal; pipe it or pass -o FILE")
     try:
-        settings = EncodeSettings(preset=preset, mode=mode, rank=rank, quant=quant, keyint=keyint,
+        settings = EncodeSettings(preset=preset, mode=mode, rank=rank, rd_lambda=rd_lambda, keyint=keyint,
                                   target_psnr=target_psnr, seed=seed, iframe_steps=iframe_steps,
                                   pframe_steps=pframe_steps)
     except SettingsError as exc:
-        option = f"--{exc.setting.replace('_', '-')}" if exc.setting else "an option"
+        option = OPTION_NAMES.get(exc.setting, f"--{exc.setting.replace('_', '-')}") if exc.setting else "an option"
         raise SettingsError(f"invalid value for {option}: {exc}") from None
     progress = _Progress(quiet)
     try:
@@ -216,6 +216,8 @@ def encode(source: str, output: str | None, rank: int, mode: str, preset: str, s
 
 #: How long ``play --follow`` waits for the stream file to appear.
 FOLLOW_WAIT_S = 30.0
+#: Settings whose option is not --NAME-WITH-DASHES.
+OPTION_NAMES = {"rd_lambda": "--lambda"}
 
 
 @cli.command()
@@ -325,8 +327,9 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
     click.echo(f"  video      {facts['width']}x{facts['height']}, {facts['fps']} fps, {facts['frames']} frames, "
                f"{facts['duration_s']:.2f} s")
     coding = facts["coding"]
-    click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, I-frames {coding['iframe']}, P-frames {coding['pframe']}, "
-               f"{coding['codec'] or 'uncompressed'}")
+    stored = coding if isinstance(coding, str) else \
+        f"I-frames {coding['iframe']}, P-frames {coding['pframe']}, {coding['codec'] or 'uncompressed'}"
+    click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, {stored}")
     click.echo(
         f"  network    frequency encoding L={arch['frequencies']}, {arch['hidden_layers']} x {arch['hidden_width']} ReLU, "
         f"{arch['parameters']} parameters"
@@ -334,6 +337,9 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
     for kind, stats in facts["records"].items():
         each = stats["bytes"] / stats["count"]
         click.echo(f"  {kind:<10} {stats['count']} records, {stats['bytes']} bytes ({each:.0f} B each)")
+        if "payload" in stats:
+            split = ", ".join(f"{part} {stats[part]}" for part in ("framing", "metadata", "scales", "payload"))
+            click.echo(f"  {'':<10} bytes of {split}")
     click.echo(f"  overhead   {facts['overhead_bytes']} bytes (preamble, header, index, footer)")
     click.echo(f"  total      {facts['bytes']} bytes, {facts['bitrate_bps'] / 1000:.1f} kbit/s, "
                f"{facts['bits_per_pixel']} bit/pixel")

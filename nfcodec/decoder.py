@@ -312,6 +312,9 @@ class Stream:
             kind = records.setdefault(entry.kind, {"count": 0, "bytes": 0})
             kind["count"] += 1
             kind["bytes"] += entry.size
+            if entry.kind != DAMAGED and self._reader.seekable:
+                for part, size in self._reader.record_bytes(entry.frame).items():
+                    kind[part] = kind.get(part, 0) + size
         arch = header.architecture
         bitrate = self.size_bytes * 8 / self.duration if len(self) else math.nan
         return {
@@ -326,7 +329,7 @@ class Stream:
             "duration_s": round(self.duration, 6),
             "mode": header.mode,
             "rank": header.rank,
-            "coding": header.coding.to_body(),
+            "coding": "entropy-coded (version 3)" if header.coding is None else header.coding.to_body(),
             "architecture": {**arch.to_body(), "parameters": arch.parameter_count()},
             "bytes": self.size_bytes,
             "records": records,

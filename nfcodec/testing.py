@@ -7,8 +7,8 @@ cuts, lost or repeated spans) and the ways a hostile writer would (bodies
 rewritten with absurd values and a fresh, valid checksum, so the parser under
 the CRC is exercised too). :func:`read_everything` then drives the decoder
 through the whole stream; a test asserts that only nfcodec's own errors come out.
-:func:`spec_weights` and :func:`spec_render` decode a frame from SPEC.md alone, in
-numpy, to check that the text and the reference decoder agree.
+:class:`SpecStream` and :func:`spec_render` decode a frame from SPEC.md alone, in
+plain Python and numpy, to check that the text and the reference decoder agree.
 """
 
 from __future__ import annotations
@@ -23,14 +23,16 @@ import msgpack
 import numpy as np
 
 import nfcodec
-from nfcodec.format import Header, StreamReader
-from nfcodec.format.container import PREAMBLE, RECORD_HEAD
+from nfcodec.format import Header
+from nfcodec.format.container import PREAMBLE, head_size, pack_record, parse_head
+from nfcodec.format.records import leb128
 
 #: Values a hostile body may put anywhere.
 NASTY: list[Any] = [
     None, True, -1, 0, 1, 2**31, 2**32 - 1, 2**40, 2**63 - 1, -(2**63), 1e308, float("nan"), float("inf"),
     "", "iframe", "pframe", "index", "float16", "float64", b"", b"\x00" * 7, [], [0] * 3, [2**30, 2**30], {},
     {"dtype": "float32", "shape": [2**14, 2**14], "data": b""}, {"dtype": "float32", "shape": [1, 1], "data": b"\0\0\x80\x7f"},
+    b"\xff" * 5, b"\x00\xff\xff\x02\xff", b"\x01\x00\x00\x00", b"\x00\x00\x00\x00", b"\x80\x80\x80\x80\x01",
 ]
 
 
@@ -52,23 +54,54 @@ class Pipe(io.RawIOBase):
         return len(chunk)
 
 
+def _version(data: bytes) -> int:
+    return PREAMBLE.unpack_from(data)[1] if len(data) >= PREAMBLE.size else 3
+
+
 def records(data: bytes) -> list[tuple[int, int]]:
     """(offset, size) of every record of an intact stream, header first."""
-    spans, offset = [], PREAMBLE.size
-    while offset + RECORD_HEAD.size <= len(data):
-        sync, length, _ = RECORD_HEAD.unpack_from(data, offset)
-        if sync != b"NFRC":
-            break
-        spans.append((offset, RECORD_HEAD.size + length))
-        offset += RECORD_HEAD.size + length
+    version, spans, offset = _version(data), [], PREAMBLE.size
+    while (head := head_length(data, offset)) is not None:
+        length = parse_head(data[offset:offset + head_size(version)], version)[0]
+        spans.append((offset, head + length))
+        offset += head + length
     return spans
+
+
+def head_length(data: bytes, offset: int) -> int | None:
+    """Bytes of the intact record head at ``offset`` (None when there is none)."""
+    version = _version(data)
+    try:
+        parsed = parse_head(data[offset:offset + head_size(version)], version)
+    except nfcodec.CorruptRecordError:
+        return None
+    return None if parsed is None else parsed[2]
+
+
+def reframe(data: bytes, span: tuple[int, int], body: Any) -> bytes:
+    """``data`` with the record at ``span`` replaced by ``body``, framed with a valid checksum."""
+    offset, size = span
+    return data[:offset] + pack_record(body, _version(data)) + data[offset + size:]
+
+
+def body_of(data: bytes, span: tuple[int, int]) -> Any:
+    """The decoded body of the record at ``span``."""
+    offset, size = span
+    return msgpack.unpackb(bytes(data[offset + head_length(data, offset) : offset + size]), raw=False)
+
+
+def fake_head(version: int, length: int, crc: int) -> bytes:
+    """A record head of format ``version`` claiming ``length`` body bytes and checksum ``crc``."""
+    if version < 3:
+        return struct.pack("<4sII", b"NFRC", length, crc)
+    return b"NFRC" + leb128(length) + struct.pack("<I", crc)
 
 
 def _rewrite_body(rng: random.Random, data: bytearray) -> None:
     """Replace one value inside one record's body and fix its checksum."""
-    offset, size = rng.choice(records(bytes(data)))
+    span = rng.choice(records(bytes(data)))
     try:
-        body = msgpack.unpackb(bytes(data[offset + RECORD_HEAD.size : offset + size]), raw=False)
+        body = body_of(bytes(data), span)
     except Exception:  # an earlier mutation already broke this record
         return
     target: Any = body
@@ -81,8 +114,7 @@ def _rewrite_body(rng: random.Random, data: bytearray) -> None:
             target[slot] = rng.choice(NASTY)
             break
         target = target[slot]
-    payload = msgpack.packb(body, use_bin_type=True)
-    data[offset : offset + size] = RECORD_HEAD.pack(b"NFRC", len(payload), zlib.crc32(payload)) + payload
+    data[:] = reframe(bytes(data), span, body)
 
 
 def mutate(rng: random.Random, stream: bytes) -> bytes:
@@ -107,12 +139,16 @@ def mutate(rng: random.Random, stream: bytes) -> bytes:
         elif kind == 5:  # a length field that lies
             spans = records(bytes(data))
             if spans:
-                offset, _ = rng.choice(spans)
-                struct.pack_into("<I", data, offset + 4, rng.choice((0, 1, 2**28, 2**32 - 1, rng.randrange(2**20))))
+                offset = rng.choice(spans)[0]
+                lie = rng.choice((0, 1, 2**28, 2**32 - 1, rng.randrange(2**20)))
+                if _version(bytes(data)) < 3:
+                    struct.pack_into("<I", data, offset + 4, lie)
+                else:
+                    data[offset + 4 : offset + 4 + rng.randint(1, 4)] = leb128(lie)
         elif kind == 6 and records(bytes(data)):  # hostile body with a valid checksum
             _rewrite_body(rng, data)
         elif kind == 7:  # a fake record head in the middle
-            data[at:at] = RECORD_HEAD.pack(b"NFRC", rng.randrange(2**16), rng.randrange(2**32))
+            data[at:at] = fake_head(_version(bytes(data)), rng.randrange(2**16), rng.randrange(2**32))
         else:  # zeroed span, as a bad sector reads
             data[at : at + rng.randint(1, 4096)] = bytes(min(rng.randint(1, 4096), n - at))
     return bytes(data)
@@ -146,18 +182,103 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
     return v * f32(half_extent)
 
 
-def spec_weights(reader: StreamReader, frame: int) -> list[np.ndarray]:
-    """Layer weights of ``frame`` by SPEC.md section 4, in numpy float32: the I-frame's
-    layers, then each update (B @ A) / r of the chain, in chain order."""
-    chain = [frame]
-    while reader.entries[chain[-1]].kind != "iframe":
-        chain.append(reader.entries[chain[-1]].ref)
-    weights = [w.copy() for w in reader.read_frame(chain.pop()).layers]
-    for k in reversed(chain):
-        record = reader.read_frame(k)
-        if record.rank:
-            weights = [w + (b @ a) / np.float32(record.rank) for w, a, b in zip(weights, record.lora_A, record.lora_B)]
-    return weights
+class SpecStream:
+    """A version 3 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    priors, frequency tables and rANS decoder in plain Python (slow, and exact)."""
+
+    def __init__(self, data: bytes) -> None:
+        assert data[:8] == b"\x89NFV\r\n\x1a\n" and struct.unpack_from("<I", data, 8)[0] == 3
+        bodies, offset = [], 12
+        while offset < len(data) and data[offset:offset + 4] == b"NFRC":
+            length, at = _spec_leb128(data, offset + 4)
+            crc = struct.unpack_from("<I", data, at)[0]
+            body = data[at + 4 : at + 4 + length]
+            assert zlib.crc32(body) == crc
+            bodies.append(msgpack.unpackb(body, raw=False))
+            offset = at + 4 + length
+        self.header = bodies[0]
+        self.frames = [b for b in bodies[1:] if b[0] in (0, 1)]
+        arch = self.header["architecture"]
+        dims = [4 * arch["frequencies"]] + [arch["hidden_width"]] * arch["hidden_layers"] + [3]
+        self.shapes = [(dims[i + 1], dims[i] + 1) for i in range(len(dims) - 1)]
+
+    def weights(self, frame: int) -> list[np.ndarray]:
+        """Layer weights of ``frame`` by SPEC.md section 4, in numpy float32: the I-frame's
+        layers, then each update (B @ A) / r of the chain, in chain order."""
+        chain = [frame]
+        while self.frames[chain[-1]][0] != 0:
+            chain.append(chain[-1] - self.frames[chain[-1]][2])
+        weights = self._tensors(self.frames[chain.pop()], self.shapes)
+        for k in reversed(chain):
+            body = self.frames[k]
+            rank = body[3]
+            if rank:
+                shapes = [(rank, i) for _, i in self.shapes] + [(o, rank) for o, _ in self.shapes]
+                factors = self._tensors(body, shapes)
+                a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
+                weights = [w + (bb @ aa) / np.float32(rank) for w, aa, bb in zip(weights, a, b)]
+        return weights
+
+    @staticmethod
+    def _tensors(body: list, shapes: list[tuple[int, int]]) -> list[np.ndarray]:
+        priors, code = body[-2], body[-1]
+        params, at = [], 0
+        for _ in shapes:
+            step = priors[at]
+            peak, at = _spec_leb128(priors, at + 1)
+            decay = 0
+            if peak:
+                decay, at = priors[at], at + 1
+            params.append((step, peak, decay))
+        words = list(struct.unpack(f"<{len(code) // 4}I", code))
+        state = words.pop() if words else 0
+        if words:
+            state = (state << 32) | words.pop()
+        out = []
+        for shape, (step, peak, decay) in zip(shapes, params):
+            count = shape[0] * shape[1]
+            if peak == 0:
+                q = [0] * count
+            else:
+                freq = _spec_frequencies(peak, decay)
+                left = [0]
+                for f in freq:
+                    left.append(left[-1] + f)
+                q = []
+                for _ in range(count):
+                    quantile = state & 0xFFFFFF
+                    i = next(j for j in range(len(freq)) if left[j + 1] > quantile)
+                    state = (state >> 24) * freq[i] + quantile - left[i]
+                    if state < 1 << 32 and words:
+                        state = (state << 32) | words.pop()
+                    q.append(i - peak)
+            value = np.float32((4 + step % 4) * 2.0 ** -(step // 4 + 2))
+            out.append(np.array(q, np.float32).reshape(shape) * value)
+        assert state == 0 and not words
+        return out
+
+
+def _spec_leb128(data: bytes, at: int) -> tuple[int, int]:
+    """An unsigned LEB128 at ``at`` and the offset after it."""
+    value = shift = 0
+    while True:
+        byte = data[at]
+        value |= (byte & 0x7F) << shift
+        shift, at = shift + 7, at + 1
+        if not byte & 0x80:
+            return value, at
+
+
+def _spec_frequencies(peak: int, decay: int) -> list[int]:
+    w = [1 << 32]
+    for _ in range(peak):
+        w.append(w[-1] * decay >> 8)
+    weights = w[:0:-1] + w
+    free = (1 << 24) - len(weights)
+    total = sum(weights)
+    shares = [x * free // total for x in weights]
+    shares[peak] += free - sum(shares)
+    return [x + 1 for x in shares]
 
 
 def spec_render(header: Header, weights: list[np.ndarray], width: int, height: int,

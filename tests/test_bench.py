@@ -32,18 +32,21 @@ def test_bd_rate_of_a_curve_at_half_the_bytes_is_minus_50_percent():
 
 
 def test_settings_parse_and_refuse_nonsense():
-    codec = parse_setting("int6:r8:k10:p30", "draft")
-    assert codec.setting == "int6:r8:k10:p30"
-    assert codec.settings == EncodeSettings(preset="draft", quant="int6", rank=8, keyint=10, target_psnr=30.0)
+    codec = parse_setting("l1e-3:r8:k10:p30", "draft")
+    assert codec.setting == "l1e-3:r8:k10:p30"
+    assert codec.settings == EncodeSettings(preset="draft", rd_lambda=1e-3, rank=8, keyint=10, target_psnr=30.0)
+    assert parse_setting("r4").settings == EncodeSettings(rank=4)
     with pytest.raises(SettingsError, match="rank must be"):
-        parse_setting("int6:r0")
-    with pytest.raises(SettingsError, match="QUANT"):
-        parse_setting("int6:x3")
+        parse_setting("r0")
+    with pytest.raises(SettingsError, match="rd_lambda must be"):
+        parse_setting("l-1")
+    with pytest.raises(SettingsError, match="lLAMBDA"):
+        parse_setting("int6:r4")
 
 
 def test_bench_rd_prints_writes_and_compares(tmp_path):
     args = ["bench", "rd", str(SYNTHETIC), "--frames", "3", "--size", "32x24", "--preset", "draft",
-            "--settings", "int6:r4,float32:r4,int6:p28", "--crf", "20,35,50",
+            "--settings", "l0:r4,l2e-2:r4,l1e-3:p28", "--crf", "20,35,50",
             "--csv", str(tmp_path / "rd.csv"), "--json", str(tmp_path / "rd.json")]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
@@ -53,8 +56,15 @@ def test_bench_rd_prints_writes_and_compares(tmp_path):
     x264 = [float(r["psnr_mean"]) for r in rows if r["codec"] == "libx264"]
     assert x264[0] > x264[1] > x264[2] > 15  # lower CRF, higher quality
     ours = {r["setting"]: r for r in rows if r["codec"] == "nfcodec"}
-    assert float(ours["int6:r4"]["bytes_total"]) < float(ours["float32:r4"]["bytes_total"]) / 2
+    assert float(ours["l2e-2:r4"]["bytes_total"]) < float(ours["l0:r4"]["bytes_total"])
+    assert all(int(r["iframe_bytes"]) + int(r["pframe_bytes"]) < int(r["bytes_total"]) for r in ours.values())
     assert set(json.load(open(tmp_path / "rd.json"))["bd_rate_percent"]) == {"libx264", "libx265"}
+    # an earlier run's points as the baseline, over a PSNR range
+    again = CliRunner().invoke(cli, args[:9] + ["--settings", "l1e-3:r4", "--crf", "20,35", "--baseline",
+                                                str(tmp_path / "rd.csv"), "--baseline-label", "before",
+                                                "--psnr-range", "10,60"])
+    assert again.exit_code == 0, again.output
+    assert "BD-rate of nfcodec against before over 10-60 dB" in again.output
 
 
 def test_bench_paper_runs_its_tables(tmp_path):

@@ -71,6 +71,11 @@ def test_info_text_and_json(encoded):
     frame_bytes = facts["records"]["iframe"]["bytes"] + facts["records"]["pframe"]["bytes"]
     assert 0 < facts["overhead_bytes"] == facts["bytes"] - frame_bytes
     assert facts["bitrate_bps"] == pytest.approx(out.stat().st_size * 8 / (4 / 24), rel=1e-3)
+    for kind in ("iframe", "pframe"):  # every byte of a record kind is framing, metadata, scales or payload
+        stats = facts["records"][kind]
+        assert stats["bytes"] == sum(stats[part] for part in ("framing", "metadata", "scales", "payload"))
+        assert stats["payload"] > stats["scales"] > 0 and 9 * stats["count"] <= stats["framing"] <= 12 * stats["count"]
+    assert "bytes of framing" in text.output and "payload" in text.output
 
 
 def test_play_to_a_video_file(encoded, tmp_path):

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import nfcodec
-from nfcodec.encoder import PRESETS, QUANT_MODES, Encoder, EncodeSettings, Schedule, encode_file, partial_path, psnr, with_steps
+from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Schedule, encode_file, partial_path, psnr, with_steps
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
@@ -80,7 +80,8 @@ def test_encoder_rejects_frames_of_the_wrong_size(tmp_path, synthetic_frames):
 @pytest.mark.parametrize("kwargs, message", [
     ({"mode": "bidirectional"}, "mode must be one of"), ({"rank": 0}, "rank must be an integer in \\[1, 4096\\]"),
     ({"rank": True}, "rank must be"), ({"keyint": 0}, "keyint must be an integer at least 1"),
-    ({"quant": "int3"}, "quant must be one of"), ({"target_psnr": float("nan")}, "target_psnr must be"),
+    ({"rd_lambda": -1e-4}, "rd_lambda must be a number in \\[0, 1\\]"), ({"rd_lambda": float("nan")}, "rd_lambda must be"),
+    ({"rd_lambda": "high"}, "rd_lambda must be"), ({"target_psnr": float("nan")}, "target_psnr must be"),
     ({"target_psnr": 101}, "target_psnr must be"), ({"seed": -1}, "seed must be"), ({"preset": "huge"}, "preset must be"),
     ({"iframe_steps": 0}, "iframe_steps must be"),
 ])
@@ -95,11 +96,11 @@ def test_the_encoder_refuses_an_unknown_device(tmp_path):
 
 
 def test_settings_travel_through_the_header_and_back():
-    for settings in (TINY, EncodeSettings(), EncodeSettings(preset="paper", mode="independent", rank=3, quant="float16",
+    for settings in (TINY, EncodeSettings(), EncodeSettings(preset="paper", mode="independent", rank=3, rd_lambda=1e-3,
                                                             keyint=5, target_psnr=31.5, seed=9, pframe_steps=7)):
         header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
         assert EncodeSettings.from_header(header) == settings
-        assert "quant" not in header.settings and header.coding == settings.coding  # stored once, as the coding
+        assert header.coding is None and header.version == 3
     assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
 
 
@@ -261,9 +262,9 @@ def test_paper_preset_encodes(tmp_path, synthetic_frames):
         assert stream[1].shape == (12, 16, 3)
 
 
-@pytest.mark.parametrize("quant", ["int6", "int4", "float16"])
-def test_quantised_streams_decode_to_the_networks_the_encoder_trained_against(tmp_path, synthetic_frames, quant,
-                                                                             monkeypatch):
+@pytest.mark.parametrize("rd_lambda", [0.0, 2e-4, 1e-2])
+def test_coded_streams_decode_to_the_networks_the_encoder_trained_against(tmp_path, synthetic_frames, rd_lambda,
+                                                                         monkeypatch):
     """Each P-frame trains on top of the previous frame's *stored* network, so nothing drifts."""
     references = []
     original = Encoder.encode
@@ -274,31 +275,31 @@ def test_quantised_streams_decode_to_the_networks_the_encoder_trained_against(tm
         return report
 
     monkeypatch.setattr(Encoder, "encode", encode)
-    path = tmp_path / f"{quant}.nfv"
+    path = tmp_path / "coded.nfv"
     h, w = synthetic_frames[0].shape[:2]
     with open(path, "wb") as file:
-        encoder = Encoder(file, replace(TINY, quant=quant), width=w, height=h, fps=(24, 1), device="cpu")
+        encoder = Encoder(file, replace(TINY, rd_lambda=rd_lambda), width=w, height=h, fps=(24, 1), device="cpu")
         reports = [encoder.encode(f) for f in synthetic_frames[:4]]
         encoder.close()
     with nfcodec.open(path, device="cpu") as stream:
-        assert stream.header.coding.pframe == QUANT_MODES[quant].pframe
+        assert stream.version == 3
         for k in range(4):
             assert all(torch.equal(a, b) for a, b in zip(stream.weights(k), references[k])), k
             assert psnr(stream[k], synthetic_frames[k]) == reports[k].psnr
 
 
-def test_quantisation_keeps_quality_and_shrinks_the_stream(tmp_path, synthetic_frames):
+def test_lambda_trades_bytes_for_quality(tmp_path, synthetic_frames):
     sizes, scores = {}, {}
-    for quant in ("float32", "int6"):
-        path = tmp_path / f"{quant}.nfv"
+    for rd_lambda in (0.0, 1e-3, 2e-2):
+        path = tmp_path / f"{rd_lambda}.nfv"
         h, w = synthetic_frames[0].shape[:2]
         with open(path, "wb") as file:
-            encoder = Encoder(file, replace(TINY, quant=quant), width=w, height=h, fps=(24, 1), device="cpu")
-            scores[quant] = np.mean([encoder.encode(f).psnr for f in synthetic_frames])
+            encoder = Encoder(file, replace(TINY, rd_lambda=rd_lambda), width=w, height=h, fps=(24, 1), device="cpu")
+            scores[rd_lambda] = np.mean([encoder.encode(f).psnr for f in synthetic_frames])
             encoder.close()
-        sizes[quant] = path.stat().st_size
-    assert sizes["int6"] < sizes["float32"] / 2.5
-    assert scores["int6"] > scores["float32"] - 0.5
+        sizes[rd_lambda] = path.stat().st_size
+    assert sizes[2e-2] < sizes[1e-3] < sizes[0.0]
+    assert scores[2e-2] < scores[0.0] and scores[1e-3] > scores[0.0] - 3
 
 
 def test_rate_control_reaches_its_target_with_the_fewest_bytes():
@@ -307,7 +308,8 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     calm = list(read_frames(str(BBB_CALM), (64, 36), 0, 4))
     action = list(read_frames(str(SAMPLES / "bbb_action_128x72.mp4"), (64, 36), 0, 1))
     frames = [calm[0], calm[1], calm[1], calm[2], calm[3], action[0]]  # a still frame, then a scene cut
-    settings = EncodeSettings(preset="draft", rank=8, target_psnr=26.0, iframe_steps=600, pframe_steps=200)
+    # lambda 0: the rate term can stop a P-frame short of the target (README, "Coding")
+    settings = EncodeSettings(preset="draft", rank=8, target_psnr=26.0, iframe_steps=600, pframe_steps=200, rd_lambda=0.0)
     buffer = io.BytesIO()
     # the I-frame reaches 25.9 dB: every P-frame must train on top of it to reach the target
     encoder = Encoder(buffer, settings, width=64, height=36, fps=(25, 1), device="cpu")
@@ -326,8 +328,10 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
 
 def test_large_frames_train_p_frames_on_random_batches():
     pframe = PRESETS["default"].pframe
-    assert pframe.for_pixels(128 * 72) is pframe and pframe.for_pixels(128 * 72).batch_size is None
+    assert pframe.for_pixels(128 * 72) is pframe and pframe.batch_size == 128 * 72 // 2  # halves of a small frame
+    assert 64 * 48 < pframe.batch_size  # a frame smaller than a batch trains on every pixel
     large = pframe.for_pixels(512 * 512)
     assert large.batch_size == 1 << 14 and large.max_steps > pframe.max_steps
     capped = with_steps(PRESETS["default"], pframe_steps=5).pframe
     assert capped.max_steps == 5 and capped.for_pixels(512 * 512).max_steps == 5
+

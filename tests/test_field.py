@@ -125,3 +125,38 @@ def test_large_renderings_encode_tile_by_tile_to_the_same_pixels(monkeypatch):
     monkeypatch.setattr(network, "CACHED_PIXELS", 0)
     monkeypatch.setattr(network, "RENDER_TILE", 100)
     assert (field.render(40, 30) == cached).all()
+
+
+def test_the_training_rate_estimates_the_coders_bits():
+    """The rate term and the coder agree on what a tensor costs: within 8 % from a Laplace scale of one
+    step up, and within 20 % below, where the coder's geometric prior has more mass at zero."""
+    import numpy as np
+
+    from nfcodec.field.rate import laplace_bits
+    from nfcodec.format import entropy
+
+    rng = np.random.default_rng(3)
+    for scale in (0.3, 1.0, 4.0, 20.0):
+        x = rng.laplace(0, scale, 20000).astype(np.float32)
+        q = np.rint(x).astype(np.int64)
+        prior = entropy.fit_prior(q, 0)
+        coded = 8 * len(entropy.encode([q], [prior]))
+        estimate = float(laplace_bits(torch.from_numpy(x), 1.0))
+        assert estimate == pytest.approx(coded, rel=0.08 if scale >= 1 else 0.2), scale
+
+
+def test_rounding_in_training_is_what_the_stream_stores():
+    import numpy as np
+
+    from nfcodec.field.rate import rounded
+    from nfcodec.format import entropy
+
+    step = float(entropy.step_size(25))
+    x = (torch.randn(64, 33) * 0.1).requires_grad_()
+    with torch.no_grad():
+        x[0, :4] = torch.tensor([0.5, 1.5, 2.5, -0.5]) * step  # ties round to even, as numpy's rint does
+    stored = np.rint(x.detach().numpy() / entropy.step_size(25)).astype(np.float32) * entropy.step_size(25)
+    view = rounded(x, step)
+    assert torch.equal(view.detach(), torch.from_numpy(stored))
+    view.sum().backward()
+    assert torch.equal(x.grad, torch.ones_like(x))  # straight through

@@ -15,7 +15,9 @@ from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD
 from nfcodec.format.tensors import decode_tensor, encode_tensor
 
 ARCH = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
-HEADER = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, architecture=ARCH, encoder="test")
+#: A version 2 header (float32 tensors): the tests of the msgpack-map records of versions 1 and 2.
+HEADER = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, architecture=ARCH, coding=Coding(),
+                encoder="test")
 
 
 def _rng_layers(rng, shapes):
@@ -169,7 +171,7 @@ def test_pframe_reference_must_be_earlier():
 def test_garbage_body_is_a_damaged_record():
     from nfcodec.format.container import pack_record
 
-    header = pack_record(HEADER.to_body())
+    header = pack_record(HEADER.to_body(), 2)
     junk = b"\xc1\xc1\xc1"
     import zlib
 
@@ -224,7 +226,7 @@ def test_version_1_streams_still_read():
     del body["coding"]
     from nfcodec.format.container import pack_record
 
-    old = PREAMBLE.pack(MAGIC, 1) + pack_record(body)
+    old = PREAMBLE.pack(MAGIC, 1) + pack_record(body, 1)
     header_end = PREAMBLE.size + RECORD_HEAD.size + RECORD_HEAD.unpack(data[12:24])[1]
     reader = StreamReader(io.BytesIO(old + data[header_end:]), "v1")
     assert reader.version == 1 and reader.header.coding == Coding("float32", "float32", None)
@@ -237,7 +239,7 @@ def with_header(body: dict, version: int = 2) -> bytes:
 
     data, _ = make_stream(2, close=False)
     header_end = PREAMBLE.size + RECORD_HEAD.size + RECORD_HEAD.unpack(data[12:24])[1]
-    return PREAMBLE.pack(MAGIC, version) + pack_record(body) + data[header_end:]
+    return PREAMBLE.pack(MAGIC, version) + pack_record(body, version) + data[header_end:]
 
 
 @pytest.mark.parametrize("key,value", [("in_features", 1), ("in_features", 3), ("out_features", 1),
@@ -303,7 +305,7 @@ def test_zero_row_factors_are_rejected_at_rank_one_and_above():
 def test_mode_and_coding_must_be_listed_values(change):
     body = dict(HEADER.to_body(), **change)
     with pytest.raises(CorruptRecordError, match="mode in|tensor format|codec nil"):
-        Header.from_body(body, "header")
+        Header.from_body(body, "header", version=2)
 
 
 def test_deflated_data_must_end_at_its_final_block():
@@ -374,13 +376,14 @@ def test_spec_coordinate_arithmetic_is_the_reference_bit_for_bit(width, height):
 
 def test_a_decoder_written_from_the_spec_renders_within_the_stated_tolerance(tiny_stream):
     import nfcodec
-    from nfcodec.testing import spec_render, spec_weights
+    from nfcodec.testing import SpecStream, spec_render
 
     differing = pixels = 0
-    with open(tiny_stream, "rb") as file, nfcodec.open(tiny_stream, device="cpu") as stream:
-        reader = StreamReader(file, str(tiny_stream))
+    spec = SpecStream(tiny_stream.read_bytes())
+    with nfcodec.open(tiny_stream, device="cpu") as stream:
+        assert len(spec.frames) == len(stream)
         for k in range(len(stream)):
-            ours = spec_weights(reader, k)
+            ours = spec.weights(k)
             for mine, theirs in zip(ours, stream.weights(k)):
                 theirs = theirs.numpy()
                 ulp = np.spacing(np.abs(theirs).max())
@@ -391,3 +394,137 @@ def test_a_decoder_written_from_the_spec_renders_within_the_stated_tolerance(tin
                 differing += int((delta.max(axis=2) > 0).sum())
                 pixels += size[0] * size[1]
     assert differing <= pixels // 1000
+
+
+# -- version 3: compact records, entropy-coded tensors ----------------------------------
+
+V3 = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, architecture=ARCH, encoder="test")
+
+
+def make_v3_stream(frames: int = 4, repeats: int = 2) -> tuple[bytes, list]:
+    """A valid version 3 stream: an I-frame, P-frames on the previous frame, then rank-0 repeats."""
+    from nfcodec.format.entropy import step_code
+
+    rng = np.random.default_rng(1)
+    shapes = ARCH.layer_shapes()
+    codes = [step_code(2**-6), step_code(0.01)]
+    records = [IFrame(0, [0.3 * t for t in _rng_layers(rng, shapes)], [codes[0]] * len(shapes))]
+    for k in range(1, frames):
+        factors = _rng_layers(rng, [(2, i) for _, i in shapes] + [(o, 2) for o, _ in shapes])
+        records.append(PFrame(k, k - 1, 2, factors[:2], [0.05 * b for b in factors[2:]], [codes[0]] * 2 + [codes[1]] * 2))
+    records += [PFrame(k, k - 1, 0, [], []) for k in range(frames, frames + repeats)]
+    buffer = io.BytesIO()
+    writer = StreamWriter(buffer, V3)
+    for record in records:
+        writer.write_frame(record)
+    writer.close()
+    return buffer.getvalue(), records
+
+
+def test_version_3_stores_each_tensor_rounded_to_its_grid():
+    from nfcodec.format.entropy import step_size
+
+    data, records = make_v3_stream()
+    assert struct.unpack("<I", data[8:12]) == (3,)
+    reader = StreamReader(io.BytesIO(data), "mem")
+    assert reader.complete and reader.version == 3 and reader.header == V3
+    for record in records[:4]:
+        back = reader.read_frame(record.frame)
+        assert back.steps == record.steps
+        stored = back.layers if isinstance(record, IFrame) else [*back.lora_A, *back.lora_B]
+        original = record.layers if isinstance(record, IFrame) else [*record.lora_A, *record.lora_B]
+        for got, want, code in zip(stored, original, record.steps):
+            step = step_size(code)
+            assert got.dtype == np.float32
+            np.testing.assert_array_equal(got, np.rint(want / step).astype(np.float32) * step)
+    assert reader.read_frame(5).rank == 0 and reader.read_frame(5).ref == 4
+
+
+def test_a_version_3_repeat_costs_at_most_16_bytes_with_its_framing():
+    from nfcodec.format.container import pack_record
+
+    data, _ = make_v3_stream()
+    reader = StreamReader(io.BytesIO(data), "mem")
+    assert all(e.size <= 16 for e in reader.entries[4:])
+    assert len(pack_record(PFrame(65535, 65534, 0, [], []).to_body(None))) <= 16
+
+
+@pytest.mark.parametrize("peak, decay", [(1, 0), (1, 255), (5, 128), (300, 250), (1 << 15, 255)])
+def test_prior_frequencies_are_positive_symmetric_and_sum_to_2_24(peak, decay):
+    from nfcodec.format.entropy import frequencies
+
+    f = frequencies(peak, decay)
+    assert len(f) == 2 * peak + 1 and f.sum() == 1 << 24 and f.min() >= 1
+    np.testing.assert_array_equal(f, f[::-1])
+    assert f[peak] == f.max()
+
+
+def _coded_pframe() -> list:
+    from nfcodec.testing import body_of, records
+
+    data, _ = make_v3_stream()
+    return body_of(data, records(data)[2])  # frame 1
+
+
+@pytest.mark.parametrize("damage", [
+    lambda b: b[:5] + [b[5][:-4]],                          # a word short
+    lambda b: b[:5] + [b[5] + b"\x07\x00\x00\x00"],         # a word more
+    lambda b: b[:5] + [b[5] + b"\x00\x00\x00\x00"],         # ends in a zero word
+    lambda b: b[:5] + [b[5][:-1]],                          # not whole words
+    lambda b: b[:5] + [bytes(range(40))],                   # other words
+    lambda b: b[:5] + [b""],                                # no code
+    lambda b: b[:4] + [b[4][:-1], b[5]],                    # priors cut short
+    lambda b: b[:4] + [b[4] + b"\x00", b[5]],               # a prior too many
+    lambda b: b[:4] + [b"\x10\xff\xff\x7f\x01" * 4, b[5]],  # peaks above 2^15
+    lambda b: b[:4] + [b"\x10\xff\xff\xff\xff", b[5]],      # a LEB128 peak of 5 bytes
+    lambda b: b[:4] + ["priors", b[5]],                     # not bin
+    lambda b: b[:3] + [3] + b[4:],                          # rank above the header's
+    lambda b: b[:2] + [0] + b[3:],                          # a reference distance of 0
+    lambda b: b[:2] + [9] + b[3:],                          # a reference before frame 0
+    lambda b: b[:3] + [0] + b[4:],                          # rank 0 with factors
+    lambda b: b[:4],                                        # rank 2 without factors
+])
+def test_hostile_coded_pframes_are_corrupt_records(damage):
+    body = _coded_pframe()
+    PFrame.from_body(body, V3, "frame 1")  # intact
+    with pytest.raises(CorruptRecordError, match="frame 1"):
+        PFrame.from_body(damage(body), V3, "frame 1")
+
+
+def test_a_version_3_header_caps_the_values_of_a_frame():
+    wide = Header(8, 6, (1, 1), "sequential", 2, Architecture(frequencies=2, hidden_width=4096, hidden_layers=2))
+    with pytest.raises(CorruptRecordError, match="at most 16777216 values a frame"):
+        Header.from_body(wide.to_body(), "header", version=3)
+    ranked = Header(8, 6, (1, 1), "sequential", 4096, Architecture(frequencies=2, hidden_width=1024, hidden_layers=2))
+    with pytest.raises(CorruptRecordError, match="at most 16777216 values a frame"):
+        Header.from_body(ranked.to_body(), "header", version=3)
+
+
+@pytest.mark.parametrize("head, error", [
+    (b"NFRC\x80\x80\x80\x80\x01", CorruptRecordError),  # a 5-byte length
+    (b"NFRC\x80\x80", TruncatedStreamError),            # the file ends inside the length
+    (b"NFRC\x05\x00\x00", TruncatedStreamError),        # ... inside the checksum
+    (b"NFRC\x05\x00\x00\x00\x00ab", TruncatedStreamError),
+])
+def test_version_3_record_heads_are_checked(head, error):
+    from nfcodec.testing import records
+
+    data, _ = make_v3_stream()
+    offset = sum(records(data)[0])
+    reader = StreamReader(io.BytesIO(data[:offset] + head), "mem")  # no index: a scan finds no frame
+    assert len(reader.entries) == 0 and not reader.complete
+    with pytest.raises(error):
+        reader._read_record(offset, "frame 0")
+
+
+def test_record_bytes_split_every_byte_of_a_record():
+    data, _ = make_v3_stream()
+    reader = StreamReader(io.BytesIO(data), "mem")
+    for entry in reader.entries:
+        split = reader.record_bytes(entry.frame)
+        assert sum(split.values()) == entry.size and split["framing"] == 9
+        assert (split["payload"] > 0) == (entry.frame < 4)
+    old, _ = make_stream()
+    reader = StreamReader(io.BytesIO(old), "mem")
+    split = reader.record_bytes(1)
+    assert split["framing"] == 12 and split["scales"] == 0 and split["payload"] == 4 * (2 * 9 + 2 * 5 + 4 * 2 + 3 * 2)

@@ -5,10 +5,8 @@ from __future__ import annotations
 import io
 import random
 import struct
-import zlib
 from collections import Counter
 
-import msgpack
 import numpy as np
 import pytest
 
@@ -16,8 +14,9 @@ import nfcodec
 from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Preset, Schedule
 from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
 from nfcodec.format import Architecture, Header, IFrame, PFrame, StreamWriter
-from nfcodec.format.container import MIN_FRAME_RECORD, PREAMBLE, RECORD_HEAD
-from nfcodec.testing import Pipe, mutate, read_everything, records
+from nfcodec.format.container import MIN_FRAME_RECORD, PREAMBLE, pack_record
+from nfcodec.format.entropy import step_code
+from nfcodec.testing import Pipe, body_of, fake_head, head_length, mutate, read_everything, records, reframe
 
 #: A network of 99 weights: a whole stream is about 2 kB, so every byte offset can be tried.
 MICRO = Preset("micro", Architecture(frequencies=2, hidden_width=8, hidden_layers=1),
@@ -62,11 +61,13 @@ def handmade(mode: str, frames: int = 5, close: bool = True) -> bytes:
     header = Header(width=8, height=6, fps=(24, 1), mode=mode, rank=2, architecture=MICRO.architecture, encoder="test")
     buffer = io.BytesIO()
     writer = StreamWriter(buffer, header)
-    writer.write_frame(IFrame(0, [rng.normal(0, 0.3, s).astype(np.float32) for s in shapes]))
+    step = step_code(2**-8)
+    writer.write_frame(IFrame(0, [rng.normal(0, 0.3, s).astype(np.float32) for s in shapes], [step] * len(shapes)))
     for k in range(1, frames):
         writer.write_frame(PFrame(k, k - 1 if mode == "sequential" else 0, 2,
                                   [rng.normal(0, 0.3, (2, i)).astype(np.float32) for _, i in shapes],
-                                  [rng.normal(0, 0.3, (o, 2)).astype(np.float32) for o, _ in shapes]))
+                                  [rng.normal(0, 0.3, (o, 2)).astype(np.float32) for o, _ in shapes],
+                                  [step] * (2 * len(shapes))))
     if close:
         writer.close()
     return buffer.getvalue()
@@ -144,8 +145,9 @@ def test_a_damaged_p_frame_fails_only_up_to_the_next_keyframe(micro, indexed):
 
 def test_bit_flips_anywhere_in_a_frame_record_are_detected(micro):
     offset, size = records(micro)[5]  # frame 4
+    head = head_length(micro, offset)
     rng = random.Random(7)
-    positions = [*range(offset, offset + RECORD_HEAD.size), *rng.sample(range(offset + RECORD_HEAD.size, offset + size), 48)]
+    positions = [*range(offset, offset + head), *rng.sample(range(offset + head, offset + size), 48)]
     for position in positions:  # every head byte (sync, length, CRC) and a sample of the body
         data = flip(micro, position, rng.randrange(8))
         with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
@@ -203,14 +205,14 @@ def test_a_frame_number_beyond_the_bytes_read_is_damage():
     intact = handmade("independent", close=False)
     spans = records(intact)
     offset, size = spans[3]  # frame 2 claims to be frame 10^6: more frames than could fit before it
-    body = msgpack.unpackb(intact[offset + RECORD_HEAD.size : offset + size])
-    body["frame"] = 10**6
-    payload = msgpack.packb(body, use_bin_type=True)
-    data = intact[:offset] + RECORD_HEAD.pack(b"NFRC", len(payload), zlib.crc32(payload)) + payload + intact[offset + size :]
+    body = body_of(intact, spans[3])
+    body[1:3] = [10**6, 10**6]  # frame 10^6, on frame 0
+    data = reframe(intact, spans[3], body)
+    spacing = MIN_FRAME_RECORD[3]
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
         assert len(stream) == 5 and list(stream.damaged) == [2]
-        assert f"at most {offset // MIN_FRAME_RECORD} frames fit before byte {offset}" in stream.damaged[2]
-        assert len(stream) <= len(data) // MIN_FRAME_RECORD
+        assert f"at most {offset // spacing} frames fit before byte {offset}" in stream.damaged[2]
+        assert len(stream) <= len(data) // spacing
 
 
 @pytest.mark.parametrize("footer", ["intact", "cut"])
@@ -241,12 +243,11 @@ def test_a_missing_last_frame_is_taken_from_the_index():
 def test_damage_before_an_index_that_disagrees_costs_one_frame():
     intact = handmade("sequential")
     spans = records(intact)
-    index_offset, index_size = spans[6]
-    body = msgpack.unpackb(intact[index_offset + RECORD_HEAD.size : index_offset + index_size])
-    body["entries"] = [[k, 0, 1, "iframe", None] for k in range(9)]  # sizes that match no record found
-    payload = msgpack.packb(body, use_bin_type=True)
+    index_offset = spans[6][0]
+    body = body_of(intact, spans[6])
+    body[1] = [[0, 1, 0] for k in range(9)]  # sizes that match no record found
     offset, size = spans[5]
-    data = flip(intact[:index_offset], offset + size - 3) + RECORD_HEAD.pack(b"NFRC", len(payload), zlib.crc32(payload)) + payload
+    data = flip(intact[:index_offset], offset + size - 3) + pack_record(body)  # and no footer
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
         assert len(stream) == 5 and list(stream.damaged) == [4] and stream.complete
 
@@ -281,9 +282,9 @@ def test_fuzzed_streams_raise_only_nfcodec_errors(micro):
 def test_hostile_lengths_are_refused_before_allocating(micro):
     spans = records(micro)
     offset = spans[1][0]
-    head = RECORD_HEAD.pack(b"NFRC", 2**28, 0)
-    data = micro[:offset] + head + b"\x00" * 64
-    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
-        assert len(stream) == 0
+    for head in (fake_head(3, 2**28 - 1, 0), fake_head(3, 2**28, 0), b"NFRC\xff\xff\xff\xff\x0f\0\0\0\0"):
+        data = micro[:offset] + head + b"\x00" * 64
+        with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+            assert len(stream) == 0
     with pytest.raises(StreamError):
-        nfcodec.open(io.BytesIO(micro[:PREAMBLE.size] + RECORD_HEAD.pack(b"NFRC", 2**32 - 1, 0)), device="cpu")
+        nfcodec.open(io.BytesIO(micro[:PREAMBLE.size] + fake_head(3, 2**32 - 1, 0)), device="cpu")

@@ -19,6 +19,16 @@ def _ints(text: str) -> list[int]:
         raise click.BadParameter(f"expected comma-separated integers, got {text!r}") from None
 
 
+def _span(text: str | None) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    try:
+        low, high = (float(v) for v in text.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected LOW,HIGH in dB, got {text!r}", param_hint="--psnr-range") from None
+    return low, high
+
+
 @click.group()
 def bench() -> None:
     """Measure nfcodec on this machine: rate-distortion, the paper's tables, speed."""
@@ -26,8 +36,8 @@ def bench() -> None:
 
 @bench.command()
 @click.argument("clip")
-@click.option("--settings", default="int6:p28,int6:p30,int6:p32,int6:r16", show_default=True,
-              help="nfcodec settings, comma-separated: QUANT[:rRANK][:kKEYINT][:pTARGET_PSNR].")
+@click.option("--settings", default="l1e-3,l4e-4,l2e-4,l1e-4", show_default=True,
+              help="nfcodec settings, comma-separated, each lLAMBDA, rRANK, kKEYINT or pTARGET_PSNR joined by ':'.")
 @click.option("--crf", "crfs", default=",".join(map(str, rd_bench.CRFS)), show_default=True,
               help="CRF values for libx264 and libx265.")
 @click.option("--size", help="Resize to WxH first (all codecs see the same frames) [default: native].")
@@ -37,23 +47,36 @@ def bench() -> None:
 @click.option("--csv", "csv_path", help="Write every point as CSV here.")
 @click.option("--png", "png_path", help="Draw the RD curves here (needs matplotlib: pip install 'nfcodec[plot]').")
 @click.option("--json", "json_path", help="Write the points and BD-rates as JSON here.")
+@click.option("--baseline", "baseline_path", help="CSV of an earlier run (--csv) whose nfcodec points are compared too.")
+@click.option("--baseline-label", default="nfcodec 0.3", show_default=True, help="What to call the --baseline points.")
+@click.option("--psnr-range", help="LOW,HIGH: BD-rates only over this PSNR range (dB) [default: all both cover].")
 def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames: int, preset: str,
-       csv_path: str | None, png_path: str | None, json_path: str | None) -> None:
+       csv_path: str | None, png_path: str | None, json_path: str | None, baseline_path: str | None,
+       baseline_label: str, psnr_range: str | None) -> None:
     """Bytes per frame and PSNR of nfcodec against libx264 and libx265, and BD-rates."""
-    click.echo(f"{'codec':<9} {'setting':<14} {'bytes/frame':>11} {'PSNR mean':>9} {'min':>6} {'seconds':>8}")
+    span = _span(psnr_range)
+    click.echo(f"{'codec':<12} {'setting':<14} {'bytes/frame':>11} {'I bytes':>8} {'P B/frame':>9} {'PSNR mean':>9} "
+               f"{'min':>6} {'enc s/frame':>11} {'dec fps':>7}")
 
     def show(point: rd_bench.Point) -> None:
-        click.echo(f"{point.codec:<9} {point.setting:<14} {point.bytes_per_frame:>11.1f} {point.psnr_mean:>9.2f} "
-                   f"{point.psnr_min:>6.2f} {point.seconds:>8.1f}")
+        per_p = "" if point.pframe_bytes is None else f"{point.pframe_bytes / max(point.frames - 1, 1):.1f}"
+        decode = "" if point.decode_fps is None else f"{point.decode_fps:.1f}"
+        click.echo(f"{point.codec:<12} {point.setting:<14} {point.bytes_per_frame:>11.1f} "
+                   f"{'' if point.iframe_bytes is None else point.iframe_bytes:>8} {per_p:>9} {point.psnr_mean:>9.2f} "
+                   f"{point.psnr_min:>6.2f} {point.seconds / point.frames:>11.3f} {decode:>7}")
 
-    points = rd_bench.run(clip, [s for s in settings.split(",") if s], _ints(crfs),
-                          parse_size(size) if size else (None, None), start, frames, preset, on_point=show)
+    baseline = rd_bench.read_csv(baseline_path, baseline_label) if baseline_path else []
+    for point in baseline:
+        show(point)
+    points = baseline + rd_bench.run(clip, [s for s in settings.split(",") if s], _ints(crfs),
+                                     parse_size(size) if size else (None, None), start, frames, preset, on_point=show)
     ours = [p for p in points if p.codec == "nfcodec"]
     rates = {}
-    for codec in ("libx264", "libx265"):
-        rates[codec] = rd_bench.bd_rate([p for p in points if p.codec == codec], ours)
+    within = "" if span is None else f" over {span[0]:g}-{span[1]:g} dB"
+    for codec in dict.fromkeys(p.codec for p in points if p.codec != "nfcodec"):
+        rates[codec] = rd_bench.bd_rate([p for p in points if p.codec == codec], ours, span)
         shown = "no PSNR overlap" if math.isnan(rates[codec]) else f"{rates[codec]:+.1f} %"
-        click.echo(f"BD-rate of nfcodec against {codec}: {shown} (bytes at equal PSNR; negative is smaller)")
+        click.echo(f"BD-rate of nfcodec against {codec}{within}: {shown} (bytes at equal PSNR; negative is smaller)")
     if csv_path:
         rd_bench.write_csv(csv_path, points)
     if png_path and not rd_bench.plot(png_path, points, f"{os.path.basename(clip)}, {frames} frames"):
@@ -102,7 +125,7 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
         click.echo(f"sequential video, {frames} frames of {os.path.basename(clip)} "
                    "(the paper: 39.2 ± 1 dB at r=16 on 1080p footage)")
         for rank in _ints(video_ranks):
-            run = paper_bench.sequence(clip, frames, EncodeSettings(preset=preset, rank=rank, quant="float32"))
+            run = paper_bench.sequence(clip, frames, EncodeSettings(preset=preset, rank=rank, rd_lambda=0.0))
             figures["video"].append(run)
             click.echo(f"  r={rank:<3} {run['frames']} frames: PSNR {run['mean']:.2f} ± {run['std']:.2f} dB, first 10 "
                        f"{run['first10']:.2f} dB, last 10 {run['last10']:.2f} dB "

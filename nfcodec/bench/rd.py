@@ -42,6 +42,10 @@ class Point:
     psnr_mean: float
     psnr_min: float
     seconds: float
+    #: nfcodec only: bytes of I-frame and of P-frame records, and frames decoded per second.
+    iframe_bytes: int | None = None
+    pframe_bytes: int | None = None
+    decode_fps: float | None = None
 
     @property
     def bytes_per_frame(self) -> float:
@@ -50,7 +54,8 @@ class Point:
     def row(self) -> dict:
         return {**asdict(self), "bytes_per_frame": round(self.bytes_per_frame, 1),
                 "psnr_mean": round(self.psnr_mean, 3), "psnr_min": round(self.psnr_min, 3),
-                "seconds": round(self.seconds, 2)}
+                "seconds": round(self.seconds, 2),
+                "decode_fps": None if self.decode_fps is None else round(self.decode_fps, 1)}
 
 
 def source_frames(clip: str, size: tuple[int | None, int | None], start: int, frames: int) -> tuple[list[np.ndarray], Fraction]:
@@ -71,6 +76,9 @@ class Encoded:
     size: int
     decoded: list[np.ndarray]
     seconds: float
+    iframe_bytes: int | None = None
+    pframe_bytes: int | None = None
+    decode_seconds: float | None = None
 
 
 class Codec(Protocol):
@@ -103,9 +111,12 @@ class Nfcodec:
         encoder.close()
         seconds = time.perf_counter() - began
         buffer.seek(0)
+        began = time.perf_counter()
         with open_stream(buffer, device=self.device) as stream:
             decoded = list(stream)
-        return Encoded(len(buffer.getvalue()), decoded, seconds)
+            decode_seconds = time.perf_counter() - began
+            kinds = {kind: sum(e.size for e in stream.index if e.kind == kind) for kind in ("iframe", "pframe")}
+        return Encoded(len(buffer.getvalue()), decoded, seconds, kinds["iframe"], kinds["pframe"], decode_seconds)
 
 
 class X26x:
@@ -148,17 +159,19 @@ def measure(codec: Codec, images: list[np.ndarray], fps: Fraction) -> Point:
     if len(encoded.decoded) != len(images):
         raise MediaError(f"{codec.name} {codec.setting}: decoded {len(encoded.decoded)} of {len(images)} frames")
     scores = [psnr(decoded, image) for decoded, image in zip(encoded.decoded, images)]
+    fps = None if encoded.decode_seconds is None else len(images) / max(encoded.decode_seconds, 1e-9)
     return Point(codec.name, codec.setting, len(images), encoded.size, float(np.mean(scores)), float(np.min(scores)),
-                 encoded.seconds)
+                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, fps)
 
 
-def bd_rate(reference: list[Point], test: list[Point]) -> float:
+def bd_rate(reference: list[Point], test: list[Point], span: tuple[float, float] | None = None) -> float:
     """Bjøntegaard delta rate of ``test`` against ``reference``, in percent: the
     average bitrate difference at equal PSNR over the PSNR range both cover
     (cubic fits of log-rate against PSNR; lower degree with fewer points),
     each curve taken as its Pareto front (a point that costs more and scores
-    less than another is no setting anyone would pick). NaN when the ranges do
-    not overlap or a curve has fewer than two points."""
+    less than another is no setting anyone would pick). ``span`` (low, high dB)
+    narrows the range further. NaN when the ranges do not overlap or a curve
+    has fewer than two points."""
     curves = []
     for points in (pareto(reference), pareto(test)):
         psnrs = np.array([p.psnr_mean for p in points])
@@ -168,6 +181,8 @@ def bd_rate(reference: list[Point], test: list[Point]) -> float:
         curves.append((psnrs, np.polyfit(psnrs, rates, min(3, len(points) - 1))))
     low = max(c[0].min() for c in curves)
     high = min(c[0].max() for c in curves)
+    if span is not None:
+        low, high = max(low, span[0]), min(high, span[1])
     if low >= high:
         return math.nan
     areas = []
@@ -187,19 +202,19 @@ def pareto(points: list[Point]) -> list[Point]:
 
 
 def parse_setting(text: str, preset: str = "default", device: str = "auto") -> Nfcodec:
-    """``"int8:r16"``, ``"float16:r4:k10"`` or ``"int6:p30"``: nfcodec with quant mode
-    QUANT, then rank (r), keyframe interval (k) or target PSNR (p) in any order."""
-    parts = text.split(":")
-    options: dict = {"quant": parts[0]}
-    names = {"r": ("rank", int), "k": ("keyint", int), "p": ("target_psnr", float)}
-    for part in parts[1:]:
+    """``"l2e-4"``, ``"l1e-3:r8:k10"`` or ``"p30"``: nfcodec with lambda (l), rank (r),
+    keyframe interval (k) or target PSNR (p), in any order; the rest as the defaults."""
+    options: dict = {}
+    names = {"l": ("rd_lambda", float), "r": ("rank", int), "k": ("keyint", int), "p": ("target_psnr", float)}
+    for part in text.split(":"):
         name, kind = names.get(part[:1], (None, None))
         try:
             if name is None:
                 raise ValueError
             options[name] = kind(part[1:])
         except ValueError:
-            raise SettingsError(f"setting {text!r}: expected QUANT[:rN][:kN][:pDB], e.g. int8:r16") from None
+            raise SettingsError(f"setting {text!r}: expected lLAMBDA, rRANK, kKEYINT or pDB joined by ':', "
+                                "e.g. l2e-4:r16") from None
     return Nfcodec(EncodeSettings(preset=preset, **options), text, device)
 
 
@@ -216,6 +231,14 @@ def run(clip: str, settings: Iterable[str], crfs: Iterable[int], size: tuple[int
         if on_point:
             on_point(points[-1])
     return points
+
+
+def read_csv(path: str, label: str) -> list[Point]:
+    """The nfcodec points of an earlier run's CSV (see :func:`write_csv`), renamed ``label``."""
+    with open(path, newline="") as file:
+        rows = [row for row in csv.DictReader(file) if row["codec"] == "nfcodec"]
+    return [Point(label, row["setting"], int(row["frames"]), int(row["bytes_total"]), float(row["psnr_mean"]),
+                  float(row["psnr_min"]), float(row["seconds"])) for row in rows]
 
 
 def write_csv(path: str, points: list[Point]) -> None:

@@ -21,13 +21,11 @@ from .fit import (
     psnr,
     with_steps,
 )
-from .settings import DEFAULT_QUANT, QUANT_MODES, EncodeSettings
+from .settings import EncodeSettings
 from .stream import Encoder, EncodeSummary, encode_file, partial_path
 
 __all__ = [
-    "DEFAULT_QUANT",
     "PRESETS",
-    "QUANT_MODES",
     "SCENE_CUT_DB",
     "TARGET_MARGIN_DB",
     "EncodeSettings",

@@ -31,12 +31,44 @@ from ..field import (
     reproducible_threads,
     truncate,
 )
+from ..field.rate import laplace_bits, rounded
 from ..format import Architecture, Header, IFrame, PFrame, as_stored
+from ..format.entropy import step_code, step_size
 
 if TYPE_CHECKING:
     from .settings import EncodeSettings
 
 FrameRecord = IFrame | PFrame
+
+#: The weight of bits against distortion: loss = MSE (colours in [0, 1]) + lambda x bits / pixels.
+DEFAULT_LAMBDA = 1e-4
+#: I-frames fit under this fraction of lambda: every frame of the group is built on them.
+IFRAME_LAMBDA_SCALE = 0.1
+#: Step codes (``nfcodec.format.entropy``) of the stored tensors: I-frame weights, P-frame A and B.
+IFRAME_STEP = step_code(2**-8)
+PFRAME_STEPS = (step_code(2**-5), step_code(0.02))
+#: After its steps, a fit trains this fraction more on values rounded to their grids, so the
+#: weights it ends on are the ones the stream stores.
+HARD_PHASE = 0.1
+#: A fit on random batches with a target checks the whole frame's distortion every this many steps.
+TARGET_CHECK_STEPS = 10
+
+
+@dataclass(frozen=True)
+class Rate:
+    """How a fit sees its tensors stored: a quantisation step per tensor and the
+    weight ``per_pixel`` (lambda / pixels) of their bits in the loss."""
+
+    steps: tuple[float, ...]
+    per_pixel: float
+
+    def view(self, tensors: list[torch.Tensor], hard: bool) -> list[torch.Tensor]:
+        """``tensors`` for the forward pass: as they are, or rounded to their grids in the hard phase."""
+        return [rounded(t, s) for t, s in zip(tensors, self.steps)] if hard else tensors
+
+    def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
+        """The rate term of tensors seen through :meth:`view`."""
+        return self.per_pixel * sum(laplace_bits(t, s) for t, s in zip(stored, self.steps))
 
 
 @dataclass(frozen=True)
@@ -110,10 +142,13 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "default",
             Architecture(frequencies=10, hidden_width=128, hidden_layers=4),
-            Schedule(lr=2e-3, max_steps=1000, min_steps=300, tolerance=5e-4),
-            # Past 2^14 pixels, P-frames train on random batches of 2^14: at 512x512 that reached
-            # 24.5 dB in 13 s where 70 full-batch steps reached 22.5 dB in 110 s (README, "Speed").
-            Schedule(lr=1.5e-2, max_steps=70, min_steps=25, tolerance=2e-3,
+            # I-frames run all their steps: under the rate term the loss flattens while the fit still gains.
+            Schedule(lr=2e-3, max_steps=1000, min_steps=1000),
+            # P-frames train on random batches of 4608 pixels (half a 128x72 frame): 140 such steps cost
+            # about what 70 full ones did; under the rate term 140 steps gave 0.1 dB more and a third
+            # fewer bytes than 70 on the calm sample. Past 2^14 pixels, batches of 2^14: at 512x512 that
+            # reached 24.5 dB in 13 s where 70 full-batch steps reached 22.5 dB in 110 s (README, "Speed").
+            Schedule(lr=1.5e-2, max_steps=140, min_steps=100, tolerance=2e-3, batch_size=4608,
                      large=Schedule(lr=1e-2, max_steps=280, min_steps=25, tolerance=2e-3, batch_size=1 << 14)),
             "width 128, 4 hidden layers, L = 10, for low-res clips in minutes on a CPU",
         ),
@@ -165,55 +200,81 @@ def frame_generator(seed: int, frame: int) -> torch.Generator:
 
 def _optimize(
     params: list[torch.Tensor],
-    loss_of: Callable[[torch.Tensor | None], torch.Tensor],
+    loss_of: Callable[[torch.Tensor | None, bool], tuple[torch.Tensor, torch.Tensor]],
     pixels: int,
     schedule: Schedule,
     generator: torch.Generator,
     device: torch.device,
     target_loss: float | None = None,
+    hard_phase: bool = False,
 ) -> int:
     """Run Adam on ``params`` per ``schedule``; return the number of steps taken.
 
-    ``loss_of(rows)`` gives the loss on pixel rows ``rows`` (``None``: all pixels).
-    With ``target_loss`` the fit also stops as soon as a full-batch loss reaches it.
+    ``loss_of(rows, hard)`` gives (loss, distortion) on pixel rows ``rows``
+    (``None``: all pixels), the tensors seen rounded when ``hard``. With
+    ``target_loss`` the fit also stops as soon as a full-batch distortion
+    reaches it (on random batches, checked every :data:`TARGET_CHECK_STEPS`).
+    With ``hard_phase``, :data:`HARD_PHASE` more steps at the final learning
+    rate follow on hard-rounded tensors.
     """
     optimizer = torch.optim.Adam(params, lr=schedule.lr)
     floor = schedule.lr * schedule.final_lr
     batched = schedule.batch_size is not None and schedule.batch_size < pixels
     window = torch.zeros((), device=device)
     previous = math.inf
-    for step in range(schedule.max_steps):
-        progress = step / max(schedule.max_steps - 1, 1)
+
+    def step_once(lr: float, hard: bool) -> tuple[torch.Tensor, torch.Tensor]:
         for group in optimizer.param_groups:
-            group["lr"] = floor + (schedule.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+            group["lr"] = lr
         rows = torch.randint(pixels, (schedule.batch_size,), generator=generator).to(device) if batched else None
-        loss = loss_of(rows)
-        if target_loss is not None and rows is None and float(loss.detach()) <= target_loss:
-            return step
+        loss, distortion = loss_of(rows, hard)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        window += loss.detach()
+        return loss.detach(), distortion.detach() if rows is None else None
+
+    taken = schedule.max_steps
+    for step in range(schedule.max_steps):
+        progress = step / max(schedule.max_steps - 1, 1)
+        loss, distortion = step_once(floor + (schedule.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress)), False)
+        if target_loss is not None and distortion is None and (step + 1) % TARGET_CHECK_STEPS == 0:
+            with torch.no_grad():
+                distortion = loss_of(None, False)[1]
+        if target_loss is not None and distortion is not None and float(distortion) <= target_loss:
+            taken = step + 1
+            break
+        window += loss
         if (step + 1) % schedule.patience == 0:
             current = float(window) / schedule.patience
             window.zero_()
             if step + 1 >= schedule.min_steps and previous - current < schedule.tolerance * previous:
-                return step + 1
+                taken = step + 1
+                break
             previous = current
-    return schedule.max_steps
+    if not hard_phase:
+        return taken
+    extra = max(1, round(taken * HARD_PHASE))
+    for _ in range(extra):
+        step_once(floor, True)
+    return taken + extra
 
 
 def _mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.mean((prediction - target) ** 2)
 
 
-def _loss(forward: Callable[[torch.Tensor], torch.Tensor], features: torch.Tensor, target: torch.Tensor):
-    """The MSE of ``forward`` on all pixel rows, or on the rows asked for."""
+def _loss(forward: Callable[[torch.Tensor, bool], torch.Tensor], features: torch.Tensor, target: torch.Tensor,
+          rate: Callable[[bool], torch.Tensor] | None = None):
+    """(MSE + rate, MSE) of ``forward`` on all pixel rows, or on the rows asked for.
 
-    def loss_of(rows: torch.Tensor | None) -> torch.Tensor:
-        if rows is None:
-            return _mse(forward(features), target)
-        return _mse(forward(features[rows]), target[rows])
+    ``forward(x, hard)`` and ``rate(hard)`` see the tensors as stored; the
+    rate is the whole frame's, so it weighs the same on a batch as on every pixel.
+    """
+
+    def loss_of(rows: torch.Tensor | None, hard: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        x, y = (features, target) if rows is None else (features[rows], target[rows])
+        distortion = _mse(forward(x, hard), y)
+        return (distortion if rate is None else distortion + rate(hard)), distortion
 
     return loss_of
 
@@ -224,12 +285,15 @@ def fit_base(
     architecture: Architecture,
     schedule: Schedule,
     generator: torch.Generator,
+    rate: Rate | None = None,
 ) -> tuple[list[torch.Tensor], int]:
-    """Overfit a fresh network to ``target`` (N, 3) at encoded pixels ``features``.
+    """Overfit a fresh network to ``target`` (N, 3) at encoded pixels ``features``
+    (under ``rate``, when given: their bits in the loss, a final phase on rounded values).
 
     Returns the layer weights and the number of steps taken.
     """
-    return fit_full(features, target, init_weights(architecture, generator, features.device), schedule, generator)
+    return fit_full(features, target, init_weights(architecture, generator, features.device), schedule, generator,
+                    rate)
 
 
 def fit_full(
@@ -238,14 +302,23 @@ def fit_full(
     weights: list[torch.Tensor],
     schedule: Schedule,
     generator: torch.Generator,
+    rate: Rate | None = None,
 ) -> tuple[list[torch.Tensor], int]:
     """Train every weight, starting from ``weights`` (left untouched), towards ``target``:
     an I-frame fit from fresh weights, or the paper's full fine-tuning from a base."""
     trained = [w.detach().clone().requires_grad_() for w in weights]
-    steps = _optimize(
-        trained, _loss(lambda x: mlp(trained, x), features, target), len(target), schedule.for_pixels(len(target)),
-        generator, features.device,
-    )
+    if rate is None:
+        loss_of = _loss(lambda x, hard: mlp(trained, x), features, target)
+    else:
+        views: dict[bool, list[torch.Tensor]] = {}
+
+        def forward(x: torch.Tensor, hard: bool) -> torch.Tensor:
+            views[hard] = rate.view(trained, hard)
+            return mlp(views[hard], x)
+
+        loss_of = _loss(forward, features, target, lambda hard: rate.cost(views[hard]))
+    steps = _optimize(trained, loss_of, len(target), schedule.for_pixels(len(target)), generator, features.device,
+                      hard_phase=rate is not None)
     return [w.detach() for w in trained], steps
 
 
@@ -257,22 +330,28 @@ def fit_lora(
     schedule: Schedule,
     generator: torch.Generator,
     target_loss: float | None = None,
+    rate: Rate | None = None,
 ) -> tuple[LoRA, int]:
     """Train rank-``rank`` factors on every layer of the frozen ``weights`` towards ``target``
-    (stopping early once the MSE reaches ``target_loss``, when given).
+    (stopping early once the MSE reaches ``target_loss``, when given; under ``rate``,
+    when given, the bits of A then B of every layer in the loss, a final phase on rounded values).
 
     Returns the factors and the number of steps taken.
     """
     lora = init_lora(weights, rank, generator)
-    steps = _optimize(
-        lora.parameters(),
-        _loss(lambda x: adapted_mlp(weights, lora, x), features, target),
-        len(target),
-        schedule.for_pixels(len(target)),
-        generator,
-        features.device,
-        target_loss,
-    )
+    views: dict[bool, LoRA] = {}
+
+    def forward(x: torch.Tensor, hard: bool) -> torch.Tensor:
+        if rate is None:
+            return adapted_mlp(weights, lora, x)
+        stored = rate.view(lora.parameters(), hard)
+        views[hard] = LoRA(stored[:len(weights)], stored[len(weights):], rank)
+        return adapted_mlp(weights, views[hard], x)
+
+    cost = None if rate is None else (lambda hard: rate.cost(views[hard].parameters()))
+    steps = _optimize(lora.parameters(), _loss(forward, features, target, cost), len(target),
+                      schedule.for_pixels(len(target)), generator, features.device, target_loss,
+                      hard_phase=rate is not None)
     return LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank), steps
 
 
@@ -359,10 +438,16 @@ class FrameFitter:
         h, w = self.header.height, self.header.width
         return psnr(NeuralField(self.header.architecture, weights, self._extent).render(w, h), image)
 
+    def _rate(self, codes: list[int], scale: float) -> Rate:
+        """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda."""
+        pixels = self.header.width * self.header.height
+        return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels)
+
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
+        codes = [IFRAME_STEP] * len(self.header.architecture.layer_shapes())
         weights, steps = fit_base(self._features, target, self.header.architecture, self.preset.iframe,
-                                  frame_generator(self.settings.seed, frame))
-        return IFrame(frame, [t.cpu().numpy() for t in weights]), steps
+                                  frame_generator(self.settings.seed, frame), self._rate(codes, IFRAME_LAMBDA_SCALE))
+        return IFrame(frame, [t.cpu().numpy() for t in weights], codes), steps
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
         """The P-frame of ``frame``, its steps and (under rate control) its PSNR.
@@ -377,14 +462,17 @@ class FrameFitter:
         reference = self._reference_weights(ref)
         generator = frame_generator(self.settings.seed, frame)
         target_psnr = self.settings.target_psnr
+        rate = self._rate(self._pframe_codes(), 1.0)
         if target_psnr is None:
-            lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator)
+            lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator,
+                                   rate=rate)
             return self._pframe(frame, ref, lora), steps, math.nan
         score = self._score(reference, image)
         if score >= target_psnr:
             return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
-        lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator, goal)
+        lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator, goal,
+                               rate)
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
             record = self._pframe(frame, ref, truncate(lora, rank) if rank < lora.rank else lora)
             score = self._score(self._weights_of(as_stored(record, self.header)), image)
@@ -392,10 +480,16 @@ class FrameFitter:
                 break
         return record, steps, score
 
+    def _pframe_codes(self) -> list[int]:
+        """Step codes of a P-frame's factors: A of every layer, then B of every layer."""
+        layers = len(self.header.architecture.layer_shapes())
+        return [PFRAME_STEPS[0]] * layers + [PFRAME_STEPS[1]] * layers
+
     def _pframe(self, frame: int, ref: int, lora: LoRA) -> PFrame:
         if lora.rank == 0:
             return as_stored(PFrame(frame, ref, 0, [], []), self.header)
-        return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B])
+        return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
+                      self._pframe_codes())
 
     def _reference_weights(self, ref: int) -> list[torch.Tensor]:
         """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""

@@ -1,8 +1,8 @@
 """The settings of an encode: one frozen, validated value that every stage takes whole.
 
 :class:`EncodeSettings` holds everything that decides a stream's bytes besides
-the frames themselves (the preset, mode, rank, storage, groups of pictures,
-rate control, seed and step budgets). It is checked once, when it is made,
+the frames themselves (the preset, mode, rank, rate-distortion weight, groups
+of pictures, rate control, seed and step budgets). It is checked once, when it is made,
 and it is written to the stream header and read back from it
 (:meth:`EncodeSettings.to_header`, :meth:`EncodeSettings.from_header`), so a
 resumed encode can compare what it is asked for with what the stream holds.
@@ -12,28 +12,16 @@ settings: they are passed beside it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
 from ..errors import SettingsError
-from ..format import Coding, Header
+from ..format import Header
 from ..format.records import MAX_RANK, MODES
 from ..version import __version__
-from .fit import PRESETS, Preset, with_steps
+from .fit import DEFAULT_LAMBDA, PRESETS, Preset, with_steps
 
-#: ``--quant`` modes: how I-frame weights and P-frame factors are stored (SPEC.md, "Tensor").
-#: Integer modes quantise with one scale per row (I-frames) or per rank channel (P-frames);
-#: every mode but float32 deflates the data. I-frames keep 8 bits in every integer mode:
-#: at 6 bits an I-frame cost about 1 dB on the samples, while P-frames lose nothing
-#: measurable at 6 bits and about 0.1 dB at 4 (README, "Weight coding").
-QUANT_MODES: dict[str, Coding] = {
-    "float32": Coding("float32", "float32", None),
-    "float16": Coding("float16", "float16", "deflate"),
-    "int8": Coding("int8", "int8", "deflate"),
-    "int6": Coding("int8", "int6", "deflate"),
-    "int4": Coding("int8", "int4", "deflate"),
-}
-DEFAULT_QUANT = "int6"
 #: Seeds are 32-bit: each frame's generator is seeded with ``seed * 1_000_003 + frame``.
 MAX_SEED = (1 << 32) - 1
 #: The header ``settings`` keys that describe the clip an encode read, not how it coded it.
@@ -48,7 +36,8 @@ class EncodeSettings:
     ``iframe_steps`` / ``pframe_steps`` replace its step budgets (None: the
     preset's; a budget equal to the preset's is no change and is stored as
     None). ``mode`` picks each P-frame's reference, ``rank`` is the largest
-    LoRA rank, ``quant`` a :data:`QUANT_MODES` entry, ``keyint`` N starts a
+    LoRA rank, ``rd_lambda`` the weight of bits against distortion in every
+    fit (larger: fewer bytes, lower quality), ``keyint`` N starts a
     group of pictures every N frames (None: only frame 0), ``target_psnr``
     turns on rate control, and ``seed`` makes the fits' random draws.
     """
@@ -56,7 +45,7 @@ class EncodeSettings:
     preset: str = "default"
     mode: str = "sequential"
     rank: int = 16
-    quant: str = DEFAULT_QUANT
+    rd_lambda: float = DEFAULT_LAMBDA
     keyint: int | None = None
     target_psnr: float | None = None
     seed: int = 0
@@ -69,8 +58,10 @@ class EncodeSettings:
         if self.mode not in MODES:
             raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}", "mode")
         _check_int("rank", self.rank, 1, MAX_RANK)
-        if self.quant not in QUANT_MODES:
-            raise SettingsError(f"quant must be one of {', '.join(QUANT_MODES)}, got {self.quant!r}", "quant")
+        lam = self.rd_lambda
+        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not (math.isfinite(lam) and 0 <= lam <= 1):
+            raise SettingsError(f"rd_lambda must be a number in [0, 1], got {lam!r}", "rd_lambda")
+        object.__setattr__(self, "rd_lambda", float(lam))
         if self.keyint is not None:
             _check_int("keyint", self.keyint, 1, None)
         if self.target_psnr is not None:
@@ -88,11 +79,6 @@ class EncodeSettings:
                     object.__setattr__(self, name, None)
 
     @property
-    def coding(self) -> Coding:
-        """How the stream stores weights under :attr:`quant`."""
-        return QUANT_MODES[self.quant]
-
-    @property
     def fits(self) -> Preset:
         """The preset with its step budgets as these settings ask."""
         return with_steps(PRESETS[self.preset], self.iframe_steps, self.pframe_steps)
@@ -105,7 +91,7 @@ class EncodeSettings:
     def to_header(self, width: int, height: int, fps: tuple[int, int], clip: dict[str, Any] | None = None) -> Header:
         """The header of a stream these settings encode at ``width`` x ``height``.
 
-        Mode, rank and coding have header fields of their own; the rest goes to
+        Mode and rank have header fields of their own; the rest goes to
         ``settings`` (SPEC.md, "Header record"), together with ``clip``: what
         was read to make the stream (:data:`CLIP_KEYS`).
         """
@@ -117,10 +103,10 @@ class EncodeSettings:
             mode=self.mode,
             rank=self.rank,
             architecture=fits.architecture,
-            coding=self.coding,
             encoder=f"nfcodec {__version__}",
             settings={
                 "preset": self.preset,
+                "lambda": self.rd_lambda,
                 "iframe_steps": fits.iframe.max_steps,
                 "pframe_steps": fits.pframe.max_steps,
                 "seed": self.seed,
@@ -134,16 +120,16 @@ class EncodeSettings:
     def from_header(cls, header: Header, where: str = "stream") -> EncodeSettings:
         """The settings a stream records in ``header``, as :meth:`to_header` wrote them."""
         recorded = header.settings
-        coding = [name for name, value in QUANT_MODES.items() if value == header.coding]
-        missing = [key for key in ("preset", "seed", "keyint", "iframe_steps", "pframe_steps") if key not in recorded]
-        if missing or not coding:
-            lacks = f"settings {', '.join(missing)}" if missing else f"a --quant mode for coding {header.coding}"
+        missing = [key for key in ("preset", "lambda", "seed", "keyint", "iframe_steps", "pframe_steps")
+                   if key not in recorded]
+        if missing or header.coding is not None:
+            lacks = f"settings {', '.join(missing)}" if missing else "version 3 coding"
             raise SettingsError(f"{where}: was not written by this nfcodec encoder (its header lacks {lacks})")
         return cls(
             preset=recorded["preset"],
             mode=header.mode,
             rank=header.rank,
-            quant=coding[0],
+            rd_lambda=recorded["lambda"],
             keyint=recorded["keyint"] or None,
             target_psnr=recorded.get("target_psnr"),
             seed=recorded["seed"],

@@ -3,7 +3,7 @@
 Layout (SPEC.md, "File layout")::
 
     preamble   8-byte magic, u32 LE format version
-    record*    b"NFRC", u32 LE body length, u32 LE CRC-32 of body, msgpack body
+    record*    b"NFRC", body length (LEB128 in version 3, u32 LE before), u32 LE CRC-32 of body, msgpack body
     footer     u64 LE offset of the index record, b"NFVINDEX"
 
 The first record is the header, then one record per frame in frame order,
@@ -29,37 +29,89 @@ from ..errors import (
     TruncatedStreamError,
     UnsupportedVersionError,
 )
-from .records import Header, IFrame, Index, IndexEntry, PFrame
+from .records import (
+    IFRAME_KIND,
+    INDEX_KIND,
+    PFRAME_KIND,
+    Header,
+    IFrame,
+    Index,
+    IndexEntry,
+    PFrame,
+    leb128,
+    read_leb128,
+)
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
-VERSION = 2
-#: Versions this reader reads: 1 differs only in storing every tensor as one float dtype.
-READABLE_VERSIONS = (1, 2)
+VERSION = 3
+#: Versions this reader reads: 1 and 2 store tensors as msgpack maps (SPEC.md, section 8).
+READABLE_VERSIONS = (1, 2, 3)
 PREAMBLE = struct.Struct("<8sI")
 RECORD_SYNC = b"NFRC"
+#: Version 1 and 2 record heads: sync, u32 length, u32 CRC-32.
 RECORD_HEAD = struct.Struct("<4sII")
+CRC = struct.Struct("<I")
+#: Longest version 3 record head: sync, a LEB128 length of up to 4 bytes, CRC-32.
+MAX_HEAD = len(RECORD_SYNC) + 4 + CRC.size
 FOOTER_MAGIC = b"NFVINDEX"
 FOOTER = struct.Struct("<Q8s")
-#: Largest record body a reader accepts, whatever the length field says.
-MAX_RECORD_BYTES = 1 << 28
+#: Largest record body a reader accepts, whatever the length field says (4 LEB128 bytes hold less).
+MAX_RECORD_BYTES = (1 << 28) - 1
 #: Index kind of a frame whose record was lost to damage (never written to a stream).
 DAMAGED = "damaged"
-#: A bound below the smallest frame record (a rank-0 P-frame, 59 bytes): frame n of a stream
-#: starts at byte 32 * n or later, so a reader never holds more entries than bytes read / 32.
-MIN_FRAME_RECORD = 32
+#: A bound below the smallest frame record of each version (a rank-0 P-frame: 59 bytes in
+#: version 2, 14 in version 3): frame n starts at byte n x this or later, so a reader never
+#: holds more entries than the bytes it has read allow.
+MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8}
 #: Bytes (heads and claimed bodies) one reader may checksum while resynchronising, over all resyncs.
 RESYNC_BUDGET = 1 << 30
 
 FrameRecord = IFrame | PFrame
 
 
-def pack_record(body: dict[str, Any]) -> bytes:
-    """Frame one msgpack body as a record: sync, length, CRC-32, body."""
+def pack_record(body: Any, version: int = VERSION) -> bytes:
+    """Frame one msgpack body as a record of format ``version``: sync, length, CRC-32, body."""
     payload = msgpack.packb(body, use_bin_type=True)
     if len(payload) > MAX_RECORD_BYTES:
         raise StreamError(f"record of {len(payload)} bytes exceeds the cap of {MAX_RECORD_BYTES}")
+    if version >= 3:
+        return RECORD_SYNC + leb128(len(payload)) + CRC.pack(zlib.crc32(payload)) + payload
     return RECORD_HEAD.pack(RECORD_SYNC, len(payload), zlib.crc32(payload)) + payload
+
+
+def parse_head(head: bytes, version: int) -> tuple[int, int, int] | None:
+    """(body length, CRC, head size) of the record head at the start of ``head``;
+    None when ``head`` ends first. Raises :class:`CorruptRecordError` for a bad
+    sync or length field (the caller adds where)."""
+    if version < 3:
+        if len(head) < RECORD_HEAD.size:
+            return None
+        sync, length, crc = RECORD_HEAD.unpack_from(head)
+        size = RECORD_HEAD.size
+    else:
+        if len(head) < len(RECORD_SYNC) + 1 + CRC.size:
+            return None
+        sync = head[: len(RECORD_SYNC)]
+        try:
+            length, end = read_leb128(head[: MAX_HEAD - CRC.size], len(RECORD_SYNC), 4, "length")
+        except CorruptRecordError:
+            if len(head) < MAX_HEAD and all(b & 0x80 for b in head[len(RECORD_SYNC):]):
+                return None  # the length field itself is cut short
+            raise CorruptRecordError("expected a length of at most 4 LEB128 bytes") from None
+        if len(head) < end + CRC.size:
+            return None
+        crc, size = CRC.unpack_from(head, end)[0], end + CRC.size
+    if sync != RECORD_SYNC:
+        raise CorruptRecordError(f"expected record sync {RECORD_SYNC!r}")
+    if length > MAX_RECORD_BYTES:
+        raise CorruptRecordError(f"length {length} exceeds {MAX_RECORD_BYTES}")
+    return length, crc, size
+
+
+def head_size(version: int) -> int:
+    """Bytes a reader asks for to hold any record head of format ``version``."""
+    return RECORD_HEAD.size if version < 3 else MAX_HEAD
 
 
 def as_stored(record: FrameRecord, header: Header) -> FrameRecord:
@@ -76,6 +128,25 @@ def unpack_body(payload: bytes, where: str) -> Any:
         raise CorruptRecordError(f"{where}: body is not valid msgpack ({exc.__class__.__name__})") from None
 
 
+def record_kind(body: Any, version: int) -> Any:
+    """The kind a decoded body says it is: "iframe", "pframe", "index", or what else it holds."""
+    if version >= 3:
+        kind = body[0] if isinstance(body, list) and body else None
+        kinds = {IFRAME_KIND: IFrame.type, PFRAME_KIND: PFrame.type, INDEX_KIND: Index.type}
+        return kinds.get(kind, kind) if type(kind) is int else kind
+    return body.get("type") if isinstance(body, dict) else None
+
+
+def split_body(body: Any, version: int) -> tuple[int, int]:
+    """(scale bytes, payload bytes) of a frame body: in version 3 the priors and the
+    coded data; before, the tensors' ``scale`` and ``data`` bins."""
+    if version >= 3:
+        coded = isinstance(body, list) and len(body) in (4, 6) and all(isinstance(b, bytes) for b in body[-2:])
+        return (len(body[-2]), len(body[-1])) if coded else (0, 0)
+    tensors = [t for key in ("layers", "lora_A", "lora_B") for t in (body.get(key) or []) if isinstance(t, dict)]
+    return (sum(len(t.get("scale", b"")) for t in tensors), sum(len(t.get("data", b"")) for t in tensors))
+
+
 class StreamWriter:
     """Writes an .nfv stream progressively: each record is flushed when written.
 
@@ -90,8 +161,9 @@ class StreamWriter:
         self.header = header
         self.entries: list[IndexEntry] = []
         self._offset = 0
-        self._write(PREAMBLE.pack(MAGIC, VERSION))
-        self._write(pack_record(header.to_body()))
+        self.version = header.version
+        self._write(PREAMBLE.pack(MAGIC, self.version))
+        self._write(pack_record(header.to_body(), self.version))
 
     @classmethod
     def continuing(cls, file: BinaryIO, header: Header, entries: Iterable[IndexEntry], *, durable: bool = False) -> StreamWriter:
@@ -102,6 +174,7 @@ class StreamWriter:
         """
         writer = cls.__new__(cls)
         writer._file, writer._durable, writer.header = file, durable, header
+        writer.version = header.version
         writer.entries = list(entries)
         if not writer.entries:
             raise StreamError("a continued stream needs at least one frame already written")
@@ -132,7 +205,7 @@ class StreamWriter:
             raise StreamError(f"frames must be written in order: expected frame {expected}, got {record.frame}")
         body = record.to_body(self.header.coding)
         decoded = type(record).from_body(body, self.header, f"frame {record.frame} as written")
-        data = pack_record(body)
+        data = pack_record(body, self.version)
         ref = record.ref if isinstance(record, PFrame) else None
         entry = IndexEntry(record.frame, self._offset, record.type, ref, len(data))
         self._write(data)
@@ -142,7 +215,8 @@ class StreamWriter:
     def close(self) -> None:
         """Write the index record and the footer that points at it."""
         offset = self._offset
-        self._write(pack_record(Index(self.entries).to_body()) + FOOTER.pack(offset, FOOTER_MAGIC))
+        index = pack_record(Index(self.entries).to_body(self.version), self.version)
+        self._write(index + FOOTER.pack(offset, FOOTER_MAGIC))
 
 
 class StreamReader:
@@ -212,22 +286,22 @@ class StreamReader:
         The length field is checked against the cap and the bytes present
         before the body is read, and the CRC before it is decoded.
         """
-        head = self._source.read(offset, RECORD_HEAD.size)
-        if len(head) < RECORD_HEAD.size:
+        head = self._source.read(offset, head_size(self.version))
+        try:
+            parsed = parse_head(head, self.version)
+        except CorruptRecordError as exc:
+            raise CorruptRecordError(f"{self._where(offset, what)}: {exc}") from None
+        if parsed is None:
             raise TruncatedStreamError(f"{self._where(offset, what)}: the stream ends inside the record head")
-        sync, length, crc = RECORD_HEAD.unpack(head)
-        if sync != RECORD_SYNC:
-            raise CorruptRecordError(f"{self._where(offset, what)}: expected record sync {RECORD_SYNC!r}")
-        if length > MAX_RECORD_BYTES:
-            raise CorruptRecordError(f"{self._where(offset, what)}: length {length} exceeds {MAX_RECORD_BYTES}")
-        payload = self._source.read(offset + RECORD_HEAD.size, length)
+        length, crc, size = parsed
+        payload = self._source.read(offset + size, length)
         if len(payload) < length:
             raise TruncatedStreamError(
                 f"{self._where(offset, what)}: needs {length} body bytes, the stream has {len(payload)}"
             )
         if zlib.crc32(payload) != crc:
             raise CorruptRecordError(f"{self._where(offset, what)}: checksum mismatch")
-        return unpack_body(payload, self._where(offset, what)), offset + RECORD_HEAD.size + length
+        return unpack_body(payload, self._where(offset, what)), offset + size + length
 
     def _load_index(self) -> None:
         """Take the entries from the index the footer points at, when it is intact."""
@@ -243,7 +317,7 @@ class StreamReader:
             body, end = self._read_record(offset, "index")
             if end != size - FOOTER.size:
                 raise CorruptRecordError(f"{self._where(offset, 'index')}: index does not end at the footer")
-            entries = Index.from_body(body, self._where(offset, "index")).entries
+            entries = Index.from_body(body, self._where(offset, "index"), self.version).entries
             for entry in entries:
                 if not (self._scan_offset <= entry.offset and entry.offset + entry.size <= offset):
                     raise CorruptRecordError(f"{self._where(offset, 'index')}: frame {entry.frame} lies outside the records")
@@ -288,7 +362,7 @@ class StreamReader:
                 continue
             self._scan_offset = end
             self._source.forget(end)
-            if isinstance(body, dict) and body.get("type") == Index.type:
+            if Index.is_index(body, self.version):
                 self._enter_unlisted(body, offset, damaged_from, reason)
                 self.complete = self.ended = True
                 return False
@@ -306,19 +380,21 @@ class StreamReader:
         """Enter ``record`` after the frames between the last one found and it,
         whose records were damaged or are missing (SPEC.md, section 6).
 
-        Frame numbers never go back, and frame n starts at byte 32 n or later
-        (:data:`MIN_FRAME_RECORD`), so hostile frame numbers cannot make the
-        entries outgrow the bytes read; a record breaking either rule is damaged.
+        Frame numbers never go back, and frame n starts at byte 32 n (8 n in
+        version 3) or later (:data:`MIN_FRAME_RECORD`), so hostile frame numbers
+        cannot make the entries outgrow the bytes read; a record breaking either
+        rule is damaged.
         """
         frame = len(self.entries)
+        spacing = MIN_FRAME_RECORD[self.version]
         if record.frame < frame:
             raise CorruptRecordError(
                 f"{self._where(offset, 'record')}: says frame {record.frame}, expected frame {frame} or later"
             )
-        if record.frame > offset // MIN_FRAME_RECORD:
+        if record.frame > offset // spacing:
             raise CorruptRecordError(
                 f"{self._where(offset, 'record')}: says frame {record.frame}, but at most "
-                f"{offset // MIN_FRAME_RECORD} frames fit before byte {offset}"
+                f"{offset // spacing} frames fit before byte {offset}"
             )
         after = f"frame {frame - 1}" if frame else "the header"
         missing = f"frame {record.frame} follows {after} at byte {offset}"
@@ -347,12 +423,12 @@ class StreamReader:
         """
         found = self.entries
         try:
-            listed = Index.from_body(body, self._where(offset, "index")).entries
+            listed = Index.from_body(body, self._where(offset, "index"), self.version).entries
         except CorruptRecordError:
             listed = None
         agrees = (
             listed is not None
-            and len(found) <= len(listed) <= offset // MIN_FRAME_RECORD + 1
+            and len(found) <= len(listed) <= offset // MIN_FRAME_RECORD[self.version] + 1
             and all(e.kind == DAMAGED or (e.kind, e.ref, e.size) == (i.kind, i.ref, i.size) for e, i in zip(found, listed))
         )
         if agrees:
@@ -383,21 +459,35 @@ class StreamReader:
 
     def _intact(self, offset: int) -> bool:
         """Whether a record with a valid length and checksum starts at ``offset``."""
-        head = self._source.read(offset, RECORD_HEAD.size)
-        if len(head) < RECORD_HEAD.size:
+        try:
+            parsed = parse_head(self._source.read(offset, head_size(self.version)), self.version)
+        except CorruptRecordError:
             return False
-        sync, length, crc = RECORD_HEAD.unpack(head)
-        if length > MAX_RECORD_BYTES:
+        if parsed is None:
             return False
-        self._resync_budget -= length + RECORD_HEAD.size
-        payload = self._source.read(offset + RECORD_HEAD.size, length)
+        length, crc, size = parsed
+        self._resync_budget -= length + size
+        payload = self._source.read(offset + size, length)
         return len(payload) == length and zlib.crc32(payload) == crc
+
+    def record_bytes(self, frame: int) -> dict[str, int]:
+        """Where frame ``frame``'s record bytes go: framing (the record head), metadata,
+        scales (quantisation steps and priors, or scale tables) and payload (tensor data)."""
+        entry = self.entries[frame]
+        head = self._source.read(entry.offset, head_size(self.version))
+        parsed = parse_head(head, self.version)
+        if parsed is None:
+            raise TruncatedStreamError(f"{self._where(entry.offset, f'frame {frame}')}: the record head is cut short")
+        length, _, size = parsed
+        body = unpack_body(self._source.read(entry.offset + size, length), self._where(entry.offset, f"frame {frame}"))
+        scales, payload = split_body(body, self.version)
+        return {"framing": size, "metadata": length - scales - payload, "scales": scales, "payload": payload}
 
     # -- frames ----------------------------------------------------------------
 
     def _parse(self, body: Any, offset: int, frame: int | None) -> FrameRecord:
         where = self._where(offset, f"frame {frame}" if frame is not None else "frame record")
-        kind = body.get("type") if isinstance(body, dict) else None
+        kind = record_kind(body, self.version)
         if kind == IFrame.type:
             record: FrameRecord = IFrame.from_body(body, self.header, where)
         elif kind == PFrame.type:

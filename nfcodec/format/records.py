@@ -14,6 +14,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..errors import CorruptRecordError
+from . import entropy
+from .entropy import Prior
 from .tensors import CODECS, decode_tensor, encode_tensor, is_tensor_format
 
 MODES = ("sequential", "independent")
@@ -24,6 +26,11 @@ MAX_LAYERS = 64
 MAX_WIDTH = 1 << 14
 MAX_FREQUENCIES = 32
 MAX_RANK = 4096
+#: Version 3 caps the values one frame record may hold (I-frame weights, or P-frame factors at the
+#: header's rank), since entropy-coded records no longer tie values to bytes.
+MAX_VALUES = 1 << 24
+#: Version 3 record kinds, the first element of every frame and index body.
+IFRAME_KIND, PFRAME_KIND, INDEX_KIND = 0, 1, 2
 #: The only field SPEC.md defines maps (x, y) to (R, G, B).
 IN_FEATURES = 2
 OUT_FEATURES = 3
@@ -150,10 +157,16 @@ class Header:
     mode: str
     rank: int
     architecture: Architecture
-    coding: Coding = Coding()
+    #: How a version 1 or 2 stream stores weights; None for version 3 (entropy-coded tensors).
+    coding: Coding | None = None
     encoder: str = ""
     #: How the encoder was set up (preset, seed, ...): informational, used to resume an encode.
     settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def version(self) -> int:
+        """The format version a stream with this header is written in: 3, or 2 with a coding."""
+        return 3 if self.coding is None else 2
 
     def to_body(self) -> dict[str, Any]:
         body = {
@@ -164,17 +177,19 @@ class Header:
             "mode": self.mode,
             "rank": self.rank,
             "architecture": self.architecture.to_body(),
-            "coding": self.coding.to_body(),
             "encoder": self.encoder,
         }
+        if self.coding is not None:
+            body["coding"] = self.coding.to_body()
         if self.settings:
             body["settings"] = dict(self.settings)
         return body
 
     @classmethod
-    def from_body(cls, obj: Any, where: str, version: int = 2) -> Header:
+    def from_body(cls, obj: Any, where: str, version: int = 3) -> Header:
         """Validate a header body of format ``version`` (the preamble's): version 1
-        has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``."""
+        has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
+        version 3 neither (and caps the values of a frame, :data:`MAX_VALUES`)."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
         coding = _coding(body, version, where)
@@ -196,7 +211,7 @@ class Header:
         width = _int(body, "width", where, 1, MAX_DIMENSION)
         height = _int(body, "height", where, 1, MAX_DIMENSION)
         _expect(width * height <= MAX_PIXELS, where, f"at most {MAX_PIXELS} pixels a frame, got {width}x{height}")
-        return cls(
+        header = cls(
             width=width,
             height=height,
             fps=(fps[0], fps[1]),
@@ -207,10 +222,18 @@ class Header:
             encoder=body["encoder"],
             settings=settings,
         )
+        if version >= 3:
+            shapes = header.architecture.layer_shapes()
+            values = max(header.architecture.parameter_count(), header.rank * sum(o + i for o, i in shapes))
+            _expect(values <= MAX_VALUES, where, f"a network and rank of at most {MAX_VALUES} values a frame, got {values}")
+        return header
 
 
-def _coding(body: dict, version: int, where: str) -> Coding:
+def _coding(body: dict, version: int, where: str) -> Coding | None:
     """The header's coding, in the form its format version has (SPEC.md, section 8)."""
+    if version >= 3:
+        _expect("coding" not in body and "dtype" not in body, where, "no 'coding' or 'dtype' in a version 3 header")
+        return None
     if version == 1:  # one float dtype for every tensor, uncompressed
         _expect("coding" not in body, where, "no 'coding' in a version 1 header (it has 'dtype')")
         dtype = body.get("dtype")
@@ -232,23 +255,110 @@ def _tensors(obj: Any, shapes: list[tuple[int, ...]], where: str) -> list[np.nda
     return arrays
 
 
+def leb128(value: int) -> bytes:
+    """``value`` (>= 0) as unsigned LEB128: 7 bits a byte, low bits first, high bit set on all but the last."""
+    out = bytearray()
+    while True:
+        low, value = value & 0x7F, value >> 7
+        out.append(low | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def read_leb128(data: bytes, offset: int, limit: int, where: str) -> tuple[int, int]:
+    """The unsigned LEB128 of at most ``limit`` bytes at ``offset``, and the offset after it."""
+    value = 0
+    for i in range(limit):
+        _expect(offset + i < len(data), where, "a LEB128 integer, found the end of the data")
+        byte = data[offset + i]
+        value |= (byte & 0x7F) << (7 * i)
+        if not byte & 0x80:
+            return value, offset + i + 1
+    raise CorruptRecordError(f"{where}: expected a LEB128 integer of at most {limit} bytes")
+
+
+def _pack_priors(priors: list[Prior]) -> bytes:
+    """Each tensor's step code (u8), peak (LEB128) and, when the peak is not 0, decay (u8)."""
+    return b"".join(bytes([p.step]) + leb128(p.peak) + (bytes([p.decay]) if p.peak else b"") for p in priors)
+
+
+def _unpack_priors(data: Any, count: int, where: str) -> list[Prior]:
+    _expect(isinstance(data, bytes), where, "the tensors' priors as bin")
+    priors, offset = [], 0
+    for i in range(count):
+        here = f"{where}, tensor {i}"
+        _expect(offset < len(data), here, "a step code, found the end of the priors")
+        step = data[offset]
+        peak, offset = read_leb128(data, offset + 1, 3, here)
+        _expect(peak <= entropy.MAX_PEAK, here, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
+        decay = 0
+        if peak:
+            _expect(offset < len(data), here, "a decay, found the end of the priors")
+            decay, offset = data[offset], offset + 1
+        priors.append(Prior(step, peak, decay))
+    _expect(offset == len(data), where, f"priors of exactly {count} tensors, found {len(data) - offset} bytes more")
+    return priors
+
+
+def _code(arrays: list[np.ndarray], steps: list[int] | None, where: str) -> list[bytes]:
+    """[priors, code] of ``arrays`` rounded to their grids of step codes ``steps``."""
+    if steps is None or len(steps) != len(arrays):
+        raise ValueError(f"{where}: a version 3 record needs one step code per tensor")
+    integers, priors = [], []
+    for array, code in zip(arrays, steps):
+        q = np.rint(np.asarray(array, np.float32) / entropy.step_size(code)).astype(np.int64)
+        integers.append(q)
+        priors.append(entropy.fit_prior(q, code))
+    return [_pack_priors(priors), entropy.encode(integers, priors)]
+
+
+def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], where: str) -> tuple[list[np.ndarray], list[int]]:
+    """The float32 tensors of ``shapes`` (q x step, in float32) and their step codes."""
+    priors = _unpack_priors(priors_bin, len(shapes), f"{where}, priors")
+    _expect(isinstance(code, bytes), where, "the coded data as bin")
+    integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
+    arrays = [q.astype(np.float32) * entropy.step_size(p.step) for q, p in zip(integers, priors)]
+    return arrays, [p.step for p in priors]
+
+
+def _array(obj: Any, kind: int, lengths: tuple[int, ...], where: str) -> list:
+    """A version 3 body: an array of one of ``lengths`` whose first element is ``kind``."""
+    _expect(isinstance(obj, list) and len(obj) in lengths and obj[0] == kind and type(obj[0]) is int, where,
+            f"a record array of kind {kind} with {' or '.join(map(str, lengths))} elements")
+    return obj
+
+
 @dataclass
 class IFrame:
-    """A key frame: the full network, one (out, in + 1) weight per layer."""
+    """A key frame: the full network, one (out, in + 1) weight per layer.
+
+    ``steps`` are the layers' step codes (``nfcodec.format.entropy``): version
+    3 stores each layer rounded to its grid; versions 1 and 2 ignore them.
+    """
 
     type: ClassVar[str] = "iframe"
     frame: int
     layers: list[np.ndarray] = field(repr=False)
+    steps: list[int] | None = None
 
-    def to_body(self, coding: Coding) -> dict[str, Any]:
+    def to_body(self, coding: Coding | None) -> Any:
+        """The body in the header's ``coding`` (version 2), or the version 3 array when None."""
+        if coding is None:
+            return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, f"frame {self.frame}")]
         layers = [encode_tensor(w, coding.iframe, 0, coding.codec) for w in self.layers]
         return {"type": self.type, "frame": self.frame, "layers": layers}
 
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str) -> IFrame:
+        shapes = header.architecture.layer_shapes()
+        if header.coding is None:
+            body = _array(obj, IFRAME_KIND, (4,), where)
+            frame = _int({"frame": body[1]}, "frame", where, 0, 1 << 40)
+            layers, steps = _decode(body[2], body[3], shapes, where)
+            return cls(frame, layers, steps)
         body = _body(obj, cls.type, {"frame", "layers"}, where)
         frame = _int(body, "frame", where, 0, 1 << 40)
-        layers = _tensors(body["layers"], header.architecture.layer_shapes(), f"{where}, layers")
+        layers = _tensors(body["layers"], shapes, f"{where}, layers")
         return cls(frame=frame, layers=layers)
 
 
@@ -258,7 +368,9 @@ class PFrame:
 
     The layer update is ``lora_B @ lora_A / rank``; ``lora_A`` is (rank, in + 1)
     and ``lora_B`` is (out, rank). Rank 0 is no update: the frame repeats ``ref``.
-    Integer formats scale A per row and B per column, one scale per rank channel.
+    Version 2's integer formats scale A per row and B per column, one scale per
+    rank channel; version 3 rounds each factor to the grid of its step code in
+    ``steps`` (A of every layer, then B of every layer).
     """
 
     type: ClassVar[str] = "pframe"
@@ -267,8 +379,15 @@ class PFrame:
     rank: int
     lora_A: list[np.ndarray] = field(repr=False)
     lora_B: list[np.ndarray] = field(repr=False)
+    steps: list[int] | None = None
 
-    def to_body(self, coding: Coding) -> dict[str, Any]:
+    def to_body(self, coding: Coding | None) -> Any:
+        """The body in the header's ``coding`` (version 2), or the version 3 array when None."""
+        if coding is None:
+            head = [PFRAME_KIND, self.frame, self.frame - self.ref, self.rank]
+            if not self.rank:
+                return head
+            return head + _code([*self.lora_A, *self.lora_B], self.steps, f"frame {self.frame}")
         return {
             "type": self.type,
             "frame": self.frame,
@@ -280,18 +399,34 @@ class PFrame:
 
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str) -> PFrame:
+        shapes = header.architecture.layer_shapes()
+        if header.coding is None:
+            body = _array(obj, PFRAME_KIND, (4, 6), where)
+            fields = {"frame": body[1], "distance": body[2], "rank": body[3]}
+            frame = _int(fields, "frame", where, 1, 1 << 40)
+            ref = frame - _int(fields, "distance", where, 1, frame)
+            rank = _int(fields, "rank", where, 0, header.rank)
+            _expect((len(body) == 4) == (rank == 0), where, "4 elements for rank 0, 6 for a rank above 0")
+            if rank == 0:
+                return cls._repeat(frame, ref, shapes)
+            tensors, steps = _decode(body[4], body[5], [(rank, i) for _, i in shapes] + [(o, rank) for o, _ in shapes],
+                                     where)
+            return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps)
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
         frame = _int(body, "frame", where, 1, 1 << 40)
         ref = _int(body, "ref", where, 0, frame - 1)
         rank = _int(body, "rank", where, 0, header.rank)
-        shapes = header.architecture.layer_shapes()
         if rank == 0:  # a repeat of the reference: no factors at all
             _expect(body["lora_A"] == [] and body["lora_B"] == [], where, "empty factor lists for rank 0")
-            return cls(frame, ref, 0, [np.zeros((0, i), np.float32) for _, i in shapes],
-                       [np.zeros((o, 0), np.float32) for o, _ in shapes])
+            return cls._repeat(frame, ref, shapes)
         lora_A = _tensors(body["lora_A"], [(rank, i) for _, i in shapes], f"{where}, lora_A")
         lora_B = _tensors(body["lora_B"], [(o, rank) for o, _ in shapes], f"{where}, lora_B")
         return cls(frame=frame, ref=ref, rank=rank, lora_A=lora_A, lora_B=lora_B)
+
+    @classmethod
+    def _repeat(cls, frame: int, ref: int, shapes: list[tuple[int, int]]) -> PFrame:
+        return cls(frame, ref, 0, [np.zeros((0, i), np.float32) for _, i in shapes],
+                   [np.zeros((o, 0), np.float32) for o, _ in shapes])
 
 
 @dataclass(frozen=True)
@@ -313,15 +448,27 @@ class Index:
     type: ClassVar[str] = "index"
     entries: list[IndexEntry]
 
-    def to_body(self) -> dict[str, Any]:
+    def to_body(self, version: int = 3) -> Any:
+        if version >= 3:
+            return [INDEX_KIND, [[e.offset, e.size, 0 if e.ref is None else e.frame - e.ref] for e in self.entries]]
         rows = [[e.frame, e.offset, e.size, e.kind, e.ref] for e in self.entries]
         return {"type": self.type, "entries": rows}
 
+    @staticmethod
+    def is_index(obj: Any, version: int) -> bool:
+        """Whether a decoded body is an index record of format ``version``."""
+        if version >= 3:
+            return isinstance(obj, list) and len(obj) == 2 and type(obj[0]) is int and obj[0] == INDEX_KIND
+        return isinstance(obj, dict) and obj.get("type") == Index.type
+
     @classmethod
-    def from_body(cls, obj: Any, where: str) -> Index:
-        body = _body(obj, cls.type, {"entries"}, where)
-        rows = body["entries"]
-        _expect(isinstance(rows, list), where, "entries as a list")
+    def from_body(cls, obj: Any, where: str, version: int = 3) -> Index:
+        if version >= 3:
+            _expect(cls.is_index(obj, version), where, f"an index array [{INDEX_KIND}, entries]")
+            rows = [_index_row_v3(i, row, f"{where}, entry {i}") for i, row in enumerate(_list(obj[1], where))]
+        else:
+            body = _body(obj, cls.type, {"entries"}, where)
+            rows = _list(body["entries"], where)
         entries = []
         for i, row in enumerate(rows):
             here = f"{where}, entry {i}"
@@ -337,3 +484,16 @@ class Index:
                 _expect(type(ref) is int and 0 <= ref < frame, here, "a reference to an earlier frame")
             entries.append(IndexEntry(frame, offset, kind, ref, size))
         return cls(entries)
+
+
+def _list(obj: Any, where: str) -> list:
+    _expect(isinstance(obj, list), where, "entries as a list")
+    return obj
+
+
+def _index_row_v3(frame: int, row: Any, where: str) -> list:
+    """A version 3 row [offset, size, distance] as the version 2 row [frame, offset, size, kind, ref]."""
+    _expect(isinstance(row, list) and len(row) == 3 and type(row[2]) is int and 0 <= row[2] <= frame, where,
+            "[offset, size, distance] with distance in [0, frame]")
+    offset, size, distance = row
+    return [frame, offset, size, "iframe", None] if distance == 0 else [frame, offset, size, "pframe", frame - distance]

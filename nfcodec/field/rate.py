@@ -1,0 +1,43 @@
+"""What training needs of the coder: rounding to the grid and a differentiable rate.
+
+A fit trains its tensors as they are, then for a final phase sees them
+through :func:`rounded` (rounding to the grid, the gradient passed straight
+through), so it ends on the values the stream stores. Its rate is
+:func:`laplace_bits`: the bits of its values in step units under a Laplace
+prior fitted to them, the continuous counterpart of the coder's two-sided
+geometric prior (``nfcodec.format.entropy``). The loss
+``MSE + lambda * bits / pixels`` then trades bytes for quality.
+
+(Uniform noise of one step in place of the exact values, the usual proxy,
+cost 1.1 dB on the calm sample's I-frame at equal bytes, and quality on the
+P-frames too: README, "Coding".)
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+#: Smallest bin probability the rate counts: the coder's own floor, 2^-24.
+_FLOOR = math.log(2.0**-24)
+#: Smallest Laplace scale, in steps, the rate uses: keeps the gradient finite when a tensor is all zeros.
+_MIN_SCALE = 0.02
+
+
+def rounded(x: torch.Tensor, step: float) -> torch.Tensor:
+    """``x`` rounded to the grid of ``step`` (half to even, as the stream rounds), with
+    the gradient passed straight through."""
+    return x + (torch.round(x / step) * step - x).detach()
+
+
+def laplace_bits(x: torch.Tensor, step: float) -> torch.Tensor:
+    """Bits to code ``x`` on a grid of ``step`` under a zero-mean Laplace prior whose scale
+    is the mean |x| / step: -log2 of each value's mass over its quantisation bin."""
+    v = (x / step).abs()
+    b = v.mean().clamp_min(_MIN_SCALE)
+    near = v < 0.5
+    inner = 1 - 0.5 * (torch.exp(-(0.5 - v.clamp(max=0.5)) / b) + torch.exp(-(0.5 + v) / b))
+    outer_log = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / b + torch.log(-torch.expm1(-1 / b))
+    log_p = torch.where(near, torch.log(inner.clamp_min(1e-12)), outer_log).clamp_min(_FLOOR)
+    return -log_p.sum() / math.log(2.0)

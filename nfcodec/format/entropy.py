@@ -1,0 +1,142 @@
+"""Entropy coding of quantised tensors (SPEC.md, section 2, "Coded tensors").
+
+A tensor is stored as integers ``q`` with ``value = q * step``. Each tensor
+has a prior, a two-sided geometric distribution over ``[-peak, peak]`` with a
+decay per step, turned into integer frequencies by integer arithmetic only
+(:func:`frequencies`), so any decoder rebuilds exactly the encoder's tables.
+All the tensors of a record share one rANS stream (constriction's
+``AnsCoder``: 32-bit words, 64-bit state, 24-bit precision), so a record pays
+the coder's final-state overhead once. Decoding never reads past the words
+given and never makes more symbols than the record's shapes ask for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import constriction
+import numpy as np
+
+from ..errors import CorruptRecordError
+
+#: Bits of precision of the coder's probabilities: frequencies sum to 2^24.
+PRECISION = 24
+#: Largest |q| a tensor may hold: tables stay at most 65537 symbols.
+MAX_PEAK = 1 << 15
+#: Decays are u8: the ratio of neighbouring weights is decay / 256.
+DECAYS = 256
+#: Step codes are u8: step = (4 + code % 4) * 2^-(code // 4 + 2).
+STEP_CODES = 256
+
+
+def step_size(code: int) -> np.float32:
+    """The quantisation step of step code ``code``: (4 + code mod 4) x 2^-(code div 4 + 2), exact in float32."""
+    return np.float32(np.ldexp(np.float32(4 + code % 4), -(code // 4 + 2)))
+
+
+def step_code(step: float) -> int:
+    """The step code whose step is nearest ``step`` in ratio (the encoder's choice of grid)."""
+    steps = np.array([step_size(c) for c in range(STEP_CODES)], np.float64)
+    return int(np.argmin(np.abs(np.log2(steps / step))))
+
+
+def frequencies(peak: int, decay: int) -> np.ndarray:
+    """Integer frequencies of the symbols -peak ... peak (index q + peak), summing to 2^24.
+
+    Weights: w_0 = 2^32, w_k = floor(w_(k-1) x decay / 256); symbol q weighs w_|q|.
+    Each symbol gets 1 + floor(w_|q| x F / W) with F = 2^24 - (2 peak + 1) and W the
+    sum of all weights; what the floors leave of F goes to symbol 0.
+    """
+    half = _tables(peak, np.array([decay], np.int64))[0]
+    return np.concatenate([half[:0:-1], half])
+
+
+def _tables(peak: int, decays: np.ndarray) -> np.ndarray:
+    """The frequencies of |q| = 0 ... peak under each of ``decays`` (one row per decay)."""
+    weights = np.empty((len(decays), peak + 1), np.int64)
+    weights[:, 0] = 1 << 32
+    for k in range(1, peak + 1):
+        weights[:, k] = (weights[:, k - 1] * decays) >> 8
+    free = (1 << PRECISION) - (2 * peak + 1)
+    total = weights[:, :1] + 2 * weights[:, 1:].sum(axis=1, keepdims=True)
+    shares = weights * free // total
+    shares[:, 0] += free - shares[:, 0] - 2 * shares[:, 1:].sum(axis=1)
+    return shares + 1
+
+
+@dataclass(frozen=True)
+class Prior:
+    """One tensor's coding parameters: its step code, peak |q| and decay."""
+
+    step: int
+    peak: int
+    decay: int = 0
+
+    @property
+    def coded(self) -> bool:
+        """Whether the tensor has symbols in the stream (a tensor of peak 0 is all zeros)."""
+        return self.peak > 0
+
+
+def code_bits(counts: np.ndarray, peak: int, decay: int) -> float:
+    """Bits the coder spends on symbols whose |q| histogram is ``counts`` under (peak, decay)."""
+    return float(_bits(counts, peak, np.array([decay], np.int64))[0])
+
+
+def _bits(counts: np.ndarray, peak: int, decays: np.ndarray) -> np.ndarray:
+    return (counts * (PRECISION - np.log2(_tables(peak, decays).astype(np.float64)))).sum(axis=1)
+
+
+def fit_prior(q: np.ndarray, step: int) -> Prior:
+    """The prior of integers ``q``: their peak, and the decay that codes them in the fewest bits."""
+    peak = int(np.abs(q).max()) if q.size else 0
+    if peak > MAX_PEAK:
+        raise ValueError(f"|q| up to {peak} exceeds the largest peak a stream allows, {MAX_PEAK}: use a larger step")
+    if peak == 0:
+        return Prior(step, 0)
+    counts = np.bincount(np.abs(q).ravel(), minlength=peak + 1)
+    return Prior(step, peak, int(np.argmin(_bits(counts, peak, np.arange(DECAYS, dtype=np.int64)))))
+
+
+def _model(prior: Prior):
+    # Float "probabilities" f - 1 summing to 2^24 - n: constriction's fast quantisation gives each
+    # symbol exactly 1 + (f - 1) = f (its scale is exactly 1.0 and every sum is an exact integer).
+    return constriction.stream.model.Categorical((frequencies(prior.peak, prior.decay) - 1).astype(np.float64),
+                                                 perfect=False)
+
+
+def encode(tensors: list[np.ndarray], priors: list[Prior]) -> bytes:
+    """One rANS stream of every coded tensor's integers, tensor 0 first, each in C order."""
+    coder = constriction.stream.stack.AnsCoder()
+    for q, prior in reversed(list(zip(tensors, priors))):
+        if prior.coded:
+            coder.encode_reverse((q.ravel() + prior.peak).astype(np.int32), _model(prior))
+    return coder.get_compressed().astype("<u4").tobytes()
+
+
+def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, where: str) -> list[np.ndarray]:
+    """The integers of tensors of ``shapes`` from the rANS stream ``code``.
+
+    Raises :class:`CorruptRecordError` unless ``code`` is whole 32-bit words
+    that decode to exactly these symbols with every word used.
+    """
+    if len(code) % 4:
+        raise CorruptRecordError(f"{where}: coded data of {len(code)} bytes is not whole 32-bit words")
+    symbols_coded = any(p.coded and int(np.prod(s, dtype=np.int64)) for s, p in zip(shapes, priors))
+    if symbols_coded != bool(code):
+        raise CorruptRecordError(f"{where}: expected {'coded data' if symbols_coded else 'no coded data'} for these priors")
+    try:
+        coder = constriction.stream.stack.AnsCoder(np.frombuffer(code, "<u4").astype(np.uint32))
+    except ValueError:
+        raise CorruptRecordError(f"{where}: coded data ends in a zero word") from None
+    out = []
+    for shape, prior in zip(shapes, priors):
+        count = int(np.prod(shape, dtype=np.int64))
+        if prior.coded and count:
+            symbols = coder.decode(_model(prior), count).astype(np.int64) - prior.peak
+        else:
+            symbols = np.zeros(count, np.int64)
+        out.append(symbols.reshape(shape))
+    if not coder.is_empty() or coder.num_words():  # a zero state with words left is hostile, not a stream's end
+        raise CorruptRecordError(f"{where}: coded data does not end with the last symbol")
+    return out
