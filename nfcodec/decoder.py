@@ -34,6 +34,7 @@ from .errors import (
     NfcodecError,
     NonFiniteWeightsError,
     SettingsError,
+    StreamError,
 )
 from .field import NeuralField, frame_extent, rebuild, resolve_device
 from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader, partial_path
@@ -312,9 +313,8 @@ class Stream:
             kind = records.setdefault(entry.kind, {"count": 0, "bytes": 0})
             kind["count"] += 1
             kind["bytes"] += entry.size
-            if entry.kind != DAMAGED and self._reader.seekable:
-                for part, size in self._reader.record_bytes(entry.frame).items():
-                    kind[part] = kind.get(part, 0) + size
+            for part, size in self._record_bytes(entry).items():
+                kind[part] = kind.get(part, 0) + size
         arch = header.architecture
         bitrate = self.size_bytes * 8 / self.duration if len(self) else math.nan
         return {
@@ -340,6 +340,15 @@ class Stream:
             "damaged_frames": sorted(self.damaged),
             "note": self.note,
         }
+
+    def _record_bytes(self, entry: IndexEntry) -> dict[str, int]:
+        """The byte split of ``entry``'s record; none for a damaged record, or on a pipe."""
+        if entry.kind == DAMAGED or not self._reader.seekable:
+            return {}
+        try:
+            return self._reader.record_bytes(entry.frame)
+        except StreamError:
+            return {}
 
     # -- lifetime ------------------------------------------------------------
 

@@ -281,10 +281,15 @@ class StreamReader:
             )
 
     def _read_record(self, offset: int, what: str) -> tuple[Any, int]:
-        """Read, check and decode the record at ``offset``; return (body, end offset).
+        """Read, check and decode the record at ``offset``; return (body, end offset)."""
+        payload, head = self._read_payload(offset, what)
+        return unpack_body(payload, self._where(offset, what)), offset + head + len(payload)
+
+    def _read_payload(self, offset: int, what: str) -> tuple[bytes, int]:
+        """The checked body bytes of the record at ``offset``, and the size of its head.
 
         The length field is checked against the cap and the bytes present
-        before the body is read, and the CRC before it is decoded.
+        before the body is read, and the CRC before it is returned.
         """
         head = self._source.read(offset, head_size(self.version))
         try:
@@ -301,7 +306,7 @@ class StreamReader:
             )
         if zlib.crc32(payload) != crc:
             raise CorruptRecordError(f"{self._where(offset, what)}: checksum mismatch")
-        return unpack_body(payload, self._where(offset, what)), offset + size + length
+        return payload, size
 
     def _load_index(self) -> None:
         """Take the entries from the index the footer points at, when it is intact."""
@@ -473,15 +478,10 @@ class StreamReader:
     def record_bytes(self, frame: int) -> dict[str, int]:
         """Where frame ``frame``'s record bytes go: framing (the record head), metadata,
         scales (quantisation steps and priors, or scale tables) and payload (tensor data)."""
-        entry = self.entries[frame]
-        head = self._source.read(entry.offset, head_size(self.version))
-        parsed = parse_head(head, self.version)
-        if parsed is None:
-            raise TruncatedStreamError(f"{self._where(entry.offset, f'frame {frame}')}: the record head is cut short")
-        length, _, size = parsed
-        body = unpack_body(self._source.read(entry.offset + size, length), self._where(entry.offset, f"frame {frame}"))
-        scales, payload = split_body(body, self.version)
-        return {"framing": size, "metadata": length - scales - payload, "scales": scales, "payload": payload}
+        offset = self.entries[frame].offset
+        payload, head = self._read_payload(offset, f"frame {frame}")
+        scales, data = split_body(unpack_body(payload, self._where(offset, f"frame {frame}")), self.version)
+        return {"framing": head, "metadata": len(payload) - scales - data, "scales": scales, "payload": data}
 
     # -- frames ----------------------------------------------------------------
 

@@ -53,10 +53,12 @@ def frequencies(peak: int, decay: int) -> np.ndarray:
 
 def _tables(peak: int, decays: np.ndarray) -> np.ndarray:
     """The frequencies of |q| = 0 ... peak under each of ``decays`` (one row per decay)."""
-    weights = np.empty((len(decays), peak + 1), np.int64)
+    weights = np.zeros((len(decays), peak + 1), np.int64)
     weights[:, 0] = 1 << 32
     for k in range(1, peak + 1):
         weights[:, k] = (weights[:, k - 1] * decays) >> 8
+        if not weights[:, k].any():  # every later weight is 0 too: at most ~5700 steps at decay 255
+            break
     free = (1 << PRECISION) - (2 * peak + 1)
     total = weights[:, :1] + 2 * weights[:, 1:].sum(axis=1, keepdims=True)
     shares = weights * free // total
