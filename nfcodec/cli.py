@@ -128,8 +128,9 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @cli.command()
 @click.argument("source", metavar="CLIP")
 @click.option("-o", "--output", help="Stream to write, or - for stdout [default: CLIP with the suffix .nfv].")
-@click.option("--rank", type=int, default=EncodeSettings.rank, show_default=True,
-              help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}.")
+@click.option("--rank", type=int,
+              help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}  [default: the preset's: "
+                   + ", ".join(f"{name} {preset.rank}" for name, preset in PRESETS.items()) + "]")
 @click.option("--mode", type=click.Choice(MODES), default=EncodeSettings.mode, show_default=True,
               help="sequential: each P-frame adapts the previous frame; independent: the first frame's network.")
 @click.option("--preset", type=click.Choice(sorted(PRESETS)), default=EncodeSettings.preset, show_default=True,
@@ -159,7 +160,7 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--resume", is_flag=True, help="Continue the unfinished encode of OUTPUT (same settings) after its last frame.")
 @click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
-def encode(source: str, output: str | None, rank: int, mode: str, preset: str, size: str | None, start: str,
+def encode(source: str, output: str | None, rank: int | None, mode: str, preset: str, size: str | None, start: str,
            frames: int | None, rd_lambda: float, target_psnr: float | None, jobs: int, backend: str, keyint: int | None,
            seed: int, device: str, iframe_steps: int | None,
            pframe_steps: int | None, resume: bool, force: bool, quiet: bool) -> None:
@@ -330,10 +331,10 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
     stored = coding if isinstance(coding, str) else \
         f"I-frames {coding['iframe']}, P-frames {coding['pframe']}, {coding['codec'] or 'uncompressed'}"
     click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, {stored}")
-    click.echo(
-        f"  network    frequency encoding L={arch['frequencies']}, {arch['hidden_layers']} x {arch['hidden_width']} ReLU, "
-        f"{arch['parameters']} parameters"
-    )
+    inputs = f"{arch['levels']} latent grids" if arch["encoding"] == "latent" else \
+        f"frequency encoding L={arch['frequencies']}"
+    click.echo(f"  field      {inputs}, {arch['hidden_layers']} x {arch['hidden_width']} ReLU, "
+               f"{arch['parameters']} parameters")
     for kind, stats in facts["records"].items():
         each = stats["bytes"] / stats["count"]
         click.echo(f"  {kind:<10} {stats['count']} records, {stats['bytes']} bytes ({each:.0f} B each)")

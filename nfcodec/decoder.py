@@ -36,8 +36,8 @@ from .errors import (
     SettingsError,
     StreamError,
 )
-from .field import NeuralField, frame_extent, rebuild, resolve_device
-from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader, partial_path
+from .field import LatentField, NeuralField, field_of, frame_extent, rebuild, resolve_device
+from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader, parameter_count, partial_path
 from .media import to_video_frame
 
 
@@ -230,10 +230,10 @@ class Stream:
         self._cached = (k, weights)
         return weights
 
-    def field(self, k: int) -> NeuralField:
+    def field(self, k: int) -> NeuralField | LatentField:
         """Frame k as a neural field, to query at any (x, y); the frame spans
         ``stream.extent`` (its longer side [-1, 1])."""
-        return NeuralField(self.header.architecture, self.weights(k), self.extent)
+        return field_of(self.header.architecture, self.weights(k), self.extent)
 
     # -- frames ------------------------------------------------------------
 
@@ -329,8 +329,8 @@ class Stream:
             "duration_s": round(self.duration, 6),
             "mode": header.mode,
             "rank": header.rank,
-            "coding": "entropy-coded (version 3)" if header.coding is None else header.coding.to_body(),
-            "architecture": {**arch.to_body(), "parameters": arch.parameter_count()},
+            "coding": f"entropy-coded (version {self.version})" if header.coding is None else header.coding.to_body(),
+            "architecture": {**arch.to_body(), "parameters": parameter_count(arch, header.width, header.height)},
             "bytes": self.size_bytes,
             "records": records,
             "overhead_bytes": self.size_bytes - sum(kind["bytes"] for kind in records.values()),

@@ -183,11 +183,11 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 
 
 class SpecStream:
-    """A version 3 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    """A version 3 or 4 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables and rANS decoder in plain Python (slow, and exact)."""
 
     def __init__(self, data: bytes) -> None:
-        assert data[:8] == b"\x89NFV\r\n\x1a\n" and struct.unpack_from("<I", data, 8)[0] == 3
+        assert data[:8] == b"\x89NFV\r\n\x1a\n" and struct.unpack_from("<I", data, 8)[0] in (3, 4)
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -199,12 +199,17 @@ class SpecStream:
         self.header = bodies[0]
         self.frames = [b for b in bodies[1:] if b[0] in (0, 1)]
         arch = self.header["architecture"]
-        dims = [4 * arch["frequencies"]] + [arch["hidden_width"]] * arch["hidden_layers"] + [3]
+        self.latent = arch["encoding"] == "latent"
+        first = arch["levels"] if self.latent else 4 * arch["frequencies"]
+        dims = [first] + [arch["hidden_width"]] * arch["hidden_layers"] + [3]
         self.shapes = [(dims[i + 1], dims[i] + 1) for i in range(len(dims) - 1)]
+        if self.latent:
+            w, h = self.header["width"], self.header["height"]
+            self.shapes = [(-(-h // 2**k), -(-w // 2**k)) for k in range(arch["levels"])] + self.shapes
 
     def weights(self, frame: int) -> list[np.ndarray]:
-        """Layer weights of ``frame`` by SPEC.md section 4, in numpy float32: the I-frame's
-        layers, then each update (B @ A) / r of the chain, in chain order."""
+        """Parameter matrices of ``frame`` by SPEC.md section 4, in numpy float32: the I-frame's,
+        then each update (B @ A) / r_i of the chain, in chain order."""
         chain = [frame]
         while self.frames[chain[-1]][0] != 0:
             chain.append(chain[-1] - self.frames[chain[-1]][2])
@@ -213,10 +218,12 @@ class SpecStream:
             body = self.frames[k]
             rank = body[3]
             if rank:
-                shapes = [(rank, i) for _, i in self.shapes] + [(o, rank) for o, _ in self.shapes]
+                ranks = [min(rank, *shape) if self.latent else rank for shape in self.shapes]
+                shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
+                         [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
                 factors = self._tensors(body, shapes)
                 a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
-                weights = [w + (bb @ aa) / np.float32(rank) for w, aa, bb in zip(weights, a, b)]
+                weights = [w + (bb @ aa) / np.float32(r) for w, aa, bb, r in zip(weights, a, b, ranks)]
         return weights
 
     @staticmethod
@@ -281,17 +288,44 @@ def _spec_frequencies(peak: int, decay: int) -> list[int]:
     return [x + 1 for x in shares]
 
 
+def _spec_keys(d: np.ndarray) -> np.ndarray:
+    """Keys' cubic kernel, a = -1/2, at offsets ``d`` (SPEC.md section 3.2)."""
+    d = np.abs(d)
+    return np.where(d <= 1, 1.5 * d**3 - 2.5 * d**2 + 1, np.where(d < 2, -0.5 * d**3 + 2.5 * d**2 - 4 * d + 2, 0.0))
+
+
+def _spec_grid(grid: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Grid ``grid`` read at every pixel centre of a ``width`` x ``height`` rendering: the
+    4 x 4 sum of SPEC.md section 3.2 per pixel, in binary64."""
+    rows, cols = grid.shape
+    u = ((2 * np.arange(width) + 1) * cols - width) / (2 * width)
+    v = ((2 * np.arange(height) + 1) * rows - height) / (2 * height)
+    j0, i0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    out = np.zeros((height, width))
+    for a in range(-1, 3):
+        for b in range(-1, 3):
+            weight = _spec_keys(v - i0 - a)[:, None] * _spec_keys(u - j0 - b)[None, :]
+            out += weight * grid.astype(np.float64)[np.clip(i0 + a, 0, rows - 1)[:, None], np.clip(j0 + b, 0, cols - 1)[None, :]]
+    return out.reshape(-1)
+
+
 def spec_render(header: Header, weights: list[np.ndarray], width: int, height: int,
                 dtype: type = np.float64) -> np.ndarray:
-    """Render a frame by SPEC.md section 3 as an (H, W, 3) uint8 array: float32
-    coordinates and phases as pinned there, then sin, cos and the MLP in ``dtype``."""
-    longer = max(header.width, header.height)
-    xs = spec_axis(width, header.width / longer)
-    ys = spec_axis(height, header.height / longer)
-    coords = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2)
-    octaves = np.float32(2) ** np.arange(header.architecture.frequencies, dtype=np.float32)
-    phases = (coords[:, :, None] * octaves).reshape(len(coords), -1).astype(dtype)
-    h = np.concatenate([np.sin(phases), np.cos(phases)], axis=1)
+    """Render a frame by SPEC.md section 3 as an (H, W, 3) uint8 array. The frequency MLP:
+    float32 coordinates and phases as pinned there, then sin, cos and the MLP in ``dtype``;
+    the latent-grid field: its grids read by the 4 x 4 sum of section 3.2, then the MLP."""
+    if hasattr(header.architecture, "levels"):
+        levels = header.architecture.levels
+        h = np.stack([_spec_grid(g, width, height) for g in weights[:levels]], axis=1).astype(dtype)
+        weights = weights[levels:]
+    else:
+        longer = max(header.width, header.height)
+        xs = spec_axis(width, header.width / longer)
+        ys = spec_axis(height, header.height / longer)
+        coords = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2)
+        octaves = np.float32(2) ** np.arange(header.architecture.frequencies, dtype=np.float32)
+        phases = (coords[:, :, None] * octaves).reshape(len(coords), -1).astype(dtype)
+        h = np.concatenate([np.sin(phases), np.cos(phases)], axis=1)
     for i, w in enumerate(weights):
         w = w.astype(dtype)
         h = h @ w[:, :-1].T + w[:, -1]

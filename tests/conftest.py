@@ -18,6 +18,8 @@ BBB_ACTION = SAMPLES / "bbb_action_128x72.mp4"
 
 #: A network and schedule small enough for tests that check behaviour, not quality.
 TINY = EncodeSettings(preset="draft", rank=4, iframe_steps=60, pframe_steps=8)
+#: The default latent-grid field with few steps.
+LATENT = EncodeSettings(iframe_steps=80, pframe_steps=10)
 
 
 def encode_frames(path: Path, frames: list[np.ndarray], settings: EncodeSettings = TINY, **changes) -> list:
@@ -42,4 +44,12 @@ def tiny_stream(request, tmp_path_factory, synthetic_frames) -> Path:
     """A six-frame stream of the synthetic clip in each mode."""
     path = tmp_path_factory.mktemp("streams") / f"tiny_{request.param}.nfv"
     encode_frames(path, synthetic_frames, mode=request.param)
+    return path
+
+
+@pytest.fixture(scope="session", params=["sequential", "independent"])
+def latent_stream(request, tmp_path_factory, synthetic_frames) -> Path:
+    """A six-frame stream of the synthetic clip in each mode, of the default latent-grid field."""
+    path = tmp_path_factory.mktemp("streams") / f"latent_{request.param}.nfv"
+    encode_frames(path, synthetic_frames, LATENT, mode=request.param)
     return path

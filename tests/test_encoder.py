@@ -100,7 +100,7 @@ def test_settings_travel_through_the_header_and_back():
                                                             keyint=5, target_psnr=31.5, seed=9, pframe_steps=7)):
         header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
         assert EncodeSettings.from_header(header) == settings
-        assert header.coding is None and header.version == 3
+        assert header.coding is None and header.version == 4
     assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
 
 
@@ -239,17 +239,16 @@ def test_a_forced_encode_leaves_the_finished_stream_until_it_finishes(tmp_path, 
 
 def test_random_batches_train_and_are_seeded(synthetic_frames):
     from nfcodec.encoder import fit_base, frame_generator
-    from nfcodec.field import frame_extent, grid_features, mlp
+    from nfcodec.field import frame_extent, frame_pixels
 
-    arch = TINY.fits.architecture
-    features = grid_features(32, 24, frame_extent(32, 24), arch.frequencies, torch.device("cpu"))
+    pixels = frame_pixels(TINY.fits.architecture, 32, 24, frame_extent(32, 24), torch.device("cpu"))
     target = torch.from_numpy(synthetic_frames[0]).reshape(-1, 3).float() / 255
     schedule = replace(TINY.fits.iframe, max_steps=60, min_steps=60, batch_size=64)
-    first, steps = fit_base(features, target, arch, schedule, frame_generator(0, 0))
-    again, _ = fit_base(features, target, arch, schedule, frame_generator(0, 0))
-    untrained, _ = fit_base(features, target, arch, replace(schedule, max_steps=1, min_steps=1), frame_generator(0, 0))
+    first, steps = fit_base(pixels, target, schedule, frame_generator(0, 0))
+    again, _ = fit_base(pixels, target, schedule, frame_generator(0, 0))
+    untrained, _ = fit_base(pixels, target, replace(schedule, max_steps=1, min_steps=1), frame_generator(0, 0))
     assert steps == 60 and all(torch.equal(a, b) for a, b in zip(first, again))
-    loss = lambda w: torch.mean((mlp(w, features) - target) ** 2).item()  # noqa: E731
+    loss = lambda w: torch.mean((pixels.colours(w) - target) ** 2).item()  # noqa: E731
     assert loss(first) < 0.5 * loss(untrained)
 
 
@@ -282,7 +281,7 @@ def test_coded_streams_decode_to_the_networks_the_encoder_trained_against(tmp_pa
         reports = [encoder.encode(f) for f in synthetic_frames[:4]]
         encoder.close()
     with nfcodec.open(path, device="cpu") as stream:
-        assert stream.version == 3
+        assert stream.version == 4
         for k in range(4):
             assert all(torch.equal(a, b) for a, b in zip(stream.weights(k), references[k])), k
             assert psnr(stream[k], synthetic_frames[k]) == reports[k].psnr
@@ -327,11 +326,11 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
 
 
 def test_large_frames_train_p_frames_on_random_batches():
-    pframe = PRESETS["default"].pframe
+    pframe = PRESETS["mlp"].pframe
     assert pframe.for_pixels(128 * 72) is pframe and pframe.batch_size == 128 * 72 // 2  # halves of a small frame
     assert 64 * 48 < pframe.batch_size  # a frame smaller than a batch trains on every pixel
     large = pframe.for_pixels(512 * 512)
     assert large.batch_size == 1 << 14 and large.max_steps > pframe.max_steps
-    capped = with_steps(PRESETS["default"], pframe_steps=5).pframe
+    capped = with_steps(PRESETS["mlp"], pframe_steps=5).pframe
     assert capped.max_steps == 5 and capped.for_pixels(512 * 512).max_steps == 5
 

@@ -1,4 +1,4 @@
-"""The neural field: coordinates, frequency encoding, the MLP and LoRA maths."""
+"""The fields: coordinates, frequency encoding, latent grids, the MLP and LoRA maths."""
 
 from __future__ import annotations
 
@@ -9,18 +9,22 @@ import torch
 
 from nfcodec.errors import NonFiniteWeightsError
 from nfcodec.field import (
+    LatentField,
     LoRA,
     NeuralField,
     adapted_mlp,
     frame_extent,
+    frame_pixels,
     frequency_encoding,
     init_lora,
     init_weights,
+    latent_features,
     merge,
     mlp,
     pixel_grid,
 )
-from nfcodec.format import Architecture
+from nfcodec.field.latent import cubic_weights, render_taps
+from nfcodec.format import Architecture, LatentArchitecture
 
 ARCH = Architecture(frequencies=3, hidden_width=16, hidden_layers=2)
 
@@ -77,14 +81,15 @@ def test_lora_starts_as_no_change_with_scaled_gaussian_A():
     assert [tuple(b.shape) for b in lora.lora_B] == [(o, 8) for o, _ in ARCH.layer_shapes()]
     big = init_lora([torch.zeros(4, 4097)], 64, torch.Generator().manual_seed(0))
     assert abs(big.lora_A[0].std().item() - 1 / 64) < 1e-3
-    assert lora.scaling == 1 / 8
 
 
 def test_delta_weight_is_B_A_over_r():
-    a = torch.tensor([[1.0, 2.0, 3.0]])
-    b = torch.tensor([[2.0], [4.0]])
-    lora = LoRA([a], [b], 2)
+    a = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]])
+    b = torch.tensor([[1.0, 1.0], [2.0, 2.0]])
+    lora = LoRA([a, a[:1]], [b, b[:, :1]], 2)
     torch.testing.assert_close(lora.delta_weight(0), torch.tensor([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]]))
+    # a matrix whose factors have a smaller rank (a coarse latent grid) divides by its own rank
+    torch.testing.assert_close(lora.delta_weight(1), torch.tensor([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]]))
 
 
 def test_adapted_mlp_equals_the_mlp_of_merged_weights():
@@ -160,3 +165,55 @@ def test_rounding_in_training_is_what_the_stream_stores():
     assert torch.equal(view.detach(), torch.from_numpy(stored))
     view.sum().backward()
     assert torch.equal(x.grad, torch.ones_like(x))  # straight through
+
+
+# -- the latent-grid field ----------------------------------------------------------------
+
+LATENT = LatentArchitecture(levels=4, hidden_width=8, hidden_layers=1)
+
+
+def _latent(width: int, height: int, seed: int = 0) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(shape, generator=g) for shape in LATENT.matrix_shapes(width, height)]
+
+
+def test_latent_grids_halve_per_level_and_cap_the_factor_ranks():
+    assert LATENT.grid_shapes(37, 10) == [(10, 37), (5, 19), (3, 10), (2, 5)]
+    assert LATENT.layer_shapes() == [(8, 5), (3, 9)]
+    a_shapes = LATENT.factor_shapes(4, 37, 10)[:6]
+    assert a_shapes == [(4, 37), (4, 19), (3, 10), (2, 5), (4, 5), (3, 9)]  # min(rank, rows, columns)
+
+
+def test_a_latent_field_reads_grid_0_exactly_at_its_own_size_and_queries_like_it_renders():
+    matrices = _latent(12, 7)
+    features = latent_features(matrices[:4], 12, 7)
+    assert torch.equal(features[:, 0], matrices[0].reshape(-1))
+    field = LatentField(LATENT, matrices, frame_extent(12, 7))
+    for w, h in [(12, 7), (25, 13), (5, 3)]:
+        colours = field.query(pixel_grid(w, h, frame_extent(12, 7)))
+        rendered = mlp(matrices[4:], latent_features(matrices[:4], w, h))
+        torch.testing.assert_close(colours, rendered, atol=1e-5, rtol=1e-5)
+
+
+def test_bicubic_reads_reproduce_a_linear_ramp_away_from_the_edges():
+    """Keys' kernel reproduces polynomials up to degree 2: a ramp reads as the ramp at any point."""
+    rows, cols = 6, 10
+    ramp = (torch.arange(cols, dtype=torch.float32)[None, :] * 0.5 + torch.arange(rows)[:, None] * 0.25)
+    index, weights = render_taps(40, cols, torch.device("cpu"))
+    u = ((2 * torch.arange(40, dtype=torch.float64) + 1) * cols - 40) / 80
+    read = (ramp[0][index] * weights).sum(dim=1)
+    inner = (u >= 1) & (u <= cols - 2)
+    torch.testing.assert_close(read[inner], (0.5 * u[inner]).float(), atol=1e-5, rtol=0)
+    torch.testing.assert_close(cubic_weights(torch.tensor([0.0, 0.25, 0.5])).sum(dim=1), torch.ones(3))
+
+
+def test_latent_pixels_train_through_the_same_lora_maths():
+    pixels = frame_pixels(LATENT, 12, 7, frame_extent(12, 7), torch.device("cpu"))
+    matrices = _latent(12, 7)
+    ranks = [a for a, _ in LATENT.factor_shapes(2, 12, 7)[:6]]
+    lora = init_lora(matrices, 2, torch.Generator().manual_seed(1), ranks)
+    assert [tuple(a.shape) for a in lora.lora_A] == LATENT.factor_shapes(2, 12, 7)[:6]
+    with torch.no_grad():
+        for b in lora.lora_B:
+            b.normal_()
+    torch.testing.assert_close(pixels.adapted(matrices, lora), pixels.colours(merge(matrices, lora)))

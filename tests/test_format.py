@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import struct
+from dataclasses import replace
 
 import msgpack
 import numpy as np
@@ -375,6 +376,15 @@ def test_spec_coordinate_arithmetic_is_the_reference_bit_for_bit(width, height):
 
 
 def test_a_decoder_written_from_the_spec_renders_within_the_stated_tolerance(tiny_stream):
+    _decodes_as_the_spec_says(tiny_stream)
+
+
+def test_a_decoder_written_from_the_spec_renders_latent_fields_within_the_stated_tolerance(latent_stream):
+    _decodes_as_the_spec_says(latent_stream)
+
+
+def _decodes_as_the_spec_says(tiny_stream) -> None:
+    """SpecStream's matrices within an ulp of nfcodec's; its pixels within one level on <= 0.1 %."""
     import nfcodec
     from nfcodec.testing import SpecStream, spec_render
 
@@ -388,7 +398,8 @@ def test_a_decoder_written_from_the_spec_renders_within_the_stated_tolerance(tin
                 theirs = theirs.numpy()
                 ulp = np.spacing(np.abs(theirs).max())
                 assert np.abs(mine - theirs).max() <= ulp, f"frame {k}"
-            for size in [(stream.width, stream.height), (2 * stream.width, 2 * stream.height)]:
+            for size in [(stream.width, stream.height), (2 * stream.width, 2 * stream.height),
+                         (stream.width // 2, stream.height // 2)]:
                 delta = np.abs(spec_render(stream.header, ours, *size).astype(int) - stream.frame(k, size).astype(int))
                 assert delta.max() <= 1, f"frame {k} at {size}"
                 differing += int((delta.max(axis=2) > 0).sum())
@@ -402,7 +413,8 @@ V3 = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, arc
 
 
 def make_v3_stream(frames: int = 4, repeats: int = 2) -> tuple[bytes, list]:
-    """A valid version 3 stream: an I-frame, P-frames on the previous frame, then rank-0 repeats."""
+    """A valid stream of the frequency MLP as this writer writes it (version 4, whose records are
+    version 3's): an I-frame, P-frames on the previous frame, then rank-0 repeats."""
     from nfcodec.format.entropy import step_code
 
     rng = np.random.default_rng(1)
@@ -421,13 +433,16 @@ def make_v3_stream(frames: int = 4, repeats: int = 2) -> tuple[bytes, list]:
     return buffer.getvalue(), records
 
 
-def test_version_3_stores_each_tensor_rounded_to_its_grid():
+@pytest.mark.parametrize("version", [4, 3])
+def test_version_3_stores_each_tensor_rounded_to_its_grid(version):
+    """Version 4 writes version 3's records: the same bytes under a version 3 preamble read the same."""
     from nfcodec.format.entropy import step_size
 
     data, records = make_v3_stream()
-    assert struct.unpack("<I", data[8:12]) == (3,)
+    assert struct.unpack("<I", data[8:12]) == (4,)
+    data = data[:8] + struct.pack("<I", version) + data[12:]
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.version == 3 and reader.header == V3
+    assert reader.complete and reader.version == version and reader.header == V3
     for record in records[:4]:
         back = reader.read_frame(record.frame)
         assert back.steps == record.steps
@@ -438,6 +453,15 @@ def test_version_3_stores_each_tensor_rounded_to_its_grid():
             assert got.dtype == np.float32
             np.testing.assert_array_equal(got, np.rint(want / step).astype(np.float32) * step)
     assert reader.read_frame(5).rank == 0 and reader.read_frame(5).ref == 4
+
+
+def test_the_latent_field_needs_version_4():
+    from nfcodec.format import LatentArchitecture
+
+    latent = replace(V3, architecture=LatentArchitecture(levels=3, hidden_width=4, hidden_layers=1))
+    assert Header.from_body(latent.to_body(), "header", version=4) == latent
+    with pytest.raises(CorruptRecordError, match="encoding 'frequency' \\(version 3 has no other\\)"):
+        Header.from_body(latent.to_body(), "header", version=3)
 
 
 def test_a_version_3_repeat_costs_at_most_16_bytes_with_its_framing():

@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from nfcodec.cli import cli
 from nfcodec.encoder import PRESETS, Encoder, encode_file
 from nfcodec.errors import SettingsError
-from nfcodec.field import fit_threads, frame_extent, grid_features, init_weights, mlp
+from nfcodec.field import fit_threads, frame_extent, frame_pixels
 from nfcodec.media import read_frames
 
 from .conftest import BBB_CALM, SYNTHETIC, TINY
@@ -102,16 +102,16 @@ BIG = ["--size", "128x96", "--frames", "4", "--mode", "independent", "--rank", "
 
 
 def _losses_with(threads: int) -> list[float]:
-    """The default network's loss on a 128x96 frame from 16 random starts, on ``threads`` threads."""
-    arch = PRESETS["default"].architecture
+    """The default field's loss on a 128x96 frame from 16 random starts (grids and layers), on ``threads`` threads."""
+    pixels = frame_pixels(PRESETS["default"].architecture, 128, 96, frame_extent(128, 96), torch.device("cpu"))
     image = next(read_frames(str(BBB_CALM), (128, 96), 0, 1))
     target = torch.from_numpy(image).reshape(-1, 3).float() / 255
-    features = grid_features(128, 96, frame_extent(128, 96), arch.frequencies, torch.device("cpu"))
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        starts = (init_weights(arch, torch.Generator().manual_seed(s), torch.device("cpu")) for s in range(16))
-        return [torch.mean((mlp(w, features) - target) ** 2).item() for w in starts]
+        generators = [torch.Generator().manual_seed(s) for s in range(16)]
+        starts = ([torch.randn(m.shape, generator=g) for m in pixels.fresh(g)] for g in generators)
+        return [torch.mean((pixels.colours(m) - target) ** 2).item() for m in starts]
     finally:
         torch.set_num_threads(before)
 

@@ -91,11 +91,11 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
 @click.option("--pair", default="0,40", show_default=True, help="Frames A,B of the image pair.")
 @click.option("--frames", type=int, default=100, show_default=True, help="Frames of the sequential run.")
 @click.option("--video-ranks", default="16", show_default=True, help="Ranks of the sequential runs, comma-separated.")
-@click.option("--network", default="default", show_default=True,
-              help="Preset whose network the image pair uses ('paper' is the paper's 340 k-parameter image network); "
-              "its base is fitted with the default preset's I-frame schedule.")
+@click.option("--network", default="mlp", show_default=True,
+              help="Frequency-MLP preset whose network the image pair uses ('paper' is the paper's 340 k-parameter "
+              "image network); its base is fitted with the mlp preset's I-frame schedule.")
 @click.option("--steps", type=int, default=300, show_default=True, help="Step budget of each update of the image pair.")
-@click.option("--preset", default="default", show_default=True, help="Preset of the sequential runs.")
+@click.option("--preset", default="mlp", show_default=True, help="Preset of the sequential runs.")
 @click.option("--skip-video", is_flag=True, help="Only the image-pair table.")
 @click.option("--json", "json_path", help="Write every figure as JSON here.")
 def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, steps: int, preset: str,
@@ -107,7 +107,7 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
     from . import paper as paper_bench
 
     first, second = _ints(pair)
-    pair_preset = replace(PRESETS[network], iframe=PRESETS["default"].iframe)
+    pair_preset = replace(PRESETS[network], iframe=PRESETS["mlp"].iframe)
     rows, base_psnr = paper_bench.image_pair(clip, first, second, pair_preset, steps)
     arch = pair_preset.architecture
     click.echo(f"image pair: frames {first} -> {second} of {os.path.basename(clip)}; network L={arch.frequencies}, "
@@ -141,7 +141,7 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
 @click.option("--long-clip", default="samples/bbb_long_128x72.mp4", show_default=True, help="100+ frames, for seeking.")
 @click.option("--race-clip", default="samples/bbb_crop_512x512.mp4", show_default=True,
               help="Frames of 2^18+ pixels for the P-frame training race against the paper's loop.")
-@click.option("--presets", default="draft,default,paper", show_default=True)
+@click.option("--presets", default="draft,default,mlp,paper", show_default=True)
 @click.option("--frames", type=int, default=6, show_default=True,
               help="Frames encoded per preset (1 I + P); decoding uses the whole clip.")
 @click.option("--capped-steps", type=int, default=30, show_default=True,
@@ -175,7 +175,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
                f"{'I-frame s (steps)':>18} {'I GFLOP/s':>9} {'P-frame s (steps)':>18} {'P GFLOP/s':>9} {'P PSNR':>7}")
     for preset_name in presets.split(","):
         capped = capped_steps if preset_name == "paper" else None
-        settings = EncodeSettings(preset=preset_name, rank=16, iframe_steps=capped, pframe_steps=capped)
+        settings = EncodeSettings(preset=preset_name, iframe_steps=capped, pframe_steps=capped)
         dec = speed_bench.decoding(preset_name, clip_images, device)
         enc = speed_bench.encoding(settings, images, device)
         figures["presets"][preset_name] = {"decode": dec, "encode": enc, "capped": preset_name == "paper"}
@@ -193,10 +193,10 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
                f"fresh open: {seek['seek_last_s'] * 1000:.1f} ms; rendering one frame: {seek['render_one_s'] * 1000:.1f} ms "
                f"({seek['seek_last_s'] / seek['render_one_s']:.1f}x)")
     if not skip_race:
-        race = speed_bench.training_race(race_clip, PRESETS["default"], 16, device)
+        race = speed_bench.training_race(race_clip, PRESETS["mlp"], 16, device)
         figures["race"] = race
         click.echo(
-            f"P-frame training race at {race['pixels']} pixels, default network, rank 16, to {race['goal_psnr']:.1f} dB: "
+            f"P-frame training race at {race['pixels']} pixels, mlp preset, rank 16, to {race['goal_psnr']:.1f} dB: "
             f"nfcodec {race['ours_s']:.1f} s ({race['ours_steps']} steps, {race['ours_psnr']:.2f} dB); paper's loop "
             f"{race['paper_s']:.1f} s ({race['paper_steps']} steps, {race['paper_psnr']:.2f} dB"
             f"{'' if race['paper_reached'] else ', not reached: stopped at the time cap'}): {race['speedup']:.1f}x"

@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from ..encoder import Encoder, EncodeSettings, Preset, Schedule, fit_base, fit_full, fit_lora, frame_generator, psnr
-from ..field import LoRA, NeuralField, factorize, frame_extent, grid_features, merge
+from ..field import LoRA, factorize, field_of, frame_extent, frame_pixels, merge
+from ..format import parameter_count
 from ..media import read_frames
 
 RANKS = (1, 4, 8, 16, 32, 64)
@@ -61,26 +62,26 @@ def image_pair(clip: str, first: int, second: int, preset: Preset, steps: int = 
     a, b = (next(read_frames(clip, None, k, 1)) for k in (first, second))
     height, width = a.shape[:2]
     extent = frame_extent(width, height)
-    features = grid_features(width, height, extent, preset.architecture.frequencies, torch.device(device))
+    pixels = frame_pixels(preset.architecture, width, height, extent, torch.device(device))
 
     def target(image: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(image).reshape(-1, 3).to(device, torch.float32) / 255.0
 
     def score(weights: list[torch.Tensor]) -> float:
-        return psnr(NeuralField(preset.architecture, weights, extent).render(width, height), b)
+        return psnr(field_of(preset.architecture, weights, extent).render(width, height), b)
 
-    base, _ = fit_base(features, target(a), preset.architecture, preset.iframe, frame_generator(seed, 0))
-    base_psnr = psnr(NeuralField(preset.architecture, base, extent).render(width, height), a)
-    full = preset.architecture.parameter_count()
+    base, _ = fit_base(pixels, target(a), preset.iframe, frame_generator(seed, 0))
+    base_psnr = psnr(field_of(preset.architecture, base, extent).render(width, height), a)
+    full = parameter_count(preset.architecture, width, height)
     rows = [Row("base on B", 0, 0.0, score(base), 0, 0.0)]
     for rank in ranks:
         began = time.perf_counter()
-        lora, steps = fit_lora(features, target(b), base, rank, lora_schedule, frame_generator(seed, 1))
+        lora, steps = fit_lora(pixels, target(b), base, rank, lora_schedule, frame_generator(seed, 1))
         params = _lora_parameters(base, rank)
         rows.append(Row(f"LoRA r={rank}", params, 100 * params / full, score(merge(base, lora)), steps,
                         time.perf_counter() - began))
     began = time.perf_counter()
-    tuned, steps = fit_full(features, target(b), base, full_schedule, frame_generator(seed, 1))
+    tuned, steps = fit_full(pixels, target(b), base, full_schedule, frame_generator(seed, 1))
     rows.append(Row("full fine-tuning", full, 100.0, score(tuned), steps, time.perf_counter() - began))
     for rank in ranks:
         factors = [factorize(t - w, rank) for t, w in zip(tuned, base)]

@@ -12,6 +12,11 @@ encoding are left out, so the fractions slightly understate the work done):
   :func:`nfcodec.field.adapted_mlp`): 4·in·out + 6·r·(in + out) per layer,
   less 2·in·out + 2·r·in for the first layer.
 
+The latent-grid field adds its bicubic reads, 4 multiply-adds along y at the
+level's width and 4 along x per level and pixel (4 + 4·2^-l for level l), and
+its steps train grids and layers through the merged matrices: 3x rendering
+(forward, then the gradients of activations and of parameters).
+
 The paper's training loop, for the side-by-side comparison, is its public
 code's: Adam at a constant 5e-3 on random batches of 2^18 pixels (drawn with
 replacement), 7000 warm-up steps before its patience-based stop can act.
@@ -31,8 +36,8 @@ import torch
 
 from ..decoder import open as open_stream
 from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, fit_base, fit_lora, frame_generator, psnr
-from ..field import LoRA, NeuralField, adapted_mlp, frame_extent, grid_features, init_lora, resolve_device
-from ..format import Architecture
+from ..field import FramePixels, LoRA, field_of, frame_extent, frame_pixels, init_lora, resolve_device
+from ..format import Architecture, FieldArchitecture, LatentArchitecture
 from ..media import read_frames
 
 
@@ -63,27 +68,37 @@ def _layers(arch: Architecture) -> list[tuple[int, int]]:
     return [(i - 1, o) for o, i in arch.layer_shapes()]  # (in, out) without the bias column
 
 
-def render_flops(arch: Architecture) -> float:
-    return sum(2 * i * o for i, o in _layers(arch))
+def render_macs(arch: FieldArchitecture) -> float:
+    """Multiply-adds per rendered pixel: the layers', and the latent field's bicubic reads."""
+    reads = sum(4 + 4 / 2**level for level in range(arch.levels)) if isinstance(arch, LatentArchitecture) else 0
+    return sum(i * o for i, o in _layers(arch)) + reads
 
 
-def iframe_step_flops(arch: Architecture) -> float:
+def render_flops(arch: FieldArchitecture) -> float:
+    return 2 * render_macs(arch)
+
+
+def iframe_step_flops(arch: FieldArchitecture) -> float:
+    if isinstance(arch, LatentArchitecture):
+        return 3 * render_flops(arch)
     layers = _layers(arch)
     return sum(6 * i * o for i, o in layers) - 2 * layers[0][0] * layers[0][1]
 
 
-def pframe_step_flops(arch: Architecture, rank: int) -> float:
+def pframe_step_flops(arch: FieldArchitecture, rank: int) -> float:
+    if isinstance(arch, LatentArchitecture):
+        return 3 * render_flops(arch)
     layers = _layers(arch)
     first_in, first_out = layers[0]
     return sum(4 * i * o + 6 * rank * (i + o) for i, o in layers) - 2 * first_in * first_out - 2 * rank * first_in
 
 
 def _quick_stream(preset: str, images: list[np.ndarray], device: str) -> io.BytesIO:
-    """A sequential rank-16 stream of ``images`` (network of ``preset``) fitted with one step per frame:
+    """A sequential stream of ``images`` (field and rank of ``preset``) fitted with one step per frame:
     decoding and seeking cost the same whatever the quality."""
     height, width = images[0].shape[:2]
     buffer = io.BytesIO()
-    encoder = Encoder(buffer, EncodeSettings(preset=preset, rank=16, iframe_steps=1, pframe_steps=1),
+    encoder = Encoder(buffer, EncodeSettings(preset=preset, iframe_steps=1, pframe_steps=1),
                       width=width, height=height, fps=(25, 1), device=device)
     for image in images:
         encoder.encode(image)
@@ -111,7 +126,9 @@ def decoding(preset: str, images: list[np.ndarray], device: str, repeats: int = 
     decode_all()  # warm-up: grid features cached, allocator primed
     seconds = _median_seconds(decode_all, target, repeats)
     fps = len(images) / seconds
-    return {"frames": len(images), "fps": fps, "gflops": fps * width * height * render_flops(PRESETS[preset].architecture) / 1e9}
+    arch = PRESETS[preset].architecture
+    return {"frames": len(images), "fps": fps, "macs_per_pixel": render_macs(arch),
+            "gflops": fps * width * height * render_flops(arch) / 1e9}
 
 
 def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str) -> dict:
@@ -151,7 +168,7 @@ def seeking(preset: str, images: list[np.ndarray], device: str, repeats: int = 5
     return {"frames": len(images), "seek_last_s": _median_seconds(seek, target, repeats), "render_one_s": render}
 
 
-def _paper_loop(features: torch.Tensor, target: torch.Tensor, weights: list[torch.Tensor], rank: int, goal: float,
+def _paper_loop(pixels: FramePixels, target: torch.Tensor, weights: list[torch.Tensor], rank: int, goal: float,
                 evaluate: Callable[[LoRA], float], time_cap: float, generator: torch.Generator) -> tuple[float, int, float]:
     """The paper's P-frame loop until its full-frame PSNR reaches ``goal`` or ``time_cap``
     seconds of training pass. Returns (training seconds, steps, PSNR reached);
@@ -160,15 +177,15 @@ def _paper_loop(features: torch.Tensor, target: torch.Tensor, weights: list[torc
     optimizer = torch.optim.Adam(lora.parameters(), lr=5e-3)
     trained, steps, reached = 0.0, 0, -math.inf
     while trained < time_cap:
-        _sync(features.device)
+        _sync(pixels.device)
         began = time.perf_counter()
         for _ in range(10):
-            rows = torch.randint(len(target), (1 << 18,), generator=generator).to(features.device)
-            loss = torch.mean((adapted_mlp(weights, lora, features[rows]) - target[rows]) ** 2)
+            rows = torch.randint(len(target), (1 << 18,), generator=generator).to(pixels.device)
+            loss = torch.mean((pixels.adapted(weights, lora, rows) - target[rows]) ** 2)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-        _sync(features.device)
+        _sync(pixels.device)
         trained += time.perf_counter() - began
         steps += 10
         reached = evaluate(lora)
@@ -187,26 +204,26 @@ def training_race(clip: str, preset: Preset, rank: int, device: str, base_steps:
     target_device = resolve_device(device)
     extent = frame_extent(width, height)
     arch = preset.architecture
-    features = grid_features(width, height, extent, arch.frequencies, target_device)
+    pixels = frame_pixels(arch, width, height, extent, target_device)
 
     def target(image: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(image).reshape(-1, 3).to(target_device, torch.float32) / 255.0
 
     base_schedule = replace(preset.iframe, max_steps=base_steps, min_steps=0, large=None)
-    base, _ = fit_base(features, target(first), arch, base_schedule, frame_generator(0, 0))
+    base, _ = fit_base(pixels, target(first), base_schedule, frame_generator(0, 0))
 
     def evaluate(lora: LoRA) -> float:
         with torch.no_grad():
             merged = [w + lora.delta_weight(i) for i, w in enumerate(base)]
-        return psnr(NeuralField(arch, merged, extent).render(width, height), second)
+        return psnr(field_of(arch, merged, extent).render(width, height), second)
 
     ours_began = time.perf_counter()
-    lora, ours_steps = fit_lora(features, target(second), base, rank, preset.pframe, frame_generator(0, 1))
+    lora, ours_steps = fit_lora(pixels, target(second), base, rank, preset.pframe, frame_generator(0, 1))
     _sync(target_device)
     ours_seconds = time.perf_counter() - ours_began
     ours_psnr = evaluate(lora)
     goal = math.floor(ours_psnr * 2) / 2  # the stated PSNR: what nfcodec reaches, rounded down to 0.5 dB
-    paper_seconds, paper_steps, paper_psnr = _paper_loop(features, target(second), base, rank, goal, evaluate,
+    paper_seconds, paper_steps, paper_psnr = _paper_loop(pixels, target(second), base, rank, goal, evaluate,
                                                          cap_ratio * ours_seconds, frame_generator(0, 1))
     return {"pixels": width * height, "goal_psnr": goal, "ours_s": ours_seconds, "ours_steps": ours_steps,
             "ours_psnr": ours_psnr, "paper_s": paper_seconds, "paper_steps": paper_steps, "paper_psnr": paper_psnr,

@@ -1,7 +1,9 @@
 """Fitting frames: schedules, presets, the three fits, and the per-frame decisions.
 
-An I-frame is a fresh network overfit to its frame (:func:`fit_base`); a P-frame
-is LoRA factors trained on its reference network (:func:`fit_lora`).
+An I-frame is a fresh field overfit to its frame (:func:`fit_base`); a P-frame
+is LoRA factors trained on its reference field's matrices (:func:`fit_lora`).
+The fits see a field only through its :class:`~nfcodec.field.FramePixels`, so
+they train the latent-grid field and the frequency-encoded MLP alike.
 :class:`FrameFitter` decides which a frame is (group starts, rate control,
 scene cuts) and always fits against the network a decoder rebuilds from the
 stored records, so encoder and decoder never drift apart.
@@ -19,20 +21,18 @@ import torch
 
 from ..errors import SettingsError
 from ..field import (
+    FramePixels,
     LoRA,
-    NeuralField,
-    adapted_mlp,
+    field_of,
     frame_extent,
-    grid_features,
+    frame_pixels,
     init_lora,
-    init_weights,
-    mlp,
     rebuild,
     reproducible_threads,
     truncate,
 )
 from ..field.rate import laplace_bits, rounded
-from ..format import Architecture, Header, IFrame, PFrame, as_stored
+from ..format import Architecture, FieldArchitecture, Header, IFrame, LatentArchitecture, PFrame, as_stored
 from ..format.entropy import step_code, step_size
 
 if TYPE_CHECKING:
@@ -42,10 +42,7 @@ FrameRecord = IFrame | PFrame
 
 #: The weight of bits against distortion: loss = MSE (colours in [0, 1]) + lambda x bits / pixels.
 DEFAULT_LAMBDA = 1e-4
-#: I-frames fit under this fraction of lambda: every frame of the group is built on them.
-IFRAME_LAMBDA_SCALE = 0.1
-#: Step codes (``nfcodec.format.entropy``) of the stored tensors: I-frame weights, P-frame A and B.
-IFRAME_STEP = step_code(2**-8)
+#: Step codes (``nfcodec.format.entropy``) of P-frame factors A and B.
 PFRAME_STEPS = (step_code(2**-5), step_code(0.02))
 #: After its steps, a fit trains this fraction more on values rounded to their grids, so the
 #: weights it ends on are the ones the stream stores.
@@ -120,37 +117,63 @@ class Schedule:
 
 @dataclass(frozen=True)
 class Preset:
-    """A named architecture with the schedules that fit its I- and P-frames."""
+    """A named field architecture with the schedules that fit its I- and P-frames, the
+    rank a P-frame gets unless asked otherwise, and how frames are coded: the step
+    codes of an I-frame's latent grids and of its layers, the fraction of lambda an
+    I-frame fits under (less than 1: every frame of the group is built on it), and
+    the step codes of the factors A and B of a P-frame's grids (its layers' are
+    :data:`PFRAME_STEPS`)."""
 
     name: str
-    architecture: Architecture
+    architecture: FieldArchitecture
     iframe: Schedule
     pframe: Schedule
     description: str
+    rank: int = 16
+    grid_step: int = step_code(2**-3)
+    layer_step: int = step_code(2**-8)
+    iframe_lambda_scale: float = 0.1
+    grid_factor_steps: tuple[int, int] = PFRAME_STEPS
 
+
+#: The 0.4 default: the frequency-encoded MLP, its P-frames on random half-frame batches.
+MLP_PFRAME = Schedule(lr=1.5e-2, max_steps=140, min_steps=100, tolerance=2e-3, batch_size=4608,
+                      large=Schedule(lr=1e-2, max_steps=280, min_steps=25, tolerance=2e-3, batch_size=1 << 14))
 
 PRESETS: dict[str, Preset] = {
     preset.name: preset
     for preset in (
         Preset(
+            "default",
+            LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2),
+            # Latents start at zero and need a large step size; all steps run, on every pixel:
+            # a step costs about 7 ms at 128x72, and the grids see every pixel anyway.
+            Schedule(lr=3e-2, max_steps=1000, min_steps=1000),
+            Schedule(lr=1e-2, max_steps=150, min_steps=150),
+            "latent grids (7 levels) and a 2 x 16 MLP, rank 2 updates: the codec's field",
+            rank=2,
+            layer_step=step_code(2**-7),
+            iframe_lambda_scale=0.3,
+            grid_factor_steps=(step_code(2**-5), step_code(2**-4)),
+        ),
+        Preset(
             "draft",
             Architecture(frequencies=8, hidden_width=32, hidden_layers=2),
             Schedule(lr=5e-3, max_steps=300, min_steps=50),
             Schedule(lr=1e-2, max_steps=40, min_steps=10),
-            "tiny network, few steps, for previews and tests",
+            "tiny frequency MLP, few steps, for previews and tests",
         ),
         Preset(
-            "default",
+            "mlp",
             Architecture(frequencies=10, hidden_width=128, hidden_layers=4),
             # I-frames run all their steps: under the rate term the loss flattens while the fit still gains.
-            Schedule(lr=2e-3, max_steps=1000, min_steps=1000),
             # P-frames train on random batches of 4608 pixels (half a 128x72 frame): 140 such steps cost
             # about what 70 full ones did; under the rate term 140 steps gave 0.1 dB more and a third
             # fewer bytes than 70 on the calm sample. Past 2^14 pixels, batches of 2^14: at 512x512 that
             # reached 24.5 dB in 13 s where 70 full-batch steps reached 22.5 dB in 110 s (README, "Speed").
-            Schedule(lr=1.5e-2, max_steps=140, min_steps=100, tolerance=2e-3, batch_size=4608,
-                     large=Schedule(lr=1e-2, max_steps=280, min_steps=25, tolerance=2e-3, batch_size=1 << 14)),
-            "width 128, 4 hidden layers, L = 10, for low-res clips in minutes on a CPU",
+            Schedule(lr=2e-3, max_steps=1000, min_steps=1000),
+            MLP_PFRAME,
+            "nfcodec 0.4's default: frequency MLP of width 128, 4 hidden layers, L = 10",
         ),
         Preset(
             "paper",
@@ -263,67 +286,64 @@ def _mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.mean((prediction - target) ** 2)
 
 
-def _loss(forward: Callable[[torch.Tensor, bool], torch.Tensor], features: torch.Tensor, target: torch.Tensor,
+def _loss(forward: Callable[[torch.Tensor | None, bool], torch.Tensor], target: torch.Tensor,
           rate: Callable[[bool], torch.Tensor] | None = None):
     """(MSE + rate, MSE) of ``forward`` on all pixel rows, or on the rows asked for.
 
-    ``forward(x, hard)`` and ``rate(hard)`` see the tensors as stored; the
+    ``forward(rows, hard)`` and ``rate(hard)`` see the tensors as stored; the
     rate is the whole frame's, so it weighs the same on a batch as on every pixel.
     """
 
     def loss_of(rows: torch.Tensor | None, hard: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        x, y = (features, target) if rows is None else (features[rows], target[rows])
-        distortion = _mse(forward(x, hard), y)
+        distortion = _mse(forward(rows, hard), target if rows is None else target[rows])
         return (distortion if rate is None else distortion + rate(hard)), distortion
 
     return loss_of
 
 
 def fit_base(
-    features: torch.Tensor,
+    pixels: FramePixels,
     target: torch.Tensor,
-    architecture: Architecture,
     schedule: Schedule,
     generator: torch.Generator,
     rate: Rate | None = None,
 ) -> tuple[list[torch.Tensor], int]:
-    """Overfit a fresh network to ``target`` (N, 3) at encoded pixels ``features``
+    """Overfit a fresh field to ``target`` (N, 3), the colours of ``pixels``
     (under ``rate``, when given: their bits in the loss, a final phase on rounded values).
 
-    Returns the layer weights and the number of steps taken.
+    Returns the field's matrices and the number of steps taken.
     """
-    return fit_full(features, target, init_weights(architecture, generator, features.device), schedule, generator,
-                    rate)
+    return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate)
 
 
 def fit_full(
-    features: torch.Tensor,
+    pixels: FramePixels,
     target: torch.Tensor,
     weights: list[torch.Tensor],
     schedule: Schedule,
     generator: torch.Generator,
     rate: Rate | None = None,
 ) -> tuple[list[torch.Tensor], int]:
-    """Train every weight, starting from ``weights`` (left untouched), towards ``target``:
-    an I-frame fit from fresh weights, or the paper's full fine-tuning from a base."""
+    """Train every matrix, starting from ``weights`` (left untouched), towards ``target``:
+    an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base."""
     trained = [w.detach().clone().requires_grad_() for w in weights]
     if rate is None:
-        loss_of = _loss(lambda x, hard: mlp(trained, x), features, target)
+        loss_of = _loss(lambda rows, hard: pixels.colours(trained, rows), target)
     else:
         views: dict[bool, list[torch.Tensor]] = {}
 
-        def forward(x: torch.Tensor, hard: bool) -> torch.Tensor:
+        def forward(rows: torch.Tensor | None, hard: bool) -> torch.Tensor:
             views[hard] = rate.view(trained, hard)
-            return mlp(views[hard], x)
+            return pixels.colours(views[hard], rows)
 
-        loss_of = _loss(forward, features, target, lambda hard: rate.cost(views[hard]))
-    steps = _optimize(trained, loss_of, len(target), schedule.for_pixels(len(target)), generator, features.device,
+        loss_of = _loss(forward, target, lambda hard: rate.cost(views[hard]))
+    steps = _optimize(trained, loss_of, len(target), schedule.for_pixels(len(target)), generator, pixels.device,
                       hard_phase=rate is not None)
     return [w.detach() for w in trained], steps
 
 
 def fit_lora(
-    features: torch.Tensor,
+    pixels: FramePixels,
     target: torch.Tensor,
     weights: list[torch.Tensor],
     rank: int,
@@ -331,26 +351,28 @@ def fit_lora(
     generator: torch.Generator,
     target_loss: float | None = None,
     rate: Rate | None = None,
+    ranks: list[int] | None = None,
 ) -> tuple[LoRA, int]:
-    """Train rank-``rank`` factors on every layer of the frozen ``weights`` towards ``target``
-    (stopping early once the MSE reaches ``target_loss``, when given; under ``rate``,
-    when given, the bits of A then B of every layer in the loss, a final phase on rounded values).
+    """Train factors on every matrix of the frozen ``weights`` towards ``target``, of rank
+    ``rank`` (matrix i of ``ranks[i]``, when given), stopping early once the MSE reaches
+    ``target_loss``, when given; under ``rate``, when given, the bits of A then B of every
+    matrix in the loss, a final phase on rounded values.
 
     Returns the factors and the number of steps taken.
     """
-    lora = init_lora(weights, rank, generator)
+    lora = init_lora(weights, rank, generator, ranks)
     views: dict[bool, LoRA] = {}
 
-    def forward(x: torch.Tensor, hard: bool) -> torch.Tensor:
+    def forward(rows: torch.Tensor | None, hard: bool) -> torch.Tensor:
         if rate is None:
-            return adapted_mlp(weights, lora, x)
+            return pixels.adapted(weights, lora, rows)
         stored = rate.view(lora.parameters(), hard)
         views[hard] = LoRA(stored[:len(weights)], stored[len(weights):], rank)
-        return adapted_mlp(weights, views[hard], x)
+        return pixels.adapted(weights, views[hard], rows)
 
     cost = None if rate is None else (lambda hard: rate.cost(views[hard].parameters()))
-    steps = _optimize(lora.parameters(), _loss(forward, features, target, cost), len(target),
-                      schedule.for_pixels(len(target)), generator, features.device, target_loss,
+    steps = _optimize(lora.parameters(), _loss(forward, target, cost), len(target),
+                      schedule.for_pixels(len(target)), generator, pixels.device, target_loss,
                       hard_phase=rate is not None)
     return LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank), steps
 
@@ -390,8 +412,7 @@ class FrameFitter:
         self.preset = settings.fits
         self.device = device
         self._extent = frame_extent(header.width, header.height)
-        self._features = grid_features(header.width, header.height, self._extent, header.architecture.frequencies,
-                                       device)
+        self._pixels = frame_pixels(header.architecture, header.width, header.height, self._extent, device)
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
 
@@ -436,7 +457,7 @@ class FrameFitter:
 
     def _score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
         h, w = self.header.height, self.header.width
-        return psnr(NeuralField(self.header.architecture, weights, self._extent).render(w, h), image)
+        return psnr(field_of(self.header.architecture, weights, self._extent).render(w, h), image)
 
     def _rate(self, codes: list[int], scale: float) -> Rate:
         """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda."""
@@ -444,9 +465,11 @@ class FrameFitter:
         return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels)
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
-        codes = [IFRAME_STEP] * len(self.header.architecture.layer_shapes())
-        weights, steps = fit_base(self._features, target, self.header.architecture, self.preset.iframe,
-                                  frame_generator(self.settings.seed, frame), self._rate(codes, IFRAME_LAMBDA_SCALE))
+        architecture = self.header.architecture
+        grids = len(architecture.matrix_shapes(self.header.width, self.header.height)) - len(architecture.layer_shapes())
+        codes = [self.preset.grid_step] * grids + [self.preset.layer_step] * len(architecture.layer_shapes())
+        weights, steps = fit_base(self._pixels, target, self.preset.iframe, frame_generator(self.settings.seed, frame),
+                                  self._rate(codes, self.preset.iframe_lambda_scale))
         return IFrame(frame, [t.cpu().numpy() for t in weights], codes), steps
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
@@ -464,26 +487,34 @@ class FrameFitter:
         target_psnr = self.settings.target_psnr
         rate = self._rate(self._pframe_codes(), 1.0)
         if target_psnr is None:
-            lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator,
-                                   rate=rate)
+            lora, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
+                                   rate=rate, ranks=self._ranks(self.header.rank))
             return self._pframe(frame, ref, lora), steps, math.nan
         score = self._score(reference, image)
         if score >= target_psnr:
             return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
-        lora, steps = fit_lora(self._features, target, reference, self.header.rank, self.preset.pframe, generator, goal,
-                               rate)
+        lora, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator, goal,
+                               rate, self._ranks(self.header.rank))
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
-            record = self._pframe(frame, ref, truncate(lora, rank) if rank < lora.rank else lora)
+            cut = truncate(lora, rank, self._ranks(rank)) if rank < lora.rank else lora
+            record = self._pframe(frame, ref, cut)
             score = self._score(self._weights_of(as_stored(record, self.header)), image)
             if score >= target_psnr:
                 break
         return record, steps, score
 
+    def _ranks(self, rank: int) -> list[int]:
+        """The factor rank of every matrix in a P-frame of ``rank`` (``factor_shapes``: A's rows)."""
+        shapes = self.header.architecture.factor_shapes(rank, self.header.width, self.header.height)
+        return [rows for rows, _ in shapes[:len(shapes) // 2]]
+
     def _pframe_codes(self) -> list[int]:
-        """Step codes of a P-frame's factors: A of every layer, then B of every layer."""
+        """Step codes of a P-frame's factors: A of every matrix, then B of every matrix."""
         layers = len(self.header.architecture.layer_shapes())
-        return [PFRAME_STEPS[0]] * layers + [PFRAME_STEPS[1]] * layers
+        grids = len(self.header.architecture.matrix_shapes(self.header.width, self.header.height)) - layers
+        a, b = self.preset.grid_factor_steps
+        return [a] * grids + [PFRAME_STEPS[0]] * layers + [b] * grids + [PFRAME_STEPS[1]] * layers
 
     def _pframe(self, frame: int, ref: int, lora: LoRA) -> PFrame:
         if lora.rank == 0:

@@ -36,7 +36,7 @@ class EncodeSettings:
     ``iframe_steps`` / ``pframe_steps`` replace its step budgets (None: the
     preset's; a budget equal to the preset's is no change and is stored as
     None). ``mode`` picks each P-frame's reference, ``rank`` is the largest
-    LoRA rank, ``rd_lambda`` the weight of bits against distortion in every
+    LoRA rank (None: the preset's), ``rd_lambda`` the weight of bits against distortion in every
     fit (larger: fewer bytes, lower quality), ``keyint`` N starts a
     group of pictures every N frames (None: only frame 0), ``target_psnr``
     turns on rate control, and ``seed`` makes the fits' random draws.
@@ -44,7 +44,7 @@ class EncodeSettings:
 
     preset: str = "default"
     mode: str = "sequential"
-    rank: int = 16
+    rank: int | None = None
     rd_lambda: float = DEFAULT_LAMBDA
     keyint: int | None = None
     target_psnr: float | None = None
@@ -57,6 +57,8 @@ class EncodeSettings:
             raise SettingsError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}", "preset")
         if self.mode not in MODES:
             raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}", "mode")
+        if self.rank is None:
+            object.__setattr__(self, "rank", PRESETS[self.preset].rank)
         _check_int("rank", self.rank, 1, MAX_RANK)
         lam = self.rd_lambda
         if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not (math.isfinite(lam) and 0 <= lam <= 1):
@@ -122,8 +124,10 @@ class EncodeSettings:
         recorded = header.settings
         missing = [key for key in ("preset", "lambda", "seed", "keyint", "iframe_steps", "pframe_steps")
                    if key not in recorded]
-        if missing or header.coding is not None:
-            lacks = f"settings {', '.join(missing)}" if missing else "version 3 coding"
+        preset = PRESETS.get(recorded.get("preset"))
+        if missing or header.coding is not None or preset is None or preset.architecture != header.architecture:
+            lacks = (f"settings {', '.join(missing)}" if missing else "version 4 coding" if header.coding is not None
+                     else f"the field of preset {recorded['preset']!r} as this version defines it")
             raise SettingsError(f"{where}: was not written by this nfcodec encoder (its header lacks {lacks})")
         return cls(
             preset=recorded["preset"],

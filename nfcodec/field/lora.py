@@ -1,8 +1,10 @@
-"""Low-rank updates of a field's layers (paper, section 4), named as peft names them.
+"""Low-rank updates of a field's parameter matrices (paper, section 4), named as peft names them.
 
-Every linear layer i carries factors ``lora_A[i]`` (r x (in + 1)) and
-``lora_B[i]`` ((out) x r); its update is ``delta_weight(i) = lora_B[i] @ lora_A[i] / r``
-on the (out, in + 1) weight whose last column is the bias.
+Every matrix i (a linear layer's (out, in + 1) weight whose last column is the
+bias, or a latent grid) carries factors ``lora_A[i]`` (r_i x columns) and
+``lora_B[i]`` (rows x r_i); its update is ``delta_weight(i) = lora_B[i] @ lora_A[i] / r_i``.
+r_i is the stream's rank, or less for a matrix narrower than it (the latent field's
+coarse grids). Nothing here depends on which field the matrices belong to.
 """
 
 from __future__ import annotations
@@ -17,41 +19,41 @@ from ..errors import NonFiniteWeightsError
 
 @dataclass
 class LoRA:
-    """The LoRA factors of one frame, one pair per layer, all of rank ``rank``."""
+    """The LoRA factors of one frame, one pair per matrix, of rank ``rank`` (or each
+    matrix's smaller side, where that is less)."""
 
     lora_A: list[torch.Tensor]
     lora_B: list[torch.Tensor]
     rank: int
 
-    @property
-    def scaling(self) -> float:
-        """The update's scale, 1 / r (paper, section 6); 0 for a rank-0 repeat."""
-        return 1.0 / self.rank if self.rank else 0.0
-
     def delta_weight(self, layer: int) -> torch.Tensor:
-        """ΔW of ``layer``: (B @ A) / r, in the order SPEC.md fixes for exact decoding
-        (zero for rank 0, a frame that repeats its reference)."""
-        product = self.lora_B[layer] @ self.lora_A[layer]
+        """ΔW of matrix ``layer``: (B @ A) / r, r its factors' rank, in the order SPEC.md
+        fixes for exact decoding (zero for rank 0, a frame that repeats its reference)."""
+        a = self.lora_A[layer]
+        product = self.lora_B[layer] @ a
         # r as a tensor on the product's device: CUDA would multiply by 1/r for a Python number
-        return product / product.new_tensor(float(self.rank)) if self.rank else product
+        return product / product.new_tensor(float(a.shape[0])) if a.shape[0] else product
 
     def parameters(self) -> list[torch.Tensor]:
         """All factor tensors, for an optimizer."""
         return [*self.lora_A, *self.lora_B]
 
 
-def init_lora(weights: list[torch.Tensor], rank: int, generator: torch.Generator) -> LoRA:
-    """Fresh factors for ``weights``: A ~ N(0, 1/d_in), B = 0, so ΔW starts at 0.
+def init_lora(weights: list[torch.Tensor], rank: int, generator: torch.Generator,
+              ranks: list[int] | None = None) -> LoRA:
+    """Fresh factors for ``weights``, of rank ``ranks[i]`` for matrix i (default: ``rank``
+    for all): A ~ N(0, 1/d_in), d_in the columns less one (a layer's inputs), B = 0,
+    so ΔW starts at 0.
 
     Drawn on the CPU from ``generator`` so an encode is reproducible on any device.
     """
     lora_A, lora_B = [], []
-    for w in weights:
+    for i, w in enumerate(weights):
         out_features, in_features = w.shape
-        d_in = in_features - 1
-        a = torch.randn(rank, in_features, generator=generator) / math.sqrt(d_in)
+        r = rank if ranks is None else ranks[i]
+        a = torch.randn(r, in_features, generator=generator) / math.sqrt(max(in_features - 1, 1))
         lora_A.append(a.to(w.device).requires_grad_())
-        lora_B.append(torch.zeros(out_features, rank, device=w.device, requires_grad=True))
+        lora_B.append(torch.zeros(out_features, r, device=w.device, requires_grad=True))
     return LoRA(lora_A, lora_B, rank)
 
 
@@ -67,7 +69,7 @@ def adapted_mlp(weights: list[torch.Tensor], lora: LoRA, features: torch.Tensor)
     for i, w in enumerate(weights):
         a, b = lora.lora_A[i], lora.lora_B[i]
         low = torch.addmm(a[:, -1], x, a[:, :-1].t())
-        x = torch.addmm(torch.addmm(w[:, -1], x, w[:, :-1].t()), low, (b / lora.rank).t())
+        x = torch.addmm(torch.addmm(w[:, -1], x, w[:, :-1].t()), low, (b / a.shape[0]).t())
         if i < last:
             x = torch.relu_(x)
     return x
@@ -98,7 +100,7 @@ def factorize(delta: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tenso
     return a, b
 
 
-def truncate(lora: LoRA, rank: int) -> LoRA:
-    """``lora`` cut to rank ``rank``, layer by layer, by :func:`factorize`."""
-    factors = [factorize(lora.delta_weight(i), rank) for i in range(len(lora.lora_A))]
+def truncate(lora: LoRA, rank: int, ranks: list[int] | None = None) -> LoRA:
+    """``lora`` cut to rank ``rank`` (matrix i to ``ranks[i]``, when given), by :func:`factorize`."""
+    factors = [factorize(lora.delta_weight(i), rank if ranks is None else ranks[i]) for i in range(len(lora.lora_A))]
     return LoRA([a for a, _ in factors], [b for _, b in factors], rank)

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import torch
 
-from ..format import Architecture
+from ..format import Architecture, LatentArchitecture
 from .encoding import frequency_encoding, grid_features, pixel_grid
 
 #: Activation floats one rendering tile may hold (pixels x widest layer): 16 MiB,
@@ -22,8 +22,9 @@ RENDER_TILE = 1 << 22
 CACHED_PIXELS = 1 << 18
 
 
-def init_weights(architecture: Architecture, generator: torch.Generator, device: torch.device) -> list[torch.Tensor]:
-    """Random layer weights as PyTorch's ``nn.Linear`` draws them: U(±1/√in)."""
+def init_weights(architecture: Architecture | LatentArchitecture, generator: torch.Generator,
+                 device: torch.device) -> list[torch.Tensor]:
+    """Random weights of the architecture's layers as PyTorch's ``nn.Linear`` draws them: U(±1/√in)."""
     weights = []
     for out_features, in_features in architecture.layer_shapes():
         bound = 1.0 / math.sqrt(in_features - 1)

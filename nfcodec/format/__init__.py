@@ -4,7 +4,17 @@ This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
 from .container import DAMAGED, MAGIC, READABLE_VERSIONS, VERSION, StreamReader, StreamWriter, as_stored
-from .records import Architecture, Coding, Header, IFrame, IndexEntry, PFrame
+from .records import (
+    Architecture,
+    Coding,
+    FieldArchitecture,
+    Header,
+    IFrame,
+    IndexEntry,
+    LatentArchitecture,
+    PFrame,
+    parameter_count,
+)
 from .sources import hold_writer_lock, partial_path, writer_active
 from .tensors import DTYPES
 
@@ -16,13 +26,16 @@ __all__ = [
     "VERSION",
     "Architecture",
     "Coding",
+    "FieldArchitecture",
     "Header",
     "IFrame",
     "IndexEntry",
+    "LatentArchitecture",
     "PFrame",
     "StreamReader",
     "StreamWriter",
     "as_stored",
+    "parameter_count",
     "hold_writer_lock",
     "partial_path",
     "writer_active",

@@ -3,7 +3,7 @@
 Layout (SPEC.md, "File layout")::
 
     preamble   8-byte magic, u32 LE format version
-    record*    b"NFRC", body length (LEB128 in version 3, u32 LE before), u32 LE CRC-32 of body, msgpack body
+    record*    b"NFRC", body length (LEB128 from version 3, u32 LE before), u32 LE CRC-32 of body, msgpack body
     footer     u64 LE offset of the index record, b"NFVINDEX"
 
 The first record is the header, then one record per frame in frame order,
@@ -44,15 +44,15 @@ from .records import (
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
-VERSION = 3
-#: Versions this reader reads: 1 and 2 store tensors as msgpack maps (SPEC.md, section 8).
-READABLE_VERSIONS = (1, 2, 3)
+VERSION = 4
+#: Versions this reader reads: 1 and 2 store tensors as msgpack maps, 3 lacks the latent field (SPEC.md, section 8).
+READABLE_VERSIONS = (1, 2, 3, 4)
 PREAMBLE = struct.Struct("<8sI")
 RECORD_SYNC = b"NFRC"
 #: Version 1 and 2 record heads: sync, u32 length, u32 CRC-32.
 RECORD_HEAD = struct.Struct("<4sII")
 CRC = struct.Struct("<I")
-#: Longest version 3 record head: sync, a LEB128 length of up to 4 bytes, CRC-32.
+#: Longest version 3 and 4 record head: sync, a LEB128 length of up to 4 bytes, CRC-32.
 MAX_HEAD = len(RECORD_SYNC) + 4 + CRC.size
 FOOTER_MAGIC = b"NFVINDEX"
 FOOTER = struct.Struct("<Q8s")
@@ -61,9 +61,9 @@ MAX_RECORD_BYTES = (1 << 28) - 1
 #: Index kind of a frame whose record was lost to damage (never written to a stream).
 DAMAGED = "damaged"
 #: A bound below the smallest frame record of each version (a rank-0 P-frame: 59 bytes in
-#: version 2, 14 in version 3): frame n starts at byte n x this or later, so a reader never
+#: version 2, 14 from version 3): frame n starts at byte n x this or later, so a reader never
 #: holds more entries than the bytes it has read allow.
-MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8}
+MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8, 4: 8}
 #: Bytes (heads and claimed bodies) one reader may checksum while resynchronising, over all resyncs.
 RESYNC_BUDGET = 1 << 30
 
@@ -138,7 +138,7 @@ def record_kind(body: Any, version: int) -> Any:
 
 
 def split_body(body: Any, version: int) -> tuple[int, int]:
-    """(scale bytes, payload bytes) of a frame body: in version 3 the priors and the
+    """(scale bytes, payload bytes) of a frame body: from version 3 the priors and the
     coded data; before, the tensors' ``scale`` and ``data`` bins."""
     if version >= 3:
         coded = isinstance(body, list) and len(body) in (4, 6) and all(isinstance(b, bytes) for b in body[-2:])
@@ -385,7 +385,7 @@ class StreamReader:
         """Enter ``record`` after the frames between the last one found and it,
         whose records were damaged or are missing (SPEC.md, section 6).
 
-        Frame numbers never go back, and frame n starts at byte 32 n (8 n in
+        Frame numbers never go back, and frame n starts at byte 32 n (8 n from
         version 3) or later (:data:`MIN_FRAME_RECORD`), so hostile frame numbers
         cannot make the entries outgrow the bytes read; a record breaking either
         rule is damaged.

@@ -25,6 +25,7 @@ MAX_PIXELS = 1 << 26
 MAX_LAYERS = 64
 MAX_WIDTH = 1 << 14
 MAX_FREQUENCIES = 32
+MAX_LEVELS = 16
 MAX_RANK = 4096
 #: Version 3 caps the values one frame record may hold (I-frame weights, or P-frame factors at the
 #: header's rank), since entropy-coded records no longer tie values to bytes.
@@ -121,6 +122,88 @@ class Architecture:
             out_features=_defined(obj, "out_features", OUT_FEATURES, "RGB values", where),
         )
 
+    def matrix_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
+        """The field's parameter matrices, as an I-frame stores them: its layers (any frame size)."""
+        return self.layer_shapes()
+
+    def factor_shapes(self, rank: int, width: int, height: int) -> list[tuple[int, int]]:
+        """A P-frame's factor shapes at ``rank``: A (rank, in + 1) of every layer, then B (out, rank)."""
+        shapes = self.layer_shapes()
+        return [(rank, i) for _, i in shapes] + [(o, rank) for o, _ in shapes]
+
+
+@dataclass(frozen=True)
+class LatentArchitecture:
+    """The latent-grid field (format version 4): ``levels`` grids of one latent each,
+    level l of ceil(H / 2^l) x ceil(W / 2^l) values for an H x W stream, upsampled
+    bicubically to the query point, then a ReLU MLP of ``hidden_layers`` layers of
+    ``hidden_width`` units from the ``levels`` latents to RGB (SPEC.md, section 3)."""
+
+    levels: int
+    hidden_width: int
+    hidden_layers: int
+
+    def grid_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
+        """(rows, columns) of each level's grid for a ``width`` x ``height`` stream, finest first."""
+        return [(-(-height // (1 << level)), -(-width // (1 << level))) for level in range(self.levels)]
+
+    def layer_shapes(self) -> list[tuple[int, int]]:
+        """Shape (out, in + 1) of each linear layer's weight, bias as the last column."""
+        dims = [self.levels] + [self.hidden_width] * self.hidden_layers + [OUT_FEATURES]
+        return [(dims[i + 1], dims[i] + 1) for i in range(len(dims) - 1)]
+
+    def matrix_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
+        """The field's parameter matrices, as an I-frame stores them: every grid, then every layer."""
+        return self.grid_shapes(width, height) + self.layer_shapes()
+
+    def factor_shapes(self, rank: int, width: int, height: int) -> list[tuple[int, int]]:
+        """A P-frame's factor shapes at ``rank``: A (r, columns) of every matrix, then B (rows, r),
+        where a matrix's own rank r is ``rank`` capped at its smaller side."""
+        shapes = self.matrix_shapes(width, height)
+        ranks = [min(rank, rows, columns) for rows, columns in shapes]
+        return [(r, c) for r, (_, c) in zip(ranks, shapes)] + [(rows, r) for r, (rows, _) in zip(ranks, shapes)]
+
+    def to_body(self) -> dict[str, Any]:
+        return {
+            "encoding": "latent",
+            "activation": "relu",
+            "levels": self.levels,
+            "hidden_width": self.hidden_width,
+            "hidden_layers": self.hidden_layers,
+            "in_features": IN_FEATURES,
+            "out_features": OUT_FEATURES,
+        }
+
+    @classmethod
+    def from_body(cls, obj: dict, where: str) -> LatentArchitecture:
+        _expect(obj.get("activation") == "relu", where, "activation 'relu'")
+        _defined(obj, "in_features", IN_FEATURES, "(x, y) coordinates", where)
+        _defined(obj, "out_features", OUT_FEATURES, "RGB values", where)
+        return cls(
+            levels=_int(obj, "levels", where, 1, MAX_LEVELS),
+            hidden_width=_int(obj, "hidden_width", where, 1, MAX_WIDTH),
+            hidden_layers=_int(obj, "hidden_layers", where, 0, MAX_LAYERS),
+        )
+
+
+#: The fields a stream may hold: the frequency-encoded MLP, or (version 4) latent grids.
+FieldArchitecture = Architecture | LatentArchitecture
+
+
+def architecture_from_body(obj: Any, where: str, version: int) -> FieldArchitecture:
+    """The header's architecture map: ``encoding`` 'frequency', or 'latent' from version 4."""
+    _expect(isinstance(obj, dict), where, "an architecture map")
+    if obj.get("encoding") == "latent" and version >= 4:
+        return LatentArchitecture.from_body(obj, where)
+    _expect(obj.get("encoding") == "frequency", where,
+            "encoding 'frequency'" + (" or 'latent'" if version >= 4 else f" (version {version} has no other)"))
+    return Architecture.from_body(obj, where)
+
+
+def parameter_count(architecture: FieldArchitecture, width: int, height: int) -> int:
+    """Values of a ``width`` x ``height`` stream's field: what its I-frames store."""
+    return sum(rows * columns for rows, columns in architecture.matrix_shapes(width, height))
+
 
 @dataclass(frozen=True)
 class Coding:
@@ -156,8 +239,8 @@ class Header:
     fps: tuple[int, int]
     mode: str
     rank: int
-    architecture: Architecture
-    #: How a version 1 or 2 stream stores weights; None for version 3 (entropy-coded tensors).
+    architecture: FieldArchitecture
+    #: How a version 1 or 2 stream stores weights; None for versions 3 and 4 (entropy-coded tensors).
     coding: Coding | None = None
     encoder: str = ""
     #: How the encoder was set up (preset, seed, ...): informational, used to resume an encode.
@@ -165,8 +248,8 @@ class Header:
 
     @property
     def version(self) -> int:
-        """The format version a stream with this header is written in: 3, or 2 with a coding."""
-        return 3 if self.coding is None else 2
+        """The format version a stream with this header is written in: 4, or 2 with a coding."""
+        return 4 if self.coding is None else 2
 
     def to_body(self) -> dict[str, Any]:
         body = {
@@ -186,10 +269,11 @@ class Header:
         return body
 
     @classmethod
-    def from_body(cls, obj: Any, where: str, version: int = 3) -> Header:
+    def from_body(cls, obj: Any, where: str, version: int = 4) -> Header:
         """Validate a header body of format ``version`` (the preamble's): version 1
         has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
-        version 3 neither (and caps the values of a frame, :data:`MAX_VALUES`)."""
+        versions 3 and 4 neither (and cap the values of a frame, :data:`MAX_VALUES`);
+        only version 4 may hold the latent-grid field."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
         coding = _coding(body, version, where)
@@ -217,15 +301,15 @@ class Header:
             fps=(fps[0], fps[1]),
             mode=body["mode"],
             rank=_int(body, "rank", where, 1, MAX_RANK),
-            architecture=Architecture.from_body(body["architecture"], f"{where}, architecture"),
+            architecture=architecture_from_body(body["architecture"], f"{where}, architecture", version),
             coding=coding,
             encoder=body["encoder"],
             settings=settings,
         )
         if version >= 3:
-            shapes = header.architecture.layer_shapes()
-            values = max(header.architecture.parameter_count(), header.rank * sum(o + i for o, i in shapes))
-            _expect(values <= MAX_VALUES, where, f"a network and rank of at most {MAX_VALUES} values a frame, got {values}")
+            factors = header.architecture.factor_shapes(header.rank, width, height)
+            values = max(parameter_count(header.architecture, width, height), sum(r * c for r, c in factors))
+            _expect(values <= MAX_VALUES, where, f"a field and rank of at most {MAX_VALUES} values a frame, got {values}")
         return header
 
 
@@ -330,10 +414,11 @@ def _array(obj: Any, kind: int, lengths: tuple[int, ...], where: str) -> list:
 
 @dataclass
 class IFrame:
-    """A key frame: the full network, one (out, in + 1) weight per layer.
+    """A key frame: the whole field, its parameter matrices in the order of
+    ``matrix_shapes`` (the latent field's grids, then every layer's (out, in + 1) weight).
 
-    ``steps`` are the layers' step codes (``nfcodec.format.entropy``): version
-    3 stores each layer rounded to its grid; versions 1 and 2 ignore them.
+    ``steps`` are the matrices' step codes (``nfcodec.format.entropy``): versions
+    3 and 4 store each rounded to its grid; versions 1 and 2 ignore them.
     """
 
     type: ClassVar[str] = "iframe"
@@ -350,7 +435,7 @@ class IFrame:
 
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str) -> IFrame:
-        shapes = header.architecture.layer_shapes()
+        shapes = header.architecture.matrix_shapes(header.width, header.height)
         if header.coding is None:
             body = _array(obj, IFRAME_KIND, (4,), where)
             frame = _int({"frame": body[1]}, "frame", where, 0, 1 << 40)
@@ -364,10 +449,12 @@ class IFrame:
 
 @dataclass
 class PFrame:
-    """A predicted frame: LoRA factors per layer, applied on top of frame ``ref``.
+    """A predicted frame: LoRA factors per parameter matrix, applied on top of frame ``ref``.
 
-    The layer update is ``lora_B @ lora_A / rank``; ``lora_A`` is (rank, in + 1)
-    and ``lora_B`` is (out, rank). Rank 0 is no update: the frame repeats ``ref``.
+    A matrix's update is ``lora_B @ lora_A / r``, r its factors' rank: ``lora_A``
+    is (r, columns) and ``lora_B`` (rows, r), r = ``rank`` for the frequency
+    field's layers, capped at the matrix's smaller side for the latent field
+    (``factor_shapes``). Rank 0 is no update: the frame repeats ``ref``.
     Version 2's integer formats scale A per row and B per column, one scale per
     rank channel; version 3 rounds each factor to the grid of its step code in
     ``steps`` (A of every layer, then B of every layer).
@@ -399,7 +486,7 @@ class PFrame:
 
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str) -> PFrame:
-        shapes = header.architecture.layer_shapes()
+        shapes = header.architecture.matrix_shapes(header.width, header.height)
         if header.coding is None:
             body = _array(obj, PFRAME_KIND, (4, 6), where)
             fields = {"frame": body[1], "distance": body[2], "rank": body[3]}
@@ -409,8 +496,8 @@ class PFrame:
             _expect((len(body) == 4) == (rank == 0), where, "4 elements for rank 0, 6 for a rank above 0")
             if rank == 0:
                 return cls._repeat(frame, ref, shapes)
-            tensors, steps = _decode(body[4], body[5], [(rank, i) for _, i in shapes] + [(o, rank) for o, _ in shapes],
-                                     where)
+            tensors, steps = _decode(body[4], body[5],
+                                     header.architecture.factor_shapes(rank, header.width, header.height), where)
             return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps)
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
         frame = _int(body, "frame", where, 1, 1 << 40)
