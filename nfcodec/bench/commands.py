@@ -47,11 +47,13 @@ def bench() -> None:
 @click.option("--csv", "csv_path", help="Write every point as CSV here.")
 @click.option("--png", "png_path", help="Draw the RD curves here (needs matplotlib: pip install 'nfcodec[plot]').")
 @click.option("--json", "json_path", help="Write the points and BD-rates as JSON here.")
-@click.option("--baseline", "baseline_path", help="CSV of an earlier run (--csv) whose nfcodec points are compared too.")
-@click.option("--baseline-label", default="nfcodec 0.3", show_default=True, help="What to call the --baseline points.")
+@click.option("--baseline", "baselines", multiple=True, metavar="CSV[=LABEL]",
+              help="CSV of an earlier run (--csv) whose nfcodec points are compared too, called LABEL "
+                   "(default: --baseline-label); repeat for several.")
+@click.option("--baseline-label", default="nfcodec 0.3", show_default=True, help="What to call --baseline points.")
 @click.option("--psnr-range", help="LOW,HIGH: BD-rates only over this PSNR range (dB) [default: all both cover].")
 def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames: int, preset: str,
-       csv_path: str | None, png_path: str | None, json_path: str | None, baseline_path: str | None,
+       csv_path: str | None, png_path: str | None, json_path: str | None, baselines: tuple[str, ...],
        baseline_label: str, psnr_range: str | None) -> None:
     """Bytes per frame and PSNR of nfcodec against libx264 and libx265, and BD-rates."""
     span = _span(psnr_range)
@@ -65,7 +67,10 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
                    f"{'' if point.iframe_bytes is None else point.iframe_bytes:>8} {per_p:>9} {point.psnr_mean:>9.2f} "
                    f"{point.psnr_min:>6.2f} {point.seconds / point.frames:>11.3f} {decode:>7}")
 
-    baseline = rd_bench.read_csv(baseline_path, baseline_label) if baseline_path else []
+    baseline = []
+    for given in baselines:
+        path, _, label = given.partition("=")
+        baseline += rd_bench.read_csv(path, label or baseline_label)
     for point in baseline:
         show(point)
     points = baseline + rd_bench.run(clip, [s for s in settings.split(",") if s], _ints(crfs),
@@ -144,13 +149,15 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
 @click.option("--presets", default="draft,default,mlp,paper", show_default=True)
 @click.option("--frames", type=int, default=6, show_default=True,
               help="Frames encoded per preset (1 I + P); decoding uses the whole clip.")
+@click.option("--large-size", default="352x288", show_default=True,
+              help="WxH: decoding is also timed on a stream of the clip resized to this size.")
 @click.option("--capped-steps", type=int, default=30, show_default=True,
               help="Step cap for the paper preset's fits (its 30 000-step budget is for a GPU).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--skip-race", is_flag=True, help="Leave out the 512x512 training race (minutes on a CPU).")
 @click.option("--json", "json_path", help="Write every figure as JSON here.")
-def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, capped_steps: int, device: str,
-          skip_race: bool, json_path: str | None) -> None:
+def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, large_size: str, capped_steps: int,
+          device: str, skip_race: bool, json_path: str | None) -> None:
     """Decode and encode speed as fractions of this machine's matmul ceiling, seeking, and the training race."""
     import platform
 
@@ -168,19 +175,25 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9)")
     figures: dict = {"device": name, "ceiling_gflops": ceiling, "presets": {}}
     clip_images = list(read_frames(clip))
+    large = parse_size(large_size)
+    large_images = list(read_frames(clip, large))
     images = clip_images[:frames]
     h, w = images[0].shape[:2]
-    click.echo(f"{os.path.basename(clip)} at {w}x{h}:")
-    click.echo(f"{'preset':<8} {'decode fps':>10} {'render GFLOP/s':>15} {'of ceiling':>10}  "
+    click.echo(f"{os.path.basename(clip)} at {w}x{h} (decoding also at {large[0]}x{large[1]}):")
+    click.echo(f"{'preset':<8} {'MAC/px':>7} {'decode fps':>10} {'at ' + large_size:>10} {'render GFLOP/s':>15} "
+               f"{'of ceiling':>10}  "
                f"{'I-frame s (steps)':>18} {'I GFLOP/s':>9} {'P-frame s (steps)':>18} {'P GFLOP/s':>9} {'P PSNR':>7}")
     for preset_name in presets.split(","):
         capped = capped_steps if preset_name == "paper" else None
         settings = EncodeSettings(preset=preset_name, iframe_steps=capped, pframe_steps=capped)
         dec = speed_bench.decoding(preset_name, clip_images, device)
+        dec_large = speed_bench.decoding(preset_name, large_images, device)
         enc = speed_bench.encoding(settings, images, device)
-        figures["presets"][preset_name] = {"decode": dec, "encode": enc, "capped": preset_name == "paper"}
+        figures["presets"][preset_name] = {"decode": dec, "decode_large": dec_large, "encode": enc,
+                                           "capped": preset_name == "paper"}
         cap = "*" if preset_name == "paper" else " "
-        click.echo(f"{preset_name:<8} {dec['fps']:>10.1f} {dec['gflops']:>15.1f} {dec['gflops'] / ceiling:>9.0%}  "
+        click.echo(f"{preset_name:<8} {dec['macs_per_pixel']:>7.0f} {dec['fps']:>10.1f} {dec_large['fps']:>10.1f} "
+                   f"{dec['gflops']:>15.1f} {dec['gflops'] / ceiling:>9.0%}  "
                    f"{enc['iframe_s']:>9.2f} ({enc['iframe_steps']:>4}){cap} {enc['iframe_gflops'] / ceiling:>8.0%} "
                    f"{enc['pframe_s']:>9.2f} ({enc['pframe_steps']:>5.0f}){cap} {enc['pframe_gflops'] / ceiling:>8.0%} "
                    f"{enc['pframe_psnr']:>7.2f}")

@@ -121,8 +121,7 @@ class Preset:
     rank a P-frame gets unless asked otherwise, and how frames are coded: the step
     codes of an I-frame's latent grids and of its layers, the fraction of lambda an
     I-frame fits under (less than 1: every frame of the group is built on it), and
-    the step codes of the factors A and B of a P-frame's grids (its layers' are
-    :data:`PFRAME_STEPS`)."""
+    the step codes of the factors A and B of a P-frame's grids and of its layers."""
 
     name: str
     architecture: FieldArchitecture
@@ -134,6 +133,7 @@ class Preset:
     layer_step: int = step_code(2**-8)
     iframe_lambda_scale: float = 0.1
     grid_factor_steps: tuple[int, int] = PFRAME_STEPS
+    layer_factor_steps: tuple[int, int] = PFRAME_STEPS
 
 
 #: The 0.4 default: the frequency-encoded MLP, its P-frames on random half-frame batches.
@@ -150,11 +150,14 @@ PRESETS: dict[str, Preset] = {
             # a step costs about 7 ms at 128x72, and the grids see every pixel anyway.
             Schedule(lr=3e-2, max_steps=1000, min_steps=1000),
             Schedule(lr=1e-2, max_steps=150, min_steps=150),
-            "latent grids (7 levels) and a 2 x 16 MLP, rank 2 updates: the codec's field",
-            rank=2,
+            "latent grids (7 levels) and a 2 x 16 MLP, rank 1 updates: the codec's field",
+            # On 20 frames of the calm sample rank 1 gave 0.6 dB more than rank 2 at equal bytes, and
+            # these factor steps 0.5 dB more at 2 % fewer bytes than 2^-5 and 2^-4 (README, "Latent").
+            rank=1,
             layer_step=step_code(2**-7),
             iframe_lambda_scale=0.3,
-            grid_factor_steps=(step_code(2**-5), step_code(2**-4)),
+            grid_factor_steps=(step_code(2**-4), step_code(2**-3)),
+            layer_factor_steps=(step_code(2**-4), step_code(0.04)),
         ),
         Preset(
             "draft",
@@ -513,8 +516,8 @@ class FrameFitter:
         """Step codes of a P-frame's factors: A of every matrix, then B of every matrix."""
         layers = len(self.header.architecture.layer_shapes())
         grids = len(self.header.architecture.matrix_shapes(self.header.width, self.header.height)) - layers
-        a, b = self.preset.grid_factor_steps
-        return [a] * grids + [PFRAME_STEPS[0]] * layers + [b] * grids + [PFRAME_STEPS[1]] * layers
+        (grid_a, grid_b), (layer_a, layer_b) = self.preset.grid_factor_steps, self.preset.layer_factor_steps
+        return [grid_a] * grids + [layer_a] * layers + [grid_b] * grids + [layer_b] * layers
 
     def _pframe(self, frame: int, ref: int, lora: LoRA) -> PFrame:
         if lora.rank == 0:

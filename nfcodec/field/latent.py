@@ -66,6 +66,9 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int, rows: ra
     device = grids[0].device
     columns = []
     for grid in grids:
+        if grid.shape == (height, width):  # its samples are the pixel centres: the read is exact (k(0) = 1)
+            columns.append(grid[rows.start:rows.stop].reshape(-1))
+            continue
         index, weights = render_taps(height, grid.shape[0], device)
         along = (index[rows.start:rows.stop], weights[rows.start:rows.stop])
         columns.append(upsample(grid, along, render_taps(width, grid.shape[1], device)).reshape(-1))

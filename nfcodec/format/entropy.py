@@ -13,6 +13,7 @@ given and never makes more symbols than the record's shapes ask for.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import constriction
 import numpy as np
@@ -100,11 +101,22 @@ def fit_prior(q: np.ndarray, step: int) -> Prior:
     return Prior(step, peak, int(np.argmin(_bits(counts, peak, np.arange(DECAYS, dtype=np.int64)))))
 
 
+#: Priors of peaks up to this keep their model for the next record (most records repeat a few priors).
+CACHED_PEAK = 255
+
+
 def _model(prior: Prior):
+    """The coder's model of ``prior``; built once per (peak, decay) for small peaks."""
+    return _cached_model(prior.peak, prior.decay) if prior.peak <= CACHED_PEAK else _new_model(prior.peak, prior.decay)
+
+
+def _new_model(peak: int, decay: int):
     # Float "probabilities" f - 1 summing to 2^24 - n: constriction's fast quantisation gives each
     # symbol exactly 1 + (f - 1) = f (its scale is exactly 1.0 and every sum is an exact integer).
-    return constriction.stream.model.Categorical((frequencies(prior.peak, prior.decay) - 1).astype(np.float64),
-                                                 perfect=False)
+    return constriction.stream.model.Categorical((frequencies(peak, decay) - 1).astype(np.float64), perfect=False)
+
+
+_cached_model = lru_cache(maxsize=1024)(_new_model)
 
 
 def encode(tensors: list[np.ndarray], priors: list[Prior]) -> bytes:
