@@ -16,7 +16,12 @@ from nfcodec.field import NeuralField
 from .conftest import SYNTHETIC
 
 
-def test_random_access_equals_front_to_back(tiny_stream):
+def test_random_access_equals_front_to_back(tiny_stream, latent_stream):
+    for path in (tiny_stream, latent_stream):
+        _random_access_equals_front_to_back(path)
+
+
+def _random_access_equals_front_to_back(tiny_stream) -> None:
     with nfcodec.open(tiny_stream) as stream:
         sequence = list(stream)
     order = list(range(len(sequence)))
@@ -45,7 +50,13 @@ def test_seeking_renders_only_the_frame_asked_for(tiny_stream, monkeypatch):
     assert calls == [(32, 24)]
 
 
-def test_weights_accumulate_the_factors(tiny_stream):
+def test_weights_accumulate_the_factors(tiny_stream, latent_stream):
+    for path in (tiny_stream, latent_stream):
+        _weights_accumulate_the_factors(path)
+
+
+def _weights_accumulate_the_factors(tiny_stream) -> None:
+    """Each matrix adds (B @ A) / r, r its own factors' rank (a latent grid's may be below the record's)."""
     with nfcodec.open(tiny_stream, device="cpu") as stream:
         reader = stream._reader
         base = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
@@ -53,7 +64,7 @@ def test_weights_accumulate_the_factors(tiny_stream):
         for k in range(1, len(stream)):
             record = reader.read_frame(k)
             ref = expected if stream.mode == "sequential" else base
-            expected = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / record.rank
+            expected = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / a.shape[0]
                         for w, a, b in zip(ref, record.lora_A, record.lora_B)]
             got = stream.weights(k)
             assert all(torch.equal(g, e) for g, e in zip(got, expected)), k

@@ -14,7 +14,7 @@ from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Schedule, encode_f
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
-from .conftest import BBB_CALM, SAMPLES, SYNTHETIC, TINY, encode_frames
+from .conftest import BBB_CALM, LATENT, SAMPLES, SYNTHETIC, TINY, encode_frames
 
 
 def test_same_seed_gives_the_same_bytes(tmp_path, synthetic_frames):
@@ -102,6 +102,10 @@ def test_settings_travel_through_the_header_and_back():
         assert EncodeSettings.from_header(header) == settings
         assert header.coding is None and header.version == 4
     assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
+    older = EncodeSettings(preset="mlp").to_header(32, 24, (24, 1))  # 0.4 called this field "default"
+    older = replace(older, settings={**older.settings, "preset": "default"})
+    with pytest.raises(SettingsError, match="lacks the field of preset 'default' as this version defines it"):
+        EncodeSettings.from_header(older)
 
 
 def test_a_step_budget_equal_to_the_presets_is_no_override():
@@ -132,11 +136,12 @@ def test_with_steps_replaces_budgets():
         with_steps(preset, iframe_steps=0)
 
 
-def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path):
-    """The README's claim on a shorter run: 4 frames of the calm BBB sample, rank 16."""
+@pytest.mark.parametrize("rank", [None, 16])
+def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path, rank):
+    """The README's claim on a shorter run: 4 frames of the calm BBB sample, the default settings and rank 16."""
     frames = list(read_frames(str(BBB_CALM), count=4))
     path = tmp_path / "bbb.nfv"
-    encode_frames(path, frames, EncodeSettings(rank=16))
+    encode_frames(path, frames, EncodeSettings(rank=rank))
     with nfcodec.open(path) as stream:
         scores = [psnr(decoded, source) for decoded, source in zip(stream, frames)]
     assert len(scores) == 4
@@ -180,9 +185,10 @@ def interrupt_after(monkeypatch, frames: int) -> None:
     monkeypatch.setattr(Encoder, "encode", encode)
 
 
-@pytest.mark.parametrize("mode,keyint", [("sequential", None), ("sequential", 2), ("independent", 2)])
-def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch, mode, keyint):
-    settings = replace(TINY, mode=mode, keyint=keyint, seed=3)
+@pytest.mark.parametrize("base,mode,keyint", [(TINY, "sequential", None), (TINY, "sequential", 2),
+                                              (TINY, "independent", 2), (LATENT, "sequential", 2)])
+def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch, base, mode, keyint):
+    settings = replace(base, mode=mode, keyint=keyint, seed=3)
     options = dict(size=(32, 24), frames=5, device="cpu")
     whole = tmp_path / "whole" / "clip.nfv"
     whole.parent.mkdir()
@@ -213,6 +219,8 @@ def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, mo
         encode_file(str(SYNTHETIC), str(out), replace(TINY, rank=8), size=(32, 24), resume=True, device="cpu")
     with pytest.raises(nfcodec.SettingsError, match="width is 32, asked for 16"):
         encode_file(str(SYNTHETIC), str(out), TINY, size=(16, 12), resume=True, device="cpu")
+    with pytest.raises(nfcodec.SettingsError, match="preset is 'draft', asked for 'default'"):
+        encode_file(str(SYNTHETIC), str(out), LATENT, size=(32, 24), resume=True, device="cpu")
     with pytest.raises(nfcodec.OutputExistsError, match="--resume"):
         encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), device="cpu")
     with nfcodec.open(partial_path(str(out))) as stream:
