@@ -23,7 +23,7 @@ import msgpack
 import numpy as np
 
 import nfcodec
-from nfcodec.format import Header
+from nfcodec.format import Header, LatentArchitecture
 from nfcodec.format.container import PREAMBLE, head_size, pack_record, parse_head
 from nfcodec.format.records import leb128
 
@@ -314,7 +314,7 @@ def spec_render(header: Header, weights: list[np.ndarray], width: int, height: i
     """Render a frame by SPEC.md section 3 as an (H, W, 3) uint8 array. The frequency MLP:
     float32 coordinates and phases as pinned there, then sin, cos and the MLP in ``dtype``;
     the latent-grid field: its grids read by the 4 x 4 sum of section 3.2, then the MLP."""
-    if hasattr(header.architecture, "levels"):
+    if isinstance(header.architecture, LatentArchitecture):
         levels = header.architecture.levels
         h = np.stack([_spec_grid(g, width, height) for g in weights[:levels]], axis=1).astype(dtype)
         weights = weights[levels:]

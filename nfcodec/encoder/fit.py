@@ -416,6 +416,9 @@ class FrameFitter:
         self.device = device
         self._extent = frame_extent(header.width, header.height)
         self._pixels = frame_pixels(header.architecture, header.width, header.height, self._extent, device)
+        #: How many of the field's matrices are latent grids, then layers (their step codes differ).
+        self._grids = len(header.architecture.grid_shapes(header.width, header.height))
+        self._layers = len(header.architecture.layer_shapes())
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
 
@@ -468,9 +471,7 @@ class FrameFitter:
         return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels)
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
-        architecture = self.header.architecture
-        grids = len(architecture.matrix_shapes(self.header.width, self.header.height)) - len(architecture.layer_shapes())
-        codes = [self.preset.grid_step] * grids + [self.preset.layer_step] * len(architecture.layer_shapes())
+        codes = [self.preset.grid_step] * self._grids + [self.preset.layer_step] * self._layers
         weights, steps = fit_base(self._pixels, target, self.preset.iframe, frame_generator(self.settings.seed, frame),
                                   self._rate(codes, self.preset.iframe_lambda_scale))
         return IFrame(frame, [t.cpu().numpy() for t in weights], codes), steps
@@ -514,9 +515,8 @@ class FrameFitter:
 
     def _pframe_codes(self) -> list[int]:
         """Step codes of a P-frame's factors: A of every matrix, then B of every matrix."""
-        layers = len(self.header.architecture.layer_shapes())
-        grids = len(self.header.architecture.matrix_shapes(self.header.width, self.header.height)) - layers
         (grid_a, grid_b), (layer_a, layer_b) = self.preset.grid_factor_steps, self.preset.layer_factor_steps
+        grids, layers = self._grids, self._layers
         return [grid_a] * grids + [layer_a] * layers + [grid_b] * grids + [layer_b] * layers
 
     def _pframe(self, frame: int, ref: int, lora: LoRA) -> PFrame:

@@ -122,6 +122,10 @@ class Architecture:
             out_features=_defined(obj, "out_features", OUT_FEATURES, "RGB values", where),
         )
 
+    def grid_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
+        """The field's latent grids: none (its input is the frequency encoding)."""
+        return []
+
     def matrix_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
         """The field's parameter matrices, as an I-frame stores them: its layers (any frame size)."""
         return self.layer_shapes()
