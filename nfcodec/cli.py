@@ -23,7 +23,17 @@ from .encoder.jobs import BACKENDS
 from .errors import CorruptRecordError, NfcodecError, OutputExistsError, SettingsError, StreamError
 from .field import DEVICES
 from .format.records import MAX_RANK, MODES
-from .media import fit_size, parse_size, parse_start, show_in_window, window_unavailable, write_video, write_y4m
+from .media import (
+    PIPE_FORMATS,
+    fit_size,
+    parse_size,
+    parse_start,
+    show_in_window,
+    window_unavailable,
+    write_raw,
+    write_video,
+    write_y4m,
+)
 from .version import __version__
 
 
@@ -127,7 +137,8 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 
 @cli.command()
 @click.argument("source", metavar="CLIP")
-@click.option("-o", "--output", help="Stream to write, or - for stdout [default: CLIP with the suffix .nfv].")
+@click.option("-o", "--output", help="Stream to write, or - for stdout [default: CLIP with the suffix .nfv; "
+              "needed when CLIP is -].")
 @click.option("--rank", type=int,
               help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}  [default: the preset's: "
                    + ", ".join(f"{name} {preset.rank}" for name, preset in PRESETS.items()) + "]")
@@ -158,7 +169,7 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--iframe-steps", type=int, help="Override the preset's I-frame step budget.")
 @click.option("--pframe-steps", type=int, help="Override the preset's P-frame step budget.")
 @click.option("--resume", is_flag=True, help="Continue the unfinished encode of OUTPUT (same settings) after its last frame.")
-@click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
+@click.option("-y", "--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
 def encode(source: str, output: str | None, rank: int | None, mode: str, preset: str, size: str | None, start: str,
            frames: int | None, rd_lambda: float, target_psnr: float | None, jobs: int, backend: str, keyint: int | None,
@@ -166,10 +177,18 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
            pframe_steps: int | None, resume: bool, force: bool, quiet: bool) -> None:
     """Encode a video file (anything FFmpeg reads) into an .nfv stream.
 
+    CLIP may be - to read YUV4MPEG2 from stdin, as in
+    'ffmpeg -i in.mkv -f yuv4mpegpipe - | nfcodec encode - -o out.nfv'.
+
     The stream is written to OUTPUT.part, every frame on disk as soon as it is
     encoded, and renamed to OUTPUT when finished. If the encode stops, OUTPUT.part
     plays every finished frame and --resume continues it.
     """
+    if source == "-":
+        if output is None:
+            raise SettingsError("reading the clip from stdin (-) needs -o FILE (or -o - for stdout)")
+        if sys.stdin.isatty():
+            raise SettingsError("CLIP is - but stdin is a terminal; pipe YUV4MPEG2 in, e.g. ffmpeg -i IN -f yuv4mpegpipe -")
     output = output or os.path.splitext(source)[0] + ".nfv"
     if output == "-":
         if resume:
@@ -187,7 +206,7 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
     try:
         try:
             summary = encode_file(
-                source,
+                sys.stdin.buffer if source == "-" else source,
                 sys.stdout.buffer if output == "-" else output,
                 settings,
                 size=_size_option(size),
@@ -223,20 +242,27 @@ OPTION_NAMES = {"rd_lambda": "--lambda"}
 
 @cli.command()
 @click.argument("stream_path", metavar="STREAM")
-@click.option("-o", "--output", help="Write a video file instead (.mp4, .mkv, ... through PyAV; .y4m as YUV4MPEG2).")
+@click.option("-o", "--output", help="Write a video file instead (.mp4, .mkv, ... through PyAV; .y4m, .nut), or - for stdout.")
+@click.option("--format", "pipe_format", type=click.Choice(PIPE_FORMATS),
+              help="What to write to stdout or OUTPUT: YUV4MPEG2, NUT (lossless RGB with timestamps) or bare rgb24 "
+              "[default: y4m on a pipe, else by OUTPUT's suffix].")
 @click.option("--size", help="Render at WxH (the field is continuous); W or xH alone keeps the aspect ratio.")
 @click.option("--follow", is_flag=True, help="Play a stream that is still being encoded, frame by frame as frames land.")
 @click.option("--strict", is_flag=True, help="Stop at the first damaged frame instead of showing the last good one.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
-@click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists.")
-def play(stream_path: str, output: str | None, size: str | None, follow: bool, strict: bool, device: str,
-         force: bool) -> None:
-    """Play a stream: a window, a YUV4MPEG2 pipe (| ffplay -) or a video file (-o).
+@click.option("-y", "--force", is_flag=True, help="Overwrite OUTPUT if it exists.")
+def play(stream_path: str, output: str | None, pipe_format: str | None, size: str | None, follow: bool, strict: bool,
+         device: str, force: bool) -> None:
+    """Play a stream: a window, a pipe (| ffplay -, | ffmpeg -i -) or a video file (-o).
 
     STREAM may be - to read the stream from stdin. Damaged frames are reported
-    and replaced by the last good frame, unless --strict.
+    and replaced by the last good frame, unless --strict. Video files mark the
+    stream's I-frames as key frames.
     """
-    if output is not None and os.path.exists(output) and not force:
+    to_stdout = output == "-" or (output is None and (pipe_format is not None or not sys.stdout.isatty()))
+    if to_stdout and sys.stdout.isatty():
+        raise SettingsError("refusing to write video to a terminal; pipe it (| ffplay -) or pass -o FILE")
+    if output not in (None, "-") and os.path.exists(output) and not force:
         raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)")
     if stream_path == "-" and follow:
         raise SettingsError("--follow reads a file; a pipe on stdin is already read as it arrives")
@@ -253,15 +279,11 @@ def play(stream_path: str, output: str | None, size: str | None, follow: bool, s
             damaged.append(k)
 
         frames = stream.frames(render, conceal=not strict, on_damage=report)
-        if output is not None:
-            if output.lower().endswith(".y4m"):
-                with open(output, "wb") as out:
-                    count = write_y4m(out, frames, stream.fps)
-            else:
-                count = write_video(output, frames, stream.fps)
+        if to_stdout:
+            _play_to_pipe(frames, stream, pipe_format or "y4m", render)
+        elif output is not None:
+            count = _write_file(output, frames, stream, pipe_format)
             click.echo(f"{output}: wrote {count} frames at {render[0]}x{render[1]}, {float(stream.fps):g} fps", err=True)
-        elif not sys.stdout.isatty():
-            _play_to_pipe(frames, stream)
         else:
             _play_on_terminal(frames, stream, stream_path)
     if damaged:
@@ -270,6 +292,16 @@ def play(stream_path: str, output: str | None, size: str | None, follow: bool, s
             "each was shown as the last good frame (--strict stops instead)",
             err=True,
         )
+
+
+def _write_file(output: str, frames: Any, stream: Stream, pipe_format: str | None) -> int:
+    """Write ``frames`` to the file ``output`` in ``pipe_format``, else as its suffix says."""
+    suffix = os.path.splitext(output)[1].lower().lstrip(".")
+    chosen = pipe_format or {"y4m": "y4m", "nut": "nut"}.get(suffix)
+    if chosen in (None, "nut"):
+        return write_video(output, frames, stream.fps, keyframes=set(stream.keyframes), container_format=chosen)
+    with open(output, "wb") as out:
+        return write_y4m(out, frames, stream.fps) if chosen == "y4m" else write_raw(out, frames)
 
 
 def _ranges(frames: list[int]) -> str:
@@ -283,9 +315,20 @@ def _ranges(frames: list[int]) -> str:
     return ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in spans)
 
 
-def _play_to_pipe(frames: Any, stream: Stream) -> None:
+def _play_to_pipe(frames: Any, stream: Stream, pipe_format: str, size: tuple[int, int]) -> None:
+    """Write ``frames`` to stdout as ``pipe_format``; a reader that quits ends playback quietly."""
+    out = sys.stdout.buffer
     try:
-        write_y4m(sys.stdout.buffer, frames, stream.fps)
+        if pipe_format == "y4m":
+            write_y4m(out, frames, stream.fps)
+        elif pipe_format == "nut":
+            write_video(out, frames, stream.fps, container_format="nut")
+        else:
+            fps = stream.fps
+            click.echo(f"nfcodec: rawvideo rgb24 {size[0]}x{size[1]} at {fps.numerator}/{fps.denominator} fps "
+                       f"(ffmpeg -f rawvideo -pix_fmt rgb24 -s {size[0]}x{size[1]} -r {fps.numerator}/{fps.denominator} -i -)",
+                       err=True)
+            write_raw(out, frames)
     except BrokenPipeError:  # the player quit: that is the end of playback, not an error
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())

@@ -143,6 +143,11 @@ class Stream:
         return len(self) / float(self.fps)
 
     @property
+    def keyframes(self) -> list[int]:
+        """The I-frames' numbers, where decoding can start without earlier frames."""
+        return [entry.frame for entry in self._reader.entries if entry.kind == IFrame.type]
+
+    @property
     def size_bytes(self) -> int:
         """Bytes of the whole stream file."""
         return self._reader.size
@@ -173,7 +178,9 @@ class Stream:
 
     # -- networks ----------------------------------------------------------
 
-    def _frame_number(self, k: int) -> int:
+    def frame_number(self, k: int) -> int:
+        """Frame ``k`` as a number from 0 (negative counts from the end); one outside
+        the stream is a :class:`FrameNotFoundError`, a non-integer a ``TypeError``."""
         if not isinstance(k, (int, np.integer)) or isinstance(k, bool):
             raise TypeError(f"frame numbers are integers, got {type(k).__name__}")
         k = int(k)
@@ -200,7 +207,7 @@ class Stream:
         known (the last frame decoded, when it is on k's chain, else the
         I-frame), then adds the updates forward in chain order (SPEC.md, section 4).
         """
-        k = self._frame_number(k)
+        k = self.frame_number(k)
         entries = self._reader.entries
         pending = [k]
         frame = k
@@ -239,10 +246,17 @@ class Stream:
 
     def frame(self, k: int, size: tuple[int, int] | None = None) -> np.ndarray:
         """Frame k rendered at ``size`` = (width, height), by default the stream's."""
-        width, height = self._size(size)
-        return self.field(k).render(width, height)
+        return self.frame_tensor(k, size).cpu().numpy()
 
-    def _size(self, size: tuple[int, int] | None) -> tuple[int, int]:
+    def frame_tensor(self, k: int, size: tuple[int, int] | None = None) -> torch.Tensor:
+        """:meth:`frame` as an (H, W, 3) uint8 tensor left on the stream's device
+        (a GPU tensor when decoding on CUDA), for torch pipelines."""
+        width, height = self.render_size(size)
+        return self.field(k).render_tensor(width, height)
+
+    def render_size(self, size: tuple[int, int] | None) -> tuple[int, int]:
+        """The (width, height) frames render at for ``size``: the stream's when None;
+        a size that is not two integers from 1 to 32768 is a :class:`SettingsError`."""
         if size is None:
             return self.width, self.height
         width, height = size
@@ -281,7 +295,7 @@ class Stream:
                 if on_damage is not None:
                     on_damage(k, exc)
                 if last is None:
-                    width, height = self._size(size)
+                    width, height = self.render_size(size)
                     last = np.zeros((height, width, 3), np.uint8)
             yield last
 
@@ -295,7 +309,7 @@ class Stream:
 
     def av_frame(self, k: int, size: tuple[int, int] | None = None) -> av.VideoFrame:
         """Frame k as an ``av.VideoFrame`` (rgb24) with ``pts = k`` in a 1/fps time base."""
-        return to_video_frame(self.frame(k, size), self._frame_number(k), self.fps)
+        return to_video_frame(self.frame(k, size), self.frame_number(k), self.fps)
 
     def av_frames(self, size: tuple[int, int] | None = None) -> Iterator[av.VideoFrame]:
         """Every frame front to back as ``av.VideoFrame``, for PyAV pipelines."""
@@ -336,7 +350,7 @@ class Stream:
             "overhead_bytes": self.size_bytes - sum(kind["bytes"] for kind in records.values()),
             "bitrate_bps": round(bitrate, 1),
             "bits_per_pixel": round(self.size_bytes * 8 / max(len(self) * header.width * header.height, 1), 4),
-            "keyframes": [entry.frame for entry in self.index if entry.kind == IFrame.type],
+            "keyframes": self.keyframes,
             "damaged_frames": sorted(self.damaged),
             "note": self.note,
         }

@@ -7,13 +7,14 @@ from __future__ import annotations
 import os
 import re
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Collection, Iterable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import BinaryIO
 
 import av
 import numpy as np
+from av.video.frame import PictureType
 
 from .errors import MediaError, MissingFileError, SettingsError
 
@@ -61,28 +62,73 @@ def parse_start(text: str) -> int | float:
     return int(match.group(1)) if match.group(1) else float(match.group(2))
 
 
-def _open_input(path: str) -> av.container.InputContainer:
-    if not os.path.exists(path):
-        raise MissingFileError(f"{path}: no such file")
-    try:
-        container = av.open(path, "r")
-    except (av.FFmpegError, OSError, ValueError) as exc:
-        raise MediaError(f"{path}: not a video FFmpeg can read ({exc.__class__.__name__}: {exc})") from None
-    if not container.streams.video:
-        container.close()
-        raise MediaError(f"{path}: has no video stream")
-    return container
+class Clip:
+    """A source clip opened once for reading: a path, or a binary file object
+    such as stdin carrying YUV4MPEG2 (or any stream format FFmpeg detects).
+
+    ``info`` says what it is; :meth:`frames` decodes it, once, front to back.
+    """
+
+    def __init__(self, source: str | BinaryIO) -> None:
+        self.name = source if isinstance(source, str) else str(getattr(source, "name", "<stdin>"))
+        if isinstance(source, str) and not os.path.exists(source):
+            raise MissingFileError(f"{source}: no such file")
+        try:
+            self._container = av.open(source, "r")
+        except (av.FFmpegError, OSError, ValueError) as exc:
+            raise MediaError(f"{self.name}: not a video FFmpeg can read ({exc.__class__.__name__}: {exc})") from None
+        if not self._container.streams.video:
+            self._container.close()
+            raise MediaError(f"{self.name}: has no video stream")
+        self._stream = self._container.streams.video[0]
+        self._stream.thread_type = "AUTO"
+        self.info = self._describe()
+
+    def _describe(self) -> ClipInfo:
+        stream = self._stream
+        fps = Fraction(stream.average_rate or stream.guessed_rate or Fraction(25))
+        frames = stream.frames or None
+        if frames is None and stream.duration and stream.time_base is not None:
+            frames = round(float(stream.duration * stream.time_base * fps)) or None
+        return ClipInfo(stream.codec_context.width, stream.codec_context.height, fps, frames)
+
+    def frames(self, size: tuple[int, int] | None = None, start: int | float = 0,
+               count: int | None = None) -> Iterator[np.ndarray]:
+        """Decode frames as RGB, resized to ``size`` = (width, height) with area
+        averaging. ``start`` is a frame number (int) or seconds (float);
+        ``count`` limits how many frames are yielded."""
+        if count is not None and count <= 0:
+            return
+        first = start if isinstance(start, int) else round(start * float(self.info.fps))
+        yielded = 0
+        try:
+            for index, frame in enumerate(self._container.decode(self._stream)):
+                if index < first:
+                    continue
+                if size is None:
+                    yield frame.to_ndarray(format="rgb24")
+                else:
+                    yield frame.reformat(width=size[0], height=size[1], format="rgb24", interpolation="AREA").to_ndarray()
+                yielded += 1
+                if count is not None and yielded >= count:
+                    return
+        except av.FFmpegError as exc:
+            raise MediaError(f"{self.name}: decoding failed after {yielded} frames ({exc})") from None
+
+    def close(self) -> None:
+        self._container.close()
+
+    def __enter__(self) -> Clip:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def probe(path: str) -> ClipInfo:
     """Size, frame rate and frame count of the first video stream of ``path``."""
-    with _open_input(path) as container:
-        stream = container.streams.video[0]
-        fps = stream.average_rate or stream.guessed_rate or Fraction(25)
-        frames = stream.frames or None
-        if frames is None and stream.duration is not None and stream.time_base is not None:
-            frames = round(float(stream.duration * stream.time_base * fps)) or None
-        return ClipInfo(stream.codec_context.width, stream.codec_context.height, Fraction(fps), frames)
+    with Clip(path) as clip:
+        return clip.info
 
 
 def read_frames(
@@ -91,31 +137,9 @@ def read_frames(
     start: int | float = 0,
     count: int | None = None,
 ) -> Iterator[np.ndarray]:
-    """Decode frames of ``path`` as RGB, resized to ``size`` = (width, height) with
-    area averaging. ``start`` is a frame number (int) or seconds (float);
-    ``count`` limits how many frames are yielded."""
-    if count is not None and count <= 0:
-        return
-    with _open_input(path) as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        fps = stream.average_rate or stream.guessed_rate or Fraction(25)
-        first = start if isinstance(start, int) else round(start * float(fps))
-        yielded = 0
-        try:
-            for index, frame in enumerate(container.decode(stream)):
-                if index < first:
-                    continue
-                if size is None:
-                    image = frame.to_ndarray(format="rgb24")
-                else:
-                    image = frame.reformat(width=size[0], height=size[1], format="rgb24", interpolation="AREA").to_ndarray()
-                yield image
-                yielded += 1
-                if count is not None and yielded >= count:
-                    return
-        except av.FFmpegError as exc:
-            raise MediaError(f"{path}: decoding failed after {yielded} frames ({exc})") from None
+    """The frames of ``path`` (see :meth:`Clip.frames`)."""
+    with Clip(path) as clip:
+        yield from clip.frames(size, start, count)
 
 
 def to_video_frame(image: np.ndarray, pts: int, fps: Fraction) -> av.VideoFrame:
@@ -137,29 +161,46 @@ def _video_codec() -> str:
     raise MediaError("this FFmpeg build has no H.264 or MPEG-4 encoder to write video with")
 
 
-def write_video(path: str, frames: Iterable[np.ndarray], fps: Fraction) -> int:
-    """Write ``frames`` to a video file (H.264 in yuv420p where available); return the count.
+#: The formats ``play`` writes to a pipe or file, by name: YUV4MPEG2, NUT (raw
+#: RGB frames with timestamps) and bare rgb24 bytes.
+PIPE_FORMATS = ("y4m", "nut", "rawvideo")
 
-    Odd frame sizes are padded by one edge pixel, as 4:2:0 needs even sides.
+
+def write_video(
+    target: str | BinaryIO,
+    frames: Iterable[np.ndarray],
+    fps: Fraction,
+    *,
+    keyframes: Collection[int] = (),
+    container_format: str | None = None,
+) -> int:
+    """Write ``frames`` to a video file or a binary file object; return the count.
+
+    By the file's name (or ``container_format``, as FFmpeg names muxers), it
+    is H.264 in yuv420p where available; ``"nut"`` holds the RGB frames
+    losslessly, as ``ffmpeg -i -`` reads them from a pipe. Frames numbered in
+    ``keyframes`` are coded as key frames, so that a player seeks to them.
+    Odd frame sizes are padded by one edge pixel for 4:2:0.
     """
+    name = target if isinstance(target, str) else "<stdout>"
     try:
-        container = av.open(path, "w")
+        container = av.open(target, "w", format=container_format)
     except (av.FFmpegError, OSError, ValueError) as exc:
-        raise MediaError(f"{path}: cannot write a video here ({exc})") from None
+        raise MediaError(f"{name}: cannot write a video here ({exc})") from None
+    raw = container.format.name == "nut"
     count = 0
     with container:
         stream = None
         try:
             for image in frames:
                 if stream is None:
-                    stream = container.add_stream(_video_codec(), rate=Fraction(fps))
-                    stream.width = image.shape[1] + image.shape[1] % 2
-                    stream.height = image.shape[0] + image.shape[0] % 2
-                    stream.pix_fmt = "yuv420p"
-                    if stream.codec_context.name == "libx264":
-                        stream.options = {"crf": "16", "preset": "medium"}
-                padded = np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)), mode="edge")
-                for packet in stream.encode(to_video_frame(padded, count, fps)):
+                    stream = _video_stream(container, image, fps, raw)
+                if not raw:
+                    image = np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)), mode="edge")
+                frame = to_video_frame(image, count, fps)
+                if count in keyframes:
+                    frame.pict_type = PictureType.I
+                for packet in stream.encode(frame):
                     container.mux(packet)
                 count += 1
         finally:  # also when the frames stop on an error: keep what was written playable
@@ -167,6 +208,23 @@ def write_video(path: str, frames: Iterable[np.ndarray], fps: Fraction) -> int:
                 for packet in stream.encode():
                     container.mux(packet)
     return count
+
+
+def _video_stream(container: av.container.OutputContainer, image: np.ndarray, fps: Fraction,
+                  raw: bool) -> av.video.stream.VideoStream:
+    """The output stream for frames like ``image``: raw RGB, or H.264 4:2:0 at even sides."""
+    if raw:
+        stream = container.add_stream("rawvideo", rate=Fraction(fps))
+        stream.width, stream.height = image.shape[1], image.shape[0]
+        stream.pix_fmt = "rgb24"
+        return stream
+    stream = container.add_stream(_video_codec(), rate=Fraction(fps))
+    stream.width = image.shape[1] + image.shape[1] % 2
+    stream.height = image.shape[0] + image.shape[0] % 2
+    stream.pix_fmt = "yuv420p"
+    if stream.codec_context.name == "libx264":
+        stream.options = {"crf": "16", "preset": "medium"}
+    return stream
 
 
 def write_y4m(out: BinaryIO, frames: Iterable[np.ndarray], fps: Fraction) -> int:
@@ -183,6 +241,19 @@ def write_y4m(out: BinaryIO, frames: Iterable[np.ndarray], fps: Fraction) -> int
         planes = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(format="yuv444p").to_ndarray()
         out.write(b"FRAME\n")
         out.write(np.ascontiguousarray(planes).tobytes())
+        out.flush()
+        count += 1
+    return count
+
+
+def write_raw(out: BinaryIO, frames: Iterable[np.ndarray]) -> int:
+    """Write ``frames`` as bare rgb24 bytes, row after row, frame after frame; return the count.
+
+    ``ffmpeg -f rawvideo -pix_fmt rgb24 -s WxH -r FPS -i -`` reads them.
+    """
+    count = 0
+    for image in frames:
+        out.write(np.ascontiguousarray(image).tobytes())
         out.flush()
         count += 1
     return count

@@ -43,8 +43,8 @@ def test_stream_properties(tiny_stream):
 
 def test_seeking_renders_only_the_frame_asked_for(tiny_stream, monkeypatch):
     calls = []
-    original = NeuralField.render
-    monkeypatch.setattr(NeuralField, "render", lambda self, w, h: calls.append((w, h)) or original(self, w, h))
+    original = NeuralField.render_tensor
+    monkeypatch.setattr(NeuralField, "render_tensor", lambda self, w, h: calls.append((w, h)) or original(self, w, h))
     with nfcodec.open(tiny_stream) as stream:
         stream[5]
     assert calls == [(32, 24)]

@@ -25,7 +25,7 @@ from ..errors import (
 )
 from ..field import keep_freed_memory, resolve_device
 from ..format import DAMAGED, Header, IFrame, PFrame, StreamReader, StreamWriter, hold_writer_lock, partial_path
-from ..media import fit_size, probe, read_frames
+from ..media import Clip, fit_size
 from .fit import FrameFitter, FrameRecord, FrameReport
 from .jobs import check_parallel, encode_parallel
 from .settings import CLIP_KEYS, EncodeSettings
@@ -185,7 +185,7 @@ class EncodeSummary:
 
 
 def encode_file(
-    source: str,
+    source: str | BinaryIO,
     output: str | os.PathLike | BinaryIO,
     settings: EncodeSettings,
     *,
@@ -201,9 +201,11 @@ def encode_file(
 ) -> EncodeSummary:
     """Encode the video file ``source`` into the stream file ``output`` under ``settings``.
 
-    Frames are read through PyAV from frame ``start`` (or ``start`` seconds,
-    a float), at most ``frames`` of them, resized to ``size`` (a missing side
-    keeps the aspect ratio). The stream is written to :func:`partial_path`
+    ``source`` is a path, or a binary file object (stdin) carrying a stream
+    FFmpeg reads front to back, such as YUV4MPEG2. Frames are read through
+    PyAV from frame ``start`` (or ``start`` seconds, a float), at most
+    ``frames`` of them, resized to ``size`` (a missing side keeps the aspect
+    ratio). The stream is written to :func:`partial_path`
     with every frame fsynced as it is encoded, then renamed to ``output``;
     ``on_frame(report, total)`` is called after each frame (``total`` may be
     None when the clip's length is unknown). An existing ``output`` is
@@ -223,48 +225,49 @@ def encode_file(
         raise SettingsError(f"jobs must be an integer of at least 1, got {jobs!r}")
     if jobs > 1:
         check_parallel(settings)
-    info = probe(source)
-    width, height = fit_size((info.width, info.height), size)
-    fps = (info.fps.numerator, info.fps.denominator)
-    first = start if isinstance(start, int) else round(start * float(info.fps))
-    total = info.frames - first if info.frames is not None else None
-    if frames is not None:
-        total = frames if total is None else min(frames, total)
-    clip = {"source": os.path.basename(source), "start": first, "frames": frames or 0}
-    began = time.perf_counter()
+    with Clip(os.fspath(source) if isinstance(source, os.PathLike) else source) as media:
+        info = media.info
+        width, height = fit_size((info.width, info.height), size)
+        fps = (info.fps.numerator, info.fps.denominator)
+        first = start if isinstance(start, int) else round(start * float(info.fps))
+        total = info.frames - first if info.frames is not None else None
+        if frames is not None:
+            total = frames if total is None else min(frames, total)
+        clip = {"source": os.path.basename(media.name), "start": first, "frames": frames or 0}
+        began = time.perf_counter()
 
-    def run(file: BinaryIO, partial: StreamReader | None, durable: bool) -> tuple[Encoder, list[FrameReport]]:
-        encoder = Encoder(file, settings, width=width, height=height, fps=fps, clip=clip, device=device,
-                          durable=durable, resume=partial)
-        state.append(encoder)
-        count = None if frames is None else frames - encoder.frames
-        reports: list[FrameReport] = []
+        def run(file: BinaryIO, partial: StreamReader | None, durable: bool) -> tuple[Encoder, list[FrameReport]]:
+            encoder = Encoder(file, settings, width=width, height=height, fps=fps, clip=clip, device=device,
+                              durable=durable, resume=partial)
+            state.append(encoder)
+            count = None if frames is None else frames - encoder.frames
+            reports: list[FrameReport] = []
 
-        def done(report: FrameReport) -> None:
-            reports.append(report)
-            if on_frame is not None:
-                on_frame(report, total)
+            def done(report: FrameReport) -> None:
+                reports.append(report)
+                if on_frame is not None:
+                    on_frame(report, total)
 
-        if count is None or count > 0:
-            images = read_frames(source, (width, height), first + encoder.frames, count)
-            if jobs > 1:
-                encode_parallel(encoder, images, jobs, backend, done)
-            else:
-                for image in images:
-                    done(encoder.encode(image))
-        if encoder.frames == 0:
-            raise MediaError(f"{source}: no frames to encode from start {start}")
-        encoder.close()
-        return encoder, reports
+            if count is None or count > 0:
+                images = media.frames((width, height), first + encoder.frames, count)
+                if jobs > 1:
+                    encode_parallel(encoder, images, jobs, backend, done)
+                else:
+                    for image in images:
+                        done(encoder.encode(image))
+            if encoder.frames == 0:
+                raise MediaError(f"{media.name}: no frames to encode from start {start}")
+            encoder.close()
+            return encoder, reports
 
-    state: list[Encoder] = []
-    if not isinstance(output, (str, os.PathLike)):
-        encoder, reports = run(output, None, False)
-    else:
-        path = os.fspath(output)
-        if resume and os.path.exists(path) and not os.path.exists(partial_path(path)) and not overwrite:
-            return _finished(path, settings.to_header(width, height, fps, clip))
-        encoder, reports = _encode_to_path(path, overwrite, resume, run, state)
+        state: list[Encoder] = []
+        if not isinstance(output, (str, os.PathLike)):
+            encoder, reports = run(output, None, False)
+        else:
+            path = os.fspath(output)
+            if resume and os.path.exists(path) and not os.path.exists(partial_path(path)) and not overwrite:
+                return _finished(path, settings.to_header(width, height, fps, clip))
+            encoder, reports = _encode_to_path(path, overwrite, resume, run, state)
     return EncodeSummary(
         frames=encoder.frames,
         total_bytes=encoder.bytes_written,

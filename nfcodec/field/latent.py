@@ -104,6 +104,10 @@ class LatentField:
     def render(self, width: int, height: int) -> np.ndarray:
         """The whole frame sampled at ``width`` x ``height`` pixel centres, as an
         (H, W, 3) uint8 RGB array, a tile of rows at a time."""
+        return self.render_tensor(width, height).cpu().numpy()
+
+    def render_tensor(self, width: int, height: int) -> torch.Tensor:
+        """:meth:`render` as an (H, W, 3) uint8 tensor on the field's device."""
         out = torch.empty(height, width, 3, dtype=torch.uint8, device=self.device)
         widest = max(max(shape) for shape in self.architecture.layer_shapes())
         tile = max(1, RENDER_TILE // (widest * width))
@@ -112,4 +116,4 @@ class LatentField:
                 rows = range(first, min(first + tile, height))
                 colours = mlp(self.weights, latent_features(self.grids, width, height, rows))
                 out[rows.start:rows.stop] = to_uint8(colours).reshape(len(rows), width, 3)
-        return out.cpu().numpy()
+        return out

@@ -73,6 +73,10 @@ class NeuralField:
     def render(self, width: int, height: int) -> np.ndarray:
         """The whole frame sampled at ``width`` x ``height`` pixel centres, as an
         (H, W, 3) uint8 RGB array."""
+        return self.render_tensor(width, height).cpu().numpy()
+
+    def render_tensor(self, width: int, height: int) -> torch.Tensor:
+        """:meth:`render` as an (H, W, 3) uint8 tensor on the field's device."""
         pixels = width * height
         cached = pixels <= CACHED_PIXELS
         if cached:
@@ -91,7 +95,7 @@ class NeuralField:
                     tile = frequency_encoding(coords[first - rows.start * width : last - rows.start * width],
                                               self.architecture.frequencies)
                 out[first:last] = to_uint8(mlp(self.weights, tile))
-        return out.reshape(height, width, 3).cpu().numpy()
+        return out.reshape(height, width, 3)
 
 
 def to_uint8(rgb: torch.Tensor) -> torch.Tensor:
