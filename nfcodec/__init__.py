@@ -4,6 +4,11 @@
     >>> with nfcodec.open("clip.nfv") as stream:
     ...     first = stream[0]                      # (H, W, 3) uint8 RGB
     ...     big = stream.frame(0, size=(640, 360))  # any resolution
+
+Adapters speak other tools' APIs: :mod:`nfcodec.torch` (torchcodec's
+``VideoDecoder``), :mod:`nfcodec.cv` (OpenCV's ``VideoCapture``) and
+:mod:`nfcodec.imageio` (an imageio v3 plugin, registered on import when
+imageio is installed).
 """
 
 from .decoder import Stream, open  # noqa: E402,A004
@@ -23,6 +28,19 @@ from .errors import (  # noqa: E402
     UnsupportedVersionError,
 )
 from .version import __version__
+
+
+def _register_imageio_plugin() -> None:
+    """imageio has no entry points: add the .nfv plugin to its tables when it is installed."""
+    from importlib.util import find_spec
+
+    if find_spec("imageio") is not None:
+        from .imageio import register
+
+        register()
+
+
+_register_imageio_plugin()
 
 __all__ = [
     "PRESETS",

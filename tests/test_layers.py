@@ -18,6 +18,9 @@ ALLOWED: dict[str, set[str]] = {
     "decoder": {"field", "format", "media", "errors"},
     "bench": {"encoder", "decoder", "field", "format", "media", "errors"},
     "testing": {"", "format", "errors"},
+    "torch": {"decoder", "errors"},
+    "cv": {"decoder", "errors"},
+    "imageio": {"decoder", "encoder", "format", "errors"},
     "cli": {"bench", "encoder", "decoder", "field", "format", "media", "errors", "version"},
     "__main__": {"cli"},
 }
