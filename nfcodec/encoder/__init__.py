@@ -6,10 +6,12 @@ frame; :mod:`.stream` writes streams (crash-safe, resumable); :mod:`.jobs`
 runs independent groups of pictures in parallel, locally or on Ray.
 """
 
+from .estimate import EncodeEstimate, estimate_encode
 from .fit import (
     PRESETS,
     SCENE_CUT_DB,
     TARGET_MARGIN_DB,
+    FitProgress,
     FrameFitter,
     FrameReport,
     Preset,
@@ -28,14 +30,17 @@ __all__ = [
     "PRESETS",
     "SCENE_CUT_DB",
     "TARGET_MARGIN_DB",
+    "EncodeEstimate",
     "EncodeSettings",
     "EncodeSummary",
     "Encoder",
+    "FitProgress",
     "FrameFitter",
     "FrameReport",
     "Preset",
     "Schedule",
     "encode_file",
+    "estimate_encode",
     "fit_base",
     "fit_full",
     "fit_lora",

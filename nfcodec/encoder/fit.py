@@ -12,6 +12,7 @@ stored records, so encoder and decoder never drift apart.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
@@ -136,6 +137,16 @@ class Preset:
     layer_factor_steps: tuple[int, int] = PFRAME_STEPS
 
 
+#: Past this many pixels the latent field's fits (and the draft preset's) train on random batches
+#: of this size, so a step costs the same at 720p as at 256x256.
+LARGE_BATCH = 1 << 16
+
+
+def _with_large(schedule: Schedule, batch_size: int) -> Schedule:
+    """``schedule``, and the same on random batches of ``batch_size`` for frames of more pixels."""
+    return replace(schedule, large=replace(schedule, batch_size=batch_size))
+
+
 #: The 0.4 default: the frequency-encoded MLP, its P-frames on random half-frame batches.
 MLP_PFRAME = Schedule(lr=1.5e-2, max_steps=140, min_steps=100, tolerance=2e-3, batch_size=4608,
                       large=Schedule(lr=1e-2, max_steps=280, min_steps=25, tolerance=2e-3, batch_size=1 << 14))
@@ -146,10 +157,12 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "default",
             LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2),
-            # Latents start at zero and need a large step size; all steps run, on every pixel:
-            # a step costs about 7 ms at 128x72, and the grids see every pixel anyway.
-            Schedule(lr=3e-2, max_steps=1000, min_steps=1000),
-            Schedule(lr=1e-2, max_steps=150, min_steps=150),
+            # Latents start at zero and need a large step size; all steps run, on every pixel up to
+            # 2^16 (a step costs about 7 ms at 128x72). Past that, on 2^16 pixels of whole rows: at
+            # 640x360 that reached 33.20 dB and 109 kB in 35 s where full steps reached 33.26 dB and
+            # 123 kB in 122 s (README, "Large frames").
+            _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000), LARGE_BATCH),
+            _with_large(Schedule(lr=1e-2, max_steps=150, min_steps=150), LARGE_BATCH),
             "latent grids (7 levels) and a 2 x 16 MLP, rank 1 updates: the codec's field",
             # On 20 frames of the calm sample rank 1 gave 0.6 dB more than rank 2 at equal bytes, and
             # these factor steps 0.5 dB more at 2 % fewer bytes than 2^-5 and 2^-4 (README, "Latent").
@@ -162,8 +175,8 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "draft",
             Architecture(frequencies=8, hidden_width=32, hidden_layers=2),
-            Schedule(lr=5e-3, max_steps=300, min_steps=50),
-            Schedule(lr=1e-2, max_steps=40, min_steps=10),
+            _with_large(Schedule(lr=5e-3, max_steps=300, min_steps=50), LARGE_BATCH),
+            _with_large(Schedule(lr=1e-2, max_steps=40, min_steps=10), LARGE_BATCH),
             "tiny frequency MLP, few steps, for previews and tests",
         ),
         Preset(
@@ -174,7 +187,7 @@ PRESETS: dict[str, Preset] = {
             # about what 70 full ones did; under the rate term 140 steps gave 0.1 dB more and a third
             # fewer bytes than 70 on the calm sample. Past 2^14 pixels, batches of 2^14: at 512x512 that
             # reached 24.5 dB in 13 s where 70 full-batch steps reached 22.5 dB in 110 s (README, "Speed").
-            Schedule(lr=2e-3, max_steps=1000, min_steps=1000),
+            _with_large(Schedule(lr=2e-3, max_steps=1000, min_steps=1000), 1 << 14),
             MLP_PFRAME,
             "nfcodec 0.4's default: frequency MLP of width 128, 4 hidden layers, L = 10",
         ),
@@ -204,6 +217,29 @@ class FrameReport:
     rank: int | None = None  #: a P-frame's rank (0: a repeat of its reference)
 
 
+@dataclass(frozen=True)
+class FitProgress:
+    """Where a frame's fit stands, after each of its steps: step ``step`` of the ``steps``
+    it plans (fewer when it stops early), and ``mse``, the distortion of that step on the
+    pixels it trained on (a random batch past the batch size)."""
+
+    frame: int
+    kind: str
+    step: int
+    steps: int
+    mse: torch.Tensor  #: a 0-d tensor: reading it costs a device sync, so read it only to show it
+
+    @property
+    def psnr(self) -> float:
+        """``mse`` as PSNR in dB (colours in [0, 1])."""
+        mse = float(self.mse)
+        return math.inf if mse <= 0 else -10.0 * math.log10(mse)
+
+
+#: ``on_step(step, steps, mse)``: a fit's report after each step (see :class:`FitProgress`).
+StepCallback = Callable[[int, int, torch.Tensor], None]
+
+
 #: Rate control trains P-frames to this much above the target: headroom that lets the
 #: SVD truncation to a smaller rank, and quantisation, still meet it (1 dB gave the
 #: fewest bytes on the calm sample of 0.3, 1 and 2 dB).
@@ -224,45 +260,59 @@ def frame_generator(seed: int, frame: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + frame)
 
 
+def hard_steps(steps: int) -> int:
+    """How many steps on rounded values follow a fit of ``steps`` (:data:`HARD_PHASE`)."""
+    return max(1, round(steps * HARD_PHASE))
+
+
 def _optimize(
     params: list[torch.Tensor],
     loss_of: Callable[[torch.Tensor | None, bool], tuple[torch.Tensor, torch.Tensor]],
-    pixels: int,
+    pixels: FramePixels,
     schedule: Schedule,
     generator: torch.Generator,
-    device: torch.device,
     target_loss: float | None = None,
     hard_phase: bool = False,
+    on_step: StepCallback | None = None,
 ) -> int:
     """Run Adam on ``params`` per ``schedule``; return the number of steps taken.
 
     ``loss_of(rows, hard)`` gives (loss, distortion) on pixel rows ``rows``
-    (``None``: all pixels), the tensors seen rounded when ``hard``. With
+    (``None``: all pixels; past the batch size, batches that ``pixels`` draws),
+    the tensors seen rounded when ``hard``. With
     ``target_loss`` the fit also stops as soon as a full-batch distortion
     reaches it (on random batches, checked every :data:`TARGET_CHECK_STEPS`).
     With ``hard_phase``, :data:`HARD_PHASE` more steps at the final learning
-    rate follow on hard-rounded tensors.
+    rate follow on hard-rounded tensors. ``on_step`` hears of every step.
     """
     optimizer = torch.optim.Adam(params, lr=schedule.lr)
     floor = schedule.lr * schedule.final_lr
-    batched = schedule.batch_size is not None and schedule.batch_size < pixels
-    window = torch.zeros((), device=device)
+    batched = schedule.batch_size is not None and schedule.batch_size < pixels.width * pixels.height
+    window = torch.zeros((), device=pixels.device)
     previous = math.inf
 
-    def step_once(lr: float, hard: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    def extra_steps(taken: int) -> int:
+        return hard_steps(taken) if hard_phase else 0
+
+    def step_once(lr: float, hard: bool, step: int, planned: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One Adam step; its loss, and its distortion when it saw every pixel."""
         for group in optimizer.param_groups:
             group["lr"] = lr
-        rows = torch.randint(pixels, (schedule.batch_size,), generator=generator).to(device) if batched else None
+        rows = pixels.sample(schedule.batch_size, generator) if batched else None
         loss, distortion = loss_of(rows, hard)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if on_step is not None:
+            on_step(step, planned, distortion.detach())
         return loss.detach(), distortion.detach() if rows is None else None
 
     taken = schedule.max_steps
+    planned = schedule.max_steps + extra_steps(schedule.max_steps)
     for step in range(schedule.max_steps):
         progress = step / max(schedule.max_steps - 1, 1)
-        loss, distortion = step_once(floor + (schedule.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress)), False)
+        loss, distortion = step_once(floor + (schedule.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress)), False,
+                                     step + 1, planned)
         if target_loss is not None and distortion is None and (step + 1) % TARGET_CHECK_STEPS == 0:
             with torch.no_grad():
                 distortion = loss_of(None, False)[1]
@@ -277,11 +327,9 @@ def _optimize(
                 taken = step + 1
                 break
             previous = current
-    if not hard_phase:
-        return taken
-    extra = max(1, round(taken * HARD_PHASE))
-    for _ in range(extra):
-        step_once(floor, True)
+    extra = extra_steps(taken)
+    for step in range(extra):
+        step_once(floor, True, taken + step + 1, taken + extra)
     return taken + extra
 
 
@@ -310,13 +358,14 @@ def fit_base(
     schedule: Schedule,
     generator: torch.Generator,
     rate: Rate | None = None,
+    on_step: StepCallback | None = None,
 ) -> tuple[list[torch.Tensor], int]:
     """Overfit a fresh field to ``target`` (N, 3), the colours of ``pixels``
     (under ``rate``, when given: their bits in the loss, a final phase on rounded values).
 
     Returns the field's matrices and the number of steps taken.
     """
-    return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate)
+    return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate, on_step)
 
 
 def fit_full(
@@ -326,6 +375,7 @@ def fit_full(
     schedule: Schedule,
     generator: torch.Generator,
     rate: Rate | None = None,
+    on_step: StepCallback | None = None,
 ) -> tuple[list[torch.Tensor], int]:
     """Train every matrix, starting from ``weights`` (left untouched), towards ``target``:
     an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base."""
@@ -340,8 +390,8 @@ def fit_full(
             return pixels.colours(views[hard], rows)
 
         loss_of = _loss(forward, target, lambda hard: rate.cost(views[hard]))
-    steps = _optimize(trained, loss_of, len(target), schedule.for_pixels(len(target)), generator, pixels.device,
-                      hard_phase=rate is not None)
+    steps = _optimize(trained, loss_of, pixels, schedule.for_pixels(len(target)), generator,
+                      hard_phase=rate is not None, on_step=on_step)
     return [w.detach() for w in trained], steps
 
 
@@ -355,6 +405,7 @@ def fit_lora(
     target_loss: float | None = None,
     rate: Rate | None = None,
     ranks: list[int] | None = None,
+    on_step: StepCallback | None = None,
 ) -> tuple[LoRA, int]:
     """Train factors on every matrix of the frozen ``weights`` towards ``target``, of rank
     ``rank`` (matrix i of ``ranks[i]``, when given), stopping early once the MSE reaches
@@ -374,9 +425,9 @@ def fit_lora(
         return pixels.adapted(weights, views[hard], rows)
 
     cost = None if rate is None else (lambda hard: rate.cost(views[hard].parameters()))
-    steps = _optimize(lora.parameters(), _loss(forward, target, cost), len(target),
-                      schedule.for_pixels(len(target)), generator, pixels.device, target_loss,
-                      hard_phase=rate is not None)
+    steps = _optimize(lora.parameters(), _loss(forward, target, cost), pixels,
+                      schedule.for_pixels(len(target)), generator, target_loss,
+                      hard_phase=rate is not None, on_step=on_step)
     return LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank), steps
 
 
@@ -421,6 +472,8 @@ class FrameFitter:
         self._layers = len(header.architecture.layer_shapes())
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
+        #: Hears of every step of every fit, to show progress inside a frame.
+        self.on_step: Callable[[FitProgress], None] | None = None
 
     @property
     def key(self) -> tuple[int, list[torch.Tensor]] | None:
@@ -470,11 +523,17 @@ class FrameFitter:
         pixels = self.header.width * self.header.height
         return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels)
 
+    def _iframe_codes(self) -> list[int]:
+        """Step codes of an I-frame's matrices: its grids', then its layers'."""
+        return [self.preset.grid_step] * self._grids + [self.preset.layer_step] * self._layers
+
+    def _iframe_rate(self) -> Rate:
+        return self._rate(self._iframe_codes(), self.preset.iframe_lambda_scale)
+
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
-        codes = [self.preset.grid_step] * self._grids + [self.preset.layer_step] * self._layers
         weights, steps = fit_base(self._pixels, target, self.preset.iframe, frame_generator(self.settings.seed, frame),
-                                  self._rate(codes, self.preset.iframe_lambda_scale))
-        return IFrame(frame, [t.cpu().numpy() for t in weights], codes), steps
+                                  self._iframe_rate(), self._reporter(frame, IFrame.type))
+        return IFrame(frame, [t.cpu().numpy() for t in weights], self._iframe_codes()), steps
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
         """The P-frame of ``frame``, its steps and (under rate control) its PSNR.
@@ -492,14 +551,14 @@ class FrameFitter:
         rate = self._rate(self._pframe_codes(), 1.0)
         if target_psnr is None:
             lora, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
-                                   rate=rate, ranks=self._ranks(self.header.rank))
+                                   rate=rate, ranks=self._ranks(self.header.rank), on_step=self._reporter(frame, PFrame.type))
             return self._pframe(frame, ref, lora), steps, math.nan
         score = self._score(reference, image)
         if score >= target_psnr:
             return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
         lora, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator, goal,
-                               rate, self._ranks(self.header.rank))
+                               rate, self._ranks(self.header.rank), self._reporter(frame, PFrame.type))
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
             cut = truncate(lora, rank, self._ranks(rank)) if rank < lora.rank else lora
             record = self._pframe(frame, ref, cut)
@@ -507,6 +566,52 @@ class FrameFitter:
             if score >= target_psnr:
                 break
         return record, steps, score
+
+    def planned_steps(self) -> tuple[int, int]:
+        """The most steps an I-frame's and a P-frame's fit run at this stream's size,
+        their rounded phase included (the default presets run them all)."""
+        pixels = self.header.width * self.header.height
+        budgets = [schedule.for_pixels(pixels).max_steps for schedule in (self.preset.iframe, self.preset.pframe)]
+        return budgets[0] + hard_steps(budgets[0]), budgets[1] + hard_steps(budgets[1])
+
+    @reproducible_threads()
+    def time_steps(self, steps: int = 3) -> tuple[float, float, float]:
+        """Seconds a step of this stream's I-frame fit and of its P-frame fit take here,
+        and the render that scores a frame, for estimating an encode's duration.
+
+        Timed on throwaway fits of a grey frame under the stream's own rate terms, each
+        after an untimed one; nothing here touches the stream or the random state of
+        its fits.
+        """
+        pixels = self.header.width * self.header.height
+        target = torch.full((pixels, 3), 0.5, device=self.device)
+        generator = torch.Generator().manual_seed(0)
+        iframe_rate, pframe_rate = self._iframe_rate(), self._rate(self._pframe_codes(), 1.0)
+
+        def only(schedule: Schedule, count: int) -> Schedule:
+            return replace(schedule.for_pixels(pixels), max_steps=count, min_steps=count, large=None)
+
+        def iframe(count: int) -> list[torch.Tensor]:
+            return fit_base(self._pixels, target, only(self.preset.iframe, count), generator, iframe_rate)[0]
+
+        weights = iframe(1)
+
+        def pframe(count: int) -> None:
+            fit_lora(self._pixels, target, weights, self.header.rank, only(self.preset.pframe, count), generator,
+                     rate=pframe_rate, ranks=self._ranks(self.header.rank))
+
+        grey = np.full((self.header.height, self.header.width, 3), 128, np.uint8)
+        taken = steps + hard_steps(steps)
+        return (_seconds(lambda: iframe(steps), self.device) / taken,
+                _seconds(lambda: pframe(steps), self.device, warm=lambda: pframe(1)) / taken,
+                _seconds(lambda: self._score(weights, grey), self.device))
+
+    def _reporter(self, frame: int, kind: str) -> StepCallback | None:
+        """The step callback of a fit of ``frame`` as a ``kind`` record, feeding :attr:`on_step`."""
+        on_step = self.on_step
+        if on_step is None:
+            return None
+        return lambda step, steps, mse: on_step(FitProgress(frame, kind, step, steps, mse))
 
     def _ranks(self, rank: int) -> list[int]:
         """The factor rank of every matrix in a P-frame of ``rank`` (``factor_shapes``: A's rows)."""
@@ -534,3 +639,16 @@ class FrameFitter:
         """The network a decoder builds from the stored ``record``."""
         reference = None if isinstance(record, IFrame) else self._reference_weights(record.ref)
         return rebuild(record, reference, self.device, f"frame {record.frame}")
+
+
+def _seconds(work: Callable[[], object], device: torch.device, warm: Callable[[], object] | None = None) -> float:
+    """Wall seconds ``work`` takes on ``device`` (after ``warm``, untimed, when given)."""
+    if warm is not None:
+        warm()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    began = time.perf_counter()
+    work()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - began

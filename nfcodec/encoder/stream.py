@@ -26,7 +26,8 @@ from ..errors import (
 from ..field import keep_freed_memory, resolve_device
 from ..format import DAMAGED, Header, IFrame, PFrame, StreamReader, StreamWriter, hold_writer_lock, partial_path
 from ..media import Clip, fit_size
-from .fit import FrameFitter, FrameRecord, FrameReport
+from .estimate import EncodeEstimate, estimate_encode
+from .fit import FitProgress, FrameFitter, FrameRecord, FrameReport
 from .jobs import check_parallel, encode_parallel
 from .settings import CLIP_KEYS, EncodeSettings
 
@@ -111,6 +112,10 @@ class Encoder:
     def bytes_written(self) -> int:
         """Size of the stream so far, in bytes (whole, once closed)."""
         return self._writer.size
+
+    def estimate(self, frames: int | None) -> EncodeEstimate:
+        """How long encoding the next ``frames`` frames (None: an unknown number) should take here."""
+        return estimate_encode(self.fitter, self.frames, frames)
 
     def encode(self, image: np.ndarray) -> FrameReport:
         """Fit and write the next frame; ``image`` is (H, W, 3) uint8 RGB at the stream size."""
@@ -198,6 +203,8 @@ def encode_file(
     overwrite: bool = False,
     resume: bool = False,
     on_frame: Callable[[FrameReport, int | None], None] | None = None,
+    on_step: Callable[[FitProgress], None] | None = None,
+    on_estimate: Callable[[EncodeEstimate], None] | None = None,
 ) -> EncodeSummary:
     """Encode the video file ``source`` into the stream file ``output`` under ``settings``.
 
@@ -208,7 +215,10 @@ def encode_file(
     ratio). The stream is written to :func:`partial_path`
     with every frame fsynced as it is encoded, then renamed to ``output``;
     ``on_frame(report, total)`` is called after each frame (``total`` may be
-    None when the clip's length is unknown). An existing ``output`` is
+    None when the clip's length is unknown), ``on_step(progress)`` after
+    every step of every fit (not with ``jobs`` > 1: the fits run elsewhere),
+    and ``on_estimate(estimate)`` once before the first frame, with the
+    encode's expected duration from a few timed steps. An existing ``output`` is
     refused unless ``overwrite``. With ``resume`` an existing partial stream
     is continued from its last intact frame (the settings must match); without
     one the encode starts afresh, and a finished ``output`` with the same
@@ -240,7 +250,12 @@ def encode_file(
             encoder = Encoder(file, settings, width=width, height=height, fps=fps, clip=clip, device=device,
                               durable=durable, resume=partial)
             state.append(encoder)
+            encoder.fitter.on_step = on_step
             count = None if frames is None else frames - encoder.frames
+            if on_estimate is not None:
+                left = None if total is None else total - encoder.frames
+                if left is None or left > 0:
+                    on_estimate(encoder.estimate(left))
             reports: list[FrameReport] = []
 
             def done(report: FrameReport) -> None:

@@ -40,6 +40,10 @@ class FrequencyPixels:
         """Random layer weights to start an I-frame's fit from."""
         return init_weights(self.architecture, generator, self.device)
 
+    def sample(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """A random batch of ``batch_size`` pixels (drawn with replacement)."""
+        return torch.randint(self.width * self.height, (batch_size,), generator=generator).to(self.device)
+
     def colours(self, matrices: list[torch.Tensor], rows: torch.Tensor | None = None) -> torch.Tensor:
         """RGB of pixels ``rows`` (all by default) of the field of ``matrices``."""
         return mlp(matrices, self.features if rows is None else self.features[rows])
@@ -51,12 +55,13 @@ class FrequencyPixels:
 
 class LatentPixels:
     """The pixels of a ``width`` x ``height`` frame of the latent-grid field: the grids
-    are read at every pixel centre each time, since the fit trains them."""
+    are read at the pixel centres each step, since the fit trains them."""
 
     def __init__(self, architecture: LatentArchitecture, width: int, height: int, device: torch.device) -> None:
         self.architecture = architecture
         self.width, self.height = width, height
         self.device = device
+        self._columns = torch.arange(width, device=device)
 
     def fresh(self, generator: torch.Generator) -> list[torch.Tensor]:
         """Zero grids and random layer weights (U(±1/√in), as ``nn.Linear`` draws them)."""
@@ -64,11 +69,29 @@ class LatentPixels:
                  for shape in self.architecture.grid_shapes(self.width, self.height)]
         return grids + init_weights(self.architecture, generator, self.device)
 
+    def sample(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """A random batch of about ``batch_size`` pixels: whole image rows, distinct and in
+        order, so that the grids are read along rows as when rendering (a few times faster
+        than reading scattered pixels)."""
+        count = min(self.height, max(1, round(batch_size / self.width)))
+        rows = torch.randperm(self.height, generator=generator)[:count].sort().values
+        return (rows[:, None] * self.width + torch.arange(self.width)).reshape(-1).to(self.device)
+
     def colours(self, matrices: list[torch.Tensor], rows: torch.Tensor | None = None) -> torch.Tensor:
-        """RGB of pixels ``rows`` (all by default) of the field of ``matrices``."""
+        """RGB of pixels ``rows`` (all by default; else whole image rows, as :meth:`sample`
+        draws them) of the field of ``matrices``."""
         levels = self.architecture.levels
-        features = latent_features(matrices[:levels], self.width, self.height)
-        return mlp(matrices[levels:], features if rows is None else features[rows])
+        return mlp(matrices[levels:], latent_features(matrices[:levels], self.width, self.height,
+                                                      None if rows is None else self._image_rows(rows)))
+
+    def _image_rows(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The image rows that ``pixels`` consist of; a :class:`ValueError` unless they are whole rows."""
+        if pixels.numel() % self.width == 0:
+            lines = pixels.view(-1, self.width)
+            starts = lines[:, 0]
+            if bool((starts % self.width == 0).all()) and bool((lines == starts[:, None] + self._columns).all()):
+                return starts // self.width
+        raise ValueError("the latent field trains on whole image rows, as LatentPixels.sample draws them")
 
     def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None) -> torch.Tensor:
         """RGB of pixels ``rows`` with ``lora`` on top of ``matrices`` (merged: every matrix is small)."""

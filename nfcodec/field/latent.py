@@ -59,18 +59,20 @@ def upsample(grid: torch.Tensor, rows: tuple[torch.Tensor, torch.Tensor],
     return (along_y[:, column_index] * column_weights).sum(dim=2)
 
 
-def latent_features(grids: list[torch.Tensor], width: int, height: int, rows: range | None = None) -> torch.Tensor:
-    """Every level's latent at the pixel centres of rows ``rows`` (all by default) of a
-    ``width`` x ``height`` rendering: (pixels, levels), pixels in row-major order."""
-    rows = range(height) if rows is None else rows
+def latent_features(grids: list[torch.Tensor], width: int, height: int,
+                    rows: range | torch.Tensor | None = None) -> torch.Tensor:
+    """Every level's latent at the pixel centres of rows ``rows`` (a range or a tensor of
+    row numbers; all by default) of a ``width`` x ``height`` rendering: (pixels, levels),
+    pixels in row-major order."""
+    pick = slice(0, height) if rows is None else slice(rows.start, rows.stop) if isinstance(rows, range) else rows
     device = grids[0].device
     columns = []
     for grid in grids:
         if grid.shape == (height, width):  # its samples are the pixel centres: the read is exact (k(0) = 1)
-            columns.append(grid[rows.start:rows.stop].reshape(-1))
+            columns.append(grid[pick].reshape(-1))
             continue
         index, weights = render_taps(height, grid.shape[0], device)
-        along = (index[rows.start:rows.stop], weights[rows.start:rows.stop])
+        along = (index[pick], weights[pick])
         columns.append(upsample(grid, along, render_taps(width, grid.shape[1], device)).reshape(-1))
     return torch.stack(columns, dim=1)
 
