@@ -18,7 +18,7 @@ import click
 from .bench.commands import bench
 from .decoder import Stream, count_frames
 from .decoder import open as open_stream
-from .encoder import PRESETS, EncodeSettings, EncodeSummary, FrameReport, encode_file, partial_path
+from .encoder import PRESETS, EncodeEstimate, EncodeSettings, EncodeSummary, FitProgress, FrameReport, encode_file, partial_path
 from .encoder.jobs import BACKENDS
 from .errors import CorruptRecordError, NfcodecError, OutputExistsError, SettingsError, StreamError
 from .field import DEVICES
@@ -76,32 +76,110 @@ def cli() -> None:
 # -- encode -------------------------------------------------------------------
 
 
+#: On a terminal the status line is redrawn at most this often (seconds), inside a fit too.
+REDRAW_S = 0.5
+#: Elsewhere (a pipe, a log file) a fit prints a status line this often, besides one per frame.
+LOG_S = 2.0
+#: An encode expected to take longer than this (seconds) is announced with the ways to shorten it.
+LONG_ENCODE_S = 600.0
+
+
 class _Progress:
-    """One status line on a terminal (redrawn), or a line per frame elsewhere."""
+    """The encode's status: a line per frame, and within each fit its step, PSNR and
+    the time left for the frame and the clip. On a terminal one line is redrawn in
+    place; elsewhere lines are printed (within a fit every :data:`LOG_S`)."""
 
     def __init__(self, quiet: bool) -> None:
         self.quiet = quiet
         self.tty = sys.stderr.isatty()
         self.began = time.perf_counter()
+        self.total: int | None = None
+        self.estimate: EncodeEstimate | None = None
+        self.done = {"iframe": 0, "pframe": 0}
+        self.step_s: dict[str, float] = {}  #: measured seconds a step of each kind of fit takes
+        self.fit: tuple[int, str, float] | None = None  #: the fit under way: frame, kind, when it began
+        self.shown = 0.0
+
+    def started(self, estimate: EncodeEstimate) -> None:
+        """Before the first frame: say how long the encode should take, and how to shorten a long one."""
+        self.estimate = estimate
+        self.total = None if estimate.frames is None else estimate.first + estimate.frames
+        if self.quiet:
+            return
+        each = f"I-frames {_clock(estimate.frame_seconds('iframe'))} each, P-frames {_clock(estimate.frame_seconds('pframe'))}"
+        if estimate.seconds is None:
+            click.echo(f"nfcodec: estimate: {each} each on this machine", err=True)
+            return
+        frames = f"{estimate.frames} frame" + ("s" if estimate.frames != 1 else "")
+        line = f"nfcodec: estimate: about {_clock(estimate.seconds)} for {frames} ({each} each)"
+        if estimate.seconds > LONG_ENCODE_S:
+            line += (f"; that is over {LONG_ENCODE_S / 60:.0f} minutes: --size (e.g. --size 640x), a faster preset "
+                     "(--preset draft) or --device cuda shorten it")
+        click.echo(line, err=True)
+
+    def step(self, progress: FitProgress) -> None:
+        """After a step of a fit: redraw (or print) the status when it is due."""
+        now = time.perf_counter()
+        if self.fit is None or self.fit[:2] != (progress.frame, progress.kind) or progress.step == 1:
+            self.fit = (progress.frame, progress.kind, now - 1e-9)
+        rate = (now - self.fit[2]) / progress.step
+        self.step_s[progress.kind] = rate
+        if self.quiet or now - self.shown < (REDRAW_S if self.tty else LOG_S):
+            return
+        self.shown = now
+        frame_left = (progress.steps - progress.step) * rate
+        left = frame_left + self._after(progress.frame, progress.kind)
+        line = (f"{self._bar(progress.frame)}frame {progress.frame + 1}{self._of()} {progress.kind[0].upper()} "
+                f"step {progress.step}/{progress.steps} fit {progress.psnr:5.2f} dB  frame left {_clock(frame_left)}  "
+                f"elapsed {_clock(now - self.began)}  left {_clock(left) if left is not None else '?'}")
+        self._show(line, final=False)
 
     def __call__(self, report: FrameReport, total: int | None) -> None:
+        """After a frame: its line, with the clip's time left."""
+        self.total = total if total is not None else self.total
+        self.done[report.kind] = self.done.get(report.kind, 0) + 1
+        self.fit = None
         if self.quiet:
             return
         done = report.frame + 1
         elapsed = time.perf_counter() - self.began
-        of = f"/{total}" if total else ""
-        eta = _clock(elapsed / done * (total - done)) if total else "?"
-        bar = ""
-        if total:
-            filled = round(24 * done / total)
-            bar = "[" + "#" * filled + "-" * (24 - filled) + "] "
+        left = self._after(report.frame, None)
         rank = f" r{report.rank:<3}" if report.rank is not None else "     "
         line = (
-            f"{bar}frame {done}{of} {report.kind[0].upper()}{rank} {report.psnr:5.2f} dB "
-            f"{report.bytes:>7} B {report.steps:>5} steps  elapsed {_clock(elapsed)}  left {eta}"
+            f"{self._bar(report.frame + 1)}frame {done}{self._of()} {report.kind[0].upper()}{rank} {report.psnr:5.2f} dB "
+            f"{report.bytes:>7} B {report.steps:>5} steps  elapsed {_clock(elapsed)}  "
+            f"left {_clock(left) if left is not None else '?'}"
         )
+        self.shown = time.perf_counter()
+        self._show(line, final=total is not None and done >= total)
+
+    def _after(self, frame: int, kind: str | None) -> float | None:
+        """Seconds the frames after ``frame`` should take (None when their count is unknown):
+        the estimate's, with each kind's steps at the pace measured so far."""
+        estimate, total = self.estimate, self.total
+        if estimate is None or total is None:
+            return None
+        later = max(total - frame - 1, 0)
+        iframes = max(estimate.iframes - self.done["iframe"] - (kind == "iframe"), 0)
+        iframes = min(iframes, later)
+        seconds = 0.0
+        for count, name, steps, step_s in ((iframes, "iframe", estimate.iframe_steps, estimate.iframe_step_s),
+                                           (later - iframes, "pframe", estimate.pframe_steps, estimate.pframe_step_s)):
+            seconds += count * (steps * self.step_s.get(name, step_s) + estimate.render_s)
+        return seconds
+
+    def _of(self) -> str:
+        return f"/{self.total}" if self.total else ""
+
+    def _bar(self, done: int) -> str:
+        if not self.total:
+            return ""
+        filled = round(24 * done / self.total)
+        return "[" + "#" * filled + "-" * (24 - filled) + "] "
+
+    def _show(self, line: str, final: bool) -> None:
         if self.tty:
-            click.echo("\r\x1b[2K" + line, err=True, nl=total is not None and done >= total)
+            click.echo("\r\x1b[2K" + line, err=True, nl=final)
         else:
             click.echo(line, err=True)
 
@@ -218,6 +296,8 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
                 overwrite=force,
                 resume=resume,
                 on_frame=progress,
+                on_step=progress.step,
+                on_estimate=progress.started,
             )
         finally:
             progress.finish()

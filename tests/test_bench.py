@@ -82,7 +82,8 @@ def test_bench_paper_runs_its_tables(tmp_path):
 
 def test_bench_speed_reports_against_the_ceiling(tmp_path):
     args = ["bench", "speed", "--clip", str(SYNTHETIC), "--long-clip", str(SYNTHETIC), "--presets", "draft",
-            "--frames", "2", "--skip-race", "--device", "cpu", "--json", str(tmp_path / "speed.json")]
+            "--frames", "2", "--skip-race", "--device", "cpu", "--native", str(SYNTHETIC), "--native-frames", "2",
+            "--json", str(tmp_path / "speed.json")]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
     figures = json.load(open(tmp_path / "speed.json"))
@@ -91,6 +92,9 @@ def test_bench_speed_reports_against_the_ceiling(tmp_path):
     assert draft["decode"]["frames"] == 24 and draft["decode"]["fps"] > 0
     assert 0 < draft["encode"]["pframe_gflops"] < 2 * figures["ceiling_gflops"]
     assert figures["seek"]["frames"] == 24 and figures["seek"]["seek_last_s"] > 0
+    (native,) = figures["native"]
+    assert (native["width"], native["height"], native["frames"]) == (64, 48, 2)
+    assert native["estimate_s"] > 0 and native["iframe_s"] > 0 and native["psnr"] > 20
 
 
 def test_training_race_states_a_psnr_both_loops_are_timed_to():

@@ -155,9 +155,15 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
               help="Step cap for the paper preset's fits (its 30 000-step budget is for a GPU).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--skip-race", is_flag=True, help="Leave out the 512x512 training race (minutes on a CPU).")
+@click.option("--native", "native_clips", multiple=True,
+              default=("samples/bbb_calm_640x360.mp4", "samples/bbb_calm_1280x720.mp4"), show_default=True,
+              help="Clips encoded at their own size with the default preset, as 'nfcodec encode' does (repeatable).")
+@click.option("--native-frames", type=int, default=3, show_default=True, help="Frames of each --native clip.")
+@click.option("--skip-native", is_flag=True, help="Leave out the native-size encodes (minutes on a CPU).")
 @click.option("--json", "json_path", help="Write every figure as JSON here.")
 def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, large_size: str, capped_steps: int,
-          device: str, skip_race: bool, json_path: str | None) -> None:
+          device: str, skip_race: bool, native_clips: tuple[str, ...], native_frames: int, skip_native: bool,
+          json_path: str | None) -> None:
     """Decode and encode speed as fractions of this machine's matmul ceiling, seeking, and the training race."""
     import platform
 
@@ -205,6 +211,17 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     click.echo(f"seek to frame {seek['frames'] - 1} of a {seek['frames']}-frame sequential stream (default preset), "
                f"fresh open: {seek['seek_last_s'] * 1000:.1f} ms; rendering one frame: {seek['render_one_s'] * 1000:.1f} ms "
                f"({seek['seek_last_s'] / seek['render_one_s']:.1f}x)")
+    if not skip_native:
+        figures["native"] = []
+        click.echo(f"native size, default preset, {native_frames} frames each, as 'nfcodec encode' runs them:")
+        click.echo(f"{'clip':<24} {'size':>9} {'estimate s':>10} {'encode s':>8} {'of estimate':>11} "
+                   f"{'I-frame s':>9} {'P-frame s':>9} {'PSNR':>6} {'bytes':>8}")
+        for native_clip in native_clips:
+            run = speed_bench.native(EncodeSettings(), native_clip, native_frames, device)
+            figures["native"].append(run)
+            click.echo(f"{run['clip']:<24} {run['width']:>4}x{run['height']:<4} {run['estimate_s']:>10.1f} "
+                       f"{run['seconds']:>8.1f} {run['seconds'] / run['estimate_s']:>10.2f}x {run['iframe_s']:>9.1f} "
+                       f"{run['pframe_s']:>9.1f} {run['psnr']:>6.2f} {run['bytes']:>8}")
     if not skip_race:
         race = speed_bench.training_race(race_clip, PRESETS["mlp"], 16, device)
         figures["race"] = race

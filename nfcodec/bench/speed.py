@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -37,7 +38,7 @@ import torch
 from ..decoder import open as open_stream
 from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, fit_base, fit_lora, frame_generator, psnr
 from ..field import FramePixels, LoRA, field_of, frame_extent, frame_pixels, init_lora, resolve_device
-from ..format import Architecture, FieldArchitecture, LatentArchitecture
+from ..format import Architecture, FieldArchitecture, LatentArchitecture, PFrame
 from ..media import read_frames
 
 
@@ -148,6 +149,24 @@ def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str) ->
         "pframe_psnr": float(np.mean([r.psnr for r in pframes])),
         "pframe_gflops": p_steps * pixels * pframe_step_flops(arch, rank) / p_seconds / 1e9,
     }
+
+
+def native(settings: EncodeSettings, clip: str, frames: int, device: str) -> dict:
+    """Encode ``frames`` frames of ``clip`` at its own size as ``nfcodec encode`` does: the
+    duration estimated first, then the seconds of each kind of frame and the PSNR."""
+    images = list(read_frames(clip, None, 0, frames))
+    height, width = images[0].shape[:2]
+    began = time.perf_counter()
+    encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device=device)
+    estimate = encoder.estimate(len(images))
+    reports = [encoder.encode(image) for image in images]
+    encoder.close()
+    seconds = time.perf_counter() - began
+    pframes = [r.seconds for r in reports if r.kind == PFrame.type]
+    return {"clip": os.path.basename(clip), "width": width, "height": height, "frames": len(images),
+            "seconds": seconds, "estimate_s": estimate.seconds, "iframe_s": reports[0].seconds,
+            "pframe_s": float(np.mean(pframes)) if pframes else math.nan,
+            "psnr": float(np.mean([r.psnr for r in reports])), "bytes": encoder.bytes_written}
 
 
 def seeking(preset: str, images: list[np.ndarray], device: str, repeats: int = 5) -> dict:
