@@ -127,24 +127,26 @@ def test_a_batched_latent_fit_learns():
 
 
 def test_a_frame_past_large_batch_encodes_to_the_same_bytes_at_any_thread_count(tmp_path):
-    """320x240 is past LARGE_BATCH: its fits draw row batches of 2^16 pixels, products large
-    enough for the kernels to split work between threads."""
+    """320x240 is past LARGE_BATCH: its fits draw row batches of 2^16 pixels, products and
+    gathers large enough for the kernels to split work between threads (indexing's gradient
+    once added with atomics from several threads, in a different order each run)."""
     image = next(read_frames(str(BBB_CALM), (320, 240), 0, 1))
-    settings = EncodeSettings(iframe_steps=20, pframe_steps=3)
+    settings = EncodeSettings(iframe_steps=40, pframe_steps=3)
     streams = []
     threads = torch.get_num_threads()
     try:
-        for count in (1, max(2, threads)):
+        for count in (max(2, threads), 1, max(2, threads)):
             torch.set_num_threads(count)
-            with open(tmp_path / f"t{count}.nfv", "wb") as file:
+            out = tmp_path / f"t{len(streams)}.nfv"
+            with open(out, "wb") as file:
                 encoder = Encoder(file, settings, width=320, height=240, fps=(25, 1), device="cpu")
                 encoder.encode(image)
                 encoder.encode(image)
                 encoder.close()
-            streams.append((tmp_path / f"t{count}.nfv").read_bytes())
+            streams.append(out.read_bytes())
     finally:
         torch.set_num_threads(threads)
-    assert streams[0] == streams[1]
+    assert streams[0] == streams[1] == streams[2]
 
 
 def test_the_presets_bound_every_fit_past_large_batch():

@@ -53,10 +53,22 @@ def render_taps(length: int, size: int, device: torch.device) -> tuple[torch.Ten
 
 def upsample(grid: torch.Tensor, rows: tuple[torch.Tensor, torch.Tensor],
              columns: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-    """``grid`` resampled at the rows and columns of the taps given: first along y, then along x."""
+    """``grid`` resampled at the rows and columns of the taps given: first along y, then along x.
+
+    The samples are gathered with ``index_select``, whose gradient (``index_add_``) adds
+    in index order, so a fit's gradients are the same in every run; on the CPU the
+    gradient of indexing by a tensor adds with atomics from several threads once it
+    has 2^15 terms, in an order that changes from run to run. It is also about 20x faster.
+    """
     (row_index, row_weights), (column_index, column_weights) = rows, columns
-    along_y = (grid[row_index] * row_weights[:, :, None]).sum(dim=1)
-    return (along_y[:, column_index] * column_weights).sum(dim=2)
+    along_y = (_gather(grid, 0, row_index) * row_weights[:, :, None]).sum(dim=1)
+    return (_gather(along_y, 1, column_index) * column_weights).sum(dim=2)
+
+
+def _gather(values: torch.Tensor, dim: int, index: torch.Tensor) -> torch.Tensor:
+    """``values`` indexed along ``dim`` by the tensor ``index``: the index's shape in place of that dim."""
+    picked = torch.index_select(values, dim, index.reshape(-1))
+    return picked.view(*values.shape[:dim], *index.shape, *values.shape[dim + 1:])
 
 
 def latent_features(grids: list[torch.Tensor], width: int, height: int,
@@ -69,7 +81,7 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
     columns = []
     for grid in grids:
         if grid.shape == (height, width):  # its samples are the pixel centres: the read is exact (k(0) = 1)
-            columns.append(grid[pick].reshape(-1))
+            columns.append((grid[pick] if isinstance(pick, slice) else _gather(grid, 0, pick)).reshape(-1))
             continue
         index, weights = render_taps(height, grid.shape[0], device)
         along = (index[pick], weights[pick])
