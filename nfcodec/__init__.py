@@ -34,10 +34,13 @@ def _register_imageio_plugin() -> None:
     """imageio has no entry points: add the .nfv plugin to its tables when it is installed."""
     from importlib.util import find_spec
 
-    if find_spec("imageio") is not None:
+    if find_spec("imageio") is None:
+        return
+    try:
         from .imageio import register
-
-        register()
+    except ImportError:  # an imageio without the v3 plugin API (before 2.16): no plugin, nfcodec still works
+        return
+    register()
 
 
 _register_imageio_plugin()

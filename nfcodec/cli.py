@@ -97,7 +97,8 @@ class _Progress:
         self.estimate: EncodeEstimate | None = None
         self.done = {"iframe": 0, "pframe": 0}
         self.step_s: dict[str, float] = {}  #: measured seconds a step of each kind of fit takes
-        self.fit: tuple[int, str, float] | None = None  #: the fit under way: frame, kind, when it began
+        #: The fit under way: its frame, kind, and when it reported which step first.
+        self.fit: tuple[int, str, float, int] | None = None
         self.shown = 0.0
 
     def started(self, estimate: EncodeEstimate) -> None:
@@ -121,17 +122,22 @@ class _Progress:
         """After a step of a fit: redraw (or print) the status when it is due."""
         now = time.perf_counter()
         if self.fit is None or self.fit[:2] != (progress.frame, progress.kind) or progress.step == 1:
-            self.fit = (progress.frame, progress.kind, now - 1e-9)
-        rate = (now - self.fit[2]) / progress.step
-        self.step_s[progress.kind] = rate
-        if self.quiet or now - self.shown < (REDRAW_S if self.tty else LOG_S):
+            self.fit = (progress.frame, progress.kind, now, progress.step)
+        frame, kind, first_at, first_step = self.fit
+        if progress.step > first_step:  # the pace of the steps since the fit's first report
+            self.step_s[kind] = (now - first_at) / (progress.step - first_step)
+        if now - self.shown < (REDRAW_S if self.tty else LOG_S):
             return
         self.shown = now
-        frame_left = (progress.steps - progress.step) * rate
-        left = frame_left + self._after(progress.frame, progress.kind)
-        line = (f"{self._bar(progress.frame)}frame {progress.frame + 1}{self._of()} {progress.kind[0].upper()} "
+        pace = self.step_s.get(kind)
+        if pace is None and self.estimate is not None:
+            pace = self.estimate.iframe_step_s if kind == "iframe" else self.estimate.pframe_step_s
+        frame_left = None if pace is None else (progress.steps - progress.step) * pace
+        after = self._after(frame, kind)
+        left = None if frame_left is None or after is None else frame_left + after
+        line = (f"{self._bar(frame)}frame {frame + 1}{self._of()} {kind[0].upper()} "
                 f"step {progress.step}/{progress.steps} fit {progress.psnr:5.2f} dB  frame left {_clock(frame_left)}  "
-                f"elapsed {_clock(now - self.began)}  left {_clock(left) if left is not None else '?'}")
+                f"elapsed {_clock(now - self.began)}  left {_clock(left)}")
         self._show(line, final=False)
 
     def __call__(self, report: FrameReport, total: int | None) -> None:
@@ -147,8 +153,7 @@ class _Progress:
         rank = f" r{report.rank:<3}" if report.rank is not None else "     "
         line = (
             f"{self._bar(report.frame + 1)}frame {done}{self._of()} {report.kind[0].upper()}{rank} {report.psnr:5.2f} dB "
-            f"{report.bytes:>7} B {report.steps:>5} steps  elapsed {_clock(elapsed)}  "
-            f"left {_clock(left) if left is not None else '?'}"
+            f"{report.bytes:>7} B {report.steps:>5} steps  elapsed {_clock(elapsed)}  left {_clock(left)}"
         )
         self.shown = time.perf_counter()
         self._show(line, final=total is not None and done >= total)
@@ -188,7 +193,10 @@ class _Progress:
             click.echo("", err=True)
 
 
-def _clock(seconds: float) -> str:
+def _clock(seconds: float | None) -> str:
+    """``seconds`` as m:ss; ``?`` when unknown."""
+    if seconds is None:
+        return "?"
     seconds = int(round(seconds))
     return f"{seconds // 60}:{seconds % 60:02d}"
 
@@ -296,8 +304,8 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
                 overwrite=force,
                 resume=resume,
                 on_frame=progress,
-                on_step=progress.step,
-                on_estimate=progress.started,
+                on_step=None if quiet else progress.step,
+                on_estimate=None if quiet else progress.started,
             )
         finally:
             progress.finish()

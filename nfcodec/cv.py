@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from .decoder import Stream
-from .errors import CorruptRecordError, NfcodecError
+from .errors import CorruptRecordError, MediaError, NfcodecError
 
 __all__ = ["FOURCC", "VideoCapture"]
 
@@ -52,8 +52,11 @@ class VideoCapture:
         return self._open(filename, stacklevel=3)
 
     def _open(self, filename: str | os.PathLike, stacklevel: int) -> bool:
+        """Open ``filename``; on failure keep the reason in :attr:`error` and warn."""
         self.release()
         try:
+            if not isinstance(filename, (str, os.PathLike)):
+                raise MediaError(f"{filename!r}: nfcodec.cv reads .nfv files by name; cameras are OpenCV's")
             self._stream = Stream(filename, device="auto")
         except NfcodecError as exc:
             self.error = str(exc)
@@ -68,6 +71,7 @@ class VideoCapture:
         return True
 
     def isOpened(self) -> bool:  # noqa: N802
+        """Whether a stream is open."""
         return self._stream is not None
 
     def release(self) -> None:
@@ -77,6 +81,7 @@ class VideoCapture:
             self._stream = None
 
     def getBackendName(self) -> str:  # noqa: N802
+        """What OpenCV calls the backend: here, nfcodec."""
         return "NFCODEC"
 
     # -- frames ------------------------------------------------------------
@@ -160,6 +165,7 @@ class VideoCapture:
         return True
 
     def _resize(self, prop_id: int, pixels: int) -> bool:
+        """Render at ``pixels`` wide or high (by ``prop_id``) from now on."""
         width, height = self._size
         size = (pixels, height) if prop_id == cv2.CAP_PROP_FRAME_WIDTH else (width, pixels)
         if not 0 < pixels <= 1 << 15:

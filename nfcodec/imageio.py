@@ -19,6 +19,7 @@ so imageio tries its other plugins. Writing encodes the frames with
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from fractions import Fraction
 from typing import Any
@@ -47,6 +48,7 @@ class NfvPlugin(PluginV3):
         super().__init__(request)
         self._stream: Stream | None = None
         self._encoder: Encoder | None = None
+        self._finished = False
         if request.mode.io_mode == IOMode.read:
             if not request.firstbytes.startswith(MAGIC):
                 raise InitializationError(f"{request.raw_uri if isinstance(request.raw_uri, str) else '<bytes>'}: "
@@ -93,6 +95,7 @@ class NfvPlugin(PluginV3):
         return facts
 
     def _reading(self) -> Stream:
+        """The stream being read; a :class:`SettingsError` on a resource opened for writing."""
         if self._stream is None:
             raise SettingsError("this imageio resource was opened for writing, not reading")
         return self._stream
@@ -109,22 +112,26 @@ class NfvPlugin(PluginV3):
         ``rd_lambda``, ``keyint``, ...), taken at the first write. Writing to
         ``"<bytes>"`` returns the finished stream's bytes.
         """
+        if self._finished:
+            raise SettingsError("this .nfv stream was written whole to bytes already; write all its frames in one call")
         frames = [np.asarray(ndimage)] if not is_batch and not isinstance(ndimage, list) else list(ndimage)
         for image in frames:
             if self._encoder is None:
                 self._encoder = self._start(image, fps, device, settings)
             self._encoder.encode(np.asarray(image))
-        if self.request._uri_type == URI_BYTES:
+        if self.request._uri_type == URI_BYTES:  # imageio's own plugins read it too: it has no public name
             self._finish()
+            self._finished = True
             return self.request.get_file().getvalue()
         return None
 
     def _start(self, image: np.ndarray, fps: float, device: str, settings: dict[str, Any]) -> Encoder:
+        """The encoder of a stream of frames like ``image`` at ``fps``, under ``settings``."""
         if getattr(image, "ndim", 0) != 3 or image.shape[2] != 3:
             raise SettingsError(f"frames must be (H, W, 3) RGB images, got shape {getattr(image, 'shape', None)}")
+        if not (isinstance(fps, (int, float, Fraction)) and math.isfinite(fps) and fps > 0):
+            raise SettingsError(f"fps must be a positive number, got {fps!r}")
         rate = Fraction(fps).limit_denominator(1001)
-        if rate <= 0:
-            raise SettingsError(f"fps must be positive, got {fps!r}")
         try:
             chosen = EncodeSettings(**settings)
         except TypeError as exc:
@@ -133,6 +140,7 @@ class NfvPlugin(PluginV3):
                        height=image.shape[0], fps=(rate.numerator, rate.denominator), device=device)
 
     def _finish(self) -> None:
+        """Write the index and footer of the stream being written."""
         if self._encoder is not None:
             self._encoder.close()
             self._encoder = None

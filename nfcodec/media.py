@@ -4,6 +4,7 @@ and an OpenCV window. Frames are (H, W, 3) uint8 RGB numpy arrays throughout.
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import time
@@ -189,25 +190,39 @@ def write_video(
         raise MediaError(f"{name}: cannot write a video here ({exc})") from None
     raw = container.format.name == "nut"
     count = 0
-    with container:
-        stream = None
-        try:
-            for image in frames:
-                if stream is None:
-                    stream = _video_stream(container, image, fps, raw)
-                if not raw:
-                    image = np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)), mode="edge")
-                frame = to_video_frame(image, count, fps)
-                if count in keyframes:
-                    frame.pict_type = PictureType.I
-                for packet in stream.encode(frame):
-                    container.mux(packet)
-                count += 1
-        finally:  # also when the frames stop on an error: keep what was written playable
-            if stream is not None:
-                for packet in stream.encode():
-                    container.mux(packet)
+    try:
+        with container:
+            stream = None
+            try:
+                for image in frames:
+                    if stream is None:
+                        stream = _video_stream(container, image, fps, raw)
+                    if not raw:
+                        image = np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)), mode="edge")
+                    frame = to_video_frame(image, count, fps)
+                    if count in keyframes:
+                        frame.pict_type = PictureType.I
+                    for packet in stream.encode(frame):
+                        container.mux(packet)
+                    count += 1
+            finally:  # also when the frames stop on an error: keep what was written playable
+                if stream is not None:
+                    for packet in stream.encode():
+                        container.mux(packet)
+    except av.FFmpegError as exc:
+        if _broken_pipe(exc):
+            raise BrokenPipeError(errno.EPIPE, f"{name}: the reader closed the pipe") from None
+        raise MediaError(f"{name}: writing the video failed after {count} frames ({exc})") from None
     return count
+
+
+def _broken_pipe(exc: BaseException) -> bool:
+    """Whether ``exc`` (PyAV wraps errors of the Python file it writes to) comes from a closed pipe."""
+    while exc is not None:
+        if isinstance(exc, BrokenPipeError) or getattr(exc, "errno", None) == errno.EPIPE:
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _video_stream(container: av.container.OutputContainer, image: np.ndarray, fps: Fraction,

@@ -29,7 +29,7 @@ from typing import Any, BinaryIO
 import torch
 
 from .decoder import Stream
-from .errors import SettingsError
+from .errors import FrameNotFoundError, SettingsError
 
 __all__ = ["DIMENSION_ORDERS", "Frame", "FrameBatch", "VideoDecoder", "VideoStreamMetadata"]
 
@@ -180,7 +180,7 @@ class VideoDecoder:
     def get_frames_in_range(self, start: int, stop: int, step: int = 1) -> FrameBatch:
         """Frames ``start`` to ``stop`` (excluded) every ``step``, with slice semantics."""
         if step <= 0:
-            raise ValueError(f"Invalid step: {step}. It must be strictly positive.")
+            raise SettingsError(f"Invalid step: {step}. It must be strictly positive.")
         return self._batch(list(range(*slice(start, stop, step).indices(self._num_frames))))
 
     # -- by time ---------------------------------------------------------------
@@ -199,13 +199,17 @@ class VideoDecoder:
         frames on screen at that rate's ticks from ``start_seconds`` instead."""
         end = self.metadata.end_stream_seconds
         if not start_seconds <= stop_seconds:
-            raise ValueError(f"Invalid start seconds: {start_seconds}. It must be less than or equal to stop seconds "
-                             f"({stop_seconds}).")
+            raise SettingsError(f"Invalid start seconds: {start_seconds}. It must be less than or equal to stop seconds "
+                                f"({stop_seconds}).")
+        if start_seconds == stop_seconds == end:  # an empty range at the end, as of an empty stream
+            return self._batch([])
         if not 0 <= start_seconds < end:
-            raise ValueError(f"Invalid start seconds: {start_seconds}. It must be greater than or equal to 0.0 "
-                             f"and less than {end}.")
+            raise SettingsError(f"Invalid start seconds: {start_seconds}. It must be greater than or equal to 0.0 "
+                                f"and less than {end}.")
         if not stop_seconds <= end:
-            raise ValueError(f"Invalid stop seconds: {stop_seconds}. It must be less than or equal to {end}.")
+            raise SettingsError(f"Invalid stop seconds: {stop_seconds}. It must be less than or equal to {end}.")
+        if fps is not None and not (math.isfinite(fps) and fps > 0):
+            raise SettingsError(f"Invalid fps: {fps}. It must be a positive number.")
         if fps is not None:
             ticks = math.ceil((stop_seconds - start_seconds) * fps - 1e-9)
             return self._batch([self._played_at(start_seconds + i / fps) for i in range(ticks)])
@@ -220,17 +224,15 @@ class VideoDecoder:
     # -- rendering -------------------------------------------------------------
 
     def _index(self, k: Any) -> int:
-        if not isinstance(k, numbers.Integral) or isinstance(k, bool):
-            raise TypeError(f"frame indices are integers, got {type(k).__name__}")
-        if not -self._num_frames <= k < self._num_frames:
-            raise IndexError(f"Invalid frame index={k} for a stream of {self._num_frames} frames")
-        return int(k) % self._num_frames
+        """Frame ``k`` as a number from 0: a :class:`FrameNotFoundError` (an ``IndexError``) outside."""
+        return self._stream.frame_number(k)
 
     def _played_at(self, seconds: float) -> int:
+        """The number of the frame on screen at ``seconds``."""
         end = self.metadata.end_stream_seconds
         if not 0 <= seconds < end:
-            raise IndexError(f"Invalid pts in seconds: {seconds}. It must be greater than or equal to 0.0 "
-                             f"and less than {end}.")
+            raise FrameNotFoundError(f"Invalid pts in seconds: {seconds}. It must be greater than or equal to 0.0 "
+                                     f"and less than {end}.")
         return min(_frame_at(seconds, self.metadata.average_fps), self._num_frames - 1)
 
     def _render(self, indices: list[int]) -> torch.Tensor:
@@ -242,9 +244,20 @@ class VideoDecoder:
         return data.permute(0, 3, 1, 2) if self._channels_first else data
 
     def _batch(self, indices: list[int]) -> FrameBatch:
+        """A :class:`FrameBatch` of frames ``indices``, with their times."""
         period = 1 / float(self._fps)
         pts = torch.tensor([k / float(self._fps) for k in indices], dtype=torch.float64)
         return FrameBatch(self._render(indices), pts, torch.full((len(indices),), period, dtype=torch.float64))
+
+    def close(self) -> None:
+        """Close the stream file (if this decoder opened it)."""
+        self._stream.close()
+
+    def __enter__(self) -> VideoDecoder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def __repr__(self) -> str:
         m = self.metadata
@@ -268,4 +281,5 @@ def _frame_at(seconds: float, fps: float) -> int:
 
 
 def _as_list(values: Sequence[Any] | torch.Tensor) -> list[Any]:
+    """Indices or times given as a list, a tuple or a tensor, as a list."""
     return values.tolist() if isinstance(values, torch.Tensor) else list(values)

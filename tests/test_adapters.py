@@ -122,6 +122,8 @@ def test_torch_decoder_by_time(stream):
         decoder.get_frame_at(7)
     with pytest.raises(ValueError):
         decoder.get_frames_played_in_range(0.1, 0.05)
+    with pytest.raises(nfcodec.SettingsError):
+        decoder.get_frames_played_in_range(0.0, 0.1, fps=0)
     with pytest.raises(TypeError):
         decoder["1"]
 
@@ -259,6 +261,8 @@ def test_video_capture_of_a_bad_file_is_not_opened(tmp_path, stream):
     with pytest.warns(RuntimeWarning, match="no such file"):
         cap = VideoCapture(tmp_path / "missing.nfv")
     assert not cap.isOpened() and cap.read() == (False, None) and "no such file" in cap.error
+    with pytest.warns(RuntimeWarning, match="cameras are OpenCV's"):
+        assert not VideoCapture(0).isOpened()
     damaged = tmp_path / "damaged.nfv"
     data = bytearray(stream.read_bytes())
     offset, size = records(bytes(data))[2]  # frame 1's record
@@ -285,6 +289,14 @@ def test_play_marks_iframes_as_key_frames_and_y_overwrites(tmp_path, stream):
     with av.open(str(out)) as video:
         keys = [frame.key_frame for frame in video.decode(video=0)]
     assert [k for k, key in enumerate(keys) if key][:3] == [0, 3, 6]
+
+
+def test_a_reader_that_quits_ends_playback_quietly(stream):
+    """PyAV reports the closed pipe of a NUT muxer as its own error: still the end of playback."""
+    command = f'set -o pipefail; "{sys.executable}" -m nfcodec play "{stream}" --format nut | head -c 10 >/dev/null'
+    result = subprocess.run(["bash", "-c", command], capture_output=True, timeout=120,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert result.returncode == 0 and b"Traceback" not in result.stderr, result.stderr
 
 
 def test_encode_from_stdin_needs_an_output_and_a_clip(tmp_path):
@@ -338,6 +350,7 @@ def test_readme_pipe_examples_run(readme_dir):
     (script,) = readme_examples("sh")
     result = subprocess.run(["bash", "-euo", "pipefail", "-c", script], capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr and "frame 3 P" in result.stderr  # progress of a clip of unknown length
     with nfcodec.open(readme_dir / "piped.nfv") as piped:
         assert (len(piped), piped.width, piped.height, piped.fps) == (3, 128, 72, 25)
         expected = np.stack(list(piped))

@@ -8,7 +8,6 @@ import re
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from nfcodec import Encoder, EncodeSettings
+from nfcodec import Encoder, EncodeSettings, SettingsError
 from nfcodec.cli import LONG_ENCODE_S, _Progress, cli
 from nfcodec.encoder import PRESETS, EncodeEstimate, FitProgress, Schedule, fit_base, psnr
 from nfcodec.encoder.fit import LARGE_BATCH
@@ -110,7 +109,7 @@ def test_latent_batches_are_whole_rows_and_read_as_rendering_does():
     assert (lines[:, 1:] - lines[:, :-1] == 1).all() and (lines[:, 0] % 40 == 0).all()
     assert len(set((lines[:, 0] // 40).tolist())) == 5
     torch.testing.assert_close(pixels.colours(matrices, rows), pixels.colours(matrices)[rows])
-    with pytest.raises(ValueError, match="whole image rows"):
+    with pytest.raises(SettingsError, match="whole image rows"):
         pixels.colours(matrices, torch.tensor([0, 5, 7]))
 
 
@@ -126,10 +125,11 @@ def test_a_batched_latent_fit_learns():
     assert psnr(decoded, image) > 25.0
 
 
-def test_a_frame_past_large_batch_encodes_to_the_same_bytes_at_any_thread_count(tmp_path):
+def test_a_frame_past_large_batch_encodes_to_the_same_bytes_every_run(tmp_path):
     """320x240 is past LARGE_BATCH: its fits draw row batches of 2^16 pixels, products and
     gathers large enough for the kernels to split work between threads (indexing's gradient
-    once added with atomics from several threads, in a different order each run)."""
+    once added with atomics from several threads, in a different order each run). The fits
+    run on fit_threads() whatever the caller sets, so the caller's count must not matter."""
     image = next(read_frames(str(BBB_CALM), (320, 240), 0, 1))
     settings = EncodeSettings(iframe_steps=40, pframe_steps=3)
     streams = []
@@ -155,4 +155,4 @@ def test_the_presets_bound_every_fit_past_large_batch():
         for schedule in (preset.iframe, preset.pframe):
             large = schedule.for_pixels(1280 * 720)
             assert large.batch_size is not None and large.batch_size <= LARGE_BATCH, (name, large)
-    assert replace(PRESETS["default"].iframe).for_pixels(128 * 72).batch_size is None  # small frames: every pixel
+    assert PRESETS["default"].iframe.for_pixels(128 * 72).batch_size is None  # small frames: every pixel

@@ -158,7 +158,8 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
 @click.option("--native", "native_clips", multiple=True,
               default=("samples/bbb_calm_640x360.mp4", "samples/bbb_calm_1280x720.mp4"), show_default=True,
               help="Clips encoded at their own size with the default preset, as 'nfcodec encode' does (repeatable).")
-@click.option("--native-frames", type=int, default=3, show_default=True, help="Frames of each --native clip.")
+@click.option("--native-frames", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Frames of each --native clip.")
 @click.option("--skip-native", is_flag=True, help="Leave out the native-size encodes (minutes on a CPU).")
 @click.option("--json", "json_path", help="Write every figure as JSON here.")
 def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, large_size: str, capped_steps: int,

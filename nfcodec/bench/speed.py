@@ -37,6 +37,7 @@ import torch
 
 from ..decoder import open as open_stream
 from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, fit_base, fit_lora, frame_generator, psnr
+from ..errors import MediaError
 from ..field import FramePixels, LoRA, field_of, frame_extent, frame_pixels, init_lora, resolve_device
 from ..format import Architecture, FieldArchitecture, LatentArchitecture, PFrame
 from ..media import read_frames
@@ -153,12 +154,15 @@ def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str) ->
 
 def native(settings: EncodeSettings, clip: str, frames: int, device: str) -> dict:
     """Encode ``frames`` frames of ``clip`` at its own size as ``nfcodec encode`` does: the
-    duration estimated first, then the seconds of each kind of frame and the PSNR."""
+    duration estimated first, then the seconds of the encode (the estimate's own timed steps
+    left out), of each kind of frame, and the PSNR."""
     images = list(read_frames(clip, None, 0, frames))
+    if not images:
+        raise MediaError(f"{clip}: no frames to encode")
     height, width = images[0].shape[:2]
-    began = time.perf_counter()
     encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device=device)
     estimate = encoder.estimate(len(images))
+    began = time.perf_counter()
     reports = [encoder.encode(image) for image in images]
     encoder.close()
     seconds = time.perf_counter() - began

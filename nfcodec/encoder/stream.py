@@ -190,7 +190,7 @@ class EncodeSummary:
 
 
 def encode_file(
-    source: str | BinaryIO,
+    source: str | os.PathLike | BinaryIO,
     output: str | os.PathLike | BinaryIO,
     settings: EncodeSettings,
     *,

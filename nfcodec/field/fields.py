@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import torch
 
+from ..errors import SettingsError
 from ..format import Architecture, FieldArchitecture, LatentArchitecture
 from .encoding import grid_features
 from .latent import LatentField, latent_features
@@ -61,7 +62,6 @@ class LatentPixels:
         self.architecture = architecture
         self.width, self.height = width, height
         self.device = device
-        self._columns = torch.arange(width, device=device)
 
     def fresh(self, generator: torch.Generator) -> list[torch.Tensor]:
         """Zero grids and random layer weights (U(±1/√in), as ``nn.Linear`` draws them)."""
@@ -85,13 +85,11 @@ class LatentPixels:
                                                       None if rows is None else self._image_rows(rows)))
 
     def _image_rows(self, pixels: torch.Tensor) -> torch.Tensor:
-        """The image rows that ``pixels`` consist of; a :class:`ValueError` unless they are whole rows."""
-        if pixels.numel() % self.width == 0:
-            lines = pixels.view(-1, self.width)
-            starts = lines[:, 0]
-            if bool((starts % self.width == 0).all()) and bool((lines == starts[:, None] + self._columns).all()):
-                return starts // self.width
-        raise ValueError("the latent field trains on whole image rows, as LatentPixels.sample draws them")
+        """The image rows that ``pixels``, whole rows as :meth:`sample` draws them, consist of."""
+        if pixels.numel() % self.width:
+            raise SettingsError(f"the latent field trains on whole image rows of {self.width} pixels, "
+                                f"as LatentPixels.sample draws them; got {pixels.numel()} pixels")
+        return pixels[::self.width] // self.width
 
     def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None) -> torch.Tensor:
         """RGB of pixels ``rows`` with ``lora`` on top of ``matrices`` (merged: every matrix is small)."""
