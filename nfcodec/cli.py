@@ -387,7 +387,7 @@ def _write_file(output: str, frames: Any, stream: Stream, pipe_format: str | Non
     suffix = os.path.splitext(output)[1].lower().lstrip(".")
     chosen = pipe_format or {"y4m": "y4m", "nut": "nut"}.get(suffix)
     if chosen in (None, "nut"):
-        return write_video(output, frames, stream.fps, keyframes=set(stream.keyframes), container_format=chosen)
+        return write_video(output, frames, stream.fps, keyframe=stream.is_keyframe, container_format=chosen)
     with open(output, "wb") as out:
         return write_y4m(out, frames, stream.fps) if chosen == "y4m" else write_raw(out, frames)
 

@@ -147,6 +147,10 @@ class Stream:
         """The I-frames' numbers, where decoding can start without earlier frames."""
         return [entry.frame for entry in self._reader.entries if entry.kind == IFrame.type]
 
+    def is_keyframe(self, k: int) -> bool:
+        """Whether frame ``k`` (read so far) is an I-frame."""
+        return self._reader.entries[self.frame_number(k)].kind == IFrame.type
+
     @property
     def size_bytes(self) -> int:
         """Bytes of the whole stream file."""

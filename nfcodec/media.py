@@ -8,7 +8,7 @@ import errno
 import os
 import re
 import time
-from collections.abc import Collection, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import BinaryIO
@@ -172,15 +172,16 @@ def write_video(
     frames: Iterable[np.ndarray],
     fps: Fraction,
     *,
-    keyframes: Collection[int] = (),
+    keyframe: Callable[[int], bool] = lambda k: False,
     container_format: str | None = None,
 ) -> int:
     """Write ``frames`` to a video file or a binary file object; return the count.
 
     By the file's name (or ``container_format``, as FFmpeg names muxers), it
     is H.264 in yuv420p where available; ``"nut"`` holds the RGB frames
-    losslessly, as ``ffmpeg -i -`` reads them from a pipe. Frames numbered in
-    ``keyframes`` are coded as key frames, so that a player seeks to them.
+    losslessly, as ``ffmpeg -i -`` reads them from a pipe. Frame k is coded as a
+    key frame when ``keyframe(k)``, so that a player seeks to it (asked as each
+    frame is written, so a stream still being encoded can answer).
     Odd frame sizes are padded by one edge pixel for 4:2:0.
     """
     name = target if isinstance(target, str) else "<stdout>"
@@ -200,7 +201,7 @@ def write_video(
                     if not raw:
                         image = np.pad(image, ((0, image.shape[0] % 2), (0, image.shape[1] % 2), (0, 0)), mode="edge")
                     frame = to_video_frame(image, count, fps)
-                    if count in keyframes:
+                    if keyframe(count):
                         frame.pict_type = PictureType.I
                     for packet in stream.encode(frame):
                         container.mux(packet)
