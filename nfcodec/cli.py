@@ -129,9 +129,7 @@ class _Progress:
         if now - self.shown < (REDRAW_S if self.tty else LOG_S):
             return
         self.shown = now
-        pace = self.step_s.get(kind)
-        if pace is None and self.estimate is not None:
-            pace = self.estimate.iframe_step_s if kind == "iframe" else self.estimate.pframe_step_s
+        pace = self._pace(kind)
         frame_left = None if pace is None else (progress.steps - progress.step) * pace
         after = self._after(frame, kind)
         left = None if frame_left is None or after is None else frame_left + after
@@ -165,13 +163,15 @@ class _Progress:
         if estimate is None or total is None:
             return None
         later = max(total - frame - 1, 0)
-        iframes = max(estimate.iframes - self.done["iframe"] - (kind == "iframe"), 0)
-        iframes = min(iframes, later)
-        seconds = 0.0
-        for count, name, steps, step_s in ((iframes, "iframe", estimate.iframe_steps, estimate.iframe_step_s),
-                                           (later - iframes, "pframe", estimate.pframe_steps, estimate.pframe_step_s)):
-            seconds += count * (steps * self.step_s.get(name, step_s) + estimate.render_s)
-        return seconds
+        iframes = min(max(estimate.iframes - self.done["iframe"] - (kind == "iframe"), 0), later)
+        return (iframes * estimate.frame_seconds("iframe", self.step_s.get("iframe"))
+                + (later - iframes) * estimate.frame_seconds("pframe", self.step_s.get("pframe")))
+
+    def _pace(self, kind: str) -> float | None:
+        """Seconds a step of a ``kind`` fit takes: as measured so far, else as estimated."""
+        if kind in self.step_s:
+            return self.step_s[kind]
+        return None if self.estimate is None else self.estimate.step_seconds(kind)
 
     def _of(self) -> str:
         return f"/{self.total}" if self.total else ""

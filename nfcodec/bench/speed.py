@@ -39,7 +39,7 @@ from ..decoder import open as open_stream
 from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, fit_base, fit_lora, frame_generator, psnr
 from ..errors import MediaError
 from ..field import FramePixels, LoRA, field_of, frame_extent, frame_pixels, init_lora, resolve_device
-from ..format import Architecture, FieldArchitecture, LatentArchitecture, PFrame
+from ..format import Architecture, FieldArchitecture, LatentArchitecture
 from ..media import read_frames
 
 
@@ -133,44 +133,43 @@ def decoding(preset: str, images: list[np.ndarray], device: str, repeats: int = 
             "gflops": fps * width * height * render_flops(arch) / 1e9}
 
 
-def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str) -> dict:
-    """Encode ``images`` (an I-frame, then P-frames) under ``settings``: seconds per frame kind and training GFLOP/s."""
+def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str, estimate: bool = False) -> dict:
+    """Encode ``images`` (an I-frame, then P-frames) under ``settings``: seconds per frame kind,
+    training GFLOP/s, the whole encode's seconds, mean PSNR and bytes, and with ``estimate``
+    the duration the encoder estimated first (its timed steps left out of the seconds)."""
     height, width = images[0].shape[:2]
     encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device=device)
+    figures = {"estimate_s": encoder.estimate(len(images)).seconds} if estimate else {}
+    began = time.perf_counter()
     reports = [encoder.encode(image) for image in images]
+    encoder.close()
+    seconds = time.perf_counter() - began
     pixels = width * height
     arch, rank = settings.fits.architecture, settings.rank
     iframe, pframes = reports[0], reports[1:]
     p_seconds = sum(r.seconds for r in pframes)
     p_steps = sum(r.steps for r in pframes)
     return {
+        **figures, "seconds": seconds, "psnr": float(np.mean([r.psnr for r in reports])),
+        "bytes": encoder.bytes_written,
         "iframe_s": iframe.seconds, "iframe_steps": iframe.steps, "iframe_psnr": iframe.psnr,
         "iframe_gflops": iframe.steps * pixels * iframe_step_flops(arch) / iframe.seconds / 1e9,
-        "pframe_s": p_seconds / len(pframes), "pframe_steps": p_steps / len(pframes),
-        "pframe_psnr": float(np.mean([r.psnr for r in pframes])),
-        "pframe_gflops": p_steps * pixels * pframe_step_flops(arch, rank) / p_seconds / 1e9,
+        "pframe_s": p_seconds / len(pframes) if pframes else math.nan,
+        "pframe_steps": p_steps / len(pframes) if pframes else math.nan,
+        "pframe_psnr": float(np.mean([r.psnr for r in pframes])) if pframes else math.nan,
+        "pframe_gflops": p_steps * pixels * pframe_step_flops(arch, rank) / p_seconds / 1e9 if pframes else math.nan,
     }
 
 
 def native(settings: EncodeSettings, clip: str, frames: int, device: str) -> dict:
-    """Encode ``frames`` frames of ``clip`` at its own size as ``nfcodec encode`` does: the
-    duration estimated first, then the seconds of the encode (the estimate's own timed steps
-    left out), of each kind of frame, and the PSNR."""
+    """Encode ``frames`` frames of ``clip`` at its own size as ``nfcodec encode`` does (the
+    duration estimated first): :func:`encoding`'s figures, with the clip's name and size."""
     images = list(read_frames(clip, None, 0, frames))
     if not images:
         raise MediaError(f"{clip}: no frames to encode")
     height, width = images[0].shape[:2]
-    encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device=device)
-    estimate = encoder.estimate(len(images))
-    began = time.perf_counter()
-    reports = [encoder.encode(image) for image in images]
-    encoder.close()
-    seconds = time.perf_counter() - began
-    pframes = [r.seconds for r in reports if r.kind == PFrame.type]
     return {"clip": os.path.basename(clip), "width": width, "height": height, "frames": len(images),
-            "seconds": seconds, "estimate_s": estimate.seconds, "iframe_s": reports[0].seconds,
-            "pframe_s": float(np.mean(pframes)) if pframes else math.nan,
-            "psnr": float(np.mean([r.psnr for r in reports])), "bytes": encoder.bytes_written}
+            **encoding(settings, images, device, estimate=True)}
 
 
 def seeking(preset: str, images: list[np.ndarray], device: str, repeats: int = 5) -> dict:

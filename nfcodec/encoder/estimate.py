@@ -30,11 +30,18 @@ class EncodeEstimate:
     pframe_step_s: float
     render_s: float
 
-    def frame_seconds(self, kind: str) -> float:
-        """Seconds a frame of ``kind`` (``"iframe"`` or ``"pframe"``) should take."""
-        if kind == IFrame.type:
-            return self.iframe_steps * self.iframe_step_s + self.render_s
-        return self.pframe_steps * self.pframe_step_s + self.render_s
+    def steps(self, kind: str) -> int:
+        """The steps a frame of ``kind`` (``"iframe"`` or ``"pframe"``) plans."""
+        return self.iframe_steps if kind == IFrame.type else self.pframe_steps
+
+    def step_seconds(self, kind: str) -> float:
+        """The seconds a step of a ``kind`` frame's fit took when timed."""
+        return self.iframe_step_s if kind == IFrame.type else self.pframe_step_s
+
+    def frame_seconds(self, kind: str, step_s: float | None = None) -> float:
+        """Seconds a frame of ``kind`` should take, at ``step_s`` a step when given
+        (a pace measured since), else at the timed one."""
+        return self.steps(kind) * (self.step_seconds(kind) if step_s is None else step_s) + self.render_s
 
     @property
     def seconds(self) -> float | None:
