@@ -183,11 +183,13 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 
 
 class SpecStream:
-    """A version 3 or 4 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    """A version 3 to 5 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables and rANS decoder in plain Python (slow, and exact)."""
 
     def __init__(self, data: bytes) -> None:
-        assert data[:8] == b"\x89NFV\r\n\x1a\n" and struct.unpack_from("<I", data, 8)[0] in (3, 4)
+        assert data[:8] == b"\x89NFV\r\n\x1a\n"
+        self.version = struct.unpack_from("<I", data, 8)[0]
+        assert self.version in (3, 4, 5)
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -213,7 +215,8 @@ class SpecStream:
         chain = [frame]
         while self.frames[chain[-1]][0] != 0:
             chain.append(chain[-1] - self.frames[chain[-1]][2])
-        weights = self._tensors(self.frames[chain.pop()], self.shapes)
+        steps = self.header.get("steps", {}) if self.version >= 5 else {}
+        weights = self._tensors(self.frames[chain.pop()], self.shapes, steps.get("iframe"))
         for k in reversed(chain):
             body = self.frames[k]
             rank = body[3]
@@ -221,22 +224,29 @@ class SpecStream:
                 ranks = [min(rank, *shape) if self.latent else rank for shape in self.shapes]
                 shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
                          [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
-                factors = self._tensors(body, shapes)
+                factors = self._tensors(body, shapes, steps.get("pframe"))
                 a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
                 weights = [w + (bb @ aa) / np.float32(r) for w, aa, bb, r in zip(weights, a, b, ranks)]
         return weights
 
     @staticmethod
-    def _tensors(body: list, shapes: list[tuple[int, int]]) -> list[np.ndarray]:
+    def _tensors(body: list, shapes: list[tuple[int, int]], steps: list[int] | None) -> list[np.ndarray]:
+        """The tensors of a record's priors and code: each with its own step, peak and decay
+        (versions 3 and 4), or the header's ``steps`` under one peak (version 5)."""
         priors, code = body[-2], body[-1]
         params, at = [], 0
-        for _ in shapes:
+        if steps is not None:
+            peak, at = _spec_leb128(priors, 0)
+            params = [(step, peak, priors[at + i] if peak else 0) for i, step in enumerate(steps)]
+            at += len(steps) if peak else 0
+        for _ in shapes if steps is None else ():
             step = priors[at]
             peak, at = _spec_leb128(priors, at + 1)
             decay = 0
             if peak:
                 decay, at = priors[at], at + 1
             params.append((step, peak, decay))
+        assert at == len(priors)
         words = list(struct.unpack(f"<{len(code) // 4}I", code))
         state = words.pop() if words else 0
         if words:

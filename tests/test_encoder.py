@@ -100,12 +100,14 @@ def test_settings_travel_through_the_header_and_back():
                                                             keyint=5, target_psnr=31.5, seed=9, pframe_steps=7)):
         header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
         assert EncodeSettings.from_header(header) == settings
-        assert header.coding is None and header.version == 4
+        assert header.coding is None and header.version == 5 and header.steps == settings.fits.step_codes(32, 24)
     assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
     older = EncodeSettings(preset="mlp").to_header(32, 24, (24, 1))  # 0.4 called this field "default"
     older = replace(older, settings={**older.settings, "preset": "default"})
-    with pytest.raises(SettingsError, match="lacks the field of preset 'default' as this version defines it"):
+    with pytest.raises(SettingsError, match="lacks the field and steps of preset 'default' as this version defines them"):
         EncodeSettings.from_header(older)
+    with pytest.raises(SettingsError, match="lacks version 5 coding"):  # 0.5 and 0.6 wrote version 4
+        EncodeSettings.from_header(replace(EncodeSettings().to_header(32, 24, (24, 1)), steps=None))
 
 
 def test_a_step_budget_equal_to_the_presets_is_no_override():
@@ -289,7 +291,7 @@ def test_coded_streams_decode_to_the_networks_the_encoder_trained_against(tmp_pa
         reports = [encoder.encode(f) for f in synthetic_frames[:4]]
         encoder.close()
     with nfcodec.open(path, device="cpu") as stream:
-        assert stream.version == 4
+        assert stream.version == 5
         for k in range(4):
             assert all(torch.equal(a, b) for a, b in zip(stream.weights(k), references[k])), k
             assert psnr(stream[k], synthetic_frames[k]) == reports[k].psnr

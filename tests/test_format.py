@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from nfcodec.errors import CorruptRecordError, NotAStreamError, TruncatedStreamError, UnsupportedVersionError
-from nfcodec.format import Architecture, Coding, Header, IFrame, PFrame, StreamReader, StreamWriter
+from nfcodec.format import Architecture, Coding, Header, IFrame, PFrame, StepCodes, StreamReader, StreamWriter
 from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD
+from nfcodec.format.entropy import step_code
 from nfcodec.format.tensors import decode_tensor, encode_tensor
 
 ARCH = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
@@ -150,20 +151,20 @@ def test_malformed_tensors_are_rejected(tensor):
 
 
 def test_record_with_wrong_shapes_is_rejected():
-    body = IFrame(0, [np.zeros((4, 9), np.float32), np.zeros((3, 4), np.float32)]).to_body(Coding())
+    body = IFrame(0, [np.zeros((4, 9), np.float32), np.zeros((3, 4), np.float32)]).to_body(HEADER)
     with pytest.raises(CorruptRecordError, match="shape"):
         IFrame.from_body(body, HEADER, "frame 0")
 
 
 def test_non_finite_weights_are_rejected():
-    body = IFrame(0, [np.full((4, 9), np.nan, np.float32), np.zeros((3, 5), np.float32)]).to_body(Coding())
+    body = IFrame(0, [np.full((4, 9), np.nan, np.float32), np.zeros((3, 5), np.float32)]).to_body(HEADER)
     with pytest.raises(CorruptRecordError, match="finite"):
         IFrame.from_body(body, HEADER, "frame 0")
 
 
 def test_pframe_reference_must_be_earlier():
     data, records = make_stream(2)
-    body = records[1].to_body(Coding())
+    body = records[1].to_body(HEADER)
     body["ref"] = 1
     with pytest.raises(CorruptRecordError, match="ref"):
         PFrame.from_body(body, HEADER, "frame 1")
@@ -281,7 +282,7 @@ def test_a_repeat_has_empty_factor_lists():
     shapes = ARCH.layer_shapes()
     repeat = PFrame(1, 0, 0, [np.zeros((0, i), np.float32) for _, i in shapes],
                     [np.zeros((o, 0), np.float32) for o, _ in shapes])
-    body = repeat.to_body(Coding())
+    body = repeat.to_body(HEADER)
     assert body["lora_A"] == [] and body["lora_B"] == []
     back = PFrame.from_body(body, HEADER, "frame 1")
     assert back.rank == 0 and [a.shape for a in back.lora_A] == [(0, i) for _, i in shapes]
@@ -293,7 +294,7 @@ def test_a_repeat_has_empty_factor_lists():
 
 def test_zero_row_factors_are_rejected_at_rank_one_and_above():
     _, records = make_stream(2)
-    body = records[1].to_body(Coding())
+    body = records[1].to_body(HEADER)
     body["lora_A"][0] = encode_tensor(np.zeros((0, 9), np.float32))
     with pytest.raises(CorruptRecordError, match=r"lora_A\[0\]: expected shape \[2, 9\], got \[0, 9\]"):
         PFrame.from_body(body, HEADER, "frame 1")
@@ -412,21 +413,25 @@ def _decodes_as_the_spec_says(tiny_stream) -> None:
 V3 = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, architecture=ARCH, encoder="test")
 
 
-def make_v3_stream(frames: int = 4, repeats: int = 2) -> tuple[bytes, list]:
-    """A valid stream of the frequency MLP as this writer writes it (version 4, whose records are
-    version 3's): an I-frame, P-frames on the previous frame, then rank-0 repeats."""
-    from nfcodec.format.entropy import step_code
+#: The step codes of make_v3_stream's I-frame weights and of its P-frames' factors B.
+CODES = (step_code(2**-6), step_code(0.01))
+#: The same stream in version 5: the records' step codes given once, in the header.
+V5 = replace(V3, steps=StepCodes((CODES[0],) * 2, (CODES[0],) * 2 + (CODES[1],) * 2))
 
+
+def make_v3_stream(frames: int = 4, repeats: int = 2, header: Header = V3) -> tuple[bytes, list]:
+    """A valid stream of the frequency MLP as this writer writes it with ``header``: version 4 (whose
+    records are version 3's) or 5: an I-frame, P-frames on the previous frame, then rank-0 repeats."""
     rng = np.random.default_rng(1)
     shapes = ARCH.layer_shapes()
-    codes = [step_code(2**-6), step_code(0.01)]
+    codes = CODES
     records = [IFrame(0, [0.3 * t for t in _rng_layers(rng, shapes)], [codes[0]] * len(shapes))]
     for k in range(1, frames):
         factors = _rng_layers(rng, [(2, i) for _, i in shapes] + [(o, 2) for o, _ in shapes])
         records.append(PFrame(k, k - 1, 2, factors[:2], [0.05 * b for b in factors[2:]], [codes[0]] * 2 + [codes[1]] * 2))
     records += [PFrame(k, k - 1, 0, [], []) for k in range(frames, frames + repeats)]
     buffer = io.BytesIO()
-    writer = StreamWriter(buffer, V3)
+    writer = StreamWriter(buffer, header)
     for record in records:
         writer.write_frame(record)
     writer.close()
@@ -470,7 +475,7 @@ def test_a_version_3_repeat_costs_at_most_16_bytes_with_its_framing():
     data, _ = make_v3_stream()
     reader = StreamReader(io.BytesIO(data), "mem")
     assert all(e.size <= 16 for e in reader.entries[4:])
-    assert len(pack_record(PFrame(65535, 65534, 0, [], []).to_body(None))) <= 16
+    assert len(pack_record(PFrame(65535, 65534, 0, [], []).to_body(V3))) <= 16
 
 
 @pytest.mark.parametrize("peak, decay", [(1, 0), (1, 255), (5, 128), (300, 250), (1 << 15, 255)])
@@ -483,10 +488,10 @@ def test_prior_frequencies_are_positive_symmetric_and_sum_to_2_24(peak, decay):
     assert f[peak] == f.max()
 
 
-def _coded_pframe() -> list:
+def _coded_pframe(header: Header = V3) -> list:
     from nfcodec.testing import body_of, records
 
-    data, _ = make_v3_stream()
+    data, _ = make_v3_stream(header=header)
     return body_of(data, records(data)[2])  # frame 1
 
 
@@ -513,6 +518,69 @@ def test_hostile_coded_pframes_are_corrupt_records(damage):
     PFrame.from_body(body, V3, "frame 1")  # intact
     with pytest.raises(CorruptRecordError, match="frame 1"):
         PFrame.from_body(damage(body), V3, "frame 1")
+
+
+@pytest.mark.parametrize("damage", [
+    lambda b: b[:4] + [b[4][:-1], b[5]],                    # a decay short
+    lambda b: b[:4] + [b[4] + b"\x00", b[5]],               # a decay too many
+    lambda b: b[:4] + [b"\x00" + b[4][1:], b[5]],           # peak 0 with decays
+    lambda b: b[:4] + [b"\x00", b[5]],                      # peak 0 with coded data
+    lambda b: b[:4] + [b"\x81\x80\x04" + b[4][1:], b[5]],   # a peak above 2^15
+    lambda b: b[:4] + [b"\xff\xff\xff\xff\x01", b[5]],      # a LEB128 peak of 5 bytes
+    lambda b: b[:4] + [b"", b[5]],                          # no peak
+    lambda b: b[:5] + [b[5][:-4]],                          # a word short
+    lambda b: b[:5] + [b[5] + b"\x07\x00\x00\x00"],         # a word more
+])
+def test_hostile_version_5_priors_are_corrupt_records(damage):
+    body = _coded_pframe(V5)
+    PFrame.from_body(body, V5, "frame 1")  # intact
+    with pytest.raises(CorruptRecordError, match="frame 1"):
+        PFrame.from_body(damage(body), V5, "frame 1")
+
+
+def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
+    """Version 5 stores the same integers as version 4 in fewer bytes: a peak and one decay
+    per tensor instead of a step, a peak and a decay each."""
+    from nfcodec.format.records import read_leb128
+    from nfcodec.testing import body_of, records
+
+    old, _ = make_v3_stream()
+    data, written = make_v3_stream(header=V5)
+    reader, before = StreamReader(io.BytesIO(data), "mem"), StreamReader(io.BytesIO(old), "mem")
+    assert struct.unpack("<I", data[8:12]) == (5,)
+    assert sum(e.size for e in reader.entries) < sum(e.size for e in before.entries)
+    assert reader.complete and reader.header == V5 and reader.header.version == 5
+    for record in written[:4]:
+        back, same = reader.read_frame(record.frame), before.read_frame(record.frame)
+        if isinstance(record, IFrame):
+            stored, expected, steps = back.layers, same.layers, V5.steps.iframe
+        else:
+            stored, expected, steps = [*back.lora_A, *back.lora_B], [*same.lora_A, *same.lora_B], V5.steps.pframe
+        assert back.steps == list(steps)
+        for got, want in zip(stored, expected):
+            np.testing.assert_array_equal(got, want)
+        priors = body_of(data, records(data)[record.frame + 1])[-2]
+        peak, offset = read_leb128(priors, 0, 3, "priors")
+        assert peak > 0 and len(priors) == offset + len(steps)
+    with pytest.raises(ValueError, match="differ from the stream's"):
+        IFrame(0, written[0].layers, [CODES[1]] * 2).to_body(V5)
+
+
+@pytest.mark.parametrize("steps, message", [
+    (None, "'steps' in a version 5 header"),
+    ({"iframe": [24], "pframe": [24] * 4}, "'iframe' as 2 step codes"),
+    ({"iframe": [24, 24], "pframe": [24, 24, 256, 29]}, "'pframe' as 4 step codes in \\[0, 255\\]"),
+    ([24, 24], "a steps map"),
+])
+def test_a_version_5_header_needs_its_step_codes(steps, message):
+    body = V5.to_body()
+    if steps is None:
+        del body["steps"]
+    else:
+        body["steps"] = steps
+    with pytest.raises(CorruptRecordError, match=message):
+        Header.from_body(body, "header", version=5)
+    assert Header.from_body(body, "header", version=4).steps is None  # an unknown key before version 5
 
 
 def test_a_version_3_header_caps_the_values_of_a_frame():

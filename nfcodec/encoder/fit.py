@@ -33,7 +33,7 @@ from ..field import (
     truncate,
 )
 from ..field.rate import laplace_bits, rounded
-from ..format import Architecture, FieldArchitecture, Header, IFrame, LatentArchitecture, PFrame, as_stored
+from ..format import Architecture, FieldArchitecture, Header, IFrame, LatentArchitecture, PFrame, StepCodes, as_stored
 from ..format.entropy import step_code, step_size
 
 if TYPE_CHECKING:
@@ -135,6 +135,15 @@ class Preset:
     iframe_lambda_scale: float = 0.1
     grid_factor_steps: tuple[int, int] = PFRAME_STEPS
     layer_factor_steps: tuple[int, int] = PFRAME_STEPS
+
+    def step_codes(self, width: int, height: int) -> StepCodes:
+        """The step codes of every tensor a ``width`` x ``height`` stream codes (the header's
+        ``steps``): an I-frame's grids then layers; a P-frame's factors A, then B."""
+        grids = len(self.architecture.grid_shapes(width, height))
+        layers = len(self.architecture.layer_shapes())
+        (grid_a, grid_b), (layer_a, layer_b) = self.grid_factor_steps, self.layer_factor_steps
+        return StepCodes((self.grid_step,) * grids + (self.layer_step,) * layers,
+                         (grid_a,) * grids + (layer_a,) * layers + (grid_b,) * grids + (layer_b,) * layers)
 
 
 #: Past this many pixels the latent field's fits (and the draft preset's) train on random batches
@@ -467,9 +476,7 @@ class FrameFitter:
         self.device = device
         self._extent = frame_extent(header.width, header.height)
         self._pixels = frame_pixels(header.architecture, header.width, header.height, self._extent, device)
-        #: How many of the field's matrices are latent grids, then layers (their step codes differ).
-        self._grids = len(header.architecture.grid_shapes(header.width, header.height))
-        self._layers = len(header.architecture.layer_shapes())
+        self._steps = header.steps or self.preset.step_codes(header.width, header.height)
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
         #: Hears of every step of every fit, to show progress inside a frame.
@@ -518,22 +525,18 @@ class FrameFitter:
         h, w = self.header.height, self.header.width
         return psnr(field_of(self.header.architecture, weights, self._extent).render(w, h), image)
 
-    def _rate(self, codes: list[int], scale: float) -> Rate:
+    def _rate(self, codes: tuple[int, ...], scale: float) -> Rate:
         """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda."""
         pixels = self.header.width * self.header.height
         return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels)
 
-    def _iframe_codes(self) -> list[int]:
-        """Step codes of an I-frame's matrices: its grids', then its layers'."""
-        return [self.preset.grid_step] * self._grids + [self.preset.layer_step] * self._layers
-
     def _iframe_rate(self) -> Rate:
-        return self._rate(self._iframe_codes(), self.preset.iframe_lambda_scale)
+        return self._rate(self._steps.iframe, self.preset.iframe_lambda_scale)
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
         weights, steps = fit_base(self._pixels, target, self.preset.iframe, frame_generator(self.settings.seed, frame),
                                   self._iframe_rate(), self._reporter(frame, IFrame.type))
-        return IFrame(frame, [t.cpu().numpy() for t in weights], self._iframe_codes()), steps
+        return IFrame(frame, [t.cpu().numpy() for t in weights], list(self._steps.iframe)), steps
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
         """The P-frame of ``frame``, its steps and (under rate control) its PSNR.
@@ -548,7 +551,7 @@ class FrameFitter:
         reference = self._reference_weights(ref)
         generator = frame_generator(self.settings.seed, frame)
         target_psnr = self.settings.target_psnr
-        rate = self._rate(self._pframe_codes(), 1.0)
+        rate = self._rate(self._steps.pframe, 1.0)
         if target_psnr is None:
             lora, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
                                    rate=rate, ranks=self._ranks(self.header.rank), on_step=self._reporter(frame, PFrame.type))
@@ -586,7 +589,7 @@ class FrameFitter:
         pixels = self.header.width * self.header.height
         target = torch.full((pixels, 3), 0.5, device=self.device)
         generator = torch.Generator().manual_seed(0)
-        iframe_rate, pframe_rate = self._iframe_rate(), self._rate(self._pframe_codes(), 1.0)
+        iframe_rate, pframe_rate = self._iframe_rate(), self._rate(self._steps.pframe, 1.0)
 
         def only(schedule: Schedule, count: int) -> Schedule:
             return replace(schedule.for_pixels(pixels), max_steps=count, min_steps=count, large=None)
@@ -618,17 +621,11 @@ class FrameFitter:
         shapes = self.header.architecture.factor_shapes(rank, self.header.width, self.header.height)
         return [rows for rows, _ in shapes[:len(shapes) // 2]]
 
-    def _pframe_codes(self) -> list[int]:
-        """Step codes of a P-frame's factors: A of every matrix, then B of every matrix."""
-        (grid_a, grid_b), (layer_a, layer_b) = self.preset.grid_factor_steps, self.preset.layer_factor_steps
-        grids, layers = self._grids, self._layers
-        return [grid_a] * grids + [layer_a] * layers + [grid_b] * grids + [layer_b] * layers
-
     def _pframe(self, frame: int, ref: int, lora: LoRA) -> PFrame:
         if lora.rank == 0:
             return as_stored(PFrame(frame, ref, 0, [], []), self.header)
         return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
-                      self._pframe_codes())
+                      list(self._steps.pframe))
 
     def _reference_weights(self, ref: int) -> list[torch.Tensor]:
         """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""

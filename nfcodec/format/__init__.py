@@ -13,6 +13,7 @@ from .records import (
     IndexEntry,
     LatentArchitecture,
     PFrame,
+    StepCodes,
     parameter_count,
 )
 from .sources import hold_writer_lock, partial_path, writer_active
@@ -32,6 +33,7 @@ __all__ = [
     "IndexEntry",
     "LatentArchitecture",
     "PFrame",
+    "StepCodes",
     "StreamReader",
     "StreamWriter",
     "as_stored",

@@ -44,9 +44,9 @@ from .records import (
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
-VERSION = 4
+VERSION = 5
 #: Versions this reader reads: 1 and 2 store tensors as msgpack maps, 3 lacks the latent field (SPEC.md, section 8).
-READABLE_VERSIONS = (1, 2, 3, 4)
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 PREAMBLE = struct.Struct("<8sI")
 RECORD_SYNC = b"NFRC"
 #: Version 1 and 2 record heads: sync, u32 length, u32 CRC-32.
@@ -63,7 +63,7 @@ DAMAGED = "damaged"
 #: A bound below the smallest frame record of each version (a rank-0 P-frame: 59 bytes in
 #: version 2, 14 from version 3): frame n starts at byte n x this or later, so a reader never
 #: holds more entries than the bytes it has read allow.
-MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8, 4: 8}
+MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8, 4: 8, 5: 8}
 #: Bytes (heads and claimed bodies) one reader may checksum while resynchronising, over all resyncs.
 RESYNC_BUDGET = 1 << 30
 
@@ -117,7 +117,7 @@ def head_size(version: int) -> int:
 def as_stored(record: FrameRecord, header: Header) -> FrameRecord:
     """``record`` exactly as a reader of a stream with ``header`` decodes it
     (quantised and rounded as its coding stores it), without writing it."""
-    return type(record).from_body(record.to_body(header.coding), header, f"frame {record.frame} as stored")
+    return type(record).from_body(record.to_body(header), header, f"frame {record.frame} as stored")
 
 
 def unpack_body(payload: bytes, where: str) -> Any:
@@ -203,7 +203,7 @@ class StreamWriter:
         expected = len(self.entries)
         if record.frame != expected:
             raise StreamError(f"frames must be written in order: expected frame {expected}, got {record.frame}")
-        body = record.to_body(self.header.coding)
+        body = record.to_body(self.header)
         decoded = type(record).from_body(body, self.header, f"frame {record.frame} as written")
         data = pack_record(body, self.version)
         ref = record.ref if isinstance(record, PFrame) else None

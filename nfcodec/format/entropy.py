@@ -90,9 +90,11 @@ def _bits(counts: np.ndarray, peak: int, decays: np.ndarray) -> np.ndarray:
     return (counts * (PRECISION - np.log2(_tables(peak, decays).astype(np.float64)))).sum(axis=1)
 
 
-def fit_prior(q: np.ndarray, step: int) -> Prior:
-    """The prior of integers ``q``: their peak, and the decay that codes them in the fewest bits."""
-    peak = int(np.abs(q).max()) if q.size else 0
+def fit_prior(q: np.ndarray, step: int, peak: int | None = None) -> Prior:
+    """The prior of integers ``q``: their peak (or ``peak``, shared with other tensors:
+    at least theirs), and the decay that codes them in the fewest bits."""
+    if peak is None:
+        peak = int(np.abs(q).max()) if q.size else 0
     if peak > MAX_PEAK:
         raise ValueError(f"|q| up to {peak} exceeds the largest peak a stream allows, {MAX_PEAK}: use a larger step")
     if peak == 0:
@@ -123,7 +125,7 @@ def encode(tensors: list[np.ndarray], priors: list[Prior]) -> bytes:
     """One rANS stream of every coded tensor's integers, tensor 0 first, each in C order."""
     coder = constriction.stream.stack.AnsCoder()
     for q, prior in reversed(list(zip(tensors, priors))):
-        if prior.coded:
+        if prior.coded and q.size:
             coder.encode_reverse((q.ravel() + prior.peak).astype(np.int32), _model(prior))
     return coder.get_compressed().astype("<u4").tobytes()
 

@@ -234,6 +234,32 @@ class Coding:
 
 
 @dataclass(frozen=True)
+class StepCodes:
+    """The step codes (``nfcodec.format.entropy``) of every coded tensor of a version 5
+    stream, given once in its header: an I-frame's parameter matrices, in their order,
+    and a P-frame's factors, A of every matrix then B of every matrix."""
+
+    iframe: tuple[int, ...]
+    pframe: tuple[int, ...]
+
+    def to_body(self) -> dict[str, Any]:
+        return {"iframe": list(self.iframe), "pframe": list(self.pframe)}
+
+    @classmethod
+    def from_body(cls, obj: Any, matrices: int, where: str) -> StepCodes:
+        """Validate the header's ``steps`` map for a field of ``matrices`` parameter matrices."""
+        _expect(isinstance(obj, dict), where, "a steps map")
+        codes = []
+        for key, count in (("iframe", matrices), ("pframe", 2 * matrices)):
+            listed = obj.get(key)
+            _expect(isinstance(listed, list) and len(listed) == count
+                    and all(type(c) is int and 0 <= c < entropy.STEP_CODES for c in listed),
+                    where, f"{key!r} as {count} step codes in [0, {entropy.STEP_CODES - 1}]")
+            codes.append(tuple(listed))
+        return cls(*codes)
+
+
+@dataclass(frozen=True)
 class Header:
     """The first record: what a decoder needs before any frame."""
 
@@ -244,16 +270,19 @@ class Header:
     mode: str
     rank: int
     architecture: FieldArchitecture
-    #: How a version 1 or 2 stream stores weights; None for versions 3 and 4 (entropy-coded tensors).
+    #: How a version 1 or 2 stream stores weights; None from version 3 (entropy-coded tensors).
     coding: Coding | None = None
+    #: Version 5: the step codes of every coded tensor; None in versions 3 and 4 (each record has its own).
+    steps: StepCodes | None = None
     encoder: str = ""
     #: How the encoder was set up (preset, seed, ...): informational, used to resume an encode.
     settings: dict[str, Any] = field(default_factory=dict)
 
     @property
     def version(self) -> int:
-        """The format version a stream with this header is written in: 4, or 2 with a coding."""
-        return 4 if self.coding is None else 2
+        """The format version a stream with this header is written in: 5 with step codes,
+        2 with a coding, 4 with neither."""
+        return 2 if self.coding is not None else 5 if self.steps is not None else 4
 
     def to_body(self) -> dict[str, Any]:
         body = {
@@ -268,6 +297,8 @@ class Header:
         }
         if self.coding is not None:
             body["coding"] = self.coding.to_body()
+        if self.steps is not None:
+            body["steps"] = self.steps.to_body()
         if self.settings:
             body["settings"] = dict(self.settings)
         return body
@@ -276,8 +307,8 @@ class Header:
     def from_body(cls, obj: Any, where: str, version: int = 4) -> Header:
         """Validate a header body of format ``version`` (the preamble's): version 1
         has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
-        versions 3 and 4 neither (and cap the values of a frame, :data:`MAX_VALUES`);
-        only version 4 may hold the latent-grid field."""
+        versions 3 to 5 neither (and cap the values of a frame, :data:`MAX_VALUES`);
+        version 5 has ``steps``; only versions 4 and 5 may hold the latent-grid field."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
         coding = _coding(body, version, where)
@@ -299,14 +330,20 @@ class Header:
         width = _int(body, "width", where, 1, MAX_DIMENSION)
         height = _int(body, "height", where, 1, MAX_DIMENSION)
         _expect(width * height <= MAX_PIXELS, where, f"at most {MAX_PIXELS} pixels a frame, got {width}x{height}")
+        architecture = architecture_from_body(body["architecture"], f"{where}, architecture", version)
+        steps = None
+        if version >= 5:
+            _expect("steps" in body, where, f"'steps' in a version {version} header")
+            steps = StepCodes.from_body(body["steps"], len(architecture.matrix_shapes(width, height)), f"{where}, steps")
         header = cls(
             width=width,
             height=height,
             fps=(fps[0], fps[1]),
             mode=body["mode"],
             rank=_int(body, "rank", where, 1, MAX_RANK),
-            architecture=architecture_from_body(body["architecture"], f"{where}, architecture", version),
+            architecture=architecture,
             coding=coding,
+            steps=steps,
             encoder=body["encoder"],
             settings=settings,
         )
@@ -388,21 +425,49 @@ def _unpack_priors(data: Any, count: int, where: str) -> list[Prior]:
     return priors
 
 
-def _code(arrays: list[np.ndarray], steps: list[int] | None, where: str) -> list[bytes]:
-    """[priors, code] of ``arrays`` rounded to their grids of step codes ``steps``."""
+def _pack_shared(peak: int, priors: list[Prior]) -> bytes:
+    """Version 5 priors: the record's peak (LEB128) and, when it is not 0, each tensor's decay (u8)."""
+    return leb128(peak) + (bytes(p.decay for p in priors) if peak else b"")
+
+
+def _unpack_shared(data: Any, steps: tuple[int, ...], where: str) -> list[Prior]:
+    _expect(isinstance(data, bytes), where, "the tensors' priors as bin")
+    peak, offset = read_leb128(data, 0, 3, where)
+    _expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
+    decays = data[offset:]
+    _expect(len(decays) == (len(steps) if peak else 0), where,
+            f"{len(steps) if peak else 0} decays after a peak of {peak}, found {len(decays)} bytes")
+    return [Prior(step, peak, decays[i] if peak else 0) for i, step in enumerate(steps)]
+
+
+def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple[int, ...] | None,
+          where: str) -> list[bytes]:
+    """[priors, code] of ``arrays`` rounded to their grids: of the stream's step codes
+    ``stream_steps`` under one peak (version 5), or of the record's ``steps``, each
+    tensor with its own prior (versions 3 and 4)."""
+    if stream_steps is not None:
+        if steps is not None and tuple(steps) != stream_steps:
+            raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
+        steps = list(stream_steps)
     if steps is None or len(steps) != len(arrays):
-        raise ValueError(f"{where}: a version 3 record needs one step code per tensor")
-    integers, priors = [], []
-    for array, code in zip(arrays, steps):
-        q = np.rint(np.asarray(array, np.float32) / entropy.step_size(code)).astype(np.int64)
-        integers.append(q)
-        priors.append(entropy.fit_prior(q, code))
-    return [_pack_priors(priors), entropy.encode(integers, priors)]
+        raise ValueError(f"{where}: a record needs one step code per tensor")
+    integers = [np.rint(np.asarray(a, np.float32) / entropy.step_size(c)).astype(np.int64) for a, c in zip(arrays, steps)]
+    if stream_steps is None:
+        priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
+        return [_pack_priors(priors), entropy.encode(integers, priors)]
+    peak = max((int(np.abs(q).max()) for q in integers if q.size), default=0)
+    priors = [entropy.fit_prior(q, c, peak) for q, c in zip(integers, steps)]
+    return [_pack_shared(peak, priors), entropy.encode(integers, priors)]
 
 
-def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], where: str) -> tuple[list[np.ndarray], list[int]]:
-    """The float32 tensors of ``shapes`` (q x step, in float32) and their step codes."""
-    priors = _unpack_priors(priors_bin, len(shapes), f"{where}, priors")
+def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_steps: tuple[int, ...] | None,
+            where: str) -> tuple[list[np.ndarray], list[int]]:
+    """The float32 tensors of ``shapes`` (q x step, in float32) and their step codes, under
+    the stream's step codes (version 5) or the record's own priors (versions 3 and 4)."""
+    if stream_steps is None:
+        priors = _unpack_priors(priors_bin, len(shapes), f"{where}, priors")
+    else:
+        priors = _unpack_shared(priors_bin, stream_steps, f"{where}, priors")
     _expect(isinstance(code, bytes), where, "the coded data as bin")
     integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
     arrays = [q.astype(np.float32) * entropy.step_size(p.step) for q, p in zip(integers, priors)]
@@ -422,7 +487,8 @@ class IFrame:
     ``matrix_shapes`` (the latent field's grids, then every layer's (out, in + 1) weight).
 
     ``steps`` are the matrices' step codes (``nfcodec.format.entropy``): versions
-    3 and 4 store each rounded to its grid; versions 1 and 2 ignore them.
+    3 to 5 store each rounded to its grid (in version 5 they must be the header's,
+    or None for those); versions 1 and 2 ignore them.
     """
 
     type: ClassVar[str] = "iframe"
@@ -430,10 +496,12 @@ class IFrame:
     layers: list[np.ndarray] = field(repr=False)
     steps: list[int] | None = None
 
-    def to_body(self, coding: Coding | None) -> Any:
-        """The body in the header's ``coding`` (version 2), or the version 3 array when None."""
+    def to_body(self, header: Header) -> Any:
+        """The body of a stream with ``header``: the version 2 map under its ``coding``, or an array."""
+        coding = header.coding
         if coding is None:
-            return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, f"frame {self.frame}")]
+            stream_steps = None if header.steps is None else header.steps.iframe
+            return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, stream_steps, f"frame {self.frame}")]
         layers = [encode_tensor(w, coding.iframe, 0, coding.codec) for w in self.layers]
         return {"type": self.type, "frame": self.frame, "layers": layers}
 
@@ -443,7 +511,7 @@ class IFrame:
         if header.coding is None:
             body = _array(obj, IFRAME_KIND, (4,), where)
             frame = _int({"frame": body[1]}, "frame", where, 0, 1 << 40)
-            layers, steps = _decode(body[2], body[3], shapes, where)
+            layers, steps = _decode(body[2], body[3], shapes, header.steps and header.steps.iframe, where)
             return cls(frame, layers, steps)
         body = _body(obj, cls.type, {"frame", "layers"}, where)
         frame = _int(body, "frame", where, 0, 1 << 40)
@@ -472,13 +540,15 @@ class PFrame:
     lora_B: list[np.ndarray] = field(repr=False)
     steps: list[int] | None = None
 
-    def to_body(self, coding: Coding | None) -> Any:
-        """The body in the header's ``coding`` (version 2), or the version 3 array when None."""
+    def to_body(self, header: Header) -> Any:
+        """The body of a stream with ``header``: the version 2 map under its ``coding``, or an array."""
+        coding = header.coding
         if coding is None:
             head = [PFRAME_KIND, self.frame, self.frame - self.ref, self.rank]
             if not self.rank:
                 return head
-            return head + _code([*self.lora_A, *self.lora_B], self.steps, f"frame {self.frame}")
+            stream_steps = None if header.steps is None else header.steps.pframe
+            return head + _code([*self.lora_A, *self.lora_B], self.steps, stream_steps, f"frame {self.frame}")
         return {
             "type": self.type,
             "frame": self.frame,
@@ -500,8 +570,8 @@ class PFrame:
             _expect((len(body) == 4) == (rank == 0), where, "4 elements for rank 0, 6 for a rank above 0")
             if rank == 0:
                 return cls._repeat(frame, ref, shapes)
-            tensors, steps = _decode(body[4], body[5],
-                                     header.architecture.factor_shapes(rank, header.width, header.height), where)
+            tensors, steps = _decode(body[4], body[5], header.architecture.factor_shapes(rank, header.width, header.height),
+                                     header.steps and header.steps.pframe, where)
             return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps)
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
         frame = _int(body, "frame", where, 1, 1 << 40)
