@@ -46,7 +46,7 @@ DEFAULT_LAMBDA = 1e-4
 #: Step codes (``nfcodec.format.entropy``) of P-frame factors A and B.
 PFRAME_STEPS = (step_code(2**-5), step_code(0.02))
 #: After its steps, a fit trains this fraction more on values rounded to their grids, so the
-#: weights it ends on are the ones the stream stores.
+#: weights it ends on are the ones the stream stores (a schedule's ``hard_phase`` unless it sets its own).
 HARD_PHASE = 0.1
 #: A fit on random batches with a target checks the whole frame's distortion every this many steps.
 TARGET_CHECK_STEPS = 10
@@ -74,7 +74,9 @@ class Schedule:
     """How one fit runs: Adam at ``lr`` with cosine decay to ``lr * final_lr``
     over ``max_steps``, stopped early once the mean loss of a window of
     ``patience`` steps improves on the window before by less than ``tolerance``
-    (relative), but never before ``min_steps``. ``batch_size`` pixels are drawn
+    (relative), but never before ``min_steps``. A fit under a rate term then
+    trains ``hard_phase`` times the steps it took more, at the final rate, on
+    values rounded to their grids. ``batch_size`` pixels are drawn
     at random per step; ``None`` trains on every pixel each step. ``large``,
     when given, replaces this schedule for frames of more pixels than its
     batch size (see :meth:`for_pixels`)."""
@@ -87,6 +89,7 @@ class Schedule:
     final_lr: float = 0.05
     batch_size: int | None = None
     large: Schedule | None = None
+    hard_phase: float = HARD_PHASE
 
     def __post_init__(self) -> None:
         problems = []
@@ -102,6 +105,8 @@ class Schedule:
             problems.append(f"tolerance must be a number >= 0, got {self.tolerance!r}")
         if not 0 <= self.final_lr <= 1:
             problems.append(f"final_lr must be a fraction in [0, 1], got {self.final_lr!r}")
+        if not (math.isfinite(self.hard_phase) and 0 <= self.hard_phase <= 10):
+            problems.append(f"hard_phase must be a fraction of the steps in [0, 10], got {self.hard_phase!r}")
         if self.batch_size is not None and not 1 <= self.batch_size:
             problems.append(f"batch_size must be at least 1 pixel, got {self.batch_size!r}")
         if self.large is not None and self.large.batch_size is None:
@@ -151,9 +156,11 @@ class Preset:
 LARGE_BATCH = 1 << 16
 
 
-def _with_large(schedule: Schedule, batch_size: int) -> Schedule:
-    """``schedule``, and the same on random batches of ``batch_size`` for frames of more pixels."""
-    return replace(schedule, large=replace(schedule, batch_size=batch_size))
+def _with_large(schedule: Schedule, batch_size: int, hard_phase: float | None = None) -> Schedule:
+    """``schedule``, and the same on random batches of ``batch_size`` for frames of more pixels
+    (with a rounded phase of ``hard_phase``, when given)."""
+    large = replace(schedule, batch_size=batch_size, hard_phase=schedule.hard_phase if hard_phase is None else hard_phase)
+    return replace(schedule, large=large)
 
 
 #: The 0.4 default: the frequency-encoded MLP, its P-frames on random half-frame batches.
@@ -169,13 +176,20 @@ PRESETS: dict[str, Preset] = {
             # Latents start at zero and need a large step size; all steps run, on every pixel up to
             # 2^16 (a step costs about 7 ms at 128x72). Past that, on 2^16 pixels of whole rows: at
             # 640x360 that reached 33.20 dB and 109 kB in 35 s where full steps reached 33.26 dB and
-            # 123 kB in 122 s (README, "Large frames").
-            _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000), LARGE_BATCH),
+            # 123 kB in 122 s (README, "Large frames"). Then 1500 steps on rounded values: the rate
+            # term drives latents under half a step, where the unrounded fit still reads them, and
+            # rounding lost 2 to 5 dB that 100 steps could not win back. On 20 frames of the calm
+            # sample 1500 gave 32.02 dB for 8 141 B where 100 gave 29.52 dB for 8 078 B (README, "Latent").
+            # Large frames round for 600, so a 720p I-frame stays well inside 3 minutes.
+            _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000, hard_phase=1.5), LARGE_BATCH, 0.6),
             _with_large(Schedule(lr=1e-2, max_steps=150, min_steps=150), LARGE_BATCH),
             "latent grids (7 levels) and a 2 x 16 MLP, rank 1 updates: the codec's field",
             # On 20 frames of the calm sample rank 1 gave 0.6 dB more than rank 2 at equal bytes, and
             # these factor steps 0.5 dB more at 2 % fewer bytes than 2^-5 and 2^-4 (README, "Latent").
+            # With the long rounded phase, latents on 2^-4 gave 0.2 to 0.5 dB more at equal bytes than
+            # on 2^-3 (2^-2: 1.2 dB less; 2^-5: within 0.3 dB of 2^-4 either way).
             rank=1,
+            grid_step=step_code(2**-4),
             layer_step=step_code(2**-7),
             iframe_lambda_scale=0.3,
             grid_factor_steps=(step_code(2**-4), step_code(2**-3)),
@@ -269,9 +283,9 @@ def frame_generator(seed: int, frame: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + frame)
 
 
-def hard_steps(steps: int) -> int:
-    """How many steps on rounded values follow a fit of ``steps`` (:data:`HARD_PHASE`)."""
-    return max(1, round(steps * HARD_PHASE))
+def hard_steps(steps: int, schedule: Schedule) -> int:
+    """How many steps on rounded values follow a fit of ``steps`` under ``schedule``."""
+    return max(1, round(steps * schedule.hard_phase))
 
 
 def _optimize(
@@ -291,8 +305,7 @@ def _optimize(
     the tensors seen rounded when ``hard``. With
     ``target_loss`` the fit also stops as soon as a full-batch distortion
     reaches it (on random batches, checked every :data:`TARGET_CHECK_STEPS`).
-    With ``hard_phase``, :data:`HARD_PHASE` more steps at the final learning
-    rate follow on hard-rounded tensors. ``on_step`` hears of every step.
+    With ``hard_phase``, the schedule's rounded phase follows (:func:`hard_steps`). ``on_step`` hears of every step.
     """
     optimizer = torch.optim.Adam(params, lr=schedule.lr)
     floor = schedule.lr * schedule.final_lr
@@ -301,7 +314,7 @@ def _optimize(
     previous = math.inf
 
     def extra_steps(taken: int) -> int:
-        return hard_steps(taken) if hard_phase else 0
+        return hard_steps(taken, schedule) if hard_phase else 0
 
     def step_once(lr: float, hard: bool, step: int, planned: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One Adam step; its loss, and its distortion when it saw every pixel."""
@@ -574,8 +587,8 @@ class FrameFitter:
         """The most steps an I-frame's and a P-frame's fit run at this stream's size,
         their rounded phase included (the default presets run them all)."""
         pixels = self.header.width * self.header.height
-        budgets = [schedule.for_pixels(pixels).max_steps for schedule in (self.preset.iframe, self.preset.pframe)]
-        return budgets[0] + hard_steps(budgets[0]), budgets[1] + hard_steps(budgets[1])
+        schedules = [schedule.for_pixels(pixels) for schedule in (self.preset.iframe, self.preset.pframe)]
+        return tuple(s.max_steps + hard_steps(s.max_steps, s) for s in schedules)
 
     @reproducible_threads()
     def time_steps(self, steps: int = 3) -> tuple[float, float, float]:
@@ -604,9 +617,9 @@ class FrameFitter:
                      rate=pframe_rate, ranks=self._ranks(self.header.rank))
 
         grey = np.full((self.header.height, self.header.width, 3), 128, np.uint8)
-        taken = steps + hard_steps(steps)
-        return (_seconds(lambda: iframe(steps), self.device) / taken,
-                _seconds(lambda: pframe(steps), self.device, warm=lambda: pframe(1)) / taken,
+        taken = [steps + hard_steps(steps, only(s, steps)) for s in (self.preset.iframe, self.preset.pframe)]
+        return (_seconds(lambda: iframe(steps), self.device) / taken[0],
+                _seconds(lambda: pframe(steps), self.device, warm=lambda: pframe(1)) / taken[1],
                 _seconds(lambda: self._score(weights, grey), self.device))
 
     def _reporter(self, frame: int, kind: str) -> StepCallback | None:
