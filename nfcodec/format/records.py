@@ -431,6 +431,7 @@ def _pack_shared(peak: int, priors: list[Prior]) -> bytes:
 
 
 def _unpack_shared(data: Any, steps: tuple[int, ...], where: str) -> list[Prior]:
+    """The priors of a version 5 record whose tensors have the step codes ``steps``."""
     _expect(isinstance(data, bytes), where, "the tensors' priors as bin")
     peak, offset = read_leb128(data, 0, 3, where)
     _expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
