@@ -215,7 +215,7 @@ class SpecStream:
         chain = [frame]
         while self.frames[chain[-1]][0] != 0:
             chain.append(chain[-1] - self.frames[chain[-1]][2])
-        steps = self.header.get("steps", {}) if self.version >= 5 else {}
+        steps = self.header["steps"] if self.version >= 5 else {}
         weights = self._tensors(self.frames[chain.pop()], self.shapes, steps.get("iframe"))
         for k in reversed(chain):
             body = self.frames[k]
@@ -236,16 +236,18 @@ class SpecStream:
         priors, code = body[-2], body[-1]
         params, at = [], 0
         if steps is not None:
+            assert len(steps) == len(shapes)
             peak, at = _spec_leb128(priors, 0)
             params = [(step, peak, priors[at + i] if peak else 0) for i, step in enumerate(steps)]
             at += len(steps) if peak else 0
-        for _ in shapes if steps is None else ():
-            step = priors[at]
-            peak, at = _spec_leb128(priors, at + 1)
-            decay = 0
-            if peak:
-                decay, at = priors[at], at + 1
-            params.append((step, peak, decay))
+        else:
+            for _ in shapes:
+                step = priors[at]
+                peak, at = _spec_leb128(priors, at + 1)
+                decay = 0
+                if peak:
+                    decay, at = priors[at], at + 1
+                params.append((step, peak, decay))
         assert at == len(priors)
         words = list(struct.unpack(f"<{len(code) // 4}I", code))
         state = words.pop() if words else 0

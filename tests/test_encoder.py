@@ -344,3 +344,14 @@ def test_large_frames_train_p_frames_on_random_batches():
     capped = with_steps(PRESETS["mlp"], pframe_steps=5).pframe
     assert capped.max_steps == 5 and capped.for_pixels(512 * 512).max_steps == 5
 
+
+
+def test_a_rounded_phase_is_a_fraction_of_a_schedules_steps():
+    from nfcodec.encoder.fit import hard_steps
+
+    assert hard_steps(150, Schedule(lr=1e-2, max_steps=150)) == 15  # a tenth unless a schedule says otherwise
+    assert hard_steps(1000, PRESETS["default"].iframe) == 1500
+    assert hard_steps(1000, PRESETS["default"].iframe.for_pixels(1 << 17)) == 600
+    assert hard_steps(3, Schedule(lr=1e-2, max_steps=3)) == 1 and hard_steps(3, Schedule(lr=1e-2, max_steps=3, hard_phase=0)) == 0
+    with pytest.raises(SettingsError, match="hard_phase must be a fraction"):
+        Schedule(lr=1e-2, max_steps=3, hard_phase=-0.5)

@@ -566,6 +566,34 @@ def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
         IFrame(0, written[0].layers, [CODES[1]] * 2).to_body(V5)
 
 
+@pytest.mark.parametrize("header", [V3, V5], ids=["version 4", "version 5"])
+def test_the_spec_decoder_reads_each_coded_version_as_the_reader_does(header):
+    """SpecStream's own priors parsing, per tensor (versions 3 and 4) or shared (5), gives the
+    reader's tensors: the I-frame's weights, then each P-frame's sum, exactly."""
+    from nfcodec.testing import SpecStream
+
+    data, _ = make_v3_stream(header=header)
+    reader, spec = StreamReader(io.BytesIO(data), "mem"), SpecStream(data)
+    weights = [w.copy() for w in reader.read_frame(0).layers]
+    for k in range(len(reader.entries)):
+        record = reader.read_frame(k)
+        if k and record.rank:
+            weights = [w + (b @ a) / np.float32(record.rank) for w, a, b in zip(weights, record.lora_A, record.lora_B)]
+        for mine, theirs in zip(spec.weights(k), weights):
+            np.testing.assert_allclose(mine, theirs, rtol=0, atol=1e-6)
+
+
+def test_a_hostile_version_5_iframe_is_a_corrupt_record():
+    from nfcodec.testing import body_of, records
+
+    data, _ = make_v3_stream(header=V5)
+    body = body_of(data, records(data)[1])  # frame 0
+    IFrame.from_body(body, V5, "frame 0")  # intact
+    for damaged in (body[:2] + [body[2] + b"\x01", body[3]], body[:2] + [list(body[2]), body[3]]):
+        with pytest.raises(CorruptRecordError, match="frame 0"):
+            IFrame.from_body(damaged, V5, "frame 0")
+
+
 @pytest.mark.parametrize("steps, message", [
     (None, "'steps' in a version 5 header"),
     ({"iframe": [24], "pframe": [24] * 4}, "'iframe' as 2 step codes"),

@@ -45,8 +45,8 @@ FrameRecord = IFrame | PFrame
 DEFAULT_LAMBDA = 1e-4
 #: Step codes (``nfcodec.format.entropy``) of P-frame factors A and B.
 PFRAME_STEPS = (step_code(2**-5), step_code(0.02))
-#: After its steps, a fit trains this fraction more on values rounded to their grids, so the
-#: weights it ends on are the ones the stream stores (a schedule's ``hard_phase`` unless it sets its own).
+#: The default of :attr:`Schedule.hard_phase`: after its steps a fit trains this fraction more on
+#: values rounded to their grids, so the weights it ends on are the ones the stream stores.
 HARD_PHASE = 0.1
 #: A fit on random batches with a target checks the whole frame's distortion every this many steps.
 TARGET_CHECK_STEPS = 10
@@ -284,8 +284,9 @@ def frame_generator(seed: int, frame: int) -> torch.Generator:
 
 
 def hard_steps(steps: int, schedule: Schedule) -> int:
-    """How many steps on rounded values follow a fit of ``steps`` under ``schedule``."""
-    return max(1, round(steps * schedule.hard_phase))
+    """How many steps on rounded values follow a fit of ``steps`` under ``schedule`` (at least
+    one, unless its ``hard_phase`` is 0)."""
+    return 0 if schedule.hard_phase == 0 else max(1, round(steps * schedule.hard_phase))
 
 
 def _optimize(
@@ -617,7 +618,7 @@ class FrameFitter:
                      rate=pframe_rate, ranks=self._ranks(self.header.rank))
 
         grey = np.full((self.header.height, self.header.width, 3), 128, np.uint8)
-        taken = [steps + hard_steps(steps, only(s, steps)) for s in (self.preset.iframe, self.preset.pframe)]
+        taken = [steps + hard_steps(steps, s.for_pixels(pixels)) for s in (self.preset.iframe, self.preset.pframe)]
         return (_seconds(lambda: iframe(steps), self.device) / taken[0],
                 _seconds(lambda: pframe(steps), self.device, warm=lambda: pframe(1)) / taken[1],
                 _seconds(lambda: self._score(weights, grey), self.device))

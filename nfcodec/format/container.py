@@ -52,7 +52,7 @@ RECORD_SYNC = b"NFRC"
 #: Version 1 and 2 record heads: sync, u32 length, u32 CRC-32.
 RECORD_HEAD = struct.Struct("<4sII")
 CRC = struct.Struct("<I")
-#: Longest version 3 and 4 record head: sync, a LEB128 length of up to 4 bytes, CRC-32.
+#: Longest record head from version 3: sync, a LEB128 length of up to 4 bytes, CRC-32.
 MAX_HEAD = len(RECORD_SYNC) + 4 + CRC.size
 FOOTER_MAGIC = b"NFVINDEX"
 FOOTER = struct.Struct("<Q8s")

@@ -2,7 +2,8 @@
 
 A tensor is stored as integers ``q`` with ``value = q * step``. Each tensor
 has a prior, a two-sided geometric distribution over ``[-peak, peak]`` with a
-decay per step, turned into integer frequencies by integer arithmetic only
+decay per step (from format version 5 the tensors of a record share one
+peak), turned into integer frequencies by integer arithmetic only
 (:func:`frequencies`), so any decoder rebuilds exactly the encoder's tables.
 All the tensors of a record share one rANS stream (constriction's
 ``AnsCoder``: 32-bit words, 64-bit state, 24-bit precision), so a record pays
@@ -93,8 +94,11 @@ def _bits(counts: np.ndarray, peak: int, decays: np.ndarray) -> np.ndarray:
 def fit_prior(q: np.ndarray, step: int, peak: int | None = None) -> Prior:
     """The prior of integers ``q``: their peak (or ``peak``, shared with other tensors:
     at least theirs), and the decay that codes them in the fewest bits."""
+    largest = int(np.abs(q).max()) if q.size else 0
     if peak is None:
-        peak = int(np.abs(q).max()) if q.size else 0
+        peak = largest
+    elif peak < largest:
+        raise ValueError(f"a shared peak of {peak} is below this tensor's largest |q|, {largest}")
     if peak > MAX_PEAK:
         raise ValueError(f"|q| up to {peak} exceeds the largest peak a stream allows, {MAX_PEAK}: use a larger step")
     if peak == 0:

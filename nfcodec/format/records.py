@@ -304,7 +304,7 @@ class Header:
         return body
 
     @classmethod
-    def from_body(cls, obj: Any, where: str, version: int = 4) -> Header:
+    def from_body(cls, obj: Any, where: str, version: int) -> Header:
         """Validate a header body of format ``version`` (the preamble's): version 1
         has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
         versions 3 to 5 neither (and cap the values of a frame, :data:`MAX_VALUES`);
@@ -357,7 +357,7 @@ class Header:
 def _coding(body: dict, version: int, where: str) -> Coding | None:
     """The header's coding, in the form its format version has (SPEC.md, section 8)."""
     if version >= 3:
-        _expect("coding" not in body and "dtype" not in body, where, "no 'coding' or 'dtype' in a version 3 header")
+        _expect("coding" not in body and "dtype" not in body, where, f"no 'coding' or 'dtype' in a version {version} header")
         return None
     if version == 1:  # one float dtype for every tensor, uncompressed
         _expect("coding" not in body, where, "no 'coding' in a version 1 header (it has 'dtype')")
@@ -423,6 +423,11 @@ def _unpack_priors(data: Any, count: int, where: str) -> list[Prior]:
         priors.append(Prior(step, peak, decay))
     _expect(offset == len(data), where, f"priors of exactly {count} tensors, found {len(data) - offset} bytes more")
     return priors
+
+
+def _stream_steps(header: Header, kind: str) -> tuple[int, ...] | None:
+    """The step codes a version 5 ``header`` gives the tensors of a ``kind`` record; None before version 5."""
+    return None if header.steps is None else getattr(header.steps, kind)
 
 
 def _pack_shared(peak: int, priors: list[Prior]) -> bytes:
@@ -501,8 +506,8 @@ class IFrame:
         """The body of a stream with ``header``: the version 2 map under its ``coding``, or an array."""
         coding = header.coding
         if coding is None:
-            stream_steps = None if header.steps is None else header.steps.iframe
-            return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, stream_steps, f"frame {self.frame}")]
+            return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, _stream_steps(header, self.type),
+                                                    f"frame {self.frame}")]
         layers = [encode_tensor(w, coding.iframe, 0, coding.codec) for w in self.layers]
         return {"type": self.type, "frame": self.frame, "layers": layers}
 
@@ -512,7 +517,7 @@ class IFrame:
         if header.coding is None:
             body = _array(obj, IFRAME_KIND, (4,), where)
             frame = _int({"frame": body[1]}, "frame", where, 0, 1 << 40)
-            layers, steps = _decode(body[2], body[3], shapes, header.steps and header.steps.iframe, where)
+            layers, steps = _decode(body[2], body[3], shapes, _stream_steps(header, cls.type), where)
             return cls(frame, layers, steps)
         body = _body(obj, cls.type, {"frame", "layers"}, where)
         frame = _int(body, "frame", where, 0, 1 << 40)
@@ -529,8 +534,8 @@ class PFrame:
     field's layers, capped at the matrix's smaller side for the latent field
     (``factor_shapes``). Rank 0 is no update: the frame repeats ``ref``.
     Version 2's integer formats scale A per row and B per column, one scale per
-    rank channel; version 3 rounds each factor to the grid of its step code in
-    ``steps`` (A of every layer, then B of every layer).
+    rank channel; versions 3 to 5 round each factor to the grid of its step code in
+    ``steps`` (A of every matrix, then B of every matrix; in version 5 the header's).
     """
 
     type: ClassVar[str] = "pframe"
@@ -548,8 +553,8 @@ class PFrame:
             head = [PFRAME_KIND, self.frame, self.frame - self.ref, self.rank]
             if not self.rank:
                 return head
-            stream_steps = None if header.steps is None else header.steps.pframe
-            return head + _code([*self.lora_A, *self.lora_B], self.steps, stream_steps, f"frame {self.frame}")
+            return head + _code([*self.lora_A, *self.lora_B], self.steps, _stream_steps(header, self.type),
+                                f"frame {self.frame}")
         return {
             "type": self.type,
             "frame": self.frame,
@@ -572,7 +577,7 @@ class PFrame:
             if rank == 0:
                 return cls._repeat(frame, ref, shapes)
             tensors, steps = _decode(body[4], body[5], header.architecture.factor_shapes(rank, header.width, header.height),
-                                     header.steps and header.steps.pframe, where)
+                                     _stream_steps(header, cls.type), where)
             return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps)
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
         frame = _int(body, "frame", where, 1, 1 << 40)
