@@ -138,12 +138,14 @@ def test_with_steps_replaces_budgets():
         with_steps(preset, iframe_steps=0)
 
 
-@pytest.mark.parametrize("rank", [None, 16])
-def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path, rank):
-    """The README's claim on a shorter run: 4 frames of the calm BBB sample, the default settings and rank 16."""
+@pytest.mark.parametrize("settings", [EncodeSettings(), EncodeSettings(rank=16, iframe_steps=400)],
+                         ids=["default", "rank 16"])
+def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path, settings):
+    """The README's claim on a shorter run: 4 frames of the calm BBB sample, the default settings,
+    and rank 16 (on an I-frame of 400 steps and 600 rounded, to keep the suite short)."""
     frames = list(read_frames(str(BBB_CALM), count=4))
     path = tmp_path / "bbb.nfv"
-    encode_frames(path, frames, EncodeSettings(rank=rank))
+    encode_frames(path, frames, settings)
     with nfcodec.open(path) as stream:
         scores = [psnr(decoded, source) for decoded, source in zip(stream, frames)]
     assert len(scores) == 4
