@@ -91,20 +91,22 @@ def _bits(counts: np.ndarray, peak: int, decays: np.ndarray) -> np.ndarray:
     return (counts * (PRECISION - np.log2(_tables(peak, decays).astype(np.float64)))).sum(axis=1)
 
 
-def fit_prior(q: np.ndarray, step: int, peak: int | None = None) -> Prior:
-    """The prior of integers ``q``: their peak (or ``peak``, shared with other tensors:
-    at least theirs), and the decay that codes them in the fewest bits."""
-    largest = int(np.abs(q).max()) if q.size else 0
-    if peak is None:
-        peak = largest
-    elif peak < largest:
-        raise ValueError(f"a shared peak of {peak} is below this tensor's largest |q|, {largest}")
+def fit_prior(q: np.ndarray, step: int) -> Prior:
+    """The prior of integers ``q``: their peak, and the decay that codes them in the fewest bits."""
+    return fit_shared_priors([q], [step])[0]
+
+
+def fit_shared_priors(tensors: list[np.ndarray], steps: list[int]) -> list[Prior]:
+    """The priors of integer tensors (of step codes ``steps``) under one peak, the largest |q|
+    of them all (format version 5), each with the decay that codes it in the fewest bits."""
+    peak = max((int(np.abs(q).max()) for q in tensors if q.size), default=0)
     if peak > MAX_PEAK:
         raise ValueError(f"|q| up to {peak} exceeds the largest peak a stream allows, {MAX_PEAK}: use a larger step")
     if peak == 0:
-        return Prior(step, 0)
-    counts = np.bincount(np.abs(q).ravel(), minlength=peak + 1)
-    return Prior(step, peak, int(np.argmin(_bits(counts, peak, np.arange(DECAYS, dtype=np.int64)))))
+        return [Prior(step, 0) for step in steps]
+    costs = PRECISION - np.log2(_tables(peak, np.arange(DECAYS, dtype=np.int64)).astype(np.float64))
+    return [Prior(step, peak, int(np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1))))
+            for q, step in zip(tensors, steps)]
 
 
 #: Priors of peaks up to this keep their model for the next record (most records repeat a few priors).

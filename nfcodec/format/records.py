@@ -461,9 +461,8 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple
     if stream_steps is None:
         priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
         return [_pack_priors(priors), entropy.encode(integers, priors)]
-    peak = max((int(np.abs(q).max()) for q in integers if q.size), default=0)
-    priors = [entropy.fit_prior(q, c, peak) for q, c in zip(integers, steps)]
-    return [_pack_shared(peak, priors), entropy.encode(integers, priors)]
+    priors = entropy.fit_shared_priors(integers, steps)
+    return [_pack_shared(priors[0].peak if priors else 0, priors), entropy.encode(integers, priors)]
 
 
 def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_steps: tuple[int, ...] | None,
