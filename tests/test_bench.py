@@ -46,7 +46,7 @@ def test_settings_parse_and_refuse_nonsense():
 
 def test_bench_rd_prints_writes_and_compares(tmp_path):
     args = ["bench", "rd", str(SYNTHETIC), "--frames", "3", "--size", "32x24", "--preset", "draft",
-            "--settings", "l0:r4,l2e-2:r4,l1e-3:p28", "--crf", "20,35,50",
+            "--settings", "l0:r4:k2,l2e-2:r4,l1e-3:p28", "--crf", "20,35,50",
             "--csv", str(tmp_path / "rd.csv"), "--json", str(tmp_path / "rd.json")]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
@@ -56,8 +56,11 @@ def test_bench_rd_prints_writes_and_compares(tmp_path):
     x264 = [float(r["psnr_mean"]) for r in rows if r["codec"] == "libx264"]
     assert x264[0] > x264[1] > x264[2] > 15  # lower CRF, higher quality
     ours = {r["setting"]: r for r in rows if r["codec"] == "nfcodec"}
-    assert float(ours["l2e-2:r4"]["bytes_total"]) < float(ours["l0:r4"]["bytes_total"])
+    assert float(ours["l2e-2:r4"]["bytes_total"]) < float(ours["l0:r4:k2"]["bytes_total"])
     assert all(int(r["iframe_bytes"]) + int(r["pframe_bytes"]) < int(r["bytes_total"]) for r in ours.values())
+    assert int(ours["l0:r4:k2"]["iframes"]) == 2 and int(ours["l2e-2:r4"]["iframes"]) == 1  # keyint 2: frames 0, 2
+    keyed = ours["l0:r4:k2"]  # its one P-frame's bytes, not spread over the frames after frame 0
+    assert f"{int(keyed['pframe_bytes']):.1f}" in next(line for line in result.output.splitlines() if "l0:r4:k2" in line)
     assert set(json.load(open(tmp_path / "rd.json"))["bd_rate_percent"]) == {"libx264", "libx265"}
     # an earlier run's points as the baseline, over a PSNR range
     again = CliRunner().invoke(cli, args[:9] + ["--settings", "l1e-3:r4", "--crf", "20,35", "--baseline",

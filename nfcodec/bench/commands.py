@@ -61,7 +61,7 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
                f"{'min':>6} {'enc s/frame':>11} {'dec fps':>7}")
 
     def show(point: rd_bench.Point) -> None:
-        per_p = "" if point.pframe_bytes is None else f"{point.pframe_bytes / max(point.frames - 1, 1):.1f}"
+        per_p = "" if point.bytes_per_pframe is None else f"{point.bytes_per_pframe:.1f}"
         decode = "" if point.decode_fps is None else f"{point.decode_fps:.1f}"
         click.echo(f"{point.codec:<12} {point.setting:<14} {point.bytes_per_frame:>11.1f} "
                    f"{'' if point.iframe_bytes is None else point.iframe_bytes:>8} {per_p:>9} {point.psnr_mean:>9.2f} "

@@ -42,14 +42,22 @@ class Point:
     psnr_mean: float
     psnr_min: float
     seconds: float
-    #: nfcodec only: bytes of I-frame and of P-frame records, and frames decoded per second.
+    #: nfcodec only: bytes of I-frame and of P-frame records, frames decoded per second, and I-frames.
     iframe_bytes: int | None = None
     pframe_bytes: int | None = None
     decode_fps: float | None = None
+    iframes: int | None = None
 
     @property
     def bytes_per_frame(self) -> float:
         return self.bytes_total / self.frames
+
+    @property
+    def bytes_per_pframe(self) -> float | None:
+        """The mean P-frame record (nfcodec only): P-frame bytes over the frames that are not I-frames."""
+        if self.pframe_bytes is None or self.iframes is None:
+            return None
+        return self.pframe_bytes / max(self.frames - self.iframes, 1)
 
     def row(self) -> dict:
         return {**asdict(self), "bytes_per_frame": round(self.bytes_per_frame, 1),
@@ -79,6 +87,7 @@ class Encoded:
     iframe_bytes: int | None = None
     pframe_bytes: int | None = None
     decode_seconds: float | None = None
+    iframes: int | None = None
 
 
 class Codec(Protocol):
@@ -116,7 +125,8 @@ class Nfcodec:
             decoded = list(stream)
             decode_seconds = time.perf_counter() - began
             kinds = {kind: sum(e.size for e in stream.index if e.kind == kind) for kind in ("iframe", "pframe")}
-        return Encoded(len(buffer.getvalue()), decoded, seconds, kinds["iframe"], kinds["pframe"], decode_seconds)
+            iframes = sum(e.kind == "iframe" for e in stream.index)
+        return Encoded(len(buffer.getvalue()), decoded, seconds, kinds["iframe"], kinds["pframe"], decode_seconds, iframes)
 
 
 class X26x:
@@ -161,7 +171,7 @@ def measure(codec: Codec, images: list[np.ndarray], fps: Fraction) -> Point:
     scores = [psnr(decoded, image) for decoded, image in zip(encoded.decoded, images)]
     fps = None if encoded.decode_seconds is None else len(images) / max(encoded.decode_seconds, 1e-9)
     return Point(codec.name, codec.setting, len(images), encoded.size, float(np.mean(scores)), float(np.min(scores)),
-                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, fps)
+                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, fps, encoded.iframes)
 
 
 def bd_rate(reference: list[Point], test: list[Point], span: tuple[float, float] | None = None) -> float:
