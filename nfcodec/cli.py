@@ -464,6 +464,8 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
     click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, {stored}")
     inputs = f"{arch['levels']} latent grids" if arch["encoding"] == "latent" else \
         f"frequency encoding L={arch['frequencies']}"
+    if arch.get("motion_block"):
+        inputs += f" moved by {arch['motion_block']}x{arch['motion_block']}-pixel motion"
     click.echo(f"  field      {inputs}, {arch['hidden_layers']} x {arch['hidden_width']} ReLU, "
                f"{arch['parameters']} parameters")
     for kind, stats in facts["records"].items():

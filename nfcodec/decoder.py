@@ -230,7 +230,7 @@ class Stream:
             for frame in reversed(pending[:-1]):
                 record = self._reader.read_frame(frame)
                 try:
-                    weights = rebuild(record, weights, self.device, f"{self.name}: frame {frame}")
+                    weights = rebuild(record, weights, self.device, f"{self.name}: frame {frame}", self._reader.header)
                 except NonFiniteWeightsError as exc:
                     self._reader.damage[frame] = str(exc)
                     raise CorruptRecordError(str(exc)) from None

@@ -183,13 +183,14 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 
 
 class SpecStream:
-    """A version 3 to 5 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
-    priors, frequency tables and rANS decoder in plain Python (slow, and exact)."""
+    """A version 3 to 6 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    priors, frequency tables and rANS decoder in plain Python (slow, and exact), and the
+    motion of section 4.1 in binary64."""
 
     def __init__(self, data: bytes) -> None:
         assert data[:8] == b"\x89NFV\r\n\x1a\n"
         self.version = struct.unpack_from("<I", data, 8)[0]
-        assert self.version in (3, 4, 5)
+        assert self.version in (3, 4, 5, 6)
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -208,6 +209,9 @@ class SpecStream:
         if self.latent:
             w, h = self.header["width"], self.header["height"]
             self.shapes = [(-(-h // 2**k), -(-w // 2**k)) for k in range(arch["levels"])] + self.shapes
+        block = arch.get("motion_block") if self.version >= 6 else None
+        assert (block is not None) == (self.version == 6)
+        self.motion = None if block is None else (2 * -(-self.header["height"] // block), -(-self.header["width"] // block))
 
     def weights(self, frame: int) -> list[np.ndarray]:
         """Parameter matrices of ``frame`` by SPEC.md section 4, in numpy float32: the I-frame's,
@@ -216,6 +220,7 @@ class SpecStream:
         while self.frames[chain[-1]][0] != 0:
             chain.append(chain[-1] - self.frames[chain[-1]][2])
         steps = self.header["steps"] if self.version >= 5 else {}
+        levels = self.header["architecture"]["levels"] if self.latent else 0
         weights = self._tensors(self.frames[chain.pop()], self.shapes, steps.get("iframe"))
         for k in reversed(chain):
             body = self.frames[k]
@@ -224,7 +229,11 @@ class SpecStream:
                 ranks = [min(rank, *shape) if self.latent else rank for shape in self.shapes]
                 shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
                          [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
-                factors = self._tensors(body, shapes, steps.get("pframe"))
+                factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes, steps.get("pframe"))
+                if self.motion:
+                    motion = factors.pop(0)
+                    weights = [spec_warp(g, motion, self.header["width"], self.header["height"])
+                               for g in weights[:levels]] + weights[levels:]
                 a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
                 weights = [w + (bb @ aa) / np.float32(r) for w, aa, bb, r in zip(weights, a, b, ranks)]
         return weights
@@ -319,6 +328,24 @@ def _spec_grid(grid: np.ndarray, width: int, height: int) -> np.ndarray:
             weight = _spec_keys(v - i0 - a)[:, None] * _spec_keys(u - j0 - b)[None, :]
             out += weight * grid.astype(np.float64)[np.clip(i0 + a, 0, rows - 1)[:, None], np.clip(j0 + b, 0, cols - 1)[None, :]]
     return out.reshape(-1)
+
+
+def spec_warp(grid: np.ndarray, motion: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``grid`` moved by the (2m, n) ``motion`` of a ``width`` x ``height`` stream, by SPEC.md
+    section 4.1 in binary64 (returned in float32, as the decoder holds grids)."""
+    rows, cols = grid.shape
+    m = motion.shape[0] // 2
+    dy = _spec_grid(motion[:m], cols, rows).reshape(rows, cols)
+    dx = _spec_grid(motion[m:], cols, rows).reshape(rows, cols)
+    v = np.arange(rows)[:, None] + dy * rows / height
+    u = np.arange(cols)[None, :] + dx * cols / width
+    i0, j0 = np.floor(v).astype(int), np.floor(u).astype(int)
+    out = np.zeros((rows, cols))
+    for a in range(-1, 3):
+        for b in range(-1, 3):
+            out += _spec_keys(v - i0 - a) * _spec_keys(u - j0 - b) * \
+                grid.astype(np.float64)[np.clip(i0 + a, 0, rows - 1), np.clip(j0 + b, 0, cols - 1)]
+    return out.astype(np.float32)
 
 
 def spec_render(header: Header, weights: list[np.ndarray], width: int, height: int,

@@ -11,7 +11,7 @@ import torch
 
 import nfcodec
 from nfcodec.errors import FrameNotFoundError, MissingFileError, NotAStreamError
-from nfcodec.field import NeuralField
+from nfcodec.field import NeuralField, moved
 
 from .conftest import SYNTHETIC
 
@@ -56,7 +56,8 @@ def test_weights_accumulate_the_factors(tiny_stream, latent_stream):
 
 
 def _weights_accumulate_the_factors(tiny_stream) -> None:
-    """Each matrix adds (B @ A) / r, r its own factors' rank (a latent grid's may be below the record's)."""
+    """Each matrix adds (B @ A) / r, r its own factors' rank (a latent grid's may be below the record's),
+    after the record's motion has moved the reference's grids."""
     with nfcodec.open(tiny_stream, device="cpu") as stream:
         reader = stream._reader
         base = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
@@ -64,6 +65,9 @@ def _weights_accumulate_the_factors(tiny_stream) -> None:
         for k in range(1, len(stream)):
             record = reader.read_frame(k)
             ref = expected if stream.mode == "sequential" else base
+            if record.motion is not None:
+                levels = stream.header.architecture.levels
+                ref = moved(ref, torch.from_numpy(record.motion), levels, stream.width, stream.height)
             expected = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / a.shape[0]
                         for w, a, b in zip(ref, record.lora_A, record.lora_B)]
             got = stream.weights(k)

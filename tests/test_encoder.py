@@ -100,13 +100,15 @@ def test_settings_travel_through_the_header_and_back():
                                                             keyint=5, target_psnr=31.5, seed=9, pframe_steps=7)):
         header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
         assert EncodeSettings.from_header(header) == settings
-        assert header.coding is None and header.version == 5 and header.steps == settings.fits.step_codes(32, 24)
+        moves = settings.fits.architecture.motion_shape(32, 24) is not None  # the default latent field moves
+        assert header.coding is None and header.version == (6 if moves else 5)
+        assert header.steps == settings.fits.step_codes(32, 24)
     assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
     older = EncodeSettings(preset="mlp").to_header(32, 24, (24, 1))  # 0.4 called this field "default"
     older = replace(older, settings={**older.settings, "preset": "default"})
     with pytest.raises(SettingsError, match="lacks the field and steps of preset 'default' as this version defines them"):
         EncodeSettings.from_header(older)
-    with pytest.raises(SettingsError, match="lacks version 5 coding"):  # 0.5 and 0.6 wrote version 4
+    with pytest.raises(SettingsError, match="lacks version 5 or 6 coding"):  # 0.5 and 0.6 wrote version 4
         EncodeSettings.from_header(replace(EncodeSettings().to_header(32, 24, (24, 1)), steps=None))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -22,6 +23,8 @@ from nfcodec.field import (
     merge,
     mlp,
     pixel_grid,
+    reproducible_threads,
+    warp,
 )
 from nfcodec.field.latent import cubic_weights, render_taps
 from nfcodec.format import Architecture, LatentArchitecture
@@ -217,3 +220,50 @@ def test_latent_pixels_train_through_the_same_lora_maths():
         for b in lora.lora_B:
             b.normal_()
     torch.testing.assert_close(pixels.adapted(matrices, lora), pixels.colours(merge(matrices, lora)))
+
+
+def _grids(width: int, height: int, levels: int, seed: int = 0) -> list[torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    return [torch.randn(shape, generator=generator)
+            for shape in LatentArchitecture(levels, 4, 1).grid_shapes(width, height)]
+
+
+def test_zero_motion_leaves_every_grid_exactly_as_it_was():
+    grids = _grids(40, 24, 4)
+    moved = warp(grids, torch.zeros(2 * 3, 5), 40, 24)
+    assert all(torch.equal(m, g) for m, g in zip(moved, grids))
+
+
+def test_a_whole_pixel_motion_shifts_each_level_by_its_own_samples():
+    """dx = 4 pixels everywhere: level 0 reads 4 samples to the right, level 1 two, level 2 one
+    (the last columns repeat the edge); dy = -4 likewise rows up."""
+    grids = _grids(32, 16, 3)
+    motion = torch.cat([torch.full((2, 4), -4.0), torch.full((2, 4), 4.0)])
+    moved = warp(grids, motion, 32, 16)
+    for level, (grid, got) in enumerate(zip(grids, moved)):
+        dx, dy = 4 >> level, -(4 >> level)
+        rows = torch.arange(grid.shape[0]).add(dy).clamp(0, grid.shape[0] - 1)
+        columns = torch.arange(grid.shape[1]).add(dx).clamp(0, grid.shape[1] - 1)
+        torch.testing.assert_close(got, grid[rows][:, columns], rtol=0, atol=1e-6)
+
+
+def test_the_warp_is_the_spec_s_warp():
+    from nfcodec.testing import spec_warp
+
+    grids = _grids(36, 20, 3, seed=1)
+    motion = torch.randn(2 * 3, 5, generator=torch.Generator().manual_seed(2)) * 3
+    for grid, got in zip(grids, warp(grids, motion, 36, 20)):
+        np.testing.assert_allclose(got.numpy(), spec_warp(grid.numpy(), motion.numpy(), 36, 20), rtol=0, atol=1e-5)
+
+
+def test_a_fit_through_the_warp_has_the_same_gradient_every_run():
+    """Level 0 of 256 x 144 reads 2^19 samples, far past the 2^15 terms from which indexing by a
+    tensor would add its gradient with atomics, in an order that changes from run to run."""
+    grids = [g.requires_grad_() for g in _grids(256, 144, 5)]
+    motion = (torch.randn(2 * 18, 32, generator=torch.Generator().manual_seed(3)) * 2).requires_grad_()
+    gradients = []
+    with reproducible_threads():
+        for _ in range(3):
+            loss = sum((m ** 2).sum() for m in warp(grids, motion, 256, 144))
+            gradients.append([t.detach().clone() for t in torch.autograd.grad(loss, [motion, *grids])])
+    assert all(torch.equal(a, b) for other in gradients[1:] for a, b in zip(gradients[0], other))

@@ -9,9 +9,20 @@ from dataclasses import replace
 import msgpack
 import numpy as np
 import pytest
+import torch
 
 from nfcodec.errors import CorruptRecordError, NotAStreamError, TruncatedStreamError, UnsupportedVersionError
-from nfcodec.format import Architecture, Coding, Header, IFrame, PFrame, StepCodes, StreamReader, StreamWriter
+from nfcodec.format import (
+    Architecture,
+    Coding,
+    Header,
+    IFrame,
+    LatentArchitecture,
+    PFrame,
+    StepCodes,
+    StreamReader,
+    StreamWriter,
+)
 from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD
 from nfcodec.format.entropy import step_code
 from nfcodec.format.tensors import decode_tensor, encode_tensor
@@ -385,7 +396,8 @@ def test_a_decoder_written_from_the_spec_renders_latent_fields_within_the_stated
 
 
 def _decodes_as_the_spec_says(tiny_stream) -> None:
-    """SpecStream's matrices within an ulp of nfcodec's; its pixels within one level on <= 0.1 %."""
+    """SpecStream's matrices within an ulp of nfcodec's (plus 4 per P-frame moved in binary64 where
+    SPEC.md's section 4.1 applies); its pixels within one level on <= 0.1 %."""
     import nfcodec
     from nfcodec.testing import SpecStream, spec_render
 
@@ -397,7 +409,7 @@ def _decodes_as_the_spec_says(tiny_stream) -> None:
             ours = spec.weights(k)
             for mine, theirs in zip(ours, stream.weights(k)):
                 theirs = theirs.numpy()
-                ulp = np.spacing(np.abs(theirs).max())
+                ulp = np.spacing(np.abs(theirs).max()) * (1 + (4 * k if spec.motion else 0))
                 assert np.abs(mine - theirs).max() <= ulp, f"frame {k}"
             for size in [(stream.width, stream.height), (2 * stream.width, 2 * stream.height),
                          (stream.width // 2, stream.height // 2)]:
@@ -430,12 +442,17 @@ def make_v3_stream(frames: int = 4, repeats: int = 2, header: Header = V3) -> tu
         factors = _rng_layers(rng, [(2, i) for _, i in shapes] + [(o, 2) for o, _ in shapes])
         records.append(PFrame(k, k - 1, 2, factors[:2], [0.05 * b for b in factors[2:]], [codes[0]] * 2 + [codes[1]] * 2))
     records += [PFrame(k, k - 1, 0, [], []) for k in range(frames, frames + repeats)]
+    return _written(header, records), records
+
+
+def _written(header: Header, records: list) -> bytes:
+    """The whole stream of ``records`` under ``header``."""
     buffer = io.BytesIO()
     writer = StreamWriter(buffer, header)
     for record in records:
         writer.write_frame(record)
     writer.close()
-    return buffer.getvalue(), records
+    return buffer.getvalue()
 
 
 @pytest.mark.parametrize("version", [4, 3])
@@ -648,3 +665,99 @@ def test_record_bytes_split_every_byte_of_a_record():
     reader = StreamReader(io.BytesIO(old), "mem")
     split = reader.record_bytes(1)
     assert split["framing"] == 12 and split["scales"] == 0 and split["payload"] == 4 * (2 * 9 + 2 * 5 + 4 * 2 + 3 * 2)
+
+
+# -- version 6: motion for the latent-grid field ----------------------------------------
+
+MOVING = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1, motion_block=4)
+#: A version 6 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
+V6 = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=MOVING, encoder="test",
+            steps=StepCodes((CODES[0],) * 4, (step_code(2**-3),) + (CODES[0],) * 4 + (CODES[1],) * 4))
+
+
+def make_v6_stream() -> tuple[bytes, list]:
+    """An I-frame, two moving P-frames on the previous frame, and a rank-0 repeat."""
+    rng = np.random.default_rng(6)
+    shapes = MOVING.matrix_shapes(8, 6)
+    records = [IFrame(0, [0.3 * t for t in _rng_layers(rng, shapes)])]
+    for k in (1, 2):
+        factors = _rng_layers(rng, MOVING.factor_shapes(2, 8, 6))
+        motion = rng.normal(0, 1.5, MOVING.motion_shape(8, 6)).astype(np.float32)
+        records.append(PFrame(k, k - 1, 2, factors[:4], [0.05 * b for b in factors[4:]], motion=motion))
+    records.append(PFrame(3, 2, 0, [], []))
+    return _written(V6, records), records
+
+
+def test_version_6_moves_the_reference_grids_before_the_update():
+    """The motion grid is coded first on its step; the decoder warps, then adds B·A/r, and
+    SPEC.md's decoder (binary64) agrees; a repeat carries no motion."""
+    import nfcodec
+    from nfcodec.field import warp
+    from nfcodec.testing import SpecStream
+
+    data, written = make_v6_stream()
+    assert struct.unpack("<I", data[8:12]) == (6,)
+    reader = StreamReader(io.BytesIO(data), "mem")
+    assert reader.complete and reader.header == V6 and reader.header.version == 6
+    expected = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
+    spec = SpecStream(data)
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        for k in (1, 2, 3):
+            record = reader.read_frame(k)
+            if k < 3:
+                step = np.float32(0.125)
+                np.testing.assert_array_equal(record.motion, np.rint(written[k].motion / step) * step)
+                assert np.abs(record.motion).max() >= 1  # the grids really move
+                moved = warp(expected[:2], torch.from_numpy(record.motion), 8, 6) + expected[2:]
+                assert not torch.equal(moved[0], expected[0])
+                expected = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / a.shape[0]
+                            for w, a, b in zip(moved, record.lora_A, record.lora_B)]
+            else:
+                assert record.rank == 0 and record.motion is None
+            for got, want, mine in zip(stream.weights(k), expected, spec.weights(k)):
+                assert torch.equal(got, want), k
+                np.testing.assert_allclose(mine, want.numpy(), rtol=0, atol=1e-5)
+
+
+def test_a_version_6_pframe_needs_its_motion_grid():
+    _, written = make_v6_stream()
+    without = replace(written[1], motion=None)
+    with pytest.raises(ValueError, match="has a motion grid"):
+        without.to_body(V6)
+    with pytest.raises(ValueError, match="has no motion grid"):
+        still = replace(V6, architecture=replace(MOVING, motion_block=0))
+        replace(written[1], motion=np.zeros((4, 2), np.float32)).to_body(still)
+
+
+@pytest.mark.parametrize("damage", [
+    lambda b: b[:4] + [b[4][:-1], b[5]],            # the last decay missing
+    lambda b: b[:4] + [b[4] + b"\x00", b[5]],       # a decay too many (one per tensor, motion included)
+    lambda b: b[:5] + [b[5][:-4]],                  # a word short
+    lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
+])
+def test_hostile_version_6_pframes_are_corrupt_records(damage):
+    from nfcodec.testing import body_of, records
+
+    data, _ = make_v6_stream()
+    body = body_of(data, records(data)[2])  # frame 1
+    PFrame.from_body(body, V6, "frame 1")  # intact
+    with pytest.raises(CorruptRecordError, match="frame 1"):
+        PFrame.from_body(damage(body), V6, "frame 1")
+
+
+@pytest.mark.parametrize("change, version, message", [
+    (lambda b: b, 5, "no 'motion_block' in a version 5 header"),
+    (lambda b: {**b, "architecture": {**b["architecture"], "motion_block": 0}}, 6, "'motion_block' an integer in \\[1, 32768\\]"),
+    (lambda b: {**b, "architecture": {k: v for k, v in b["architecture"].items() if k != "motion_block"}}, 6,
+     "'motion_block' in a version 6 header"),
+    (lambda b: {**b, "steps": {**b["steps"], "pframe": b["steps"]["pframe"][1:]}}, 6, "'pframe' as 9 step codes"),
+])
+def test_a_version_6_header_is_the_moving_latent_field(change, version, message):
+    assert Header.from_body(V6.to_body(), "header", version=6) == V6
+    with pytest.raises(CorruptRecordError, match=message):
+        Header.from_body(change(V6.to_body()), "header", version=version)
+
+
+def test_a_frequency_field_in_version_6_is_a_damaged_header():
+    with pytest.raises(CorruptRecordError, match="'motion_block' in a version 6 header"):
+        Header.from_body(V5.to_body(), "header", version=6)

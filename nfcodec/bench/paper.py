@@ -76,7 +76,7 @@ def image_pair(clip: str, first: int, second: int, preset: Preset, steps: int = 
     rows = [Row("base on B", 0, 0.0, score(base), 0, 0.0)]
     for rank in ranks:
         began = time.perf_counter()
-        lora, steps = fit_lora(pixels, target(b), base, rank, lora_schedule, frame_generator(seed, 1))
+        lora, _, steps = fit_lora(pixels, target(b), base, rank, lora_schedule, frame_generator(seed, 1))
         params = _lora_parameters(base, rank)
         rows.append(Row(f"LoRA r={rank}", params, 100 * params / full, score(merge(base, lora)), steps,
                         time.perf_counter() - began))

@@ -240,7 +240,7 @@ def training_race(clip: str, preset: Preset, rank: int, device: str, base_steps:
         return psnr(field_of(arch, merged, extent).render(width, height), second)
 
     ours_began = time.perf_counter()
-    lora, ours_steps = fit_lora(pixels, target(second), base, rank, preset.pframe, frame_generator(0, 1))
+    lora, _, ours_steps = fit_lora(pixels, target(second), base, rank, preset.pframe, frame_generator(0, 1))
     _sync(target_device)
     ours_seconds = time.perf_counter() - ours_began
     ours_psnr = evaluate(lora)

@@ -35,6 +35,7 @@ from ..field import (
 from ..field.rate import laplace_bits, rounded
 from ..format import Architecture, FieldArchitecture, Header, IFrame, LatentArchitecture, PFrame, StepCodes, as_stored
 from ..format.entropy import step_code, step_size
+from .motion import estimate_motion
 
 if TYPE_CHECKING:
     from .settings import EncodeSettings
@@ -126,8 +127,9 @@ class Preset:
     """A named field architecture with the schedules that fit its I- and P-frames, the
     rank a P-frame gets unless asked otherwise, and how frames are coded: the step
     codes of an I-frame's latent grids and of its layers, the fraction of lambda an
-    I-frame fits under (less than 1: every frame of the group is built on it), and
-    the step codes of the factors A and B of a P-frame's grids and of its layers."""
+    I-frame fits under (less than 1: every frame of the group is built on it),
+    the step codes of the factors A and B of a P-frame's grids and of its layers,
+    and the step code of its motion grid (in pixels), where its field has one."""
 
     name: str
     architecture: FieldArchitecture
@@ -140,15 +142,18 @@ class Preset:
     iframe_lambda_scale: float = 0.1
     grid_factor_steps: tuple[int, int] = PFRAME_STEPS
     layer_factor_steps: tuple[int, int] = PFRAME_STEPS
+    motion_step: int = step_code(2**-3)
 
     def step_codes(self, width: int, height: int) -> StepCodes:
         """The step codes of every tensor a ``width`` x ``height`` stream codes (the header's
-        ``steps``): an I-frame's grids then layers; a P-frame's factors A, then B."""
+        ``steps``): an I-frame's grids then layers; a P-frame's motion grid (if its field
+        has one), then factors A, then B."""
         grids = len(self.architecture.grid_shapes(width, height))
         layers = len(self.architecture.layer_shapes())
         (grid_a, grid_b), (layer_a, layer_b) = self.grid_factor_steps, self.layer_factor_steps
+        motion = (self.motion_step,) if self.architecture.motion_shape(width, height) else ()
         return StepCodes((self.grid_step,) * grids + (self.layer_step,) * layers,
-                         (grid_a,) * grids + (layer_a,) * layers + (grid_b,) * grids + (layer_b,) * layers)
+                         motion + (grid_a,) * grids + (layer_a,) * layers + (grid_b,) * grids + (layer_b,) * layers)
 
 
 #: Past this many pixels the latent field's fits (and the draft preset's) train on random batches
@@ -172,7 +177,7 @@ PRESETS: dict[str, Preset] = {
     for preset in (
         Preset(
             "default",
-            LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2),
+            LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2, motion_block=8),
             # Latents start at zero and need a large step size; all steps run, on every pixel up to
             # 2^16 (a step costs about 7 ms at 128x72). Past that, on 2^16 pixels of whole rows: at
             # 640x360 that reached 33.20 dB and 109 kB in 35 s where full steps reached 33.26 dB and
@@ -182,12 +187,17 @@ PRESETS: dict[str, Preset] = {
             # sample 1500 gave 32.02 dB for 8 141 B where 100 gave 29.52 dB for 8 078 B (README, "Latent").
             # Large frames round for 600, so a 720p I-frame stays well inside 3 minutes.
             _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000, hard_phase=1.5), LARGE_BATCH, 0.6),
-            _with_large(Schedule(lr=1e-2, max_steps=150, min_steps=150), LARGE_BATCH),
-            "latent grids (7 levels) and a 2 x 16 MLP, rank 1 updates: the codec's field",
+            # P-frames: 100 steps, as 150 gave the same (19 264 B at 33.75 dB against 19 214 B at
+            # 33.71 dB on the calm sample) once motion moves the grids, and a step through the warp
+            # costs about twice a plain one (16 ms at 128x72).
+            _with_large(Schedule(lr=1e-2, max_steps=100, min_steps=100), LARGE_BATCH),
+            "latent grids (7 levels) moved by 8 x 8-pixel motion, and a 2 x 16 MLP, rank 1 updates: the codec's field",
             # On 20 frames of the calm sample rank 1 gave 0.6 dB more than rank 2 at equal bytes, and
             # these factor steps 0.5 dB more at 2 % fewer bytes than 2^-5 and 2^-4 (README, "Latent").
             # With the long rounded phase, latents on 2^-4 gave 0.2 to 0.5 dB more at equal bytes than
-            # on 2^-3 (2^-2: 1.2 dB less; 2^-5: within 0.3 dB of 2^-4 either way).
+            # on 2^-3 (2^-2: 1.2 dB less; 2^-5: within 0.3 dB of 2^-4 either way). Motion on 8 x 8
+            # blocks and 2^-3 pixels: on the calm sample 16 x 16 blocks gave 0.9 dB less at equal bytes,
+            # 4 x 4 on 2^-2 about 0.3 dB more at 11 % more bytes, 2^-2 on 8 x 8 the same (README, "Motion").
             rank=1,
             grid_step=step_code(2**-4),
             layer_step=step_code(2**-7),
@@ -429,29 +439,34 @@ def fit_lora(
     rate: Rate | None = None,
     ranks: list[int] | None = None,
     on_step: StepCallback | None = None,
-) -> tuple[LoRA, int]:
+    motion: torch.Tensor | None = None,
+) -> tuple[LoRA, torch.Tensor | None, int]:
     """Train factors on every matrix of the frozen ``weights`` towards ``target``, of rank
     ``rank`` (matrix i of ``ranks[i]``, when given), stopping early once the MSE reaches
     ``target_loss``, when given; under ``rate``, when given, the bits of A then B of every
-    matrix in the loss, a final phase on rounded values.
+    matrix in the loss, a final phase on rounded values. With ``motion``, a start for the
+    latent field's motion grid, the grids are warped by a motion grid trained along
+    (first among the tensors ``rate`` steps).
 
-    Returns the factors and the number of steps taken.
+    Returns the factors, the motion grid (None without one) and the number of steps taken.
     """
     lora = init_lora(weights, rank, generator, ranks)
-    views: dict[bool, LoRA] = {}
+    moving = [] if motion is None else [motion.detach().clone().requires_grad_()]
+    trained = moving + lora.parameters()
+    views: dict[bool, list[torch.Tensor]] = {}
 
     def forward(rows: torch.Tensor | None, hard: bool) -> torch.Tensor:
-        if rate is None:
-            return pixels.adapted(weights, lora, rows)
-        stored = rate.view(lora.parameters(), hard)
-        views[hard] = LoRA(stored[:len(weights)], stored[len(weights):], rank)
-        return pixels.adapted(weights, views[hard], rows)
+        views[hard] = trained if rate is None else rate.view(trained, hard)
+        factors = views[hard][len(moving):]
+        update = LoRA(factors[:len(weights)], factors[len(weights):], rank)
+        return pixels.adapted(weights, update, rows, views[hard][0] if moving else None)
 
-    cost = None if rate is None else (lambda hard: rate.cost(views[hard].parameters()))
-    steps = _optimize(lora.parameters(), _loss(forward, target, cost), pixels,
+    cost = None if rate is None else (lambda hard: rate.cost(views[hard]))
+    steps = _optimize(trained, _loss(forward, target, cost), pixels,
                       schedule.for_pixels(len(target)), generator, target_loss,
                       hard_phase=rate is not None, on_step=on_step)
-    return LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank), steps
+    fitted = LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank)
+    return fitted, moving[0].detach() if moving else None, steps
 
 
 def with_steps(preset: Preset, iframe_steps: int | None = None, pframe_steps: int | None = None) -> Preset:
@@ -536,8 +551,19 @@ class FrameFitter:
         return self._score(weights, image)
 
     def _score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
-        h, w = self.header.height, self.header.width
-        return psnr(field_of(self.header.architecture, weights, self._extent).render(w, h), image)
+        return psnr(self._render(weights), image)
+
+    def _render(self, weights: list[torch.Tensor]) -> np.ndarray:
+        """The field of ``weights`` at the stream size, as decoded frames show it."""
+        return field_of(self.header.architecture, weights, self._extent).render(self.header.width, self.header.height)
+
+    def _motion_start(self, reference: list[torch.Tensor], image: np.ndarray) -> torch.Tensor | None:
+        """Where a P-frame's motion grid starts: the flow from the frame of the network
+        ``reference`` to ``image`` (None for a field without motion)."""
+        shape = self.header.architecture.motion_shape(self.header.width, self.header.height)
+        if shape is None:
+            return None
+        return torch.from_numpy(estimate_motion(self._render(reference), image, shape)).to(self.device)
 
     def _rate(self, codes: tuple[int, ...], scale: float) -> Rate:
         """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda."""
@@ -566,19 +592,22 @@ class FrameFitter:
         generator = frame_generator(self.settings.seed, frame)
         target_psnr = self.settings.target_psnr
         rate = self._rate(self._steps.pframe, 1.0)
+        start = self._motion_start(reference, image)
         if target_psnr is None:
-            lora, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
-                                   rate=rate, ranks=self._ranks(self.header.rank), on_step=self._reporter(frame, PFrame.type))
-            return self._pframe(frame, ref, lora), steps, math.nan
+            lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe,
+                                           generator, rate=rate, ranks=self._ranks(self.header.rank),
+                                           on_step=self._reporter(frame, PFrame.type), motion=start)
+            return self._pframe(frame, ref, lora, motion), steps, math.nan
         score = self._score(reference, image)
         if score >= target_psnr:
             return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
-        lora, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator, goal,
-                               rate, self._ranks(self.header.rank), self._reporter(frame, PFrame.type))
+        lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
+                                       goal, rate, self._ranks(self.header.rank), self._reporter(frame, PFrame.type),
+                                       start)
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
             cut = truncate(lora, rank, self._ranks(rank)) if rank < lora.rank else lora
-            record = self._pframe(frame, ref, cut)
+            record = self._pframe(frame, ref, cut, motion)
             score = self._score(self._weights_of(as_stored(record, self.header)), image)
             if score >= target_psnr:
                 break
@@ -613,11 +642,13 @@ class FrameFitter:
 
         weights = iframe(1)
 
+        grey = np.full((self.header.height, self.header.width, 3), 128, np.uint8)
+        start = self._motion_start(weights, grey)
+
         def pframe(count: int) -> None:
             fit_lora(self._pixels, target, weights, self.header.rank, only(self.preset.pframe, count), generator,
-                     rate=pframe_rate, ranks=self._ranks(self.header.rank))
+                     rate=pframe_rate, ranks=self._ranks(self.header.rank), motion=start)
 
-        grey = np.full((self.header.height, self.header.width, 3), 128, np.uint8)
         taken = [steps + hard_steps(steps, s.for_pixels(pixels)) for s in (self.preset.iframe, self.preset.pframe)]
         return (_seconds(lambda: iframe(steps), self.device) / taken[0],
                 _seconds(lambda: pframe(steps), self.device, warm=lambda: pframe(1)) / taken[1],
@@ -635,11 +666,11 @@ class FrameFitter:
         shapes = self.header.architecture.factor_shapes(rank, self.header.width, self.header.height)
         return [rows for rows, _ in shapes[:len(shapes) // 2]]
 
-    def _pframe(self, frame: int, ref: int, lora: LoRA) -> PFrame:
+    def _pframe(self, frame: int, ref: int, lora: LoRA, motion: torch.Tensor | None = None) -> PFrame:
         if lora.rank == 0:
             return as_stored(PFrame(frame, ref, 0, [], []), self.header)
         return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
-                      list(self._steps.pframe))
+                      list(self._steps.pframe), None if motion is None else motion.cpu().numpy())
 
     def _reference_weights(self, ref: int) -> list[torch.Tensor]:
         """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""
@@ -649,7 +680,7 @@ class FrameFitter:
     def _weights_of(self, record: FrameRecord) -> list[torch.Tensor]:
         """The network a decoder builds from the stored ``record``."""
         reference = None if isinstance(record, IFrame) else self._reference_weights(record.ref)
-        return rebuild(record, reference, self.device, f"frame {record.frame}")
+        return rebuild(record, reference, self.device, f"frame {record.frame}", self.header)
 
 
 def _seconds(work: Callable[[], object], device: torch.device, warm: Callable[[], object] | None = None) -> float:

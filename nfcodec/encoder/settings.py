@@ -126,9 +126,9 @@ class EncodeSettings:
         missing = [key for key in ("preset", "lambda", "seed", "keyint", "iframe_steps", "pframe_steps")
                    if key not in recorded]
         preset = PRESETS.get(recorded.get("preset"))
-        if (missing or header.version != 5 or preset is None or preset.architecture != header.architecture
+        if (missing or header.version < 5 or preset is None or preset.architecture != header.architecture
                 or header.steps != preset.step_codes(header.width, header.height)):
-            lacks = (f"settings {', '.join(missing)}" if missing else "version 5 coding" if header.version != 5
+            lacks = (f"settings {', '.join(missing)}" if missing else "version 5 or 6 coding" if header.version < 5
                      else f"the field and steps of preset {recorded['preset']!r} as this version defines them")
             raise SettingsError(f"{where}: was not written by this nfcodec encoder (its header lacks {lacks})")
         return cls(

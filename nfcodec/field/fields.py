@@ -13,7 +13,7 @@ import torch
 from ..errors import SettingsError
 from ..format import Architecture, FieldArchitecture, LatentArchitecture
 from .encoding import grid_features
-from .latent import LatentField, latent_features
+from .latent import LatentField, latent_features, moved
 from .lora import LoRA, adapted_mlp
 from .network import NeuralField, init_weights, mlp
 
@@ -49,8 +49,12 @@ class FrequencyPixels:
         """RGB of pixels ``rows`` (all by default) of the field of ``matrices``."""
         return mlp(matrices, self.features if rows is None else self.features[rows])
 
-    def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """RGB of pixels ``rows`` with ``lora`` on top of ``matrices``, without merging them."""
+    def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
+                motion: None = None) -> torch.Tensor:
+        """RGB of pixels ``rows`` with ``lora`` on top of ``matrices``, without merging them
+        (this field has no motion grid)."""
+        if motion is not None:
+            raise SettingsError("the frequency-encoded field has no motion grid")
         return adapted_mlp(matrices, lora, self.features if rows is None else self.features[rows])
 
 
@@ -91,8 +95,12 @@ class LatentPixels:
                                 f"as LatentPixels.sample draws them; got {pixels.numel()} pixels")
         return pixels[::self.width] // self.width
 
-    def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """RGB of pixels ``rows`` with ``lora`` on top of ``matrices`` (merged: every matrix is small)."""
+    def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
+                motion: torch.Tensor | None = None) -> torch.Tensor:
+        """RGB of pixels ``rows`` with ``lora`` on top of ``matrices``, their grids first
+        warped by ``motion`` when given (merged: every matrix is small)."""
+        if motion is not None:
+            matrices = moved(matrices, motion, self.architecture.levels, self.width, self.height)
         return self.colours([m + lora.delta_weight(i) for i, m in enumerate(matrices)], rows)
 
 

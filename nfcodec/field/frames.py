@@ -10,16 +10,18 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..format import IFrame, PFrame
+from ..format import Header, IFrame, PFrame
+from .latent import moved
 from .lora import LoRA, merge
 
 
 def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, device: torch.device,
-            where: str = "update") -> list[torch.Tensor]:
-    """The layer weights of the frame that ``record`` stores, on ``device``.
+            where: str = "update", header: Header | None = None) -> list[torch.Tensor]:
+    """The parameter matrices of the frame that ``record`` stores, on ``device``.
 
-    An I-frame is its layers; a P-frame is ``reference`` (the weights of its
-    ``ref`` frame) plus its update B·A/r on every layer. Raises
+    An I-frame is its matrices; a P-frame is ``reference`` (the matrices of its
+    ``ref`` frame), its grids warped by its motion when it has one (which needs
+    the stream's ``header``), plus its update B·A/r on every matrix. Raises
     :class:`~nfcodec.errors.NonFiniteWeightsError`, naming ``where``, when
     the update makes a weight non-finite.
     """
@@ -27,6 +29,11 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
         return _tensors(record.layers, device)
     if reference is None:
         raise ValueError(f"{where}: a P-frame needs the weights of its reference, frame {record.ref}")
+    if record.motion is not None:
+        if header is None:
+            raise ValueError(f"{where}: a P-frame with motion needs its stream's header")
+        levels = len(header.architecture.grid_shapes(header.width, header.height))
+        reference = moved(reference, torch.from_numpy(record.motion).to(device), levels, header.width, header.height)
     lora = LoRA(_tensors(record.lora_A, device), _tensors(record.lora_B, device), record.rank)
     return merge(reference, lora, where)
 

@@ -13,6 +13,7 @@ interpolated, like every coarser level.
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -26,11 +27,30 @@ KEYS_A = -0.5
 
 def cubic_weights(t: torch.Tensor) -> torch.Tensor:
     """Weights of the samples at offsets -1, 0, 1, 2 from the one at or left of a point
-    ``t`` (in [0, 1)) grid steps past it: Keys' kernel, (N,) to (N, 4)."""
-    d = torch.stack([1 + t, t, 1 - t, 2 - t], dim=1)
-    near = ((KEYS_A + 2) * d - (KEYS_A + 3)) * d * d + 1
-    far = ((KEYS_A * d - 5 * KEYS_A) * d + 8 * KEYS_A) * d - 4 * KEYS_A
-    return torch.where(d <= 1, near, far)
+    ``t`` (in [0, 1)) grid steps past it: Keys' kernel, (N,) to (N, 4).
+
+    Each weight is a cubic in t (:data:`KEYS_POLYNOMIALS`), so all four are one product
+    of the powers of t: a few operations on N values rather than a dozen on 4N, which
+    counts where every P-frame's warp reads all its grids' samples. At t = 0 the
+    weights are exactly (0, 1, 0, 0).
+    """
+    powers = torch.stack([torch.ones_like(t), t, t * t, t * t * t], dim=1)
+    return powers @ _keys_polynomials(t.dtype, t.device)
+
+
+#: Keys' kernel as the cubics of t, rows the powers 1, t, t^2, t^3 and columns the offsets
+#: -1, 0, 1, 2: k(t + 1), k(t), k(1 - t), k(2 - t) expanded (they sum to 1 for every t).
+KEYS_POLYNOMIALS = (
+    (0.0, 1.0, 0.0, 0.0),
+    (KEYS_A, 0.0, -KEYS_A, 0.0),
+    (-2 * KEYS_A, -(KEYS_A + 3), 2 * KEYS_A + 3, KEYS_A),
+    (KEYS_A, KEYS_A + 2, -(KEYS_A + 2), -KEYS_A),
+)
+
+
+@lru_cache(maxsize=8)
+def _keys_polynomials(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.tensor(KEYS_POLYNOMIALS, dtype=dtype, device=device)
 
 
 def axis_taps(u: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -87,6 +107,103 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
         along = (index[pick], weights[pick])
         columns.append(upsample(grid, along, render_taps(width, grid.shape[1], device)).reshape(-1))
     return torch.stack(columns, dim=1)
+
+
+def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: int) -> list[torch.Tensor]:
+    """The grids of a ``width`` x ``height`` stream moved by a P-frame's ``motion`` (SPEC.md, section 4.1).
+
+    ``motion`` is (2 m, n): the dy rows above the dx rows of a grid of displacements in
+    pixels, read at every level's samples as a rendering of m x n samples at that level's
+    size is. Sample (i, j) of a level of h x w takes the level's value at (i + dy h / H,
+    j + dx w / W), read by the 4 x 4 Keys sum with clamped indices: content at p + d in
+    the reference shows at p. Zero motion gives every sample exactly back.
+
+    Every level's samples are read in one gather of 4 x 4 blocks: the grids, padded by
+    their edge values (two samples before, three after) to one row pitch and stacked,
+    so that a block is its corner plus fixed offsets. A position clamped to [-1, size]
+    reads, through the padding, exactly what the clamped indices would. The gather is ``index_select``, whose gradient adds
+    in index order (see :func:`upsample`), so a fit through the warp is reproducible.
+    """
+    shapes = tuple(tuple(grid.shape) for grid in grids)
+    layout = _warp_layout(shapes, motion.shape[0] // 2, motion.shape[1], width, height, motion.device)
+    both = motion.view(2, motion.shape[0] // 2, motion.shape[1])
+    read = torch.cat([(along_y @ both @ along_x).reshape(2, -1) for along_y, along_x in layout.readers], dim=1)
+    (row, yw), (column, xw) = (_corner(place + shift.to(torch.float64) * scale, last)
+                               for place, shift, scale, last in zip(layout.places, read, layout.scales, layout.last))
+    pitch = layout.pitch
+    padded = torch.cat([torch.nn.functional.pad(grid[None, None], (PAD_BEFORE, pitch - w - PAD_BEFORE, PAD_BEFORE,
+                                                                   PAD_AFTER), mode="replicate")[0, 0]
+                        for grid, (_, w) in zip(grids, shapes)]).reshape(-1)
+    corners = layout.starts + row * pitch + column
+    picked = torch.index_select(padded, 0, (corners[:, None] + layout.block).reshape(-1)).view(-1, 4, 4)
+    values = ((picked * xw[:, None, :]).sum(dim=2) * yw).sum(dim=1)
+    return [part.view(shape) for part, shape in zip(values.split(layout.counts), shapes)]
+
+
+def moved(matrices: list[torch.Tensor], motion: torch.Tensor, levels: int, width: int, height: int) -> list[torch.Tensor]:
+    """A latent field's ``matrices`` (its ``levels`` grids, then its layers) with the grids
+    :func:`warp`-ed by ``motion`` and the layers as they are."""
+    return warp(matrices[:levels], motion, width, height) + matrices[levels:]
+
+
+#: Edge samples :func:`warp` pads a grid with, before and after it on each axis: a tap reaches from
+#: one sample before a position (at least -1) to two after (at most the size).
+PAD_BEFORE, PAD_AFTER = 2, 3
+
+
+class _WarpLayout(NamedTuple):
+    """What :func:`warp` needs of the grids' shapes alone, per sample of all levels laid end to end."""
+
+    readers: list[tuple[torch.Tensor, torch.Tensor]]  #: per level, (h, m) and (n, w): the motion read at its samples
+    places: tuple[torch.Tensor, torch.Tensor]  #: each sample's own row and column (float64)
+    scales: tuple[torch.Tensor, torch.Tensor]  #: pixels to samples of its level, along y and x
+    last: tuple[torch.Tensor, torch.Tensor]  #: its level's size along y and x (float64): positions clamp to it
+    starts: torch.Tensor  #: where its level's sample (0, 0) lies in the stacked, padded grids
+    pitch: int  #: the padded row length shared by every level
+    block: torch.Tensor  #: the 16 offsets of a 4 x 4 block from its corner, row by row
+    counts: list[int]  #: samples per level
+
+
+@lru_cache(maxsize=16)
+def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, width: int, height: int,
+                 device: torch.device) -> _WarpLayout:
+    """The :class:`_WarpLayout` of grids of ``shapes`` moved by an (2 ``rows``, ``columns``) motion
+    grid in a ``width`` x ``height`` stream: built once per stream size, as a fit warps every step."""
+    counts = [h * w for h, w in shapes]
+    repeat = torch.tensor(counts, device=device)
+    pitch = max(w for _, w in shapes) + PAD_BEFORE + PAD_AFTER
+    first_rows = np.cumsum([0] + [h + PAD_BEFORE + PAD_AFTER for h, _ in shapes[:-1]])
+
+    def per_sample(values: list[float], dtype: torch.dtype = torch.float64) -> torch.Tensor:
+        return torch.repeat_interleave(torch.tensor(values, dtype=dtype, device=device), repeat)
+
+    grid_rows = [torch.arange(h, dtype=torch.float64, device=device)[:, None].expand(h, w).reshape(-1) for h, w in shapes]
+    grid_columns = [torch.arange(w, dtype=torch.float64, device=device)[None, :].expand(h, w).reshape(-1) for h, w in shapes]
+    return _WarpLayout(
+        readers=[(_reader(h, rows, device), _reader(w, columns, device).T.contiguous()) for h, w in shapes],
+        places=(torch.cat(grid_rows), torch.cat(grid_columns)),
+        scales=(per_sample([h / height for h, _ in shapes]), per_sample([w / width for _, w in shapes])),
+        last=(per_sample([h for h, _ in shapes]), per_sample([w for _, w in shapes])),
+        starts=per_sample([int(r) * pitch + PAD_BEFORE * pitch + PAD_BEFORE for r in first_rows], torch.int64),
+        pitch=pitch,
+        block=(torch.arange(4, device=device)[:, None] * pitch + torch.arange(4, device=device)).reshape(-1),
+        counts=counts,
+    )
+
+
+def _reader(length: int, size: int, device: torch.device) -> torch.Tensor:
+    """The (length, size) matrix that reads an axis of ``size`` samples at the pixel centres of a
+    rendering ``length`` long (:func:`render_taps`: row k holds pixel k's weights, clamped taps added)."""
+    index, weights = render_taps(length, size, device)
+    return torch.zeros(length, size, device=device).scatter_add_(1, index, weights)
+
+
+def _corner(u: torch.Tensor, size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first of the 4 taps of each position ``u`` (clamped to [-1, ``size``]: the same reads),
+    relative to the grid's first sample, and their float32 weights."""
+    u = torch.minimum(u.clamp(min=-1.0), size)
+    first = torch.floor(u)
+    return first.to(torch.int64) - 1, cubic_weights(u - first).to(torch.float32)
 
 
 class LatentField:

@@ -126,6 +126,10 @@ class Architecture:
         """The field's latent grids: none (its input is the frequency encoding)."""
         return []
 
+    def motion_shape(self, width: int, height: int) -> None:
+        """The field's motion grid: none (only the latent field's P-frames move)."""
+        return None
+
     def matrix_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
         """The field's parameter matrices, as an I-frame stores them: its layers (any frame size)."""
         return self.layer_shapes()
@@ -141,11 +145,23 @@ class LatentArchitecture:
     """The latent-grid field (format version 4): ``levels`` grids of one latent each,
     level l of ceil(H / 2^l) x ceil(W / 2^l) values for an H x W stream, upsampled
     bicubically to the query point, then a ReLU MLP of ``hidden_layers`` layers of
-    ``hidden_width`` units from the ``levels`` latents to RGB (SPEC.md, section 3)."""
+    ``hidden_width`` units from the ``levels`` latents to RGB (SPEC.md, section 3).
+
+    From version 6, ``motion_block`` B > 0 gives every P-frame a motion grid: one
+    displacement (dy, dx) per B x B pixels, by which it warps its reference's
+    grids before their update (SPEC.md, section 4.1); 0 is no motion."""
 
     levels: int
     hidden_width: int
     hidden_layers: int
+    motion_block: int = 0
+
+    def motion_shape(self, width: int, height: int) -> tuple[int, int] | None:
+        """(rows, columns) of a P-frame's motion grid, its dy rows above its dx rows:
+        (2 ceil(H / B), ceil(W / B)); None without motion."""
+        if not self.motion_block:
+            return None
+        return 2 * -(-height // self.motion_block), -(-width // self.motion_block)
 
     def grid_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
         """(rows, columns) of each level's grid for a ``width`` x ``height`` stream, finest first."""
@@ -176,17 +192,24 @@ class LatentArchitecture:
             "hidden_layers": self.hidden_layers,
             "in_features": IN_FEATURES,
             "out_features": OUT_FEATURES,
+            **({"motion_block": self.motion_block} if self.motion_block else {}),
         }
 
     @classmethod
-    def from_body(cls, obj: dict, where: str) -> LatentArchitecture:
+    def from_body(cls, obj: dict, where: str, version: int) -> LatentArchitecture:
+        """Validate a latent architecture map; ``motion_block`` only from version 6."""
         _expect(obj.get("activation") == "relu", where, "activation 'relu'")
         _defined(obj, "in_features", IN_FEATURES, "(x, y) coordinates", where)
         _defined(obj, "out_features", OUT_FEATURES, "RGB values", where)
+        motion_block = 0
+        if "motion_block" in obj:
+            _expect(version >= 6, where, f"no 'motion_block' in a version {version} header (motion is version 6)")
+            motion_block = _int(obj, "motion_block", where, 1, MAX_DIMENSION)
         return cls(
             levels=_int(obj, "levels", where, 1, MAX_LEVELS),
             hidden_width=_int(obj, "hidden_width", where, 1, MAX_WIDTH),
             hidden_layers=_int(obj, "hidden_layers", where, 0, MAX_LAYERS),
+            motion_block=motion_block,
         )
 
 
@@ -198,7 +221,7 @@ def architecture_from_body(obj: Any, where: str, version: int) -> FieldArchitect
     """The header's architecture map: ``encoding`` 'frequency', or 'latent' from version 4."""
     _expect(isinstance(obj, dict), where, "an architecture map")
     if obj.get("encoding") == "latent" and version >= 4:
-        return LatentArchitecture.from_body(obj, where)
+        return LatentArchitecture.from_body(obj, where, version)
     _expect(obj.get("encoding") == "frequency", where,
             "encoding 'frequency'" + (" or 'latent'" if version >= 4 else f" (version {version} has no other)"))
     return Architecture.from_body(obj, where)
@@ -237,7 +260,8 @@ class Coding:
 class StepCodes:
     """The step codes (``nfcodec.format.entropy``) of every coded tensor of a version 5
     stream, given once in its header: an I-frame's parameter matrices, in their order,
-    and a P-frame's factors, A of every matrix then B of every matrix."""
+    and a P-frame's tensors: its motion grid first where the field has one (version 6),
+    then its factors, A of every matrix then B of every matrix."""
 
     iframe: tuple[int, ...]
     pframe: tuple[int, ...]
@@ -246,11 +270,12 @@ class StepCodes:
         return {"iframe": list(self.iframe), "pframe": list(self.pframe)}
 
     @classmethod
-    def from_body(cls, obj: Any, matrices: int, where: str) -> StepCodes:
-        """Validate the header's ``steps`` map for a field of ``matrices`` parameter matrices."""
+    def from_body(cls, obj: Any, matrices: int, motion: bool, where: str) -> StepCodes:
+        """Validate the header's ``steps`` map for a field of ``matrices`` parameter matrices
+        (and a motion grid, with ``motion``)."""
         _expect(isinstance(obj, dict), where, "a steps map")
         codes = []
-        for key, count in (("iframe", matrices), ("pframe", 2 * matrices)):
+        for key, count in (("iframe", matrices), ("pframe", 2 * matrices + motion)):
             listed = obj.get(key)
             _expect(isinstance(listed, list) and len(listed) == count
                     and all(type(c) is int and 0 <= c < entropy.STEP_CODES for c in listed),
@@ -280,9 +305,13 @@ class Header:
 
     @property
     def version(self) -> int:
-        """The format version a stream with this header is written in: 5 with step codes,
-        2 with a coding, 4 with neither."""
-        return 2 if self.coding is not None else 5 if self.steps is not None else 4
+        """The format version a stream with this header is written in: 6 with step codes
+        and motion, 5 with step codes alone, 2 with a coding, 4 with neither."""
+        if self.coding is not None:
+            return 2
+        if self.steps is None:
+            return 4
+        return 6 if self.architecture.motion_shape(self.width, self.height) else 5
 
     def to_body(self) -> dict[str, Any]:
         body = {
@@ -307,8 +336,9 @@ class Header:
     def from_body(cls, obj: Any, where: str, version: int) -> Header:
         """Validate a header body of format ``version`` (the preamble's): version 1
         has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
-        versions 3 to 5 neither (and cap the values of a frame, :data:`MAX_VALUES`);
-        version 5 has ``steps``; only versions 4 and 5 may hold the latent-grid field."""
+        versions 3 to 6 neither (and cap the values of a frame, :data:`MAX_VALUES`);
+        versions 5 and 6 have ``steps``; only versions 4 to 6 may hold the latent-grid field,
+        and version 6 is the latent field with motion."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
         coding = _coding(body, version, where)
@@ -331,10 +361,13 @@ class Header:
         height = _int(body, "height", where, 1, MAX_DIMENSION)
         _expect(width * height <= MAX_PIXELS, where, f"at most {MAX_PIXELS} pixels a frame, got {width}x{height}")
         architecture = architecture_from_body(body["architecture"], f"{where}, architecture", version)
+        _expect(version < 6 or architecture.motion_shape(width, height) is not None, where,
+                "a latent field with a 'motion_block' in a version 6 header (version 5 has no motion)")
         steps = None
         if version >= 5:
             _expect("steps" in body, where, f"'steps' in a version {version} header")
-            steps = StepCodes.from_body(body["steps"], len(architecture.matrix_shapes(width, height)), f"{where}, steps")
+            steps = StepCodes.from_body(body["steps"], len(architecture.matrix_shapes(width, height)),
+                                        architecture.motion_shape(width, height) is not None, f"{where}, steps")
         header = cls(
             width=width,
             height=height,
@@ -349,6 +382,7 @@ class Header:
         )
         if version >= 3:
             factors = header.architecture.factor_shapes(header.rank, width, height)
+            factors += [header.architecture.motion_shape(width, height) or (0, 0)]
             values = max(parameter_count(header.architecture, width, height), sum(r * c for r, c in factors))
             _expect(values <= MAX_VALUES, where, f"a field and rank of at most {MAX_VALUES} values a frame, got {values}")
         return header
@@ -526,15 +560,17 @@ class IFrame:
 
 @dataclass
 class PFrame:
-    """A predicted frame: LoRA factors per parameter matrix, applied on top of frame ``ref``.
+    """A predicted frame: LoRA factors per parameter matrix, applied on top of frame ``ref``
+    (whose grids ``motion``, where the field has a motion grid, warps first).
 
     A matrix's update is ``lora_B @ lora_A / r``, r its factors' rank: ``lora_A``
     is (r, columns) and ``lora_B`` (rows, r), r = ``rank`` for the frequency
     field's layers, capped at the matrix's smaller side for the latent field
     (``factor_shapes``). Rank 0 is no update: the frame repeats ``ref``.
     Version 2's integer formats scale A per row and B per column, one scale per
-    rank channel; versions 3 to 5 round each factor to the grid of its step code in
-    ``steps`` (A of every matrix, then B of every matrix; in version 5 the header's).
+    rank channel; versions 3 to 6 round each tensor to the grid of its step code in
+    ``steps`` (the motion grid, A of every matrix, then B of every matrix; from version 5
+    the header's). A rank-0 frame has no motion either.
     """
 
     type: ClassVar[str] = "pframe"
@@ -544,6 +580,12 @@ class PFrame:
     lora_A: list[np.ndarray] = field(repr=False)
     lora_B: list[np.ndarray] = field(repr=False)
     steps: list[int] | None = None
+    #: Version 6: the (dy, dx) grid of ``motion_shape``, in pixels; None without motion or at rank 0.
+    motion: np.ndarray | None = field(default=None, repr=False)
+
+    def tensors(self) -> list[np.ndarray]:
+        """The coded tensors, in the stream's order: the motion grid (if any), A of every matrix, B of every matrix."""
+        return ([] if self.motion is None else [self.motion]) + [*self.lora_A, *self.lora_B]
 
     def to_body(self, header: Header) -> Any:
         """The body of a stream with ``header``: the version 2 map under its ``coding``, or an array."""
@@ -552,8 +594,10 @@ class PFrame:
             head = [PFRAME_KIND, self.frame, self.frame - self.ref, self.rank]
             if not self.rank:
                 return head
-            return head + _code([*self.lora_A, *self.lora_B], self.steps, _stream_steps(header, self.type),
-                                f"frame {self.frame}")
+            moves = header.architecture.motion_shape(header.width, header.height) is not None
+            if moves != (self.motion is not None):
+                raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if moves else 'no'} motion grid")
+            return head + _code(self.tensors(), self.steps, _stream_steps(header, self.type), f"frame {self.frame}")
         return {
             "type": self.type,
             "frame": self.frame,
@@ -575,9 +619,12 @@ class PFrame:
             _expect((len(body) == 4) == (rank == 0), where, "4 elements for rank 0, 6 for a rank above 0")
             if rank == 0:
                 return cls._repeat(frame, ref, shapes)
-            tensors, steps = _decode(body[4], body[5], header.architecture.factor_shapes(rank, header.width, header.height),
-                                     _stream_steps(header, cls.type), where)
-            return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps)
+            motion_shape = header.architecture.motion_shape(header.width, header.height)
+            coded = [] if motion_shape is None else [motion_shape]
+            coded += header.architecture.factor_shapes(rank, header.width, header.height)
+            tensors, steps = _decode(body[4], body[5], coded, _stream_steps(header, cls.type), where)
+            motion = tensors.pop(0) if motion_shape is not None else None
+            return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps, motion)
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
         frame = _int(body, "frame", where, 1, 1 << 40)
         ref = _int(body, "ref", where, 0, frame - 1)
