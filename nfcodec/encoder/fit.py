@@ -557,13 +557,15 @@ class FrameFitter:
         """The field of ``weights`` at the stream size, as decoded frames show it."""
         return field_of(self.header.architecture, weights, self._extent).render(self.header.width, self.header.height)
 
-    def _motion_start(self, reference: list[torch.Tensor], image: np.ndarray) -> torch.Tensor | None:
+    def _motion_start(self, reference: list[torch.Tensor], image: np.ndarray,
+                      shown: np.ndarray | None = None) -> torch.Tensor | None:
         """Where a P-frame's motion grid starts: the flow from the frame of the network
-        ``reference`` to ``image`` (None for a field without motion)."""
+        ``reference`` (``shown``, when already rendered) to ``image``; None for a field without motion."""
         shape = self.header.architecture.motion_shape(self.header.width, self.header.height)
         if shape is None:
             return None
-        return torch.from_numpy(estimate_motion(self._render(reference), image, shape)).to(self.device)
+        shown = self._render(reference) if shown is None else shown
+        return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
     def _rate(self, codes: tuple[int, ...], scale: float) -> Rate:
         """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda."""
@@ -592,15 +594,17 @@ class FrameFitter:
         generator = frame_generator(self.settings.seed, frame)
         target_psnr = self.settings.target_psnr
         rate = self._rate(self._steps.pframe, 1.0)
-        start = self._motion_start(reference, image)
         if target_psnr is None:
             lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe,
                                            generator, rate=rate, ranks=self._ranks(self.header.rank),
-                                           on_step=self._reporter(frame, PFrame.type), motion=start)
+                                           on_step=self._reporter(frame, PFrame.type),
+                                           motion=self._motion_start(reference, image))
             return self._pframe(frame, ref, lora, motion), steps, math.nan
-        score = self._score(reference, image)
+        shown = self._render(reference)
+        score = psnr(shown, image)
         if score >= target_psnr:
             return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
+        start = self._motion_start(reference, image, shown)
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
         lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
                                        goal, rate, self._ranks(self.header.rank), self._reporter(frame, PFrame.type),
