@@ -183,14 +183,14 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 
 
 class SpecStream:
-    """A version 3 to 6 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    """A version 3 to 7 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables and rANS decoder in plain Python (slow, and exact), and the
     motion of section 4.1 in binary64."""
 
     def __init__(self, data: bytes) -> None:
         assert data[:8] == b"\x89NFV\r\n\x1a\n"
         self.version = struct.unpack_from("<I", data, 8)[0]
-        assert self.version in (3, 4, 5, 6)
+        assert self.version in (3, 4, 5, 6, 7)
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -210,7 +210,7 @@ class SpecStream:
             w, h = self.header["width"], self.header["height"]
             self.shapes = [(-(-h // 2**k), -(-w // 2**k)) for k in range(arch["levels"])] + self.shapes
         block = arch.get("motion_block") if self.version >= 6 else None
-        assert (block is not None) == (self.version == 6)
+        assert (block is not None) == (self.version >= 6)
         self.motion = None if block is None else (2 * -(-self.header["height"] // block), -(-self.header["width"] // block))
 
     def weights(self, frame: int) -> list[np.ndarray]:
@@ -222,6 +222,8 @@ class SpecStream:
         steps = self.header["steps"] if self.version >= 5 else {}
         levels = self.header["architecture"]["levels"] if self.latent else 0
         weights = self._tensors(self.frames[chain.pop()], self.shapes, steps.get("iframe"))
+        if self.version >= 7:
+            weights = [spec_unpredict(g, s) for g, s in zip(weights[:levels], steps["iframe"])] + weights[levels:]
         for k in reversed(chain):
             body = self.frames[k]
             rank = body[3]
@@ -229,7 +231,8 @@ class SpecStream:
                 ranks = [min(rank, *shape) if self.latent else rank for shape in self.shapes]
                 shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
                          [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
-                factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes, steps.get("pframe"))
+                factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes, steps.get("pframe"),
+                                        self.version >= 7)
                 if self.motion:
                     motion = factors.pop(0)
                     weights = [spec_warp(g, motion, self.header["width"], self.header["height"])
@@ -239,16 +242,24 @@ class SpecStream:
         return weights
 
     @staticmethod
-    def _tensors(body: list, shapes: list[tuple[int, int]], steps: list[int] | None) -> list[np.ndarray]:
+    def _tensors(body: list, shapes: list[tuple[int, int]], steps: list[int] | None,
+                 coded: bool = False) -> list[np.ndarray]:
         """The tensors of a record's priors and code: each with its own step, peak and decay
-        (versions 3 and 4), or the header's ``steps`` under one peak (version 5)."""
+        (versions 3 and 4), or the header's ``steps`` under one peak (version 5), a version 7
+        P-frame's decays given by 4-bit codes (``coded``)."""
         priors, code = body[-2], body[-1]
         params, at = [], 0
         if steps is not None:
             assert len(steps) == len(shapes)
             peak, at = _spec_leb128(priors, 0)
-            params = [(step, peak, priors[at + i] if peak else 0) for i, step in enumerate(steps)]
-            at += len(steps) if peak else 0
+            if coded and peak:
+                nibbles = [(priors[at + i // 2] >> 4 * (i % 2)) & 15 for i in range(len(steps))]
+                decays = [SPEC_DECAYS[n] for n in nibbles]
+                at += (len(steps) + 1) // 2
+            else:
+                decays = [priors[at + i] if peak else 0 for i in range(len(steps))]
+                at += len(steps) if peak else 0
+            params = list(zip(steps, [peak] * len(steps), decays))
         else:
             for _ in shapes:
                 step = priors[at]
@@ -284,6 +295,28 @@ class SpecStream:
             out.append(np.array(q, np.float32).reshape(shape) * value)
         assert state == 0 and not words
         return out
+
+
+def spec_unpredict(grid: np.ndarray, step: int) -> np.ndarray:
+    """A version 7 I-frame's grid from the residuals it stores (as values e x step), by SPEC.md
+    section 2, "Predicted grids": each integer rebuilt in row-major order from its prediction."""
+    value = (4 + step % 4) * 2.0 ** -(step // 4 + 2)
+    e = [[int(v) for v in row] for row in np.rint(grid.astype(np.float64) / value)]
+    q = [[0] * len(e[0]) for _ in e]
+    for i, row in enumerate(e):
+        for j, residual in enumerate(row):
+            if i == 0:
+                guess = q[0][j - 1] if j else 0
+            elif j == 0:
+                guess = q[i - 1][0]
+            else:
+                guess = (3 * q[i][j - 1] + 2 * q[i - 1][j] - q[i - 1][j - 1] + 2) // 4
+            q[i][j] = residual + guess
+    return np.array(q, np.float32) * np.float32(value)
+
+
+#: SPEC.md section 2, "Priors": the decay of each 4-bit code of a version 7 P-frame.
+SPEC_DECAYS = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250, 252)
 
 
 def _spec_leb128(data: bytes, at: int) -> tuple[int, int]:

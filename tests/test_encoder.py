@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -101,14 +103,14 @@ def test_settings_travel_through_the_header_and_back():
         header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
         assert EncodeSettings.from_header(header) == settings
         moves = settings.fits.architecture.motion_shape(32, 24) is not None  # the default latent field moves
-        assert header.coding is None and header.version == (6 if moves else 5)
+        assert header.coding is None and header.version == (7 if moves else 5)
         assert header.steps == settings.fits.step_codes(32, 24)
     assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
     older = EncodeSettings(preset="mlp").to_header(32, 24, (24, 1))  # 0.4 called this field "default"
     older = replace(older, settings={**older.settings, "preset": "default"})
     with pytest.raises(SettingsError, match="lacks the field and steps of preset 'default' as this version defines them"):
         EncodeSettings.from_header(older)
-    with pytest.raises(SettingsError, match="lacks version 5 or 6 coding"):  # 0.5 and 0.6 wrote version 4
+    with pytest.raises(SettingsError, match="lacks version 5 to 7 coding"):  # 0.5 and 0.6 wrote version 4
         EncodeSettings.from_header(replace(EncodeSettings().to_header(32, 24, (24, 1)), steps=None))
 
 
@@ -191,6 +193,14 @@ def interrupt_after(monkeypatch, frames: int) -> None:
     monkeypatch.setattr(Encoder, "encode", encode)
 
 
+def encode_interrupted(monkeypatch, out: Path, settings: EncodeSettings, written: int, **options) -> None:
+    """Encode the synthetic clip to ``out`` until ``written`` frames are on disk, then stop as Ctrl-C does."""
+    with monkeypatch.context() as patch:
+        interrupt_after(patch, written)
+        with pytest.raises(KeyboardInterrupt):
+            encode_file(str(SYNTHETIC), str(out), settings, device="cpu", **options)
+
+
 @pytest.mark.parametrize("base,mode,keyint", [(TINY, "sequential", None), (TINY, "sequential", 2),
                                               (TINY, "independent", 2), (LATENT, "sequential", 2)])
 def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch, base, mode, keyint):
@@ -200,10 +210,7 @@ def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch
     whole.parent.mkdir()
     encode_file(str(SYNTHETIC), str(whole), settings, **options)
     out = tmp_path / "clip.nfv"
-    with monkeypatch.context() as patch:
-        interrupt_after(patch, 3)
-        with pytest.raises(KeyboardInterrupt):
-            encode_file(str(SYNTHETIC), str(out), settings, **options)
+    encode_interrupted(monkeypatch, out, settings, 3, size=(32, 24), frames=5)
     part = partial_path(str(out))
     with open(part, "ab") as file:  # the encoder died while writing the next record
         file.write(b"NFRC\x00\x10\x00\x00")
@@ -217,10 +224,7 @@ def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch
 
 def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, monkeypatch):
     out = tmp_path / "clip.nfv"
-    with monkeypatch.context() as patch:
-        interrupt_after(patch, 2)
-        with pytest.raises(KeyboardInterrupt):
-            encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), device="cpu")
+    encode_interrupted(monkeypatch, out, TINY, 2, size=(32, 24))
     with pytest.raises(nfcodec.SettingsError, match="rank is 4, asked for 8"):
         encode_file(str(SYNTHETIC), str(out), replace(TINY, rank=8), size=(32, 24), resume=True, device="cpu")
     with pytest.raises(nfcodec.SettingsError, match="width is 32, asked for 16"):
@@ -233,6 +237,18 @@ def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, mo
         assert len(stream) == 2
 
 
+def test_resume_refuses_a_stream_of_another_format_version(tmp_path, monkeypatch):
+    """A partial version 6 stream (0.8's records) is not continued with version 7 records."""
+    out = tmp_path / "clip.nfv"
+    encode_interrupted(monkeypatch, out, LATENT, 2, size=(32, 24))
+    part = Path(partial_path(str(out)))
+    written = part.read_bytes()
+    part.write_bytes(written[:8] + struct.pack("<I", 6) + written[12:])
+    with pytest.raises(nfcodec.SettingsError, match="format version is 6, this encoder writes 7"):
+        encode_file(str(SYNTHETIC), str(out), LATENT, size=(32, 24), resume=True, device="cpu")
+    assert part.read_bytes()[12:] == written[12:]
+
+
 def test_a_forced_encode_leaves_the_finished_stream_until_it_finishes(tmp_path, monkeypatch):
     out = tmp_path / "clip.nfv"
     encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), frames=3, device="cpu")
@@ -241,10 +257,7 @@ def test_a_forced_encode_leaves_the_finished_stream_until_it_finishes(tmp_path, 
         encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), frames=3, device="cpu")
     with pytest.raises(nfcodec.SettingsError, match="is a finished stream with other settings"):
         encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), frames=2, resume=True, device="cpu")
-    with monkeypatch.context() as patch:
-        interrupt_after(patch, 1)
-        with pytest.raises(KeyboardInterrupt):
-            encode_file(str(SYNTHETIC), str(out), TINY, size=(16, 12), overwrite=True, device="cpu")
+    encode_interrupted(monkeypatch, out, TINY, 1, size=(16, 12), overwrite=True)
     assert out.read_bytes() == finished
     encode_file(str(SYNTHETIC), str(out), TINY, size=(16, 12), frames=2, overwrite=True, device="cpu")
     with nfcodec.open(out) as stream:

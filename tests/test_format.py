@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 import struct
 from dataclasses import replace
 
@@ -23,7 +24,7 @@ from nfcodec.format import (
     StreamReader,
     StreamWriter,
 )
-from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD
+from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD, pack_record
 from nfcodec.format.entropy import step_code
 from nfcodec.format.tensors import decode_tensor, encode_tensor
 
@@ -667,15 +668,15 @@ def test_record_bytes_split_every_byte_of_a_record():
     assert split["framing"] == 12 and split["scales"] == 0 and split["payload"] == 4 * (2 * 9 + 2 * 5 + 4 * 2 + 3 * 2)
 
 
-# -- version 6: motion for the latent-grid field ----------------------------------------
+# -- versions 6 and 7: motion for the latent-grid field ------------------------------------
 
 MOVING = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1, motion_block=4)
-#: A version 6 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
-V6 = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=MOVING, encoder="test",
+#: A version 7 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
+V7 = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=MOVING, encoder="test",
             steps=StepCodes((CODES[0],) * 4, (step_code(2**-3),) + (CODES[0],) * 4 + (CODES[1],) * 4))
 
 
-def make_v6_stream() -> tuple[bytes, list]:
+def make_moving_stream() -> tuple[bytes, list]:
     """An I-frame, two moving P-frames on the previous frame, and a rank-0 repeat."""
     rng = np.random.default_rng(6)
     shapes = MOVING.matrix_shapes(8, 6)
@@ -685,25 +686,51 @@ def make_v6_stream() -> tuple[bytes, list]:
         motion = rng.normal(0, 1.5, MOVING.motion_shape(8, 6)).astype(np.float32)
         records.append(PFrame(k, k - 1, 2, factors[:4], [0.05 * b for b in factors[4:]], motion=motion))
     records.append(PFrame(3, 2, 0, [], []))
-    return _written(V6, records), records
+    return _written(V7, records), records
 
 
-def test_version_6_moves_the_reference_grids_before_the_update():
+def as_version_6(data: bytes) -> bytes:
+    """The version 7 stream ``data`` as version 6 writes it: the same integers, the I-frame's
+    grids coded as they are and each P-frame's decays as u8, and an index of
+    [offset, size, distance] rows."""
+    from nfcodec.testing import body_of, records
+
+    spans = records(data)
+    header = data[spans[0][0]:sum(spans[0])]
+    out, rows = bytearray(PREAMBLE.pack(MAGIC, 6) + header), []
+    for span in spans[1:-1]:
+        body = body_of(data, span)
+        kind = IFrame if body[0] == 0 else PFrame
+        record = pack_record(kind.from_body(body, V7, "frame", 7).to_body(V7, 6), 6)
+        rows.append([len(out), len(record), body[2] if body[0] == 1 else 0])
+        out += record
+    index = len(out)
+    return bytes(out + pack_record([2, rows], 6) + FOOTER.pack(index, b"NFVINDEX"))
+
+
+def test_version_7_moves_the_reference_grids_before_the_update():
     """The motion grid is coded first on its step; the decoder warps, then adds B·A/r, and
-    SPEC.md's decoder (binary64) agrees; a repeat carries no motion."""
+    SPEC.md's decoder (binary64) agrees; a repeat carries no motion. The same stream
+    written as version 6 (u8 decays, an index with offsets) decodes to the same weights."""
     import nfcodec
     from nfcodec.field import warp
     from nfcodec.testing import SpecStream
 
-    data, written = make_v6_stream()
-    assert struct.unpack("<I", data[8:12]) == (6,)
+    data, written = make_moving_stream()
+    old = as_version_6(data)
+    assert struct.unpack("<I", data[8:12]) == (7,) and struct.unpack("<I", old[8:12]) == (6,)
+    assert len(old) > len(data)
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.header == V6 and reader.header.version == 6
+    assert reader.complete and reader.header == V7 and reader.header.version == 7
+    old_reader = StreamReader(io.BytesIO(old), "mem")
+    assert old_reader.complete and old_reader.version == 6 and old_reader.note is None
     expected = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
-    spec = SpecStream(data)
-    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+    specs = [SpecStream(data), SpecStream(old)]
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream, nfcodec.open(io.BytesIO(old), device="cpu") as six:
         for k in (1, 2, 3):
             record = reader.read_frame(k)
+            for mine, theirs in zip(record.tensors(), old_reader.read_frame(k).tensors()):
+                np.testing.assert_array_equal(mine, theirs)
             if k < 3:
                 step = np.float32(0.125)
                 np.testing.assert_array_equal(record.motion, np.rint(written[k].motion / step) * step)
@@ -714,50 +741,145 @@ def test_version_6_moves_the_reference_grids_before_the_update():
                             for w, a, b in zip(moved, record.lora_A, record.lora_B)]
             else:
                 assert record.rank == 0 and record.motion is None
-            for got, want, mine in zip(stream.weights(k), expected, spec.weights(k)):
-                assert torch.equal(got, want), k
-                np.testing.assert_allclose(mine, want.numpy(), rtol=0, atol=1e-5)
+            for got, again, want, *mine in zip(stream.weights(k), six.weights(k), expected,
+                                               *(spec.weights(k) for spec in specs)):
+                assert torch.equal(got, want) and torch.equal(again, want), k
+                for spec in mine:
+                    np.testing.assert_allclose(spec, want.numpy(), rtol=0, atol=1e-5)
 
 
-def test_a_version_6_pframe_needs_its_motion_grid():
-    _, written = make_v6_stream()
+def test_version_7_decays_are_4_bit_codes_and_its_index_lists_sizes():
+    """A P-frame's 9 decays take 5 bytes after the peak; the index is a bin of LEB128 sizes and
+    distances, its records end to end from the header's end."""
+    from nfcodec.format.entropy import DECAY_CODES
+    from nfcodec.format.records import read_leb128
+    from nfcodec.testing import body_of, records
+
+    data, _ = make_moving_stream()
+    spans = records(data)
+    priors = body_of(data, spans[2])[4]
+    peak, at = read_leb128(priors, 0, 3, "priors")
+    assert peak > 0 and len(priors) - at == 5 and priors[-1] >> 4 == 0
+    reader = StreamReader(io.BytesIO(data), "mem")
+    assert reader.read_frame(1).steps == list(V7.steps.pframe)
+    index = body_of(data, spans[-1])
+    assert isinstance(index[1], bytes) and len(index[1]) == 2 * 4
+    assert [(e.offset, e.size) for e in reader.entries] == spans[1:-1]
+    assert set(DECAY_CODES) <= set(range(256)) and len(DECAY_CODES) == 16
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 6), (5, 1), (6, 8), (72, 128)])
+def test_a_predicted_grid_restores_exactly(shape):
+    from nfcodec.format.prediction import residuals, restore
+
+    q = np.random.default_rng(7).integers(-1000, 1000, shape)
+    e = residuals(q)
+    np.testing.assert_array_equal(restore(e), q)
+    if shape == (6, 8):  # floor((3 left + 2 up - upper-left + 2) / 4), towards -infinity
+        assert e[3, 5] == q[3, 5] - (3 * q[3, 4] + 2 * q[2, 5] - q[2, 4] + 2) // 4
+        assert e[0, 5] == q[0, 5] - q[0, 4] and e[3, 0] == q[3, 0] - q[2, 0] and e[0, 0] == q[0, 0]
+
+
+def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
+    """The rANS stream of an I-frame holds each grid's residuals, then the layers as they are;
+    a smooth grid costs fewer bytes than the same integers coded alone."""
+    from nfcodec.format import entropy
+    from nfcodec.format.prediction import residuals
+    from nfcodec.format.records import _unpack_shared
+    from nfcodec.testing import body_of, records
+
+    data, written = make_moving_stream()
+    body = body_of(data, records(data)[1])
+    shapes = MOVING.matrix_shapes(8, 6)
+    priors = _unpack_shared(body[2], V7.steps.iframe, False, "priors")
+    stored = entropy.decode(shapes, priors, body[3], "code")
+    steps = [entropy.step_size(c) for c in V7.steps.iframe]
+    q = [np.rint(w / step).astype(np.int64) for w, step in zip(written[0].layers, steps)]
+    for k in range(4):
+        np.testing.assert_array_equal(stored[k], residuals(q[k]) if k < 2 else q[k])
+    ramp = np.add.outer(np.arange(6), np.arange(8)).astype(np.float32) * np.float32(steps[0]) * 5
+    smooth = IFrame(0, [ramp, ramp[::2, ::2].copy(), *written[0].layers[2:]])
+    five = replace(V7, architecture=replace(MOVING, motion_block=0),
+                   steps=StepCodes(V7.steps.iframe, V7.steps.pframe[1:]))
+    assert five.version == 5 and len(smooth.to_body(V7)[3]) < len(smooth.to_body(five)[3])
+    restored = IFrame.from_body(smooth.to_body(V7), V7, "frame 0")
+    np.testing.assert_array_equal(restored.layers[0], ramp)
+    np.testing.assert_array_equal(restored.layers[1], ramp[::2, ::2])
+
+
+@pytest.mark.parametrize("damage, note", [
+    (lambda rows: rows[:-2], "records end at byte"),                         # the last frame's entry lost
+    (lambda rows: rows[:-2] + bytes([rows[-2] + 1]) + rows[-1:], "records end at byte"),  # a size too large
+    (lambda rows: rows[:-1], "a distance after the size"),
+    (lambda rows: rows[:-1] + b"\x05", "distance in \\[0, frame\\]"),
+])
+def test_a_damaged_version_7_index_is_set_aside_for_a_scan(damage, note):
+    from nfcodec.testing import body_of, records
+
+    data, _ = make_moving_stream()
+    spans = records(data)
+    body = body_of(data, spans[-1])
+    index = pack_record([body[0], damage(body[1])], 7)
+    damaged = data[:spans[-1][0]] + index + FOOTER.pack(spans[-1][0], b"NFVINDEX")
+    reader = StreamReader(io.BytesIO(damaged), "mem")
+    assert reader.note is not None and "index unusable" in reader.note and re.search(note, reader.note)
+    assert len(reader.entries) == 4 and not reader.damage
+
+
+def test_a_moving_pframe_needs_its_motion_grid():
+    _, written = make_moving_stream()
     without = replace(written[1], motion=None)
     with pytest.raises(ValueError, match="has a motion grid"):
-        without.to_body(V6)
+        without.to_body(V7)
     with pytest.raises(ValueError, match="has no motion grid"):
-        still = replace(V6, architecture=replace(MOVING, motion_block=0))
+        still = replace(V7, architecture=replace(MOVING, motion_block=0))
         replace(written[1], motion=np.zeros((4, 2), np.float32)).to_body(still)
 
 
+@pytest.mark.parametrize("version", [7, 6])
 @pytest.mark.parametrize("damage", [
-    lambda b: b[:4] + [b[4][:-1], b[5]],            # the last decay missing
+    lambda b: b[:4] + [b[4][:-1], b[5]],            # the last decay (code) missing
     lambda b: b[:4] + [b[4] + b"\x00", b[5]],       # a decay too many (one per tensor, motion included)
     lambda b: b[:5] + [b[5][:-4]],                  # a word short
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
 ])
-def test_hostile_version_6_pframes_are_corrupt_records(damage):
+def test_hostile_moving_pframes_are_corrupt_records(damage, version):
     from nfcodec.testing import body_of, records
 
-    data, _ = make_v6_stream()
+    data, _ = make_moving_stream()
+    data = data if version == 7 else as_version_6(data)
     body = body_of(data, records(data)[2])  # frame 1
-    PFrame.from_body(body, V6, "frame 1")  # intact
+    PFrame.from_body(body, V7, "frame 1", version)  # intact
     with pytest.raises(CorruptRecordError, match="frame 1"):
-        PFrame.from_body(damage(body), V6, "frame 1")
+        PFrame.from_body(damage(body), V7, "frame 1", version)
 
 
-@pytest.mark.parametrize("change, version, message", [
-    (lambda b: b, 5, "no 'motion_block' in a version 5 header"),
-    (lambda b: {**b, "architecture": {**b["architecture"], "motion_block": 0}}, 6, "'motion_block' an integer in \\[1, 32768\\]"),
-    (lambda b: {**b, "architecture": {k: v for k, v in b["architecture"].items() if k != "motion_block"}}, 6,
-     "'motion_block' in a version 6 header"),
-    (lambda b: {**b, "steps": {**b["steps"], "pframe": b["steps"]["pframe"][1:]}}, 6, "'pframe' as 9 step codes"),
+def test_a_version_7_pframe_of_an_odd_count_of_decays_ends_in_a_zero_nibble():
+    from nfcodec.testing import body_of, records
+
+    data, _ = make_moving_stream()
+    body = body_of(data, records(data)[2])
+    body[4] = body[4][:-1] + bytes([body[4][-1] | 0x10])
+    with pytest.raises(CorruptRecordError, match="zero high nibble"):
+        PFrame.from_body(body, V7, "frame 1")
+
+
+@pytest.mark.parametrize("version", [6, 7])
+@pytest.mark.parametrize("change, five, message", [
+    (lambda b: b, True, "no 'motion_block' in a version 5 header"),
+    (lambda b: {**b, "architecture": {**b["architecture"], "motion_block": 0}}, False,
+     "'motion_block' an integer in \\[1, 32768\\]"),
+    (lambda b: {**b, "architecture": {k: v for k, v in b["architecture"].items() if k != "motion_block"}}, False,
+     "'motion_block' in a version {version} header"),
+    (lambda b: {**b, "steps": {**b["steps"], "pframe": b["steps"]["pframe"][1:]}}, False, "'pframe' as 9 step codes"),
 ])
-def test_a_version_6_header_is_the_moving_latent_field(change, version, message):
-    assert Header.from_body(V6.to_body(), "header", version=6) == V6
-    with pytest.raises(CorruptRecordError, match=message):
-        Header.from_body(change(V6.to_body()), "header", version=version)
+def test_versions_6_and_7_headers_are_the_moving_latent_field(change, five, message, version):
+    assert Header.from_body(V7.to_body(), "header", version=version) == V7
+    with pytest.raises(CorruptRecordError, match=message.format(version=version)):
+        Header.from_body(change(V7.to_body()), "header", version=5 if five else version)
 
 
-def test_a_frequency_field_in_version_6_is_a_damaged_header():
-    with pytest.raises(CorruptRecordError, match="'motion_block' in a version 6 header"):
-        Header.from_body(V5.to_body(), "header", version=6)
+@pytest.mark.parametrize("version", [6, 7])
+def test_a_frequency_field_in_versions_6_and_7_is_a_damaged_header(version):
+    with pytest.raises(CorruptRecordError, match=f"'motion_block' in a version {version} header"):
+        Header.from_body(V5.to_body(), "header", version=version)

@@ -32,8 +32,18 @@ from ..field import (
     reproducible_threads,
     truncate,
 )
-from ..field.rate import laplace_bits, rounded
-from ..format import Architecture, FieldArchitecture, Header, IFrame, LatentArchitecture, PFrame, StepCodes, as_stored
+from ..field.rate import laplace_bits, prediction_residuals, rounded
+from ..format import (
+    Architecture,
+    FieldArchitecture,
+    Header,
+    IFrame,
+    LatentArchitecture,
+    PFrame,
+    StepCodes,
+    as_stored,
+    predicted_grids,
+)
 from ..format.entropy import step_code, step_size
 from .motion import estimate_motion
 
@@ -55,11 +65,13 @@ TARGET_CHECK_STEPS = 10
 
 @dataclass(frozen=True)
 class Rate:
-    """How a fit sees its tensors stored: a quantisation step per tensor and the
-    weight ``per_pixel`` (lambda / pixels) of their bits in the loss."""
+    """How a fit sees its tensors stored: a quantisation step per tensor, the
+    weight ``per_pixel`` (lambda / pixels) of their bits in the loss, and how many
+    leading tensors are coded as prediction residuals (a version 7 I-frame's grids)."""
 
     steps: tuple[float, ...]
     per_pixel: float
+    predicted: int = 0
 
     def view(self, tensors: list[torch.Tensor], hard: bool) -> list[torch.Tensor]:
         """``tensors`` for the forward pass: as they are, or rounded to their grids in the hard phase."""
@@ -67,7 +79,8 @@ class Rate:
 
     def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
         """The rate term of tensors seen through :meth:`view`."""
-        return self.per_pixel * sum(laplace_bits(t, s) for t, s in zip(stored, self.steps))
+        return self.per_pixel * sum(laplace_bits(prediction_residuals(t) if i < self.predicted else t, s)
+                                    for i, (t, s) in enumerate(zip(stored, self.steps)))
 
 
 @dataclass(frozen=True)
@@ -567,13 +580,14 @@ class FrameFitter:
         shown = self._render(reference) if shown is None else shown
         return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
-    def _rate(self, codes: tuple[int, ...], scale: float) -> Rate:
-        """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda."""
+    def _rate(self, codes: tuple[int, ...], scale: float, predicted: int = 0) -> Rate:
+        """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda,
+        the first ``predicted`` coded as prediction residuals."""
         pixels = self.header.width * self.header.height
-        return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels)
+        return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels, predicted)
 
     def _iframe_rate(self) -> Rate:
-        return self._rate(self._steps.iframe, self.preset.iframe_lambda_scale)
+        return self._rate(self._steps.iframe, self.preset.iframe_lambda_scale, predicted_grids(self.header))
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
         weights, steps = fit_base(self._pixels, target, self.preset.iframe, frame_generator(self.settings.seed, frame),

@@ -128,7 +128,7 @@ class EncodeSettings:
         preset = PRESETS.get(recorded.get("preset"))
         if (missing or header.version < 5 or preset is None or preset.architecture != header.architecture
                 or header.steps != preset.step_codes(header.width, header.height)):
-            lacks = (f"settings {', '.join(missing)}" if missing else "version 5 or 6 coding" if header.version < 5
+            lacks = (f"settings {', '.join(missing)}" if missing else "version 5 to 7 coding" if header.version < 5
                      else f"the field and steps of preset {recorded['preset']!r} as this version defines them")
             raise SettingsError(f"{where}: was not written by this nfcodec encoder (its header lacks {lacks})")
         return cls(

@@ -74,6 +74,8 @@ class Encoder:
     def _continue(self, file: BinaryIO, reader: StreamReader, durable: bool) -> StreamWriter:
         """Cut ``file`` after the last intact frame that ``reader`` finds and take up its networks."""
         differences = _header_differences(reader.header, self.header)
+        if reader.version != self.header.version:
+            differences.insert(0, f"format version is {reader.version}, this encoder writes {self.header.version}")
         if differences:
             raise SettingsError(f"{reader.name}: cannot resume with other settings ({'; '.join(differences)})")
         entries = reader.entries

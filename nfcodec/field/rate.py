@@ -8,6 +8,10 @@ prior fitted to them, the continuous counterpart of the coder's two-sided
 geometric prior (``nfcodec.format.entropy``). The loss
 ``MSE + lambda * bits / pixels`` then trades bytes for quality.
 
+A version 7 I-frame codes each latent grid as the residuals of a prediction from its
+causal neighbours (``nfcodec.format.prediction``); its rate is then
+:func:`laplace_bits` of :func:`prediction_residuals`, the same prediction without the floor.
+
 (Uniform noise of one step in place of the exact values, the usual proxy,
 cost 1.1 dB on the calm sample's I-frame at equal bytes, and quality on the
 P-frames too: README, "Coding".)
@@ -41,3 +45,12 @@ def laplace_bits(x: torch.Tensor, step: float) -> torch.Tensor:
     outer_log = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / b + torch.log(-torch.expm1(-1 / b))
     log_p = torch.where(near, torch.log(inner.clamp_min(1e-12)), outer_log).clamp_min(_FLOOR)
     return -log_p.sum() / math.log(2.0)
+
+
+def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:
+    """What the stream's prediction of a latent grid (``nfcodec.format.prediction``) misses,
+    in real arithmetic: the left neighbour along the first row, the upper one down the first
+    column, 0 at the corner, (3 left + 2 up - upper-left) / 4 elsewhere; flattened."""
+    inner = grid[1:, 1:] - (3 * grid[1:, :-1] + 2 * grid[:-1, 1:] - grid[:-1, :-1]) / 4
+    return torch.cat([grid[:1, :1].reshape(-1), (grid[0, 1:] - grid[0, :-1]), (grid[1:, 0] - grid[:-1, 0]),
+                      inner.reshape(-1)])

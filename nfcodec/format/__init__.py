@@ -15,6 +15,7 @@ from .records import (
     PFrame,
     StepCodes,
     parameter_count,
+    predicted_grids,
 )
 from .sources import hold_writer_lock, partial_path, writer_active
 from .tensors import DTYPES
@@ -38,6 +39,7 @@ __all__ = [
     "StreamWriter",
     "as_stored",
     "parameter_count",
+    "predicted_grids",
     "hold_writer_lock",
     "partial_path",
     "writer_active",

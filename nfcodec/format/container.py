@@ -44,9 +44,9 @@ from .records import (
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
-VERSION = 6
+VERSION = 7
 #: Versions this reader reads: 1 and 2 store tensors as msgpack maps, 3 lacks the latent field (SPEC.md, section 8).
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
 PREAMBLE = struct.Struct("<8sI")
 RECORD_SYNC = b"NFRC"
 #: Version 1 and 2 record heads: sync, u32 length, u32 CRC-32.
@@ -63,7 +63,7 @@ DAMAGED = "damaged"
 #: A bound below the smallest frame record of each version (a rank-0 P-frame: 59 bytes in
 #: version 2, 14 from version 3): frame n starts at byte n x this or later, so a reader never
 #: holds more entries than the bytes it has read allow.
-MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8, 4: 8, 5: 8, 6: 8}
+MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8, 4: 8, 5: 8, 6: 8, 7: 8}
 #: Bytes (heads and claimed bodies) one reader may checksum while resynchronising, over all resyncs.
 RESYNC_BUDGET = 1 << 30
 
@@ -250,6 +250,7 @@ class StreamReader:
         self._resync_budget = RESYNC_BUDGET
         self._read_preamble()
         body, self._scan_offset = self._read_record(PREAMBLE.size, "header")
+        self._records_start = self._scan_offset
         self.header = Header.from_body(body, self._where(PREAMBLE.size, "header"), self.version)
         if isinstance(self._source, FileSource):
             self._load_index()
@@ -322,7 +323,11 @@ class StreamReader:
             body, end = self._read_record(offset, "index")
             if end != size - FOOTER.size:
                 raise CorruptRecordError(f"{self._where(offset, 'index')}: index does not end at the footer")
-            entries = Index.from_body(body, self._where(offset, "index"), self.version).entries
+            entries = Index.from_body(body, self._where(offset, "index"), self.version, self._records_start).entries
+            listed_end = entries[-1].offset + entries[-1].size if entries else self._records_start
+            if self.version >= 7 and listed_end != offset:
+                raise CorruptRecordError(f"{self._where(offset, 'index')}: its records end at byte {listed_end}, "
+                                         f"not where the index starts")
             for entry in entries:
                 if not (self._scan_offset <= entry.offset and entry.offset + entry.size <= offset):
                     raise CorruptRecordError(f"{self._where(offset, 'index')}: frame {entry.frame} lies outside the records")
@@ -428,7 +433,7 @@ class StreamReader:
         """
         found = self.entries
         try:
-            listed = Index.from_body(body, self._where(offset, "index"), self.version).entries
+            listed = Index.from_body(body, self._where(offset, "index"), self.version, self._records_start).entries
         except CorruptRecordError:
             listed = None
         agrees = (
@@ -489,9 +494,9 @@ class StreamReader:
         where = self._where(offset, f"frame {frame}" if frame is not None else "frame record")
         kind = record_kind(body, self.version)
         if kind == IFrame.type:
-            record: FrameRecord = IFrame.from_body(body, self.header, where)
+            record: FrameRecord = IFrame.from_body(body, self.header, where, self.version)
         elif kind == PFrame.type:
-            record = PFrame.from_body(body, self.header, where)
+            record = PFrame.from_body(body, self.header, where, self.version)
         else:
             raise CorruptRecordError(f"{where}: expected an iframe or pframe record, got {kind!r}")
         if frame is not None and record.frame != frame:

@@ -3,8 +3,9 @@
 A tensor is stored as integers ``q`` with ``value = q * step``. Each tensor
 has a prior, a two-sided geometric distribution over ``[-peak, peak]`` with a
 decay per step (from format version 5 the tensors of a record share one
-peak), turned into integer frequencies by integer arithmetic only
-(:func:`frequencies`), so any decoder rebuilds exactly the encoder's tables.
+peak; from version 7 a P-frame's decays are 4-bit codes into :data:`DECAY_CODES`),
+turned into integer frequencies by integer arithmetic only (:func:`frequencies`), so
+any decoder rebuilds exactly the encoder's tables.
 All the tensors of a record share one rANS stream (constriction's
 ``AnsCoder``: 32-bit words, 64-bit state, 24-bit precision), so a record pays
 the coder's final-state overhead once. Decoding never reads past the words
@@ -27,6 +28,10 @@ PRECISION = 24
 MAX_PEAK = 1 << 15
 #: Decays are u8: the ratio of neighbouring weights is decay / 256.
 DECAYS = 256
+#: Version 7 P-frames' decays, by 4-bit code: their Laplace scales spaced evenly in log from 0.12
+#: to 60 steps (d = 256 exp(-1 / scale)). On the calm sample's default P-frames they cost 1.0 byte of
+#: code more than free u8 decays and save 10.5 bytes of priors (README, "The latent-grid field").
+DECAY_CODES = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250, 252)
 #: Step codes are u8: step = (4 + code % 4) * 2^-(code // 4 + 2).
 STEP_CODES = 256
 
@@ -96,16 +101,19 @@ def fit_prior(q: np.ndarray, step: int) -> Prior:
     return fit_shared_priors([q], [step])[0]
 
 
-def fit_shared_priors(tensors: list[np.ndarray], steps: list[int]) -> list[Prior]:
+def fit_shared_priors(tensors: list[np.ndarray], steps: list[int],
+                      decays: tuple[int, ...] | None = None) -> list[Prior]:
     """The priors of integer tensors (of step codes ``steps``) under one peak, the largest |q|
-    of them all (format version 5), each with the decay that codes it in the fewest bits."""
+    of them all (format version 5), each with the decay that codes it in the fewest bits:
+    any u8, or one of ``decays`` when given (:data:`DECAY_CODES`)."""
     peak = max((int(np.abs(q).max()) for q in tensors if q.size), default=0)
     if peak > MAX_PEAK:
         raise ValueError(f"|q| up to {peak} exceeds the largest peak a stream allows, {MAX_PEAK}: use a larger step")
     if peak == 0:
         return [Prior(step, 0) for step in steps]
-    costs = PRECISION - np.log2(_tables(peak, np.arange(DECAYS, dtype=np.int64)).astype(np.float64))
-    return [Prior(step, peak, int(np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1))))
+    allowed = np.arange(DECAYS, dtype=np.int64) if decays is None else np.array(decays, np.int64)
+    costs = PRECISION - np.log2(_tables(peak, allowed).astype(np.float64))
+    return [Prior(step, peak, int(allowed[np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1))]))
             for q, step in zip(tensors, steps)]
 
 

@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..errors import CorruptRecordError
-from . import entropy
+from . import entropy, prediction
 from .entropy import Prior
 from .tensors import CODECS, decode_tensor, encode_tensor, is_tensor_format
 
@@ -203,7 +203,7 @@ class LatentArchitecture:
         _defined(obj, "out_features", OUT_FEATURES, "RGB values", where)
         motion_block = 0
         if "motion_block" in obj:
-            _expect(version >= 6, where, f"no 'motion_block' in a version {version} header (motion is version 6)")
+            _expect(version >= 6, where, f"no 'motion_block' in a version {version} header (motion came in version 6)")
             motion_block = _int(obj, "motion_block", where, 1, MAX_DIMENSION)
         return cls(
             levels=_int(obj, "levels", where, 1, MAX_LEVELS),
@@ -305,13 +305,13 @@ class Header:
 
     @property
     def version(self) -> int:
-        """The format version a stream with this header is written in: 6 with step codes
+        """The format version a stream with this header is written in: 7 with step codes
         and motion, 5 with step codes alone, 2 with a coding, 4 with neither."""
         if self.coding is not None:
             return 2
         if self.steps is None:
             return 4
-        return 6 if self.architecture.motion_shape(self.width, self.height) else 5
+        return 7 if self.architecture.motion_shape(self.width, self.height) else 5
 
     def to_body(self) -> dict[str, Any]:
         body = {
@@ -336,9 +336,9 @@ class Header:
     def from_body(cls, obj: Any, where: str, version: int) -> Header:
         """Validate a header body of format ``version`` (the preamble's): version 1
         has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
-        versions 3 to 6 neither (and cap the values of a frame, :data:`MAX_VALUES`);
-        versions 5 and 6 have ``steps``; only versions 4 to 6 may hold the latent-grid field,
-        and version 6 is the latent field with motion."""
+        versions 3 to 7 neither (and cap the values of a frame, :data:`MAX_VALUES`);
+        versions 5 to 7 have ``steps``; only versions 4 to 7 may hold the latent-grid field,
+        and versions 6 and 7 are the latent field with motion."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
         coding = _coding(body, version, where)
@@ -362,7 +362,7 @@ class Header:
         _expect(width * height <= MAX_PIXELS, where, f"at most {MAX_PIXELS} pixels a frame, got {width}x{height}")
         architecture = architecture_from_body(body["architecture"], f"{where}, architecture", version)
         _expect(version < 6 or architecture.motion_shape(width, height) is not None, where,
-                "a latent field with a 'motion_block' in a version 6 header (version 5 has no motion)")
+                f"a latent field with a 'motion_block' in a version {version} header (version 5 has no motion)")
         steps = None
         if version >= 5:
             _expect("steps" in body, where, f"'steps' in a version {version} header")
@@ -464,27 +464,44 @@ def _stream_steps(header: Header, kind: str) -> tuple[int, ...] | None:
     return None if header.steps is None else getattr(header.steps, kind)
 
 
-def _pack_shared(peak: int, priors: list[Prior]) -> bytes:
-    """Version 5 priors: the record's peak (LEB128) and, when it is not 0, each tensor's decay (u8)."""
-    return leb128(peak) + (bytes(p.decay for p in priors) if peak else b"")
+def _pack_shared(peak: int, priors: list[Prior], coded: bool) -> bytes:
+    """Version 5 priors: the record's peak (LEB128) and, when it is not 0, each tensor's decay:
+    a u8, or with ``coded`` (version 7 P-frames) its 4-bit code, two to a byte, low nibble first."""
+    if not peak:
+        return leb128(peak)
+    if not coded:
+        return leb128(peak) + bytes(p.decay for p in priors)
+    codes = [entropy.DECAY_CODES.index(p.decay) for p in priors] + [0]
+    return leb128(peak) + bytes(codes[i] | codes[i + 1] << 4 for i in range(0, len(priors), 2))
 
 
-def _unpack_shared(data: Any, steps: tuple[int, ...], where: str) -> list[Prior]:
-    """The priors of a version 5 record whose tensors have the step codes ``steps``."""
+def _unpack_shared(data: Any, steps: tuple[int, ...], coded: bool, where: str) -> list[Prior]:
+    """The priors of a version 5 record whose tensors have the step codes ``steps``
+    (with ``coded``, a version 7 P-frame's: 4-bit decay codes)."""
     _expect(isinstance(data, bytes), where, "the tensors' priors as bin")
     peak, offset = read_leb128(data, 0, 3, where)
     _expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
-    decays = data[offset:]
-    _expect(len(decays) == (len(steps) if peak else 0), where,
-            f"{len(steps) if peak else 0} decays after a peak of {peak}, found {len(decays)} bytes")
-    return [Prior(step, peak, decays[i] if peak else 0) for i, step in enumerate(steps)]
+    packed = data[offset:]
+    if not peak:
+        _expect(not packed, where, f"no decays after a peak of 0, found {len(packed)} bytes")
+        return [Prior(step, 0) for step in steps]
+    if not coded:
+        _expect(len(packed) == len(steps), where, f"{len(steps)} decays after a peak of {peak}, found {len(packed)} bytes")
+        return [Prior(step, peak, packed[i]) for i, step in enumerate(steps)]
+    _expect(len(packed) == (len(steps) + 1) // 2, where,
+            f"{len(steps)} 4-bit decay codes in {(len(steps) + 1) // 2} bytes after a peak of {peak}, found {len(packed)}")
+    codes = [nibble for byte in packed for nibble in (byte & 15, byte >> 4)]
+    _expect(len(steps) % 2 == 0 or codes[-1] == 0, where, "a zero high nibble after the last decay code")
+    return [Prior(step, peak, entropy.DECAY_CODES[codes[i]]) for i, step in enumerate(steps)]
 
 
 def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple[int, ...] | None,
-          where: str) -> list[bytes]:
+          where: str, coded: bool = False, predicted: int = 0) -> list[bytes]:
     """[priors, code] of ``arrays`` rounded to their grids: of the stream's step codes
-    ``stream_steps`` under one peak (version 5), or of the record's ``steps``, each
-    tensor with its own prior (versions 3 and 4)."""
+    ``stream_steps`` under one peak (version 5; with ``coded``, decays from
+    :data:`~nfcodec.format.entropy.DECAY_CODES`, version 7 P-frames), or of the record's
+    ``steps``, each tensor with its own prior (versions 3 and 4). The first ``predicted``
+    tensors are coded as their prediction's residuals (version 7 I-frames' grids)."""
     if stream_steps is not None:
         if steps is not None and tuple(steps) != stream_steps:
             raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
@@ -492,25 +509,36 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple
     if steps is None or len(steps) != len(arrays):
         raise ValueError(f"{where}: a record needs one step code per tensor")
     integers = [np.rint(np.asarray(a, np.float32) / entropy.step_size(c)).astype(np.int64) for a, c in zip(arrays, steps)]
+    integers = [prediction.residuals(q) for q in integers[:predicted]] + integers[predicted:]
     if stream_steps is None:
         priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
         return [_pack_priors(priors), entropy.encode(integers, priors)]
-    priors = entropy.fit_shared_priors(integers, steps)
-    return [_pack_shared(priors[0].peak if priors else 0, priors), entropy.encode(integers, priors)]
+    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if coded else None)
+    return [_pack_shared(priors[0].peak if priors else 0, priors, coded), entropy.encode(integers, priors)]
 
 
 def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_steps: tuple[int, ...] | None,
-            where: str) -> tuple[list[np.ndarray], list[int]]:
+            where: str, coded: bool = False, predicted: int = 0) -> tuple[list[np.ndarray], list[int]]:
     """The float32 tensors of ``shapes`` (q x step, in float32) and their step codes, under
-    the stream's step codes (version 5) or the record's own priors (versions 3 and 4)."""
+    the stream's step codes (version 5; ``coded``: 4-bit decay codes, version 7 P-frames)
+    or the record's own priors (versions 3 and 4); the first ``predicted`` coded as residuals."""
     if stream_steps is None:
         priors = _unpack_priors(priors_bin, len(shapes), f"{where}, priors")
     else:
-        priors = _unpack_shared(priors_bin, stream_steps, f"{where}, priors")
+        priors = _unpack_shared(priors_bin, stream_steps, coded, f"{where}, priors")
     _expect(isinstance(code, bytes), where, "the coded data as bin")
     integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
+    integers = [prediction.restore(r) for r in integers[:predicted]] + integers[predicted:]
     arrays = [q.astype(np.float32) * entropy.step_size(p.step) for q, p in zip(integers, priors)]
     return arrays, [p.step for p in priors]
+
+
+def predicted_grids(header: Header, version: int | None = None) -> int:
+    """How many leading tensors of an I-frame of a stream with ``header``, written in format
+    ``version`` (by default the one ``header`` is written in), are coded as prediction
+    residuals: a version 7 stream's latent grids, none before."""
+    version = header.version if version is None else version
+    return len(header.architecture.grid_shapes(header.width, header.height)) if version >= 7 else 0
 
 
 def _array(obj: Any, kind: int, lengths: tuple[int, ...], where: str) -> list:
@@ -535,22 +563,27 @@ class IFrame:
     layers: list[np.ndarray] = field(repr=False)
     steps: list[int] | None = None
 
-    def to_body(self, header: Header) -> Any:
-        """The body of a stream with ``header``: the version 2 map under its ``coding``, or an array."""
+    def to_body(self, header: Header, version: int | None = None) -> Any:
+        """The body of a stream with ``header``, in format ``version`` (by default the one
+        ``header`` is written in): the version 2 map under its ``coding``, or an array."""
         coding = header.coding
         if coding is None:
             return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, _stream_steps(header, self.type),
-                                                    f"frame {self.frame}")]
+                                                    f"frame {self.frame}", predicted=predicted_grids(header, version))]
         layers = [encode_tensor(w, coding.iframe, 0, coding.codec) for w in self.layers]
         return {"type": self.type, "frame": self.frame, "layers": layers}
 
     @classmethod
-    def from_body(cls, obj: Any, header: Header, where: str) -> IFrame:
+    def from_body(cls, obj: Any, header: Header, where: str, version: int | None = None) -> IFrame:
+        """Validate an I-frame body of a stream with ``header``, written in format ``version``
+        (by default the one ``header`` is written in: version 7 predicts its grids)."""
+        version = header.version if version is None else version
         shapes = header.architecture.matrix_shapes(header.width, header.height)
         if header.coding is None:
             body = _array(obj, IFRAME_KIND, (4,), where)
             frame = _int({"frame": body[1]}, "frame", where, 0, 1 << 40)
-            layers, steps = _decode(body[2], body[3], shapes, _stream_steps(header, cls.type), where)
+            layers, steps = _decode(body[2], body[3], shapes, _stream_steps(header, cls.type), where,
+                                    predicted=predicted_grids(header, version))
             return cls(frame, layers, steps)
         body = _body(obj, cls.type, {"frame", "layers"}, where)
         frame = _int(body, "frame", where, 0, 1 << 40)
@@ -587,8 +620,10 @@ class PFrame:
         """The coded tensors, in the stream's order: the motion grid (if any), A of every matrix, B of every matrix."""
         return ([] if self.motion is None else [self.motion]) + [*self.lora_A, *self.lora_B]
 
-    def to_body(self, header: Header) -> Any:
-        """The body of a stream with ``header``: the version 2 map under its ``coding``, or an array."""
+    def to_body(self, header: Header, version: int | None = None) -> Any:
+        """The body of a stream with ``header``, in format ``version`` (by default the one
+        ``header`` is written in): the version 2 map under its ``coding``, or an array."""
+        version = header.version if version is None else version
         coding = header.coding
         if coding is None:
             head = [PFRAME_KIND, self.frame, self.frame - self.ref, self.rank]
@@ -597,7 +632,8 @@ class PFrame:
             moves = header.architecture.motion_shape(header.width, header.height) is not None
             if moves != (self.motion is not None):
                 raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if moves else 'no'} motion grid")
-            return head + _code(self.tensors(), self.steps, _stream_steps(header, self.type), f"frame {self.frame}")
+            return head + _code(self.tensors(), self.steps, _stream_steps(header, self.type), f"frame {self.frame}",
+                                version >= 7)
         return {
             "type": self.type,
             "frame": self.frame,
@@ -608,7 +644,10 @@ class PFrame:
         }
 
     @classmethod
-    def from_body(cls, obj: Any, header: Header, where: str) -> PFrame:
+    def from_body(cls, obj: Any, header: Header, where: str, version: int | None = None) -> PFrame:
+        """Validate a P-frame body of a stream with ``header``, written in format ``version``
+        (by default the one ``header`` is written in: versions 6 and 7 differ in their priors)."""
+        version = header.version if version is None else version
         shapes = header.architecture.matrix_shapes(header.width, header.height)
         if header.coding is None:
             body = _array(obj, PFRAME_KIND, (4, 6), where)
@@ -622,7 +661,7 @@ class PFrame:
             motion_shape = header.architecture.motion_shape(header.width, header.height)
             coded = [] if motion_shape is None else [motion_shape]
             coded += header.architecture.factor_shapes(rank, header.width, header.height)
-            tensors, steps = _decode(body[4], body[5], coded, _stream_steps(header, cls.type), where)
+            tensors, steps = _decode(body[4], body[5], coded, _stream_steps(header, cls.type), where, version >= 7)
             motion = tensors.pop(0) if motion_shape is not None else None
             return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps, motion)
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
@@ -662,6 +701,9 @@ class Index:
     entries: list[IndexEntry]
 
     def to_body(self, version: int = 3) -> Any:
+        if version >= 7:
+            return [INDEX_KIND, b"".join(leb128(e.size) + leb128(0 if e.ref is None else e.frame - e.ref)
+                                         for e in self.entries)]
         if version >= 3:
             return [INDEX_KIND, [[e.offset, e.size, 0 if e.ref is None else e.frame - e.ref] for e in self.entries]]
         rows = [[e.frame, e.offset, e.size, e.kind, e.ref] for e in self.entries]
@@ -675,8 +717,13 @@ class Index:
         return isinstance(obj, dict) and obj.get("type") == Index.type
 
     @classmethod
-    def from_body(cls, obj: Any, where: str, version: int = 3) -> Index:
-        if version >= 3:
+    def from_body(cls, obj: Any, where: str, version: int = 3, first: int = 0) -> Index:
+        """Validate an index body of format ``version``. From version 7 it lists sizes alone:
+        the records lie end to end from byte ``first`` (where the header record ends)."""
+        if version >= 7:
+            _expect(cls.is_index(obj, version) and isinstance(obj[1], bytes), where, f"an index array [{INDEX_KIND}, bin]")
+            rows = _index_rows_v7(obj[1], first, where)
+        elif version >= 3:
             _expect(cls.is_index(obj, version), where, f"an index array [{INDEX_KIND}, entries]")
             rows = [_index_row_v3(i, row, f"{where}, entry {i}") for i, row in enumerate(_list(obj[1], where))]
         else:
@@ -702,6 +749,20 @@ class Index:
 def _list(obj: Any, where: str) -> list:
     _expect(isinstance(obj, list), where, "entries as a list")
     return obj
+
+
+def _index_rows_v7(data: bytes, first: int, where: str) -> list[list]:
+    """Version 7 index rows, (size, distance) as two LEB128s per frame, as version 2 rows
+    [frame, offset, size, kind, ref], each record starting where the one before ends."""
+    rows, at, offset = [], 0, first
+    while at < len(data):
+        here = f"{where}, entry {len(rows)}"
+        size, at = read_leb128(data, at, 4, here)
+        _expect(at < len(data), here, "a distance after the size, found the end of the index")
+        distance, at = read_leb128(data, at, 4, here)
+        rows.append(_index_row_v3(len(rows), [offset, size, distance], here))
+        offset += size
+    return rows
 
 
 def _index_row_v3(frame: int, row: Any, where: str) -> list:
