@@ -207,7 +207,7 @@ def test_bicubic_reads_reproduce_a_linear_ramp_away_from_the_edges():
     read = (ramp[0][index] * weights).sum(dim=1)
     inner = (u >= 1) & (u <= cols - 2)
     torch.testing.assert_close(read[inner], (0.5 * u[inner]).float(), atol=1e-5, rtol=0)
-    torch.testing.assert_close(cubic_weights(torch.tensor([0.0, 0.25, 0.5])).sum(dim=1), torch.ones(3))
+    torch.testing.assert_close(cubic_weights(torch.tensor([0.0, 0.25, 0.5])).sum(dim=0), torch.ones(3))
 
 
 def test_latent_pixels_train_through_the_same_lora_maths():

@@ -27,15 +27,16 @@ KEYS_A = -0.5
 
 def cubic_weights(t: torch.Tensor) -> torch.Tensor:
     """Weights of the samples at offsets -1, 0, 1, 2 from the one at or left of a point
-    ``t`` (in [0, 1)) grid steps past it: Keys' kernel, (N,) to (N, 4).
+    ``t`` (in [0, 1)) grid steps past it: Keys' kernel, (N,) to (4, N), a row per offset.
 
     Each weight is a cubic in t (:data:`KEYS_POLYNOMIALS`), so all four are one product
     of the powers of t: a few operations on N values rather than a dozen on 4N, which
-    counts where every P-frame's warp reads all its grids' samples. At t = 0 the
-    weights are exactly (0, 1, 0, 0).
+    counts where every P-frame's warp reads all its grids' samples. A row per offset is
+    the layout the warp's sums run fastest in (elementwise over N, not over rows of 4).
+    At t = 0 the weights are exactly (0, 1, 0, 0).
     """
-    powers = torch.stack([torch.ones_like(t), t, t * t, t * t * t], dim=1)
-    return powers @ _keys_polynomials(t.dtype, t.device)
+    powers = torch.stack([torch.ones_like(t), t, t * t, t * t * t])
+    return _keys_polynomials(t.dtype, t.device).T @ powers
 
 
 #: Keys' kernel as the cubics of t, rows the powers 1, t, t^2, t^3 and columns the offsets
@@ -57,7 +58,7 @@ def axis_taps(u: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The 4 sample indices (clamped to [0, size)) and float32 weights of each position
     ``u`` (float64, in grid steps: sample k sits at u = k) along an axis of ``size`` samples."""
     first = torch.floor(u)
-    weights = cubic_weights(u - first).to(torch.float32)
+    weights = cubic_weights(u - first).T.to(torch.float32)
     index = (first.to(torch.int64)[:, None] + torch.arange(-1, 3, device=u.device)).clamp_(0, size - 1)
     return index, weights
 
@@ -71,22 +72,14 @@ def render_taps(length: int, size: int, device: torch.device) -> tuple[torch.Ten
     return index.to(device), weights.to(device)
 
 
-def upsample(grid: torch.Tensor, rows: tuple[torch.Tensor, torch.Tensor],
-             columns: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-    """``grid`` resampled at the rows and columns of the taps given: first along y, then along x.
-
-    The samples are gathered with ``index_select``, whose gradient (``index_add_``) adds
-    in index order, so a fit's gradients are the same in every run; on the CPU the
-    gradient of indexing by a tensor adds with atomics from several threads once it
-    has 2^15 terms, in an order that changes from run to run. It is also about 20x faster.
-    """
-    (row_index, row_weights), (column_index, column_weights) = rows, columns
-    along_y = (_gather(grid, 0, row_index) * row_weights[:, :, None]).sum(dim=1)
-    return (_gather(along_y, 1, column_index) * column_weights).sum(dim=2)
-
-
 def _gather(values: torch.Tensor, dim: int, index: torch.Tensor) -> torch.Tensor:
-    """``values`` indexed along ``dim`` by the tensor ``index``: the index's shape in place of that dim."""
+    """``values`` indexed along ``dim`` by the tensor ``index``: the index's shape in place of that dim.
+
+    It is ``index_select``, whose gradient (``index_add_``) adds in index order, so a fit's
+    gradients are the same in every run; on the CPU the gradient of indexing by a tensor
+    adds with atomics from several threads once it has 2^15 terms, in an order that
+    changes from run to run. It is also about 20x faster.
+    """
     picked = torch.index_select(values, dim, index.reshape(-1))
     return picked.view(*values.shape[:dim], *index.shape, *values.shape[dim + 1:])
 
@@ -95,7 +88,13 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
                     rows: range | torch.Tensor | None = None) -> torch.Tensor:
     """Every level's latent at the pixel centres of rows ``rows`` (a range or a tensor of
     row numbers; all by default) of a ``width`` x ``height`` rendering: (pixels, levels),
-    pixels in row-major order."""
+    pixels in row-major order.
+
+    A level read between its samples is ``along_y @ grid @ along_x.T``, the matrices of
+    :func:`reader` holding each pixel's 4 Keys weights: two small products that cost
+    less than gathering the 4 x 4 taps of every pixel, and whose gradients are products
+    too, summed in the same order in every run (no atomics).
+    """
     pick = slice(0, height) if rows is None else slice(rows.start, rows.stop) if isinstance(rows, range) else rows
     device = grids[0].device
     columns = []
@@ -103,9 +102,9 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
         if grid.shape == (height, width):  # its samples are the pixel centres: the read is exact (k(0) = 1)
             columns.append((grid[pick] if isinstance(pick, slice) else _gather(grid, 0, pick)).reshape(-1))
             continue
-        index, weights = render_taps(height, grid.shape[0], device)
-        along = (index[pick], weights[pick])
-        columns.append(upsample(grid, along, render_taps(width, grid.shape[1], device)).reshape(-1))
+        along_y = reader(height, grid.shape[0], device)
+        along_y = along_y[pick] if isinstance(pick, slice) else _gather(along_y, 0, pick)
+        columns.append((along_y @ grid @ reader(width, grid.shape[1], device).T).reshape(-1))
     return torch.stack(columns, dim=1)
 
 
@@ -122,7 +121,7 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
     their edge values (two samples before, three after) to one row pitch and stacked,
     so that a block is its corner plus fixed offsets. A position clamped to [-1, size]
     reads, through the padding, exactly what the clamped indices would. The gather is ``index_select``, whose gradient adds
-    in index order (see :func:`upsample`), so a fit through the warp is reproducible.
+    in index order (see :func:`_gather`), so a fit through the warp is reproducible.
     """
     shapes = tuple(tuple(grid.shape) for grid in grids)
     layout = _warp_layout(shapes, motion.shape[0] // 2, motion.shape[1], width, height, motion.device)
@@ -135,8 +134,8 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
                                                                    PAD_AFTER), mode="replicate")[0, 0]
                         for grid, (_, w) in zip(grids, shapes)]).reshape(-1)
     corners = layout.starts + row * pitch + column
-    picked = torch.index_select(padded, 0, (corners[:, None] + layout.block).reshape(-1)).view(-1, 4, 4)
-    values = ((picked * xw[:, None, :]).sum(dim=2) * yw).sum(dim=1)
+    picked = torch.index_select(padded, 0, (layout.block[:, None] + corners).reshape(-1)).view(4, 4, -1)
+    values = ((picked * xw).sum(dim=1) * yw).sum(dim=0)
     return [part.view(shape) for part, shape in zip(values.split(layout.counts), shapes)]
 
 
@@ -180,7 +179,7 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
     grid_rows = [torch.arange(h, dtype=torch.float64, device=device)[:, None].expand(h, w).reshape(-1) for h, w in shapes]
     grid_columns = [torch.arange(w, dtype=torch.float64, device=device)[None, :].expand(h, w).reshape(-1) for h, w in shapes]
     return _WarpLayout(
-        readers=[(_reader(h, rows, device), _reader(w, columns, device).T.contiguous()) for h, w in shapes],
+        readers=[(reader(h, rows, device), reader(w, columns, device).T.contiguous()) for h, w in shapes],
         places=(torch.cat(grid_rows), torch.cat(grid_columns)),
         scales=(per_sample([h / height for h, _ in shapes]), per_sample([w / width for _, w in shapes])),
         last=(per_sample([h for h, _ in shapes]), per_sample([w for _, w in shapes])),
@@ -191,7 +190,8 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
     )
 
 
-def _reader(length: int, size: int, device: torch.device) -> torch.Tensor:
+@lru_cache(maxsize=64)
+def reader(length: int, size: int, device: torch.device) -> torch.Tensor:
     """The (length, size) matrix that reads an axis of ``size`` samples at the pixel centres of a
     rendering ``length`` long (:func:`render_taps`: row k holds pixel k's weights, clamped taps added)."""
     index, weights = render_taps(length, size, device)
@@ -200,7 +200,7 @@ def _reader(length: int, size: int, device: torch.device) -> torch.Tensor:
 
 def _corner(u: torch.Tensor, size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The first of the 4 taps of each position ``u`` (clamped to [-1, ``size``]: the same reads),
-    relative to the grid's first sample, and their float32 weights."""
+    relative to the grid's first sample, and their float32 weights, (4, N)."""
     u = torch.minimum(u.clamp(min=-1.0), size)
     first = torch.floor(u)
     return first.to(torch.int64) - 1, cubic_weights(u - first).to(torch.float32)
