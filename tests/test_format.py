@@ -774,10 +774,21 @@ def test_a_predicted_grid_restores_exactly(shape):
 
     q = np.random.default_rng(7).integers(-1000, 1000, shape)
     e = residuals(q)
-    np.testing.assert_array_equal(restore(e), q)
+    np.testing.assert_array_equal(restore(e, "grid"), q)
     if shape == (6, 8):  # floor((3 left + 2 up - upper-left + 2) / 4), towards -infinity
         assert e[3, 5] == q[3, 5] - (3 * q[3, 4] + 2 * q[2, 5] - q[2, 4] + 2) // 4
         assert e[0, 5] == q[0, 5] - q[0, 4] and e[3, 0] == q[3, 0] - q[2, 0] and e[0, 0] == q[0, 0]
+
+
+def test_a_predicted_grid_that_grows_past_2_15_is_a_corrupt_record():
+    """Residuals of at most the peak can double a value down every diagonal; the rebuild stops."""
+    from nfcodec.format.prediction import residuals, restore
+
+    hostile = np.full((24, 24), 1 << 15, np.int64)
+    with pytest.raises(CorruptRecordError, match="frame 0, grid 0: a predicted grid rebuilds to more than 32768"):
+        restore(hostile, "frame 0, grid 0")
+    with pytest.raises(ValueError, match="exceeds the 32768"):
+        residuals(np.array([[1 << 16]]))
 
 
 def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():

@@ -11,16 +11,28 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import CorruptRecordError
+
+#: Largest |q| a predicted grid may hold, as a coded integer may (``entropy.MAX_PEAK``): rebuilding
+#: stops there, so a hostile record cannot grow its values (each prediction can be 1.75x its inputs).
+MAX_VALUE = 1 << 15
+
 
 def residuals(q: np.ndarray) -> np.ndarray:
-    """What the prediction of every element of the integer grid ``q`` misses: ``q - prediction``."""
+    """What the prediction of every element of the integer grid ``q`` misses: ``q - prediction``.
+    Raises ValueError when an element exceeds :data:`MAX_VALUE` (a step too fine for the grid)."""
+    if q.size and int(np.abs(q).max()) > MAX_VALUE:
+        raise ValueError(f"a latent of {int(np.abs(q).max())} steps exceeds the {MAX_VALUE} a predicted grid may hold")
     return q - _prediction(q)
 
 
-def restore(r: np.ndarray) -> np.ndarray:
+def restore(r: np.ndarray, where: str) -> np.ndarray:
     """The integer grid whose :func:`residuals` are ``r``: the prediction undone in raster
     order, one anti-diagonal at a time (each element depends on its left, upper and
-    upper-left neighbours, which lie on the two diagonals before its own)."""
+    upper-left neighbours, which lie on the two diagonals before its own).
+
+    Raises :class:`CorruptRecordError`, naming ``where``, as soon as an element exceeds
+    :data:`MAX_VALUE`."""
     rows, columns = r.shape
     q = np.zeros((rows + 1, columns + 1), np.int64)  # a zero row and column above and left
     for diagonal in range(rows + columns - 1):
@@ -28,7 +40,9 @@ def restore(r: np.ndarray) -> np.ndarray:
         j = diagonal - i
         left, up, corner = q[i + 1, j], q[i, j + 1], q[i, j]
         guess = np.where(i == 0, left, np.where(j == 0, up, (3 * left + 2 * up - corner + 2) >> 2))
-        q[i + 1, j + 1] = r[i, j] + guess
+        q[i + 1, j + 1] = value = r[i, j] + guess
+        if np.abs(value).max() > MAX_VALUE:
+            raise CorruptRecordError(f"{where}: a predicted grid rebuilds to more than {MAX_VALUE} steps")
     return q[1:, 1:]
 
 
