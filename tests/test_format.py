@@ -781,7 +781,7 @@ def test_a_predicted_grid_restores_exactly(shape):
 
 
 def test_a_predicted_grid_that_grows_past_2_15_is_a_corrupt_record():
-    """Residuals of at most the peak can double a value down every diagonal; the rebuild stops."""
+    """Residuals within the peak can grow a value 1.75x down every diagonal; the rebuild stops."""
     from nfcodec.format.prediction import residuals, restore
 
     hostile = np.full((24, 24), 1 << 15, np.int64)
