@@ -142,7 +142,8 @@ class Preset:
     codes of an I-frame's latent grids and of its layers, the fraction of lambda an
     I-frame fits under (less than 1: every frame of the group is built on it),
     the step codes of the factors A and B of a P-frame's grids and of its layers,
-    and the step code of its motion grid (in pixels), where its field has one."""
+    the step code of its motion grid (in pixels), where its field has one, and the
+    scale of a P-frame's first draw of A (:func:`~nfcodec.field.init_lora`)."""
 
     name: str
     architecture: FieldArchitecture
@@ -156,6 +157,7 @@ class Preset:
     grid_factor_steps: tuple[int, int] = PFRAME_STEPS
     layer_factor_steps: tuple[int, int] = PFRAME_STEPS
     motion_step: int = step_code(2**-3)
+    factor_init: float = 1.0
 
     def step_codes(self, width: int, height: int) -> StepCodes:
         """The step codes of every tensor a ``width`` x ``height`` stream codes (the header's
@@ -217,6 +219,9 @@ PRESETS: dict[str, Preset] = {
             iframe_lambda_scale=0.3,
             grid_factor_steps=(step_code(2**-4), step_code(2**-3)),
             layer_factor_steps=(step_code(2**-4), step_code(0.04)),
+            # A drawn at a quarter of LoRA's scale: on the calm sample (50 frames, one core) 14 770 B at
+            # 33.61 dB where the full draw gave 16 420 B at 33.67 dB (README, "The latent-grid field").
+            factor_init=0.25,
         ),
         Preset(
             "draft",
@@ -453,17 +458,18 @@ def fit_lora(
     ranks: list[int] | None = None,
     on_step: StepCallback | None = None,
     motion: torch.Tensor | None = None,
+    init_scale: float = 1.0,
 ) -> tuple[LoRA, torch.Tensor | None, int]:
     """Train factors on every matrix of the frozen ``weights`` towards ``target``, of rank
     ``rank`` (matrix i of ``ranks[i]``, when given), stopping early once the MSE reaches
     ``target_loss``, when given; under ``rate``, when given, the bits of A then B of every
     matrix in the loss, a final phase on rounded values. With ``motion``, a start for the
     latent field's motion grid, the grids are warped by a motion grid trained along
-    (first among the tensors ``rate`` steps).
+    (first among the tensors ``rate`` steps). A starts at ``init_scale`` times LoRA's draw.
 
     Returns the factors, the motion grid (None without one) and the number of steps taken.
     """
-    lora = init_lora(weights, rank, generator, ranks)
+    lora = init_lora(weights, rank, generator, ranks, init_scale)
     moving = [] if motion is None else [motion.detach().clone().requires_grad_()]
     trained = moving + lora.parameters()
     views: dict[bool, list[torch.Tensor]] = {}
@@ -612,7 +618,7 @@ class FrameFitter:
             lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe,
                                            generator, rate=rate, ranks=self._ranks(self.header.rank),
                                            on_step=self._reporter(frame, PFrame.type),
-                                           motion=self._motion_start(reference, image))
+                                           motion=self._motion_start(reference, image), init_scale=self.preset.factor_init)
             return self._pframe(frame, ref, lora, motion), steps, math.nan
         shown = self._render(reference)
         score = psnr(shown, image)
@@ -622,7 +628,7 @@ class FrameFitter:
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
         lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
                                        goal, rate, self._ranks(self.header.rank), self._reporter(frame, PFrame.type),
-                                       start)
+                                       start, self.preset.factor_init)
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
             cut = truncate(lora, rank, self._ranks(rank)) if rank < lora.rank else lora
             record = self._pframe(frame, ref, cut, motion)
@@ -665,7 +671,8 @@ class FrameFitter:
 
         def pframe(count: int) -> None:
             fit_lora(self._pixels, target, weights, self.header.rank, only(self.preset.pframe, count), generator,
-                     rate=pframe_rate, ranks=self._ranks(self.header.rank), motion=start)
+                     rate=pframe_rate, ranks=self._ranks(self.header.rank), motion=start,
+                     init_scale=self.preset.factor_init)
 
         taken = [steps + hard_steps(steps, s.for_pixels(pixels)) for s in (self.preset.iframe, self.preset.pframe)]
         return (_seconds(lambda: iframe(steps), self.device) / taken[0],

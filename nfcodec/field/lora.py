@@ -40,10 +40,10 @@ class LoRA:
 
 
 def init_lora(weights: list[torch.Tensor], rank: int, generator: torch.Generator,
-              ranks: list[int] | None = None) -> LoRA:
+              ranks: list[int] | None = None, scale: float = 1.0) -> LoRA:
     """Fresh factors for ``weights``, of rank ``ranks[i]`` for matrix i (default: ``rank``
-    for all): A ~ N(0, 1/d_in), d_in the columns less one (a layer's inputs), B = 0,
-    so ΔW starts at 0.
+    for all): A ~ N(0, scale^2/d_in), d_in the columns less one (a layer's inputs), B = 0,
+    so ΔW starts at 0. (Under a rate term a smaller A costs fewer bits to start from.)
 
     Drawn on the CPU from ``generator`` so an encode is reproducible on any device.
     """
@@ -51,7 +51,7 @@ def init_lora(weights: list[torch.Tensor], rank: int, generator: torch.Generator
     for i, w in enumerate(weights):
         out_features, in_features = w.shape
         r = rank if ranks is None else ranks[i]
-        a = torch.randn(r, in_features, generator=generator) / math.sqrt(max(in_features - 1, 1))
+        a = torch.randn(r, in_features, generator=generator) * (scale / math.sqrt(max(in_features - 1, 1)))
         lora_A.append(a.to(w.device).requires_grad_())
         lora_B.append(torch.zeros(out_features, r, device=w.device, requires_grad=True))
     return LoRA(lora_A, lora_B, rank)
