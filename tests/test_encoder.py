@@ -335,14 +335,18 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     action = list(read_frames(str(SAMPLES / "bbb_action_128x72.mp4"), (64, 36), 0, 1))
     frames = [calm[0], calm[1], calm[1], calm[2], calm[3], action[0]]  # a still frame, then a scene cut
     # lambda 0: the rate term can stop a P-frame short of the target (README, "Coding")
-    settings = EncodeSettings(preset="draft", rank=8, target_psnr=26.0, iframe_steps=600, pframe_steps=200, rd_lambda=0.0)
+    plain = EncodeSettings(preset="draft", rank=8, iframe_steps=600, pframe_steps=200, rd_lambda=0.0)
+    # the target lies just above the I-frame (about 26 dB; the fit does not depend on the target),
+    # so every P-frame must train on top of it to reach the target
+    probe = Encoder(io.BytesIO(), plain, width=64, height=36, fps=(25, 1), device="cpu")
+    target = round(probe.encode(frames[0]).psnr + 0.2, 2)
+    settings = replace(plain, target_psnr=target)
     buffer = io.BytesIO()
-    # the I-frame reaches 25.9 dB: every P-frame must train on top of it to reach the target
     encoder = Encoder(buffer, settings, width=64, height=36, fps=(25, 1), device="cpu")
     reports = [encoder.encode(f) for f in frames]
     encoder.close()
     assert [r.kind for r in reports] == ["iframe"] + ["pframe"] * 4 + ["iframe"]
-    assert all(r.psnr >= 26.0 for r in reports[1:5]), [r.psnr for r in reports]
+    assert reports[0].psnr < target and all(r.psnr >= target for r in reports[1:5]), [r.psnr for r in reports]
     assert 0 < reports[1].steps < settings.fits.pframe.max_steps  # stopped once the target was reached
     assert reports[2].rank == 0 and reports[2].bytes < 100 and reports[2].steps == 0  # the still frame is free
     assert reports[1].bytes > 10 * reports[2].bytes
