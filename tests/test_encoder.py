@@ -128,6 +128,7 @@ def test_the_group_rule():
     ({"patience": 0}, "patience must be at least 1"), ({"lr": 0.0}, "lr must be a positive"),
     ({"min_steps": 20}, "min_steps must be in"), ({"final_lr": 2.0}, "final_lr must be"),
     ({"batch_size": 0}, "batch_size must be"), ({"large": Schedule(lr=1.0, max_steps=3)}, "needs a batch_size"),
+    ({"beta2": 1.0}, "beta2 must be in"),
 ])
 def test_schedules_are_validated(changes, message):
     with pytest.raises(SettingsError, match=message):

@@ -85,8 +85,8 @@ class Rate:
 
 @dataclass(frozen=True)
 class Schedule:
-    """How one fit runs: Adam at ``lr`` with cosine decay to ``lr * final_lr``
-    over ``max_steps``, stopped early once the mean loss of a window of
+    """How one fit runs: Adam at ``lr`` (second-moment decay ``beta2``) with cosine decay
+    to ``lr * final_lr`` over ``max_steps``, stopped early once the mean loss of a window of
     ``patience`` steps improves on the window before by less than ``tolerance``
     (relative), but never before ``min_steps``. A fit under a rate term then
     trains ``hard_phase`` times the steps it took more, at the final rate, on
@@ -101,6 +101,7 @@ class Schedule:
     patience: int = 25
     tolerance: float = 1e-3
     final_lr: float = 0.05
+    beta2: float = 0.999
     batch_size: int | None = None
     large: Schedule | None = None
     hard_phase: float = HARD_PHASE
@@ -119,6 +120,8 @@ class Schedule:
             problems.append(f"tolerance must be a number >= 0, got {self.tolerance!r}")
         if not 0 <= self.final_lr <= 1:
             problems.append(f"final_lr must be a fraction in [0, 1], got {self.final_lr!r}")
+        if not 0 < self.beta2 < 1:
+            problems.append(f"beta2 must be in (0, 1), got {self.beta2!r}")
         if not (math.isfinite(self.hard_phase) and 0 <= self.hard_phase <= 10):
             problems.append(f"hard_phase must be a fraction of the steps in [0, 10], got {self.hard_phase!r}")
         if self.batch_size is not None and not 1 <= self.batch_size:
@@ -204,8 +207,12 @@ PRESETS: dict[str, Preset] = {
             _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000, hard_phase=1.5), LARGE_BATCH, 0.6),
             # P-frames: 100 steps, as 150 gave the same (19 264 B at 33.75 dB against 19 214 B at
             # 33.71 dB on the calm sample) once motion moves the grids, and a step through the warp
-            # costs about twice a plain one (16 ms at 128x72).
-            _with_large(Schedule(lr=1e-2, max_steps=100, min_steps=100), LARGE_BATCH),
+            # costs about twice a plain one (16 ms at 128x72). At 2e-2, where 1e-2 gave 14 794 B at
+            # 33.59 dB: 15 114 B at 33.74 dB, about 3 % fewer bytes at equal PSNR along the curve
+            # (3e-2: 15 195 B at 33.66 dB; 150 steps at 2e-2: 15 623 B at 33.60 dB); with Adam's
+            # second moment over about 100 steps (beta2 0.99) 14 955 B at 33.76 dB (0.95: 14 960 B
+            # at 33.77 dB), where 0.999 barely forgets the first steps of so short a fit.
+            _with_large(Schedule(lr=2e-2, max_steps=100, min_steps=100, beta2=0.99), LARGE_BATCH),
             "latent grids (7 levels) moved by 8 x 8-pixel motion, and a 2 x 16 MLP, rank 1 updates: the codec's field",
             # On 20 frames of the calm sample rank 1 gave 0.6 dB more than rank 2 at equal bytes, and
             # these factor steps 0.5 dB more at 2 % fewer bytes than 2^-5 and 2^-4 (README, "Latent").
@@ -336,7 +343,7 @@ def _optimize(
     reaches it (on random batches, checked every :data:`TARGET_CHECK_STEPS`).
     With ``hard_phase``, the schedule's rounded phase follows (:func:`hard_steps`). ``on_step`` hears of every step.
     """
-    optimizer = torch.optim.Adam(params, lr=schedule.lr)
+    optimizer = torch.optim.Adam(params, lr=schedule.lr, betas=(0.9, schedule.beta2))
     floor = schedule.lr * schedule.final_lr
     batched = schedule.batch_size is not None and schedule.batch_size < pixels.width * pixels.height
     window = torch.zeros((), device=pixels.device)
