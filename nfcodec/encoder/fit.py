@@ -208,10 +208,10 @@ PRESETS: dict[str, Preset] = {
             # P-frames: 100 steps, as 150 gave the same (19 264 B at 33.75 dB against 19 214 B at
             # 33.71 dB on the calm sample) once motion moves the grids, and a step through the warp
             # costs about twice a plain one (16 ms at 128x72). At 2e-2, where 1e-2 gave 14 794 B at
-            # 33.59 dB: 15 114 B at 33.74 dB, about 3 % fewer bytes at equal PSNR along the curve
-            # (3e-2: 15 195 B at 33.66 dB; 150 steps at 2e-2: 15 623 B at 33.60 dB); with Adam's
-            # second moment over about 100 steps (beta2 0.99) 14 955 B at 33.76 dB (0.95: 14 960 B
-            # at 33.77 dB), where 0.999 barely forgets the first steps of so short a fit.
+            # 33.59 dB: 15 114 B at 33.74 dB (3e-2: 15 195 B at 33.66 dB; 150 steps at 2e-2: 15 623 B
+            # at 33.60 dB); with Adam's second moment over about 100 steps (beta2 0.99, where 0.999
+            # barely forgets the first steps of so short a fit) 14 955 B at 33.76 dB (0.95: 14 960 B
+            # at 33.77 dB). The RD bench: -2.4 % BD-rate against 1e-2 and 0.999 (README, "Latent").
             _with_large(Schedule(lr=2e-2, max_steps=100, min_steps=100, beta2=0.99), LARGE_BATCH),
             "latent grids (7 levels) moved by 8 x 8-pixel motion, and a 2 x 16 MLP, rank 1 updates: the codec's field",
             # On 20 frames of the calm sample rank 1 gave 0.6 dB more than rank 2 at equal bytes, and
