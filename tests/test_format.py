@@ -398,7 +398,11 @@ def test_a_decoder_written_from_the_spec_renders_latent_fields_within_the_stated
 
 def _decodes_as_the_spec_says(tiny_stream) -> None:
     """SpecStream's matrices within an ulp of nfcodec's (plus 4 per P-frame moved in binary64 where
-    SPEC.md's section 4.1 applies); its pixels within one level on <= 0.1 %."""
+    SPEC.md's section 4.1 applies); its pixels within one level on <= 0.1 %.
+
+    An ulp of the largest value the matrix has held so far in the stream: rounding errors scale
+    with the values a chain adds and moves, and a matrix can cancel to almost nothing (a 1 x 1
+    grid whose update undoes its reference) while carrying the error of the larger ones."""
     import nfcodec
     from nfcodec.testing import SpecStream, spec_render
 
@@ -406,12 +410,14 @@ def _decodes_as_the_spec_says(tiny_stream) -> None:
     spec = SpecStream(tiny_stream.read_bytes())
     with nfcodec.open(tiny_stream, device="cpu") as stream:
         assert len(spec.frames) == len(stream)
+        largest = [0.0] * len(spec.weights(0))
         for k in range(len(stream)):
             ours = spec.weights(k)
-            for mine, theirs in zip(ours, stream.weights(k)):
+            for i, (mine, theirs) in enumerate(zip(ours, stream.weights(k))):
                 theirs = theirs.numpy()
-                ulp = np.spacing(np.abs(theirs).max()) * (1 + (4 * k if spec.motion else 0))
-                assert np.abs(mine - theirs).max() <= ulp, f"frame {k}"
+                largest[i] = max(largest[i], float(np.abs(theirs).max()))
+                ulp = np.spacing(np.float32(largest[i])) * (1 + (4 * k if spec.motion else 0))
+                assert np.abs(mine - theirs).max() <= ulp, f"frame {k}, matrix {i}"
             for size in [(stream.width, stream.height), (2 * stream.width, 2 * stream.height),
                          (stream.width // 2, stream.height // 2)]:
                 delta = np.abs(spec_render(stream.header, ours, *size).astype(int) - stream.frame(k, size).astype(int))

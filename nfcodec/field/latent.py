@@ -105,7 +105,7 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
         along_y = reader(height, grid.shape[0], device)
         along_y = along_y[pick] if isinstance(pick, slice) else _gather(along_y, 0, pick)
         columns.append((along_y @ grid @ reader(width, grid.shape[1], device).T).reshape(-1))
-    return torch.stack(columns, dim=1)
+    return torch.stack(columns).t()  # a level per row underneath: the layout mlp reads fastest
 
 
 def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: int) -> list[torch.Tensor]:
@@ -117,26 +117,42 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
     j + dx w / W), read by the 4 x 4 Keys sum with clamped indices: content at p + d in
     the reference shows at p. Zero motion gives every sample exactly back.
 
-    Every level's samples are read in one gather of 4 x 4 blocks: the grids, padded by
-    their edge values (two samples before, three after) to one row pitch and stacked,
-    so that a block is its corner plus fixed offsets. A position clamped to [-1, size]
-    reads, through the padding, exactly what the clamped indices would. The gather is ``index_select``, whose gradient adds
-    in index order (see :func:`_gather`), so a fit through the warp is reproducible.
+    Every level's samples are read at once, both axes in each operation. The grids,
+    padded by their edge values (two samples before, three after) to one row pitch, are
+    laid end to end four times, each copy one sample further on, so that a sample's 4 x 4
+    block is four gathers of a column (one per row of the block) at its corner plus a
+    multiple of the pitch. A position clamped to [-1, size] reads, through the padding,
+    exactly what the clamped indices would. The gather is ``index_select``, whose gradient
+    adds in index order (see :func:`_gather`), so a fit through the warp is reproducible.
     """
     shapes = tuple(tuple(grid.shape) for grid in grids)
     layout = _warp_layout(shapes, motion.shape[0] // 2, motion.shape[1], width, height, motion.device)
-    both = motion.view(2, motion.shape[0] // 2, motion.shape[1])
-    read = torch.cat([(along_y @ both @ along_x).reshape(2, -1) for along_y, along_x in layout.readers], dim=1)
-    (row, yw), (column, xw) = (_corner(place + shift.to(torch.float64) * scale, last)
-                               for place, shift, scale, last in zip(layout.places, read, layout.scales, layout.last))
-    pitch = layout.pitch
-    padded = torch.cat([torch.nn.functional.pad(grid[None, None], (PAD_BEFORE, pitch - w - PAD_BEFORE, PAD_BEFORE,
-                                                                   PAD_AFTER), mode="replicate")[0, 0]
+    rows = motion.shape[0] // 2
+    along_x = (motion @ layout.along_x).view(2, rows, -1).transpose(0, 1).reshape(rows, -1)
+    read = torch.index_select((layout.along_y @ along_x).view(-1), 0, layout.read_at).view(2, -1)
+    place = torch.minimum((layout.places + read.to(torch.float64) * layout.scales).clamp_(min=-1.0), layout.last)
+    first = torch.floor(place)
+    weights = cubic_weights((place - first).view(-1).to(torch.float32)).view(4, 2, -1)  # offset, axis, sample
+    first = first.to(torch.int64)
+    corners = layout.starts + first[0] * layout.pitch + first[1]
+    padded = torch.cat([torch.nn.functional.pad(grid[None, None], (PAD_BEFORE, layout.pitch - w - PAD_BEFORE,
+                                                                   PAD_BEFORE, PAD_AFTER), mode="replicate")[0, 0]
                         for grid, (_, w) in zip(grids, shapes)]).reshape(-1)
-    corners = layout.starts + row * pitch + column
-    picked = torch.index_select(padded, 0, (layout.block[:, None] + corners).reshape(-1)).view(4, 4, -1)
-    values = ((picked * xw).sum(dim=1) * yw).sum(dim=0)
+    length = padded.numel() - 3
+    shifted = torch.stack([padded[x:x + length] for x in range(4)])
+    picked = torch.index_select(shifted, 1, (layout.block_rows + corners).view(-1)).view(4, 4, -1)  # x, y, sample
+    along_row = _weighted_sum(picked, weights[:, 1, None])
+    values = _weighted_sum(along_row, weights[:, 0])
     return [part.view(shape) for part, shape in zip(values.split(layout.counts), shapes)]
+
+
+def _weighted_sum(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """sum_k values[k] * weights[k], accumulated from k = 0: four fused steps over a
+    quarter of the data each, where a product and a reduction would make and read it whole."""
+    total = values[0] * weights[0]
+    for k in range(1, len(values)):
+        total.addcmul_(values[k], weights[k])
+    return total
 
 
 def moved(matrices: list[torch.Tensor], motion: torch.Tensor, levels: int, width: int, height: int) -> list[torch.Tensor]:
@@ -153,13 +169,15 @@ PAD_BEFORE, PAD_AFTER = 2, 3
 class _WarpLayout(NamedTuple):
     """What :func:`warp` needs of the grids' shapes alone, per sample of all levels laid end to end."""
 
-    readers: list[tuple[torch.Tensor, torch.Tensor]]  #: per level, (h, m) and (n, w): the motion read at its samples
-    places: tuple[torch.Tensor, torch.Tensor]  #: each sample's own row and column (float64)
-    scales: tuple[torch.Tensor, torch.Tensor]  #: pixels to samples of its level, along y and x
-    last: tuple[torch.Tensor, torch.Tensor]  #: its level's size along y and x (float64): positions clamp to it
-    starts: torch.Tensor  #: where its level's sample (0, 0) lies in the stacked, padded grids
+    along_x: torch.Tensor  #: (n, all levels' columns): every level's reader of the motion along x, side by side
+    along_y: torch.Tensor  #: (all levels' rows, m): every level's reader along y, one above the other
+    read_at: torch.Tensor  #: each component's and sample's place in along_y @ (dy along_x, dx along_x)
+    places: torch.Tensor  #: (2, samples): each sample's own row and column (float64)
+    scales: torch.Tensor  #: (2, samples): pixels to samples of its level, along y and x
+    last: torch.Tensor  #: (2, samples): its level's size along y and x (float64): positions clamp to it
+    starts: torch.Tensor  #: where the block of a position in [0, 1) of its level's sample (0, 0) starts in the padded grids
     pitch: int  #: the padded row length shared by every level
-    block: torch.Tensor  #: the 16 offsets of a 4 x 4 block from its corner, row by row
+    block_rows: torch.Tensor  #: (4, 1): the offsets of a 4 x 4 block's rows from its corner
     counts: list[int]  #: samples per level
 
 
@@ -179,15 +197,29 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
     grid_rows = [torch.arange(h, dtype=torch.float64, device=device)[:, None].expand(h, w).reshape(-1) for h, w in shapes]
     grid_columns = [torch.arange(w, dtype=torch.float64, device=device)[None, :].expand(h, w).reshape(-1) for h, w in shapes]
     return _WarpLayout(
-        readers=[(reader(h, rows, device), reader(w, columns, device).T.contiguous()) for h, w in shapes],
-        places=(torch.cat(grid_rows), torch.cat(grid_columns)),
-        scales=(per_sample([h / height for h, _ in shapes]), per_sample([w / width for _, w in shapes])),
-        last=(per_sample([h for h, _ in shapes]), per_sample([w for _, w in shapes])),
-        starts=per_sample([int(r) * pitch + PAD_BEFORE * pitch + PAD_BEFORE for r in first_rows], torch.int64),
+        along_x=torch.cat([reader(w, columns, device).T for _, w in shapes], dim=1),
+        along_y=torch.cat([reader(h, rows, device) for h, _ in shapes]),
+        read_at=_read_at(shapes, device),
+        places=torch.stack([torch.cat(grid_rows), torch.cat(grid_columns)]),
+        scales=torch.stack([per_sample([h / height for h, _ in shapes]), per_sample([w / width for _, w in shapes])]),
+        last=torch.stack([per_sample([h for h, _ in shapes]), per_sample([w for _, w in shapes])]),
+        starts=per_sample([int(r) * pitch + (PAD_BEFORE - 1) * pitch + PAD_BEFORE - 1 for r in first_rows], torch.int64),
         pitch=pitch,
-        block=(torch.arange(4, device=device)[:, None] * pitch + torch.arange(4, device=device)).reshape(-1),
+        block_rows=torch.arange(4, device=device)[:, None] * pitch,
         counts=counts,
     )
+
+
+def _read_at(shapes: tuple[tuple[int, int], ...], device: torch.device) -> torch.Tensor:
+    """Where dy, then dx, at each sample of grids of ``shapes`` (in order, row-major) lies in the
+    flattened (all rows, 2 x all columns) product of :class:`_WarpLayout`'s readers: level l's
+    block sits at its first row and, for dx, one width of all columns further on."""
+    width = sum(w for _, w in shapes)
+    row0, column0 = np.cumsum([0] + [h for h, _ in shapes]), np.cumsum([0] + [w for _, w in shapes])
+    places = [((row0[k] + np.arange(h))[:, None] * 2 * width + column0[k] + np.arange(w)).reshape(-1)
+              for k, (h, w) in enumerate(shapes)]
+    flat = np.concatenate(places)
+    return torch.from_numpy(np.concatenate([flat, flat + width])).to(device)
 
 
 @lru_cache(maxsize=64)
@@ -196,14 +228,6 @@ def reader(length: int, size: int, device: torch.device) -> torch.Tensor:
     rendering ``length`` long (:func:`render_taps`: row k holds pixel k's weights, clamped taps added)."""
     index, weights = render_taps(length, size, device)
     return torch.zeros(length, size, device=device).scatter_add_(1, index, weights)
-
-
-def _corner(u: torch.Tensor, size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The first of the 4 taps of each position ``u`` (clamped to [-1, ``size``]: the same reads),
-    relative to the grid's first sample, and their float32 weights, (4, N)."""
-    u = torch.minimum(u.clamp(min=-1.0), size)
-    first = torch.floor(u)
-    return first.to(torch.int64) - 1, cubic_weights(u - first).to(torch.float32)
 
 
 class LatentField:
@@ -230,7 +254,7 @@ class LatentField:
                 (yi, yw), (xi, xw) = (axis_taps((coords[:, d] / self.extent[d] + 1) * grid.shape[1 - d] / 2 - 0.5,
                                                 grid.shape[1 - d]) for d in (1, 0))
                 features.append((grid[yi[:, :, None], xi[:, None, :]] * yw[:, :, None] * xw[:, None, :]).sum(dim=(1, 2)))
-            return mlp(self.weights, torch.stack(features, dim=1))
+            return mlp(self.weights, torch.stack(features).t())
 
     def render(self, width: int, height: int) -> np.ndarray:
         """The whole frame sampled at ``width`` x ``height`` pixel centres, as an

@@ -31,8 +31,10 @@ class LoRA:
         fixes for exact decoding (zero for rank 0, a frame that repeats its reference)."""
         a = self.lora_A[layer]
         product = self.lora_B[layer] @ a
+        if a.shape[0] <= 1:  # rank 0 or 1: dividing by r = 1 changes nothing
+            return product
         # r as a tensor on the product's device: CUDA would multiply by 1/r for a Python number
-        return product / product.new_tensor(float(a.shape[0])) if a.shape[0] else product
+        return product / product.new_tensor(float(a.shape[0]))
 
     def parameters(self) -> list[torch.Tensor]:
         """All factor tensors, for an optimizer."""
@@ -60,29 +62,29 @@ def init_lora(weights: list[torch.Tensor], rank: int, generator: torch.Generator
 def adapted_mlp(weights: list[torch.Tensor], lora: LoRA, features: torch.Tensor) -> torch.Tensor:
     """The MLP with ``lora`` applied, without forming W + ΔW (for training).
 
-    Each layer computes x W^T + ((x A^T) B^T) / r, so the backward pass
+    Each layer computes W x^T + (B (A x^T)) / r (a channel per row, as :func:`mlp`), so the backward pass
     needs only rank-r products for the factors' gradients and none for the
     frozen W: about a third less work per step than through merged weights.
     """
-    x = features
+    x = features.t()
     last = len(weights) - 1
     for i, w in enumerate(weights):
         a, b = lora.lora_A[i], lora.lora_B[i]
-        low = torch.addmm(a[:, -1], x, a[:, :-1].t())
-        x = torch.addmm(torch.addmm(w[:, -1], x, w[:, :-1].t()), low, (b / a.shape[0]).t())
+        low = torch.addmm(a[:, -1:], a[:, :-1], x)
+        x = torch.addmm(torch.addmm(w[:, -1:], w[:, :-1], x), b / a.shape[0], low)
         if i < last:
             x = torch.relu_(x)
-    return x
+    return x.t()
 
 
 def merge(weights: list[torch.Tensor], lora: LoRA, where: str = "update") -> list[torch.Tensor]:
     """Fold ``lora`` into ``weights`` for good; refuse a result that is not finite."""
     with torch.no_grad():
         merged = [w + lora.delta_weight(i) for i, w in enumerate(weights)]
-    for i, w in enumerate(merged):
-        if not bool(torch.isfinite(w).all()):
-            raise NonFiniteWeightsError(f"{where}: merging layer {i} gives non-finite weights")
-    return merged
+        if bool(torch.isfinite(torch.cat([w.reshape(-1) for w in merged])).all()):  # one check for all: the usual case
+            return merged
+    bad = next(i for i, w in enumerate(merged) if not bool(torch.isfinite(w).all()))
+    raise NonFiniteWeightsError(f"{where}: merging layer {bad} gives non-finite weights")
 
 
 def factorize(delta: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -34,14 +34,21 @@ def init_weights(architecture: Architecture | LatentArchitecture, generator: tor
 
 
 def mlp(weights: list[torch.Tensor], features: torch.Tensor) -> torch.Tensor:
-    """Apply the layers to encoded ``features``: ReLU after every layer but the last."""
-    x = features
+    """Apply the layers to encoded ``features`` (N, in), giving (N, out): ReLU after every layer but the last.
+
+    Computed a channel per row (W x^T, the bias a column): the same products as x W^T, but
+    the layout whose bias add and activations run along rows of N. On a 2-core CPU the
+    forward pass of the latent field's 16-wide layers over 9 216 pixels runs 2 to 2.4x as
+    fast, of 256-wide ones 1.4x; forward and backward 1.3x and 1.0 to 1.1x.
+    Features laid out so (``features.t()`` contiguous) avoid a copy.
+    """
+    x = features.t()
     last = len(weights) - 1
     for i, w in enumerate(weights):
-        x = torch.addmm(w[:, -1], x, w[:, :-1].t())
+        x = torch.addmm(w[:, -1:], w[:, :-1], x)
         if i < last:
             x = torch.relu_(x)
-    return x
+    return x.t()
 
 
 class NeuralField:

@@ -14,6 +14,7 @@ given and never makes more symbols than the record's shapes ask for.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -36,6 +37,7 @@ DECAY_CODES = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250,
 STEP_CODES = 256
 
 
+@lru_cache(maxsize=STEP_CODES)
 def step_size(code: int) -> np.float32:
     """The quantisation step of step code ``code``: (4 + code mod 4) x 2^-(code div 4 + 2), exact in float32."""
     return np.float32(np.ldexp(np.float32(4 + code % 4), -(code // 4 + 2)))
@@ -152,7 +154,8 @@ def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, wher
     """
     if len(code) % 4:
         raise CorruptRecordError(f"{where}: coded data of {len(code)} bytes is not whole 32-bit words")
-    symbols_coded = any(p.coded and int(np.prod(s, dtype=np.int64)) for s, p in zip(shapes, priors))
+    counts = [math.prod(shape) for shape in shapes]
+    symbols_coded = any(p.coded and count for count, p in zip(counts, priors))
     if symbols_coded != bool(code):
         raise CorruptRecordError(f"{where}: expected {'coded data' if symbols_coded else 'no coded data'} for these priors")
     try:
@@ -160,8 +163,7 @@ def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, wher
     except ValueError:
         raise CorruptRecordError(f"{where}: coded data ends in a zero word") from None
     out = []
-    for shape, prior in zip(shapes, priors):
-        count = int(np.prod(shape, dtype=np.int64))
+    for shape, prior, count in zip(shapes, priors, counts):
         if prior.coded and count:
             symbols = coder.decode(_model(prior), count).astype(np.int64) - prior.peak
         else:
