@@ -338,9 +338,10 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     # lambda 0: the rate term can stop a P-frame short of the target (README, "Coding")
     plain = EncodeSettings(preset="draft", rank=8, iframe_steps=600, pframe_steps=200, rd_lambda=0.0)
     # the target lies just above the I-frame (about 26 dB; the fit does not depend on the target),
-    # so every P-frame must train on top of it to reach the target
+    # so every P-frame must train on top of it to reach the target. With rate control's 1 dB margin
+    # that took about 145 of the 200 steps; 0.2 dB above the I-frame took all 200 on some CPUs.
     probe = Encoder(io.BytesIO(), plain, width=64, height=36, fps=(25, 1), device="cpu")
-    target = round(probe.encode(frames[0]).psnr + 0.2, 2)
+    target = round(probe.encode(frames[0]).psnr + 0.05, 2)
     settings = replace(plain, target_psnr=target)
     buffer = io.BytesIO()
     encoder = Encoder(buffer, settings, width=64, height=36, fps=(25, 1), device="cpu")
