@@ -342,15 +342,16 @@ def _spec_frequencies(peak: int, decay: int) -> list[int]:
     return [x + 1 for x in shares]
 
 
-def _spec_keys(d: np.ndarray) -> np.ndarray:
-    """Keys' cubic kernel, a = -1/2, at offsets ``d`` (SPEC.md section 3.2)."""
+def _spec_keys(d: np.ndarray, a: float = -0.5) -> np.ndarray:
+    """Keys' cubic kernel k_a at offsets ``d`` (SPEC.md section 3.2)."""
     d = np.abs(d)
-    return np.where(d <= 1, 1.5 * d**3 - 2.5 * d**2 + 1, np.where(d < 2, -0.5 * d**3 + 2.5 * d**2 - 4 * d + 2, 0.0))
+    return np.where(d <= 1, (a + 2) * d**3 - (a + 3) * d**2 + 1,
+                    np.where(d < 2, a * d**3 - 5 * a * d**2 + 8 * a * d - 4 * a, 0.0))
 
 
-def _spec_grid(grid: np.ndarray, width: int, height: int) -> np.ndarray:
+def _spec_grid(grid: np.ndarray, width: int, height: int, kernel: float = -0.5) -> np.ndarray:
     """Grid ``grid`` read at every pixel centre of a ``width`` x ``height`` rendering: the
-    4 x 4 sum of SPEC.md section 3.2 per pixel, in binary64."""
+    4 x 4 sum of SPEC.md section 3.2 per pixel with k_a, a = ``kernel``, in binary64."""
     rows, cols = grid.shape
     u = ((2 * np.arange(width) + 1) * cols - width) / (2 * width)
     v = ((2 * np.arange(height) + 1) * rows - height) / (2 * height)
@@ -358,7 +359,7 @@ def _spec_grid(grid: np.ndarray, width: int, height: int) -> np.ndarray:
     out = np.zeros((height, width))
     for a in range(-1, 3):
         for b in range(-1, 3):
-            weight = _spec_keys(v - i0 - a)[:, None] * _spec_keys(u - j0 - b)[None, :]
+            weight = _spec_keys(v - i0 - a, kernel)[:, None] * _spec_keys(u - j0 - b, kernel)[None, :]
             out += weight * grid.astype(np.float64)[np.clip(i0 + a, 0, rows - 1)[:, None], np.clip(j0 + b, 0, cols - 1)[None, :]]
     return out.reshape(-1)
 
@@ -388,7 +389,8 @@ def spec_render(header: Header, weights: list[np.ndarray], width: int, height: i
     the latent-grid field: its grids read by the 4 x 4 sum of section 3.2, then the MLP."""
     if isinstance(header.architecture, LatentArchitecture):
         levels = header.architecture.levels
-        h = np.stack([_spec_grid(g, width, height) for g in weights[:levels]], axis=1).astype(dtype)
+        h = np.stack([_spec_grid(g, width, height, -0.75 if level == 0 else -0.5)
+                      for level, g in enumerate(weights[:levels])], axis=1).astype(dtype)
         weights = weights[levels:]
     else:
         longer = max(header.width, header.height)

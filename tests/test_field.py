@@ -198,6 +198,18 @@ def test_a_latent_field_reads_grid_0_exactly_at_its_own_size_and_queries_like_it
         torch.testing.assert_close(colours, rendered, atol=1e-5, rtol=1e-5)
 
 
+def test_grid_0_renders_at_other_sizes_as_bicubic_resizing_does_and_coarser_grids_with_keys_kernel():
+    """Between its samples grid 0 is read with a = -3/4, PyTorch's (and OpenCV's) bicubic: pixel
+    centres, clamped edges. Grid 1 keeps a = -1/2, which that resize does not give."""
+    matrices = _latent(12, 7)
+    for w, h in [(24, 14), (25, 13), (5, 3)]:
+        features = latent_features(matrices[:4], w, h)
+        for level, same in ((0, True), (1, False)):
+            resized = torch.nn.functional.interpolate(matrices[level][None, None], size=(h, w), mode="bicubic",
+                                                      align_corners=False)[0, 0].reshape(-1)
+            assert torch.allclose(features[:, level], resized, atol=1e-5) == same, (level, w, h)
+
+
 def test_bicubic_reads_reproduce_a_linear_ramp_away_from_the_edges():
     """Keys' kernel reproduces polynomials up to degree 2: a ramp reads as the ramp at any point."""
     rows, cols = 6, 10

@@ -3,11 +3,11 @@ to any point, then a tiny ReLU MLP to RGB (SPEC.md, section 3).
 
 Level l of an H x W stream is a grid of ceil(H / 2^l) x ceil(W / 2^l) latents
 covering the whole frame, its sample (i, j) at the centre of cell (i, j). At a
-point the field reads every level by Keys' cubic convolution (a = -1/2) of the
-4 x 4 nearest samples, the indices clamped to the grid, and feeds the
-``levels`` values to the MLP. At the stream's own size level 0's samples fall
-on the pixel centres, so it is read exactly; at any other size it is
-interpolated, like every coarser level.
+point the field reads every level by Keys' cubic convolution of the 4 x 4 nearest
+samples, the indices clamped to the grid, and feeds the ``levels`` values to the
+MLP. At the stream's own size level 0's samples fall on the pixel centres, so it
+is read exactly, whatever the kernel; at any other size it is interpolated with
+a = -3/4 (:data:`FINEST_A`), every coarser level with a = -1/2 (:data:`KEYS_A`).
 """
 
 from __future__ import annotations
@@ -21,54 +21,68 @@ import torch
 from ..format import LatentArchitecture
 from .network import RENDER_TILE, mlp, to_uint8
 
-#: Keys' cubic convolution parameter (the kernel of bicubic resampling in most image libraries).
+#: Keys' cubic convolution parameter of the coarse levels and of the motion warp (Keys' own choice,
+#: which reproduces quadratics): the reads a fit trains through.
 KEYS_A = -0.5
+#: The parameter for level 0 between its samples, which only renderings at other sizes than the
+#: stream's read (at the native size it falls on its samples, exact for any a; the warp uses
+#: KEYS_A): the sharper kernel of OpenCV's and PyTorch's bicubic resizing. On the calm sample's
+#: default stream at 2x it scored 27.83 dB against 27.76 with -1/2 (bicubic upscaling 27.80).
+FINEST_A = -0.75
 
 
-def cubic_weights(t: torch.Tensor) -> torch.Tensor:
+def cubic_weights(t: torch.Tensor, a: float = KEYS_A) -> torch.Tensor:
     """Weights of the samples at offsets -1, 0, 1, 2 from the one at or left of a point
-    ``t`` (in [0, 1)) grid steps past it: Keys' kernel, (N,) to (4, N), a row per offset.
+    ``t`` (in [0, 1)) grid steps past it: Keys' kernel of parameter ``a``, (N,) to (4, N), a row per offset.
 
-    Each weight is a cubic in t (:data:`KEYS_POLYNOMIALS`), so all four are one product
+    Each weight is a cubic in t (:func:`keys_polynomials`), so all four are one product
     of the powers of t: a few operations on N values rather than a dozen on 4N, which
     counts where every P-frame's warp reads all its grids' samples. A row per offset is
     the layout the warp's sums run fastest in (elementwise over N, not over rows of 4).
     At t = 0 the weights are exactly (0, 1, 0, 0).
     """
     powers = torch.stack([torch.ones_like(t), t, t * t, t * t * t])
-    return _keys_polynomials(t.dtype, t.device).T @ powers
+    return _keys_polynomials(a, t.dtype, t.device).T @ powers
 
 
-#: Keys' kernel as the cubics of t, rows the powers 1, t, t^2, t^3 and columns the offsets
-#: -1, 0, 1, 2: k(t + 1), k(t), k(1 - t), k(2 - t) expanded (they sum to 1 for every t).
-KEYS_POLYNOMIALS = (
-    (0.0, 1.0, 0.0, 0.0),
-    (KEYS_A, 0.0, -KEYS_A, 0.0),
-    (-2 * KEYS_A, -(KEYS_A + 3), 2 * KEYS_A + 3, KEYS_A),
-    (KEYS_A, KEYS_A + 2, -(KEYS_A + 2), -KEYS_A),
-)
+def keys_polynomials(a: float) -> tuple[tuple[float, ...], ...]:
+    """Keys' kernel of parameter ``a`` as the cubics of t, rows the powers 1, t, t^2, t^3 and
+    columns the offsets -1, 0, 1, 2: k(t + 1), k(t), k(1 - t), k(2 - t) expanded (they sum to 1
+    for every t)."""
+    return (
+        (0.0, 1.0, 0.0, 0.0),
+        (a, 0.0, -a, 0.0),
+        (-2 * a, -(a + 3), 2 * a + 3, a),
+        (a, a + 2, -(a + 2), -a),
+    )
 
 
-@lru_cache(maxsize=8)
-def _keys_polynomials(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    return torch.tensor(KEYS_POLYNOMIALS, dtype=dtype, device=device)
+@lru_cache(maxsize=16)
+def _keys_polynomials(a: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.tensor(keys_polynomials(a), dtype=dtype, device=device)
 
 
-def axis_taps(u: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The 4 sample indices (clamped to [0, size)) and float32 weights of each position
-    ``u`` (float64, in grid steps: sample k sits at u = k) along an axis of ``size`` samples."""
+def level_kernel(level: int) -> float:
+    """The Keys parameter a rendering reads grid ``level`` with: :data:`FINEST_A` for level 0, else :data:`KEYS_A`."""
+    return FINEST_A if level == 0 else KEYS_A
+
+
+def axis_taps(u: torch.Tensor, size: int, a: float = KEYS_A) -> tuple[torch.Tensor, torch.Tensor]:
+    """The 4 sample indices (clamped to [0, size)) and float32 weights (Keys' kernel of parameter
+    ``a``) of each position ``u`` (float64, in grid steps: sample k sits at u = k) along an axis of
+    ``size`` samples."""
     first = torch.floor(u)
-    weights = cubic_weights(u - first).T.to(torch.float32)
+    weights = cubic_weights(u - first, a).T.to(torch.float32)
     index = (first.to(torch.int64)[:, None] + torch.arange(-1, 3, device=u.device)).clamp_(0, size - 1)
     return index, weights
 
 
 @lru_cache(maxsize=64)
-def render_taps(length: int, size: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def render_taps(length: int, size: int, device: torch.device, a: float = KEYS_A) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`axis_taps` of the pixel centres of a rendering ``length`` pixels long on an axis
     of ``size`` samples: pixel k sits at u = (2k + 1) size / (2 length) - 1/2."""
     k = torch.arange(length, dtype=torch.float64)
-    index, weights = axis_taps(((2 * k + 1) * size - length) / (2 * length), size)
+    index, weights = axis_taps(((2 * k + 1) * size - length) / (2 * length), size, a)
     return index.to(device), weights.to(device)
 
 
@@ -98,13 +112,14 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
     pick = slice(0, height) if rows is None else slice(rows.start, rows.stop) if isinstance(rows, range) else rows
     device = grids[0].device
     columns = []
-    for grid in grids:
+    for level, grid in enumerate(grids):
         if grid.shape == (height, width):  # its samples are the pixel centres: the read is exact (k(0) = 1)
             columns.append((grid[pick] if isinstance(pick, slice) else _gather(grid, 0, pick)).reshape(-1))
             continue
-        along_y = reader(height, grid.shape[0], device)
+        a = level_kernel(level)
+        along_y = reader(height, grid.shape[0], device, a)
         along_y = along_y[pick] if isinstance(pick, slice) else _gather(along_y, 0, pick)
-        columns.append((along_y @ grid @ reader(width, grid.shape[1], device).T).reshape(-1))
+        columns.append((along_y @ grid @ reader(width, grid.shape[1], device, a).T).reshape(-1))
     return torch.stack(columns).t()  # a level per row underneath: the layout mlp reads fastest
 
 
@@ -223,10 +238,11 @@ def _read_at(shapes: tuple[tuple[int, int], ...], device: torch.device) -> torch
 
 
 @lru_cache(maxsize=64)
-def reader(length: int, size: int, device: torch.device) -> torch.Tensor:
+def reader(length: int, size: int, device: torch.device, a: float = KEYS_A) -> torch.Tensor:
     """The (length, size) matrix that reads an axis of ``size`` samples at the pixel centres of a
-    rendering ``length`` long (:func:`render_taps`: row k holds pixel k's weights, clamped taps added)."""
-    index, weights = render_taps(length, size, device)
+    rendering ``length`` long with Keys' kernel of parameter ``a`` (:func:`render_taps`: row k
+    holds pixel k's weights, clamped taps added)."""
+    index, weights = render_taps(length, size, device, a)
     return torch.zeros(length, size, device=device).scatter_add_(1, index, weights)
 
 
@@ -250,9 +266,9 @@ class LatentField:
         coords = coords.to(self.device, torch.float64)
         features = []
         with torch.no_grad():
-            for grid in self.grids:
+            for level, grid in enumerate(self.grids):
                 (yi, yw), (xi, xw) = (axis_taps((coords[:, d] / self.extent[d] + 1) * grid.shape[1 - d] / 2 - 0.5,
-                                                grid.shape[1 - d]) for d in (1, 0))
+                                                grid.shape[1 - d], level_kernel(level)) for d in (1, 0))
                 features.append((grid[yi[:, :, None], xi[:, None, :]] * yw[:, :, None] * xw[:, None, :]).sum(dim=(1, 2)))
             return mlp(self.weights, torch.stack(features).t())
 
