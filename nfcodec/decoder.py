@@ -36,7 +36,7 @@ from .errors import (
     SettingsError,
     StreamError,
 )
-from .field import LatentField, NeuralField, field_of, frame_extent, rebuild, resolve_device
+from .field import LatentField, NeuralField, field_of, frame_extent, keep_freed_memory, rebuild, resolve_device
 from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader, parameter_count, partial_path
 from .media import to_video_frame
 
@@ -79,6 +79,7 @@ class Stream:
             self.close()
             raise
         self.device = resolve_device(device)
+        keep_freed_memory()
         self._keyframe_cache: tuple[int, list[torch.Tensor]] | None = None
         self._cached: tuple[int, list[torch.Tensor]] | None = None
 

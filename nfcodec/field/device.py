@@ -32,11 +32,14 @@ def keep_freed_memory() -> bool:
     """Ask glibc to keep freed large blocks for reuse instead of unmapping them.
 
     Training allocates and frees the same few megabyte-sized activations every
-    step; by default glibc returns each to the kernel and the next step pays
-    page faults to get it back, which costs about a fifth of the encode time on
-    a CPU. This raises glibc's mmap and trim thresholds to 1 GiB for the whole
-    process (the effect PyTorch's CPU tuning guide gets from jemalloc or
-    tcmalloc). Returns whether the setting took; elsewhere than glibc it does nothing.
+    step, and decoding a frame a few megabytes of temporaries in blocks of up to
+    0.8 MiB; by default glibc returns them to the kernel and the next step or
+    frame pays page faults to get them back: about a fifth of the encode time on
+    a CPU, and 450 to 600 faults a frame, 0.5 to 1 ms of a 2.5 ms frame, when
+    decoding the default preset at 128x72. This raises glibc's mmap and trim
+    thresholds to 1 GiB for the whole process (the effect PyTorch's CPU tuning
+    guide gets from jemalloc or tcmalloc). Returns whether the setting took;
+    elsewhere than glibc it does nothing.
     """
     if not sys.platform.startswith("linux"):
         return False

@@ -286,5 +286,5 @@ class LatentField:
             for first in range(0, height, tile):
                 rows = range(first, min(first + tile, height))
                 colours = mlp(self.weights, latent_features(self.grids, width, height, rows))
-                out[rows.start:rows.stop] = to_uint8(colours).reshape(len(rows), width, 3)
+                to_uint8(colours, out[rows.start:rows.stop].view(-1, 3))
         return out

@@ -101,10 +101,16 @@ class NeuralField:
                     coords = pixel_grid(width, height, self.extent, self.device, rows)
                     tile = frequency_encoding(coords[first - rows.start * width : last - rows.start * width],
                                               self.architecture.frequencies)
-                out[first:last] = to_uint8(mlp(self.weights, tile))
+                to_uint8(mlp(self.weights, tile), out[first:last])
         return out.reshape(height, width, 3)
 
 
-def to_uint8(rgb: torch.Tensor) -> torch.Tensor:
-    """Colours in [0, 1] to 8-bit: clamp, scale by 255, round half to even."""
-    return torch.round(rgb.clamp(0.0, 1.0) * 255.0).to(torch.uint8)
+def to_uint8(rgb: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Colours in [0, 1] to 8-bit: clamp, scale by 255, round half to even; written into
+    ``out`` (uint8, of ``rgb``'s shape) when given, which saves a copy.
+
+    Scaled first, then clamped to [0, 255] in place: the same values as clamping to
+    [0, 1] first (x -> 255 x is increasing and exact at 0 and 1), in one new tensor.
+    """
+    levels = (rgb * 255.0).clamp_(0.0, 255.0).round_()
+    return levels.to(torch.uint8) if out is None else out.copy_(levels)
