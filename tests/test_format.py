@@ -780,10 +780,22 @@ def test_a_predicted_grid_restores_exactly(shape):
 
     q = np.random.default_rng(7).integers(-1000, 1000, shape)
     e = residuals(q)
-    np.testing.assert_array_equal(restore(e, "grid"), q)
+    np.testing.assert_array_equal(restore([e], "grid")[0], q)
     if shape == (6, 8):  # floor((3 left + 2 up - upper-left + 2) / 4), towards -infinity
         assert e[3, 5] == q[3, 5] - (3 * q[3, 4] + 2 * q[2, 5] - q[2, 4] + 2) // 4
         assert e[0, 5] == q[0, 5] - q[0, 4] and e[3, 0] == q[3, 0] - q[2, 0] and e[0, 0] == q[0, 0]
+
+
+def test_a_frames_predicted_grids_restore_together_and_a_bad_one_is_named():
+    from nfcodec.format.prediction import residuals, restore
+
+    rng = np.random.default_rng(3)
+    grids = [rng.integers(-500, 500, shape) for shape in [(36, 64), (1, 1), (5, 1), (1, 6), (9, 16)]]
+    for restored, q in zip(restore([residuals(q) for q in grids], "frame 0"), grids):
+        np.testing.assert_array_equal(restored, q)
+    hostile = [residuals(grids[0]), np.full((24, 24), 1 << 15, np.int64)]
+    with pytest.raises(CorruptRecordError, match="frame 0, grid 1: a predicted grid rebuilds"):
+        restore(hostile, "frame 0")
 
 
 def test_a_predicted_grid_that_grows_past_2_15_is_a_corrupt_record():
@@ -792,7 +804,7 @@ def test_a_predicted_grid_that_grows_past_2_15_is_a_corrupt_record():
 
     hostile = np.full((24, 24), 1 << 15, np.int64)
     with pytest.raises(CorruptRecordError, match="frame 0, grid 0: a predicted grid rebuilds to more than 32768"):
-        restore(hostile, "frame 0, grid 0")
+        restore([hostile], "frame 0")
     with pytest.raises(ValueError, match="exceeds the 32768"):
         residuals(np.array([[1 << 16]]))
 

@@ -9,6 +9,9 @@ the integers the stream stores, so it is lossless and a decoder repeats it exact
 
 from __future__ import annotations
 
+from functools import lru_cache
+from typing import NamedTuple
+
 import numpy as np
 
 from ..errors import CorruptRecordError
@@ -26,24 +29,58 @@ def residuals(q: np.ndarray) -> np.ndarray:
     return q - _prediction(q)
 
 
-def restore(r: np.ndarray, where: str) -> np.ndarray:
-    """The integer grid whose :func:`residuals` are ``r``: the prediction undone in raster
-    order, one anti-diagonal at a time (each element depends on its left, upper and
-    upper-left neighbours, which lie on the two diagonals before its own).
+def restore(grids: list[np.ndarray], where: str) -> list[np.ndarray]:
+    """The integer grids whose :func:`residuals` are ``grids``: each prediction undone in
+    raster order, one anti-diagonal at a time and every grid's at once (an element depends
+    on its left, upper and upper-left neighbours, which lie on the two diagonals before its
+    own), so that a frame's grids take as many steps as its largest one has diagonals.
 
-    Raises :class:`CorruptRecordError`, naming ``where``, as soon as an element exceeds
-    :data:`MAX_VALUE`."""
-    rows, columns = r.shape
-    q = np.zeros((rows + 1, columns + 1), np.int64)  # a zero row and column above and left
-    for diagonal in range(rows + columns - 1):
-        i = np.arange(max(0, diagonal - columns + 1), min(diagonal, rows - 1) + 1)
-        j = diagonal - i
-        left, up, corner = q[i + 1, j], q[i, j + 1], q[i, j]
-        guess = np.where(i == 0, left, np.where(j == 0, up, (3 * left + 2 * up - corner + 2) >> 2))
-        q[i + 1, j + 1] = value = r[i, j] + guess
+    Raises :class:`CorruptRecordError`, naming ``where`` and the grid, as soon as an element
+    exceeds :data:`MAX_VALUE`."""
+    if not grids:
+        return []
+    plan = _wavefront(tuple(tuple(int(n) for n in grid.shape) for grid in grids))
+    q = np.zeros(plan.size, np.int64)  # each grid below a zero row and right of a zero column, end to end
+    r = np.concatenate([grid.reshape(-1) for grid in grids]).astype(np.int64, copy=False)
+    for at, source, left, up, corner, inner, grid in plan.diagonals:
+        before, above = q[left], q[up]
+        guess = np.where(inner, (3 * before + 2 * above - q[corner] + 2) >> 2, before + above)  # on an edge one is 0
+        value = r[source] + guess
         if np.abs(value).max() > MAX_VALUE:
-            raise CorruptRecordError(f"{where}: a predicted grid rebuilds to more than {MAX_VALUE} steps")
-    return q[1:, 1:]
+            bad = int(grid[np.argmax(np.abs(value) > MAX_VALUE)])
+            raise CorruptRecordError(f"{where}, grid {bad}: a predicted grid rebuilds to more than {MAX_VALUE} steps")
+        q[at] = value
+    return [q[place].reshape(shape) for place, shape in zip(plan.places, plan.shapes)]
+
+
+class _Wavefront(NamedTuple):
+    """Where :func:`restore` reads and writes, for grids of ``shapes``: per anti-diagonal, each
+    element's place in the bordered grids laid end to end, in the residuals, its left, upper and
+    upper-left neighbours', whether it is off the first row and column, and its grid."""
+
+    shapes: tuple[tuple[int, int], ...]
+    size: int
+    diagonals: list[tuple[np.ndarray, ...]]
+    places: list[np.ndarray]
+
+
+@lru_cache(maxsize=16)
+def _wavefront(shapes: tuple[tuple[int, int], ...]) -> _Wavefront:
+    canvas = np.cumsum([0] + [(h + 1) * (w + 1) for h, w in shapes])
+    residual = np.cumsum([0] + [h * w for h, w in shapes])
+    diagonals = []
+    for diagonal in range(max(h + w - 1 for h, w in shapes)):
+        parts = []
+        for k, (h, w) in enumerate(shapes):
+            i = np.arange(max(0, diagonal - w + 1), min(diagonal, h - 1) + 1)
+            j = diagonal - i
+            at = canvas[k] + (i + 1) * (w + 1) + j + 1
+            parts.append((at, residual[k] + i * w + j, at - 1, at - w - 1, at - w - 2, (i > 0) & (j > 0),
+                          np.full(len(i), k)))
+        diagonals.append(tuple(np.concatenate(column) for column in zip(*parts)))
+    places = [(canvas[k] + (np.arange(h)[:, None] + 1) * (w + 1) + np.arange(w) + 1).reshape(-1)
+              for k, (h, w) in enumerate(shapes)]
+    return _Wavefront(shapes, int(canvas[-1]), diagonals, places)
 
 
 def _prediction(q: np.ndarray) -> np.ndarray:

@@ -528,7 +528,7 @@ def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_st
         priors = _unpack_shared(priors_bin, stream_steps, coded, f"{where}, priors")
     _expect(isinstance(code, bytes), where, "the coded data as bin")
     integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
-    integers = [prediction.restore(r, f"{where}, grid {k}") for k, r in enumerate(integers[:predicted])] + integers[predicted:]
+    integers = prediction.restore(integers[:predicted], where) + integers[predicted:]
     arrays = [q.astype(np.float32) * entropy.step_size(p.step) for q, p in zip(integers, priors)]
     return arrays, [p.step for p in priors]
 
