@@ -162,13 +162,14 @@ def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, wher
         coder = constriction.stream.stack.AnsCoder(np.frombuffer(code, "<u4").astype(np.uint32))
     except ValueError:
         raise CorruptRecordError(f"{where}: coded data ends in a zero word") from None
-    out = []
-    for shape, prior, count in zip(shapes, priors, counts):
+    starts = np.cumsum([0] + counts).tolist()
+    symbols = np.zeros(starts[-1], np.int64)  # one array for the record, every tensor a view of it
+    peaks = np.zeros(len(counts), np.int64)
+    for k, (prior, count) in enumerate(zip(priors, counts)):
         if prior.coded and count:
-            symbols = coder.decode(_model(prior), count).astype(np.int64) - prior.peak
-        else:
-            symbols = np.zeros(count, np.int64)
-        out.append(symbols.reshape(shape))
+            symbols[starts[k]:starts[k + 1]] = coder.decode(_model(prior), count)
+            peaks[k] = prior.peak
     if not coder.is_empty() or coder.num_words():  # a zero state with words left is hostile, not a stream's end
         raise CorruptRecordError(f"{where}: coded data does not end with the last symbol")
-    return out
+    symbols -= np.repeat(peaks, counts)
+    return [symbols[start:end].reshape(shape) for start, end, shape in zip(starts, starts[1:], shapes)]

@@ -529,8 +529,19 @@ def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_st
     _expect(isinstance(code, bytes), where, "the coded data as bin")
     integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
     integers = prediction.restore(integers[:predicted], where) + integers[predicted:]
-    arrays = [q.astype(np.float32) * entropy.step_size(p.step) for q, p in zip(integers, priors)]
-    return arrays, [p.step for p in priors]
+    return _scaled(integers, [entropy.step_size(p.step) for p in priors]), [p.step for p in priors]
+
+
+def _scaled(integers: list[np.ndarray], steps: list[np.float32]) -> list[np.ndarray]:
+    """Each tensor of ``integers`` times its step, in float32: in one product for the record
+    (the same value per element as tensor by tensor), every tensor a view of the result."""
+    if not integers:
+        return []
+    counts = [q.size for q in integers]
+    values = np.concatenate([q.reshape(-1) for q in integers]).astype(np.float32)
+    values *= np.repeat(np.array(steps, np.float32), counts)
+    starts = np.cumsum([0] + counts).tolist()
+    return [values[start:end].reshape(q.shape) for start, end, q in zip(starts, starts[1:], integers)]
 
 
 def predicted_grids(header: Header, version: int | None = None) -> int:
