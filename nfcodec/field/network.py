@@ -39,8 +39,9 @@ def mlp(weights: list[torch.Tensor], features: torch.Tensor) -> torch.Tensor:
     Computed a channel per row (W x^T, the bias a column): the same products as x W^T, but
     the layout whose bias add and activations run along rows of N. On a 2-core CPU the
     forward pass of the latent field's 16-wide layers over 9 216 pixels runs 2 to 2.4x as
-    fast, of 256-wide ones 1.4x; forward and backward 1.3x and 1.0 to 1.1x.
-    Features laid out so (``features.t()`` contiguous) avoid a copy.
+    fast, of 256-wide ones 1.4x; forward and backward 1.3x and 1.0 to 1.1x. Features whose
+    transpose is contiguous (a level per row, as :func:`~nfcodec.field.latent_features` lays
+    them out) are read fastest.
     """
     x = features.t()
     last = len(weights) - 1

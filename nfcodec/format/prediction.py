@@ -66,6 +66,8 @@ class _Wavefront(NamedTuple):
 
 @lru_cache(maxsize=16)
 def _wavefront(shapes: tuple[tuple[int, int], ...]) -> _Wavefront:
+    """The :class:`_Wavefront` of grids of ``shapes``: planned once per set of shapes, which a
+    stream's I-frames all share."""
     canvas = np.cumsum([0] + [(h + 1) * (w + 1) for h, w in shapes])
     residual = np.cumsum([0] + [h * w for h, w in shapes])
     diagonals = []
