@@ -141,8 +141,8 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
     adds in index order (see :func:`_gather`), so a fit through the warp is reproducible.
     """
     shapes = tuple(tuple(grid.shape) for grid in grids)
-    layout = _warp_layout(shapes, motion.shape[0] // 2, motion.shape[1], width, height, motion.device)
     rows = motion.shape[0] // 2
+    layout = _warp_layout(shapes, rows, motion.shape[1], width, height, motion.device)
     along_x = (motion @ layout.along_x).view(2, rows, -1).transpose(0, 1).reshape(rows, -1)
     read = torch.index_select((layout.along_y @ along_x).view(-1), 0, layout.read_at).view(2, -1)
     place = torch.minimum((layout.places + read.to(torch.float64) * layout.scales).clamp_(min=-1.0), layout.last)
@@ -190,7 +190,7 @@ class _WarpLayout(NamedTuple):
     places: torch.Tensor  #: (2, samples): each sample's own row and column (float64)
     scales: torch.Tensor  #: (2, samples): pixels to samples of its level, along y and x
     last: torch.Tensor  #: (2, samples): its level's size along y and x (float64): positions clamp to it
-    starts: torch.Tensor  #: where the block of a position in [0, 1) of its level's sample (0, 0) starts in the padded grids
+    starts: torch.Tensor  #: where a block's first tap lies in the padded grids for a position floored to its level's (0, 0)
     pitch: int  #: the padded row length shared by every level
     block_rows: torch.Tensor  #: (4, 1): the offsets of a 4 x 4 block's rows from its corner
     counts: list[int]  #: samples per level
