@@ -109,18 +109,35 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
     less than gathering the 4 x 4 taps of every pixel, and whose gradients are products
     too, summed in the same order in every run (no atomics).
     """
-    pick = slice(0, height) if rows is None else slice(rows.start, rows.stop) if isinstance(rows, range) else rows
-    device = grids[0].device
+    every = rows is None or rows == range(height)
+    pick = slice(rows.start, rows.stop) if isinstance(rows, range) else rows
     columns = []
-    for level, grid in enumerate(grids):
-        if grid.shape == (height, width):  # its samples are the pixel centres: the read is exact (k(0) = 1)
-            columns.append((grid[pick] if isinstance(pick, slice) else _gather(grid, 0, pick)).reshape(-1))
-            continue
-        a = level_kernel(level)
-        along_y = reader(height, grid.shape[0], device, a)
-        along_y = along_y[pick] if isinstance(pick, slice) else _gather(along_y, 0, pick)
-        columns.append((along_y @ grid @ reader(width, grid.shape[1], device, a).T).reshape(-1))
+    shapes = tuple(tuple(grid.shape) for grid in grids)
+    for grid, readers in zip(grids, _level_readers(shapes, width, height, grids[0].device)):
+        if readers is None:  # its samples are the pixel centres: the read is exact (k(0) = 1)
+            read = grid if every else _pick(grid, pick)
+        else:
+            along_y, along_x = readers
+            read = (along_y if every else _pick(along_y, pick)) @ grid @ along_x
+        columns.append(read.reshape(-1))
     return torch.stack(columns).t()  # a level per row underneath: the layout mlp reads fastest
+
+
+def _pick(rows: torch.Tensor, pick: slice | torch.Tensor) -> torch.Tensor:
+    """The rows ``pick`` (a slice, or a tensor of row numbers) of ``rows``."""
+    return rows[pick] if isinstance(pick, slice) else _gather(rows, 0, pick)
+
+
+@lru_cache(maxsize=64)
+def _level_readers(shapes: tuple[tuple[int, ...], ...], width: int, height: int,
+                   device: torch.device) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
+    """For each level of ``shapes`` in a ``width`` x ``height`` rendering, its :func:`reader`
+    along y and its transposed reader along x (each level's kernel: :func:`level_kernel`), or
+    None where its samples are the pixel centres."""
+    return [None if shape == (height, width) else
+            (reader(height, shape[0], device, level_kernel(level)),
+             reader(width, shape[1], device, level_kernel(level)).T)
+            for level, shape in enumerate(shapes)]
 
 
 def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: int) -> list[torch.Tensor]:
@@ -133,37 +150,35 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
     the reference shows at p. Zero motion gives every sample exactly back.
 
     Every level's samples are read at once, both axes in each operation. The grids,
-    padded by their edge values (two samples before, three after) to one row pitch, are
-    laid end to end four times, each copy one sample further on, so that a sample's 4 x 4
-    block is four gathers of a column (one per row of the block) at its corner plus a
-    multiple of the pitch. A position clamped to [-1, size] reads, through the padding,
-    exactly what the clamped indices would. The gather is ``index_select``, whose gradient
-    adds in index order (see :func:`_gather`), so a fit through the warp is reproducible.
+    padded by their edge values (two samples before, three after) to one row pitch by one
+    gather, are laid end to end four times, each copy one sample further on, so that a
+    sample's 4 x 4 block is four gathers of a column (one per row of the block) at its
+    corner plus a multiple of the pitch. A position clamped to [-1, size] reads, through the
+    padding, exactly what the clamped indices would. The gathers are ``index_select``, whose
+    gradient adds in index order (see :func:`_gather`), so a fit through the warp is reproducible.
     """
     shapes = tuple(tuple(grid.shape) for grid in grids)
     rows = motion.shape[0] // 2
     layout = _warp_layout(shapes, rows, motion.shape[1], width, height, motion.device)
     along_x = (motion @ layout.along_x).view(2, rows, -1).transpose(0, 1).reshape(rows, -1)
     read = torch.index_select((layout.along_y @ along_x).view(-1), 0, layout.read_at).view(2, -1)
-    place = torch.minimum((layout.places + read.to(torch.float64) * layout.scales).clamp_(min=-1.0), layout.last)
+    place = torch.clamp(layout.places + read.to(torch.float64) * layout.scales, layout.lowest, layout.last)
     first = torch.floor(place)
     weights = cubic_weights((place - first).view(-1).to(torch.float32)).view(4, 2, -1)  # offset, axis, sample
-    first = first.to(torch.int64)
-    corners = layout.starts + first[0] * layout.pitch + first[1]
-    padded = torch.cat([torch.nn.functional.pad(grid[None, None], (PAD_BEFORE, layout.pitch - w - PAD_BEFORE,
-                                                                   PAD_BEFORE, PAD_AFTER), mode="replicate")[0, 0]
-                        for grid, (_, w) in zip(grids, shapes)]).reshape(-1)
+    wy, wx = weights.unbind(1)
+    blocks = torch.addmm(layout.block_starts, layout.strides, first).to(torch.int64)  # exact: integers in binary64
+    padded = torch.index_select(torch.cat([grid.reshape(-1) for grid in grids]), 0, layout.padding)
     length = padded.numel() - 3
     shifted = torch.stack([padded[x:x + length] for x in range(4)])
-    picked = torch.index_select(shifted, 1, (layout.block_rows + corners).view(-1)).view(4, 4, -1)  # x, y, sample
-    along_row = _weighted_sum(picked, weights[:, 1, None])
-    values = _weighted_sum(along_row, weights[:, 0])
+    picked = torch.index_select(shifted, 1, blocks.view(-1)).view(4, 4, -1)  # x, y, sample
+    values = _weighted_sum(_weighted_sum(picked, wx[:, None]), wy)
     return [part.view(shape) for part, shape in zip(values.split(layout.counts), shapes)]
 
 
 def _weighted_sum(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """sum_k values[k] * weights[k], accumulated from k = 0: four fused steps over a
     quarter of the data each, where a product and a reduction would make and read it whole."""
+    values, weights = values.unbind(0), weights.unbind(0)
     total = values[0] * weights[0]
     for k in range(1, len(values)):
         total.addcmul_(values[k], weights[k])
@@ -189,10 +204,11 @@ class _WarpLayout(NamedTuple):
     read_at: torch.Tensor  #: each component's and sample's place in along_y @ (dy along_x, dx along_x)
     places: torch.Tensor  #: (2, samples): each sample's own row and column (float64)
     scales: torch.Tensor  #: (2, samples): pixels to samples of its level, along y and x
+    lowest: torch.Tensor  #: (2, samples) of -1 (float64): positions clamp to it
     last: torch.Tensor  #: (2, samples): its level's size along y and x (float64): positions clamp to it
-    starts: torch.Tensor  #: where a block's first tap lies in the padded grids for a position floored to its level's (0, 0)
-    pitch: int  #: the padded row length shared by every level
-    block_rows: torch.Tensor  #: (4, 1): the offsets of a 4 x 4 block's rows from its corner
+    padding: torch.Tensor  #: each padded sample's place in the grids laid end to end (an edge sample for the padding)
+    block_starts: torch.Tensor  #: (4, samples): where a block's rows lie in the padded grids for a position at its level's (0, 0)
+    strides: torch.Tensor  #: (4, 2) of rows (the padded pitch) and 1 (float64): a floored position to its block's offset
     counts: list[int]  #: samples per level
 
 
@@ -206,23 +222,39 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
     pitch = max(w for _, w in shapes) + PAD_BEFORE + PAD_AFTER
     first_rows = np.cumsum([0] + [h + PAD_BEFORE + PAD_AFTER for h, _ in shapes[:-1]])
 
-    def per_sample(values: list[float], dtype: torch.dtype = torch.float64) -> torch.Tensor:
-        return torch.repeat_interleave(torch.tensor(values, dtype=dtype, device=device), repeat)
+    def per_sample(values: list[float]) -> torch.Tensor:
+        return torch.repeat_interleave(torch.tensor(values, dtype=torch.float64, device=device), repeat)
 
     grid_rows = [torch.arange(h, dtype=torch.float64, device=device)[:, None].expand(h, w).reshape(-1) for h, w in shapes]
     grid_columns = [torch.arange(w, dtype=torch.float64, device=device)[None, :].expand(h, w).reshape(-1) for h, w in shapes]
+    starts = per_sample([int(r) * pitch + (PAD_BEFORE - 1) * pitch + PAD_BEFORE - 1 for r in first_rows])
+    last = torch.stack([per_sample([h for h, _ in shapes]), per_sample([w for _, w in shapes])])
     return _WarpLayout(
         along_x=torch.cat([reader(w, columns, device).T for _, w in shapes], dim=1),
         along_y=torch.cat([reader(h, rows, device) for h, _ in shapes]),
         read_at=_read_at(shapes, device),
         places=torch.stack([torch.cat(grid_rows), torch.cat(grid_columns)]),
         scales=torch.stack([per_sample([h / height for h, _ in shapes]), per_sample([w / width for _, w in shapes])]),
-        last=torch.stack([per_sample([h for h, _ in shapes]), per_sample([w for _, w in shapes])]),
-        starts=per_sample([int(r) * pitch + (PAD_BEFORE - 1) * pitch + PAD_BEFORE - 1 for r in first_rows], torch.int64),
-        pitch=pitch,
-        block_rows=torch.arange(4, device=device)[:, None] * pitch,
+        lowest=torch.full_like(last, -1.0),
+        last=last,
+        padding=_padding(shapes, pitch, device),
+        block_starts=starts + torch.arange(4, dtype=torch.float64, device=device)[:, None] * pitch,
+        strides=torch.tensor([[float(pitch), 1.0]] * 4, dtype=torch.float64, device=device),
         counts=counts,
     )
+
+
+def _padding(shapes: tuple[tuple[int, int], ...], pitch: int, device: torch.device) -> torch.Tensor:
+    """Where each sample of the padded grids of :func:`warp` (level after level, each of its
+    rows ``pitch`` long) lies in the grids' samples laid end to end, row-major: the edge
+    sample nearest it in its own level, as replicate padding takes."""
+    places, start = [], 0
+    for h, w in shapes:
+        rows = np.clip(np.arange(-PAD_BEFORE, h + PAD_AFTER), 0, h - 1)
+        columns = np.clip(np.arange(-PAD_BEFORE, pitch - PAD_BEFORE), 0, w - 1)
+        places.append((start + rows[:, None] * w + columns).reshape(-1))
+        start += h * w
+    return torch.from_numpy(np.concatenate(places)).to(device)
 
 
 def _read_at(shapes: tuple[tuple[int, int], ...], device: torch.device) -> torch.Tensor:
@@ -280,7 +312,7 @@ class LatentField:
     def render_tensor(self, width: int, height: int) -> torch.Tensor:
         """:meth:`render` as an (H, W, 3) uint8 tensor on the field's device."""
         out = torch.empty(height, width, 3, dtype=torch.uint8, device=self.device)
-        widest = max(max(shape) for shape in self.architecture.layer_shapes())
+        widest = max(max(weight.shape) for weight in self.weights)
         tile = max(1, RENDER_TILE // (widest * width))
         with torch.no_grad():
             for first in range(0, height, tile):
