@@ -39,7 +39,4 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
 
 
 def _tensors(arrays: list[np.ndarray], device: torch.device) -> list[torch.Tensor]:
-    """``arrays`` as tensors on ``device``: views of one tensor, moved in one copy (a record's
-    twenty small tensors cost twenty conversions, and on a GPU twenty transfers, otherwise)."""
-    flat = torch.from_numpy(np.concatenate([a.reshape(-1) for a in arrays])).to(device)
-    return [part.view(a.shape) for part, a in zip(flat.split([a.size for a in arrays]), arrays)]
+    return [torch.from_numpy(a).to(device) for a in arrays]
