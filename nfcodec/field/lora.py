@@ -36,6 +36,14 @@ class LoRA:
         # r as a tensor on the product's device: CUDA would multiply by 1/r for a Python number
         return product / product.new_tensor(float(a.shape[0]))
 
+    def added_to(self, layer: int, weight: torch.Tensor) -> torch.Tensor:
+        """``weight`` + ΔW of matrix ``layer``, the same values as adding :meth:`delta_weight`: at
+        rank 1 in one fused step, B @ A of a column by a row being their elementwise products."""
+        a, b = self.lora_A[layer], self.lora_B[layer]
+        if a.shape[0] == 1:
+            return torch.addcmul(weight, b, a)
+        return weight + self.delta_weight(layer)
+
     def parameters(self) -> list[torch.Tensor]:
         """All factor tensors, for an optimizer."""
         return [*self.lora_A, *self.lora_B]
@@ -80,7 +88,7 @@ def adapted_mlp(weights: list[torch.Tensor], lora: LoRA, features: torch.Tensor)
 def merge(weights: list[torch.Tensor], lora: LoRA, where: str = "update") -> list[torch.Tensor]:
     """Fold ``lora`` into ``weights`` for good; refuse a result that is not finite."""
     with torch.no_grad():
-        merged = [w + lora.delta_weight(i) for i, w in enumerate(weights)]
+        merged = [lora.added_to(i, w) for i, w in enumerate(weights)]
         if bool(torch.isfinite(torch.cat([w.reshape(-1) for w in merged])).all()):  # one check for all: the usual case
             return merged
     bad = next(i for i, w in enumerate(merged) if not bool(torch.isfinite(w).all()))
