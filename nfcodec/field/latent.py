@@ -109,7 +109,7 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
     less than gathering the 4 x 4 taps of every pixel, and whose gradients are products
     too, summed in the same order in every run (no atomics).
     """
-    every = rows is None or rows == range(height)
+    every = rows is None or (isinstance(rows, range) and rows == range(height))
     pick = slice(rows.start, rows.stop) if isinstance(rows, range) else rows
     columns = []
     shapes = tuple(tuple(grid.shape) for grid in grids)
