@@ -104,6 +104,28 @@ def test_adapted_mlp_equals_the_mlp_of_merged_weights():
     torch.testing.assert_close(adapted_mlp(weights, lora, features), mlp(merge(weights, lora), features))
 
 
+def test_merge_adds_each_update_as_the_spec_forms_it():
+    """B @ A, divided by r when r > 1, then added: bit for bit for factors quantised as a stream's
+    are (small integers times a power of two), also where rank 1 takes one fused step; for any
+    factors within an ulp of the terms."""
+    weights = _weights()
+    g = torch.Generator().manual_seed(4)
+
+    def draw(rows: int, columns: int, quantised: bool) -> torch.Tensor:
+        values = torch.randn(rows, columns, generator=g)
+        return torch.round(values * 16) / 16 if quantised else values
+
+    for rank, quantised in ((0, True), (1, True), (2, True), (1, False)):
+        lora = LoRA([draw(rank, i, quantised) for _, i in ARCH.layer_shapes()],
+                    [draw(o, rank, quantised) for o, _ in ARCH.layer_shapes()], rank)
+        for w, a, b, got in zip(weights, lora.lora_A, lora.lora_B, merge(weights, lora)):
+            want = w + (b @ a if rank <= 1 else (b @ a) / rank)
+            if quantised:
+                assert torch.equal(got, want)
+            else:
+                torch.testing.assert_close(got, want, rtol=0, atol=2 ** -23 * float((w.abs() + (b @ a).abs()).max()))
+
+
 def test_merge_refuses_non_finite_results():
     weights = _weights()
     lora = init_lora(weights, 2, torch.Generator().manual_seed(0))

@@ -162,7 +162,7 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
     layout = _warp_layout(shapes, rows, motion.shape[1], width, height, motion.device)
     along_x = (motion @ layout.along_x).view(2, rows, -1).transpose(0, 1).reshape(rows, -1)
     read = torch.index_select((layout.along_y @ along_x).view(-1), 0, layout.read_at).view(2, -1)
-    place = torch.clamp(torch.addcmul(layout.places, read.to(torch.float64), layout.scales), layout.lowest, layout.last)
+    place = torch.clamp(layout.places + read.to(torch.float64) * layout.scales, layout.lowest, layout.last)
     first = torch.floor(place)
     weights = cubic_weights((place - first).view(-1).to(torch.float32)).view(4, 2, -1)  # offset, axis, sample
     wy, wx = weights.unbind(1)

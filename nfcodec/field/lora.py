@@ -37,8 +37,10 @@ class LoRA:
         return product / product.new_tensor(float(a.shape[0]))
 
     def added_to(self, layer: int, weight: torch.Tensor) -> torch.Tensor:
-        """``weight`` + ΔW of matrix ``layer``, the same values as adding :meth:`delta_weight`: at
-        rank 1 in one fused step, B @ A of a column by a row being their elementwise products."""
+        """``weight`` + ΔW of matrix ``layer``: at rank 1 in one step, ``addcmul``, as B @ A of a
+        column by a row is their elementwise products. That step may round once where adding
+        :meth:`delta_weight` rounds twice (SPEC.md, section 4); where each product is exact in
+        binary32, as a stream's quantised factors make it, the two give the same bits."""
         a, b = self.lora_A[layer], self.lora_B[layer]
         if a.shape[0] == 1:
             return torch.addcmul(weight, b, a)
