@@ -204,7 +204,7 @@ class _WarpLayout(NamedTuple):
     read_at: torch.Tensor  #: each component's and sample's place in along_y @ (dy along_x, dx along_x)
     places: torch.Tensor  #: (2, samples): each sample's own row and column (float64)
     scales: torch.Tensor  #: (2, samples): pixels to samples of its level, along y and x
-    lowest: torch.Tensor  #: (2, samples) of -1 (float64): positions clamp to it
+    lowest: torch.Tensor  #: -1 (float64, no dimensions, as clamp takes both bounds as tensors): positions clamp to it
     last: torch.Tensor  #: (2, samples): its level's size along y and x (float64): positions clamp to it
     padding: torch.Tensor  #: each padded sample's place in the grids laid end to end (an edge sample for the padding)
     block_starts: torch.Tensor  #: (4, samples): where a block's rows lie in the padded grids for a position at its level's (0, 0)
@@ -235,7 +235,7 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
         read_at=_read_at(shapes, device),
         places=torch.stack([torch.cat(grid_rows), torch.cat(grid_columns)]),
         scales=torch.stack([per_sample([h / height for h, _ in shapes]), per_sample([w / width for _, w in shapes])]),
-        lowest=torch.full_like(last, -1.0),
+        lowest=torch.tensor(-1.0, dtype=torch.float64, device=device),
         last=last,
         padding=_padding(shapes, pitch, device),
         block_starts=starts + torch.arange(4, dtype=torch.float64, device=device)[:, None] * pitch,
