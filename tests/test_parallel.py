@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
 import sys
 from dataclasses import replace
@@ -15,7 +16,7 @@ from click.testing import CliRunner
 from nfcodec.cli import cli
 from nfcodec.encoder import PRESETS, Encoder, encode_file
 from nfcodec.errors import SettingsError
-from nfcodec.field import fit_threads, frame_extent, frame_pixels
+from nfcodec.field import device, fit_threads, frame_extent, frame_pixels
 from nfcodec.media import read_frames
 
 from .conftest import BBB_CALM, SYNTHETIC, TINY
@@ -62,6 +63,19 @@ def test_resumed_parallel_encode_finishes_the_group_then_splits(tmp_path, monkey
         with pytest.raises(KeyboardInterrupt):
             encode(tmp_path / "clip.nfv", mode="sequential", keyint=3)
     assert encode(tmp_path / "clip.nfv", mode="sequential", keyint=3, jobs=2, resume=True) == serial
+
+
+@pytest.mark.skipif(platform.machine() != "x86_64" or device._openmp_runtime() is None or device._fesetround() is None,
+                    reason="sets x86-64's FE_DOWNWARD on PyTorch's OpenMP threads")
+def test_threads_left_rounding_downwards_write_the_same_bytes(tmp_path):
+    """Every frame of one CI run came out as an encode on threads rounding downwards writes them."""
+    serial = encode(tmp_path / "nearest.nfv", mode="sequential", keyint=3)
+    fe_downward = 0x400
+    device._openmp_runtime().GOMP_parallel(device._fesetround(), fe_downward, fit_threads(), 0)
+    try:
+        assert encode(tmp_path / "downward.nfv", mode="sequential", keyint=3) == serial
+    finally:
+        device.round_to_nearest(fit_threads())
 
 
 def test_work_that_does_not_split_is_refused(tmp_path):

@@ -68,14 +68,67 @@ def fit_threads() -> int:
         return os.cpu_count() or 1
 
 
+@cache
+def _openmp_runtime() -> ctypes.CDLL | None:
+    """The OpenMP runtime among this process's libraries (PyTorch's libgomp, or an
+    LLVM or Intel one, which export the same ``GOMP_parallel``); None where there is
+    none or no ``/proc/self/maps`` to find it in (not on Linux)."""
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "/lib" in line and "omp" in line.rsplit("/", 1)[-1]})
+    except OSError:
+        return None
+    for path in paths:
+        if os.path.basename(path).startswith(("libgomp", "libiomp5", "libomp")):
+            try:
+                runtime = ctypes.CDLL(path)
+                runtime.GOMP_parallel.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_uint, ctypes.c_uint]
+                return runtime
+            except (OSError, AttributeError):
+                continue
+    return None
+
+
+@cache
+def _fesetround() -> ctypes.c_void_p | None:
+    """The address of C's ``fesetround`` (glibc's libm), or None where there is none."""
+    try:
+        return ctypes.cast(ctypes.CDLL("libm.so.6").fesetround, ctypes.c_void_p)
+    except (OSError, AttributeError):
+        return None
+
+
+def round_to_nearest(threads: int) -> bool:
+    """Set round-to-nearest, C's default, on this thread and the ``threads`` - 1
+    OpenMP threads that PyTorch's CPU kernels run on; return whether it could.
+
+    Floating-point rounding is per-thread state that any library may change and
+    a thread created meanwhile inherits. In about one test process in 40 to 300
+    on a 2-core machine, and once in CI, every frame of an encode came out with
+    other bytes; the first group's were exactly those of an encode run with the
+    main thread rounding downwards (what set it was not found). A fit that
+    starts from round-to-nearest on every thread reproduces its stream whatever
+    the process did before. The threads are left rounding to nearest.
+
+    Runs ``fesetround(FE_TONEAREST)`` as the body of one OpenMP parallel region
+    (FE_TONEAREST is 0 on x86-64 and AArch64, the null data pointer).
+    """
+    runtime, fesetround = _openmp_runtime(), _fesetround()
+    if runtime is None or fesetround is None:
+        return False
+    runtime.GOMP_parallel(fesetround, None, threads, 0)
+    return True
+
+
 @contextmanager
 def reproducible_threads() -> Iterator[None]:
     """Run the block (or, as a decorator, each call) with :func:`fit_threads` intra-op
-    threads, then restore the count."""
+    threads rounding to nearest (:func:`round_to_nearest`), then restore the count."""
     before = torch.get_num_threads()
     wanted = fit_threads()
     if before != wanted:
         torch.set_num_threads(wanted)
+    round_to_nearest(wanted)
     try:
         yield
     finally:
