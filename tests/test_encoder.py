@@ -128,7 +128,7 @@ def test_the_group_rule():
     ({"patience": 0}, "patience must be at least 1"), ({"lr": 0.0}, "lr must be a positive"),
     ({"min_steps": 20}, "min_steps must be in"), ({"final_lr": 2.0}, "final_lr must be"),
     ({"batch_size": 0}, "batch_size must be"), ({"large": Schedule(lr=1.0, max_steps=3)}, "needs a batch_size"),
-    ({"beta2": 1.0}, "beta2 must be in"),
+    ({"beta2": 1.0}, "beta2 must be in"), ({"candidates": 0}, "candidates must be"), ({"trial": 1.5}, "trial must be"),
 ])
 def test_schedules_are_validated(changes, message):
     with pytest.raises(SettingsError, match=message):
@@ -278,6 +278,26 @@ def test_random_batches_train_and_are_seeded(synthetic_frames):
     assert steps == 60 and all(torch.equal(a, b) for a, b in zip(first, again))
     loss = lambda w: torch.mean((pixels.colours(w) - target) ** 2).item()  # noqa: E731
     assert loss(first) < 0.5 * loss(untrained)
+
+
+def test_a_fit_from_fresh_matrices_goes_on_from_its_best_trial(synthetic_frames):
+    from nfcodec.encoder import fit_base, fit_full, frame_generator
+    from nfcodec.field import frame_extent, frame_pixels
+
+    pixels = frame_pixels(TINY.fits.architecture, 32, 24, frame_extent(32, 24), torch.device("cpu"))
+    target = torch.from_numpy(synthetic_frames[0]).reshape(-1, 3).float() / 255
+    schedule = replace(TINY.fits.iframe, max_steps=40, min_steps=40, candidates=3, trial=0.25)
+    weights, steps = fit_base(pixels, target, schedule, frame_generator(0, 0))
+    assert steps == 3 * 10 + 40
+
+    generator = frame_generator(0, 0)
+    trial = replace(schedule, max_steps=10, min_steps=10, candidates=1, trial=0.0)
+    trials = [fit_full(pixels, target, pixels.fresh(generator), trial, generator)[0] for _ in range(3)]
+    loss = lambda w: torch.mean((pixels.colours(w) - target) ** 2).item()  # noqa: E731
+    assert len({loss(w) for w in trials}) == 3, "the draws should differ"
+    best = min(trials, key=loss)
+    expected, _ = fit_full(pixels, target, best, replace(schedule, candidates=1), generator)
+    assert all(torch.equal(a, b) for a, b in zip(weights, expected))
 
 
 def test_paper_preset_encodes(tmp_path, synthetic_frames):

@@ -93,7 +93,9 @@ class Schedule:
     values rounded to their grids. ``batch_size`` pixels are drawn
     at random per step; ``None`` trains on every pixel each step. ``large``,
     when given, replaces this schedule for frames of more pixels than its
-    batch size (see :meth:`for_pixels`)."""
+    batch size (see :meth:`for_pixels`). A fit from fresh matrices (an I-frame) first
+    trains ``candidates`` fresh draws for :func:`trial_steps` steps each, on values as
+    they are, and goes on from the trial that ends at the lowest loss."""
 
     lr: float
     max_steps: int
@@ -105,6 +107,8 @@ class Schedule:
     batch_size: int | None = None
     large: Schedule | None = None
     hard_phase: float = HARD_PHASE
+    candidates: int = 1
+    trial: float = 0.0
 
     def __post_init__(self) -> None:
         problems = []
@@ -126,6 +130,10 @@ class Schedule:
             problems.append(f"hard_phase must be a fraction of the steps in [0, 10], got {self.hard_phase!r}")
         if self.batch_size is not None and not 1 <= self.batch_size:
             problems.append(f"batch_size must be at least 1 pixel, got {self.batch_size!r}")
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 1:
+            problems.append(f"candidates must be an integer of at least 1, got {self.candidates!r}")
+        if not (math.isfinite(self.trial) and 0 <= self.trial <= 1):
+            problems.append(f"trial must be a fraction of max_steps in [0, 1], got {self.trial!r}")
         if self.large is not None and self.large.batch_size is None:
             problems.append("a large-frame schedule needs a batch_size: it applies to frames of more pixels")
         if problems:
@@ -204,7 +212,10 @@ PRESETS: dict[str, Preset] = {
             # rounding lost 2 to 5 dB that 100 steps could not win back. On 20 frames of the calm
             # sample 1500 gave 32.02 dB for 8 141 B where 100 gave 29.52 dB for 8 078 B (README, "Latent").
             # Large frames round for 600, so a 720p I-frame stays well inside 3 minutes.
-            _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000, hard_phase=1.5), LARGE_BATCH, 0.6),
+            # First two trials of 150 steps, from two draws of the layers: one draw in four ended 2 to 4 dB
+            # lower (README, "Latent").
+            _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000, hard_phase=1.5, candidates=2, trial=0.15),
+                        LARGE_BATCH, 0.6),
             # P-frames: 100 steps, as 150 gave the same (19 264 B at 33.75 dB against 19 214 B at
             # 33.71 dB on the calm sample) once motion moves the grids, and a step through the warp
             # costs about twice a plain one (16 ms at 128x72). At 2e-2, where 1e-2 gave 14 794 B at
@@ -318,6 +329,12 @@ def frame_generator(seed: int, frame: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + frame)
 
 
+def trial_steps(schedule: Schedule) -> int:
+    """How many steps each candidate's trial of a fit from fresh matrices takes under
+    ``schedule`` (0: one draw, no trials)."""
+    return 0 if schedule.candidates == 1 else max(1, round(schedule.max_steps * schedule.trial))
+
+
 def hard_steps(steps: int, schedule: Schedule) -> int:
     """How many steps on rounded values follow a fit of ``steps`` under ``schedule`` (at least
     one, unless its ``hard_phase`` is 0)."""
@@ -421,9 +438,48 @@ def fit_base(
     """Overfit a fresh field to ``target`` (N, 3), the colours of ``pixels``
     (under ``rate``, when given: their bits in the loss, a final phase on rounded values).
 
-    Returns the field's matrices and the number of steps taken.
+    Under a schedule with ``candidates`` the fit goes on from the best of that many
+    trials (:class:`Schedule`): on the calm and action samples at lambda 1e-4, seeds 0
+    to 3, the single draw of four of the eight I-frames ended 1.2 to 4.2 dB under the
+    others' PSNR (README, "The latent-grid field").
+
+    Returns the field's matrices and the number of steps taken, the trials' included.
     """
-    return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate, on_step)
+    schedule = schedule.for_pixels(len(target))
+    trials = trial_steps(schedule)
+    if trials == 0:
+        return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate, on_step)
+    trial = replace(schedule, max_steps=trials, min_steps=trials, hard_phase=0.0, large=None, candidates=1)
+    batched = schedule.batch_size is not None and schedule.batch_size < len(target)
+    rows = pixels.sample(schedule.batch_size, generator) if batched else None  # one batch scores every trial
+    tried = schedule.candidates * trials
+    planned = tried + schedule.max_steps + hard_steps(schedule.max_steps, schedule)
+    best: tuple[float, list[torch.Tensor]] | None = None
+    for k in range(schedule.candidates):
+        weights, _ = fit_full(pixels, target, pixels.fresh(generator), trial, generator, rate,
+                              _shifted(on_step, k * trials, planned))
+        loss = _loss_now(pixels, target, weights, rows, rate)
+        if best is None or loss < best[0]:
+            best = (loss, weights)
+    assert best is not None
+    weights, steps = fit_full(pixels, target, best[1], schedule, generator, rate, _shifted(on_step, tried, planned))
+    return weights, tried + steps
+
+
+def _shifted(on_step: StepCallback | None, before: int, planned: int) -> StepCallback | None:
+    """``on_step`` for a fit that follows ``before`` steps of one of ``planned`` in all."""
+    if on_step is None:
+        return None
+    return lambda step, _, mse: on_step(before + step, planned, mse)
+
+
+def _loss_now(pixels: FramePixels, target: torch.Tensor, weights: list[torch.Tensor], rows: torch.Tensor | None,
+              rate: Rate | None) -> float:
+    """The loss a fit of ``weights`` minimises (distortion, plus the rate under ``rate``), on pixel ``rows``."""
+    with torch.no_grad():
+        loss = _loss(lambda r, hard: pixels.colours(weights, r), target, None if rate is None else
+                     lambda hard: rate.cost(weights))(rows, False)[0]
+    return float(loss)
 
 
 def fit_full(
@@ -649,7 +705,7 @@ class FrameFitter:
         their rounded phase included (the default presets run them all)."""
         pixels = self.header.width * self.header.height
         schedules = [schedule.for_pixels(pixels) for schedule in (self.preset.iframe, self.preset.pframe)]
-        return tuple(s.max_steps + hard_steps(s.max_steps, s) for s in schedules)
+        return tuple(s.candidates * trial_steps(s) + s.max_steps + hard_steps(s.max_steps, s) for s in schedules)
 
     @reproducible_threads()
     def time_steps(self, steps: int = 3) -> tuple[float, float, float]:
@@ -666,7 +722,7 @@ class FrameFitter:
         iframe_rate, pframe_rate = self._iframe_rate(), self._rate(self._steps.pframe, 1.0)
 
         def only(schedule: Schedule, count: int) -> Schedule:
-            return replace(schedule.for_pixels(pixels), max_steps=count, min_steps=count, large=None)
+            return replace(schedule.for_pixels(pixels), max_steps=count, min_steps=count, large=None, candidates=1)
 
         def iframe(count: int) -> list[torch.Tensor]:
             return fit_base(self._pixels, target, only(self.preset.iframe, count), generator, iframe_rate)[0]
