@@ -212,8 +212,8 @@ PRESETS: dict[str, Preset] = {
             # rounding lost 2 to 5 dB that 100 steps could not win back. On 20 frames of the calm
             # sample 1500 gave 32.02 dB for 8 141 B where 100 gave 29.52 dB for 8 078 B (README, "Latent").
             # Large frames round for 600, so a 720p I-frame stays well inside 3 minutes.
-            # First two trials of 150 steps, from two draws of the layers: one draw in four ended 2 to 4 dB
-            # lower (README, "Latent").
+            # First two trials of 150 steps, from two draws of the layers: one seed in four drew an I-frame
+            # that ended 2.3 to 4.3 dB lower (README, "The latent-grid field").
             _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000, hard_phase=1.5, candidates=2, trial=0.15),
                         LARGE_BATCH, 0.6),
             # P-frames: 100 steps, as 150 gave the same (19 264 B at 33.75 dB against 19 214 B at
@@ -439,9 +439,9 @@ def fit_base(
     (under ``rate``, when given: their bits in the loss, a final phase on rounded values).
 
     Under a schedule with ``candidates`` the fit goes on from the best of that many
-    trials (:class:`Schedule`): on the calm and action samples at lambda 1e-4, seeds 0
-    to 3, the single draw of four of the eight I-frames ended 1.2 to 4.2 dB under the
-    others' PSNR (README, "The latent-grid field").
+    trials (:class:`Schedule`): on the calm and action samples, seeds 0 to 3 at lambda
+    1e-4 and 1e-3, seed 1's single draw ended 2.3 to 4.3 dB under the best of the other
+    seeds' I-frames (README, "The latent-grid field").
 
     Returns the field's matrices and the number of steps taken, the trials' included.
     """
