@@ -71,14 +71,16 @@ def fit_threads() -> int:
 @cache
 def _openmp_runtime() -> ctypes.CDLL | None:
     """The OpenMP runtime among this process's libraries (PyTorch's libgomp, or an
-    LLVM or Intel one, which export the same ``GOMP_parallel``); None where there is
-    none or no ``/proc/self/maps`` to find it in (not on Linux)."""
+    LLVM or Intel one, which export the same ``GOMP_parallel``), the one in PyTorch's
+    own folder first; None where there is none or no ``/proc/self/maps`` to find it
+    in (not on Linux)."""
     try:
         with open("/proc/self/maps") as maps:
-            paths = sorted({line.split()[-1] for line in maps if "/lib" in line and "omp" in line.rsplit("/", 1)[-1]})
+            paths = {line.split()[-1] for line in maps if "/lib" in line and "omp" in line.rsplit("/", 1)[-1]}
     except OSError:
         return None
-    for path in paths:
+    own = os.path.dirname(torch.__file__)
+    for path in sorted(paths, key=lambda path: (not path.startswith(own), path)):
         if os.path.basename(path).startswith(("libgomp", "libiomp5", "libomp")):
             try:
                 runtime = ctypes.CDLL(path)
