@@ -335,6 +335,12 @@ def trial_steps(schedule: Schedule) -> int:
     return 0 if schedule.candidates == 1 else max(1, round(schedule.max_steps * schedule.trial))
 
 
+def most_steps(schedule: Schedule) -> int:
+    """The most steps a fit from fresh matrices runs under ``schedule``: its trials, its
+    ``max_steps`` and the rounded phase that follows them."""
+    return schedule.candidates * trial_steps(schedule) + schedule.max_steps + hard_steps(schedule.max_steps, schedule)
+
+
 def hard_steps(steps: int, schedule: Schedule) -> int:
     """How many steps on rounded values follow a fit of ``steps`` under ``schedule`` (at least
     one, unless its ``hard_phase`` is 0)."""
@@ -453,7 +459,7 @@ def fit_base(
     batched = schedule.batch_size is not None and schedule.batch_size < len(target)
     rows = pixels.sample(schedule.batch_size, generator) if batched else None  # one batch scores every trial
     tried = schedule.candidates * trials
-    planned = tried + schedule.max_steps + hard_steps(schedule.max_steps, schedule)
+    planned = most_steps(schedule)
     best: tuple[float, list[torch.Tensor]] | None = None
     for k in range(schedule.candidates):
         weights, _ = fit_full(pixels, target, pixels.fresh(generator), trial, generator, rate,
@@ -705,7 +711,7 @@ class FrameFitter:
         their rounded phase included (the default presets run them all)."""
         pixels = self.header.width * self.header.height
         schedules = [schedule.for_pixels(pixels) for schedule in (self.preset.iframe, self.preset.pframe)]
-        return tuple(s.candidates * trial_steps(s) + s.max_steps + hard_steps(s.max_steps, s) for s in schedules)
+        return tuple(most_steps(s) for s in schedules)
 
     @reproducible_threads()
     def time_steps(self, steps: int = 3) -> tuple[float, float, float]:
