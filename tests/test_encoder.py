@@ -300,6 +300,29 @@ def test_a_fit_from_fresh_matrices_goes_on_from_its_best_trial(synthetic_frames)
     assert all(torch.equal(a, b) for a, b in zip(weights, expected))
 
 
+def test_the_rounded_phase_ends_on_the_lowest_loss_it_saw():
+    """Straight-through steps make rounded values jump about their optimum: a fit keeps the best it saw."""
+    from nfcodec.encoder.fit import _optimize
+    from nfcodec.field.rate import rounded
+
+    value = torch.zeros(1, requires_grad=True)
+
+    def loss_of(rows, hard):
+        loss = (((rounded(value, 1.0) if hard else value) - 5.0) ** 2).sum()
+        return loss, loss
+
+    class OnePixel:
+        width = height = 1
+        device = torch.device("cpu")
+
+    seen = []
+    schedule = Schedule(lr=1.0, max_steps=2, min_steps=2, final_lr=1.0, hard_phase=10)
+    steps = _optimize([value], loss_of, OnePixel(), schedule, torch.Generator(), hard_phase=True,
+                      on_step=lambda step, planned, mse: seen.append(float(mse)))
+    assert steps == 22 and 0.0 in seen[2:] and seen[-1] > 0, "the rounded phase should pass its optimum and leave it"
+    assert loss_of(None, True)[0].item() == 0.0
+
+
 def test_paper_preset_encodes(tmp_path, synthetic_frames):
     frames = [f[:12, :16].copy() for f in synthetic_frames[:2]]
     path = tmp_path / "paper.nfv"

@@ -90,7 +90,8 @@ class Schedule:
     ``patience`` steps improves on the window before by less than ``tolerance``
     (relative), but never before ``min_steps``. A fit under a rate term then
     trains ``hard_phase`` times the steps it took more, at the final rate, on
-    values rounded to their grids. ``batch_size`` pixels are drawn
+    values rounded to their grids, and on every pixel ends on the values of the
+    lowest loss that phase saw (see :func:`_optimize`). ``batch_size`` pixels are drawn
     at random per step; ``None`` trains on every pixel each step. ``large``,
     when given, replaces this schedule for frames of more pixels than its
     batch size (see :meth:`for_pixels`). A fit from fresh matrices (an I-frame) first
@@ -364,7 +365,13 @@ def _optimize(
     the tensors seen rounded when ``hard``. With
     ``target_loss`` the fit also stops as soon as a full-batch distortion
     reaches it (on random batches, checked every :data:`TARGET_CHECK_STEPS`).
-    With ``hard_phase``, the schedule's rounded phase follows (:func:`hard_steps`). ``on_step`` hears of every step.
+    With ``hard_phase``, the schedule's rounded phase follows (:func:`hard_steps`). Where every
+    step sees every pixel, the fit ends on the values whose rounded loss was the lowest of that
+    phase: under the straight-through gradient the rounded values jump from step to step, and
+    an I-frame of the calm sample ended 1.8 dB under the best of them (34.71 dB, where the
+    lowest loss gave 36.51 dB for 2 % fewer bytes; README, "The latent-grid field"). On random
+    batches the losses of different steps are not comparable, and it ends on its last step.
+    ``on_step`` hears of every step.
     """
     optimizer = torch.optim.Adam(params, lr=schedule.lr, betas=(0.9, schedule.beta2))
     floor = schedule.lr * schedule.final_lr
@@ -409,8 +416,17 @@ def _optimize(
                 break
             previous = current
     extra = extra_steps(taken)
+    best: tuple[float, list[torch.Tensor]] = (math.inf, [])
     for step in range(extra):
-        step_once(floor, True, taken + step + 1, taken + extra)
+        before = [] if batched else [p.detach().clone() for p in params]
+        loss, _ = step_once(floor, True, taken + step + 1, taken + extra)
+        if before and float(loss) < best[0]:  # the loss of the values before this step's update
+            best = (float(loss), before)
+    if best[1]:
+        with torch.no_grad():
+            if best[0] < float(loss_of(None, True)[0]):
+                for param, kept in zip(params, best[1]):
+                    param.copy_(kept)
     return taken + extra
 
 
