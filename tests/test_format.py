@@ -677,7 +677,7 @@ def test_record_bytes_split_every_byte_of_a_record():
 # -- versions 6 and 7: motion for the latent-grid field ------------------------------------
 
 MOVING = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1, motion_block=4)
-#: A version 7 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
+#: A version 8 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
 V7 = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=MOVING, encoder="test",
             steps=StepCodes((CODES[0],) * 4, (step_code(2**-3),) + (CODES[0],) * 4 + (CODES[1],) * 4))
 
@@ -695,41 +695,45 @@ def make_moving_stream() -> tuple[bytes, list]:
     return _written(V7, records), records
 
 
-def as_version_6(data: bytes) -> bytes:
-    """The version 7 stream ``data`` as version 6 writes it: the same integers, the I-frame's
-    grids coded as they are and each P-frame's decays as u8, and an index of
-    [offset, size, distance] rows."""
+def as_version(data: bytes, version: int) -> bytes:
+    """The version 8 stream ``data`` as ``version`` (7 or 6) writes it: the same integers,
+    each P-frame's decays as 4-bit codes (7) or u8 (6) beside its code in a bin of their own,
+    version 6's I-frame grids coded as they are and its index of [offset, size, distance] rows."""
+    from nfcodec.format.records import Index, IndexEntry
     from nfcodec.testing import body_of, records
 
     spans = records(data)
     header = data[spans[0][0]:sum(spans[0])]
-    out, rows = bytearray(PREAMBLE.pack(MAGIC, 6) + header), []
+    out, entries = bytearray(PREAMBLE.pack(MAGIC, version) + header), []
     for span in spans[1:-1]:
         body = body_of(data, span)
         kind = IFrame if body[0] == 0 else PFrame
-        record = pack_record(kind.from_body(body, V7, "frame", 7).to_body(V7, 6), 6)
-        rows.append([len(out), len(record), body[2] if body[0] == 1 else 0])
+        record = pack_record(kind.from_body(body, V7, "frame", 8).to_body(V7, version), version)
+        entries.append(IndexEntry(body[1], len(out), kind.type, body[1] - body[2] if body[0] == 1 else None, len(record)))
         out += record
     index = len(out)
-    return bytes(out + pack_record([2, rows], 6) + FOOTER.pack(index, b"NFVINDEX"))
+    return bytes(out + pack_record(Index(entries).to_body(version), version) + FOOTER.pack(index, b"NFVINDEX"))
 
 
-def test_version_7_moves_the_reference_grids_before_the_update():
+@pytest.mark.parametrize("version", [7, 6])
+def test_moving_pframes_warp_the_reference_grids_before_the_update(version):
     """The motion grid is coded first on its step; the decoder warps, then adds B·A/r, and
     SPEC.md's decoder (binary64) agrees; a repeat carries no motion. The same stream
-    written as version 6 (u8 decays, an index with offsets) decodes to the same weights."""
+    written as version 7 (4-bit decays in a bin of their own) or 6 (u8 decays, an index with
+    offsets, in more bytes) decodes to the same weights. (Version 8's table of decay codes is
+    made for real streams: these random factors' decays are rare ones, and cost more in it.)"""
     import nfcodec
     from nfcodec.field import warp
     from nfcodec.testing import SpecStream
 
     data, written = make_moving_stream()
-    old = as_version_6(data)
-    assert struct.unpack("<I", data[8:12]) == (7,) and struct.unpack("<I", old[8:12]) == (6,)
-    assert len(old) > len(data)
+    old = as_version(data, version)
+    assert struct.unpack("<I", data[8:12]) == (8,) and struct.unpack("<I", old[8:12]) == (version,)
+    assert version == 7 or len(old) > len(data)
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.header == V7 and reader.header.version == 7
+    assert reader.complete and reader.header == V7 and reader.header.version == 8
     old_reader = StreamReader(io.BytesIO(old), "mem")
-    assert old_reader.complete and old_reader.version == 6 and old_reader.note is None
+    assert old_reader.complete and old_reader.version == version and old_reader.note is None
     expected = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
     specs = [SpecStream(data), SpecStream(old)]
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream, nfcodec.open(io.BytesIO(old), device="cpu") as six:
@@ -761,7 +765,7 @@ def test_version_7_decays_are_4_bit_codes_and_its_index_lists_sizes():
     from nfcodec.format.records import read_leb128
     from nfcodec.testing import body_of, records
 
-    data, _ = make_moving_stream()
+    data = as_version(make_moving_stream()[0], 7)
     spans = records(data)
     priors = body_of(data, spans[2])[4]
     peak, at = read_leb128(priors, 0, 3, "priors")
@@ -875,22 +879,65 @@ def test_a_moving_pframe_needs_its_motion_grid():
 def test_hostile_moving_pframes_are_corrupt_records(damage, version):
     from nfcodec.testing import body_of, records
 
-    data, _ = make_moving_stream()
-    data = data if version == 7 else as_version_6(data)
+    data = as_version(make_moving_stream()[0], version)
     body = body_of(data, records(data)[2])  # frame 1
     PFrame.from_body(body, V7, "frame 1", version)  # intact
     with pytest.raises(CorruptRecordError, match="frame 1"):
         PFrame.from_body(damage(body), V7, "frame 1", version)
 
 
-def test_a_version_7_pframe_of_an_odd_count_of_decays_ends_in_a_zero_nibble():
+@pytest.mark.parametrize("damage", [
+    lambda b: b[:4] + [b[4][:-1]],                  # a byte short
+    lambda b: b[:4] + [b[4] + b"\x01"],             # a byte too many
+    lambda b: b[:4] + [b[4] + b"\x00"],             # a zero byte at the top of the last word
+    lambda b: b[:4] + [b[4][:1]],                   # a peak and no code
+    lambda b: b[:4] + [b[4], b""],                  # version 7's two bins
+    lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
+])
+def test_hostile_version_8_pframes_are_corrupt_records(damage):
     from nfcodec.testing import body_of, records
 
     data, _ = make_moving_stream()
+    body = body_of(data, records(data)[2])  # frame 1
+    PFrame.from_body(body, V7, "frame 1", 8)  # intact
+    with pytest.raises(CorruptRecordError, match="frame 1"):
+        PFrame.from_body(damage(body), V7, "frame 1", 8)
+
+
+def test_a_version_8_pframe_codes_its_decays_with_its_integers_in_one_bin():
+    """[1, frame, distance, rank, data]: the peak, then one rANS stream that starts with the
+    9 decay codes, its last word without its zero top bytes (whole words once padded)."""
+    from nfcodec.format import entropy
+    from nfcodec.format.records import read_leb128
+    from nfcodec.testing import body_of, records
+
+    data, _ = make_moving_stream()
+    for span in records(data)[2:4]:
+        body = body_of(data, span)
+        assert len(body) == 5 and isinstance(body[4], bytes)
+        peak, at = read_leb128(body[4], 0, 3, "peak")
+        code = body[4][at:]
+        assert peak > 0 and code[-1] != 0
+        stored = PFrame.from_body(body, V7, "frame", 8)
+        steps = V7.steps.pframe
+        integers = [np.rint(t / entropy.step_size(c)).astype(np.int64) for t, c in zip(stored.tensors(), steps)]
+        priors = entropy.fit_shared_priors(integers, list(steps), entropy.DECAY_CODES, coded=True)
+        assert entropy.encode(integers, priors, coded_decays=True) == code
+        padded = code + bytes(-len(code) % 4)
+        assert padded[-4:] != bytes(4) and len(code) > len(padded) - 4
+        shapes = [t.shape for t in integers]
+        got, got_priors = entropy.decode_with_decays(shapes, steps, peak, code, "frame")
+        assert got_priors == priors and all(np.array_equal(a, b) for a, b in zip(got, integers))
+
+
+def test_a_version_7_pframe_of_an_odd_count_of_decays_ends_in_a_zero_nibble():
+    from nfcodec.testing import body_of, records
+
+    data = as_version(make_moving_stream()[0], 7)
     body = body_of(data, records(data)[2])
     body[4] = body[4][:-1] + bytes([body[4][-1] | 0x10])
     with pytest.raises(CorruptRecordError, match="zero high nibble"):
-        PFrame.from_body(body, V7, "frame 1")
+        PFrame.from_body(body, V7, "frame 1", 7)
 
 
 @pytest.mark.parametrize("version", [6, 7])

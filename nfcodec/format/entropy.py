@@ -3,7 +3,8 @@
 A tensor is stored as integers ``q`` with ``value = q * step``. Each tensor
 has a prior, a two-sided geometric distribution over ``[-peak, peak]`` with a
 decay per step (from format version 5 the tensors of a record share one
-peak; from version 7 a P-frame's decays are 4-bit codes into :data:`DECAY_CODES`),
+peak; from version 7 a P-frame's decays are 4-bit codes into :data:`DECAY_CODES`, which
+version 8 codes at the head of the record's rANS stream),
 turned into integer frequencies by integer arithmetic only (:func:`frequencies`), so
 any decoder rebuilds exactly the encoder's tables.
 All the tensors of a record share one rANS stream (constriction's
@@ -33,6 +34,10 @@ DECAYS = 256
 #: to 60 steps (d = 256 exp(-1 / scale)). On the calm sample's default P-frames they cost 1.0 byte of
 #: code more than free u8 decays and save 10.5 bytes of priors (README, "The latent-grid field").
 DECAY_CODES = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250, 252)
+#: Version 8 P-frames code each tensor's decay code k inside the record's rANS stream, at frequency
+#: 4096 x DECAY_CODE_WEIGHTS[k] of 2^24: the codes' shares in the calm and action samples' default
+#: streams, one added to every count (2.6 bits a code where the 4-bit codes took 4; README, "Format 8").
+DECAY_CODE_WEIGHTS = (1490, 5, 81, 212, 408, 670, 726, 353, 109, 24, 4, 4, 5, 1, 1, 3)
 #: Step codes are u8: step = (4 + code % 4) * 2^-(code // 4 + 2).
 STEP_CODES = 256
 
@@ -104,10 +109,11 @@ def fit_prior(q: np.ndarray, step: int) -> Prior:
 
 
 def fit_shared_priors(tensors: list[np.ndarray], steps: list[int],
-                      decays: tuple[int, ...] | None = None) -> list[Prior]:
+                      decays: tuple[int, ...] | None = None, coded: bool = False) -> list[Prior]:
     """The priors of integer tensors (of step codes ``steps``) under one peak, the largest |q|
     of them all (format version 5), each with the decay that codes it in the fewest bits:
-    any u8, or one of ``decays`` when given (:data:`DECAY_CODES`)."""
+    any u8, or one of ``decays`` when given (:data:`DECAY_CODES`); with ``coded`` (version 8
+    P-frames, whose decay codes are coded too) the fewest bits with its code's own."""
     peak = max((int(np.abs(q).max()) for q in tensors if q.size), default=0)
     if peak > MAX_PEAK:
         raise ValueError(f"|q| up to {peak} exceeds the largest peak a stream allows, {MAX_PEAK}: use a larger step")
@@ -115,7 +121,8 @@ def fit_shared_priors(tensors: list[np.ndarray], steps: list[int],
         return [Prior(step, 0) for step in steps]
     allowed = np.arange(DECAYS, dtype=np.int64) if decays is None else np.array(decays, np.int64)
     costs = PRECISION - np.log2(_tables(peak, allowed).astype(np.float64))
-    return [Prior(step, peak, int(allowed[np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1))]))
+    own = np.log2(sum(DECAY_CODE_WEIGHTS) / np.array(DECAY_CODE_WEIGHTS)) if coded else 0.0
+    return [Prior(step, peak, int(allowed[np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1) + own)]))
             for q, step in zip(tensors, steps)]
 
 
@@ -129,21 +136,38 @@ def _model(prior: Prior):
 
 
 def _new_model(peak: int, decay: int):
+    return _categorical(frequencies(peak, decay))
+
+
+def _categorical(frequencies: np.ndarray):
+    """The coder's model of integer ``frequencies`` (each at least 1) summing to 2^24."""
     # Float "probabilities" f - 1 summing to 2^24 - n: constriction's fast quantisation gives each
     # symbol exactly 1 + (f - 1) = f (its scale is exactly 1.0 and every sum is an exact integer).
-    return constriction.stream.model.Categorical((frequencies(peak, decay) - 1).astype(np.float64), perfect=False)
+    return constriction.stream.model.Categorical((frequencies - 1).astype(np.float64), perfect=False)
 
 
 _cached_model = lru_cache(maxsize=1024)(_new_model)
 
 
-def encode(tensors: list[np.ndarray], priors: list[Prior]) -> bytes:
-    """One rANS stream of every coded tensor's integers, tensor 0 first, each in C order."""
+@lru_cache(maxsize=1)
+def _decay_code_model():
+    return _categorical(np.array(DECAY_CODE_WEIGHTS, np.int64) << 12)
+
+
+def encode(tensors: list[np.ndarray], priors: list[Prior], coded_decays: bool = False) -> bytes:
+    """One rANS stream of every coded tensor's integers, tensor 0 first, each in C order.
+
+    With ``coded_decays`` (version 8 P-frames) the stream starts with every tensor's decay
+    code (when the peak is not 0) and ends without the zero bytes at the top of its last word.
+    """
     coder = constriction.stream.stack.AnsCoder()
     for q, prior in reversed(list(zip(tensors, priors))):
         if prior.coded and q.size:
             coder.encode_reverse((q.ravel() + prior.peak).astype(np.int32), _model(prior))
-    return coder.get_compressed().astype("<u4").tobytes()
+    if coded_decays and priors and priors[0].coded:
+        coder.encode_reverse(np.array([DECAY_CODES.index(p.decay) for p in priors], np.int32), _decay_code_model())
+    code = coder.get_compressed().astype("<u4").tobytes()
+    return code.rstrip(b"\0") if coded_decays else code
 
 
 def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, where: str) -> list[np.ndarray]:
@@ -154,14 +178,40 @@ def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, wher
     """
     if len(code) % 4:
         raise CorruptRecordError(f"{where}: coded data of {len(code)} bytes is not whole 32-bit words")
-    counts = [math.prod(shape) for shape in shapes]
-    symbols_coded = any(p.coded and count for count, p in zip(counts, priors))
+    return _decode_tensors(shapes, priors, _coder(code, priors, shapes, where), where)
+
+
+def decode_with_decays(shapes: list[tuple[int, ...]], steps: tuple[int, ...], peak: int, code: bytes,
+                       where: str) -> tuple[list[np.ndarray], list[Prior]]:
+    """The integers of tensors of ``shapes`` (step codes ``steps``) under ``peak``, and their
+    priors, from a version 8 P-frame's rANS stream ``code``: the decay codes first (when peak
+    is not 0), then the tensors; the top bytes of its last word may be left out (zeros)."""
+    if not peak:
+        priors = [Prior(step, 0) for step in steps]
+        return _decode_tensors(shapes, priors, _coder(code, priors, shapes, where), where), priors
+    if code.endswith(b"\0"):
+        raise CorruptRecordError(f"{where}: coded data ends in a zero byte")
+    words = code + bytes(-len(code) % 4)
+    coder = _coder(words, [Prior(0, peak)], [(1,)], where)
+    codes = coder.decode(_decay_code_model(), len(steps))
+    priors = [Prior(step, peak, DECAY_CODES[k]) for step, k in zip(steps, codes.tolist())]
+    return _decode_tensors(shapes, priors, coder, where), priors
+
+
+def _coder(code: bytes, priors: list[Prior], shapes: list[tuple[int, ...]], where: str):
+    """A rANS decoder of the whole words ``code``, checked against whether ``priors`` code any symbols."""
+    symbols_coded = any(p.coded and math.prod(shape) for shape, p in zip(shapes, priors))
     if symbols_coded != bool(code):
         raise CorruptRecordError(f"{where}: expected {'coded data' if symbols_coded else 'no coded data'} for these priors")
     try:
-        coder = constriction.stream.stack.AnsCoder(np.frombuffer(code, "<u4").astype(np.uint32))
+        return constriction.stream.stack.AnsCoder(np.frombuffer(code, "<u4").astype(np.uint32))
     except ValueError:
         raise CorruptRecordError(f"{where}: coded data ends in a zero word") from None
+
+
+def _decode_tensors(shapes: list[tuple[int, ...]], priors: list[Prior], coder, where: str) -> list[np.ndarray]:
+    """The integers of tensors of ``shapes`` under ``priors`` from ``coder``, which they must empty."""
+    counts = [math.prod(shape) for shape in shapes]
     starts = np.cumsum([0] + counts).tolist()
     symbols = np.zeros(starts[-1], np.int64)  # one array for the record, every tensor a view of it
     peaks = np.zeros(len(counts), np.int64)

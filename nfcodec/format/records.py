@@ -305,13 +305,13 @@ class Header:
 
     @property
     def version(self) -> int:
-        """The format version a stream with this header is written in: 7 with step codes
+        """The format version a stream with this header is written in: 8 with step codes
         and motion, 5 with step codes alone, 2 with a coding, 4 with neither."""
         if self.coding is not None:
             return 2
         if self.steps is None:
             return 4
-        return 7 if self.architecture.motion_shape(self.width, self.height) else 5
+        return 8 if self.architecture.motion_shape(self.width, self.height) else 5
 
     def to_body(self) -> dict[str, Any]:
         body = {
@@ -338,7 +338,7 @@ class Header:
         has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
         versions 3 to 7 neither (and cap the values of a frame, :data:`MAX_VALUES`);
         versions 5 to 7 have ``steps``; only versions 4 to 7 may hold the latent-grid field,
-        and versions 6 and 7 are the latent field with motion."""
+        and versions 6 to 8 are the latent field with motion."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
         coding = _coding(body, version, where)
@@ -496,12 +496,13 @@ def _unpack_shared(data: Any, steps: tuple[int, ...], coded: bool, where: str) -
 
 
 def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple[int, ...] | None,
-          where: str, coded: bool = False, predicted: int = 0) -> list[bytes]:
+          where: str, coded: bool = False, predicted: int = 0, packed: bool = False) -> list[bytes]:
     """[priors, code] of ``arrays`` rounded to their grids: of the stream's step codes
     ``stream_steps`` under one peak (version 5; with ``coded``, decays from
     :data:`~nfcodec.format.entropy.DECAY_CODES`, version 7 P-frames), or of the record's
     ``steps``, each tensor with its own prior (versions 3 and 4). The first ``predicted``
-    tensors are coded as their prediction's residuals (version 7 I-frames' grids)."""
+    tensors are coded as their prediction's residuals (version 7 I-frames' grids). With
+    ``packed`` (version 8 P-frames), [data]: the peak, then the code, which holds the decay codes."""
     if stream_steps is not None:
         if steps is not None and tuple(steps) != stream_steps:
             raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
@@ -513,8 +514,11 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple
     if stream_steps is None:
         priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
         return [_pack_priors(priors), entropy.encode(integers, priors)]
-    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if coded else None)
-    return [_pack_shared(priors[0].peak if priors else 0, priors, coded), entropy.encode(integers, priors)]
+    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if coded else None, packed)
+    peak = priors[0].peak if priors else 0
+    if packed:
+        return [leb128(peak) + entropy.encode(integers, priors, coded_decays=True)]
+    return [_pack_shared(peak, priors, coded), entropy.encode(integers, priors)]
 
 
 def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_steps: tuple[int, ...] | None,
@@ -529,6 +533,18 @@ def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_st
     _expect(isinstance(code, bytes), where, "the coded data as bin")
     integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
     integers = prediction.restore(integers[:predicted], where) + integers[predicted:]
+    return _scaled(integers, [entropy.step_size(p.step) for p in priors]), [p.step for p in priors]
+
+
+def _decode_packed(data: Any, shapes: list[tuple[int, ...]], stream_steps: tuple[int, ...] | None,
+                   where: str) -> tuple[list[np.ndarray], list[int]]:
+    """:func:`_decode` of a version 8 P-frame's ``data``: its peak (LEB128), then the rANS
+    stream of the decay codes and the tensors."""
+    _expect(isinstance(data, bytes), where, "the peak and coded data as bin")
+    assert stream_steps is not None  # version 8 headers have steps
+    peak, offset = read_leb128(data, 0, 3, f"{where}, peak")
+    _expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
+    integers, priors = entropy.decode_with_decays(shapes, stream_steps, peak, data[offset:], f"{where}, coded data")
     return _scaled(integers, [entropy.step_size(p.step) for p in priors]), [p.step for p in priors]
 
 
@@ -547,7 +563,7 @@ def _scaled(integers: list[np.ndarray], steps: list[np.float32]) -> list[np.ndar
 def predicted_grids(header: Header, version: int | None = None) -> int:
     """How many leading tensors of an I-frame of a stream with ``header``, written in format
     ``version`` (by default the one ``header`` is written in), are coded as prediction
-    residuals: a version 7 stream's latent grids, none before."""
+    residuals: a version 7 or 8 stream's latent grids, none before."""
     version = header.version if version is None else version
     return len(header.architecture.grid_shapes(header.width, header.height)) if version >= 7 else 0
 
@@ -587,7 +603,7 @@ class IFrame:
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str, version: int | None = None) -> IFrame:
         """Validate an I-frame body of a stream with ``header``, written in format ``version``
-        (by default the one ``header`` is written in: version 7 predicts its grids)."""
+        (by default the one ``header`` is written in: from version 7 its grids are predicted)."""
         version = header.version if version is None else version
         shapes = header.architecture.matrix_shapes(header.width, header.height)
         if header.coding is None:
@@ -644,7 +660,7 @@ class PFrame:
             if moves != (self.motion is not None):
                 raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if moves else 'no'} motion grid")
             return head + _code(self.tensors(), self.steps, _stream_steps(header, self.type), f"frame {self.frame}",
-                                version >= 7)
+                                version >= 7, packed=version >= 8)
         return {
             "type": self.type,
             "frame": self.frame,
@@ -657,22 +673,26 @@ class PFrame:
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str, version: int | None = None) -> PFrame:
         """Validate a P-frame body of a stream with ``header``, written in format ``version``
-        (by default the one ``header`` is written in: versions 6 and 7 differ in their priors)."""
+        (by default the one ``header`` is written in: versions 6, 7 and 8 differ in their priors)."""
         version = header.version if version is None else version
         shapes = header.architecture.matrix_shapes(header.width, header.height)
         if header.coding is None:
-            body = _array(obj, PFRAME_KIND, (4, 6), where)
+            coded_length = 5 if version >= 8 else 6
+            body = _array(obj, PFRAME_KIND, (4, coded_length), where)
             fields = {"frame": body[1], "distance": body[2], "rank": body[3]}
             frame = _int(fields, "frame", where, 1, 1 << 40)
             ref = frame - _int(fields, "distance", where, 1, frame)
             rank = _int(fields, "rank", where, 0, header.rank)
-            _expect((len(body) == 4) == (rank == 0), where, "4 elements for rank 0, 6 for a rank above 0")
+            _expect((len(body) == 4) == (rank == 0), where, f"4 elements for rank 0, {coded_length} for a rank above 0")
             if rank == 0:
                 return cls._repeat(frame, ref, shapes)
             motion_shape = header.architecture.motion_shape(header.width, header.height)
             coded = [] if motion_shape is None else [motion_shape]
             coded += header.architecture.factor_shapes(rank, header.width, header.height)
-            tensors, steps = _decode(body[4], body[5], coded, _stream_steps(header, cls.type), where, version >= 7)
+            if version >= 8:
+                tensors, steps = _decode_packed(body[4], coded, _stream_steps(header, cls.type), where)
+            else:
+                tensors, steps = _decode(body[4], body[5], coded, _stream_steps(header, cls.type), where, version >= 7)
             motion = tensors.pop(0) if motion_shape is not None else None
             return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps, motion)
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
