@@ -178,7 +178,7 @@ def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, wher
     """
     if len(code) % 4:
         raise CorruptRecordError(f"{where}: coded data of {len(code)} bytes is not whole 32-bit words")
-    return _decode_tensors(shapes, priors, _coder(code, priors, shapes, where), where)
+    return _decode_tensors(shapes, priors, _coder(code, _codes_symbols(shapes, priors), where), where)
 
 
 def decode_with_decays(shapes: list[tuple[int, ...]], steps: tuple[int, ...], peak: int, code: bytes,
@@ -188,19 +188,23 @@ def decode_with_decays(shapes: list[tuple[int, ...]], steps: tuple[int, ...], pe
     is not 0), then the tensors; the top bytes of its last word may be left out (zeros)."""
     if not peak:
         priors = [Prior(step, 0) for step in steps]
-        return _decode_tensors(shapes, priors, _coder(code, priors, shapes, where), where), priors
+        return _decode_tensors(shapes, priors, _coder(code, _codes_symbols(shapes, priors), where), where), priors
     if code.endswith(b"\0"):
         raise CorruptRecordError(f"{where}: coded data ends in a zero byte")
     words = code + bytes(-len(code) % 4)
-    coder = _coder(words, [Prior(0, peak)], [(1,)], where)
+    coder = _coder(words, True, where)  # the decay codes at least
     codes = coder.decode(_decay_code_model(), len(steps))
     priors = [Prior(step, peak, DECAY_CODES[k]) for step, k in zip(steps, codes.tolist())]
     return _decode_tensors(shapes, priors, coder, where), priors
 
 
-def _coder(code: bytes, priors: list[Prior], shapes: list[tuple[int, ...]], where: str):
-    """A rANS decoder of the whole words ``code``, checked against whether ``priors`` code any symbols."""
-    symbols_coded = any(p.coded and math.prod(shape) for shape, p in zip(shapes, priors))
+def _codes_symbols(shapes: list[tuple[int, ...]], priors: list[Prior]) -> bool:
+    """Whether tensors of ``shapes`` under ``priors`` have any symbols in the stream."""
+    return any(p.coded and math.prod(shape) for shape, p in zip(shapes, priors))
+
+
+def _coder(code: bytes, symbols_coded: bool, where: str):
+    """A rANS decoder of the whole words ``code``, which must be empty exactly when no symbols are coded."""
     if symbols_coded != bool(code):
         raise CorruptRecordError(f"{where}: expected {'coded data' if symbols_coded else 'no coded data'} for these priors")
     try:
