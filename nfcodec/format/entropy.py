@@ -113,12 +113,15 @@ def fit_shared_priors(tensors: list[np.ndarray], steps: list[int],
     """The priors of integer tensors (of step codes ``steps``) under one peak, the largest |q|
     of them all (format version 5), each with the decay that codes it in the fewest bits:
     any u8, or one of ``decays`` when given (:data:`DECAY_CODES`); with ``coded`` (version 8
-    P-frames, whose decay codes are coded too) the fewest bits with its code's own."""
+    P-frames, whose decay codes are coded too) one of :data:`DECAY_CODES`, in the fewest bits
+    with its code's own."""
     peak = max((int(np.abs(q).max()) for q in tensors if q.size), default=0)
     if peak > MAX_PEAK:
         raise ValueError(f"|q| up to {peak} exceeds the largest peak a stream allows, {MAX_PEAK}: use a larger step")
     if peak == 0:
         return [Prior(step, 0) for step in steps]
+    if coded:
+        decays = DECAY_CODES
     allowed = np.arange(DECAYS, dtype=np.int64) if decays is None else np.array(decays, np.int64)
     costs = PRECISION - np.log2(_tables(peak, allowed).astype(np.float64))
     own = np.log2(sum(DECAY_CODE_WEIGHTS) / np.array(DECAY_CODE_WEIGHTS)) if coded else 0.0

@@ -514,7 +514,7 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple
     if stream_steps is None:
         priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
         return [_pack_priors(priors), entropy.encode(integers, priors)]
-    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if coded else None, packed)
+    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if coded else None, coded=packed)
     peak = priors[0].peak if priors else 0
     if packed:
         return [leb128(peak) + entropy.encode(integers, priors, coded_decays=True)]
