@@ -183,14 +183,14 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 
 
 class SpecStream:
-    """A version 3 to 8 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    """A version 3 to 9 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables and rANS decoder in plain Python (slow, and exact), and the
     motion of section 4.1 in binary64."""
 
     def __init__(self, data: bytes) -> None:
         assert data[:8] == b"\x89NFV\r\n\x1a\n"
         self.version = struct.unpack_from("<I", data, 8)[0]
-        assert self.version in (3, 4, 5, 6, 7, 8)
+        assert self.version in (3, 4, 5, 6, 7, 8, 9)
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -232,7 +232,7 @@ class SpecStream:
                 shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
                          [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
                 factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes, steps.get("pframe"),
-                                        self.version >= 7, self.version >= 8)
+                                        self.version >= 7, self.version >= 8, self.version >= 9)
                 if self.motion:
                     motion = factors.pop(0)
                     weights = [spec_warp(g, motion, self.header["width"], self.header["height"])
@@ -243,23 +243,24 @@ class SpecStream:
 
     @staticmethod
     def _tensors(body: list, shapes: list[tuple[int, int]], steps: list[int] | None,
-                 coded: bool = False, packed: bool = False) -> list[np.ndarray]:
+                 coded: bool = False, packed: bool = False, contexts: bool = False) -> list[np.ndarray]:
         """The tensors of a record's priors and code: each with its own step, peak and decay
         (versions 3 and 4), or the header's ``steps`` under one peak (version 5), a version 7
         P-frame's decays given by 4-bit codes (``coded``), a version 8 P-frame's in its rANS
-        stream, after its peak in one bin (``packed``)."""
+        stream, after its peak in one bin (``packed``), a version 9 P-frame's from 32 codes,
+        16 of them by contexts (``contexts``)."""
         if packed:
             peak, at = _spec_leb128(body[-1], 0)
             code = body[-1][at:]
             assert not code.endswith(b"\0")
             words = list(struct.unpack(f"<{-(-len(code) // 4)}I", code + bytes(-len(code) % 4)))
             state = _spec_start(words)
+            table = SPEC_CONTEXT_WEIGHTS if contexts else SPEC_DECAY_WEIGHTS
             if peak:
-                codes, state = _spec_symbols(state, words, [SPEC_DECAY_WEIGHTS[k] * 4096 for k in range(16)], len(steps))
-                decays = [SPEC_DECAYS[k] for k in codes]
+                codes, state = _spec_symbols(state, words, [w * 4096 for w in table], len(steps))
             else:
-                decays = [0] * len(steps)
-            return _spec_decode(state, words, shapes, list(zip(steps, [peak] * len(steps), decays)))
+                codes = [0] * len(steps)
+            return _spec_decode(state, words, shapes, [(step, peak, code) for step, code in zip(steps, codes)], True)
         priors, code = body[-2], body[-1]
         params, at = [], 0
         if steps is not None:
@@ -311,18 +312,28 @@ def _spec_symbols(state: int, words: list[int], freq: list[int], count: int) -> 
 
 
 def _spec_decode(state: int, words: list[int], shapes: list[tuple[int, int]],
-                 params: list[tuple[int, int, int]]) -> list[np.ndarray]:
-    """The tensors of ``shapes`` under their (step, peak, decay), from the rANS ``state`` and ``words``, which they use up."""
+                 params: list[tuple[int, int, int]], by_code: bool = False) -> list[np.ndarray]:
+    """The tensors of ``shapes`` under their (step, peak, decay), or with ``by_code`` their
+    (step, peak, decay code), a code k >= 16 giving each element the decay of code
+    min(15, k - 16 + (0, 2, 4, 5)[c]), c = min(3, min(|left|, 2) + min(|up|, 2)), from the
+    rANS ``state`` and ``words``, which they use up."""
     out = []
-    for shape, (step, peak, decay) in zip(shapes, params):
-        count = shape[0] * shape[1]
-        if peak == 0:
-            q = [0] * count
-        else:
-            indices, state = _spec_symbols(state, words, _spec_frequencies(peak, decay), count)
-            q = [i - peak for i in indices]
+    for (rows, cols), (step, peak, decay) in zip(shapes, params):
+        q = [[0] * cols for _ in range(rows)]
+        if peak and by_code and decay >= 16:
+            tables = [_spec_frequencies(peak, SPEC_DECAYS[min(15, decay - 16 + shift)]) for shift in (0, 2, 4, 5)]
+            for i in range(rows):
+                for j in range(cols):
+                    left = min(2, abs(q[i][j - 1])) if j > 0 else 0
+                    up = min(2, abs(q[i - 1][j])) if i > 0 else 0
+                    (index,), state = _spec_symbols(state, words, tables[min(3, left + up)], 1)
+                    q[i][j] = index - peak
+        elif peak:
+            indices, state = _spec_symbols(state, words, _spec_frequencies(peak, SPEC_DECAYS[decay] if by_code else decay),
+                                           rows * cols)
+            q = [[indices[i * cols + j] - peak for j in range(cols)] for i in range(rows)]
         value = np.float32((4 + step % 4) * 2.0 ** -(step // 4 + 2))
-        out.append(np.array(q, np.float32).reshape(shape) * value)
+        out.append(np.array(q, np.float32).reshape(rows, cols) * value)
     assert state == 0 and not words
     return out
 
@@ -345,10 +356,13 @@ def spec_unpredict(grid: np.ndarray, step: int) -> np.ndarray:
     return np.array(q, np.float32) * np.float32(value)
 
 
-#: SPEC.md section 2, "Priors": the decay of each code of a version 7 or 8 P-frame.
+#: SPEC.md section 2, "Priors": the decay of each code of a version 7 to 9 P-frame.
 SPEC_DECAYS = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250, 252)
 #: SPEC.md's weights of the 16 decay codes in a version 8 P-frame (each code's frequency is 4096 x its weight).
 SPEC_DECAY_WEIGHTS = (1490, 5, 81, 212, 408, 670, 726, 353, 109, 24, 4, 4, 5, 1, 1, 3)
+#: SPEC.md's weights of the 32 decay codes in a version 9 P-frame.
+SPEC_CONTEXT_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2, 2,
+                        2, 2, 78, 214, 439, 141, 14, 2, 2, 2, 2, 2, 2, 2, 2, 2)
 
 
 def _spec_leb128(data: bytes, at: int) -> tuple[int, int]:

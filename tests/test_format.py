@@ -677,7 +677,7 @@ def test_record_bytes_split_every_byte_of_a_record():
 # -- versions 6 and 7: motion for the latent-grid field ------------------------------------
 
 MOVING = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1, motion_block=4)
-#: A version 8 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
+#: A version 9 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
 V7 = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=MOVING, encoder="test",
             steps=StepCodes((CODES[0],) * 4, (step_code(2**-3),) + (CODES[0],) * 4 + (CODES[1],) * 4))
 
@@ -696,8 +696,9 @@ def make_moving_stream() -> tuple[bytes, list]:
 
 
 def as_version(data: bytes, version: int) -> bytes:
-    """The version 8 stream ``data`` as ``version`` (7 or 6) writes it: the same integers,
-    each P-frame's decays as 4-bit codes (7) or u8 (6) beside its code in a bin of their own,
+    """The version 9 stream ``data`` as ``version`` (8, 7 or 6) writes it: the same integers,
+    each P-frame's decays without contexts, coded in its rANS stream (8), as 4-bit codes (7) or
+    u8 (6) beside its code in a bin of their own,
     version 6's I-frame grids coded as they are and its index of [offset, size, distance] rows."""
     from nfcodec.format.records import Index, IndexEntry
     from nfcodec.testing import body_of, records
@@ -708,30 +709,31 @@ def as_version(data: bytes, version: int) -> bytes:
     for span in spans[1:-1]:
         body = body_of(data, span)
         kind = IFrame if body[0] == 0 else PFrame
-        record = pack_record(kind.from_body(body, V7, "frame", 8).to_body(V7, version), version)
+        record = pack_record(kind.from_body(body, V7, "frame", 9).to_body(V7, version), version)
         entries.append(IndexEntry(body[1], len(out), kind.type, body[1] - body[2] if body[0] == 1 else None, len(record)))
         out += record
     index = len(out)
     return bytes(out + pack_record(Index(entries).to_body(version), version) + FOOTER.pack(index, b"NFVINDEX"))
 
 
-@pytest.mark.parametrize("version", [7, 6])
+@pytest.mark.parametrize("version", [8, 7, 6])
 def test_moving_pframes_warp_the_reference_grids_before_the_update(version):
     """The motion grid is coded first on its step; the decoder warps, then adds B·A/r, and
     SPEC.md's decoder (binary64) agrees; a repeat carries no motion. The same stream
-    written as version 7 (4-bit decays in a bin of their own) or 6 (u8 decays, an index with
-    offsets, in more bytes) decodes to the same weights. (Version 8's table of decay codes is
-    made for real streams: these random factors' decays are rare ones, and cost more in it.)"""
+    written as version 8 (no contexts), 7 (4-bit decays in a bin of their own) or 6 (u8 decays,
+    an index with offsets, in more bytes) decodes to the same weights. (The tables of decay codes
+    of versions 8 and 9 are made for real streams: these random factors' decays are rare ones,
+    and cost more in them.)"""
     import nfcodec
     from nfcodec.field import warp
     from nfcodec.testing import SpecStream
 
     data, written = make_moving_stream()
     old = as_version(data, version)
-    assert struct.unpack("<I", data[8:12]) == (8,) and struct.unpack("<I", old[8:12]) == (version,)
-    assert version == 7 or len(old) > len(data)
+    assert struct.unpack("<I", data[8:12]) == (9,) and struct.unpack("<I", old[8:12]) == (version,)
+    assert version >= 7 or len(old) > len(data)
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.header == V7 and reader.header.version == 8
+    assert reader.complete and reader.header == V7 and reader.header.version == 9
     old_reader = StreamReader(io.BytesIO(old), "mem")
     assert old_reader.complete and old_reader.version == version and old_reader.note is None
     expected = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
@@ -840,23 +842,53 @@ def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     np.testing.assert_array_equal(restored.layers[1], ramp[::2, ::2])
 
 
-@pytest.mark.parametrize("damage, note", [
-    (lambda rows: rows[:-2], "records end at byte"),                         # the last frame's entry lost
-    (lambda rows: rows[:-2] + bytes([rows[-2] + 1]) + rows[-1:], "records end at byte"),  # a size too large
-    (lambda rows: rows[:-1], "a distance after the size"),
-    (lambda rows: rows[:-1] + b"\x05", "distance in \\[0, frame\\]"),
+@pytest.mark.parametrize("version, damage, note", [
+    (8, lambda rows: rows[:-2], "records end at byte"),                         # the last frame's entry lost
+    (8, lambda rows: rows[:-2] + bytes([rows[-2] + 1]) + rows[-1:], "records end at byte"),  # a size too large
+    (8, lambda rows: rows[:-1], "a distance after the size"),
+    (8, lambda rows: rows[:-1] + b"\x05", "distance in \\[0, frame\\]"),
+    (9, lambda rows: rows + b"\x50", "a distance after the size"),              # an even size, then the end
+    (9, lambda rows: rows + b"\x02\x01", "a distance other than 1"),           # distance 1 after an even size
+    (9, lambda rows: rows + b"\xff" * 5, "at most 5 bytes"),
 ])
-def test_a_damaged_version_7_index_is_set_aside_for_a_scan(damage, note):
+def test_a_damaged_index_is_set_aside_for_a_scan(version, damage, note):
+    """Version 8's index (version 7's form) and version 9's, each damaged as a writer never leaves it."""
     from nfcodec.testing import body_of, records
 
-    data, _ = make_moving_stream()
+    data = make_moving_stream()[0] if version == 9 else as_version(make_moving_stream()[0], version)
     spans = records(data)
     body = body_of(data, spans[-1])
-    index = pack_record([body[0], damage(body[1])], 7)
+    index = pack_record([body[0], damage(body[1])], version)
     damaged = data[:spans[-1][0]] + index + FOOTER.pack(spans[-1][0], b"NFVINDEX")
     reader = StreamReader(io.BytesIO(damaged), "mem")
     assert reader.note is not None and "index unusable" in reader.note and re.search(note, reader.note)
     assert len(reader.entries) == 4 and not reader.damage
+
+
+def test_a_version_9_index_folds_a_distance_of_1_into_the_size():
+    """A P-frame on the frame before (frames 1 to 3, the repeat too) takes one LEB128,
+    2 x size + 1; an I-frame, or a P-frame at distance 2, 2 x size and then its distance."""
+    from nfcodec.format.records import Index, IndexEntry, leb128, read_leb128
+    from nfcodec.testing import body_of, records
+
+    data, _ = make_moving_stream()
+    spans = records(data)
+    rows = body_of(data, spans[-1])[1]
+    sizes = [size for _, size in spans[1:-1]]
+    expected = [2 * sizes[0]] + [2 * size + 1 for size in sizes[1:]]
+    at, got = 0, []
+    while at < len(rows):
+        value, at = read_leb128(rows, at, 5, "index")
+        got.append(value)
+        if not value & 1:
+            distance, at = read_leb128(rows, at, 4, "index")
+            assert distance == 0
+    assert got == expected and len(rows) == sum(len(leb128(v)) for v in expected) + 1
+    far = [IndexEntry(0, 0, "iframe", None, 300), IndexEntry(1, 0, "pframe", 0, 90), IndexEntry(2, 0, "pframe", 0, 5000)]
+    body = Index(far).to_body(9)
+    assert body[1] == leb128(600) + b"\x00" + leb128(181) + leb128(10000) + b"\x02"
+    assert [(e.offset, e.size, e.ref) for e in Index.from_body(body, "index", 9, 12).entries] == \
+        [(12, 300, None), (312, 90, 0), (402, 5000, 0)]
 
 
 def test_a_moving_pframe_needs_its_motion_grid():
@@ -886,6 +918,7 @@ def test_hostile_moving_pframes_are_corrupt_records(damage, version):
         PFrame.from_body(damage(body), V7, "frame 1", version)
 
 
+@pytest.mark.parametrize("version", [9, 8])
 @pytest.mark.parametrize("damage", [
     lambda b: b[:4] + [b[4][:-1]],                  # a byte short
     lambda b: b[:4] + [b[4] + b"\x01"],             # a byte too many
@@ -894,40 +927,70 @@ def test_hostile_moving_pframes_are_corrupt_records(damage, version):
     lambda b: b[:4] + [b[4], b""],                  # version 7's two bins
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
 ])
-def test_hostile_version_8_pframes_are_corrupt_records(damage):
+def test_hostile_version_8_and_9_pframes_are_corrupt_records(damage, version):
     from nfcodec.testing import body_of, records
 
-    data, _ = make_moving_stream()
+    data = make_moving_stream()[0] if version == 9 else as_version(make_moving_stream()[0], version)
     body = body_of(data, records(data)[2])  # frame 1
-    PFrame.from_body(body, V7, "frame 1", 8)  # intact
+    PFrame.from_body(body, V7, "frame 1", version)  # intact
     with pytest.raises(CorruptRecordError, match="frame 1"):
-        PFrame.from_body(damage(body), V7, "frame 1", 8)
+        PFrame.from_body(damage(body), V7, "frame 1", version)
 
 
-def test_a_version_8_pframe_codes_its_decays_with_its_integers_in_one_bin():
+@pytest.mark.parametrize("version", [9, 8])
+def test_a_version_8_or_9_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
     """[1, frame, distance, rank, data]: the peak, then one rANS stream that starts with the
     9 decay codes, its last word without its zero top bytes (whole words once padded)."""
     from nfcodec.format import entropy
     from nfcodec.format.records import read_leb128
     from nfcodec.testing import body_of, records
 
-    data, _ = make_moving_stream()
+    data = make_moving_stream()[0] if version == 9 else as_version(make_moving_stream()[0], version)
+    codes = entropy.CONTEXT_CODES if version == 9 else entropy.PLAIN_CODES
     for span in records(data)[2:4]:
         body = body_of(data, span)
         assert len(body) == 5 and isinstance(body[4], bytes)
         peak, at = read_leb128(body[4], 0, 3, "peak")
         code = body[4][at:]
         assert peak > 0 and code[-1] != 0
-        stored = PFrame.from_body(body, V7, "frame", 8)
+        stored = PFrame.from_body(body, V7, "frame", version)
         steps = V7.steps.pframe
         integers = [np.rint(t / entropy.step_size(c)).astype(np.int64) for t, c in zip(stored.tensors(), steps)]
-        priors = entropy.fit_shared_priors(integers, list(steps), entropy.DECAY_CODES, coded=True)
-        assert entropy.encode(integers, priors, coded_decays=True) == code
+        priors = entropy.fit_shared_priors(integers, list(steps), codes=codes)
+        assert entropy.encode(integers, priors, codes=codes) == code
         padded = code + bytes(-len(code) % 4)
         assert padded[-4:] != bytes(4) and len(code) > len(padded) - 4
         shapes = [t.shape for t in integers]
-        got, got_priors = entropy.decode_with_decays(shapes, steps, peak, code, "frame")
+        got, got_priors = entropy.decode_with_decays(shapes, steps, peak, code, "frame", codes)
         assert got_priors == priors and all(np.array_equal(a, b) for a, b in zip(got, integers))
+
+
+def test_a_version_9_pframe_codes_clustered_values_by_contexts():
+    """A tensor whose non-zero values lie together takes a context code (16 + b) and fewer
+    bytes than version 8 gives it; each element is coded under the decay of code
+    min(15, b + (0, 2, 4, 5)[c]), c = min(3, min(|left|, 2) + min(|up|, 2)), as SPEC.md's
+    decoder reads it."""
+    from nfcodec.format import entropy
+    from nfcodec.testing import SPEC_CONTEXT_WEIGHTS, SPEC_DECAYS, _spec_decode, _spec_start, _spec_symbols
+
+    big = np.zeros((12, 16), np.int64)
+    big[2:6, 3:9] = np.random.default_rng(5).integers(1, 4, (4, 6)) * np.array([[1, -1, 1, -1, 1, -1]])
+    priors = entropy.fit_shared_priors([big], [12], codes=entropy.CONTEXT_CODES)
+    assert priors[0].contexts
+    context_bytes = entropy.encode([big], priors, codes=entropy.CONTEXT_CODES)
+    plain = entropy.fit_shared_priors([big], [12], codes=entropy.PLAIN_CODES)
+    assert len(context_bytes) < len(entropy.encode([big], plain, codes=entropy.PLAIN_CODES))
+    base = entropy.DECAY_CODES.index(priors[0].decay)
+    assert priors[0].context_decays() == tuple(entropy.DECAY_CODES[min(15, base + shift)] for shift in (0, 2, 4, 5))
+    assert entropy.contexts(np.array([[0, 3, -1], [1, -2, 0]])).tolist() == [[0, 0, 2], [0, 3, 3]]
+    words = list(struct.unpack(f"<{-(-len(context_bytes) // 4)}I", context_bytes + bytes(-len(context_bytes) % 4)))
+    state = _spec_start(words)
+    (code,), state = _spec_symbols(state, words, [w * 4096 for w in SPEC_CONTEXT_WEIGHTS], 1)
+    assert code == 16 + base and SPEC_DECAYS[base] == priors[0].decay
+    spec = _spec_decode(state, words, [big.shape], [(12, priors[0].peak, code)], True)[0]
+    np.testing.assert_array_equal(spec, big.astype(np.float32) * entropy.step_size(12))
+    got, _ = entropy.decode_with_decays([big.shape], (12,), priors[0].peak, context_bytes, "frame", entropy.CONTEXT_CODES)
+    np.testing.assert_array_equal(got[0], big)
 
 
 def test_a_version_7_pframe_of_an_odd_count_of_decays_ends_in_a_zero_nibble():

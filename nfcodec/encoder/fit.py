@@ -32,7 +32,7 @@ from ..field import (
     reproducible_threads,
     truncate,
 )
-from ..field.rate import laplace_bits, prediction_residuals, rounded
+from ..field.rate import context_bits, laplace_bits, prediction_residuals, rounded
 from ..format import (
     Architecture,
     FieldArchitecture,
@@ -42,6 +42,7 @@ from ..format import (
     PFrame,
     StepCodes,
     as_stored,
+    pframe_contexts,
     predicted_grids,
 )
 from ..format.entropy import step_code, step_size
@@ -72,6 +73,8 @@ class Rate:
     steps: tuple[float, ...]
     per_pixel: float
     predicted: int = 0
+    #: Whether the tensors are coded by contexts (a version 9 P-frame's): their rate is :func:`context_bits`.
+    contexts: bool = False
 
     def view(self, tensors: list[torch.Tensor], hard: bool) -> list[torch.Tensor]:
         """``tensors`` for the forward pass: as they are, or rounded to their grids in the hard phase."""
@@ -79,7 +82,8 @@ class Rate:
 
     def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
         """The rate term of tensors seen through :meth:`view`."""
-        return self.per_pixel * sum(laplace_bits(prediction_residuals(t) if i < self.predicted else t, s)
+        return self.per_pixel * sum(laplace_bits(prediction_residuals(t), s) if i < self.predicted
+                                    else context_bits(t, s) if self.contexts else laplace_bits(t, s)
                                     for i, (t, s) in enumerate(zip(stored, self.steps)))
 
 
@@ -204,7 +208,7 @@ PRESETS: dict[str, Preset] = {
     for preset in (
         Preset(
             "default",
-            LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2, motion_block=8),
+            LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2, motion_block=4),
             # Latents start at zero and need a large step size; all steps run, on every pixel up to
             # 2^16 (a step costs about 7 ms at 128x72). Past that, on 2^16 pixels of whole rows: at
             # 640x360 that reached 33.20 dB and 109 kB in 35 s where full steps reached 33.26 dB and
@@ -225,15 +229,20 @@ PRESETS: dict[str, Preset] = {
             # barely forgets the first steps of so short a fit) 14 955 B at 33.76 dB (0.95: 14 960 B
             # at 33.77 dB). The RD bench: -2.4 % BD-rate against 1e-2 and 0.999 (README, "Latent").
             _with_large(Schedule(lr=2e-2, max_steps=100, min_steps=100, beta2=0.99), LARGE_BATCH),
-            "latent grids (7 levels) moved by 8 x 8-pixel motion, and a 2 x 16 MLP, rank 1 updates: the codec's field",
+            "latent grids (7 levels) moved by 4 x 4-pixel motion, and a 2 x 16 MLP, rank 1 updates: the codec's field",
             # On 20 frames of the calm sample rank 1 gave 0.6 dB more than rank 2 at equal bytes, and
             # these factor steps 0.5 dB more at 2 % fewer bytes than 2^-5 and 2^-4 (README, "Latent").
             # With the long rounded phase, latents on 2^-4 gave 0.2 to 0.5 dB more at equal bytes than
-            # on 2^-3 (2^-2: 1.2 dB less; 2^-5: within 0.3 dB of 2^-4 either way). Motion on 8 x 8
-            # blocks and 2^-3 pixels: on the calm sample 16 x 16 blocks gave 0.9 dB less at equal bytes,
-            # 4 x 4 on 2^-2 about 0.3 dB more at 11 % more bytes, 2^-2 on 8 x 8 the same (README, "Motion").
+            # on 2^-3 (2^-2: 1.2 dB less; 2^-5: within 0.3 dB of 2^-4 either way). Motion on 4 x 4
+            # blocks and 2^-2 pixels: once coded by contexts (format 9), the calm sample's RD settings
+            # gave -10 % BD-rate against 8 x 8 blocks on 2^-3 (at --lambda 1e-4 14 003 B at 34.43 dB
+            # against 12 845 B at 33.71 dB; 4 x 4 on 2^-3 14 864 B at 34.48 dB, on 2^-1 13 349 B at
+            # 33.79 dB; README, "nfcodec 0.9.6"). Before format 9, 8 x 8 on 2^-3 had won (README, "Motion").
+            # With that motion, latents on 2^-5: -2.6 % BD-rate against 2^-4 on the calm sample (at
+            # --lambda 1e-3 8 386 B at 31.17 dB against 7 973 B at 30.52 dB; at 1e-4 14 882 B at
+            # 34.61 dB against 14 003 B at 34.43 dB), and above 0.9.5's curve on the action sample.
             rank=1,
-            grid_step=step_code(2**-4),
+            grid_step=step_code(2**-5),
             layer_step=step_code(2**-7),
             iframe_lambda_scale=0.3,
             grid_factor_steps=(step_code(2**-4), step_code(2**-3)),
@@ -241,6 +250,7 @@ PRESETS: dict[str, Preset] = {
             # A drawn at a quarter of LoRA's scale: on the calm sample (50 frames, one core) 14 770 B at
             # 33.61 dB where the full draw gave 16 420 B at 33.67 dB (README, "The latent-grid field").
             factor_init=0.25,
+            motion_step=step_code(2**-2),
         ),
         Preset(
             "draft",
@@ -671,14 +681,18 @@ class FrameFitter:
         shown = self._render(reference) if shown is None else shown
         return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
-    def _rate(self, codes: tuple[int, ...], scale: float, predicted: int = 0) -> Rate:
+    def _rate(self, codes: tuple[int, ...], scale: float, predicted: int = 0, contexts: bool = False) -> Rate:
         """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda,
-        the first ``predicted`` coded as prediction residuals."""
+        the first ``predicted`` coded as prediction residuals, the rest by contexts where asked."""
         pixels = self.header.width * self.header.height
-        return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels, predicted)
+        return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels, predicted,
+                    contexts)
 
     def _iframe_rate(self) -> Rate:
         return self._rate(self._steps.iframe, self.preset.iframe_lambda_scale, predicted_grids(self.header))
+
+    def _pframe_rate(self) -> Rate:
+        return self._rate(self._steps.pframe, 1.0, contexts=pframe_contexts(self.header))
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
         weights, steps = fit_base(self._pixels, target, self.preset.iframe, frame_generator(self.settings.seed, frame),
@@ -698,7 +712,7 @@ class FrameFitter:
         reference = self._reference_weights(ref)
         generator = frame_generator(self.settings.seed, frame)
         target_psnr = self.settings.target_psnr
-        rate = self._rate(self._steps.pframe, 1.0)
+        rate = self._pframe_rate()
         if target_psnr is None:
             lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe,
                                            generator, rate=rate, ranks=self._ranks(self.header.rank),
@@ -741,7 +755,7 @@ class FrameFitter:
         pixels = self.header.width * self.header.height
         target = torch.full((pixels, 3), 0.5, device=self.device)
         generator = torch.Generator().manual_seed(0)
-        iframe_rate, pframe_rate = self._iframe_rate(), self._rate(self._steps.pframe, 1.0)
+        iframe_rate, pframe_rate = self._iframe_rate(), self._pframe_rate()
 
         def only(schedule: Schedule, count: int) -> Schedule:
             return replace(schedule.for_pixels(pixels), max_steps=count, min_steps=count, large=None, candidates=1)

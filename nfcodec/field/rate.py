@@ -27,6 +27,8 @@ import torch
 _FLOOR = math.log(2.0**-24)
 #: Smallest Laplace scale, in steps, the rate uses: keeps the gradient finite when a tensor is all zeros.
 _MIN_SCALE = 0.02
+#: The contexts of a version 9 P-frame's coder (``nfcodec.format.entropy.contexts``).
+_CONTEXTS = 4
 
 
 def rounded(x: torch.Tensor, step: float) -> torch.Tensor:
@@ -39,7 +41,28 @@ def laplace_bits(x: torch.Tensor, step: float) -> torch.Tensor:
     """Bits to code ``x`` on a grid of ``step`` under a zero-mean Laplace prior whose scale
     is the mean |x| / step: -log2 of each value's mass over its quantisation bin."""
     v = (x / step).abs()
-    b = v.mean().clamp_min(_MIN_SCALE)
+    return _bits(v, v.mean())
+
+
+def context_bits(x: torch.Tensor, step: float) -> torch.Tensor:
+    """:func:`laplace_bits` of a matrix ``x`` coded by contexts (a version 9 P-frame's
+    tensors): each element's scale is the mean |x| / step of the elements of its context,
+    min(3, min(|left|, 2) + min(|up|, 2)) of its neighbours rounded (taken as they are, no
+    gradient), so a value alone among zeros costs more than one beside others."""
+    v = (x / step).abs()
+    near = torch.round(x.detach() / step).abs().clamp(max=2).long()
+    context = torch.zeros_like(near)
+    context[:, 1:] += near[:, :-1]
+    context[1:, :] += near[:-1, :]
+    flat = context.clamp(max=_CONTEXTS - 1).reshape(-1)
+    sums = torch.zeros(_CONTEXTS, dtype=v.dtype, device=v.device).index_add(0, flat, v.reshape(-1))
+    counts = torch.bincount(flat, minlength=_CONTEXTS).to(v.dtype)
+    return _bits(v, (sums / counts.clamp_min(1))[flat].reshape(v.shape))
+
+
+def _bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Bits of values ``v`` (|x| in steps) under Laplace priors of ``scale`` (one, or one per value)."""
+    b = scale.clamp_min(_MIN_SCALE)
     near = v < 0.5
     inner = 1 - 0.5 * (torch.exp(-(0.5 - v.clamp(max=0.5)) / b) + torch.exp(-(0.5 + v) / b))
     outer_log = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / b + torch.log(-torch.expm1(-1 / b))

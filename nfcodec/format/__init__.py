@@ -15,6 +15,7 @@ from .records import (
     PFrame,
     StepCodes,
     parameter_count,
+    pframe_contexts,
     predicted_grids,
 )
 from .sources import hold_writer_lock, partial_path, writer_active
@@ -39,6 +40,7 @@ __all__ = [
     "StreamWriter",
     "as_stored",
     "parameter_count",
+    "pframe_contexts",
     "predicted_grids",
     "hold_writer_lock",
     "partial_path",

@@ -44,9 +44,9 @@ from .records import (
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
-VERSION = 8
+VERSION = 9
 #: Versions this reader reads: 1 and 2 store tensors as msgpack maps, 3 lacks the latent field (SPEC.md, section 8).
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9)
 PREAMBLE = struct.Struct("<8sI")
 RECORD_SYNC = b"NFRC"
 #: Version 1 and 2 record heads: sync, u32 length, u32 CRC-32.
@@ -63,7 +63,7 @@ DAMAGED = "damaged"
 #: A bound below the smallest frame record of each version (a rank-0 P-frame: 59 bytes in
 #: version 2, 14 from version 3): frame n starts at byte n x this or later, so a reader never
 #: holds more entries than the bytes it has read allow.
-MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8, 4: 8, 5: 8, 6: 8, 7: 8, 8: 8}
+MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8, 4: 8, 5: 8, 6: 8, 7: 8, 8: 8, 9: 8}
 #: Bytes (heads and claimed bodies) one reader may checksum while resynchronising, over all resyncs.
 RESYNC_BUDGET = 1 << 30
 

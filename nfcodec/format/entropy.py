@@ -4,7 +4,8 @@ A tensor is stored as integers ``q`` with ``value = q * step``. Each tensor
 has a prior, a two-sided geometric distribution over ``[-peak, peak]`` with a
 decay per step (from format version 5 the tensors of a record share one
 peak; from version 7 a P-frame's decays are 4-bit codes into :data:`DECAY_CODES`, which
-version 8 codes at the head of the record's rANS stream),
+version 8 codes at the head of the record's rANS stream, and version 9 lets a code ask for
+each element's decay by the magnitudes of its causal neighbours),
 turned into integer frequencies by integer arithmetic only (:func:`frequencies`), so
 any decoder rebuilds exactly the encoder's tables.
 All the tensors of a record share one rANS stream (constriction's
@@ -16,7 +17,7 @@ given and never makes more symbols than the record's shapes ask for.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import constriction
@@ -38,6 +39,12 @@ DECAY_CODES = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250,
 #: 4096 x DECAY_CODE_WEIGHTS[k] of 2^24: the codes' shares in the calm and action samples' default
 #: streams, one added to every count (2.6 bits a code where the 4-bit codes took 4; README, "Format 8").
 DECAY_CODE_WEIGHTS = (1490, 5, 81, 212, 408, 670, 726, 353, 109, 24, 4, 4, 5, 1, 1, 3)
+#: Version 9 P-frames' codes 16 + b code a tensor by contexts: an element of context c
+#: (:func:`contexts`) gets the decay of code min(15, b + CONTEXT_SHIFTS[c]).
+CONTEXT_SHIFTS = (0, 2, 4, 5)
+#: Version 9's frequencies of its 32 decay codes, 4096 x weight of 2^24 (README, "Format 9").
+CONTEXT_CODE_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2, 2,
+                        2, 2, 78, 214, 439, 141, 14, 2, 2, 2, 2, 2, 2, 2, 2, 2)
 #: Step codes are u8: step = (4 + code % 4) * 2^-(code // 4 + 2).
 STEP_CODES = 256
 
@@ -87,11 +94,58 @@ class Prior:
     step: int
     peak: int
     decay: int = 0
+    #: Version 9: each element's decay follows from ``decay`` by its context (:func:`contexts`).
+    contexts: bool = False
 
     @property
     def coded(self) -> bool:
         """Whether the tensor has symbols in the stream (a tensor of peak 0 is all zeros)."""
         return self.peak > 0
+
+    def context_decays(self) -> tuple[int, ...]:
+        """The decays of contexts 0 to 3 (all ``decay`` without contexts)."""
+        if not self.contexts:
+            return (self.decay,) * len(CONTEXT_SHIFTS)
+        base = DECAY_CODES.index(self.decay)
+        return tuple(DECAY_CODES[min(len(DECAY_CODES) - 1, base + shift)] for shift in CONTEXT_SHIFTS)
+
+
+@dataclass(frozen=True)
+class DecayCodes:
+    """How a P-frame codes its decays in its rANS stream: the frequency weights (summing to
+    4096) of codes 0 ... 15 (:data:`DECAY_CODES`) and, in version 9, of codes 16 ... 31, the
+    same decays by contexts."""
+
+    weights: tuple[int, ...]
+
+    @property
+    def contexts(self) -> bool:
+        return len(self.weights) > len(DECAY_CODES)
+
+    def index(self, prior: Prior) -> int:
+        """The code of ``prior``."""
+        return DECAY_CODES.index(prior.decay) + len(DECAY_CODES) * prior.contexts
+
+    def prior(self, step: int, peak: int, code: int) -> Prior:
+        """The prior code ``code`` stands for."""
+        return Prior(step, peak, DECAY_CODES[code % len(DECAY_CODES)], code >= len(DECAY_CODES))
+
+
+#: Version 8 P-frames' codes.
+PLAIN_CODES = DecayCodes(DECAY_CODE_WEIGHTS)
+#: Version 9 P-frames' codes.
+CONTEXT_CODES = DecayCodes(CONTEXT_CODE_WEIGHTS)
+
+
+def contexts(q: np.ndarray) -> np.ndarray:
+    """Each element's context in an integer tensor ``q`` seen as a matrix of ``len(q)`` rows:
+    min(3, min(|left|, 2) + min(|up|, 2)) of its left and upper neighbours (a neighbour
+    outside the tensor counts as zero)."""
+    near = np.minimum(np.abs(q.reshape(len(q), -1)), 2).astype(np.int64)
+    c = np.zeros_like(near)
+    c[:, 1:] += near[:, :-1]
+    c[1:, :] += near[:-1, :]
+    return np.minimum(c, len(CONTEXT_SHIFTS) - 1)
 
 
 def code_bits(counts: np.ndarray, peak: int, decay: int) -> float:
@@ -109,24 +163,38 @@ def fit_prior(q: np.ndarray, step: int) -> Prior:
 
 
 def fit_shared_priors(tensors: list[np.ndarray], steps: list[int],
-                      decays: tuple[int, ...] | None = None, coded: bool = False) -> list[Prior]:
+                      decays: tuple[int, ...] | None = None, codes: DecayCodes | None = None) -> list[Prior]:
     """The priors of integer tensors (of step codes ``steps``) under one peak, the largest |q|
     of them all (format version 5), each with the decay that codes it in the fewest bits:
-    any u8, or one of ``decays`` when given (:data:`DECAY_CODES`); with ``coded`` (version 8
-    P-frames, whose decay codes are coded too) one of :data:`DECAY_CODES`, in the fewest bits
-    with its code's own."""
+    any u8, or one of ``decays`` when given (:data:`DECAY_CODES`); with ``codes`` (version 8
+    and 9 P-frames, whose decay codes are coded too) the code of ``codes`` whose decays, by
+    contexts where it has them, and own bits code the tensor in the fewest bits."""
     peak = max((int(np.abs(q).max()) for q in tensors if q.size), default=0)
     if peak > MAX_PEAK:
         raise ValueError(f"|q| up to {peak} exceeds the largest peak a stream allows, {MAX_PEAK}: use a larger step")
     if peak == 0:
         return [Prior(step, 0) for step in steps]
-    if coded:
-        decays = DECAY_CODES
+    if codes is not None:
+        return [_cheapest_code(q, step, peak, codes) for q, step in zip(tensors, steps)]
     allowed = np.arange(DECAYS, dtype=np.int64) if decays is None else np.array(decays, np.int64)
     costs = PRECISION - np.log2(_tables(peak, allowed).astype(np.float64))
-    own = np.log2(sum(DECAY_CODE_WEIGHTS) / np.array(DECAY_CODE_WEIGHTS)) if coded else 0.0
-    return [Prior(step, peak, int(allowed[np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1) + own)]))
+    return [Prior(step, peak, int(allowed[np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1))]))
             for q, step in zip(tensors, steps)]
+
+
+def _cheapest_code(q: np.ndarray, step: int, peak: int, codes: DecayCodes) -> Prior:
+    """The prior of the code of ``codes`` that codes ``q`` (and itself) in the fewest bits."""
+    costs = PRECISION - np.log2(_tables(peak, np.array(DECAY_CODES, np.int64)).astype(np.float64))
+    counts = np.zeros((len(CONTEXT_SHIFTS), peak + 1), np.int64)
+    np.add.at(counts, (contexts(q).ravel(), np.abs(q).ravel()), 1)
+    bits = costs @ counts.T  # bits[k, c]: the elements of context c under code k's decay
+    plain = bits.sum(axis=1)
+    if codes.contexts:
+        last = len(DECAY_CODES) - 1
+        shifted = [bits[np.minimum(last, np.arange(len(DECAY_CODES)) + shift), c] for c, shift in enumerate(CONTEXT_SHIFTS)]
+        plain = np.concatenate([plain, sum(shifted)])
+    own = np.log2(sum(codes.weights) / np.array(codes.weights, np.float64))
+    return codes.prior(step, peak, int(np.argmin(plain + own)))
 
 
 #: Priors of peaks up to this keep their model for the next record (most records repeat a few priors).
@@ -152,25 +220,31 @@ def _categorical(frequencies: np.ndarray):
 _cached_model = lru_cache(maxsize=1024)(_new_model)
 
 
-@lru_cache(maxsize=1)
-def _decay_code_model():
-    return _categorical(np.array(DECAY_CODE_WEIGHTS, np.int64) << 12)
+@lru_cache(maxsize=2)
+def _decay_code_model(codes: DecayCodes):
+    return _categorical(np.array(codes.weights, np.int64) << 12)
 
 
-def encode(tensors: list[np.ndarray], priors: list[Prior], coded_decays: bool = False) -> bytes:
+def encode(tensors: list[np.ndarray], priors: list[Prior], codes: DecayCodes | None = None) -> bytes:
     """One rANS stream of every coded tensor's integers, tensor 0 first, each in C order.
 
-    With ``coded_decays`` (version 8 P-frames) the stream starts with every tensor's decay
+    With ``codes`` (version 8 and 9 P-frames) the stream starts with every tensor's decay
     code (when the peak is not 0) and ends without the zero bytes at the top of its last word.
     """
     coder = constriction.stream.stack.AnsCoder()
     for q, prior in reversed(list(zip(tensors, priors))):
         if prior.coded and q.size:
-            coder.encode_reverse((q.ravel() + prior.peak).astype(np.int32), _model(prior))
-    if coded_decays and priors and priors[0].coded:
-        coder.encode_reverse(np.array([DECAY_CODES.index(p.decay) for p in priors], np.int32), _decay_code_model())
+            symbols = (q.ravel() + prior.peak).astype(np.int32)
+            if prior.contexts:
+                models = _context_models(prior)
+                for symbol, c in zip(symbols[::-1].tolist(), contexts(q).ravel()[::-1].tolist()):
+                    coder.encode_reverse(symbol, models[c])
+            else:
+                coder.encode_reverse(symbols, _model(prior))
+    if codes is not None and priors and priors[0].coded:
+        coder.encode_reverse(np.array([codes.index(p) for p in priors], np.int32), _decay_code_model(codes))
     code = coder.get_compressed().astype("<u4").tobytes()
-    return code.rstrip(b"\0") if coded_decays else code
+    return code.rstrip(b"\0") if codes is not None else code
 
 
 def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, where: str) -> list[np.ndarray]:
@@ -185,10 +259,11 @@ def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, wher
 
 
 def decode_with_decays(shapes: list[tuple[int, ...]], steps: tuple[int, ...], peak: int, code: bytes,
-                       where: str) -> tuple[list[np.ndarray], list[Prior]]:
+                       where: str, codes: DecayCodes = PLAIN_CODES) -> tuple[list[np.ndarray], list[Prior]]:
     """The integers of tensors of ``shapes`` (step codes ``steps``) under ``peak``, and their
-    priors, from a version 8 P-frame's rANS stream ``code``: the decay codes first (when peak
-    is not 0), then the tensors; the top bytes of its last word may be left out (zeros)."""
+    priors, from a version 8 or 9 P-frame's rANS stream ``code`` (decay codes ``codes``): the
+    decay codes first (when peak is not 0), then the tensors; the top bytes of its last word
+    may be left out (zeros)."""
     if not peak:
         priors = [Prior(step, 0) for step in steps]
         return _decode_tensors(shapes, priors, _coder(code, _codes_symbols(shapes, priors), where), where), priors
@@ -196,8 +271,7 @@ def decode_with_decays(shapes: list[tuple[int, ...]], steps: tuple[int, ...], pe
         raise CorruptRecordError(f"{where}: coded data ends in a zero byte")
     words = code + bytes(-len(code) % 4)
     coder = _coder(words, True, where)  # the decay codes at least
-    codes = coder.decode(_decay_code_model(), len(steps))
-    priors = [Prior(step, peak, DECAY_CODES[k]) for step, k in zip(steps, codes.tolist())]
+    priors = [codes.prior(step, peak, k) for step, k in zip(steps, coder.decode(_decay_code_model(codes), len(steps)).tolist())]
     return _decode_tensors(shapes, priors, coder, where), priors
 
 
@@ -224,9 +298,34 @@ def _decode_tensors(shapes: list[tuple[int, ...]], priors: list[Prior], coder, w
     peaks = np.zeros(len(counts), np.int64)
     for k, (prior, count) in enumerate(zip(priors, counts)):
         if prior.coded and count:
-            symbols[starts[k]:starts[k + 1]] = coder.decode(_model(prior), count)
+            coded = _decode_by_contexts(coder, prior, shapes[k]) if prior.contexts else coder.decode(_model(prior), count)
+            symbols[starts[k]:starts[k + 1]] = coded
             peaks[k] = prior.peak
     if not coder.is_empty() or coder.num_words():  # a zero state with words left is hostile, not a stream's end
         raise CorruptRecordError(f"{where}: coded data does not end with the last symbol")
     symbols -= np.repeat(peaks, counts)
     return [symbols[start:end].reshape(shape) for start, end, shape in zip(starts, starts[1:], shapes)]
+
+
+def _decode_by_contexts(coder, prior: Prior, shape: tuple[int, ...]) -> list[int]:
+    """The symbols (q + peak) of a tensor of ``shape`` coded by contexts, in C order: one at a
+    time, as each element's context needs the elements left of and above it."""
+    models = _context_models(prior)
+    by_sum = [models[min(len(models) - 1, near)] for near in range(5)]  # min(|left|, 2) + min(|up|, 2)
+    near = [min(2, abs(symbol - prior.peak)) for symbol in range(2 * prior.peak + 1)]
+    decode, symbols = coder.decode, []
+    above = [0] * math.prod(shape[1:])
+    for _ in range(shape[0]):
+        left, row = 0, []
+        for up in above:
+            symbol = decode(by_sum[left + up])
+            row.append(symbol)
+            left = near[symbol]
+        above = [near[symbol] for symbol in row]
+        symbols += row
+    return symbols
+
+
+def _context_models(prior: Prior) -> list:
+    """The coder's models of contexts 0 to 3 of ``prior``."""
+    return [_model(replace(prior, decay=decay, contexts=False)) for decay in prior.context_decays()]

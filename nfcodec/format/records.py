@@ -305,13 +305,13 @@ class Header:
 
     @property
     def version(self) -> int:
-        """The format version a stream with this header is written in: 8 with step codes
+        """The format version a stream with this header is written in: 9 with step codes
         and motion, 5 with step codes alone, 2 with a coding, 4 with neither."""
         if self.coding is not None:
             return 2
         if self.steps is None:
             return 4
-        return 8 if self.architecture.motion_shape(self.width, self.height) else 5
+        return 9 if self.architecture.motion_shape(self.width, self.height) else 5
 
     def to_body(self) -> dict[str, Any]:
         body = {
@@ -496,13 +496,15 @@ def _unpack_shared(data: Any, steps: tuple[int, ...], coded: bool, where: str) -
 
 
 def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple[int, ...] | None,
-          where: str, coded: bool = False, predicted: int = 0, packed: bool = False) -> list[bytes]:
+          where: str, coded: bool = False, predicted: int = 0,
+          packed: entropy.DecayCodes | None = None) -> list[bytes]:
     """[priors, code] of ``arrays`` rounded to their grids: of the stream's step codes
     ``stream_steps`` under one peak (version 5; with ``coded``, decays from
     :data:`~nfcodec.format.entropy.DECAY_CODES`, version 7 P-frames), or of the record's
     ``steps``, each tensor with its own prior (versions 3 and 4). The first ``predicted``
     tensors are coded as their prediction's residuals (version 7 I-frames' grids). With
-    ``packed`` (version 8 P-frames), [data]: the peak, then the code, which holds the decay codes."""
+    ``packed``, the decay codes of version 8 or 9 P-frames, [data]: the peak, then the code,
+    which holds the decay codes."""
     if stream_steps is not None:
         if steps is not None and tuple(steps) != stream_steps:
             raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
@@ -514,10 +516,10 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple
     if stream_steps is None:
         priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
         return [_pack_priors(priors), entropy.encode(integers, priors)]
-    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if coded else None, coded=packed)
+    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if coded else None, codes=packed)
     peak = priors[0].peak if priors else 0
-    if packed:
-        return [leb128(peak) + entropy.encode(integers, priors, coded_decays=True)]
+    if packed is not None:
+        return [leb128(peak) + entropy.encode(integers, priors, codes=packed)]
     return [_pack_shared(peak, priors, coded), entropy.encode(integers, priors)]
 
 
@@ -537,15 +539,26 @@ def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_st
 
 
 def _decode_packed(data: Any, shapes: list[tuple[int, ...]], stream_steps: tuple[int, ...] | None,
-                   where: str) -> tuple[list[np.ndarray], list[int]]:
-    """:func:`_decode` of a version 8 P-frame's ``data``: its peak (LEB128), then the rANS
-    stream of the decay codes and the tensors."""
+                   where: str, codes: entropy.DecayCodes) -> tuple[list[np.ndarray], list[int]]:
+    """:func:`_decode` of a version 8 or 9 P-frame's ``data``: its peak (LEB128), then the rANS
+    stream of the decay codes (``codes``) and the tensors."""
     _expect(isinstance(data, bytes), where, "the peak and coded data as bin")
     assert stream_steps is not None  # version 8 headers have steps
     peak, offset = read_leb128(data, 0, 3, f"{where}, peak")
     _expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
-    integers, priors = entropy.decode_with_decays(shapes, stream_steps, peak, data[offset:], f"{where}, coded data")
+    integers, priors = entropy.decode_with_decays(shapes, stream_steps, peak, data[offset:], f"{where}, coded data", codes)
     return _scaled(integers, [entropy.step_size(p.step) for p in priors]), [p.step for p in priors]
+
+
+def _decay_codes(version: int) -> entropy.DecayCodes | None:
+    """How a P-frame of format ``version`` codes its decays: in its rANS stream from version 8,
+    with contexts from version 9."""
+    return entropy.CONTEXT_CODES if version >= 9 else entropy.PLAIN_CODES if version >= 8 else None
+
+
+def pframe_contexts(header: Header) -> bool:
+    """Whether the P-frames of a stream with ``header`` may code their tensors by contexts (version 9)."""
+    return header.version >= 9
 
 
 def _scaled(integers: list[np.ndarray], steps: list[np.float32]) -> list[np.ndarray]:
@@ -660,7 +673,7 @@ class PFrame:
             if moves != (self.motion is not None):
                 raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if moves else 'no'} motion grid")
             return head + _code(self.tensors(), self.steps, _stream_steps(header, self.type), f"frame {self.frame}",
-                                version >= 7, packed=version >= 8)
+                                version >= 7, packed=_decay_codes(version))
         return {
             "type": self.type,
             "frame": self.frame,
@@ -690,7 +703,7 @@ class PFrame:
             coded = [] if motion_shape is None else [motion_shape]
             coded += header.architecture.factor_shapes(rank, header.width, header.height)
             if version >= 8:
-                tensors, steps = _decode_packed(body[4], coded, _stream_steps(header, cls.type), where)
+                tensors, steps = _decode_packed(body[4], coded, _stream_steps(header, cls.type), where, _decay_codes(version))
             else:
                 tensors, steps = _decode(body[4], body[5], coded, _stream_steps(header, cls.type), where, version >= 7)
             motion = tensors.pop(0) if motion_shape is not None else None
@@ -732,6 +745,9 @@ class Index:
     entries: list[IndexEntry]
 
     def to_body(self, version: int = 3) -> Any:
+        if version >= 9:
+            return [INDEX_KIND, b"".join(_index_entry_v9(e.size, 0 if e.ref is None else e.frame - e.ref)
+                                         for e in self.entries)]
         if version >= 7:
             return [INDEX_KIND, b"".join(leb128(e.size) + leb128(0 if e.ref is None else e.frame - e.ref)
                                          for e in self.entries)]
@@ -753,7 +769,7 @@ class Index:
         the records lie end to end from byte ``first`` (where the header record ends)."""
         if version >= 7:
             _expect(cls.is_index(obj, version) and isinstance(obj[1], bytes), where, f"an index array [{INDEX_KIND}, bin]")
-            rows = _index_rows_v7(obj[1], first, where)
+            rows = (_index_rows_v9 if version >= 9 else _index_rows_v7)(obj[1], first, where)
         elif version >= 3:
             _expect(cls.is_index(obj, version), where, f"an index array [{INDEX_KIND}, entries]")
             rows = [_index_row_v3(i, row, f"{where}, entry {i}") for i, row in enumerate(_list(obj[1], where))]
@@ -791,6 +807,28 @@ def _index_rows_v7(data: bytes, first: int, where: str) -> list[list]:
         size, at = read_leb128(data, at, 4, here)
         _expect(at < len(data), here, "a distance after the size, found the end of the index")
         distance, at = read_leb128(data, at, 4, here)
+        rows.append(_index_row_v3(len(rows), [offset, size, distance], here))
+        offset += size
+    return rows
+
+
+def _index_entry_v9(size: int, distance: int) -> bytes:
+    """A version 9 index entry: 2 x size + 1 for a P-frame on the frame before (distance 1),
+    else 2 x size and then the distance (0 for an I-frame), each a LEB128."""
+    return leb128(2 * size + 1) if distance == 1 else leb128(2 * size) + leb128(distance)
+
+
+def _index_rows_v9(data: bytes, first: int, where: str) -> list[list]:
+    """:func:`_index_rows_v7` of a version 9 index, whose entries are :func:`_index_entry_v9`."""
+    rows, at, offset = [], 0, first
+    while at < len(data):
+        here = f"{where}, entry {len(rows)}"
+        twice, at = read_leb128(data, at, 5, here)
+        size, distance = twice >> 1, 1
+        if not twice & 1:
+            _expect(at < len(data), here, "a distance after the size, found the end of the index")
+            distance, at = read_leb128(data, at, 4, here)
+            _expect(distance != 1, here, "a distance other than 1 after an even size (1 is in the size)")
         rows.append(_index_row_v3(len(rows), [offset, size, distance], here))
         offset += size
     return rows
