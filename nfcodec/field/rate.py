@@ -11,6 +11,8 @@ geometric prior (``nfcodec.format.entropy``). The loss
 A version 7 I-frame codes each latent grid as the residuals of a prediction from its
 causal neighbours (``nfcodec.format.prediction``); its rate is then
 :func:`laplace_bits` of :func:`prediction_residuals`, the same prediction without the floor.
+A version 9 P-frame may code a tensor by contexts (``nfcodec.format.entropy.contexts``); its
+rate is :func:`context_bits`, a Laplace prior per context.
 
 (Uniform noise of one step in place of the exact values, the usual proxy,
 cost 1.1 dB on the calm sample's I-frame at equal bytes, and quality on the
@@ -23,12 +25,12 @@ import math
 
 import torch
 
+from ..format.entropy import CONTEXT_SHIFTS
+
 #: Smallest bin probability the rate counts: the coder's own floor, 2^-24.
 _FLOOR = math.log(2.0**-24)
 #: Smallest Laplace scale, in steps, the rate uses: keeps the gradient finite when a tensor is all zeros.
 _MIN_SCALE = 0.02
-#: The contexts of a version 9 P-frame's coder (``nfcodec.format.entropy.contexts``).
-_CONTEXTS = 4
 
 
 def rounded(x: torch.Tensor, step: float) -> torch.Tensor:
@@ -54,9 +56,9 @@ def context_bits(x: torch.Tensor, step: float) -> torch.Tensor:
     context = torch.zeros_like(near)
     context[:, 1:] += near[:, :-1]
     context[1:, :] += near[:-1, :]
-    flat = context.clamp(max=_CONTEXTS - 1).reshape(-1)
-    sums = torch.zeros(_CONTEXTS, dtype=v.dtype, device=v.device).index_add(0, flat, v.reshape(-1))
-    counts = torch.bincount(flat, minlength=_CONTEXTS).to(v.dtype)
+    flat = context.clamp(max=len(CONTEXT_SHIFTS) - 1).reshape(-1)
+    sums = torch.zeros(len(CONTEXT_SHIFTS), dtype=v.dtype, device=v.device).index_add(0, flat, v.reshape(-1))
+    counts = torch.bincount(flat, minlength=len(CONTEXT_SHIFTS)).to(v.dtype)
     return _bits(v, (sums / counts.clamp_min(1))[flat].reshape(v.shape))
 
 
