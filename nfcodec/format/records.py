@@ -543,7 +543,7 @@ def _decode_packed(data: Any, shapes: list[tuple[int, ...]], stream_steps: tuple
     """:func:`_decode` of a version 8 or 9 P-frame's ``data``: its peak (LEB128), then the rANS
     stream of the decay codes (``codes``) and the tensors."""
     _expect(isinstance(data, bytes), where, "the peak and coded data as bin")
-    assert stream_steps is not None  # version 8 headers have steps
+    assert stream_steps is not None  # version 8 and 9 headers have steps
     peak, offset = read_leb128(data, 0, 3, f"{where}, peak")
     _expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
     integers, priors = entropy.decode_with_decays(shapes, stream_steps, peak, data[offset:], f"{where}, coded data", codes)
