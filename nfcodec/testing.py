@@ -201,6 +201,9 @@ class SpecStream:
             offset = at + 4 + length
         self.header = bodies[0]
         self.frames = [b for b in bodies[1:] if b[0] in (0, 1)]
+        listed = [b[1] for b in bodies[1:] if b[0] == 2]
+        #: From version 7, the index's (size, distance) per frame, as SPEC.md's "Index record" reads them.
+        self.index = _spec_index(listed[0], self.version) if listed and self.version >= 7 else None
         arch = self.header["architecture"]
         self.latent = arch["encoding"] == "latent"
         first = arch["levels"] if self.latent else 4 * arch["frequencies"]
@@ -363,6 +366,21 @@ SPEC_DECAY_WEIGHTS = (1490, 5, 81, 212, 408, 670, 726, 353, 109, 24, 4, 4, 5, 1,
 #: SPEC.md's weights of the 32 decay codes in a version 9 P-frame.
 SPEC_CONTEXT_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2, 2,
                         2, 2, 78, 214, 439, 141, 14, 2, 2, 2, 2, 2, 2, 2, 2, 2)
+
+
+def _spec_index(entries: bytes, version: int) -> list[tuple[int, int]]:
+    """(size, distance) per frame of a version 7 to 9 index's bin: two LEB128s (7, 8), or t
+    alone for a P-frame at distance 1 (t odd, size t // 2), else t and the distance (9)."""
+    rows, at = [], 0
+    while at < len(entries):
+        value, at = _spec_leb128(entries, at)
+        if version >= 9 and value % 2:
+            rows.append((value // 2, 1))
+            continue
+        distance, at = _spec_leb128(entries, at)
+        assert version < 9 or distance != 1
+        rows.append((value // 2 if version >= 9 else value, distance))
+    return rows
 
 
 def _spec_leb128(data: bytes, at: int) -> tuple[int, int]:

@@ -869,7 +869,7 @@ def test_a_version_9_index_folds_a_distance_of_1_into_the_size():
     """A P-frame on the frame before (frames 1 to 3, the repeat too) takes one LEB128,
     2 x size + 1; an I-frame, or a P-frame at distance 2, 2 x size and then its distance."""
     from nfcodec.format.records import Index, IndexEntry, leb128, read_leb128
-    from nfcodec.testing import body_of, records
+    from nfcodec.testing import SpecStream, body_of, records
 
     data, _ = make_moving_stream()
     spans = records(data)
@@ -884,6 +884,9 @@ def test_a_version_9_index_folds_a_distance_of_1_into_the_size():
             distance, at = read_leb128(rows, at, 4, "index")
             assert distance == 0
     assert got == expected and len(rows) == sum(len(leb128(v)) for v in expected) + 1
+    assert SpecStream(data).index == [(sizes[0], 0)] + [(size, 1) for size in sizes[1:]]
+    assert SpecStream(as_version(data, 8)).index == [(size, 0 if k == 0 else 1)
+                                                    for k, (_, size) in enumerate(records(as_version(data, 8))[1:-1])]
     far = [IndexEntry(0, 0, "iframe", None, 300), IndexEntry(1, 0, "pframe", 0, 90), IndexEntry(2, 0, "pframe", 0, 5000)]
     body = Index(far).to_body(9)
     assert body[1] == leb128(600) + b"\x00" + leb128(181) + leb128(10000) + b"\x02"

@@ -139,7 +139,7 @@ def record_kind(body: Any, version: int) -> Any:
 
 def split_body(body: Any, version: int) -> tuple[int, int]:
     """(scale bytes, payload bytes) of a frame body: from version 3 the priors and the
-    coded data (a version 8 P-frame's peak and the rest of its data); before, the tensors'
+    coded data (a version 8 or 9 P-frame's peak and the rest of its data); before, the tensors'
     ``scale`` and ``data`` bins."""
     if version >= 8 and isinstance(body, list) and len(body) == 5 and isinstance(body[4], bytes):
         peak = next((k + 1 for k, byte in enumerate(body[4]) if byte < 0x80), len(body[4]))

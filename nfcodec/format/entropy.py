@@ -103,9 +103,7 @@ class Prior:
         return self.peak > 0
 
     def context_decays(self) -> tuple[int, ...]:
-        """The decays of contexts 0 to 3 (all ``decay`` without contexts)."""
-        if not self.contexts:
-            return (self.decay,) * len(CONTEXT_SHIFTS)
+        """The decays of contexts 0 to 3 of a prior coded by contexts."""
         base = DECAY_CODES.index(self.decay)
         return tuple(DECAY_CODES[min(len(DECAY_CODES) - 1, base + shift)] for shift in CONTEXT_SHIFTS)
 
@@ -298,8 +296,10 @@ def _decode_tensors(shapes: list[tuple[int, ...]], priors: list[Prior], coder, w
     peaks = np.zeros(len(counts), np.int64)
     for k, (prior, count) in enumerate(zip(priors, counts)):
         if prior.coded and count:
-            coded = _decode_by_contexts(coder, prior, shapes[k]) if prior.contexts else coder.decode(_model(prior), count)
-            symbols[starts[k]:starts[k + 1]] = coded
+            if prior.contexts:
+                _decode_by_contexts(coder, prior, shapes[k], symbols[starts[k]:starts[k + 1]])
+            else:
+                symbols[starts[k]:starts[k + 1]] = coder.decode(_model(prior), count)
             peaks[k] = prior.peak
     if not coder.is_empty() or coder.num_words():  # a zero state with words left is hostile, not a stream's end
         raise CorruptRecordError(f"{where}: coded data does not end with the last symbol")
@@ -307,23 +307,23 @@ def _decode_tensors(shapes: list[tuple[int, ...]], priors: list[Prior], coder, w
     return [symbols[start:end].reshape(shape) for start, end, shape in zip(starts, starts[1:], shapes)]
 
 
-def _decode_by_contexts(coder, prior: Prior, shape: tuple[int, ...]) -> list[int]:
-    """The symbols (q + peak) of a tensor of ``shape`` coded by contexts, in C order: one at a
-    time, as each element's context needs the elements left of and above it."""
+def _decode_by_contexts(coder, prior: Prior, shape: tuple[int, ...], out: np.ndarray) -> None:
+    """The symbols (q + peak) of a tensor of ``shape`` coded by contexts, into ``out`` in C
+    order: one at a time, as each element's context needs the elements left of and above it;
+    row by row into ``out``, so a large tensor never lives as Python integers."""
     models = _context_models(prior)
     by_sum = [models[min(len(models) - 1, near)] for near in range(5)]  # min(|left|, 2) + min(|up|, 2)
     near = [min(2, abs(symbol - prior.peak)) for symbol in range(2 * prior.peak + 1)]
-    decode, symbols = coder.decode, []
-    above = [0] * math.prod(shape[1:])
-    for _ in range(shape[0]):
+    decode, columns = coder.decode, math.prod(shape[1:])
+    above = [0] * columns
+    for start in range(0, out.size, max(columns, 1)):
         left, row = 0, []
         for up in above:
             symbol = decode(by_sum[left + up])
             row.append(symbol)
             left = near[symbol]
+        out[start:start + columns] = row
         above = [near[symbol] for symbol in row]
-        symbols += row
-    return symbols
 
 
 def _context_models(prior: Prior) -> list:

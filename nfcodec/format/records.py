@@ -336,9 +336,9 @@ class Header:
     def from_body(cls, obj: Any, where: str, version: int) -> Header:
         """Validate a header body of format ``version`` (the preamble's): version 1
         has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
-        versions 3 to 7 neither (and cap the values of a frame, :data:`MAX_VALUES`);
-        versions 5 to 7 have ``steps``; only versions 4 to 7 may hold the latent-grid field,
-        and versions 6 to 8 are the latent field with motion."""
+        versions 3 to 9 neither (and cap the values of a frame, :data:`MAX_VALUES`);
+        versions 5 to 9 have ``steps``; only versions 4 to 9 may hold the latent-grid field,
+        and versions 6 to 9 are the latent field with motion."""
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
         body = _body(obj, cls.type, keys, where)
         coding = _coding(body, version, where)
@@ -558,7 +558,8 @@ def _decay_codes(version: int) -> entropy.DecayCodes | None:
 
 def pframe_contexts(header: Header) -> bool:
     """Whether the P-frames of a stream with ``header`` may code their tensors by contexts (version 9)."""
-    return header.version >= 9
+    codes = _decay_codes(header.version)
+    return codes is not None and codes.contexts
 
 
 def _scaled(integers: list[np.ndarray], steps: list[np.float32]) -> list[np.ndarray]:
@@ -576,7 +577,7 @@ def _scaled(integers: list[np.ndarray], steps: list[np.float32]) -> list[np.ndar
 def predicted_grids(header: Header, version: int | None = None) -> int:
     """How many leading tensors of an I-frame of a stream with ``header``, written in format
     ``version`` (by default the one ``header`` is written in), are coded as prediction
-    residuals: a version 7 or 8 stream's latent grids, none before."""
+    residuals: a version 7 to 9 stream's latent grids, none before."""
     version = header.version if version is None else version
     return len(header.architecture.grid_shapes(header.width, header.height)) if version >= 7 else 0
 
@@ -686,7 +687,7 @@ class PFrame:
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str, version: int | None = None) -> PFrame:
         """Validate a P-frame body of a stream with ``header``, written in format ``version``
-        (by default the one ``header`` is written in: versions 6, 7 and 8 differ in their priors)."""
+        (by default the one ``header`` is written in: versions 6 to 9 differ in their priors)."""
         version = header.version if version is None else version
         shapes = header.architecture.matrix_shapes(header.width, header.height)
         if header.coding is None:
