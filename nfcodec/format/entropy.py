@@ -173,16 +173,19 @@ def fit_shared_priors(tensors: list[np.ndarray], steps: list[int],
     if peak == 0:
         return [Prior(step, 0) for step in steps]
     if codes is not None:
-        return [_cheapest_code(q, step, peak, codes) for q, step in zip(tensors, steps)]
+        costs = PRECISION - np.log2(_tables(peak, np.array(DECAY_CODES, np.int64)).astype(np.float64))
+        own = np.log2(sum(codes.weights) / np.array(codes.weights, np.float64))
+        return [_cheapest_code(q, step, peak, codes, costs, own) for q, step in zip(tensors, steps)]
     allowed = np.arange(DECAYS, dtype=np.int64) if decays is None else np.array(decays, np.int64)
     costs = PRECISION - np.log2(_tables(peak, allowed).astype(np.float64))
     return [Prior(step, peak, int(allowed[np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1))]))
             for q, step in zip(tensors, steps)]
 
 
-def _cheapest_code(q: np.ndarray, step: int, peak: int, codes: DecayCodes) -> Prior:
-    """The prior of the code of ``codes`` that codes ``q`` (and itself) in the fewest bits."""
-    costs = PRECISION - np.log2(_tables(peak, np.array(DECAY_CODES, np.int64)).astype(np.float64))
+def _cheapest_code(q: np.ndarray, step: int, peak: int, codes: DecayCodes, costs: np.ndarray,
+                   own: np.ndarray) -> Prior:
+    """The prior of the code of ``codes`` that codes ``q`` (and itself) in the fewest bits, given
+    the bits ``costs[k, |q|]`` of each value under code k's decay and each code's ``own`` bits."""
     counts = np.zeros((len(CONTEXT_SHIFTS), peak + 1), np.int64)
     np.add.at(counts, (contexts(q).ravel(), np.abs(q).ravel()), 1)
     bits = costs @ counts.T  # bits[k, c]: the elements of context c under code k's decay
@@ -191,7 +194,6 @@ def _cheapest_code(q: np.ndarray, step: int, peak: int, codes: DecayCodes) -> Pr
         last = len(DECAY_CODES) - 1
         shifted = [bits[np.minimum(last, np.arange(len(DECAY_CODES)) + shift), c] for c, shift in enumerate(CONTEXT_SHIFTS)]
         plain = np.concatenate([plain, sum(shifted)])
-    own = np.log2(sum(codes.weights) / np.array(codes.weights, np.float64))
     return codes.prior(step, peak, int(np.argmin(plain + own)))
 
 

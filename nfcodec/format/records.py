@@ -770,7 +770,7 @@ class Index:
         the records lie end to end from byte ``first`` (where the header record ends)."""
         if version >= 7:
             _expect(cls.is_index(obj, version) and isinstance(obj[1], bytes), where, f"an index array [{INDEX_KIND}, bin]")
-            rows = (_index_rows_v9 if version >= 9 else _index_rows_v7)(obj[1], first, where)
+            rows = _index_rows(obj[1], first, where, folded=version >= 9)
         elif version >= 3:
             _expect(cls.is_index(obj, version), where, f"an index array [{INDEX_KIND}, entries]")
             rows = [_index_row_v3(i, row, f"{where}, entry {i}") for i, row in enumerate(_list(obj[1], where))]
@@ -799,15 +799,20 @@ def _list(obj: Any, where: str) -> list:
     return obj
 
 
-def _index_rows_v7(data: bytes, first: int, where: str) -> list[list]:
-    """Version 7 index rows, (size, distance) as two LEB128s per frame, as version 2 rows
-    [frame, offset, size, kind, ref], each record starting where the one before ends."""
+def _index_rows(data: bytes, first: int, where: str, folded: bool) -> list[list]:
+    """Version 7 to 9 index rows as version 2 rows [frame, offset, size, kind, ref], each
+    record starting where the one before ends: per frame two LEB128s, size and distance
+    (versions 7 and 8), or with ``folded`` (version 9) :func:`_index_entry_v9`."""
     rows, at, offset = [], 0, first
     while at < len(data):
         here = f"{where}, entry {len(rows)}"
-        size, at = read_leb128(data, at, 4, here)
-        _expect(at < len(data), here, "a distance after the size, found the end of the index")
-        distance, at = read_leb128(data, at, 4, here)
+        value, at = read_leb128(data, at, 5 if folded else 4, here)
+        size, listed = (value >> 1, not value & 1) if folded else (value, True)  # else distance 1
+        distance = 1
+        if listed:
+            _expect(at < len(data), here, "a distance after the size, found the end of the index")
+            distance, at = read_leb128(data, at, 4, here)
+            _expect(not folded or distance != 1, here, "a distance other than 1 after an even size (1 is in the size)")
         rows.append(_index_row_v3(len(rows), [offset, size, distance], here))
         offset += size
     return rows
@@ -817,22 +822,6 @@ def _index_entry_v9(size: int, distance: int) -> bytes:
     """A version 9 index entry: 2 x size + 1 for a P-frame on the frame before (distance 1),
     else 2 x size and then the distance (0 for an I-frame), each a LEB128."""
     return leb128(2 * size + 1) if distance == 1 else leb128(2 * size) + leb128(distance)
-
-
-def _index_rows_v9(data: bytes, first: int, where: str) -> list[list]:
-    """:func:`_index_rows_v7` of a version 9 index, whose entries are :func:`_index_entry_v9`."""
-    rows, at, offset = [], 0, first
-    while at < len(data):
-        here = f"{where}, entry {len(rows)}"
-        twice, at = read_leb128(data, at, 5, here)
-        size, distance = twice >> 1, 1
-        if not twice & 1:
-            _expect(at < len(data), here, "a distance after the size, found the end of the index")
-            distance, at = read_leb128(data, at, 4, here)
-            _expect(distance != 1, here, "a distance other than 1 after an even size (1 is in the size)")
-        rows.append(_index_row_v3(len(rows), [offset, size, distance], here))
-        offset += size
-    return rows
 
 
 def _index_row_v3(frame: int, row: Any, where: str) -> list:
