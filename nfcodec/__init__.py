@@ -11,9 +11,12 @@ Adapters speak other tools' APIs: :mod:`nfcodec.torch` (torchcodec's
 imageio is installed).
 """
 
-from .decoder import Stream, open  # noqa: E402,A004
-from .encoder import PRESETS, Encoder, EncodeSettings, encode_file  # noqa: E402
-from .errors import (  # noqa: E402
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from .errors import (
     CorruptRecordError,
     FrameNotFoundError,
     MediaError,
@@ -28,6 +31,34 @@ from .errors import (  # noqa: E402
     UnsupportedVersionError,
 )
 from .version import __version__
+
+if TYPE_CHECKING:
+    from .decoder import Stream, open  # noqa: A004
+    from .encoder import PRESETS, Encoder, EncodeSettings, encode_file
+
+#: The names the package shows from its layers, each loaded on first use: the decoder and the
+#: encoder load torch and PyAV, which ``import nfcodec.format`` (numpy and msgpack only) must not.
+_LAZY = {
+    "Stream": "decoder",
+    "open": "decoder",
+    "PRESETS": "encoder",
+    "Encoder": "encoder",
+    "EncodeSettings": "encoder",
+    "encode_file": "encoder",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """Load ``name`` from the layer that defines it the first time it is asked for (PEP 562)."""
+    if name not in _LAZY:
+        raise AttributeError(f"module 'nfcodec' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
 
 
 def _register_imageio_plugin() -> None:

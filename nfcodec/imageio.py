@@ -22,17 +22,19 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from fractions import Fraction
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from imageio.config import FileExtension, PluginConfig, known_extensions, known_plugins
 from imageio.core.request import URI_BYTES, InitializationError, IOMode, Request
 from imageio.core.v3_plugin_api import ImageProperties, PluginV3
 
-from .decoder import Stream
-from .encoder import Encoder, EncodeSettings
 from .errors import SettingsError
 from .format.container import MAGIC
+
+if TYPE_CHECKING:  # the decoder and encoder load torch: imported where a plugin first reads or writes
+    from .decoder import Stream
+    from .encoder import Encoder
 
 __all__ = ["PLUGIN_NAME", "NfvPlugin", "register"]
 
@@ -53,6 +55,8 @@ class NfvPlugin(PluginV3):
             if not request.firstbytes.startswith(MAGIC):
                 raise InitializationError(f"{request.raw_uri if isinstance(request.raw_uri, str) else '<bytes>'}: "
                                           "not an .nfv stream (no nfcodec magic bytes)")
+            from .decoder import Stream
+
             self._stream = Stream(request.get_file(), device=device)
         elif request.extension != ".nfv" and request.format_hint != ".nfv":
             raise InitializationError(f"nfcodec writes .nfv streams, not {request.extension or 'this resource'}")
@@ -132,6 +136,8 @@ class NfvPlugin(PluginV3):
         if not (isinstance(fps, (int, float, Fraction)) and math.isfinite(fps) and fps > 0):
             raise SettingsError(f"fps must be a positive number, got {fps!r}")
         rate = Fraction(fps).limit_denominator(1001)
+        from .encoder import Encoder, EncodeSettings
+
         try:
             chosen = EncodeSettings(**settings)
         except TypeError as exc:

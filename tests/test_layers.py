@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "nfcodec"
@@ -69,3 +71,58 @@ def test_no_module_imports_a_layer_above_it():
 def test_the_check_sees_relative_imports():
     assert _imported_parts(PACKAGE / "encoder" / "stream.py") >= {"format", "field", "media", "errors"}
     assert "format" in _imported_parts(PACKAGE / "decoder.py")
+
+
+#: The libraries outside the standard library that each part may import, anywhere in its modules:
+#: the stream format speaks numpy and msgpack, the field torch, media I/O PyAV and OpenCV.
+THIRD_PARTY: dict[str, set[str]] = {
+    "version": set(),
+    "errors": set(),
+    "format": {"numpy", "msgpack", "constriction"},
+    "coding": {"numpy", "constriction"},
+    "field": {"numpy", "torch"},
+    "media": {"numpy", "av", "cv2"},
+    "encoder": {"numpy", "torch", "cv2", "ray"},
+    "decoder": {"numpy", "torch", "av"},
+    "bench": {"numpy", "torch", "av", "click", "matplotlib"},
+    "testing": {"numpy", "msgpack", "constriction"},
+    "torch": {"torch"},
+    "cv": {"numpy", "cv2"},
+    "imageio": {"numpy", "imageio"},
+    "cli": {"click"},
+    "__main__": set(),
+    "": set(),
+}
+
+
+def _third_party(path: Path) -> set[str]:
+    """The top-level names of the libraries outside the standard library that ``path`` imports."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            found.add(node.module.split(".")[0])
+    return found - set(sys.stdlib_module_names) - {"nfcodec", "__future__"}
+
+
+def test_each_layer_imports_only_its_own_libraries():
+    extra = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        part = "" if path == PACKAGE / "__init__.py" else _part(path)
+        for library in sorted(_third_party(path) - THIRD_PARTY[part]):
+            extra.append(f"{path.relative_to(PACKAGE.parent)} imports {library}")
+    assert not extra, extra
+
+
+def test_the_format_layer_loads_without_torch_or_pyav():
+    """The package face loads its layers lazily, so the format's independence from torch is usable."""
+    code = ("import sys, nfcodec.format, nfcodec.errors; "
+            "loaded = sorted({'torch', 'av', 'cv2'} & set(sys.modules)); assert not loaded, loaded")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=PACKAGE.parent)
+
+
+def test_the_package_face_still_shows_every_name():
+    code = ("import nfcodec; missing = [n for n in nfcodec.__all__ if not hasattr(nfcodec, n)]; "
+            "assert not missing, missing")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=PACKAGE.parent)
