@@ -32,7 +32,7 @@ from .errors import CorruptRecordError, MediaError, NfcodecError
 __all__ = ["FOURCC", "VideoCapture"]
 
 #: What ``get(cv2.CAP_PROP_FOURCC)`` answers: the four characters "NFV ".
-FOURCC = float(cv2.VideoWriter_fourcc(*"NFV "))
+FOURCC = float(cv2.VideoWriter.fourcc(*"NFV "))
 #: OpenCV's answer for a property this capture does not have, or when closed.
 _UNKNOWN = -1.0
 

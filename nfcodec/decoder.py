@@ -226,7 +226,9 @@ class Stream:
                     break
                 if entries[frame].kind == DAMAGED:
                     self._reader.read_frame(frame)  # raises with the reason
-                frame = entries[frame].ref
+                ref = entries[frame].ref
+                assert ref is not None, "only an I-frame's entry has no reference"
+                frame = ref
                 pending.append(frame)
             for frame in reversed(pending[:-1]):
                 record = self._reader.read_frame(frame)

@@ -19,15 +19,17 @@ so imageio tries its other plugins. Writing encodes the frames with
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Iterator
 from fractions import Fraction
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from imageio.config import FileExtension, PluginConfig, known_extensions, known_plugins
 from imageio.core.request import URI_BYTES, InitializationError, IOMode, Request
 from imageio.core.v3_plugin_api import ImageProperties, PluginV3
+from numpy.typing import ArrayLike
 
 from .errors import SettingsError
 from .format.container import MAGIC
@@ -106,7 +108,7 @@ class NfvPlugin(PluginV3):
 
     # -- writing -------------------------------------------------------------
 
-    def write(self, ndimage: np.ndarray | list[np.ndarray], *, is_batch: bool = True, fps: float = 25,
+    def write(self, ndimage: ArrayLike | list[ArrayLike], *, is_batch: bool = True, fps: float = 25,
               device: str = "auto", **settings: Any) -> bytes | None:
         """Encode ``ndimage`` ((N, H, W, 3) uint8 RGB, a list of frames, or one frame
         with ``is_batch=False``) as the stream's next frames.
@@ -118,15 +120,18 @@ class NfvPlugin(PluginV3):
         """
         if self._finished:
             raise SettingsError("this .nfv stream was written whole to bytes already; write all its frames in one call")
-        frames = [np.asarray(ndimage)] if not is_batch and not isinstance(ndimage, list) else list(ndimage)
+        if not is_batch and not isinstance(ndimage, list):
+            frames = [np.asarray(ndimage)]
+        else:
+            frames = [np.asarray(image) for image in (ndimage if isinstance(ndimage, list) else np.asarray(ndimage))]
         for image in frames:
             if self._encoder is None:
                 self._encoder = self._start(image, fps, device, settings)
-            self._encoder.encode(np.asarray(image))
+            self._encoder.encode(image)
         if self.request._uri_type == URI_BYTES:  # imageio's own plugins read it too: it has no public name
             self._finish()
             self._finished = True
-            return self.request.get_file().getvalue()
+            return cast(io.BytesIO, self.request.get_file()).getvalue()
         return None
 
     def _start(self, image: np.ndarray, fps: float, device: str, settings: dict[str, Any]) -> Encoder:

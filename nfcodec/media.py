@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import BinaryIO
+from typing import BinaryIO, cast
 
 import av
 import numpy as np
@@ -46,13 +46,13 @@ def parse_size(text: str) -> tuple[int | None, int | None]:
 def fit_size(native: tuple[int, int], wanted: tuple[int | None, int | None]) -> tuple[int, int]:
     """The output size for ``wanted``; a missing side keeps the native aspect ratio."""
     width, height = wanted
-    if width is None and height is None:
-        return native
-    if width is None:
-        width = max(1, round(native[0] * height / native[1]))
-    if height is None:
-        height = max(1, round(native[1] * width / native[0]))
-    return width, height
+    if width is not None and height is not None:
+        return width, height
+    if width is not None:
+        return width, max(1, round(native[1] * width / native[0]))
+    if height is not None:
+        return max(1, round(native[0] * height / native[1])), height
+    return native
 
 
 def parse_start(text: str) -> int | float:
@@ -217,7 +217,7 @@ def write_video(
     return count
 
 
-def _broken_pipe(exc: BaseException) -> bool:
+def _broken_pipe(exc: BaseException | None) -> bool:
     """Whether ``exc`` (PyAV wraps errors of the Python file it writes to) comes from a closed pipe."""
     while exc is not None:
         if isinstance(exc, BrokenPipeError) or getattr(exc, "errno", None) == errno.EPIPE:
@@ -234,7 +234,7 @@ def _video_stream(container: av.container.OutputContainer, image: np.ndarray, fp
         stream.width, stream.height = image.shape[1], image.shape[0]
         stream.pix_fmt = "rgb24"
         return stream
-    stream = container.add_stream(_video_codec(), rate=Fraction(fps))
+    stream = cast(av.video.stream.VideoStream, container.add_stream(_video_codec(), rate=Fraction(fps)))
     stream.width = image.shape[1] + image.shape[1] % 2
     stream.height = image.shape[0] + image.shape[0] % 2
     stream.pix_fmt = "yuv420p"

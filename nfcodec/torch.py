@@ -24,7 +24,7 @@ import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, overload
 
 import torch
 
@@ -65,7 +65,14 @@ class FrameBatch:
     def __len__(self) -> int:
         return len(self.data)
 
+    @overload
+    def __getitem__(self, key: int) -> Frame: ...
+
+    @overload
+    def __getitem__(self, key: slice) -> FrameBatch: ...
+
     def __getitem__(self, key: int | slice) -> Frame | FrameBatch:
+        """Frame ``key`` of the batch, or the frames of a slice as a batch."""
         if isinstance(key, numbers.Integral):
             return Frame(self.data[key], float(self.pts_seconds[key]), float(self.duration_seconds[key]))
         return FrameBatch(self.data[key], self.pts_seconds[key], self.duration_seconds[key])
