@@ -162,8 +162,8 @@ def test_the_training_rate_estimates_the_coders_bits():
     step up, and within 20 % below, where the coder's geometric prior has more mass at zero."""
     import numpy as np
 
+    from nfcodec.coding import entropy
     from nfcodec.field.rate import laplace_bits
-    from nfcodec.format import entropy
 
     rng = np.random.default_rng(3)
     for scale in (0.3, 1.0, 4.0, 20.0):
@@ -178,14 +178,14 @@ def test_the_training_rate_estimates_the_coders_bits():
 def test_rounding_in_training_is_what_the_stream_stores():
     import numpy as np
 
+    from nfcodec.coding import step_size
     from nfcodec.field.rate import rounded
-    from nfcodec.format import entropy
 
-    step = float(entropy.step_size(25))
+    step = float(step_size(25))
     x = (torch.randn(64, 33) * 0.1).requires_grad_()
     with torch.no_grad():
         x[0, :4] = torch.tensor([0.5, 1.5, 2.5, -0.5]) * step  # ties round to even, as numpy's rint does
-    stored = np.rint(x.detach().numpy() / entropy.step_size(25)).astype(np.float32) * entropy.step_size(25)
+    stored = np.rint(x.detach().numpy() / step_size(25)).astype(np.float32) * step_size(25)
     view = rounded(x, step)
     assert torch.equal(view.detach(), torch.from_numpy(stored))
     view.sum().backward()

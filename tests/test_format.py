@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from nfcodec.coding.entropy import step_code
 from nfcodec.errors import CorruptRecordError, NotAStreamError, TruncatedStreamError, UnsupportedVersionError
 from nfcodec.format import (
     Architecture,
@@ -25,7 +26,6 @@ from nfcodec.format import (
     StreamWriter,
 )
 from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD, pack_record
-from nfcodec.format.entropy import step_code
 from nfcodec.format.tensors import decode_tensor, encode_tensor
 
 ARCH = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
@@ -465,7 +465,7 @@ def _written(header: Header, records: list) -> bytes:
 @pytest.mark.parametrize("version", [4, 3])
 def test_version_3_stores_each_tensor_rounded_to_its_grid(version):
     """Version 4 writes version 3's records: the same bytes under a version 3 preamble read the same."""
-    from nfcodec.format.entropy import step_size
+    from nfcodec.coding.entropy import step_size
 
     data, records = make_v3_stream()
     assert struct.unpack("<I", data[8:12]) == (4,)
@@ -504,7 +504,7 @@ def test_a_version_3_repeat_costs_at_most_16_bytes_with_its_framing():
 
 @pytest.mark.parametrize("peak, decay", [(1, 0), (1, 255), (5, 128), (300, 250), (1 << 15, 255)])
 def test_prior_frequencies_are_positive_symmetric_and_sum_to_2_24(peak, decay):
-    from nfcodec.format.entropy import frequencies
+    from nfcodec.coding.entropy import frequencies
 
     f = frequencies(peak, decay)
     assert len(f) == 2 * peak + 1 and f.sum() == 1 << 24 and f.min() >= 1
@@ -763,7 +763,7 @@ def test_moving_pframes_warp_the_reference_grids_before_the_update(version):
 def test_version_7_decays_are_4_bit_codes_and_its_index_lists_sizes():
     """A P-frame's 9 decays take 5 bytes after the peak; the index is a bin of LEB128 sizes and
     distances, its records end to end from the header's end."""
-    from nfcodec.format.entropy import DECAY_CODES
+    from nfcodec.coding.entropy import DECAY_CODES
     from nfcodec.format.records import read_leb128
     from nfcodec.testing import body_of, records
 
@@ -782,7 +782,7 @@ def test_version_7_decays_are_4_bit_codes_and_its_index_lists_sizes():
 
 @pytest.mark.parametrize("shape", [(1, 1), (1, 6), (5, 1), (6, 8), (72, 128)])
 def test_a_predicted_grid_restores_exactly(shape):
-    from nfcodec.format.prediction import residuals, restore
+    from nfcodec.coding.prediction import residuals, restore
 
     q = np.random.default_rng(7).integers(-1000, 1000, shape)
     e = residuals(q)
@@ -793,7 +793,7 @@ def test_a_predicted_grid_restores_exactly(shape):
 
 
 def test_a_frames_predicted_grids_restore_together_and_a_bad_one_is_named():
-    from nfcodec.format.prediction import residuals, restore
+    from nfcodec.coding.prediction import residuals, restore
 
     rng = np.random.default_rng(3)
     grids = [rng.integers(-500, 500, shape) for shape in [(36, 64), (1, 1), (5, 1), (1, 6), (9, 16)]]
@@ -806,7 +806,7 @@ def test_a_frames_predicted_grids_restore_together_and_a_bad_one_is_named():
 
 def test_a_predicted_grid_that_grows_past_2_15_is_a_corrupt_record():
     """Residuals within the peak can grow a value 1.75x down every diagonal; the rebuild stops."""
-    from nfcodec.format.prediction import residuals, restore
+    from nfcodec.coding.prediction import residuals, restore
 
     hostile = np.full((24, 24), 1 << 15, np.int64)
     with pytest.raises(CorruptRecordError, match="frame 0, grid 0: a predicted grid rebuilds to more than 32768"):
@@ -818,8 +818,8 @@ def test_a_predicted_grid_that_grows_past_2_15_is_a_corrupt_record():
 def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     """The rANS stream of an I-frame holds each grid's residuals, then the layers as they are;
     a smooth grid costs fewer bytes than the same integers coded alone."""
-    from nfcodec.format import entropy
-    from nfcodec.format.prediction import residuals
+    from nfcodec.coding import entropy
+    from nfcodec.coding.prediction import residuals
     from nfcodec.format.records import _unpack_shared
     from nfcodec.testing import body_of, records
 
@@ -944,7 +944,7 @@ def test_hostile_version_8_and_9_pframes_are_corrupt_records(damage, version):
 def test_a_version_8_or_9_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
     """[1, frame, distance, rank, data]: the peak, then one rANS stream that starts with the
     9 decay codes, its last word without its zero top bytes (whole words once padded)."""
-    from nfcodec.format import entropy
+    from nfcodec.coding import entropy
     from nfcodec.format.records import read_leb128
     from nfcodec.testing import body_of, records
 
@@ -973,7 +973,7 @@ def test_a_version_9_pframe_codes_clustered_values_by_contexts():
     bytes than version 8 gives it; each element is coded under the decay of code
     min(15, b + (0, 2, 4, 5)[c]), c = min(3, min(|left|, 2) + min(|up|, 2)), as SPEC.md's
     decoder reads it."""
-    from nfcodec.format import entropy
+    from nfcodec.coding import entropy
     from nfcodec.testing import SPEC_CONTEXT_WEIGHTS, SPEC_DECAYS, _spec_decode, _spec_start, _spec_symbols
 
     big = np.zeros((12, 16), np.int64)

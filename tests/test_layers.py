@@ -11,13 +11,14 @@ PACKAGE = Path(__file__).resolve().parent.parent / "nfcodec"
 ALLOWED: dict[str, set[str]] = {
     "version": set(),
     "errors": set(),
-    "format": {"errors", "version"},
-    "field": {"format", "errors"},
+    "coding": {"errors"},
+    "format": {"coding", "errors", "version"},
+    "field": {"format", "coding", "errors"},  # coding only until field/rate.py moves to encoder/
     "media": {"errors"},
-    "encoder": {"field", "format", "media", "errors", "version"},
+    "encoder": {"field", "format", "coding", "media", "errors", "version"},
     "decoder": {"field", "format", "media", "errors"},
     "bench": {"encoder", "decoder", "field", "format", "media", "errors"},
-    "testing": {"", "format", "errors"},
+    "testing": {"", "format", "coding", "errors"},
     "torch": {"decoder", "errors"},
     "cv": {"decoder", "errors"},
     "imageio": {"decoder", "encoder", "format", "errors"},

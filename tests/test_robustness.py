@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import nfcodec
+from nfcodec.coding import step_code
 from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Preset, Schedule
 from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
 from nfcodec.format import Architecture, Header, IFrame, PFrame, StreamWriter
 from nfcodec.format.container import MIN_FRAME_RECORD, PREAMBLE, pack_record
-from nfcodec.format.entropy import step_code
 from nfcodec.testing import Pipe, body_of, fake_head, head_length, mutate, read_everything, records, reframe
 
 #: A network of 99 weights: a whole stream is about 2 kB, so every byte offset can be tried.

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from ..coding import step_code, step_size
 from ..errors import SettingsError
 from ..field import (
     FramePixels,
@@ -45,7 +46,6 @@ from ..format import (
     pframe_contexts,
     predicted_grids,
 )
-from ..format.entropy import step_code, step_size
 from .motion import estimate_motion
 
 if TYPE_CHECKING:
@@ -55,7 +55,7 @@ FrameRecord = IFrame | PFrame
 
 #: The weight of bits against distortion: loss = MSE (colours in [0, 1]) + lambda x bits / pixels.
 DEFAULT_LAMBDA = 1e-4
-#: Step codes (``nfcodec.format.entropy``) of P-frame factors A and B.
+#: Step codes (``nfcodec.coding``) of P-frame factors A and B.
 PFRAME_STEPS = (step_code(2**-5), step_code(0.02))
 #: The default of :attr:`Schedule.hard_phase`: after its steps a fit trains this fraction more on
 #: values rounded to their grids, so the weights it ends on are the ones the stream stores.

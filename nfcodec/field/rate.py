@@ -5,13 +5,13 @@ through :func:`rounded` (rounding to the grid, the gradient passed straight
 through), so it ends on the values the stream stores. Its rate is
 :func:`laplace_bits`: the bits of its values in step units under a Laplace
 prior fitted to them, the continuous counterpart of the coder's two-sided
-geometric prior (``nfcodec.format.entropy``). The loss
+geometric prior (``nfcodec.coding.entropy``). The loss
 ``MSE + lambda * bits / pixels`` then trades bytes for quality.
 
 A version 7 I-frame codes each latent grid as the residuals of a prediction from its
-causal neighbours (``nfcodec.format.prediction``); its rate is then
+causal neighbours (``nfcodec.coding.prediction``); its rate is then
 :func:`laplace_bits` of :func:`prediction_residuals`, the same prediction without the floor.
-A version 9 P-frame may code a tensor by contexts (``nfcodec.format.entropy.contexts``); its
+A version 9 P-frame may code a tensor by contexts (``nfcodec.coding.entropy.contexts``); its
 rate is :func:`context_bits`, a Laplace prior per context.
 
 (Uniform noise of one step in place of the exact values, the usual proxy,
@@ -25,7 +25,7 @@ import math
 
 import torch
 
-from ..format.entropy import CONTEXT_SHIFTS
+from ..coding import CONTEXT_SHIFTS
 
 #: Smallest bin probability the rate counts: the coder's own floor, 2^-24.
 _FLOOR = math.log(2.0**-24)
@@ -73,7 +73,7 @@ def _bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
 
 
 def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:
-    """What the stream's prediction of a latent grid (``nfcodec.format.prediction``) misses,
+    """What the stream's prediction of a latent grid (``nfcodec.coding.prediction``) misses,
     in real arithmetic: the left neighbour along the first row, the upper one down the first
     column, 0 at the corner, (3 left + 2 up - upper-left) / 4 elsewhere; flattened."""
     inner = grid[1:, 1:] - (3 * grid[1:, :-1] + 2 * grid[:-1, 1:] - grid[:-1, :-1]) / 4

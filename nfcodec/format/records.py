@@ -13,9 +13,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ..coding import entropy, prediction
+from ..coding.entropy import Prior
 from ..errors import CorruptRecordError
-from . import entropy, prediction
-from .entropy import Prior
 from .tensors import CODECS, decode_tensor, encode_tensor, is_tensor_format
 
 MODES = ("sequential", "independent")
@@ -258,7 +258,7 @@ class Coding:
 
 @dataclass(frozen=True)
 class StepCodes:
-    """The step codes (``nfcodec.format.entropy``) of every coded tensor of a version 5
+    """The step codes (``nfcodec.coding.entropy``) of every coded tensor of a version 5
     stream, given once in its header: an I-frame's parameter matrices, in their order,
     and a P-frame's tensors: its motion grid first where the field has one (version 6),
     then its factors, A of every matrix then B of every matrix."""
@@ -500,7 +500,7 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple
           packed: entropy.DecayCodes | None = None) -> list[bytes]:
     """[priors, code] of ``arrays`` rounded to their grids: of the stream's step codes
     ``stream_steps`` under one peak (version 5; with ``coded``, decays from
-    :data:`~nfcodec.format.entropy.DECAY_CODES`, version 7 P-frames), or of the record's
+    :data:`~nfcodec.coding.entropy.DECAY_CODES`, version 7 P-frames), or of the record's
     ``steps``, each tensor with its own prior (versions 3 and 4). The first ``predicted``
     tensors are coded as their prediction's residuals (version 7 I-frames' grids). With
     ``packed``, the decay codes of version 8 or 9 P-frames, [data]: the peak, then the code,
@@ -594,7 +594,7 @@ class IFrame:
     """A key frame: the whole field, its parameter matrices in the order of
     ``matrix_shapes`` (the latent field's grids, then every layer's (out, in + 1) weight).
 
-    ``steps`` are the matrices' step codes (``nfcodec.format.entropy``): versions
+    ``steps`` are the matrices' step codes (``nfcodec.coding.entropy``): versions
     3 to 5 store each rounded to its grid (in version 5 they must be the header's,
     or None for those); versions 1 and 2 ignore them.
     """

@@ -36,14 +36,13 @@ import numpy as np
 import nfcodec
 from nfcodec.format import Architecture, Coding, Header, IFrame, LatentArchitecture, PFrame, StepCodes
 from nfcodec.format.container import FOOTER, FOOTER_MAGIC, MAGIC, PREAMBLE, pack_record
-from nfcodec.format.entropy import step_code
 from nfcodec.format.records import Index, IndexEntry
 
 MLP = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
 LATENT = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1)
 MOVING = replace(LATENT, motion_block=4)
-#: Step codes of I-frame matrices, factors A and B, and motion.
-MATRIX, A, B, MOTION = step_code(2**-6), step_code(2**-6), step_code(0.01), step_code(2**-3)
+#: Step codes of I-frame matrices (2^-6), factors A (2^-6) and B (0.01), and motion (2^-3).
+MATRIX, A, B, MOTION = 24, 24, 29, 12
 SMALL, LARGE = (8, 6), (16, 12)
 
 
