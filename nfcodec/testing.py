@@ -23,9 +23,9 @@ import msgpack
 import numpy as np
 
 import nfcodec
+from nfcodec.coding.leb128 import leb128
 from nfcodec.format import Header, LatentArchitecture
 from nfcodec.format.container import PREAMBLE, head_size, pack_record, parse_head
-from nfcodec.format.records import leb128
 
 #: Values a hostile body may put anywhere.
 NASTY: list[Any] = [

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from nfcodec.coding.entropy import step_code
+from nfcodec.coding import contexts, step_code, step_size
 from nfcodec.errors import CorruptRecordError, NotAStreamError, TruncatedStreamError, UnsupportedVersionError
 from nfcodec.format import (
     Architecture,
@@ -465,8 +465,6 @@ def _written(header: Header, records: list) -> bytes:
 @pytest.mark.parametrize("version", [4, 3])
 def test_version_3_stores_each_tensor_rounded_to_its_grid(version):
     """Version 4 writes version 3's records: the same bytes under a version 3 preamble read the same."""
-    from nfcodec.coding.entropy import step_size
-
     data, records = make_v3_stream()
     assert struct.unpack("<I", data[8:12]) == (4,)
     data = data[:8] + struct.pack("<I", version) + data[12:]
@@ -565,7 +563,7 @@ def test_hostile_version_5_priors_are_corrupt_records(damage):
 def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
     """Version 5 stores the same integers as version 4 in fewer bytes: a peak and one decay
     per tensor instead of a step, a peak and a decay each."""
-    from nfcodec.format.records import read_leb128
+    from nfcodec.coding.leb128 import read_leb128
     from nfcodec.testing import body_of, records
 
     old, _ = make_v3_stream()
@@ -764,7 +762,7 @@ def test_version_7_decays_are_4_bit_codes_and_its_index_lists_sizes():
     """A P-frame's 9 decays take 5 bytes after the peak; the index is a bin of LEB128 sizes and
     distances, its records end to end from the header's end."""
     from nfcodec.coding.entropy import DECAY_CODES
-    from nfcodec.format.records import read_leb128
+    from nfcodec.coding.leb128 import read_leb128
     from nfcodec.testing import body_of, records
 
     data = as_version(make_moving_stream()[0], 7)
@@ -820,7 +818,7 @@ def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     a smooth grid costs fewer bytes than the same integers coded alone."""
     from nfcodec.coding import entropy
     from nfcodec.coding.prediction import residuals
-    from nfcodec.format.records import _unpack_shared
+    from nfcodec.coding.priors import unpack_shared as _unpack_shared
     from nfcodec.testing import body_of, records
 
     data, written = make_moving_stream()
@@ -828,7 +826,7 @@ def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     shapes = MOVING.matrix_shapes(8, 6)
     priors = _unpack_shared(body[2], V7.steps.iframe, False, "priors")
     stored = entropy.decode(shapes, priors, body[3], "code")
-    steps = [entropy.step_size(c) for c in V7.steps.iframe]
+    steps = [step_size(c) for c in V7.steps.iframe]
     q = [np.rint(w / step).astype(np.int64) for w, step in zip(written[0].layers, steps)]
     for k in range(4):
         np.testing.assert_array_equal(stored[k], residuals(q[k]) if k < 2 else q[k])
@@ -868,7 +866,8 @@ def test_a_damaged_index_is_set_aside_for_a_scan(version, damage, note):
 def test_a_version_9_index_folds_a_distance_of_1_into_the_size():
     """A P-frame on the frame before (frames 1 to 3, the repeat too) takes one LEB128,
     2 x size + 1; an I-frame, or a P-frame at distance 2, 2 x size and then its distance."""
-    from nfcodec.format.records import Index, IndexEntry, leb128, read_leb128
+    from nfcodec.coding.leb128 import leb128, read_leb128
+    from nfcodec.format.records import Index, IndexEntry
     from nfcodec.testing import SpecStream, body_of, records
 
     data, _ = make_moving_stream()
@@ -945,7 +944,7 @@ def test_a_version_8_or_9_pframe_codes_its_decays_with_its_integers_in_one_bin(v
     """[1, frame, distance, rank, data]: the peak, then one rANS stream that starts with the
     9 decay codes, its last word without its zero top bytes (whole words once padded)."""
     from nfcodec.coding import entropy
-    from nfcodec.format.records import read_leb128
+    from nfcodec.coding.leb128 import read_leb128
     from nfcodec.testing import body_of, records
 
     data = make_moving_stream()[0] if version == 9 else as_version(make_moving_stream()[0], version)
@@ -958,7 +957,7 @@ def test_a_version_8_or_9_pframe_codes_its_decays_with_its_integers_in_one_bin(v
         assert peak > 0 and code[-1] != 0
         stored = PFrame.from_body(body, V7, "frame", version)
         steps = V7.steps.pframe
-        integers = [np.rint(t / entropy.step_size(c)).astype(np.int64) for t, c in zip(stored.tensors(), steps)]
+        integers = [np.rint(t / step_size(c)).astype(np.int64) for t, c in zip(stored.tensors(), steps)]
         priors = entropy.fit_shared_priors(integers, list(steps), codes=codes)
         assert entropy.encode(integers, priors, codes=codes) == code
         padded = code + bytes(-len(code) % 4)
@@ -985,13 +984,13 @@ def test_a_version_9_pframe_codes_clustered_values_by_contexts():
     assert len(context_bytes) < len(entropy.encode([big], plain, codes=entropy.PLAIN_CODES))
     base = entropy.DECAY_CODES.index(priors[0].decay)
     assert priors[0].context_decays() == tuple(entropy.DECAY_CODES[min(15, base + shift)] for shift in (0, 2, 4, 5))
-    assert entropy.contexts(np.array([[0, 3, -1], [1, -2, 0]])).tolist() == [[0, 0, 2], [0, 3, 3]]
+    assert contexts(np.array([[0, 3, -1], [1, -2, 0]])).tolist() == [[0, 0, 2], [0, 3, 3]]
     words = list(struct.unpack(f"<{-(-len(context_bytes) // 4)}I", context_bytes + bytes(-len(context_bytes) % 4)))
     state = _spec_start(words)
     (code,), state = _spec_symbols(state, words, [w * 4096 for w in SPEC_CONTEXT_WEIGHTS], 1)
     assert code == 16 + base and SPEC_DECAYS[base] == priors[0].decay
     spec = _spec_decode(state, words, [big.shape], [(12, priors[0].peak, code)], True)[0]
-    np.testing.assert_array_equal(spec, big.astype(np.float32) * entropy.step_size(12))
+    np.testing.assert_array_equal(spec, big.astype(np.float32) * step_size(12))
     got, _ = entropy.decode_with_decays([big.shape], (12,), priors[0].peak, context_bytes, "frame", entropy.CONTEXT_CODES)
     np.testing.assert_array_equal(got[0], big)
 

@@ -5,6 +5,7 @@ numpy and constriction only: no torch, no msgpack, no format versions. ``nfcodec
 frames and parses records and calls this layer for their coded bytes.
 """
 
-from .entropy import CONTEXT_SHIFTS, STEP_CODES, contexts, step_code, step_size
+from .contexts import CONTEXT_SHIFTS, contexts
+from .steps import STEP_CODES, step_code, step_size
 
 __all__ = ["CONTEXT_SHIFTS", "STEP_CODES", "contexts", "step_code", "step_size"]

@@ -24,6 +24,7 @@ import constriction
 import numpy as np
 
 from ..errors import CorruptRecordError
+from .contexts import CONTEXT_SHIFTS, contexts, neighbour_contexts, saturated
 
 #: Bits of precision of the coder's probabilities: frequencies sum to 2^24.
 PRECISION = 24
@@ -39,28 +40,9 @@ DECAY_CODES = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250,
 #: 4096 x DECAY_CODE_WEIGHTS[k] of 2^24: the codes' shares in the calm and action samples' default
 #: streams, one added to every count (2.6 bits a code where the 4-bit codes took 4; README, "Format 8").
 DECAY_CODE_WEIGHTS = (1490, 5, 81, 212, 408, 670, 726, 353, 109, 24, 4, 4, 5, 1, 1, 3)
-#: Version 9 P-frames' codes 16 + b code a tensor by contexts: an element of context c
-#: (:func:`contexts`) gets the decay of code min(15, b + CONTEXT_SHIFTS[c]).
-CONTEXT_SHIFTS = (0, 2, 4, 5)
 #: Version 9's frequencies of its 32 decay codes, 4096 x weight of 2^24 (README, "Format 9").
 CONTEXT_CODE_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2, 2,
                         2, 2, 78, 214, 439, 141, 14, 2, 2, 2, 2, 2, 2, 2, 2, 2)
-#: Step codes are u8: step = (4 + code % 4) * 2^-(code // 4 + 2).
-STEP_CODES = 256
-
-
-@lru_cache(maxsize=STEP_CODES)
-def step_size(code: int) -> np.float32:
-    """The quantisation step of step code ``code``: (4 + code mod 4) x 2^-(code div 4 + 2), exact in float32."""
-    return np.float32(np.ldexp(np.float32(4 + code % 4), -(code // 4 + 2)))
-
-
-def step_code(step: float) -> int:
-    """The step code whose step is nearest ``step`` in ratio (the encoder's choice of grid)."""
-    steps = np.array([step_size(c) for c in range(STEP_CODES)], np.float64)
-    return int(np.argmin(np.abs(np.log2(steps / step))))
-
-
 def frequencies(peak: int, decay: int) -> np.ndarray:
     """Integer frequencies of the symbols -peak ... peak (index q + peak), summing to 2^24.
 
@@ -133,17 +115,6 @@ class DecayCodes:
 PLAIN_CODES = DecayCodes(DECAY_CODE_WEIGHTS)
 #: Version 9 P-frames' codes.
 CONTEXT_CODES = DecayCodes(CONTEXT_CODE_WEIGHTS)
-
-
-def contexts(q: np.ndarray) -> np.ndarray:
-    """Each element's context in an integer tensor ``q`` seen as a matrix of ``len(q)`` rows:
-    min(3, min(|left|, 2) + min(|up|, 2)) of its left and upper neighbours (a neighbour
-    outside the tensor counts as zero)."""
-    near = np.minimum(np.abs(q.reshape(len(q), -1)), 2).astype(np.int64)
-    c = np.zeros_like(near)
-    c[:, 1:] += near[:, :-1]
-    c[1:, :] += near[:-1, :]
-    return np.minimum(c, len(CONTEXT_SHIFTS) - 1)
 
 
 def code_bits(counts: np.ndarray, peak: int, decay: int) -> float:
@@ -314,14 +285,14 @@ def _decode_by_contexts(coder, prior: Prior, shape: tuple[int, ...], out: np.nda
     order: one at a time, as each element's context needs the elements left of and above it;
     row by row into ``out``, so a large tensor never lives as Python integers."""
     models = _context_models(prior)
-    by_sum = [models[min(len(models) - 1, near)] for near in range(5)]  # min(|left|, 2) + min(|up|, 2)
-    near = [min(2, abs(symbol - prior.peak)) for symbol in range(2 * prior.peak + 1)]
+    by_left = [[models[c] for c in row] for row in neighbour_contexts()]  # by_left[left][up]: the model
+    near = saturated(np.arange(-prior.peak, prior.peak + 1)).tolist()  # by symbol q + peak
     decode, columns = coder.decode, math.prod(shape[1:])
     above = [0] * columns
     for start in range(0, out.size, max(columns, 1)):
         left, row = 0, []
         for up in above:
-            symbol = decode(by_sum[left + up])
+            symbol = decode(by_left[left][up])
             row.append(symbol)
             left = near[symbol]
         out[start:start + columns] = row

@@ -22,6 +22,7 @@ from typing import Any, BinaryIO
 
 import msgpack
 
+from ..coding.leb128 import leb128, read_leb128
 from ..errors import (
     CorruptRecordError,
     NotAStreamError,
@@ -38,8 +39,6 @@ from .records import (
     Index,
     IndexEntry,
     PFrame,
-    leb128,
-    read_leb128,
 )
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 

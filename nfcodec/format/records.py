@@ -13,9 +13,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..coding import entropy, prediction
-from ..coding.entropy import Prior
-from ..errors import CorruptRecordError
+from ..coding import entropy
+from ..coding.checks import expect as _expect
+from ..coding.leb128 import leb128, read_leb128
+from ..coding.priors import code_tensors, decode_packed, decode_tensors
+from ..coding.steps import STEP_CODES
 from .tensors import CODECS, decode_tensor, encode_tensor, is_tensor_format
 
 MODES = ("sequential", "independent")
@@ -35,11 +37,6 @@ IFRAME_KIND, PFRAME_KIND, INDEX_KIND = 0, 1, 2
 #: The only field SPEC.md defines maps (x, y) to (R, G, B).
 IN_FEATURES = 2
 OUT_FEATURES = 3
-
-
-def _expect(cond: bool, where: str, what: str) -> None:
-    if not cond:
-        raise CorruptRecordError(f"{where}: expected {what}")
 
 
 def _int(body: dict, key: str, where: str, low: int, high: int) -> int:
@@ -258,7 +255,7 @@ class Coding:
 
 @dataclass(frozen=True)
 class StepCodes:
-    """The step codes (``nfcodec.coding.entropy``) of every coded tensor of a version 5
+    """The step codes (``nfcodec.coding.steps``) of every coded tensor of a version 5
     stream, given once in its header: an I-frame's parameter matrices, in their order,
     and a P-frame's tensors: its motion grid first where the field has one (version 6),
     then its factors, A of every matrix then B of every matrix."""
@@ -278,8 +275,8 @@ class StepCodes:
         for key, count in (("iframe", matrices), ("pframe", 2 * matrices + motion)):
             listed = obj.get(key)
             _expect(isinstance(listed, list) and len(listed) == count
-                    and all(type(c) is int and 0 <= c < entropy.STEP_CODES for c in listed),
-                    where, f"{key!r} as {count} step codes in [0, {entropy.STEP_CODES - 1}]")
+                    and all(type(c) is int and 0 <= c < STEP_CODES for c in listed),
+                    where, f"{key!r} as {count} step codes in [0, {STEP_CODES - 1}]")
             codes.append(tuple(listed))
         return cls(*codes)
 
@@ -414,140 +411,24 @@ def _tensors(obj: Any, shapes: list[tuple[int, ...]], where: str) -> list[np.nda
     return arrays
 
 
-def leb128(value: int) -> bytes:
-    """``value`` (>= 0) as unsigned LEB128: 7 bits a byte, low bits first, high bit set on all but the last."""
-    out = bytearray()
-    while True:
-        low, value = value & 0x7F, value >> 7
-        out.append(low | (0x80 if value else 0))
-        if not value:
-            return bytes(out)
-
-
-def read_leb128(data: bytes, offset: int, limit: int, where: str) -> tuple[int, int]:
-    """The unsigned LEB128 of at most ``limit`` bytes at ``offset``, and the offset after it."""
-    value = 0
-    for i in range(limit):
-        _expect(offset + i < len(data), where, "a LEB128 integer, found the end of the data")
-        byte = data[offset + i]
-        value |= (byte & 0x7F) << (7 * i)
-        if not byte & 0x80:
-            return value, offset + i + 1
-    raise CorruptRecordError(f"{where}: expected a LEB128 integer of at most {limit} bytes")
-
-
-def _pack_priors(priors: list[Prior]) -> bytes:
-    """Each tensor's step code (u8), peak (LEB128) and, when the peak is not 0, decay (u8)."""
-    return b"".join(bytes([p.step]) + leb128(p.peak) + (bytes([p.decay]) if p.peak else b"") for p in priors)
-
-
-def _unpack_priors(data: Any, count: int, where: str) -> list[Prior]:
-    _expect(isinstance(data, bytes), where, "the tensors' priors as bin")
-    priors, offset = [], 0
-    for i in range(count):
-        here = f"{where}, tensor {i}"
-        _expect(offset < len(data), here, "a step code, found the end of the priors")
-        step = data[offset]
-        peak, offset = read_leb128(data, offset + 1, 3, here)
-        _expect(peak <= entropy.MAX_PEAK, here, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
-        decay = 0
-        if peak:
-            _expect(offset < len(data), here, "a decay, found the end of the priors")
-            decay, offset = data[offset], offset + 1
-        priors.append(Prior(step, peak, decay))
-    _expect(offset == len(data), where, f"priors of exactly {count} tensors, found {len(data) - offset} bytes more")
-    return priors
-
-
 def _stream_steps(header: Header, kind: str) -> tuple[int, ...] | None:
     """The step codes a version 5 ``header`` gives the tensors of a ``kind`` record; None before version 5."""
     return None if header.steps is None else getattr(header.steps, kind)
 
 
-def _pack_shared(peak: int, priors: list[Prior], coded: bool) -> bytes:
-    """Version 5 priors: the record's peak (LEB128) and, when it is not 0, each tensor's decay:
-    a u8, or with ``coded`` (version 7 P-frames) its 4-bit code, two to a byte, low nibble first."""
-    if not peak:
-        return leb128(peak)
-    if not coded:
-        return leb128(peak) + bytes(p.decay for p in priors)
-    codes = [entropy.DECAY_CODES.index(p.decay) for p in priors] + [0]
-    return leb128(peak) + bytes(codes[i] | codes[i + 1] << 4 for i in range(0, len(priors), 2))
-
-
-def _unpack_shared(data: Any, steps: tuple[int, ...], coded: bool, where: str) -> list[Prior]:
-    """The priors of a version 5 record whose tensors have the step codes ``steps``
-    (with ``coded``, a version 7 P-frame's: 4-bit decay codes)."""
-    _expect(isinstance(data, bytes), where, "the tensors' priors as bin")
-    peak, offset = read_leb128(data, 0, 3, where)
-    _expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
-    packed = data[offset:]
-    if not peak:
-        _expect(not packed, where, f"no decays after a peak of 0, found {len(packed)} bytes")
-        return [Prior(step, 0) for step in steps]
-    if not coded:
-        _expect(len(packed) == len(steps), where, f"{len(steps)} decays after a peak of {peak}, found {len(packed)} bytes")
-        return [Prior(step, peak, packed[i]) for i, step in enumerate(steps)]
-    _expect(len(packed) == (len(steps) + 1) // 2, where,
-            f"{len(steps)} 4-bit decay codes in {(len(steps) + 1) // 2} bytes after a peak of {peak}, found {len(packed)}")
-    codes = [nibble for byte in packed for nibble in (byte & 15, byte >> 4)]
-    _expect(len(steps) % 2 == 0 or codes[-1] == 0, where, "a zero high nibble after the last decay code")
-    return [Prior(step, peak, entropy.DECAY_CODES[codes[i]]) for i, step in enumerate(steps)]
-
-
 def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple[int, ...] | None,
-          where: str, coded: bool = False, predicted: int = 0,
+          where: str, nibbles: bool = False, predicted: int = 0,
           packed: entropy.DecayCodes | None = None) -> list[bytes]:
-    """[priors, code] of ``arrays`` rounded to their grids: of the stream's step codes
-    ``stream_steps`` under one peak (version 5; with ``coded``, decays from
-    :data:`~nfcodec.coding.entropy.DECAY_CODES`, version 7 P-frames), or of the record's
-    ``steps``, each tensor with its own prior (versions 3 and 4). The first ``predicted``
-    tensors are coded as their prediction's residuals (version 7 I-frames' grids). With
-    ``packed``, the decay codes of version 8 or 9 P-frames, [data]: the peak, then the code,
-    which holds the decay codes."""
+    """:func:`~nfcodec.coding.priors.code_tensors` of ``arrays`` on the stream's step codes
+    ``stream_steps`` under one peak (version 5 on), which ``steps`` must equal where given, or
+    on the record's own ``steps``, each tensor with its own prior (versions 3 and 4)."""
     if stream_steps is not None:
         if steps is not None and tuple(steps) != stream_steps:
             raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
         steps = list(stream_steps)
-    if steps is None or len(steps) != len(arrays):
+    if steps is None:
         raise ValueError(f"{where}: a record needs one step code per tensor")
-    integers = [np.rint(np.asarray(a, np.float32) / entropy.step_size(c)).astype(np.int64) for a, c in zip(arrays, steps)]
-    integers = [prediction.residuals(q) for q in integers[:predicted]] + integers[predicted:]
-    if stream_steps is None:
-        priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
-        return [_pack_priors(priors), entropy.encode(integers, priors)]
-    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if coded else None, codes=packed)
-    peak = priors[0].peak if priors else 0
-    if packed is not None:
-        return [leb128(peak) + entropy.encode(integers, priors, codes=packed)]
-    return [_pack_shared(peak, priors, coded), entropy.encode(integers, priors)]
-
-
-def _decode(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], stream_steps: tuple[int, ...] | None,
-            where: str, coded: bool = False, predicted: int = 0) -> tuple[list[np.ndarray], list[int]]:
-    """The float32 tensors of ``shapes`` (q x step, in float32) and their step codes, under
-    the stream's step codes (version 5; ``coded``: 4-bit decay codes, version 7 P-frames)
-    or the record's own priors (versions 3 and 4); the first ``predicted`` coded as residuals."""
-    if stream_steps is None:
-        priors = _unpack_priors(priors_bin, len(shapes), f"{where}, priors")
-    else:
-        priors = _unpack_shared(priors_bin, stream_steps, coded, f"{where}, priors")
-    _expect(isinstance(code, bytes), where, "the coded data as bin")
-    integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
-    integers = prediction.restore(integers[:predicted], where) + integers[predicted:]
-    return _scaled(integers, [entropy.step_size(p.step) for p in priors]), [p.step for p in priors]
-
-
-def _decode_packed(data: Any, shapes: list[tuple[int, ...]], stream_steps: tuple[int, ...] | None,
-                   where: str, codes: entropy.DecayCodes) -> tuple[list[np.ndarray], list[int]]:
-    """:func:`_decode` of a version 8 or 9 P-frame's ``data``: its peak (LEB128), then the rANS
-    stream of the decay codes (``codes``) and the tensors."""
-    _expect(isinstance(data, bytes), where, "the peak and coded data as bin")
-    assert stream_steps is not None  # version 8 and 9 headers have steps
-    peak, offset = read_leb128(data, 0, 3, f"{where}, peak")
-    _expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
-    integers, priors = entropy.decode_with_decays(shapes, stream_steps, peak, data[offset:], f"{where}, coded data", codes)
-    return _scaled(integers, [entropy.step_size(p.step) for p in priors]), [p.step for p in priors]
+    return code_tensors(arrays, steps, stream_steps is not None, where, nibbles, predicted, packed)
 
 
 def _decay_codes(version: int) -> entropy.DecayCodes | None:
@@ -560,18 +441,6 @@ def pframe_contexts(header: Header) -> bool:
     """Whether the P-frames of a stream with ``header`` may code their tensors by contexts (version 9)."""
     codes = _decay_codes(header.version)
     return codes is not None and codes.contexts
-
-
-def _scaled(integers: list[np.ndarray], steps: list[np.float32]) -> list[np.ndarray]:
-    """Each tensor of ``integers`` times its step, in float32: in one product for the record
-    (the same value per element as tensor by tensor), every tensor a view of the result."""
-    if not integers:
-        return []
-    counts = [q.size for q in integers]
-    values = np.concatenate([q.reshape(-1) for q in integers]).astype(np.float32)
-    values *= np.repeat(np.array(steps, np.float32), counts)
-    starts = np.cumsum([0] + counts).tolist()
-    return [values[start:end].reshape(q.shape) for start, end, q in zip(starts, starts[1:], integers)]
 
 
 def predicted_grids(header: Header, version: int | None = None) -> int:
@@ -594,7 +463,7 @@ class IFrame:
     """A key frame: the whole field, its parameter matrices in the order of
     ``matrix_shapes`` (the latent field's grids, then every layer's (out, in + 1) weight).
 
-    ``steps`` are the matrices' step codes (``nfcodec.coding.entropy``): versions
+    ``steps`` are the matrices' step codes (``nfcodec.coding.steps``): versions
     3 to 5 store each rounded to its grid (in version 5 they must be the header's,
     or None for those); versions 1 and 2 ignore them.
     """
@@ -623,7 +492,7 @@ class IFrame:
         if header.coding is None:
             body = _array(obj, IFRAME_KIND, (4,), where)
             frame = _int({"frame": body[1]}, "frame", where, 0, 1 << 40)
-            layers, steps = _decode(body[2], body[3], shapes, _stream_steps(header, cls.type), where,
+            layers, steps = decode_tensors(body[2], body[3], shapes, _stream_steps(header, cls.type), where,
                                     predicted=predicted_grids(header, version))
             return cls(frame, layers, steps)
         body = _body(obj, cls.type, {"frame", "layers"}, where)
@@ -704,9 +573,9 @@ class PFrame:
             coded = [] if motion_shape is None else [motion_shape]
             coded += header.architecture.factor_shapes(rank, header.width, header.height)
             if version >= 8:
-                tensors, steps = _decode_packed(body[4], coded, _stream_steps(header, cls.type), where, _decay_codes(version))
+                tensors, steps = decode_packed(body[4], coded, _stream_steps(header, cls.type), where, _decay_codes(version))
             else:
-                tensors, steps = _decode(body[4], body[5], coded, _stream_steps(header, cls.type), where, version >= 7)
+                tensors, steps = decode_tensors(body[4], body[5], coded, _stream_steps(header, cls.type), where, version >= 7)
             motion = tensors.pop(0) if motion_shape is not None else None
             return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps, motion)
         body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)

@@ -1,0 +1,122 @@
+"""A record's priors and coded tensors, as the bytes of its body (SPEC.md, section 2, "Priors").
+
+Three forms of priors: each tensor with its own step code, peak and decay (versions 3 and 4);
+one peak for the record and a decay per tensor, the step codes given by the header (from
+version 5), the decays as 4-bit codes into :data:`~.entropy.DECAY_CODES` (version 7 P-frames);
+or the peak alone, the decay codes inside the rANS stream (version 8 and 9 P-frames). Which
+form a record has is the caller's to say (``nfcodec.format.versions``): nothing here knows
+format versions.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import entropy, prediction
+from .checks import expect
+from .entropy import DecayCodes, Prior
+from .leb128 import leb128, read_leb128
+from .steps import quantised, scaled
+
+
+def pack_priors(priors: list[Prior]) -> bytes:
+    """Each tensor's step code (u8), peak (LEB128) and, when the peak is not 0, decay (u8)."""
+    return b"".join(bytes([p.step]) + leb128(p.peak) + (bytes([p.decay]) if p.peak else b"") for p in priors)
+
+
+def unpack_priors(data: Any, count: int, where: str) -> list[Prior]:
+    """The priors of ``count`` tensors as :func:`pack_priors` writes them."""
+    expect(isinstance(data, bytes), where, "the tensors' priors as bin")
+    priors, offset = [], 0
+    for i in range(count):
+        here = f"{where}, tensor {i}"
+        expect(offset < len(data), here, "a step code, found the end of the priors")
+        step = data[offset]
+        peak, offset = read_leb128(data, offset + 1, 3, here)
+        expect(peak <= entropy.MAX_PEAK, here, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
+        decay = 0
+        if peak:
+            expect(offset < len(data), here, "a decay, found the end of the priors")
+            decay, offset = data[offset], offset + 1
+        priors.append(Prior(step, peak, decay))
+    expect(offset == len(data), where, f"priors of exactly {count} tensors, found {len(data) - offset} bytes more")
+    return priors
+
+
+def pack_shared(peak: int, priors: list[Prior], nibbles: bool) -> bytes:
+    """Shared priors: the record's peak (LEB128) and, when it is not 0, each tensor's decay:
+    a u8, or with ``nibbles`` its 4-bit code, two to a byte, low nibble first."""
+    if not peak:
+        return leb128(peak)
+    if not nibbles:
+        return leb128(peak) + bytes(p.decay for p in priors)
+    codes = [entropy.DECAY_CODES.index(p.decay) for p in priors] + [0]
+    return leb128(peak) + bytes(codes[i] | codes[i + 1] << 4 for i in range(0, len(priors), 2))
+
+
+def unpack_shared(data: Any, steps: tuple[int, ...], nibbles: bool, where: str) -> list[Prior]:
+    """The priors of a record whose tensors have the step codes ``steps``, as :func:`pack_shared` writes them."""
+    expect(isinstance(data, bytes), where, "the tensors' priors as bin")
+    peak, offset = read_leb128(data, 0, 3, where)
+    expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
+    packed = data[offset:]
+    if not peak:
+        expect(not packed, where, f"no decays after a peak of 0, found {len(packed)} bytes")
+        return [Prior(step, 0) for step in steps]
+    if not nibbles:
+        expect(len(packed) == len(steps), where, f"{len(steps)} decays after a peak of {peak}, found {len(packed)} bytes")
+        return [Prior(step, peak, packed[i]) for i, step in enumerate(steps)]
+    expect(len(packed) == (len(steps) + 1) // 2, where,
+           f"{len(steps)} 4-bit decay codes in {(len(steps) + 1) // 2} bytes after a peak of {peak}, found {len(packed)}")
+    codes = [nibble for byte in packed for nibble in (byte & 15, byte >> 4)]
+    expect(len(steps) % 2 == 0 or codes[-1] == 0, where, "a zero high nibble after the last decay code")
+    return [Prior(step, peak, entropy.DECAY_CODES[codes[i]]) for i, step in enumerate(steps)]
+
+
+def code_tensors(arrays: list[np.ndarray], steps: list[int], shared: bool, where: str, nibbles: bool = False,
+                 predicted: int = 0, packed: DecayCodes | None = None) -> list[bytes]:
+    """[priors, code] of ``arrays`` rounded to the grids of their step codes ``steps``: under one
+    peak with ``shared`` (with ``nibbles``, decays from :data:`~.entropy.DECAY_CODES`), else each
+    tensor with its own prior. The first ``predicted`` tensors are coded as their prediction's
+    residuals. With ``packed``, the decay codes coded in the rANS stream, [data]: the peak, then the code."""
+    if len(steps) != len(arrays):
+        raise ValueError(f"{where}: a record needs one step code per tensor")
+    integers = quantised(arrays, steps)
+    integers = [prediction.residuals(q) for q in integers[:predicted]] + integers[predicted:]
+    if not shared:
+        priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
+        return [pack_priors(priors), entropy.encode(integers, priors)]
+    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if nibbles else None, codes=packed)
+    peak = priors[0].peak if priors else 0
+    if packed is not None:
+        return [leb128(peak) + entropy.encode(integers, priors, codes=packed)]
+    return [pack_shared(peak, priors, nibbles), entropy.encode(integers, priors)]
+
+
+def decode_tensors(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], steps: tuple[int, ...] | None,
+                   where: str, nibbles: bool = False, predicted: int = 0) -> tuple[list[np.ndarray], list[int]]:
+    """The float32 tensors of ``shapes`` (q x step, in float32) and their step codes, under
+    shared priors of step codes ``steps`` (``nibbles``: 4-bit decay codes) or, with ``steps``
+    None, each tensor's own prior; the first ``predicted`` coded as residuals."""
+    if steps is None:
+        priors = unpack_priors(priors_bin, len(shapes), f"{where}, priors")
+    else:
+        priors = unpack_shared(priors_bin, steps, nibbles, f"{where}, priors")
+    expect(isinstance(code, bytes), where, "the coded data as bin")
+    integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
+    integers = prediction.restore(integers[:predicted], where) + integers[predicted:]
+    codes = [p.step for p in priors]
+    return scaled(integers, codes), codes
+
+
+def decode_packed(data: Any, shapes: list[tuple[int, ...]], steps: tuple[int, ...], where: str,
+                  codes: DecayCodes) -> tuple[list[np.ndarray], list[int]]:
+    """:func:`decode_tensors` of ``data`` that holds the peak (LEB128), then the rANS stream of
+    the decay codes (``codes``) and the tensors."""
+    expect(isinstance(data, bytes), where, "the peak and coded data as bin")
+    peak, offset = read_leb128(data, 0, 3, f"{where}, peak")
+    expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
+    integers, priors = entropy.decode_with_decays(shapes, steps, peak, data[offset:], f"{where}, coded data", codes)
+    return scaled(integers, [p.step for p in priors]), [p.step for p in priors]
