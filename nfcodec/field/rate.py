@@ -11,7 +11,7 @@ geometric prior (``nfcodec.coding.entropy``). The loss
 A version 7 I-frame codes each latent grid as the residuals of a prediction from its
 causal neighbours (``nfcodec.coding.prediction``); its rate is then
 :func:`laplace_bits` of :func:`prediction_residuals`, the same prediction without the floor.
-A version 9 P-frame may code a tensor by contexts (``nfcodec.coding.entropy.contexts``); its
+A version 9 P-frame may code a tensor by contexts (``nfcodec.coding.contexts``); its
 rate is :func:`context_bits`, a Laplace prior per context.
 
 (Uniform noise of one step in place of the exact values, the usual proxy,
@@ -25,7 +25,7 @@ import math
 
 import torch
 
-from ..coding import CONTEXT_SHIFTS
+from ..coding.contexts import CONTEXT_SHIFTS, contexts
 
 #: Smallest bin probability the rate counts: the coder's own floor, 2^-24.
 _FLOOR = math.log(2.0**-24)
@@ -52,11 +52,7 @@ def context_bits(x: torch.Tensor, step: float) -> torch.Tensor:
     min(3, min(|left|, 2) + min(|up|, 2)) of its neighbours rounded (taken as they are, no
     gradient), so a value alone among zeros costs more than one beside others."""
     v = (x / step).abs()
-    near = torch.round(x.detach() / step).abs().clamp(max=2).long()
-    context = torch.zeros_like(near)
-    context[:, 1:] += near[:, :-1]
-    context[1:, :] += near[:-1, :]
-    flat = context.clamp(max=len(CONTEXT_SHIFTS) - 1).reshape(-1)
+    flat = contexts(torch.round(x.detach() / step).long()).reshape(-1)
     sums = torch.zeros(len(CONTEXT_SHIFTS), dtype=v.dtype, device=v.device).index_add(0, flat, v.reshape(-1))
     counts = torch.bincount(flat, minlength=len(CONTEXT_SHIFTS)).to(v.dtype)
     return _bits(v, (sums / counts.clamp_min(1))[flat].reshape(v.shape))
