@@ -24,8 +24,8 @@ import numpy as np
 
 import nfcodec
 from nfcodec.coding.leb128 import leb128
-from nfcodec.format import Header, LatentArchitecture
-from nfcodec.format.container import PREAMBLE, head_size, pack_record, parse_head
+from nfcodec.format import READABLE_VERSIONS, Header, LatentArchitecture, features
+from nfcodec.format.container import PREAMBLE, head_size, parse_head
 
 #: Values a hostile body may put anywhere.
 NASTY: list[Any] = [
@@ -55,7 +55,9 @@ class Pipe(io.RawIOBase):
 
 
 def _version(data: bytes) -> int:
-    return PREAMBLE.unpack_from(data)[1] if len(data) >= PREAMBLE.size else 3
+    """The preamble's version of ``data``, taken as 3 where it has none this reader reads."""
+    version = PREAMBLE.unpack_from(data)[1] if len(data) >= PREAMBLE.size else 3
+    return version if version in READABLE_VERSIONS else 3
 
 
 def records(data: bytes) -> list[tuple[int, int]]:
@@ -81,7 +83,8 @@ def head_length(data: bytes, offset: int) -> int | None:
 def reframe(data: bytes, span: tuple[int, int], body: Any) -> bytes:
     """``data`` with the record at ``span`` replaced by ``body``, framed with a valid checksum."""
     offset, size = span
-    return data[:offset] + pack_record(body, _version(data)) + data[offset + size:]
+    payload = msgpack.packb(body, use_bin_type=True)
+    return data[:offset] + fake_head(_version(data), len(payload), zlib.crc32(payload)) + payload + data[offset + size:]
 
 
 def body_of(data: bytes, span: tuple[int, int]) -> Any:
@@ -92,7 +95,7 @@ def body_of(data: bytes, span: tuple[int, int]) -> Any:
 
 def fake_head(version: int, length: int, crc: int) -> bytes:
     """A record head of format ``version`` claiming ``length`` body bytes and checksum ``crc``."""
-    if version < 3:
+    if features(version).head == "u32":
         return struct.pack("<4sII", b"NFRC", length, crc)
     return b"NFRC" + leb128(length) + struct.pack("<I", crc)
 
@@ -141,7 +144,7 @@ def mutate(rng: random.Random, stream: bytes) -> bytes:
             if spans:
                 offset = rng.choice(spans)[0]
                 lie = rng.choice((0, 1, 2**28, 2**32 - 1, rng.randrange(2**20)))
-                if _version(bytes(data)) < 3:
+                if features(_version(bytes(data))).head == "u32":
                     struct.pack_into("<I", data, offset + 4, lie)
                 else:
                     data[offset + 4 : offset + 4 + rng.randint(1, 4)] = leb128(lie)

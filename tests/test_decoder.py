@@ -120,33 +120,3 @@ def test_errors(tiny_stream, tmp_path):
     with pytest.raises(NotAStreamError):
         nfcodec.open(SYNTHETIC)
     assert issubclass(NotAStreamError, nfcodec.NfcodecError) and issubclass(NotAStreamError, ValueError)
-
-
-@pytest.mark.parametrize("coding", [("float32", "float32", None), ("int8", "int6", "deflate"), ("float16", "float16", "deflate")])
-def test_version_2_streams_still_decode(tmp_path, coding):
-    """Streams of nfcodec 0.3 (format 2, msgpack tensor maps) decode as they did."""
-    import io
-
-    from nfcodec.format import Architecture, Coding, Header, IFrame, PFrame, StreamWriter
-
-    arch = Architecture(frequencies=4, hidden_width=16, hidden_layers=2)
-    header = Header(width=20, height=12, fps=(25, 1), mode="sequential", rank=3, architecture=arch,
-                    coding=Coding(*coding), encoder="nfcodec 0.3.0")
-    rng = np.random.default_rng(4)
-    shapes = arch.layer_shapes()
-    buffer = io.BytesIO()
-    writer = StreamWriter(buffer, header)
-    stored = [writer.write_frame(IFrame(0, [rng.normal(0, 0.3, s).astype(np.float32) for s in shapes]))[1]]
-    for k in (1, 2):
-        stored.append(writer.write_frame(PFrame(k, k - 1, 3, [rng.normal(0, 0.3, (3, i)).astype(np.float32) for _, i in shapes],
-                                                [rng.normal(0, 0.1, (o, 3)).astype(np.float32) for o, _ in shapes]))[1])
-    writer.close()
-    assert buffer.getvalue()[8] == 2
-    expected = [w for w in stored[0].layers]
-    with nfcodec.open(io.BytesIO(buffer.getvalue()), device="cpu") as stream:
-        assert stream.version == 2 and len(stream) == 3
-        for k in (1, 2):
-            expected = [w + (b @ a) / np.float32(3) for w, a, b in zip(expected, stored[k].lora_A, stored[k].lora_B)]
-            for got, want in zip(stream.weights(k), expected):
-                np.testing.assert_allclose(got.numpy(), want, rtol=0, atol=1e-6)
-        assert stream[2].shape == (12, 20, 3)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import io
 import re
 import struct
+import zlib
 from dataclasses import replace
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -24,35 +26,58 @@ from nfcodec.format import (
     StepCodes,
     StreamReader,
     StreamWriter,
+    features,
 )
-from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, RECORD_HEAD, pack_record
-from nfcodec.format.tensors import decode_tensor, encode_tensor
+from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, pack_record, parse_head
+from nfcodec.format.legacy import decode_tensor
+from nfcodec.testing import body_of, fake_head, records
 
+GOLDEN = Path(__file__).resolve().parent / "golden"
 ARCH = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
 #: A version 2 header (float32 tensors): the tests of the msgpack-map records of versions 1 and 2.
-HEADER = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, architecture=ARCH, coding=Coding(),
-                encoder="test")
+HEADER = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=ARCH, coding=Coding(),
+                encoder="golden")
+#: The step codes of make_v3_stream's I-frame weights and of its P-frames' factors B.
+CODES = (step_code(2**-6), step_code(0.01))
+#: A version 5 stream's header (the frequency MLP), its records' step codes given once.
+V5 = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, architecture=ARCH, encoder="test",
+            steps=StepCodes((CODES[0],) * 2, (CODES[0],) * 2 + (CODES[1],) * 2))
 
 
 def _rng_layers(rng, shapes):
     return [rng.standard_normal(shape).astype(np.float32) for shape in shapes]
 
 
+def golden(name: str) -> tuple[bytes, StreamReader]:
+    """The golden stream ``name`` (tests/golden) and a reader of it."""
+    data = (GOLDEN / f"{name}.nfv").read_bytes()
+    return data, StreamReader(io.BytesIO(data), name)
+
+
+def tensor_map(array: np.ndarray, dtype: str = "float32", codec: str | None = None) -> dict:
+    """A version 1 or 2 tensor map of ``array`` stored as ``dtype`` (``deflate``d with ``codec``)."""
+    data = np.ascontiguousarray(array, dtype=np.dtype(dtype).newbyteorder("<")).tobytes()
+    obj = {"dtype": dtype, "shape": list(array.shape), "data": data}
+    if codec is not None:
+        obj.update(codec=codec, data=zlib.compress(data, 9, wbits=-15))
+    return obj
+
+
 def make_stream(frames: int = 4, close: bool = True) -> tuple[bytes, list]:
-    """A small valid stream: an I-frame, then P-frames each on the previous one."""
+    """A small valid version 5 stream: an I-frame, then P-frames each on the previous one,
+    and the records as a reader decodes them."""
     rng = np.random.default_rng(0)
     shapes = ARCH.layer_shapes()
-    records = [IFrame(0, _rng_layers(rng, shapes))]
+    written = [IFrame(0, _rng_layers(rng, shapes))]
     for k in range(1, frames):
-        records.append(PFrame(k, k - 1, 2, _rng_layers(rng, [(2, i) for _, i in shapes]),
-                              _rng_layers(rng, [(o, 2) for o, _ in shapes])))
+        written.append(PFrame(k, k - 1, 2, _rng_layers(rng, [(2, i) for _, i in shapes]),
+                              [0.1 * b for b in _rng_layers(rng, [(o, 2) for o, _ in shapes])]))
     buffer = io.BytesIO()
-    writer = StreamWriter(buffer, HEADER)
-    for record in records:
-        writer.write_frame(record)
+    writer = StreamWriter(buffer, V5)
+    stored = [writer.write_frame(record)[1] for record in written]
     if close:
         writer.close()
-    return buffer.getvalue(), records
+    return buffer.getvalue(), stored
 
 
 def test_architecture_shapes_put_bias_last():
@@ -65,7 +90,7 @@ def test_round_trip_through_the_index():
     data, records = make_stream()
     reader = StreamReader(io.BytesIO(data), "mem")
     assert reader.complete
-    assert reader.header == HEADER
+    assert reader.header == V5
     assert [(e.frame, e.kind, e.ref) for e in reader.entries] == [(0, "iframe", None), (1, "pframe", 0),
                                                                 (2, "pframe", 1), (3, "pframe", 2)]
     for record in records:
@@ -78,7 +103,7 @@ def test_round_trip_through_the_index():
 
 def test_stream_starts_with_magic_and_version_and_ends_with_footer():
     data, _ = make_stream()
-    assert data[:8] == MAGIC and struct.unpack("<I", data[8:12]) == (2,)
+    assert data[:8] == MAGIC and struct.unpack("<I", data[8:12]) == (5,)
     offset, magic = FOOTER.unpack(data[-FOOTER.size:])
     assert magic == b"NFVINDEX"
     assert data[offset:offset + 4] == b"NFRC"
@@ -88,8 +113,8 @@ def test_index_entries_point_at_their_records():
     data, _ = make_stream()
     reader = StreamReader(io.BytesIO(data), "mem")
     for entry in reader.entries:
-        sync, length, _ = RECORD_HEAD.unpack(data[entry.offset:entry.offset + RECORD_HEAD.size])
-        assert sync == b"NFRC" and RECORD_HEAD.size + length == entry.size
+        length, _, head = parse_head(data[entry.offset:entry.offset + 12], 5)
+        assert data[entry.offset:entry.offset + 4] == b"NFRC" and head + length == entry.size
 
 
 def test_unfinished_stream_is_read_by_scanning():
@@ -138,10 +163,10 @@ def test_truncated_header():
         StreamReader(io.BytesIO(data[:PREAMBLE.size + 20]), "mem")
 
 
-def test_tensor_round_trip_and_float16():
+def test_tensor_maps_and_float16():
     array = np.arange(6, dtype=np.float32).reshape(2, 3) / 7
-    np.testing.assert_array_equal(decode_tensor(encode_tensor(array), "t"), array)
-    half = decode_tensor(encode_tensor(array, "float16"), "t")
+    np.testing.assert_array_equal(decode_tensor(tensor_map(array), "t"), array)
+    half = decode_tensor(tensor_map(array, "float16"), "t")
     np.testing.assert_allclose(half, array, atol=1e-3)
 
 
@@ -162,67 +187,53 @@ def test_malformed_tensors_are_rejected(tensor):
         decode_tensor(tensor, "t")
 
 
+def v2_body(frame: int) -> dict:
+    """The map body of ``frame`` of the golden version 2 stream of float32 tensors (its header :data:`HEADER`)."""
+    data, reader = golden("v2_mlp_float32")
+    assert reader.header == HEADER
+    return body_of(data, records(data)[frame + 1])
+
+
 def test_record_with_wrong_shapes_is_rejected():
-    body = IFrame(0, [np.zeros((4, 9), np.float32), np.zeros((3, 4), np.float32)]).to_body(HEADER)
+    body = dict(v2_body(0), layers=[tensor_map(np.zeros((4, 9))), tensor_map(np.zeros((3, 4)))])
     with pytest.raises(CorruptRecordError, match="shape"):
-        IFrame.from_body(body, HEADER, "frame 0")
+        IFrame.from_body(body, HEADER, "frame 0", 2)
 
 
 def test_non_finite_weights_are_rejected():
-    body = IFrame(0, [np.full((4, 9), np.nan, np.float32), np.zeros((3, 5), np.float32)]).to_body(HEADER)
+    body = dict(v2_body(0), layers=[tensor_map(np.full((4, 9), np.nan)), tensor_map(np.zeros((3, 5)))])
     with pytest.raises(CorruptRecordError, match="finite"):
-        IFrame.from_body(body, HEADER, "frame 0")
+        IFrame.from_body(body, HEADER, "frame 0", 2)
 
 
 def test_pframe_reference_must_be_earlier():
-    data, records = make_stream(2)
-    body = records[1].to_body(HEADER)
+    body = v2_body(1)
+    PFrame.from_body(body, HEADER, "frame 1", 2)  # intact
     body["ref"] = 1
     with pytest.raises(CorruptRecordError, match="ref"):
-        PFrame.from_body(body, HEADER, "frame 1")
+        PFrame.from_body(body, HEADER, "frame 1", 2)
 
 
 def test_garbage_body_is_a_damaged_record():
-    from nfcodec.format.container import pack_record
-
-    header = pack_record(HEADER.to_body(), 2)
+    header = pack_record(V5.to_body())
     junk = b"\xc1\xc1\xc1"
-    import zlib
-
-    record = RECORD_HEAD.pack(b"NFRC", len(junk), zlib.crc32(junk)) + junk
-    reader = StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 2) + header + record), "mem")
+    record = fake_head(5, len(junk), zlib.crc32(junk)) + junk
+    reader = StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 5) + header + record), "mem")
     assert reader.entries == [] and "msgpack" in reader.note
     with pytest.raises(CorruptRecordError, match="msgpack"):
-        StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 2) + record), "mem")
+        StreamReader(io.BytesIO(PREAMBLE.pack(MAGIC, 5) + record), "mem")
 
 
 def test_bodies_are_plain_msgpack():
     data, _ = make_stream(1)
-    _, length, _ = RECORD_HEAD.unpack(data[PREAMBLE.size:PREAMBLE.size + RECORD_HEAD.size])
-    start = PREAMBLE.size + RECORD_HEAD.size
+    length, _, head = parse_head(data[PREAMBLE.size:PREAMBLE.size + 12], 5)
+    start = PREAMBLE.size + head
     body = msgpack.unpackb(data[start:start + length])
     assert body["type"] == "header" and body["fps"] == [30000, 1001]
 
 
-@pytest.mark.parametrize("fmt,axis,bound", [("float16", 0, 1e-3), ("int8", 0, 0.5 / 127), ("int8", 1, 0.5 / 127),
-                                            ("int6", 0, 0.5 / 31), ("int4", 1, 0.5 / 7)])
-@pytest.mark.parametrize("codec", [None, "deflate"])
-def test_quantised_tensors_round_trip_within_half_a_step(fmt, axis, bound, codec):
-    array = np.random.default_rng(3).standard_normal((6, 9)).astype(np.float32)
-    zero = (2, slice(None)) if axis == 0 else (slice(None), 2)
-    array[zero] = 0.0  # an all-zero row or column (one scale's elements) must not divide by zero
-    obj = encode_tensor(array, fmt, axis, codec)
-    decoded = decode_tensor(msgpack.unpackb(msgpack.packb(obj)), "t")
-    peak = np.abs(array).max(axis=1 - axis, keepdims=True)
-    assert decoded.dtype == np.float32 and decoded.shape == array.shape
-    assert (np.abs(decoded - array) <= peak * bound * 1.0001 + 1e-7).all()
-    assert (decoded[zero] == 0).all() and np.isfinite(decoded).all()
-
-
 def test_deflated_data_must_inflate_to_exactly_the_declared_size():
-    import zlib
-
-    obj = encode_tensor(np.ones((4, 4), np.float32), "float32", codec="deflate")
+    obj = tensor_map(np.ones((4, 4)), codec="deflate")
     bomb = dict(obj, data=zlib.compress(b"\0" * (1 << 24), 9, wbits=-15))
     with pytest.raises(CorruptRecordError, match="inflate to exactly 64 bytes"):
         decode_tensor(bomb, "t")
@@ -231,29 +242,22 @@ def test_deflated_data_must_inflate_to_exactly_the_declared_size():
     with pytest.raises(CorruptRecordError, match="codec"):
         decode_tensor(dict(obj, codec="lz4"), "t")
     with pytest.raises(CorruptRecordError, match="scale"):
-        decode_tensor(dict(encode_tensor(np.ones((2, 2)), "int8"), scale=b"\0" * 4), "t")
+        decode_tensor(dict(int8_tensor([[1, 1], [1, 1]], [1.0, 1.0]), scale=b"\0" * 4), "t")
 
 
 def test_version_1_streams_still_read():
-    data, records = make_stream(2, close=False)
-    body = dict(HEADER.to_body(), dtype="float32")
-    del body["coding"]
-    from nfcodec.format.container import pack_record
-
-    old = PREAMBLE.pack(MAGIC, 1) + pack_record(body, 1)
-    header_end = PREAMBLE.size + RECORD_HEAD.size + RECORD_HEAD.unpack(data[12:24])[1]
-    reader = StreamReader(io.BytesIO(old + data[header_end:]), "v1")
-    assert reader.version == 1 and reader.header.coding == Coding("float32", "float32", None)
-    np.testing.assert_array_equal(reader.read_frame(1).lora_A[0], records[1].lora_A[0])
+    _, reader = golden("v1_mlp")
+    assert reader.version == 1 and reader.header.coding == Coding("float16", "float16", None)
+    assert reader.read_frame(1).lora_A[0].dtype == np.float32
 
 
 def with_header(body: dict, version: int = 2) -> bytes:
-    """A stream of preamble ``version``, header ``body`` and the frames of :func:`make_stream`."""
-    from nfcodec.format.container import pack_record
-
-    data, _ = make_stream(2, close=False)
-    header_end = PREAMBLE.size + RECORD_HEAD.size + RECORD_HEAD.unpack(data[12:24])[1]
-    return PREAMBLE.pack(MAGIC, version) + pack_record(body, version) + data[header_end:]
+    """A stream of preamble ``version``, header ``body`` and the frames of the golden version 2 stream (no index)."""
+    data, _ = golden("v2_mlp_float32")
+    spans = records(data)
+    payload = msgpack.packb(body, use_bin_type=True)
+    head = PREAMBLE.pack(MAGIC, version) + fake_head(version, len(payload), zlib.crc32(payload)) + payload
+    return head + data[spans[1][0]:spans[-1][0]]
 
 
 @pytest.mark.parametrize("key,value", [("in_features", 1), ("in_features", 3), ("out_features", 1),
@@ -285,31 +289,27 @@ def test_a_version_2_preamble_needs_the_version_2_header():
 
 def test_a_nil_codec_means_uncompressed():
     array = np.arange(6, dtype=np.float32).reshape(2, 3)
-    obj = encode_tensor(array)
-    assert "codec" not in obj  # the writer leaves the key out
+    obj = tensor_map(array)
     np.testing.assert_array_equal(decode_tensor(dict(obj, codec=None), "t"), array)
 
 
 def test_a_repeat_has_empty_factor_lists():
     shapes = ARCH.layer_shapes()
-    repeat = PFrame(1, 0, 0, [np.zeros((0, i), np.float32) for _, i in shapes],
-                    [np.zeros((o, 0), np.float32) for o, _ in shapes])
-    body = repeat.to_body(HEADER)
-    assert body["lora_A"] == [] and body["lora_B"] == []
-    back = PFrame.from_body(body, HEADER, "frame 1")
+    body = v2_body(3)
+    assert body["rank"] == 0 and body["lora_A"] == [] and body["lora_B"] == []
+    back = PFrame.from_body(body, HEADER, "frame 3", 2)
     assert back.rank == 0 and [a.shape for a in back.lora_A] == [(0, i) for _, i in shapes]
-    zero_size = dict(body, lora_A=[encode_tensor(a) for a in repeat.lora_A],
-                     lora_B=[encode_tensor(b) for b in repeat.lora_B])
+    zero_size = dict(body, lora_A=[tensor_map(np.zeros((0, i))) for _, i in shapes],
+                     lora_B=[tensor_map(np.zeros((o, 0))) for o, _ in shapes])
     with pytest.raises(CorruptRecordError, match="empty factor lists for rank 0"):
-        PFrame.from_body(zero_size, HEADER, "frame 1")
+        PFrame.from_body(zero_size, HEADER, "frame 3", 2)
 
 
 def test_zero_row_factors_are_rejected_at_rank_one_and_above():
-    _, records = make_stream(2)
-    body = records[1].to_body(HEADER)
-    body["lora_A"][0] = encode_tensor(np.zeros((0, 9), np.float32))
+    body = v2_body(1)
+    body["lora_A"][0] = tensor_map(np.zeros((0, 9)))
     with pytest.raises(CorruptRecordError, match=r"lora_A\[0\]: expected shape \[2, 9\], got \[0, 9\]"):
-        PFrame.from_body(body, HEADER, "frame 1")
+        PFrame.from_body(body, HEADER, "frame 1", 2)
 
 
 @pytest.mark.parametrize("change", [{"mode": "bidirectional"}, {"mode": None},
@@ -323,9 +323,7 @@ def test_mode_and_coding_must_be_listed_values(change):
 
 
 def test_deflated_data_must_end_at_its_final_block():
-    import zlib
-
-    obj = encode_tensor(np.ones((4, 4), np.float32), "float32", codec="deflate")
+    obj = tensor_map(np.ones((4, 4)), codec="deflate")
     np.testing.assert_array_equal(decode_tensor(obj, "t"), np.ones((4, 4), np.float32))
     with pytest.raises(CorruptRecordError, match="inflate to exactly 64 bytes"):
         decode_tensor(dict(obj, data=obj["data"] + b"\0"), "t")  # a byte after the final block
@@ -429,18 +427,13 @@ def _decodes_as_the_spec_says(tiny_stream) -> None:
 
 # -- version 3: compact records, entropy-coded tensors ----------------------------------
 
-V3 = Header(width=8, height=6, fps=(30000, 1001), mode="sequential", rank=2, architecture=ARCH, encoder="test")
+#: A version 3 or 4 header: no step codes, each record has its own priors.
+V3 = replace(V5, steps=None)
 
 
-#: The step codes of make_v3_stream's I-frame weights and of its P-frames' factors B.
-CODES = (step_code(2**-6), step_code(0.01))
-#: The same stream in version 5: the records' step codes given once, in the header.
-V5 = replace(V3, steps=StepCodes((CODES[0],) * 2, (CODES[0],) * 2 + (CODES[1],) * 2))
-
-
-def make_v3_stream(frames: int = 4, repeats: int = 2, header: Header = V3) -> tuple[bytes, list]:
-    """A valid stream of the frequency MLP as this writer writes it with ``header``: version 4 (whose
-    records are version 3's) or 5: an I-frame, P-frames on the previous frame, then rank-0 repeats."""
+def make_v3_stream(frames: int = 4, repeats: int = 2, header: Header = V5) -> tuple[bytes, list]:
+    """A valid version 5 stream of the frequency MLP: an I-frame, P-frames on the previous frame,
+    then rank-0 repeats."""
     rng = np.random.default_rng(1)
     shapes = ARCH.layer_shapes()
     codes = CODES
@@ -462,24 +455,18 @@ def _written(header: Header, records: list) -> bytes:
     return buffer.getvalue()
 
 
-@pytest.mark.parametrize("version", [4, 3])
-def test_version_3_stores_each_tensor_rounded_to_its_grid(version):
-    """Version 4 writes version 3's records: the same bytes under a version 3 preamble read the same."""
-    data, records = make_v3_stream()
-    assert struct.unpack("<I", data[8:12]) == (4,)
-    data = data[:8] + struct.pack("<I", version) + data[12:]
-    reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.version == version and reader.header == V3
-    for record in records[:4]:
-        back = reader.read_frame(record.frame)
-        assert back.steps == record.steps
-        stored = back.layers if isinstance(record, IFrame) else [*back.lora_A, *back.lora_B]
-        original = record.layers if isinstance(record, IFrame) else [*record.lora_A, *record.lora_B]
-        for got, want, code in zip(stored, original, record.steps):
-            step = step_size(code)
-            assert got.dtype == np.float32
-            np.testing.assert_array_equal(got, np.rint(want / step).astype(np.float32) * step)
-    assert reader.read_frame(5).rank == 0 and reader.read_frame(5).ref == 4
+@pytest.mark.parametrize("name", ["v3_mlp", "v4_mlp", "v4_latent"])
+def test_versions_3_and_4_store_each_tensor_rounded_to_the_grid_of_its_own_step(name):
+    data, reader = golden(name)
+    assert reader.complete and reader.header.steps is None
+    for k in range(3):
+        record = reader.read_frame(k)
+        stored = record.layers if isinstance(record, IFrame) else [*record.lora_A, *record.lora_B]
+        half = len(stored) // 2
+        assert record.steps == ([24] * len(stored) if k == 0 else [24] * half + [29] * half)  # make_golden's codes
+        for got, code in zip(stored, record.steps):
+            assert got.dtype == np.float32 and (got / step_size(code) == np.rint(got / step_size(code))).all()
+    assert reader.read_frame(3).rank == 0 and reader.read_frame(3).ref == 2
 
 
 def test_the_latent_field_needs_version_4():
@@ -491,13 +478,11 @@ def test_the_latent_field_needs_version_4():
         Header.from_body(latent.to_body(), "header", version=3)
 
 
-def test_a_version_3_repeat_costs_at_most_16_bytes_with_its_framing():
-    from nfcodec.format.container import pack_record
-
-    data, _ = make_v3_stream()
-    reader = StreamReader(io.BytesIO(data), "mem")
-    assert all(e.size <= 16 for e in reader.entries[4:])
-    assert len(pack_record(PFrame(65535, 65534, 0, [], []).to_body(V3))) <= 16
+def test_a_repeat_costs_at_most_16_bytes_with_its_framing():
+    for data in (golden("v3_mlp")[0], make_v3_stream()[0]):
+        reader = StreamReader(io.BytesIO(data), "mem")
+        assert all(e.size <= 16 for e in reader.entries if e.kind == "pframe" and reader.read_frame(e.frame).rank == 0)
+    assert len(pack_record(PFrame(65535, 65534, 0, [], []).to_body(V5))) <= 16
 
 
 @pytest.mark.parametrize("peak, decay", [(1, 0), (1, 255), (5, 128), (300, 250), (1 << 15, 255)])
@@ -510,11 +495,10 @@ def test_prior_frequencies_are_positive_symmetric_and_sum_to_2_24(peak, decay):
     assert f[peak] == f.max()
 
 
-def _coded_pframe(header: Header = V3) -> list:
-    from nfcodec.testing import body_of, records
-
-    data, _ = make_v3_stream(header=header)
-    return body_of(data, records(data)[2])  # frame 1
+def _coded_pframe(version: int) -> tuple[list, Header]:
+    """Frame 1's body: of the golden version 3 stream (each tensor its own prior) or of a version 5 one."""
+    data, reader = golden("v3_mlp") if version == 3 else (make_v3_stream()[0], None)
+    return body_of(data, records(data)[2]), V5 if reader is None else reader.header
 
 
 @pytest.mark.parametrize("damage", [
@@ -536,10 +520,10 @@ def _coded_pframe(header: Header = V3) -> list:
     lambda b: b[:4],                                        # rank 2 without factors
 ])
 def test_hostile_coded_pframes_are_corrupt_records(damage):
-    body = _coded_pframe()
-    PFrame.from_body(body, V3, "frame 1")  # intact
+    body, header = _coded_pframe(3)
+    PFrame.from_body(body, header, "frame 1", 3)  # intact
     with pytest.raises(CorruptRecordError, match="frame 1"):
-        PFrame.from_body(damage(body), V3, "frame 1")
+        PFrame.from_body(damage(body), header, "frame 1", 3)
 
 
 @pytest.mark.parametrize("damage", [
@@ -554,47 +538,44 @@ def test_hostile_coded_pframes_are_corrupt_records(damage):
     lambda b: b[:5] + [b[5] + b"\x07\x00\x00\x00"],         # a word more
 ])
 def test_hostile_version_5_priors_are_corrupt_records(damage):
-    body = _coded_pframe(V5)
-    PFrame.from_body(body, V5, "frame 1")  # intact
+    body, _ = _coded_pframe(5)
+    PFrame.from_body(body, V5, "frame 1", 5)  # intact
     with pytest.raises(CorruptRecordError, match="frame 1"):
-        PFrame.from_body(damage(body), V5, "frame 1")
+        PFrame.from_body(damage(body), V5, "frame 1", 5)
 
 
 def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
-    """Version 5 stores the same integers as version 4 in fewer bytes: a peak and one decay
-    per tensor instead of a step, a peak and a decay each."""
+    """A peak and one decay per tensor, the step codes given once, in the header."""
     from nfcodec.coding.leb128 import read_leb128
-    from nfcodec.testing import body_of, records
 
-    old, _ = make_v3_stream()
     data, written = make_v3_stream(header=V5)
-    reader, before = StreamReader(io.BytesIO(data), "mem"), StreamReader(io.BytesIO(old), "mem")
+    reader = StreamReader(io.BytesIO(data), "mem")
     assert struct.unpack("<I", data[8:12]) == (5,)
-    assert sum(e.size for e in reader.entries) < sum(e.size for e in before.entries)
     assert reader.complete and reader.header == V5 and reader.header.version == 5
     for record in written[:4]:
-        back, same = reader.read_frame(record.frame), before.read_frame(record.frame)
+        back = reader.read_frame(record.frame)
         if isinstance(record, IFrame):
-            stored, expected, steps = back.layers, same.layers, V5.steps.iframe
+            stored, original, steps = back.layers, record.layers, V5.steps.iframe
         else:
-            stored, expected, steps = [*back.lora_A, *back.lora_B], [*same.lora_A, *same.lora_B], V5.steps.pframe
+            stored, original, steps = [*back.lora_A, *back.lora_B], [*record.lora_A, *record.lora_B], V5.steps.pframe
         assert back.steps == list(steps)
-        for got, want in zip(stored, expected):
-            np.testing.assert_array_equal(got, want)
+        for got, want, code in zip(stored, original, steps):
+            np.testing.assert_array_equal(got, np.rint(want / step_size(code)).astype(np.float32) * step_size(code))
         priors = body_of(data, records(data)[record.frame + 1])[-2]
         peak, offset = read_leb128(priors, 0, 3, "priors")
         assert peak > 0 and len(priors) == offset + len(steps)
     with pytest.raises(ValueError, match="differ from the stream's"):
         IFrame(0, written[0].layers, [CODES[1]] * 2).to_body(V5)
+    with pytest.raises(ValueError, match="writes versions 5 and 9 only"):
+        StreamWriter(io.BytesIO(), V3)
 
 
-@pytest.mark.parametrize("header", [V3, V5], ids=["version 4", "version 5"])
-def test_the_spec_decoder_reads_each_coded_version_as_the_reader_does(header):
-    """SpecStream's own priors parsing, per tensor (versions 3 and 4) or shared (5), gives the
-    reader's tensors: the I-frame's weights, then each P-frame's sum, exactly."""
+def test_the_spec_decoder_reads_version_5_as_the_reader_does():
+    """SpecStream's own shared priors parsing gives the reader's tensors: the I-frame's weights,
+    then each P-frame's sum, exactly (the golden streams hold the other versions)."""
     from nfcodec.testing import SpecStream
 
-    data, _ = make_v3_stream(header=header)
+    data, _ = make_v3_stream(header=V5)
     reader, spec = StreamReader(io.BytesIO(data), "mem"), SpecStream(data)
     weights = [w.copy() for w in reader.read_frame(0).layers]
     for k in range(len(reader.entries)):
@@ -606,14 +587,13 @@ def test_the_spec_decoder_reads_each_coded_version_as_the_reader_does(header):
 
 
 def test_a_hostile_version_5_iframe_is_a_corrupt_record():
-    from nfcodec.testing import body_of, records
 
     data, _ = make_v3_stream(header=V5)
     body = body_of(data, records(data)[1])  # frame 0
-    IFrame.from_body(body, V5, "frame 0")  # intact
+    IFrame.from_body(body, V5, "frame 0", 5)  # intact
     for damaged in (body[:2] + [body[2] + b"\x01", body[3]], body[:2] + [list(body[2]), body[3]]):
         with pytest.raises(CorruptRecordError, match="frame 0"):
-            IFrame.from_body(damaged, V5, "frame 0")
+            IFrame.from_body(damaged, V5, "frame 0", 5)
 
 
 @pytest.mark.parametrize("steps, message", [
@@ -666,8 +646,7 @@ def test_record_bytes_split_every_byte_of_a_record():
         split = reader.record_bytes(entry.frame)
         assert sum(split.values()) == entry.size and split["framing"] == 9
         assert (split["payload"] > 0) == (entry.frame < 4)
-    old, _ = make_stream()
-    reader = StreamReader(io.BytesIO(old), "mem")
+    _, reader = golden("v2_mlp_float32")
     split = reader.record_bytes(1)
     assert split["framing"] == 12 and split["scales"] == 0 and split["payload"] == 4 * (2 * 9 + 2 * 5 + 4 * 2 + 3 * 2)
 
@@ -693,54 +672,31 @@ def make_moving_stream() -> tuple[bytes, list]:
     return _written(V7, records), records
 
 
-def as_version(data: bytes, version: int) -> bytes:
-    """The version 9 stream ``data`` as ``version`` (8, 7 or 6) writes it: the same integers,
-    each P-frame's decays without contexts, coded in its rANS stream (8), as 4-bit codes (7) or
-    u8 (6) beside its code in a bin of their own,
-    version 6's I-frame grids coded as they are and its index of [offset, size, distance] rows."""
-    from nfcodec.format.records import Index, IndexEntry
-    from nfcodec.testing import body_of, records
-
-    spans = records(data)
-    header = data[spans[0][0]:sum(spans[0])]
-    out, entries = bytearray(PREAMBLE.pack(MAGIC, version) + header), []
-    for span in spans[1:-1]:
-        body = body_of(data, span)
-        kind = IFrame if body[0] == 0 else PFrame
-        record = pack_record(kind.from_body(body, V7, "frame", 9).to_body(V7, version), version)
-        entries.append(IndexEntry(body[1], len(out), kind.type, body[1] - body[2] if body[0] == 1 else None, len(record)))
-        out += record
-    index = len(out)
-    return bytes(out + pack_record(Index(entries).to_body(version), version) + FOOTER.pack(index, b"NFVINDEX"))
+def moving(version: int) -> tuple[bytes, Header]:
+    """A moving stream of ``version`` and its header: :func:`make_moving_stream` (9), or the golden
+    stream of an older version (6, 7 or 8), whose integers are the golden version 9 stream's."""
+    if version == 9:
+        return make_moving_stream()[0], V7
+    data, reader = golden(f"v{version}_moving")
+    return data, reader.header
 
 
-@pytest.mark.parametrize("version", [8, 7, 6])
-def test_moving_pframes_warp_the_reference_grids_before_the_update(version):
+def test_moving_pframes_warp_the_reference_grids_before_the_update():
     """The motion grid is coded first on its step; the decoder warps, then adds B·A/r, and
-    SPEC.md's decoder (binary64) agrees; a repeat carries no motion. The same stream
-    written as version 8 (no contexts), 7 (4-bit decays in a bin of their own) or 6 (u8 decays,
-    an index with offsets, in more bytes) decodes to the same weights. (The tables of decay codes
-    of versions 8 and 9 are made for real streams: these random factors' decays are rare ones,
-    and cost more in them.)"""
+    SPEC.md's decoder (binary64) agrees; a repeat carries no motion."""
     import nfcodec
     from nfcodec.field import warp
     from nfcodec.testing import SpecStream
 
     data, written = make_moving_stream()
-    old = as_version(data, version)
-    assert struct.unpack("<I", data[8:12]) == (9,) and struct.unpack("<I", old[8:12]) == (version,)
-    assert version >= 7 or len(old) > len(data)
+    assert struct.unpack("<I", data[8:12]) == (9,)
     reader = StreamReader(io.BytesIO(data), "mem")
     assert reader.complete and reader.header == V7 and reader.header.version == 9
-    old_reader = StreamReader(io.BytesIO(old), "mem")
-    assert old_reader.complete and old_reader.version == version and old_reader.note is None
     expected = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
-    specs = [SpecStream(data), SpecStream(old)]
-    with nfcodec.open(io.BytesIO(data), device="cpu") as stream, nfcodec.open(io.BytesIO(old), device="cpu") as six:
+    spec = SpecStream(data)
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
         for k in (1, 2, 3):
             record = reader.read_frame(k)
-            for mine, theirs in zip(record.tensors(), old_reader.read_frame(k).tensors()):
-                np.testing.assert_array_equal(mine, theirs)
             if k < 3:
                 step = np.float32(0.125)
                 np.testing.assert_array_equal(record.motion, np.rint(written[k].motion / step) * step)
@@ -751,29 +707,45 @@ def test_moving_pframes_warp_the_reference_grids_before_the_update(version):
                             for w, a, b in zip(moved, record.lora_A, record.lora_B)]
             else:
                 assert record.rank == 0 and record.motion is None
-            for got, again, want, *mine in zip(stream.weights(k), six.weights(k), expected,
-                                               *(spec.weights(k) for spec in specs)):
-                assert torch.equal(got, want) and torch.equal(again, want), k
-                for spec in mine:
-                    np.testing.assert_allclose(spec, want.numpy(), rtol=0, atol=1e-5)
+            for got, want, mine in zip(stream.weights(k), expected, spec.weights(k)):
+                assert torch.equal(got, want), k
+                np.testing.assert_allclose(mine, want.numpy(), rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("version", [8, 7, 6])
+def test_older_moving_versions_hold_the_same_integers_in_their_own_forms(version):
+    """The golden moving streams of versions 6 to 8 store version 9's integers: each P-frame's
+    decays without contexts, coded in its rANS stream (8), as 4-bit codes (7) or u8 (6) beside
+    its code in a bin of their own, version 6's I-frame grids coded as they are and its index
+    of [offset, size, distance] rows, in more bytes."""
+    nine, old = golden("v9_moving"), golden(f"v{version}_moving")
+    assert old[1].version == version and old[1].note is None and old[1].header == nine[1].header
+    assert version >= 7 or len(old[0]) > len(nine[0])
+    for k in range(len(nine[1].entries)):
+        for mine, theirs in zip(_stored(nine[1].read_frame(k)), _stored(old[1].read_frame(k))):
+            np.testing.assert_array_equal(mine, theirs)
+
+
+def _stored(record) -> list[np.ndarray]:
+    return record.layers if isinstance(record, IFrame) else record.tensors()
 
 
 def test_version_7_decays_are_4_bit_codes_and_its_index_lists_sizes():
     """A P-frame's 9 decays take 5 bytes after the peak; the index is a bin of LEB128 sizes and
     distances, its records end to end from the header's end."""
     from nfcodec.coding.entropy import DECAY_CODES
-    from nfcodec.coding.leb128 import read_leb128
-    from nfcodec.testing import body_of, records
+    from nfcodec.coding.leb128 import leb128, read_leb128
 
-    data = as_version(make_moving_stream()[0], 7)
+    data, header = moving(7)
     spans = records(data)
     priors = body_of(data, spans[2])[4]
     peak, at = read_leb128(priors, 0, 3, "priors")
     assert peak > 0 and len(priors) - at == 5 and priors[-1] >> 4 == 0
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.read_frame(1).steps == list(V7.steps.pframe)
+    assert reader.read_frame(1).steps == list(header.steps.pframe)
     index = body_of(data, spans[-1])
-    assert isinstance(index[1], bytes) and len(index[1]) == 2 * 4
+    sizes = [(size, 0 if k == 0 else 1) for k, (_, size) in enumerate(spans[1:-1])]
+    assert isinstance(index[1], bytes) and len(index[1]) == sum(len(leb128(a)) + len(leb128(b)) for a, b in sizes)
     assert [(e.offset, e.size) for e in reader.entries] == spans[1:-1]
     assert set(DECAY_CODES) <= set(range(256)) and len(DECAY_CODES) == 16
 
@@ -819,7 +791,6 @@ def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     from nfcodec.coding import entropy
     from nfcodec.coding.prediction import residuals
     from nfcodec.coding.priors import unpack_shared as _unpack_shared
-    from nfcodec.testing import body_of, records
 
     data, written = make_moving_stream()
     body = body_of(data, records(data)[1])
@@ -835,7 +806,7 @@ def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     five = replace(V7, architecture=replace(MOVING, motion_block=0),
                    steps=StepCodes(V7.steps.iframe, V7.steps.pframe[1:]))
     assert five.version == 5 and len(smooth.to_body(V7)[3]) < len(smooth.to_body(five)[3])
-    restored = IFrame.from_body(smooth.to_body(V7), V7, "frame 0")
+    restored = IFrame.from_body(smooth.to_body(V7), V7, "frame 0", 9)
     np.testing.assert_array_equal(restored.layers[0], ramp)
     np.testing.assert_array_equal(restored.layers[1], ramp[::2, ::2])
 
@@ -851,12 +822,11 @@ def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
 ])
 def test_a_damaged_index_is_set_aside_for_a_scan(version, damage, note):
     """Version 8's index (version 7's form) and version 9's, each damaged as a writer never leaves it."""
-    from nfcodec.testing import body_of, records
 
-    data = make_moving_stream()[0] if version == 9 else as_version(make_moving_stream()[0], version)
+    data, _ = moving(version)
     spans = records(data)
     body = body_of(data, spans[-1])
-    index = pack_record([body[0], damage(body[1])], version)
+    index = pack_record([body[0], damage(body[1])])
     damaged = data[:spans[-1][0]] + index + FOOTER.pack(spans[-1][0], b"NFVINDEX")
     reader = StreamReader(io.BytesIO(damaged), "mem")
     assert reader.note is not None and "index unusable" in reader.note and re.search(note, reader.note)
@@ -884,8 +854,8 @@ def test_a_version_9_index_folds_a_distance_of_1_into_the_size():
             assert distance == 0
     assert got == expected and len(rows) == sum(len(leb128(v)) for v in expected) + 1
     assert SpecStream(data).index == [(sizes[0], 0)] + [(size, 1) for size in sizes[1:]]
-    assert SpecStream(as_version(data, 8)).index == [(size, 0 if k == 0 else 1)
-                                                    for k, (_, size) in enumerate(records(as_version(data, 8))[1:-1])]
+    eight = moving(8)[0]
+    assert SpecStream(eight).index == [(size, 0 if k == 0 else 1) for k, (_, size) in enumerate(records(eight)[1:-1])]
     far = [IndexEntry(0, 0, "iframe", None, 300), IndexEntry(1, 0, "pframe", 0, 90), IndexEntry(2, 0, "pframe", 0, 5000)]
     body = Index(far).to_body(9)
     assert body[1] == leb128(600) + b"\x00" + leb128(181) + leb128(10000) + b"\x02"
@@ -911,13 +881,12 @@ def test_a_moving_pframe_needs_its_motion_grid():
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
 ])
 def test_hostile_moving_pframes_are_corrupt_records(damage, version):
-    from nfcodec.testing import body_of, records
 
-    data = as_version(make_moving_stream()[0], version)
+    data, header = moving(version)
     body = body_of(data, records(data)[2])  # frame 1
-    PFrame.from_body(body, V7, "frame 1", version)  # intact
+    PFrame.from_body(body, header, "frame 1", version)  # intact
     with pytest.raises(CorruptRecordError, match="frame 1"):
-        PFrame.from_body(damage(body), V7, "frame 1", version)
+        PFrame.from_body(damage(body), header, "frame 1", version)
 
 
 @pytest.mark.parametrize("version", [9, 8])
@@ -930,13 +899,12 @@ def test_hostile_moving_pframes_are_corrupt_records(damage, version):
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
 ])
 def test_hostile_version_8_and_9_pframes_are_corrupt_records(damage, version):
-    from nfcodec.testing import body_of, records
 
-    data = make_moving_stream()[0] if version == 9 else as_version(make_moving_stream()[0], version)
+    data, header = moving(version)
     body = body_of(data, records(data)[2])  # frame 1
-    PFrame.from_body(body, V7, "frame 1", version)  # intact
+    PFrame.from_body(body, header, "frame 1", version)  # intact
     with pytest.raises(CorruptRecordError, match="frame 1"):
-        PFrame.from_body(damage(body), V7, "frame 1", version)
+        PFrame.from_body(damage(body), header, "frame 1", version)
 
 
 @pytest.mark.parametrize("version", [9, 8])
@@ -945,18 +913,17 @@ def test_a_version_8_or_9_pframe_codes_its_decays_with_its_integers_in_one_bin(v
     9 decay codes, its last word without its zero top bytes (whole words once padded)."""
     from nfcodec.coding import entropy
     from nfcodec.coding.leb128 import read_leb128
-    from nfcodec.testing import body_of, records
 
-    data = make_moving_stream()[0] if version == 9 else as_version(make_moving_stream()[0], version)
-    codes = entropy.CONTEXT_CODES if version == 9 else entropy.PLAIN_CODES
+    data, header = moving(version)
+    codes = features(version).decay_codes
     for span in records(data)[2:4]:
         body = body_of(data, span)
         assert len(body) == 5 and isinstance(body[4], bytes)
         peak, at = read_leb128(body[4], 0, 3, "peak")
         code = body[4][at:]
         assert peak > 0 and code[-1] != 0
-        stored = PFrame.from_body(body, V7, "frame", version)
-        steps = V7.steps.pframe
+        stored = PFrame.from_body(body, header, "frame", version)
+        steps = header.steps.pframe
         integers = [np.rint(t / step_size(c)).astype(np.int64) for t, c in zip(stored.tensors(), steps)]
         priors = entropy.fit_shared_priors(integers, list(steps), codes=codes)
         assert entropy.encode(integers, priors, codes=codes) == code
@@ -996,13 +963,12 @@ def test_a_version_9_pframe_codes_clustered_values_by_contexts():
 
 
 def test_a_version_7_pframe_of_an_odd_count_of_decays_ends_in_a_zero_nibble():
-    from nfcodec.testing import body_of, records
 
-    data = as_version(make_moving_stream()[0], 7)
+    data, header = moving(7)
     body = body_of(data, records(data)[2])
     body[4] = body[4][:-1] + bytes([body[4][-1] | 0x10])
     with pytest.raises(CorruptRecordError, match="zero high nibble"):
-        PFrame.from_body(body, V7, "frame 1", 7)
+        PFrame.from_body(body, header, "frame 1", 7)
 
 
 @pytest.mark.parametrize("version", [6, 7])

@@ -14,8 +14,8 @@ import nfcodec
 from nfcodec.coding import step_code
 from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Preset, Schedule
 from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
-from nfcodec.format import Architecture, Header, IFrame, PFrame, StreamWriter
-from nfcodec.format.container import MIN_FRAME_RECORD, PREAMBLE, pack_record
+from nfcodec.format import Architecture, Header, IFrame, PFrame, StepCodes, StreamWriter, features
+from nfcodec.format.container import PREAMBLE, pack_record
 from nfcodec.testing import Pipe, body_of, fake_head, head_length, mutate, read_everything, records, reframe
 
 #: A network of 99 weights: a whole stream is about 2 kB, so every byte offset can be tried.
@@ -58,10 +58,11 @@ def handmade(mode: str, frames: int = 5, close: bool = True) -> bytes:
     on the frame before (sequential)."""
     rng = np.random.default_rng(5)
     shapes = MICRO.architecture.layer_shapes()
-    header = Header(width=8, height=6, fps=(24, 1), mode=mode, rank=2, architecture=MICRO.architecture, encoder="test")
+    step = step_code(2**-8)
+    header = Header(width=8, height=6, fps=(24, 1), mode=mode, rank=2, architecture=MICRO.architecture, encoder="test",
+                    steps=StepCodes((step,) * len(shapes), (step,) * (2 * len(shapes))))
     buffer = io.BytesIO()
     writer = StreamWriter(buffer, header)
-    step = step_code(2**-8)
     writer.write_frame(IFrame(0, [rng.normal(0, 0.3, s).astype(np.float32) for s in shapes], [step] * len(shapes)))
     for k in range(1, frames):
         writer.write_frame(PFrame(k, k - 1 if mode == "sequential" else 0, 2,
@@ -208,7 +209,7 @@ def test_a_frame_number_beyond_the_bytes_read_is_damage():
     body = body_of(intact, spans[3])
     body[1:3] = [10**6, 10**6]  # frame 10^6, on frame 0
     data = reframe(intact, spans[3], body)
-    spacing = MIN_FRAME_RECORD[3]
+    spacing = features(5).min_frame_record
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
         assert len(stream) == 5 and list(stream.damaged) == [2]
         assert f"at most {offset // spacing} frames fit before byte {offset}" in stream.damaged[2]

@@ -131,11 +131,10 @@ def fit_prior(q: np.ndarray, step: int) -> Prior:
     return fit_shared_priors([q], [step])[0]
 
 
-def fit_shared_priors(tensors: list[np.ndarray], steps: list[int],
-                      decays: tuple[int, ...] | None = None, codes: DecayCodes | None = None) -> list[Prior]:
+def fit_shared_priors(tensors: list[np.ndarray], steps: list[int], codes: DecayCodes | None = None) -> list[Prior]:
     """The priors of integer tensors (of step codes ``steps``) under one peak, the largest |q|
     of them all (format version 5), each with the decay that codes it in the fewest bits:
-    any u8, or one of ``decays`` when given (:data:`DECAY_CODES`); with ``codes`` (version 8
+    any u8; with ``codes`` (version 8
     and 9 P-frames, whose decay codes are coded too) the code of ``codes`` whose decays, by
     contexts where it has them, and own bits code the tensor in the fewest bits."""
     peak = max((int(np.abs(q).max()) for q in tensors if q.size), default=0)
@@ -147,7 +146,7 @@ def fit_shared_priors(tensors: list[np.ndarray], steps: list[int],
         costs = PRECISION - np.log2(_tables(peak, np.array(DECAY_CODES, np.int64)).astype(np.float64))
         own = np.log2(sum(codes.weights) / np.array(codes.weights, np.float64))
         return [_cheapest_code(q, step, peak, codes, costs, own) for q, step in zip(tensors, steps)]
-    allowed = np.arange(DECAYS, dtype=np.int64) if decays is None else np.array(decays, np.int64)
+    allowed = np.arange(DECAYS, dtype=np.int64)
     costs = PRECISION - np.log2(_tables(peak, allowed).astype(np.float64))
     return [Prior(step, peak, int(allowed[np.argmin(costs @ np.bincount(np.abs(q).ravel(), minlength=peak + 1))]))
             for q, step in zip(tensors, steps)]

@@ -1,11 +1,11 @@
 """A record's priors and coded tensors, as the bytes of its body (SPEC.md, section 2, "Priors").
 
-Three forms of priors: each tensor with its own step code, peak and decay (versions 3 and 4);
-one peak for the record and a decay per tensor, the step codes given by the header (from
-version 5), the decays as 4-bit codes into :data:`~.entropy.DECAY_CODES` (version 7 P-frames);
-or the peak alone, the decay codes inside the rANS stream (version 8 and 9 P-frames). Which
-form a record has is the caller's to say (``nfcodec.format.versions``): nothing here knows
-format versions.
+Three forms of priors: each tensor with its own step code, peak and decay (read only:
+versions 3 and 4); one peak for the record and a decay per tensor, the step codes given by the
+header (from version 5; read only: version 7 P-frames' decays as 4-bit codes into
+:data:`~.entropy.DECAY_CODES`); or the peak alone, the decay codes inside the rANS stream
+(version 8 and 9 P-frames). Which form a record has is the caller's to say
+(``nfcodec.format.versions``): nothing here knows format versions.
 """
 
 from __future__ import annotations
@@ -21,13 +21,9 @@ from .leb128 import leb128, read_leb128
 from .steps import quantised, scaled
 
 
-def pack_priors(priors: list[Prior]) -> bytes:
-    """Each tensor's step code (u8), peak (LEB128) and, when the peak is not 0, decay (u8)."""
-    return b"".join(bytes([p.step]) + leb128(p.peak) + (bytes([p.decay]) if p.peak else b"") for p in priors)
-
-
 def unpack_priors(data: Any, count: int, where: str) -> list[Prior]:
-    """The priors of ``count`` tensors as :func:`pack_priors` writes them."""
+    """The priors of ``count`` tensors that have their own: each a step code (u8), a peak
+    (LEB128) and, when the peak is not 0, a decay (u8)."""
     expect(isinstance(data, bytes), where, "the tensors' priors as bin")
     priors, offset = [], 0
     for i in range(count):
@@ -45,19 +41,15 @@ def unpack_priors(data: Any, count: int, where: str) -> list[Prior]:
     return priors
 
 
-def pack_shared(peak: int, priors: list[Prior], nibbles: bool) -> bytes:
-    """Shared priors: the record's peak (LEB128) and, when it is not 0, each tensor's decay:
-    a u8, or with ``nibbles`` its 4-bit code, two to a byte, low nibble first."""
-    if not peak:
-        return leb128(peak)
-    if not nibbles:
-        return leb128(peak) + bytes(p.decay for p in priors)
-    codes = [entropy.DECAY_CODES.index(p.decay) for p in priors] + [0]
-    return leb128(peak) + bytes(codes[i] | codes[i + 1] << 4 for i in range(0, len(priors), 2))
+def pack_shared(peak: int, priors: list[Prior]) -> bytes:
+    """Shared priors: the record's peak (LEB128) and, when it is not 0, each tensor's decay (u8)."""
+    return leb128(peak) + (bytes(p.decay for p in priors) if peak else b"")
 
 
 def unpack_shared(data: Any, steps: tuple[int, ...], nibbles: bool, where: str) -> list[Prior]:
-    """The priors of a record whose tensors have the step codes ``steps``, as :func:`pack_shared` writes them."""
+    """The priors of a record whose tensors have the step codes ``steps``, as :func:`pack_shared`
+    writes them, or with ``nibbles`` (version 7 P-frames) the decays as 4-bit codes into
+    :data:`~.entropy.DECAY_CODES`, two to a byte, low nibble first."""
     expect(isinstance(data, bytes), where, "the tensors' priors as bin")
     peak, offset = read_leb128(data, 0, 3, where)
     expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
@@ -75,24 +67,21 @@ def unpack_shared(data: Any, steps: tuple[int, ...], nibbles: bool, where: str) 
     return [Prior(step, peak, entropy.DECAY_CODES[codes[i]]) for i, step in enumerate(steps)]
 
 
-def code_tensors(arrays: list[np.ndarray], steps: list[int], shared: bool, where: str, nibbles: bool = False,
-                 predicted: int = 0, packed: DecayCodes | None = None) -> list[bytes]:
-    """[priors, code] of ``arrays`` rounded to the grids of their step codes ``steps``: under one
-    peak with ``shared`` (with ``nibbles``, decays from :data:`~.entropy.DECAY_CODES`), else each
-    tensor with its own prior. The first ``predicted`` tensors are coded as their prediction's
-    residuals. With ``packed``, the decay codes coded in the rANS stream, [data]: the peak, then the code."""
+def code_tensors(arrays: list[np.ndarray], steps: list[int], where: str, predicted: int = 0,
+                 packed: DecayCodes | None = None) -> list[bytes]:
+    """[priors, code] of ``arrays`` rounded to the grids of their step codes ``steps``, under one
+    peak, each with its own u8 decay. The first ``predicted`` tensors are coded as their
+    prediction's residuals. With ``packed``, the decay codes coded in the rANS stream, [data]:
+    the peak, then the code."""
     if len(steps) != len(arrays):
         raise ValueError(f"{where}: a record needs one step code per tensor")
     integers = quantised(arrays, steps)
     integers = [prediction.residuals(q) for q in integers[:predicted]] + integers[predicted:]
-    if not shared:
-        priors = [entropy.fit_prior(q, c) for q, c in zip(integers, steps)]
-        return [pack_priors(priors), entropy.encode(integers, priors)]
-    priors = entropy.fit_shared_priors(integers, steps, entropy.DECAY_CODES if nibbles else None, codes=packed)
+    priors = entropy.fit_shared_priors(integers, steps, codes=packed)
     peak = priors[0].peak if priors else 0
     if packed is not None:
         return [leb128(peak) + entropy.encode(integers, priors, codes=packed)]
-    return [pack_shared(peak, priors, nibbles), entropy.encode(integers, priors)]
+    return [pack_shared(peak, priors), entropy.encode(integers, priors)]
 
 
 def decode_tensors(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], steps: tuple[int, ...] | None,

@@ -3,10 +3,10 @@
 This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
-from .container import DAMAGED, MAGIC, READABLE_VERSIONS, VERSION, StreamReader, StreamWriter, as_stored
+from .container import DAMAGED, MAGIC, StreamReader, StreamWriter, as_stored
+from .legacy import DTYPES, Coding
 from .records import (
     Architecture,
-    Coding,
     FieldArchitecture,
     Header,
     IFrame,
@@ -19,7 +19,7 @@ from .records import (
     predicted_grids,
 )
 from .sources import hold_writer_lock, partial_path, writer_active
-from .tensors import DTYPES
+from .versions import READABLE_VERSIONS, VERSION, WRITTEN_VERSIONS, Features, features, written_version
 
 __all__ = [
     "DAMAGED",
@@ -27,6 +27,8 @@ __all__ = [
     "MAGIC",
     "READABLE_VERSIONS",
     "VERSION",
+    "WRITTEN_VERSIONS",
+    "Features",
     "Architecture",
     "Coding",
     "FieldArchitecture",
@@ -39,6 +41,8 @@ __all__ = [
     "StreamReader",
     "StreamWriter",
     "as_stored",
+    "features",
+    "written_version",
     "parameter_count",
     "pframe_contexts",
     "predicted_grids",

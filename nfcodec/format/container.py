@@ -30,6 +30,7 @@ from ..errors import (
     TruncatedStreamError,
     UnsupportedVersionError,
 )
+from .legacy import map_split
 from .records import (
     IFRAME_KIND,
     INDEX_KIND,
@@ -41,11 +42,9 @@ from .records import (
     PFrame,
 )
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
+from .versions import READABLE_VERSIONS, WRITTEN_VERSIONS, features, written_version
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
-VERSION = 9
-#: Versions this reader reads: 1 and 2 store tensors as msgpack maps, 3 lacks the latent field (SPEC.md, section 8).
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9)
 PREAMBLE = struct.Struct("<8sI")
 RECORD_SYNC = b"NFRC"
 #: Version 1 and 2 record heads: sync, u32 length, u32 CRC-32.
@@ -59,31 +58,25 @@ FOOTER = struct.Struct("<Q8s")
 MAX_RECORD_BYTES = (1 << 28) - 1
 #: Index kind of a frame whose record was lost to damage (never written to a stream).
 DAMAGED = "damaged"
-#: A bound below the smallest frame record of each version (a rank-0 P-frame: 59 bytes in
-#: version 2, 14 from version 3): frame n starts at byte n x this or later, so a reader never
-#: holds more entries than the bytes it has read allow.
-MIN_FRAME_RECORD = {1: 32, 2: 32, 3: 8, 4: 8, 5: 8, 6: 8, 7: 8, 8: 8, 9: 8}
 #: Bytes (heads and claimed bodies) one reader may checksum while resynchronising, over all resyncs.
 RESYNC_BUDGET = 1 << 30
 
 FrameRecord = IFrame | PFrame
 
 
-def pack_record(body: Any, version: int = VERSION) -> bytes:
-    """Frame one msgpack body as a record of format ``version``: sync, length, CRC-32, body."""
+def pack_record(body: Any) -> bytes:
+    """Frame one msgpack body as a record: sync, LEB128 length, CRC-32, body."""
     payload = msgpack.packb(body, use_bin_type=True)
     if len(payload) > MAX_RECORD_BYTES:
         raise StreamError(f"record of {len(payload)} bytes exceeds the cap of {MAX_RECORD_BYTES}")
-    if version >= 3:
-        return RECORD_SYNC + leb128(len(payload)) + CRC.pack(zlib.crc32(payload)) + payload
-    return RECORD_HEAD.pack(RECORD_SYNC, len(payload), zlib.crc32(payload)) + payload
+    return RECORD_SYNC + leb128(len(payload)) + CRC.pack(zlib.crc32(payload)) + payload
 
 
 def parse_head(head: bytes, version: int) -> tuple[int, int, int] | None:
     """(body length, CRC, head size) of the record head at the start of ``head``;
     None when ``head`` ends first. Raises :class:`CorruptRecordError` for a bad
     sync or length field (the caller adds where)."""
-    if version < 3:
+    if features(version).head == "u32":
         if len(head) < RECORD_HEAD.size:
             return None
         sync, length, crc = RECORD_HEAD.unpack_from(head)
@@ -110,13 +103,14 @@ def parse_head(head: bytes, version: int) -> tuple[int, int, int] | None:
 
 def head_size(version: int) -> int:
     """Bytes a reader asks for to hold any record head of format ``version``."""
-    return RECORD_HEAD.size if version < 3 else MAX_HEAD
+    return RECORD_HEAD.size if features(version).head == "u32" else MAX_HEAD
 
 
 def as_stored(record: FrameRecord, header: Header) -> FrameRecord:
     """``record`` exactly as a reader of a stream with ``header`` decodes it
     (quantised and rounded as its coding stores it), without writing it."""
-    return type(record).from_body(record.to_body(header), header, f"frame {record.frame} as stored")
+    return type(record).from_body(record.to_body(header), header, f"frame {record.frame} as stored",
+                                  written_version(header))
 
 
 def unpack_body(payload: bytes, where: str) -> Any:
@@ -129,7 +123,7 @@ def unpack_body(payload: bytes, where: str) -> Any:
 
 def record_kind(body: Any, version: int) -> Any:
     """The kind a decoded body says it is: "iframe", "pframe", "index", or what else it holds."""
-    if version >= 3:
+    if features(version).body == "array":
         kind = body[0] if isinstance(body, list) and body else None
         kinds = {IFRAME_KIND: IFrame.type, PFRAME_KIND: PFrame.type, INDEX_KIND: Index.type}
         return kinds.get(kind, kind) if type(kind) is int else kind
@@ -137,17 +131,26 @@ def record_kind(body: Any, version: int) -> Any:
 
 
 def split_body(body: Any, version: int) -> tuple[int, int]:
-    """(scale bytes, payload bytes) of a frame body: from version 3 the priors and the
-    coded data (a version 8 or 9 P-frame's peak and the rest of its data); before, the tensors'
-    ``scale`` and ``data`` bins."""
-    if version >= 8 and isinstance(body, list) and len(body) == 5 and isinstance(body[4], bytes):
+    """(scale bytes, payload bytes) of a frame body: of an array body the priors and the coded
+    data (a P-frame's peak and the rest of its data where its decay codes are coded); of a
+    map body the tensors' ``scale`` and ``data`` bins."""
+    row = features(version)
+    if row.body == "map":
+        return map_split(body)
+    if row.decay_codes and isinstance(body, list) and len(body) == 5 and isinstance(body[4], bytes):
         peak = next((k + 1 for k, byte in enumerate(body[4]) if byte < 0x80), len(body[4]))
         return peak, len(body[4]) - peak
-    if version >= 3:
-        coded = isinstance(body, list) and len(body) in (4, 6) and all(isinstance(b, bytes) for b in body[-2:])
-        return (len(body[-2]), len(body[-1])) if coded else (0, 0)
-    tensors = [t for key in ("layers", "lora_A", "lora_B") for t in (body.get(key) or []) if isinstance(t, dict)]
-    return (sum(len(t.get("scale", b"")) for t in tensors), sum(len(t.get("data", b"")) for t in tensors))
+    coded = isinstance(body, list) and len(body) in (4, 6) and all(isinstance(b, bytes) for b in body[-2:])
+    return (len(body[-2]), len(body[-1])) if coded else (0, 0)
+
+
+def _writable(header: Header) -> int:
+    """The version a stream of ``header`` is written in; ValueError for one this writer does not write."""
+    version = written_version(header)
+    if version not in WRITTEN_VERSIONS:
+        raise ValueError(f"this writer writes versions {' and '.join(map(str, WRITTEN_VERSIONS))} only; "
+                         f"a header of version {version} (a coding, or no step codes) is read, not written")
+    return version
 
 
 class StreamWriter:
@@ -164,9 +167,9 @@ class StreamWriter:
         self.header = header
         self.entries: list[IndexEntry] = []
         self._offset = 0
-        self.version = header.version
+        self.version = _writable(header)
         self._write(PREAMBLE.pack(MAGIC, self.version))
-        self._write(pack_record(header.to_body(), self.version))
+        self._write(pack_record(header.to_body()))
 
     @classmethod
     def continuing(cls, file: BinaryIO, header: Header, entries: Iterable[IndexEntry], *, durable: bool = False) -> StreamWriter:
@@ -177,7 +180,7 @@ class StreamWriter:
         """
         writer = cls.__new__(cls)
         writer._file, writer._durable, writer.header = file, durable, header
-        writer.version = header.version
+        writer.version = _writable(header)
         writer.entries = list(entries)
         if not writer.entries:
             raise StreamError("a continued stream needs at least one frame already written")
@@ -207,8 +210,8 @@ class StreamWriter:
         if record.frame != expected:
             raise StreamError(f"frames must be written in order: expected frame {expected}, got {record.frame}")
         body = record.to_body(self.header)
-        decoded = type(record).from_body(body, self.header, f"frame {record.frame} as written")
-        data = pack_record(body, self.version)
+        decoded = type(record).from_body(body, self.header, f"frame {record.frame} as written", self.version)
+        data = pack_record(body)
         ref = record.ref if isinstance(record, PFrame) else None
         entry = IndexEntry(record.frame, self._offset, record.type, ref, len(data))
         self._write(data)
@@ -218,7 +221,7 @@ class StreamWriter:
     def close(self) -> None:
         """Write the index record and the footer that points at it."""
         offset = self._offset
-        index = pack_record(Index(self.entries).to_body(self.version), self.version)
+        index = pack_record(Index(self.entries).to_body(self.version))
         self._write(index + FOOTER.pack(offset, FOOTER_MAGIC))
 
 
@@ -328,7 +331,7 @@ class StreamReader:
                 raise CorruptRecordError(f"{self._where(offset, 'index')}: index does not end at the footer")
             entries = Index.from_body(body, self._where(offset, "index"), self.version, self._records_start).entries
             listed_end = entries[-1].offset + entries[-1].size if entries else self._records_start
-            if self.version >= 7 and listed_end != offset:
+            if features(self.version).index in ("sizes", "folded") and listed_end != offset:
                 raise CorruptRecordError(f"{self._where(offset, 'index')}: its records end at byte {listed_end}, "
                                          f"not where the index starts")
             for entry in entries:
@@ -399,7 +402,7 @@ class StreamReader:
         rule is damaged.
         """
         frame = len(self.entries)
-        spacing = MIN_FRAME_RECORD[self.version]
+        spacing = features(self.version).min_frame_record
         if record.frame < frame:
             raise CorruptRecordError(
                 f"{self._where(offset, 'record')}: says frame {record.frame}, expected frame {frame} or later"
@@ -441,7 +444,7 @@ class StreamReader:
             listed = None
         agrees = (
             listed is not None
-            and len(found) <= len(listed) <= offset // MIN_FRAME_RECORD[self.version] + 1
+            and len(found) <= len(listed) <= offset // features(self.version).min_frame_record + 1
             and all(e.kind == DAMAGED or (e.kind, e.ref, e.size) == (i.kind, i.ref, i.size) for e, i in zip(found, listed))
         )
         if agrees:

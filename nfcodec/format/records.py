@@ -1,8 +1,10 @@
 """The records of an .nfv stream and their msgpack bodies (SPEC.md, "Records").
 
-Each record type is a small dataclass with ``to_body()`` (a msgpack-ready
-map) and ``from_body()`` (validates a decoded map and rebuilds the record).
-Validation checks types, ranges and tensor shapes against the header's
+Each record type is a small dataclass with ``to_body()`` (the body this writer writes, in the
+version :func:`~.versions.written_version` gives its header) and ``from_body()`` (validates a
+decoded body of any readable version and rebuilds the record). What a version's body holds is
+asked of its row in :mod:`.versions`; the map bodies of versions 1 and 2 are read by
+:mod:`.legacy`. Validation checks types, ranges and tensor shapes against the header's
 architecture, so a decoder never builds a network from inconsistent data.
 """
 
@@ -13,12 +15,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..coding import entropy
-from ..coding.checks import expect as _expect
+from ..coding.entropy import DecayCodes
 from ..coding.leb128 import leb128, read_leb128
 from ..coding.priors import code_tensors, decode_packed, decode_tensors
 from ..coding.steps import STEP_CODES
-from .tensors import CODECS, decode_tensor, encode_tensor, is_tensor_format
+from . import legacy
+from .checks import defined, expect, integer, name_in, record_map
+from .legacy import Coding
+from .versions import Features, features, written_version
 
 MODES = ("sequential", "independent")
 KINDS = ("iframe", "pframe")
@@ -37,33 +41,6 @@ IFRAME_KIND, PFRAME_KIND, INDEX_KIND = 0, 1, 2
 #: The only field SPEC.md defines maps (x, y) to (R, G, B).
 IN_FEATURES = 2
 OUT_FEATURES = 3
-
-
-def _int(body: dict, key: str, where: str, low: int, high: int) -> int:
-    value = body.get(key)
-    _expect(type(value) is int and low <= value <= high, where, f"{key!r} an integer in [{low}, {high}], got {value!r}")
-    return value
-
-
-def _defined(body: dict, key: str, value: int, meaning: str, where: str) -> int:
-    """``body[key]``, which must be ``value``: the only one SPEC.md defines."""
-    got = body.get(key)
-    _expect(type(got) is int and got == value, where,
-            f"{key!r} {value} ({meaning}, the only field this format defines), got {got!r}")
-    return got
-
-
-def _name_in(value: Any, names: Any) -> bool:
-    """Whether ``value`` is one of the strings ``names`` (any other type is simply not)."""
-    return isinstance(value, str) and value in names
-
-
-def _body(obj: Any, kind: str, keys: set[str], where: str) -> dict:
-    _expect(isinstance(obj, dict), where, f"a {kind} record map")
-    _expect(obj.get("type") == kind, where, f"a record of type {kind!r}, got {obj.get('type')!r}")
-    missing = keys - set(obj)
-    _expect(not missing, where, f"fields {sorted(missing)} in the {kind} record")
-    return obj
 
 
 @dataclass(frozen=True)
@@ -108,15 +85,15 @@ class Architecture:
         """Validate an architecture map. Only the field SPEC.md defines, (x, y) to
         RGB, is accepted: another ``in_features`` or ``out_features`` would open
         and then fail deep inside rendering, so it is refused here, at open."""
-        _expect(isinstance(obj, dict), where, "an architecture map")
-        _expect(obj.get("encoding") == "frequency", where, "encoding 'frequency'")
-        _expect(obj.get("activation") == "relu", where, "activation 'relu'")
+        expect(isinstance(obj, dict), where, "an architecture map")
+        expect(obj.get("encoding") == "frequency", where, "encoding 'frequency'")
+        expect(obj.get("activation") == "relu", where, "activation 'relu'")
         return cls(
-            frequencies=_int(obj, "frequencies", where, 1, MAX_FREQUENCIES),
-            hidden_width=_int(obj, "hidden_width", where, 1, MAX_WIDTH),
-            hidden_layers=_int(obj, "hidden_layers", where, 0, MAX_LAYERS),
-            in_features=_defined(obj, "in_features", IN_FEATURES, "(x, y) coordinates", where),
-            out_features=_defined(obj, "out_features", OUT_FEATURES, "RGB values", where),
+            frequencies=integer(obj, "frequencies", where, 1, MAX_FREQUENCIES),
+            hidden_width=integer(obj, "hidden_width", where, 1, MAX_WIDTH),
+            hidden_layers=integer(obj, "hidden_layers", where, 0, MAX_LAYERS),
+            in_features=defined(obj, "in_features", IN_FEATURES, "(x, y) coordinates", where),
+            out_features=defined(obj, "out_features", OUT_FEATURES, "RGB values", where),
         )
 
     def grid_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
@@ -193,19 +170,20 @@ class LatentArchitecture:
         }
 
     @classmethod
-    def from_body(cls, obj: dict, where: str, version: int) -> LatentArchitecture:
-        """Validate a latent architecture map; ``motion_block`` only from version 6."""
-        _expect(obj.get("activation") == "relu", where, "activation 'relu'")
-        _defined(obj, "in_features", IN_FEATURES, "(x, y) coordinates", where)
-        _defined(obj, "out_features", OUT_FEATURES, "RGB values", where)
+    def from_body(cls, obj: dict, where: str, row: Features) -> LatentArchitecture:
+        """Validate a latent architecture map of a version whose ``row`` has the latent field;
+        ``motion_block`` only where the row has motion."""
+        expect(obj.get("activation") == "relu", where, "activation 'relu'")
+        defined(obj, "in_features", IN_FEATURES, "(x, y) coordinates", where)
+        defined(obj, "out_features", OUT_FEATURES, "RGB values", where)
         motion_block = 0
         if "motion_block" in obj:
-            _expect(version >= 6, where, f"no 'motion_block' in a version {version} header (motion came in version 6)")
-            motion_block = _int(obj, "motion_block", where, 1, MAX_DIMENSION)
+            expect(row.motion, where, f"no 'motion_block' in a version {row.version} header (motion came in version 6)")
+            motion_block = integer(obj, "motion_block", where, 1, MAX_DIMENSION)
         return cls(
-            levels=_int(obj, "levels", where, 1, MAX_LEVELS),
-            hidden_width=_int(obj, "hidden_width", where, 1, MAX_WIDTH),
-            hidden_layers=_int(obj, "hidden_layers", where, 0, MAX_LAYERS),
+            levels=integer(obj, "levels", where, 1, MAX_LEVELS),
+            hidden_width=integer(obj, "hidden_width", where, 1, MAX_WIDTH),
+            hidden_layers=integer(obj, "hidden_layers", where, 0, MAX_LAYERS),
             motion_block=motion_block,
         )
 
@@ -214,43 +192,19 @@ class LatentArchitecture:
 FieldArchitecture = Architecture | LatentArchitecture
 
 
-def architecture_from_body(obj: Any, where: str, version: int) -> FieldArchitecture:
-    """The header's architecture map: ``encoding`` 'frequency', or 'latent' from version 4."""
-    _expect(isinstance(obj, dict), where, "an architecture map")
-    if obj.get("encoding") == "latent" and version >= 4:
-        return LatentArchitecture.from_body(obj, where, version)
-    _expect(obj.get("encoding") == "frequency", where,
-            "encoding 'frequency'" + (" or 'latent'" if version >= 4 else f" (version {version} has no other)"))
+def architecture_from_body(obj: Any, where: str, row: Features) -> FieldArchitecture:
+    """The header's architecture map: ``encoding`` 'frequency', or 'latent' where the version's ``row`` has it."""
+    expect(isinstance(obj, dict), where, "an architecture map")
+    if obj.get("encoding") == "latent" and row.latent:
+        return LatentArchitecture.from_body(obj, where, row)
+    expect(obj.get("encoding") == "frequency", where,
+           "encoding 'frequency'" + (" or 'latent'" if row.latent else f" (version {row.version} has no other)"))
     return Architecture.from_body(obj, where)
 
 
 def parameter_count(architecture: FieldArchitecture, width: int, height: int) -> int:
     """Values of a ``width`` x ``height`` stream's field: what its I-frames store."""
     return sum(rows * columns for rows, columns in architecture.matrix_shapes(width, height))
-
-
-@dataclass(frozen=True)
-class Coding:
-    """How a stream stores weights: the tensor format of I-frame weights and of
-    P-frame factors (``float32``, ``float16``, ``int2`` ... ``int8``), and the
-    codec that compresses tensor data (``"deflate"`` or ``None``)."""
-
-    iframe: str = "float32"
-    pframe: str = "float32"
-    codec: str | None = None
-
-    def to_body(self) -> dict[str, Any]:
-        return {"iframe": self.iframe, "pframe": self.pframe, "codec": self.codec}
-
-    @classmethod
-    def from_body(cls, obj: Any, where: str) -> Coding:
-        _expect(isinstance(obj, dict), where, "a coding map")
-        for key in ("iframe", "pframe"):
-            _expect(isinstance(obj.get(key), str) and is_tensor_format(obj[key]), where,
-                    f"{key!r} a tensor format (float32, float16, int2 ... int8), got {obj.get(key)!r}")
-        codec = obj.get("codec")
-        _expect(codec is None or _name_in(codec, CODECS), where, f"codec nil or one of {CODECS}, got {codec!r}")
-        return cls(obj["iframe"], obj["pframe"], codec)
 
 
 @dataclass(frozen=True)
@@ -270,11 +224,11 @@ class StepCodes:
     def from_body(cls, obj: Any, matrices: int, motion: bool, where: str) -> StepCodes:
         """Validate the header's ``steps`` map for a field of ``matrices`` parameter matrices
         (and a motion grid, with ``motion``)."""
-        _expect(isinstance(obj, dict), where, "a steps map")
+        expect(isinstance(obj, dict), where, "a steps map")
         codes = []
         for key, count in (("iframe", matrices), ("pframe", 2 * matrices + motion)):
             listed = obj.get(key)
-            _expect(isinstance(listed, list) and len(listed) == count
+            expect(isinstance(listed, list) and len(listed) == count
                     and all(type(c) is int and 0 <= c < STEP_CODES for c in listed),
                     where, f"{key!r} as {count} step codes in [0, {STEP_CODES - 1}]")
             codes.append(tuple(listed))
@@ -302,13 +256,8 @@ class Header:
 
     @property
     def version(self) -> int:
-        """The format version a stream with this header is written in: 9 with step codes
-        and motion, 5 with step codes alone, 2 with a coding, 4 with neither."""
-        if self.coding is not None:
-            return 2
-        if self.steps is None:
-            return 4
-        return 9 if self.architecture.motion_shape(self.width, self.height) else 5
+        """The format version a stream with this header is written in (:func:`~.versions.written_version`)."""
+        return written_version(self)
 
     def to_body(self) -> dict[str, Any]:
         body = {
@@ -331,38 +280,38 @@ class Header:
 
     @classmethod
     def from_body(cls, obj: Any, where: str, version: int) -> Header:
-        """Validate a header body of format ``version`` (the preamble's): version 1
-        has ``dtype`` and no ``coding``, version 2 ``coding`` and no ``dtype``,
-        versions 3 to 9 neither (and cap the values of a frame, :data:`MAX_VALUES`);
-        versions 5 to 9 have ``steps``; only versions 4 to 9 may hold the latent-grid field,
-        and versions 6 to 9 are the latent field with motion."""
+        """Validate a header body of format ``version`` (the preamble's), in the forms its row
+        of :data:`~.versions.TABLE` has: its coding (:func:`~.legacy.header_coding`), its
+        ``steps``, the latent field with or without motion, the cap on a frame's values
+        (:data:`MAX_VALUES`)."""
+        row = features(version)
         keys = {"width", "height", "fps", "mode", "rank", "architecture", "encoder"}
-        body = _body(obj, cls.type, keys, where)
-        coding = _coding(body, version, where)
+        body = record_map(obj, cls.type, keys, where)
+        coding = legacy.header_coding(body, row, where)
         fps = body["fps"]
-        _expect(
+        expect(
             isinstance(fps, list) and len(fps) == 2 and all(type(n) is int and 0 < n < 1 << 31 for n in fps),
             where,
             f"fps as [numerator, denominator] of positive integers, got {fps!r}",
         )
-        _expect(_name_in(body["mode"], MODES), where, f"mode in {MODES}, got {body['mode']!r}")
-        _expect(isinstance(body["encoder"], str), where, "encoder as a string")
+        expect(name_in(body["mode"], MODES), where, f"mode in {MODES}, got {body['mode']!r}")
+        expect(isinstance(body["encoder"], str), where, "encoder as a string")
         settings = body.get("settings", {})
-        _expect(
+        expect(
             isinstance(settings, dict)
             and all(isinstance(k, str) and (v is None or isinstance(v, (bool, int, float, str))) for k, v in settings.items()),
             where,
             "settings as a map of names to plain values",
         )
-        width = _int(body, "width", where, 1, MAX_DIMENSION)
-        height = _int(body, "height", where, 1, MAX_DIMENSION)
-        _expect(width * height <= MAX_PIXELS, where, f"at most {MAX_PIXELS} pixels a frame, got {width}x{height}")
-        architecture = architecture_from_body(body["architecture"], f"{where}, architecture", version)
-        _expect(version < 6 or architecture.motion_shape(width, height) is not None, where,
-                f"a latent field with a 'motion_block' in a version {version} header (version 5 has no motion)")
+        width = integer(body, "width", where, 1, MAX_DIMENSION)
+        height = integer(body, "height", where, 1, MAX_DIMENSION)
+        expect(width * height <= MAX_PIXELS, where, f"at most {MAX_PIXELS} pixels a frame, got {width}x{height}")
+        architecture = architecture_from_body(body["architecture"], f"{where}, architecture", row)
+        expect(not row.motion or architecture.motion_shape(width, height) is not None, where,
+               f"a latent field with a 'motion_block' in a version {version} header (version 5 has no motion)")
         steps = None
-        if version >= 5:
-            _expect("steps" in body, where, f"'steps' in a version {version} header")
+        if row.header_steps:
+            expect("steps" in body, where, f"'steps' in a version {version} header")
             steps = StepCodes.from_body(body["steps"], len(architecture.matrix_shapes(width, height)),
                                         architecture.motion_shape(width, height) is not None, f"{where}, steps")
         header = cls(
@@ -370,91 +319,58 @@ class Header:
             height=height,
             fps=(fps[0], fps[1]),
             mode=body["mode"],
-            rank=_int(body, "rank", where, 1, MAX_RANK),
+            rank=integer(body, "rank", where, 1, MAX_RANK),
             architecture=architecture,
             coding=coding,
             steps=steps,
             encoder=body["encoder"],
             settings=settings,
         )
-        if version >= 3:
+        if row.value_cap:
             factors = header.architecture.factor_shapes(header.rank, width, height)
             factors += [header.architecture.motion_shape(width, height) or (0, 0)]
             values = max(parameter_count(header.architecture, width, height), sum(r * c for r, c in factors))
-            _expect(values <= MAX_VALUES, where, f"a field and rank of at most {MAX_VALUES} values a frame, got {values}")
+            expect(values <= MAX_VALUES, where, f"a field and rank of at most {MAX_VALUES} values a frame, got {values}")
         return header
 
 
-def _coding(body: dict, version: int, where: str) -> Coding | None:
-    """The header's coding, in the form its format version has (SPEC.md, section 8)."""
-    if version >= 3:
-        _expect("coding" not in body and "dtype" not in body, where, f"no 'coding' or 'dtype' in a version {version} header")
-        return None
-    if version == 1:  # one float dtype for every tensor, uncompressed
-        _expect("coding" not in body, where, "no 'coding' in a version 1 header (it has 'dtype')")
-        dtype = body.get("dtype")
-        _expect(_name_in(dtype, ("float32", "float16")), where, f"a version 1 'dtype' float32 or float16, got {dtype!r}")
-        return Coding(dtype, dtype, None)
-    _expect("dtype" not in body, where, f"no 'dtype' in a version {version} header (it has 'coding')")
-    _expect("coding" in body, where, f"'coding' in a version {version} header")
-    return Coding.from_body(body["coding"], f"{where}, coding")
-
-
-def _tensors(obj: Any, shapes: list[tuple[int, ...]], where: str) -> list[np.ndarray]:
-    _expect(isinstance(obj, list) and len(obj) == len(shapes), where, f"a list of {len(shapes)} tensors")
-    arrays = []
-    for i, (item, shape) in enumerate(zip(obj, shapes)):
-        array = decode_tensor(item, f"{where}[{i}]")
-        _expect(array.shape == shape, f"{where}[{i}]", f"shape {list(shape)}, got {list(array.shape)}")
-        _expect(bool(np.isfinite(array).all()), f"{where}[{i}]", "finite values")
-        arrays.append(array)
-    return arrays
-
-
 def _stream_steps(header: Header, kind: str) -> tuple[int, ...] | None:
-    """The step codes a version 5 ``header`` gives the tensors of a ``kind`` record; None before version 5."""
+    """The step codes ``header`` gives the tensors of a ``kind`` record; None where each record has its own."""
     return None if header.steps is None else getattr(header.steps, kind)
 
 
-def _code(arrays: list[np.ndarray], steps: list[int] | None, stream_steps: tuple[int, ...] | None,
-          where: str, nibbles: bool = False, predicted: int = 0,
-          packed: entropy.DecayCodes | None = None) -> list[bytes]:
-    """:func:`~nfcodec.coding.priors.code_tensors` of ``arrays`` on the stream's step codes
-    ``stream_steps`` under one peak (version 5 on), which ``steps`` must equal where given, or
-    on the record's own ``steps``, each tensor with its own prior (versions 3 and 4)."""
-    if stream_steps is not None:
-        if steps is not None and tuple(steps) != stream_steps:
-            raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
-        steps = list(stream_steps)
-    if steps is None:
-        raise ValueError(f"{where}: a record needs one step code per tensor")
-    return code_tensors(arrays, steps, stream_steps is not None, where, nibbles, predicted, packed)
-
-
-def _decay_codes(version: int) -> entropy.DecayCodes | None:
-    """How a P-frame of format ``version`` codes its decays: in its rANS stream from version 8,
-    with contexts from version 9."""
-    return entropy.CONTEXT_CODES if version >= 9 else entropy.PLAIN_CODES if version >= 8 else None
+def _code(arrays: list[np.ndarray], steps: list[int] | None, header: Header, kind: str, where: str,
+          predicted: int = 0, packed: DecayCodes | None = None) -> list[bytes]:
+    """:func:`~nfcodec.coding.priors.code_tensors` of a ``kind`` record's ``arrays`` on the step
+    codes ``header`` gives them, which the record's ``steps`` must equal where given."""
+    stream_steps = _stream_steps(header, kind)
+    if stream_steps is None:
+        raise ValueError(f"{where}: this writer writes step codes in the header only")
+    if steps is not None and tuple(steps) != stream_steps:
+        raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
+    return code_tensors(arrays, list(stream_steps), where, predicted, packed)
 
 
 def pframe_contexts(header: Header) -> bool:
-    """Whether the P-frames of a stream with ``header`` may code their tensors by contexts (version 9)."""
-    codes = _decay_codes(header.version)
-    return codes is not None and codes.contexts
+    """Whether the P-frames of a stream with ``header`` may code their tensors by contexts."""
+    return features(written_version(header)).contexts
 
 
-def predicted_grids(header: Header, version: int | None = None) -> int:
-    """How many leading tensors of an I-frame of a stream with ``header``, written in format
-    ``version`` (by default the one ``header`` is written in), are coded as prediction
-    residuals: a version 7 to 9 stream's latent grids, none before."""
-    version = header.version if version is None else version
-    return len(header.architecture.grid_shapes(header.width, header.height)) if version >= 7 else 0
+def predicted_grids(header: Header) -> int:
+    """How many leading tensors of an I-frame of a stream with ``header`` are coded as
+    prediction residuals: its latent grids where its version predicts them, else none."""
+    return _predicted(header, features(written_version(header)))
+
+
+def _predicted(header: Header, row: Features) -> int:
+    """How many leading tensors of an I-frame are predicted in a stream of ``header`` and version ``row``."""
+    return len(header.architecture.grid_shapes(header.width, header.height)) if row.predicted_grids else 0
 
 
 def _array(obj: Any, kind: int, lengths: tuple[int, ...], where: str) -> list:
-    """A version 3 body: an array of one of ``lengths`` whose first element is ``kind``."""
-    _expect(isinstance(obj, list) and len(obj) in lengths and obj[0] == kind and type(obj[0]) is int, where,
-            f"a record array of kind {kind} with {' or '.join(map(str, lengths))} elements")
+    """An array body: one of ``lengths`` elements, the first ``kind``."""
+    expect(isinstance(obj, list) and len(obj) in lengths and obj[0] == kind and type(obj[0]) is int, where,
+           f"a record array of kind {kind} with {' or '.join(map(str, lengths))} elements")
     return obj
 
 
@@ -463,9 +379,9 @@ class IFrame:
     """A key frame: the whole field, its parameter matrices in the order of
     ``matrix_shapes`` (the latent field's grids, then every layer's (out, in + 1) weight).
 
-    ``steps`` are the matrices' step codes (``nfcodec.coding.steps``): versions
-    3 to 5 store each rounded to its grid (in version 5 they must be the header's,
-    or None for those); versions 1 and 2 ignore them.
+    ``steps`` are the matrices' step codes (``nfcodec.coding.steps``): the header's (or None
+    for those) where the header has them, else the record's own (versions 3 and 4); versions
+    1 and 2 have none.
     """
 
     type: ClassVar[str] = "iframe"
@@ -473,32 +389,26 @@ class IFrame:
     layers: list[np.ndarray] = field(repr=False)
     steps: list[int] | None = None
 
-    def to_body(self, header: Header, version: int | None = None) -> Any:
-        """The body of a stream with ``header``, in format ``version`` (by default the one
-        ``header`` is written in): the version 2 map under its ``coding``, or an array."""
-        coding = header.coding
-        if coding is None:
-            return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, _stream_steps(header, self.type),
-                                                    f"frame {self.frame}", predicted=predicted_grids(header, version))]
-        layers = [encode_tensor(w, coding.iframe, 0, coding.codec) for w in self.layers]
-        return {"type": self.type, "frame": self.frame, "layers": layers}
+    def to_body(self, header: Header) -> Any:
+        """The body of this I-frame in a stream with ``header``, in the version it is written in."""
+        row = features(written_version(header))
+        where = f"frame {self.frame}"
+        return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, header, self.type, where,
+                                                predicted=_predicted(header, row))]
 
     @classmethod
-    def from_body(cls, obj: Any, header: Header, where: str, version: int | None = None) -> IFrame:
-        """Validate an I-frame body of a stream with ``header``, written in format ``version``
-        (by default the one ``header`` is written in: from version 7 its grids are predicted)."""
-        version = header.version if version is None else version
+    def from_body(cls, obj: Any, header: Header, where: str, version: int) -> IFrame:
+        """Validate an I-frame body of format ``version`` of a stream with ``header``."""
+        row = features(version)
         shapes = header.architecture.matrix_shapes(header.width, header.height)
-        if header.coding is None:
-            body = _array(obj, IFRAME_KIND, (4,), where)
-            frame = _int({"frame": body[1]}, "frame", where, 0, 1 << 40)
-            layers, steps = decode_tensors(body[2], body[3], shapes, _stream_steps(header, cls.type), where,
-                                    predicted=predicted_grids(header, version))
-            return cls(frame, layers, steps)
-        body = _body(obj, cls.type, {"frame", "layers"}, where)
-        frame = _int(body, "frame", where, 0, 1 << 40)
-        layers = _tensors(body["layers"], shapes, f"{where}, layers")
-        return cls(frame=frame, layers=layers)
+        if row.body == "map":
+            frame, layers = legacy.iframe_map(obj, shapes, where)
+            return cls(frame, layers)
+        body = _array(obj, IFRAME_KIND, (4,), where)
+        frame = integer({"frame": body[1]}, "frame", where, 0, 1 << 40)
+        layers, steps = decode_tensors(body[2], body[3], shapes, _stream_steps(header, cls.type), where,
+                                       predicted=_predicted(header, row))
+        return cls(frame, layers, steps)
 
 
 @dataclass
@@ -510,10 +420,8 @@ class PFrame:
     is (r, columns) and ``lora_B`` (rows, r), r = ``rank`` for the frequency
     field's layers, capped at the matrix's smaller side for the latent field
     (``factor_shapes``). Rank 0 is no update: the frame repeats ``ref``.
-    Version 2's integer formats scale A per row and B per column, one scale per
-    rank channel; versions 3 to 6 round each tensor to the grid of its step code in
-    ``steps`` (the motion grid, A of every matrix, then B of every matrix; from version 5
-    the header's). A rank-0 frame has no motion either.
+    ``steps`` are the step codes of :meth:`tensors` (the motion grid, A of every matrix,
+    then B of every matrix), as :class:`IFrame` has them. A rank-0 frame has no motion either.
     """
 
     type: ClassVar[str] = "pframe"
@@ -523,71 +431,55 @@ class PFrame:
     lora_A: list[np.ndarray] = field(repr=False)
     lora_B: list[np.ndarray] = field(repr=False)
     steps: list[int] | None = None
-    #: Version 6: the (dy, dx) grid of ``motion_shape``, in pixels; None without motion or at rank 0.
+    #: The (dy, dx) grid of ``motion_shape``, in pixels; None without motion or at rank 0.
     motion: np.ndarray | None = field(default=None, repr=False)
 
     def tensors(self) -> list[np.ndarray]:
         """The coded tensors, in the stream's order: the motion grid (if any), A of every matrix, B of every matrix."""
         return ([] if self.motion is None else [self.motion]) + [*self.lora_A, *self.lora_B]
 
-    def to_body(self, header: Header, version: int | None = None) -> Any:
-        """The body of a stream with ``header``, in format ``version`` (by default the one
-        ``header`` is written in): the version 2 map under its ``coding``, or an array."""
-        version = header.version if version is None else version
-        coding = header.coding
-        if coding is None:
-            head = [PFRAME_KIND, self.frame, self.frame - self.ref, self.rank]
-            if not self.rank:
-                return head
-            moves = header.architecture.motion_shape(header.width, header.height) is not None
-            if moves != (self.motion is not None):
-                raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if moves else 'no'} motion grid")
-            return head + _code(self.tensors(), self.steps, _stream_steps(header, self.type), f"frame {self.frame}",
-                                version >= 7, packed=_decay_codes(version))
-        return {
-            "type": self.type,
-            "frame": self.frame,
-            "ref": self.ref,
-            "rank": self.rank,
-            "lora_A": [encode_tensor(a, coding.pframe, 0, coding.codec) for a in self.lora_A] if self.rank else [],
-            "lora_B": [encode_tensor(b, coding.pframe, 1, coding.codec) for b in self.lora_B] if self.rank else [],
-        }
+    def to_body(self, header: Header) -> Any:
+        """The body of this P-frame in a stream with ``header``, in the version it is written in."""
+        row = features(written_version(header))
+        head = [PFRAME_KIND, self.frame, self.frame - self.ref, self.rank]
+        if not self.rank:
+            return head
+        moves = header.architecture.motion_shape(header.width, header.height) is not None
+        if moves != (self.motion is not None):
+            raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if moves else 'no'} motion grid")
+        return head + _code(self.tensors(), self.steps, header, self.type, f"frame {self.frame}",
+                            packed=row.decay_codes)
 
     @classmethod
-    def from_body(cls, obj: Any, header: Header, where: str, version: int | None = None) -> PFrame:
-        """Validate a P-frame body of a stream with ``header``, written in format ``version``
-        (by default the one ``header`` is written in: versions 6 to 9 differ in their priors)."""
-        version = header.version if version is None else version
+    def from_body(cls, obj: Any, header: Header, where: str, version: int) -> PFrame:
+        """Validate a P-frame body of format ``version`` of a stream with ``header``."""
+        row = features(version)
         shapes = header.architecture.matrix_shapes(header.width, header.height)
-        if header.coding is None:
-            coded_length = 5 if version >= 8 else 6
-            body = _array(obj, PFRAME_KIND, (4, coded_length), where)
-            fields = {"frame": body[1], "distance": body[2], "rank": body[3]}
-            frame = _int(fields, "frame", where, 1, 1 << 40)
-            ref = frame - _int(fields, "distance", where, 1, frame)
-            rank = _int(fields, "rank", where, 0, header.rank)
-            _expect((len(body) == 4) == (rank == 0), where, f"4 elements for rank 0, {coded_length} for a rank above 0")
-            if rank == 0:
+        if row.body == "map":
+            frame, ref, rank, lora_A, lora_B = legacy.pframe_map(obj, shapes, header.rank, where)
+            if lora_A is None or lora_B is None:
                 return cls._repeat(frame, ref, shapes)
-            motion_shape = header.architecture.motion_shape(header.width, header.height)
-            coded = [] if motion_shape is None else [motion_shape]
-            coded += header.architecture.factor_shapes(rank, header.width, header.height)
-            if version >= 8:
-                tensors, steps = decode_packed(body[4], coded, _stream_steps(header, cls.type), where, _decay_codes(version))
-            else:
-                tensors, steps = decode_tensors(body[4], body[5], coded, _stream_steps(header, cls.type), where, version >= 7)
-            motion = tensors.pop(0) if motion_shape is not None else None
-            return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], steps, motion)
-        body = _body(obj, cls.type, {"frame", "ref", "rank", "lora_A", "lora_B"}, where)
-        frame = _int(body, "frame", where, 1, 1 << 40)
-        ref = _int(body, "ref", where, 0, frame - 1)
-        rank = _int(body, "rank", where, 0, header.rank)
-        if rank == 0:  # a repeat of the reference: no factors at all
-            _expect(body["lora_A"] == [] and body["lora_B"] == [], where, "empty factor lists for rank 0")
+            return cls(frame, ref, rank, lora_A, lora_B)
+        coded_length = 5 if row.decay_codes else 6
+        body = _array(obj, PFRAME_KIND, (4, coded_length), where)
+        fields = {"frame": body[1], "distance": body[2], "rank": body[3]}
+        frame = integer(fields, "frame", where, 1, 1 << 40)
+        ref = frame - integer(fields, "distance", where, 1, frame)
+        rank = integer(fields, "rank", where, 0, header.rank)
+        expect((len(body) == 4) == (rank == 0), where, f"4 elements for rank 0, {coded_length} for a rank above 0")
+        if rank == 0:
             return cls._repeat(frame, ref, shapes)
-        lora_A = _tensors(body["lora_A"], [(rank, i) for _, i in shapes], f"{where}, lora_A")
-        lora_B = _tensors(body["lora_B"], [(o, rank) for o, _ in shapes], f"{where}, lora_B")
-        return cls(frame=frame, ref=ref, rank=rank, lora_A=lora_A, lora_B=lora_B)
+        motion_shape = header.architecture.motion_shape(header.width, header.height)
+        coded = [] if motion_shape is None else [motion_shape]
+        coded += header.architecture.factor_shapes(rank, header.width, header.height)
+        steps = _stream_steps(header, cls.type)
+        if row.decay_codes is not None:
+            assert steps is not None  # headers with decay codes have step codes
+            tensors, codes = decode_packed(body[4], coded, steps, where, row.decay_codes)
+        else:
+            tensors, codes = decode_tensors(body[4], body[5], coded, steps, where, row.pframe_decays == "nibbles")
+        motion = tensors.pop(0) if motion_shape is not None else None
+        return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], codes, motion)
 
     @classmethod
     def _repeat(cls, frame: int, ref: int, shapes: list[tuple[int, int]]) -> PFrame:
@@ -614,57 +506,55 @@ class Index:
     type: ClassVar[str] = "index"
     entries: list[IndexEntry]
 
-    def to_body(self, version: int = 3) -> Any:
-        if version >= 9:
-            return [INDEX_KIND, b"".join(_index_entry_v9(e.size, 0 if e.ref is None else e.frame - e.ref)
-                                         for e in self.entries)]
-        if version >= 7:
-            return [INDEX_KIND, b"".join(leb128(e.size) + leb128(0 if e.ref is None else e.frame - e.ref)
-                                         for e in self.entries)]
-        if version >= 3:
-            return [INDEX_KIND, [[e.offset, e.size, 0 if e.ref is None else e.frame - e.ref] for e in self.entries]]
-        rows = [[e.frame, e.offset, e.size, e.kind, e.ref] for e in self.entries]
-        return {"type": self.type, "entries": rows}
+    def to_body(self, version: int) -> Any:
+        """The body of this index in a stream of ``version`` (5 or 9: the versions this writer writes)."""
+        form = features(version).index
+        distances = [0 if e.ref is None else e.frame - e.ref for e in self.entries]
+        if form == "folded":
+            return [INDEX_KIND, b"".join(_index_entry_v9(e.size, d) for e, d in zip(self.entries, distances))]
+        if form == "rows":
+            return [INDEX_KIND, [[e.offset, e.size, d] for e, d in zip(self.entries, distances)]]
+        raise ValueError(f"this writer writes no version {version} index")
 
     @staticmethod
     def is_index(obj: Any, version: int) -> bool:
         """Whether a decoded body is an index record of format ``version``."""
-        if version >= 3:
-            return isinstance(obj, list) and len(obj) == 2 and type(obj[0]) is int and obj[0] == INDEX_KIND
-        return isinstance(obj, dict) and obj.get("type") == Index.type
+        if features(version).body == "map":
+            return legacy.is_index_map(obj)
+        return isinstance(obj, list) and len(obj) == 2 and type(obj[0]) is int and obj[0] == INDEX_KIND
 
     @classmethod
-    def from_body(cls, obj: Any, where: str, version: int = 3, first: int = 0) -> Index:
-        """Validate an index body of format ``version``. From version 7 it lists sizes alone:
-        the records lie end to end from byte ``first`` (where the header record ends)."""
-        if version >= 7:
-            _expect(cls.is_index(obj, version) and isinstance(obj[1], bytes), where, f"an index array [{INDEX_KIND}, bin]")
-            rows = _index_rows(obj[1], first, where, folded=version >= 9)
-        elif version >= 3:
-            _expect(cls.is_index(obj, version), where, f"an index array [{INDEX_KIND}, entries]")
+    def from_body(cls, obj: Any, where: str, version: int, first: int = 0) -> Index:
+        """Validate an index body of format ``version``. Where it lists sizes alone, the
+        records lie end to end from byte ``first`` (where the header record ends)."""
+        form = features(version).index
+        if form in ("sizes", "folded"):
+            expect(cls.is_index(obj, version) and isinstance(obj[1], bytes), where, f"an index array [{INDEX_KIND}, bin]")
+            rows = _index_rows(obj[1], first, where, folded=form == "folded")
+        elif form == "rows":
+            expect(cls.is_index(obj, version), where, f"an index array [{INDEX_KIND}, entries]")
             rows = [_index_row_v3(i, row, f"{where}, entry {i}") for i, row in enumerate(_list(obj[1], where))]
         else:
-            body = _body(obj, cls.type, {"entries"}, where)
-            rows = _list(body["entries"], where)
+            rows = legacy.index_map_rows(obj, where)
         entries = []
         for i, row in enumerate(rows):
             here = f"{where}, entry {i}"
-            _expect(isinstance(row, list) and len(row) == 5, here, "[frame, offset, size, kind, ref]")
+            expect(isinstance(row, list) and len(row) == 5, here, "[frame, offset, size, kind, ref]")
             frame, offset, size, kind, ref = row
-            _expect(frame == i and type(frame) is int, here, f"frame {i}")
-            _expect(type(offset) is int and offset >= 0, here, "a non-negative offset")
-            _expect(type(size) is int and size > 0, here, "a positive record size")
-            _expect(_name_in(kind, KINDS), here, f"kind in {KINDS}")
+            expect(frame == i and type(frame) is int, here, f"frame {i}")
+            expect(type(offset) is int and offset >= 0, here, "a non-negative offset")
+            expect(type(size) is int and size > 0, here, "a positive record size")
+            expect(name_in(kind, KINDS), here, f"kind in {KINDS}")
             if kind == "iframe":
-                _expect(ref is None, here, "no reference for an I-frame")
+                expect(ref is None, here, "no reference for an I-frame")
             else:
-                _expect(type(ref) is int and 0 <= ref < frame, here, "a reference to an earlier frame")
+                expect(type(ref) is int and 0 <= ref < frame, here, "a reference to an earlier frame")
             entries.append(IndexEntry(frame, offset, kind, ref, size))
         return cls(entries)
 
 
 def _list(obj: Any, where: str) -> list:
-    _expect(isinstance(obj, list), where, "entries as a list")
+    expect(isinstance(obj, list), where, "entries as a list")
     return obj
 
 
@@ -679,9 +569,9 @@ def _index_rows(data: bytes, first: int, where: str, folded: bool) -> list[list]
         size, listed = (value >> 1, not value & 1) if folded else (value, True)  # else distance 1
         distance = 1
         if listed:
-            _expect(at < len(data), here, "a distance after the size, found the end of the index")
+            expect(at < len(data), here, "a distance after the size, found the end of the index")
             distance, at = read_leb128(data, at, 4, here)
-            _expect(not folded or distance != 1, here, "a distance other than 1 after an even size (1 is in the size)")
+            expect(not folded or distance != 1, here, "a distance other than 1 after an even size (1 is in the size)")
         rows.append(_index_row_v3(len(rows), [offset, size, distance], here))
         offset += size
     return rows
@@ -695,7 +585,7 @@ def _index_entry_v9(size: int, distance: int) -> bytes:
 
 def _index_row_v3(frame: int, row: Any, where: str) -> list:
     """A version 3 row [offset, size, distance] as the version 2 row [frame, offset, size, kind, ref]."""
-    _expect(isinstance(row, list) and len(row) == 3 and type(row[2]) is int and 0 <= row[2] <= frame, where,
+    expect(isinstance(row, list) and len(row) == 3 and type(row[2]) is int and 0 <= row[2] <= frame, where,
             "[offset, size, distance] with distance in [0, frame]")
     offset, size, distance = row
     return [frame, offset, size, "iframe", None] if distance == 0 else [frame, offset, size, "pframe", frame - distance]
