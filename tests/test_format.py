@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from nfcodec.coding import contexts, step_code, step_size
+from nfcodec.coding import contexts, entropy, step_code, step_size
 from nfcodec.errors import CorruptRecordError, NotAStreamError, TruncatedStreamError, UnsupportedVersionError
 from nfcodec.format import (
     Architecture,
@@ -788,7 +788,6 @@ def test_a_predicted_grid_that_grows_past_2_15_is_a_corrupt_record():
 def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     """The rANS stream of an I-frame holds each grid's residuals, then the layers as they are;
     a smooth grid costs fewer bytes than the same integers coded alone."""
-    from nfcodec.coding import entropy
     from nfcodec.coding.prediction import residuals
     from nfcodec.coding.priors import unpack_shared as _unpack_shared
 
@@ -911,7 +910,6 @@ def test_hostile_version_8_and_9_pframes_are_corrupt_records(damage, version):
 def test_a_version_8_or_9_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
     """[1, frame, distance, rank, data]: the peak, then one rANS stream that starts with the
     9 decay codes, its last word without its zero top bytes (whole words once padded)."""
-    from nfcodec.coding import entropy
     from nfcodec.coding.leb128 import read_leb128
 
     data, header = moving(version)
@@ -939,7 +937,6 @@ def test_a_version_9_pframe_codes_clustered_values_by_contexts():
     bytes than version 8 gives it; each element is coded under the decay of code
     min(15, b + (0, 2, 4, 5)[c]), c = min(3, min(|left|, 2) + min(|up|, 2)), as SPEC.md's
     decoder reads it."""
-    from nfcodec.coding import entropy
     from nfcodec.testing import SPEC_CONTEXT_WEIGHTS, SPEC_DECAYS, _spec_decode, _spec_start, _spec_symbols
 
     big = np.zeros((12, 16), np.int64)
@@ -990,3 +987,13 @@ def test_versions_6_and_7_headers_are_the_moving_latent_field(change, five, mess
 def test_a_frequency_field_in_versions_6_and_7_is_a_damaged_header(version):
     with pytest.raises(CorruptRecordError, match=f"'motion_block' in a version {version} header"):
         Header.from_body(V5.to_body(), "header", version=version)
+
+
+def test_the_version_table_says_what_each_version_has():
+    from nfcodec.format import READABLE_VERSIONS, WRITTEN_VERSIONS, written_version
+
+    assert READABLE_VERSIONS == tuple(range(1, 10)) and WRITTEN_VERSIONS == (5, 9)
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9]
+    assert [v for v in READABLE_VERSIONS if features(v).body == "map"] == [1, 2]
+    assert [features(v).decay_codes for v in (7, 8, 9)] == [None, entropy.PLAIN_CODES, entropy.CONTEXT_CODES]
+    assert [written_version(h) for h in (HEADER, V3, V5, V7, replace(V7, steps=None))] == [2, 4, 5, 9, 4]

@@ -104,10 +104,10 @@ WRITTEN_VERSIONS = (STILL_VERSION, VERSION)
 
 def written_version(header: Header) -> int:
     """The version a stream with ``header`` is written in: the newest whose header has its form
-    (step codes or none, a coding or none, motion or none). The writer writes 9 (the latent field
-    with motion) and 5 (any field without); a header read from an older stream may say 2 or 4,
-    which :class:`~.container.StreamWriter` refuses."""
+    (a coding or none, step codes or none) and that asks for motion only if it has motion. The
+    writer writes 9 (the latent field with motion) and 5 (any field without); a header read from
+    an older stream may say 2 or 4, which :class:`~.container.StreamWriter` refuses."""
     moves = header.architecture.motion_shape(header.width, header.height) is not None
-    form = (header.coding is not None, header.steps is not None, moves)
+    form = (header.coding is not None, header.steps is not None)
     return max(row.version for row in TABLE.values()
-               if (row.header_coding == "coding", row.header_steps, row.motion) == form)
+               if (row.header_coding == "coding", row.header_steps) == form and (moves or not row.motion))
