@@ -185,6 +185,16 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
     return v * f32(half_extent)
 
 
+#: SPEC.md section 8 as the spec decoder reads it, kept apart from the reader's own table
+#: (``nfcodec.format.versions``) so that the two are checked against each other: per version 3 to 9,
+#: (header steps, motion, predicted grids and an index of sizes, 4-bit decay codes, decay codes
+#: in the rANS stream, contexts and a folded index).
+SPEC_VERSIONS = {3: (False, False, False, False, False, False), 4: (False, False, False, False, False, False),
+                 5: (True, False, False, False, False, False), 6: (True, True, False, False, False, False),
+                 7: (True, True, True, True, False, False), 8: (True, True, True, False, True, False),
+                 9: (True, True, True, False, True, True)}
+
+
 class SpecStream:
     """A version 3 to 9 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables and rANS decoder in plain Python (slow, and exact), and the
@@ -193,7 +203,7 @@ class SpecStream:
     def __init__(self, data: bytes) -> None:
         assert data[:8] == b"\x89NFV\r\n\x1a\n"
         self.version = struct.unpack_from("<I", data, 8)[0]
-        assert self.version in (3, 4, 5, 6, 7, 8, 9)
+        steps, motion, self._predicted, self._nibbles, self._packed, self._contexts = SPEC_VERSIONS[self.version]
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -206,7 +216,7 @@ class SpecStream:
         self.frames = [b for b in bodies[1:] if b[0] in (0, 1)]
         listed = [b[1] for b in bodies[1:] if b[0] == 2]
         #: From version 7, the index's (size, distance) per frame, as SPEC.md's "Index record" reads them.
-        self.index = _spec_index(listed[0], self.version) if listed and self.version >= 7 else None
+        self.index = _spec_index(listed[0], self._contexts) if listed and self._predicted else None
         arch = self.header["architecture"]
         self.latent = arch["encoding"] == "latent"
         first = arch["levels"] if self.latent else 4 * arch["frequencies"]
@@ -215,8 +225,9 @@ class SpecStream:
         if self.latent:
             w, h = self.header["width"], self.header["height"]
             self.shapes = [(-(-h // 2**k), -(-w // 2**k)) for k in range(arch["levels"])] + self.shapes
-        block = arch.get("motion_block") if self.version >= 6 else None
-        assert (block is not None) == (self.version >= 6)
+        block = arch.get("motion_block") if motion else None
+        assert (block is not None) == motion
+        self._steps = steps
         self.motion = None if block is None else (2 * -(-self.header["height"] // block), -(-self.header["width"] // block))
 
     def weights(self, frame: int) -> list[np.ndarray]:
@@ -225,10 +236,10 @@ class SpecStream:
         chain = [frame]
         while self.frames[chain[-1]][0] != 0:
             chain.append(chain[-1] - self.frames[chain[-1]][2])
-        steps = self.header["steps"] if self.version >= 5 else {}
+        steps = self.header["steps"] if self._steps else {}
         levels = self.header["architecture"]["levels"] if self.latent else 0
         weights = self._tensors(self.frames[chain.pop()], self.shapes, steps.get("iframe"))
-        if self.version >= 7:
+        if self._predicted:
             weights = [spec_unpredict(g, s) for g, s in zip(weights[:levels], steps["iframe"])] + weights[levels:]
         for k in reversed(chain):
             body = self.frames[k]
@@ -238,7 +249,7 @@ class SpecStream:
                 shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
                          [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
                 factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes, steps.get("pframe"),
-                                        self.version >= 7, self.version >= 8, self.version >= 9)
+                                        self._nibbles, self._packed, self._contexts)
                 if self.motion:
                     motion = factors.pop(0)
                     weights = [spec_warp(g, motion, self.header["width"], self.header["height"])
@@ -371,18 +382,18 @@ SPEC_CONTEXT_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2,
                         2, 2, 78, 214, 439, 141, 14, 2, 2, 2, 2, 2, 2, 2, 2, 2)
 
 
-def _spec_index(entries: bytes, version: int) -> list[tuple[int, int]]:
+def _spec_index(entries: bytes, folded: bool) -> list[tuple[int, int]]:
     """(size, distance) per frame of a version 7 to 9 index's bin: two LEB128s (7, 8), or t
     alone for a P-frame at distance 1 (t odd, size t // 2), else t and the distance (9)."""
     rows, at = [], 0
     while at < len(entries):
         value, at = _spec_leb128(entries, at)
-        if version >= 9 and value % 2:
+        if folded and value % 2:
             rows.append((value // 2, 1))
             continue
         distance, at = _spec_leb128(entries, at)
-        assert version < 9 or distance != 1
-        rows.append((value // 2 if version >= 9 else value, distance))
+        assert not folded or distance != 1
+        rows.append((value // 2 if folded else value, distance))
     return rows
 
 

@@ -3,18 +3,15 @@
 This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
+from .architecture import Architecture, FieldArchitecture, LatentArchitecture, parameter_count
 from .container import DAMAGED, MAGIC, StreamReader, StreamWriter, as_stored
 from .legacy import DTYPES, Coding
 from .records import (
-    Architecture,
-    FieldArchitecture,
     Header,
     IFrame,
     IndexEntry,
-    LatentArchitecture,
     PFrame,
     StepCodes,
-    parameter_count,
     pframe_contexts,
     predicted_grids,
 )
