@@ -60,7 +60,7 @@ def _weights_accumulate_the_factors(tiny_stream) -> None:
     after the record's motion has moved the reference's grids."""
     with nfcodec.open(tiny_stream, device="cpu") as stream:
         reader = stream._reader
-        base = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
+        base = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
         expected = base
         for k in range(1, len(stream)):
             record = reader.read_frame(k)

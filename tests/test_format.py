@@ -96,7 +96,7 @@ def test_round_trip_through_the_index():
     for record in records:
         back = reader.read_frame(record.frame)
         assert type(back) is type(record)
-        for name in ("layers",) if isinstance(record, IFrame) else ("lora_A", "lora_B"):
+        for name in ("matrices",) if isinstance(record, IFrame) else ("lora_A", "lora_B"):
             for a, b in zip(getattr(back, name), getattr(record, name)):
                 np.testing.assert_array_equal(a, b)
 
@@ -461,7 +461,7 @@ def test_versions_3_and_4_store_each_tensor_rounded_to_the_grid_of_its_own_step(
     assert reader.complete and reader.header.steps is None
     for k in range(3):
         record = reader.read_frame(k)
-        stored = record.layers if isinstance(record, IFrame) else [*record.lora_A, *record.lora_B]
+        stored = record.matrices if isinstance(record, IFrame) else [*record.lora_A, *record.lora_B]
         half = len(stored) // 2
         assert record.steps == ([24] * len(stored) if k == 0 else [24] * half + [29] * half)  # make_golden's codes
         for got, code in zip(stored, record.steps):
@@ -555,7 +555,7 @@ def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
     for record in written[:4]:
         back = reader.read_frame(record.frame)
         if isinstance(record, IFrame):
-            stored, original, steps = back.layers, record.layers, V5.steps.iframe
+            stored, original, steps = back.matrices, record.matrices, V5.steps.iframe
         else:
             stored, original, steps = [*back.lora_A, *back.lora_B], [*record.lora_A, *record.lora_B], V5.steps.pframe
         assert back.steps == list(steps)
@@ -565,7 +565,7 @@ def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
         peak, offset = read_leb128(priors, 0, 3, "priors")
         assert peak > 0 and len(priors) == offset + len(steps)
     with pytest.raises(ValueError, match="differ from the stream's"):
-        IFrame(0, written[0].layers, [CODES[1]] * 2).to_body(V5)
+        IFrame(0, written[0].matrices, [CODES[1]] * 2).to_body(V5)
     with pytest.raises(ValueError, match="writes versions 5 and 9 only"):
         StreamWriter(io.BytesIO(), V3)
 
@@ -577,7 +577,7 @@ def test_the_spec_decoder_reads_version_5_as_the_reader_does():
 
     data, _ = make_v3_stream(header=V5)
     reader, spec = StreamReader(io.BytesIO(data), "mem"), SpecStream(data)
-    weights = [w.copy() for w in reader.read_frame(0).layers]
+    weights = [w.copy() for w in reader.read_frame(0).matrices]
     for k in range(len(reader.entries)):
         record = reader.read_frame(k)
         if k and record.rank:
@@ -692,7 +692,7 @@ def test_moving_pframes_warp_the_reference_grids_before_the_update():
     assert struct.unpack("<I", data[8:12]) == (9,)
     reader = StreamReader(io.BytesIO(data), "mem")
     assert reader.complete and reader.header == V7 and reader.header.version == 9
-    expected = [torch.from_numpy(w) for w in reader.read_frame(0).layers]
+    expected = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
     spec = SpecStream(data)
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
         for k in (1, 2, 3):
@@ -727,7 +727,7 @@ def test_older_moving_versions_hold_the_same_integers_in_their_own_forms(version
 
 
 def _stored(record) -> list[np.ndarray]:
-    return record.layers if isinstance(record, IFrame) else record.tensors()
+    return record.matrices if isinstance(record, IFrame) else record.tensors()
 
 
 def test_version_7_decays_are_4_bit_codes_and_its_index_lists_sizes():
@@ -797,17 +797,17 @@ def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     priors = _unpack_shared(body[2], V7.steps.iframe, False, "priors")
     stored = entropy.decode(shapes, priors, body[3], "code")
     steps = [step_size(c) for c in V7.steps.iframe]
-    q = [np.rint(w / step).astype(np.int64) for w, step in zip(written[0].layers, steps)]
+    q = [np.rint(w / step).astype(np.int64) for w, step in zip(written[0].matrices, steps)]
     for k in range(4):
         np.testing.assert_array_equal(stored[k], residuals(q[k]) if k < 2 else q[k])
     ramp = np.add.outer(np.arange(6), np.arange(8)).astype(np.float32) * np.float32(steps[0]) * 5
-    smooth = IFrame(0, [ramp, ramp[::2, ::2].copy(), *written[0].layers[2:]])
+    smooth = IFrame(0, [ramp, ramp[::2, ::2].copy(), *written[0].matrices[2:]])
     five = replace(V7, architecture=replace(MOVING, motion_block=0),
                    steps=StepCodes(V7.steps.iframe, V7.steps.pframe[1:]))
     assert five.version == 5 and len(smooth.to_body(V7)[3]) < len(smooth.to_body(five)[3])
     restored = IFrame.from_body(smooth.to_body(V7), V7, "frame 0", 9)
-    np.testing.assert_array_equal(restored.layers[0], ramp)
-    np.testing.assert_array_equal(restored.layers[1], ramp[::2, ::2])
+    np.testing.assert_array_equal(restored.matrices[0], ramp)
+    np.testing.assert_array_equal(restored.matrices[1], ramp[::2, ::2])
 
 
 @pytest.mark.parametrize("version, damage, note", [

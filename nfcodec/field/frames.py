@@ -26,7 +26,7 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
     the update makes a weight non-finite.
     """
     if isinstance(record, IFrame):
-        return _tensors(record.layers, device)
+        return _tensors(record.matrices, device)
     if reference is None:
         raise ValueError(f"{where}: a P-frame needs the weights of its reference, frame {record.ref}")
     if record.motion is not None:

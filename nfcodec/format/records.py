@@ -215,14 +215,14 @@ class IFrame:
 
     type: ClassVar[str] = "iframe"
     frame: int
-    layers: list[np.ndarray] = field(repr=False)
+    matrices: list[np.ndarray] = field(repr=False)
     steps: list[int] | None = None
 
     def to_body(self, header: Header) -> Any:
         """The body of this I-frame in a stream with ``header``, in the version it is written in."""
         row = features(written_version(header))
         where = f"frame {self.frame}"
-        return [IFRAME_KIND, self.frame, *_code(self.layers, self.steps, header, self.type, where,
+        return [IFRAME_KIND, self.frame, *_code(self.matrices, self.steps, header, self.type, where,
                                                 predicted=_predicted(header, row))]
 
     @classmethod
@@ -231,13 +231,13 @@ class IFrame:
         row = features(version)
         shapes = header.architecture.matrix_shapes(header.width, header.height)
         if row.body == "map":
-            frame, layers = legacy.iframe_map(obj, shapes, where)
-            return cls(frame, layers)
+            frame, matrices = legacy.iframe_map(obj, shapes, where)
+            return cls(frame, matrices)
         body = _array(obj, IFRAME_KIND, (4,), where)
         frame = integer({"frame": body[1]}, "frame", where, 0, 1 << 40)
-        layers, steps = decode_tensors(body[2], body[3], shapes, _stream_steps(header, cls.type), where,
+        matrices, steps = decode_tensors(body[2], body[3], shapes, _stream_steps(header, cls.type), where,
                                        predicted=_predicted(header, row))
-        return cls(frame, layers, steps)
+        return cls(frame, matrices, steps)
 
 
 @dataclass
