@@ -26,3 +26,22 @@ def test_the_decode_loop_reads_its_table_off_the_rule():
     table = neighbour_contexts()
     assert len(table) == NEAR + 1 and all(len(row) == NEAR + 1 for row in table)
     assert table == [[min(len(CONTEXT_SHIFTS) - 1, left + up) for up in range(NEAR + 1)] for left in range(NEAR + 1)]
+
+
+def test_the_format_and_coding_layers_load_without_torch_or_pyav():
+    """Under any package face (the coordinator's lazy one, or none), ``nfcodec.format`` and
+    ``nfcodec.coding`` load numpy, msgpack and constriction only: here with the face left out."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    package = Path(__file__).resolve().parent.parent / "nfcodec"
+    code = (
+        "import sys, types\n"
+        f"face = types.ModuleType('nfcodec'); face.__path__ = [{str(package)!r}]\n"
+        "sys.modules['nfcodec'] = face\n"
+        "import nfcodec.format, nfcodec.coding\n"
+        "print(sorted(m for m in ('torch', 'av', 'PIL', 'cv2') if m in sys.modules))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
