@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import nfcodec
-from nfcodec.format import READABLE_VERSIONS, StreamReader
+from nfcodec.format import READABLE_VERSIONS, WRITTEN_VERSIONS, StreamReader, StreamWriter
 from nfcodec.testing import Pipe, SpecStream, records
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
@@ -75,3 +75,17 @@ def test_the_spec_decoder_reads_a_golden_stream(name):
             largest[i] = max(largest[i], float(np.abs(theirs).max()))
             ulp = np.spacing(np.float32(largest[i])) * (1 + (4 * k if spec.motion else 0))
             assert np.abs(mine - theirs).max() <= ulp, f"frame {k}, matrix {i}"
+
+
+@pytest.mark.parametrize("name", [name for name in STREAMS if version_of(name) in WRITTEN_VERSIONS])
+def test_the_writer_rewrites_a_golden_stream_of_its_versions_byte_for_byte(name):
+    """The records a golden version 5 or 9 stream decodes to, written again by today's writer,
+    give the stream's bytes: the writer's half of the byte check, without a fit."""
+    data = (GOLDEN / f"{name}.nfv").read_bytes()
+    reader = StreamReader(io.BytesIO(data), name)
+    out = io.BytesIO()
+    writer = StreamWriter(out, reader.header)
+    for k in range(len(reader.entries)):
+        writer.write_frame(reader.read_frame(k))
+    writer.close()
+    assert out.getvalue() == data
