@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import nfcodec
-from nfcodec.format import READABLE_VERSIONS, WRITTEN_VERSIONS, StreamReader, StreamWriter
+from nfcodec.format import READABLE_VERSIONS, VERSION, WRITTEN_VERSIONS, StreamReader, StreamWriter
 from nfcodec.testing import Pipe, SpecStream, records
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
@@ -32,7 +32,7 @@ def expected(name: str) -> tuple[np.ndarray, list[list[np.ndarray]]]:
 
 
 def test_every_readable_version_has_golden_streams():
-    assert {version_of(name) for name in STREAMS} == set(READABLE_VERSIONS) == set(range(1, 10))
+    assert {version_of(name) for name in STREAMS} == set(READABLE_VERSIONS) == set(range(1, VERSION + 1))
     assert sum((GOLDEN / f"{name}{ext}").stat().st_size for name in STREAMS for ext in (".nfv", ".npz")) < 200_000
 
 
