@@ -21,7 +21,7 @@ import tracemalloc
 import nfcodec
 from nfcodec.encoder import EncodeSettings, encode_file
 from nfcodec.format import Architecture, Coding, Header
-from nfcodec.format.container import PREAMBLE, pack_record
+from nfcodec.format.container import PREAMBLE
 from nfcodec.testing import Pipe, fake_head, mutate, read_everything, records
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -58,9 +58,9 @@ def hostile_inputs(stream: bytes) -> list[tuple[str, bytes]]:
     header_offset, header_size = records(stream)[0]
     head = stream[: header_offset + header_size]
 
-    def record(body: bytes, length: int | None = None) -> bytes:
-        import zlib
+    import zlib
 
+    def record(body: bytes, length: int | None = None) -> bytes:
         return fake_head(3, len(body) if length is None else length, zlib.crc32(body)) + body
 
     import msgpack
@@ -70,7 +70,8 @@ def hostile_inputs(stream: bytes) -> list[tuple[str, bytes]]:
 
     big_tensor = {"dtype": "float32", "shape": [1 << 14, 1 << 14], "data": b"\0" * 16}
     v2 = Header(8, 8, (1, 1), "sequential", 1, Architecture(1, 1 << 14, 1), coding=Coding())
-    v2_head = PREAMBLE.pack(b"\x89NFV\r\n\x1a\n", 2) + pack_record(v2.to_body(), 2)
+    v2_body = msgpack.packb(v2.to_body(), use_bin_type=True)
+    v2_head = PREAMBLE.pack(b"\x89NFV\r\n\x1a\n", 2) + fake_head(2, len(v2_body), zlib.crc32(v2_body)) + v2_body
     return [
         ("record length 2^28-1, 64 bytes present", head + fake_head(3, (1 << 28) - 1, 0) + b"\0" * 64),
         ("record length of 5 LEB128 bytes", head + fake_head(3, (1 << 32) - 1, 0)),
