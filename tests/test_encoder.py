@@ -302,8 +302,8 @@ def test_a_fit_from_fresh_matrices_goes_on_from_its_best_trial(synthetic_frames)
 
 def test_the_rounded_phase_ends_on_the_lowest_loss_it_saw():
     """Straight-through steps make rounded values jump about their optimum: a fit keeps the best it saw."""
-    from nfcodec.encoder.fit import _optimize
-    from nfcodec.field.rate import rounded
+    from nfcodec.encoder.optimise import optimise
+    from nfcodec.encoder.rate import rounded
 
     value = torch.zeros(1, requires_grad=True)
 
@@ -317,7 +317,7 @@ def test_the_rounded_phase_ends_on_the_lowest_loss_it_saw():
 
     seen = []
     schedule = Schedule(lr=1.0, max_steps=2, min_steps=2, final_lr=1.0, hard_phase=10)
-    steps = _optimize([value], loss_of, OnePixel(), schedule, torch.Generator(), hard_phase=True,
+    steps = optimise([value], loss_of, OnePixel(), schedule, torch.Generator(), hard_phase=True,
                       on_step=lambda step, planned, mse: seen.append(float(mse)))
     assert steps == 22 and 0.0 in seen[2:] and seen[-1] > 0, "the rounded phase should pass its optimum and leave it"
     assert loss_of(None, True)[0].item() == 0.0
@@ -413,7 +413,7 @@ def test_large_frames_train_p_frames_on_random_batches():
 
 
 def test_a_rounded_phase_is_a_fraction_of_a_schedules_steps():
-    from nfcodec.encoder.fit import hard_steps
+    from nfcodec.encoder.presets import hard_steps
 
     assert hard_steps(150, Schedule(lr=1e-2, max_steps=150)) == 15  # a tenth unless a schedule says otherwise
     assert hard_steps(1000, PRESETS["default"].iframe) == 1500

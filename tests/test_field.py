@@ -162,7 +162,7 @@ def test_the_training_rate_estimates_the_coders_bits():
     step up, and within 20 % below, where the coder's geometric prior has more mass at zero."""
     import numpy as np
 
-    from nfcodec.field.rate import laplace_bits
+    from nfcodec.encoder.rate import laplace_bits
     from nfcodec.format import entropy
 
     rng = np.random.default_rng(3)
@@ -178,7 +178,7 @@ def test_the_training_rate_estimates_the_coders_bits():
 def test_rounding_in_training_is_what_the_stream_stores():
     import numpy as np
 
-    from nfcodec.field.rate import rounded
+    from nfcodec.encoder.rate import rounded
     from nfcodec.format import entropy
 
     step = float(entropy.step_size(25))

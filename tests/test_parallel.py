@@ -89,16 +89,16 @@ def test_work_that_does_not_split_is_refused(tmp_path):
 
 def test_fits_run_on_the_machines_thread_count_whatever_the_caller_set(tmp_path, monkeypatch):
     """The mechanism behind reproducible bytes: every fit sees fit_threads() threads."""
-    import nfcodec.encoder.fit as fit
+    import nfcodec.encoder.optimise as optimise
 
     seen = []
-    original = fit._mse
+    original = optimise._mse
 
     def spy(prediction, target):
         seen.append(torch.get_num_threads())
         return original(prediction, target)
 
-    monkeypatch.setattr(fit, "_mse", spy)
+    monkeypatch.setattr(optimise, "_mse", spy)
     before = torch.get_num_threads()
     torch.set_num_threads(1 if fit_threads() > 1 else 2)
     try:

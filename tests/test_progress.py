@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from nfcodec import Encoder, EncodeSettings, SettingsError
 from nfcodec.cli import LONG_ENCODE_S, _Progress, cli
 from nfcodec.encoder import PRESETS, EncodeEstimate, FitProgress, Schedule, fit_base, psnr
-from nfcodec.encoder.fit import LARGE_BATCH
+from nfcodec.encoder.presets import LARGE_BATCH
 from nfcodec.field import frame_extent, frame_pixels
 from nfcodec.media import read_frames
 

@@ -1,7 +1,7 @@
 """How long an encode will take on this machine, told before it starts.
 
 A few steps of the stream's own fits are timed at its size on its device
-(:meth:`~.fit.FrameFitter.time_steps`) and multiplied out by the steps each
+(:meth:`~.frames.FrameFitter.time_steps`) and multiplied out by the steps each
 frame plans: the presets' budgets are fixed step counts, so what varies
 between machines and sizes is the cost of a step, and that is what is measured.
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..format import IFrame, PFrame
-from .fit import FrameFitter
+from .frames import FrameFitter
 
 
 @dataclass(frozen=True)

@@ -32,14 +32,14 @@ import numpy as np
 from ..errors import SettingsError
 from ..field import resolve_device
 from ..format import Header, IFrame, as_stored
-from .fit import FrameFitter, FrameRecord, FrameReport
+from .frames import FrameFitter, FrameRecord, FrameReport
 from .settings import EncodeSettings
 
 BACKENDS = ("process", "ray")
 #: The environment workers start in. Each runs fit_threads() threads, so workers together run
 #: more threads than there are cores; OpenMP threads that spin while they wait would take the
 #: cores from the other workers' threads. On 2 cores, 12 frames with --jobs 2 took 2.6x the
-#: serial time with spinning threads and 1.1x with passive ones (README, "Speed").
+#: serial time with spinning threads and 1.1x with passive ones (docs/notes.md).
 WORKER_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE"}
 #: Independent-mode P-frames per job when there is no keyframe interval to group by.
 RUN_LENGTH = 8

@@ -20,7 +20,7 @@ from ..errors import SettingsError
 from ..format import Header
 from ..format.records import MAX_RANK, MODES
 from ..version import __version__
-from .fit import DEFAULT_LAMBDA, PRESETS, Preset, with_steps
+from .presets import DEFAULT_LAMBDA, PRESETS, Preset, with_steps
 
 #: Seeds are 32-bit: each frame's generator is seeded with ``seed * 1_000_003 + frame``.
 MAX_SEED = (1 << 32) - 1

@@ -27,7 +27,7 @@ from ..field import keep_freed_memory, resolve_device
 from ..format import DAMAGED, Header, IFrame, PFrame, StreamReader, StreamWriter, hold_writer_lock, partial_path
 from ..media import Clip, fit_size
 from .estimate import EncodeEstimate, estimate_encode
-from .fit import FitProgress, FrameFitter, FrameRecord, FrameReport
+from .frames import FitProgress, FrameFitter, FrameRecord, FrameReport
 from .jobs import check_parallel, encode_parallel
 from .settings import CLIP_KEYS, EncodeSettings
 

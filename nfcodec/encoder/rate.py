@@ -1,4 +1,4 @@
-"""What training needs of the coder: rounding to the grid and a differentiable rate.
+"""The rate term of the fits: rounding to the grid and a differentiable count of bits.
 
 A fit trains its tensors as they are, then for a final phase sees them
 through :func:`rounded` (rounding to the grid, the gradient passed straight
@@ -16,12 +16,13 @@ rate is :func:`context_bits`, a Laplace prior per context.
 
 (Uniform noise of one step in place of the exact values, the usual proxy,
 cost 1.1 dB on the calm sample's I-frame at equal bytes, and quality on the
-P-frames too: README, "Coding".)
+P-frames too: docs/notes.md.)
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -79,3 +80,26 @@ def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:
     inner = grid[1:, 1:] - (3 * grid[1:, :-1] + 2 * grid[:-1, 1:] - grid[:-1, :-1]) / 4
     return torch.cat([grid[:1, :1].reshape(-1), (grid[0, 1:] - grid[0, :-1]), (grid[1:, 0] - grid[:-1, 0]),
                       inner.reshape(-1)])
+
+
+@dataclass(frozen=True)
+class Rate:
+    """How a fit sees its tensors stored: a quantisation step per tensor, the
+    weight ``per_pixel`` (rd_lambda / pixels) of their bits in the loss, and how many
+    leading tensors are coded as prediction residuals (a version 7 I-frame's grids)."""
+
+    steps: tuple[float, ...]
+    per_pixel: float
+    predicted: int = 0
+    #: Whether the tensors are coded by contexts (a version 9 P-frame's): their rate is :func:`context_bits`.
+    contexts: bool = False
+
+    def view(self, tensors: list[torch.Tensor], hard: bool) -> list[torch.Tensor]:
+        """``tensors`` for the forward pass: as they are, or rounded to their grids in the hard phase."""
+        return [rounded(t, s) for t, s in zip(tensors, self.steps)] if hard else tensors
+
+    def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
+        """The rate term of tensors seen through :meth:`view`."""
+        return self.per_pixel * sum(laplace_bits(prediction_residuals(t), s) if i < self.predicted
+                                    else context_bits(t, s) if self.contexts else laplace_bits(t, s)
+                                    for i, (t, s) in enumerate(zip(stored, self.steps)))

@@ -1,0 +1,144 @@
+"""The three fits: a fresh field for an I-frame, full fine-tuning, and LoRA factors for a P-frame.
+
+An I-frame is a fresh field overfit to its frame (:func:`fit_base`); a P-frame
+is LoRA factors trained on its reference field's matrices (:func:`fit_lora`).
+The fits see a field only through its :class:`~nfcodec.field.FramePixels`, so
+they train the latent-grid field and the frequency-encoded MLP alike; each runs
+:func:`~.optimise.optimise`, under a :class:`~.rate.Rate` when its bits count.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+
+from ..field import FramePixels, LoRA, init_lora
+from .optimise import StepCallback, loss_function, optimise
+from .presets import Schedule, most_steps, trial_steps
+from .rate import Rate
+
+
+def fit_base(
+    pixels: FramePixels,
+    target: torch.Tensor,
+    schedule: Schedule,
+    generator: torch.Generator,
+    rate: Rate | None = None,
+    on_step: StepCallback | None = None,
+) -> tuple[list[torch.Tensor], int]:
+    """Overfit a fresh field to ``target`` (N, 3), the colours of ``pixels``
+    (under ``rate``, when given: their bits in the loss, a final phase on rounded values).
+
+    Under a schedule with ``candidates`` the fit goes on from the best of that many
+    trials (:class:`Schedule`): on the calm and action samples, seeds 0 to 3 at lambda
+    1e-4 and 1e-3, seed 1's single draw ended 2.3 to 4.3 dB under the best of the other
+    seeds' I-frames (docs/notes.md).
+
+    Returns the field's matrices and the number of steps taken, the trials' included.
+    """
+    schedule = schedule.for_pixels(len(target))
+    trials = trial_steps(schedule)
+    if trials == 0:
+        return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate, on_step)
+    trial = replace(schedule, max_steps=trials, min_steps=trials, hard_phase=0.0, large=None, candidates=1)
+    batched = schedule.batch_size is not None and schedule.batch_size < len(target)
+    rows = pixels.sample(schedule.batch_size, generator) if batched else None  # one batch scores every trial
+    tried = schedule.candidates * trials
+    planned = most_steps(schedule)
+    best: tuple[float, list[torch.Tensor]] | None = None
+    for k in range(schedule.candidates):
+        weights, _ = fit_full(pixels, target, pixels.fresh(generator), trial, generator, rate,
+                              _shifted(on_step, k * trials, planned))
+        loss = _loss_now(pixels, target, weights, rows, rate)
+        if best is None or loss < best[0]:
+            best = (loss, weights)
+    assert best is not None
+    weights, steps = fit_full(pixels, target, best[1], schedule, generator, rate, _shifted(on_step, tried, planned))
+    return weights, tried + steps
+
+
+def _shifted(on_step: StepCallback | None, before: int, planned: int) -> StepCallback | None:
+    """``on_step`` for a fit that follows ``before`` steps of one of ``planned`` in all."""
+    if on_step is None:
+        return None
+    return lambda step, _, mse: on_step(before + step, planned, mse)
+
+
+def _loss_now(pixels: FramePixels, target: torch.Tensor, weights: list[torch.Tensor], rows: torch.Tensor | None,
+              rate: Rate | None) -> float:
+    """The loss a fit of ``weights`` minimises (distortion, plus the rate under ``rate``), on pixel ``rows``."""
+    with torch.no_grad():
+        loss = loss_function(lambda r, hard: pixels.colours(weights, r), target, None if rate is None else
+                     lambda hard: rate.cost(weights))(rows, False)[0]
+    return float(loss)
+
+
+def fit_full(
+    pixels: FramePixels,
+    target: torch.Tensor,
+    weights: list[torch.Tensor],
+    schedule: Schedule,
+    generator: torch.Generator,
+    rate: Rate | None = None,
+    on_step: StepCallback | None = None,
+) -> tuple[list[torch.Tensor], int]:
+    """Train every matrix, starting from ``weights`` (left untouched), towards ``target``:
+    an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base."""
+    trained = [w.detach().clone().requires_grad_() for w in weights]
+    if rate is None:
+        loss_of = loss_function(lambda rows, hard: pixels.colours(trained, rows), target)
+    else:
+        views: dict[bool, list[torch.Tensor]] = {}
+
+        def forward(rows: torch.Tensor | None, hard: bool) -> torch.Tensor:
+            views[hard] = rate.view(trained, hard)
+            return pixels.colours(views[hard], rows)
+
+        loss_of = loss_function(forward, target, lambda hard: rate.cost(views[hard]))
+    steps = optimise(trained, loss_of, pixels, schedule.for_pixels(len(target)), generator,
+                      hard_phase=rate is not None, on_step=on_step)
+    return [w.detach() for w in trained], steps
+
+
+def fit_lora(
+    pixels: FramePixels,
+    target: torch.Tensor,
+    weights: list[torch.Tensor],
+    rank: int,
+    schedule: Schedule,
+    generator: torch.Generator,
+    target_loss: float | None = None,
+    rate: Rate | None = None,
+    ranks: list[int] | None = None,
+    on_step: StepCallback | None = None,
+    motion: torch.Tensor | None = None,
+    init_scale: float = 1.0,
+) -> tuple[LoRA, torch.Tensor | None, int]:
+    """Train factors on every matrix of the frozen ``weights`` towards ``target``, of rank
+    ``rank`` (matrix i of ``ranks[i]``, when given), stopping early once the MSE reaches
+    ``target_loss``, when given; under ``rate``, when given, the bits of A then B of every
+    matrix in the loss, a final phase on rounded values. With ``motion``, a start for the
+    latent field's motion grid, the grids are warped by a motion grid trained along
+    (first among the tensors ``rate`` steps). A starts at ``init_scale`` times LoRA's draw.
+
+    Returns the factors, the motion grid (None without one) and the number of steps taken.
+    """
+    lora = init_lora(weights, rank, generator, ranks, init_scale)
+    moving = [] if motion is None else [motion.detach().clone().requires_grad_()]
+    trained = moving + lora.parameters()
+    views: dict[bool, list[torch.Tensor]] = {}
+
+    def forward(rows: torch.Tensor | None, hard: bool) -> torch.Tensor:
+        views[hard] = trained if rate is None else rate.view(trained, hard)
+        factors = views[hard][len(moving):]
+        update = LoRA(factors[:len(weights)], factors[len(weights):], rank)
+        return pixels.adapted(weights, update, rows, views[hard][0] if moving else None)
+
+    cost = None if rate is None else (lambda hard: rate.cost(views[hard]))
+    steps = optimise(trained, loss_function(forward, target, cost), pixels,
+                      schedule.for_pixels(len(target)), generator, target_loss,
+                      hard_phase=rate is not None, on_step=on_step)
+    fitted = LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank)
+    return fitted, moving[0].detach() if moving else None, steps
+

@@ -1,0 +1,302 @@
+"""The per-frame decisions: which frames are I- or P-frames, the rate control, and how long a step takes.
+
+:class:`FrameFitter` decides which a frame is (group starts, rate control,
+scene cuts), runs its fit (:mod:`.fits`) and always fits against the network a
+decoder rebuilds from the stored records, so encoder and decoder never drift apart.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate
+from ..format import Header, IFrame, PFrame, as_stored, pframe_contexts, predicted_grids
+from ..format.entropy import step_size
+from .fits import fit_base, fit_lora
+from .motion import estimate_motion
+from .optimise import StepCallback
+from .presets import Schedule, hard_steps, most_steps
+from .rate import Rate
+from .settings import EncodeSettings
+
+FrameRecord = IFrame | PFrame
+
+
+@dataclass(frozen=True)
+class FrameReport:
+    """What encoding one frame gave: its kind, quality, size and cost."""
+
+    frame: int
+    kind: str
+    psnr: float
+    bytes: int
+    steps: int
+    seconds: float
+    rank: int | None = None  #: a P-frame's rank (0: a repeat of its reference)
+
+
+@dataclass(frozen=True)
+class FitProgress:
+    """Where a frame's fit stands, after each of its steps: step ``step`` of the ``steps``
+    it plans (fewer when it stops early), and ``mse``, the distortion of that step on the
+    pixels it trained on (a random batch past the batch size)."""
+
+    frame: int
+    kind: str
+    step: int
+    steps: int
+    mse: torch.Tensor  #: a 0-d tensor: reading it costs a device sync, so read it only to show it
+
+    @property
+    def psnr(self) -> float:
+        """``mse`` as PSNR in dB (colours in [0, 1])."""
+        mse = float(self.mse)
+        return math.inf if mse <= 0 else -10.0 * math.log10(mse)
+
+
+#: Rate control trains P-frames to this much above the target: headroom that lets the
+#: SVD truncation to a smaller rank, and quantisation, still meet it (1 dB gave the
+#: fewest bytes on the calm sample of 0.3, 1 and 2 dB).
+TARGET_MARGIN_DB = 1.0
+#: Rate control makes a frame an I-frame when its best P-frame misses the target by more than this.
+SCENE_CUT_DB = 3.0
+
+
+def psnr(decoded: np.ndarray, source: np.ndarray) -> float:
+    """PSNR in dB between two uint8 images (infinite when they are equal)."""
+    mse = float(np.mean((decoded.astype(np.float64) - source.astype(np.float64)) ** 2))
+    return math.inf if mse == 0 else 10.0 * math.log10(255.0**2 / mse)
+
+
+def frame_generator(seed: int, frame: int) -> torch.Generator:
+    """The random source of one frame's fit: depends on the seed and the frame only,
+    so any frame can be re-encoded alone and give the same bytes."""
+    return torch.Generator().manual_seed(seed * 1_000_003 + frame)
+
+
+class FrameFitter:
+    """Fits the frames of a stream with ``header`` under ``settings``, one after another.
+
+    A frame starts a group (an I-frame) when ``settings.starts_group`` says so,
+    or when rate control finds that no update of the last network comes
+    within :data:`SCENE_CUT_DB` of the target PSNR; otherwise it is a P-frame
+    on its reference: the previous frame (sequential) or the group's I-frame
+    (independent). It keeps the decoded networks of the group's I-frame and
+    of the last frame, so it must be shown each frame's record as stored
+    (:meth:`take`), in order. Its tensor maths run on a fixed number of
+    threads (:func:`~nfcodec.field.fit_threads`), so its records do not
+    depend on the caller's thread settings.
+    """
+
+    def __init__(self, header: Header, settings: EncodeSettings, device: torch.device) -> None:
+        self.header = header
+        self.settings = settings
+        self.preset = settings.fits
+        self.device = device
+        self._extent = frame_extent(header.width, header.height)
+        self._pixels = frame_pixels(header.architecture, header.width, header.height, self._extent, device)
+        self._steps = header.steps or self.preset.step_codes(header.width, header.height)
+        self._key: tuple[int, list[torch.Tensor]] | None = None
+        self._previous: list[torch.Tensor] | None = None
+        #: Hears of every step of every fit, to show progress inside a frame.
+        self.on_step: Callable[[FitProgress], None] | None = None
+
+    @property
+    def key(self) -> tuple[int, list[torch.Tensor]] | None:
+        """The current group's I-frame: its number and decoded network (None before frame 0)."""
+        return self._key
+
+    @property
+    def previous(self) -> list[torch.Tensor] | None:
+        """The decoded network of the last frame taken (None before frame 0)."""
+        return self._previous
+
+    @reproducible_threads()
+    def fit(self, frame: int, image: np.ndarray) -> tuple[FrameRecord, int]:
+        """The record of ``frame`` (before storage) and the steps its fit took."""
+        target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
+        if self._key is None or self.settings.starts_group(frame):
+            return self._fit_iframe(frame, target)
+        record, steps, score = self._fit_pframe(frame, target, image)
+        target_psnr = self.settings.target_psnr
+        if target_psnr is not None and score < target_psnr - SCENE_CUT_DB:
+            candidate, more = self._fit_iframe(frame, target)  # a scene cut: no update of the last network fits
+            steps += more
+            if self._score(self._weights_of(as_stored(candidate, self.header)), image) > score:
+                record = candidate
+        return record, steps
+
+    @reproducible_threads()
+    def take(self, stored: FrameRecord) -> list[torch.Tensor]:
+        """Move on past ``stored`` (a record as a reader decodes it); return its network."""
+        weights = self._weights_of(stored)
+        if isinstance(stored, IFrame):
+            self._key = (stored.frame, weights)
+        self._previous = weights
+        return weights
+
+    @reproducible_threads()
+    def score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
+        """PSNR of the network ``weights`` rendered at the stream size, against ``image``."""
+        return self._score(weights, image)
+
+    def _score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
+        return psnr(self._render(weights), image)
+
+    def _render(self, weights: list[torch.Tensor]) -> np.ndarray:
+        """The field of ``weights`` at the stream size, as decoded frames show it."""
+        return field_of(self.header.architecture, weights, self._extent).render(self.header.width, self.header.height)
+
+    def _motion_start(self, reference: list[torch.Tensor], image: np.ndarray,
+                      shown: np.ndarray | None = None) -> torch.Tensor | None:
+        """Where a P-frame's motion grid starts: the flow from the frame of the network
+        ``reference`` (``shown``, when already rendered) to ``image``; None for a field without motion."""
+        shape = self.header.architecture.motion_shape(self.header.width, self.header.height)
+        if shape is None:
+            return None
+        shown = self._render(reference) if shown is None else shown
+        return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
+
+    def _rate(self, codes: tuple[int, ...], scale: float, predicted: int = 0, contexts: bool = False) -> Rate:
+        """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda,
+        the first ``predicted`` coded as prediction residuals, the rest by contexts where asked."""
+        pixels = self.header.width * self.header.height
+        return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels, predicted,
+                    contexts)
+
+    def _iframe_rate(self) -> Rate:
+        return self._rate(self._steps.iframe, self.preset.iframe_lambda_scale, predicted_grids(self.header))
+
+    def _pframe_rate(self) -> Rate:
+        return self._rate(self._steps.pframe, 1.0, contexts=pframe_contexts(self.header))
+
+    def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
+        weights, steps = fit_base(self._pixels, target, self.preset.iframe, frame_generator(self.settings.seed, frame),
+                                  self._iframe_rate(), self._reporter(frame, IFrame.type))
+        return IFrame(frame, [t.cpu().numpy() for t in weights], list(self._steps.iframe)), steps
+
+    def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
+        """The P-frame of ``frame``, its steps and (under rate control) its PSNR.
+
+        With a target PSNR: a frame the reference already explains costs a
+        rank-0 record; otherwise training stops once the target is reached,
+        and the record keeps the smallest rank (truncating the update by SVD)
+        whose stored form still reaches it.
+        """
+        assert self._key is not None
+        ref = frame - 1 if self.header.mode == "sequential" else self._key[0]
+        reference = self._reference_weights(ref)
+        generator = frame_generator(self.settings.seed, frame)
+        target_psnr = self.settings.target_psnr
+        rate = self._pframe_rate()
+        if target_psnr is None:
+            lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe,
+                                           generator, rate=rate, ranks=self._ranks(self.header.rank),
+                                           on_step=self._reporter(frame, PFrame.type),
+                                           motion=self._motion_start(reference, image), init_scale=self.preset.factor_init)
+            return self._pframe(frame, ref, lora, motion), steps, math.nan
+        shown = self._render(reference)
+        score = psnr(shown, image)
+        if score >= target_psnr:
+            return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
+        start = self._motion_start(reference, image, shown)
+        goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
+        lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
+                                       goal, rate, self._ranks(self.header.rank), self._reporter(frame, PFrame.type),
+                                       start, self.preset.factor_init)
+        for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
+            cut = truncate(lora, rank, self._ranks(rank)) if rank < lora.rank else lora
+            record = self._pframe(frame, ref, cut, motion)
+            score = self._score(self._weights_of(as_stored(record, self.header)), image)
+            if score >= target_psnr:
+                break
+        return record, steps, score
+
+    def planned_steps(self) -> tuple[int, int]:
+        """The most steps an I-frame's and a P-frame's fit run at this stream's size,
+        their rounded phase included (the default presets run them all)."""
+        pixels = self.header.width * self.header.height
+        schedules = [schedule.for_pixels(pixels) for schedule in (self.preset.iframe, self.preset.pframe)]
+        return tuple(most_steps(s) for s in schedules)
+
+    @reproducible_threads()
+    def time_steps(self, steps: int = 3) -> tuple[float, float, float]:
+        """Seconds a step of this stream's I-frame fit and of its P-frame fit take here,
+        and the render that scores a frame, for estimating an encode's duration.
+
+        Timed on throwaway fits of a grey frame under the stream's own rate terms, each
+        after an untimed one; nothing here touches the stream or the random state of
+        its fits.
+        """
+        pixels = self.header.width * self.header.height
+        target = torch.full((pixels, 3), 0.5, device=self.device)
+        generator = torch.Generator().manual_seed(0)
+        iframe_rate, pframe_rate = self._iframe_rate(), self._pframe_rate()
+
+        def only(schedule: Schedule, count: int) -> Schedule:
+            return replace(schedule.for_pixels(pixels), max_steps=count, min_steps=count, large=None, candidates=1)
+
+        def iframe(count: int) -> list[torch.Tensor]:
+            return fit_base(self._pixels, target, only(self.preset.iframe, count), generator, iframe_rate)[0]
+
+        weights = iframe(1)
+
+        grey = np.full((self.header.height, self.header.width, 3), 128, np.uint8)
+        start = self._motion_start(weights, grey)
+
+        def pframe(count: int) -> None:
+            fit_lora(self._pixels, target, weights, self.header.rank, only(self.preset.pframe, count), generator,
+                     rate=pframe_rate, ranks=self._ranks(self.header.rank), motion=start,
+                     init_scale=self.preset.factor_init)
+
+        taken = [steps + hard_steps(steps, s.for_pixels(pixels)) for s in (self.preset.iframe, self.preset.pframe)]
+        return (_seconds(lambda: iframe(steps), self.device) / taken[0],
+                _seconds(lambda: pframe(steps), self.device, warm=lambda: pframe(1)) / taken[1],
+                _seconds(lambda: self._score(weights, grey), self.device))
+
+    def _reporter(self, frame: int, kind: str) -> StepCallback | None:
+        """The step callback of a fit of ``frame`` as a ``kind`` record, feeding :attr:`on_step`."""
+        on_step = self.on_step
+        if on_step is None:
+            return None
+        return lambda step, steps, mse: on_step(FitProgress(frame, kind, step, steps, mse))
+
+    def _ranks(self, rank: int) -> list[int]:
+        """The factor rank of every matrix in a P-frame of ``rank`` (``factor_shapes``: A's rows)."""
+        shapes = self.header.architecture.factor_shapes(rank, self.header.width, self.header.height)
+        return [rows for rows, _ in shapes[:len(shapes) // 2]]
+
+    def _pframe(self, frame: int, ref: int, lora: LoRA, motion: torch.Tensor | None = None) -> PFrame:
+        if lora.rank == 0:
+            return as_stored(PFrame(frame, ref, 0, [], []), self.header)
+        return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
+                      list(self._steps.pframe), None if motion is None else motion.cpu().numpy())
+
+    def _reference_weights(self, ref: int) -> list[torch.Tensor]:
+        """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""
+        assert self._key is not None and self._previous is not None
+        return self._key[1] if ref == self._key[0] else self._previous
+
+    def _weights_of(self, record: FrameRecord) -> list[torch.Tensor]:
+        """The network a decoder builds from the stored ``record``."""
+        reference = None if isinstance(record, IFrame) else self._reference_weights(record.ref)
+        return rebuild(record, reference, self.device, f"frame {record.frame}", self.header)
+
+
+def _seconds(work: Callable[[], object], device: torch.device, warm: Callable[[], object] | None = None) -> float:
+    """Wall seconds ``work`` takes on ``device`` (after ``warm``, untimed, when given)."""
+    if warm is not None:
+        warm()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    began = time.perf_counter()
+    work()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - began

@@ -1,0 +1,149 @@
+"""The optimiser loop every fit runs: Adam on a cosine schedule, stopped early, then a rounded phase.
+
+A fit hands :func:`optimise` its trained tensors and a loss over pixel rows
+(:func:`loss_function`); the loop draws the batches, decays the learning rate,
+stops once the loss flattens (or a target distortion is reached) and, under a
+rate term, trains on values rounded to their grids so that it ends on what the
+stream stores.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from ..field import FramePixels
+from .presets import Schedule, hard_steps
+
+#: A fit on random batches with a target checks the whole frame's distortion every this many steps.
+TARGET_CHECK_STEPS = 10
+
+#: ``on_step(step, steps, mse)``: a fit's report after each step (see :class:`~.frames.FitProgress`).
+StepCallback = Callable[[int, int, torch.Tensor], None]
+#: ``loss_of(rows, hard)``: (loss, distortion) on pixel ``rows`` (None: all), the tensors rounded when ``hard``.
+LossFunction = Callable[[torch.Tensor | None, bool], tuple[torch.Tensor, torch.Tensor]]
+
+
+class _Adam:
+    """Adam steps on ``params`` under ``schedule``, each on a batch of ``pixels`` (or on
+    every pixel), reported to ``on_step``."""
+
+    def __init__(self, params: list[torch.Tensor], loss_of: LossFunction, pixels: FramePixels, schedule: Schedule,
+                 generator: torch.Generator, on_step: StepCallback | None) -> None:
+        self.optimizer = torch.optim.Adam(params, lr=schedule.lr, betas=(0.9, schedule.beta2))
+        self.loss_of = loss_of
+        self.pixels = pixels
+        self.schedule = schedule
+        self.generator = generator
+        self.on_step = on_step
+        self.floor = schedule.lr * schedule.final_lr
+        self.batched = schedule.batch_size is not None and schedule.batch_size < pixels.width * pixels.height
+
+    def step(self, lr: float, hard: bool, step: int, planned: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One Adam step at ``lr``; its loss, and its distortion when it saw every pixel."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        rows = self.pixels.sample(self.schedule.batch_size, self.generator) if self.batched else None
+        loss, distortion = self.loss_of(rows, hard)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        if self.on_step is not None:
+            self.on_step(step, planned, distortion.detach())
+        return loss.detach(), distortion.detach() if rows is None else None
+
+
+def optimise(
+    params: list[torch.Tensor],
+    loss_of: LossFunction,
+    pixels: FramePixels,
+    schedule: Schedule,
+    generator: torch.Generator,
+    target_loss: float | None = None,
+    hard_phase: bool = False,
+    on_step: StepCallback | None = None,
+) -> int:
+    """Run Adam on ``params`` per ``schedule``; return the number of steps taken.
+
+    ``loss_of(rows, hard)`` gives (loss, distortion) on pixel rows ``rows``
+    (``None``: all pixels; past the batch size, batches that ``pixels`` draws),
+    the tensors seen rounded when ``hard``. With ``target_loss`` the fit also
+    stops as soon as a full-batch distortion reaches it (on random batches,
+    checked every :data:`TARGET_CHECK_STEPS`). With ``hard_phase``, the
+    schedule's rounded phase follows (:func:`~.presets.hard_steps`,
+    :func:`_rounded_phase`). ``on_step`` hears of every step.
+    """
+    adam = _Adam(params, loss_of, pixels, schedule, generator, on_step)
+    planned = schedule.max_steps + (hard_steps(schedule.max_steps, schedule) if hard_phase else 0)
+    taken = _first_phase(adam, planned, target_loss)
+    extra = hard_steps(taken, schedule) if hard_phase else 0
+    _rounded_phase(adam, params, taken, extra)
+    return taken + extra
+
+
+def _first_phase(adam: _Adam, planned: int, target_loss: float | None) -> int:
+    """The steps on values as they are, at a cosine-decayed rate, until the schedule's budget,
+    its early stop or ``target_loss`` ends them; return how many ran (of ``planned`` in all)."""
+    schedule = adam.schedule
+    window = torch.zeros((), device=adam.pixels.device)
+    previous = math.inf
+    for step in range(schedule.max_steps):
+        progress = step / max(schedule.max_steps - 1, 1)
+        lr = adam.floor + (schedule.lr - adam.floor) * 0.5 * (1 + math.cos(math.pi * progress))
+        loss, distortion = adam.step(lr, False, step + 1, planned)
+        if target_loss is not None and distortion is None and (step + 1) % TARGET_CHECK_STEPS == 0:
+            with torch.no_grad():
+                distortion = adam.loss_of(None, False)[1]
+        if target_loss is not None and distortion is not None and float(distortion) <= target_loss:
+            return step + 1
+        window += loss
+        if (step + 1) % schedule.patience == 0:
+            current = float(window) / schedule.patience
+            window.zero_()
+            if step + 1 >= schedule.min_steps and previous - current < schedule.tolerance * previous:
+                return step + 1
+            previous = current
+    return schedule.max_steps
+
+
+def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: int) -> None:
+    """``extra`` steps on rounded values at the final rate, after ``taken``.
+
+    Where every step sees every pixel, the fit ends on the values whose rounded loss was
+    the lowest of this phase: under the straight-through gradient the rounded values jump
+    from step to step, and an I-frame of the calm sample ended 1.8 dB under the best of
+    them (docs/notes.md). On random batches the losses of different steps are not
+    comparable, and it ends on its last step.
+    """
+    best: tuple[float, list[torch.Tensor]] = (math.inf, [])
+    for step in range(extra):
+        before = [] if adam.batched else [p.detach().clone() for p in params]
+        loss, _ = adam.step(adam.floor, True, taken + step + 1, taken + extra)
+        if before and float(loss) < best[0]:  # the loss of the values before this step's update
+            best = (float(loss), before)
+    if best[1]:
+        with torch.no_grad():
+            if best[0] < float(adam.loss_of(None, True)[0]):
+                for param, kept in zip(params, best[1]):
+                    param.copy_(kept)
+
+
+def _mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return torch.mean((prediction - target) ** 2)
+
+
+def loss_function(forward: Callable[[torch.Tensor | None, bool], torch.Tensor], target: torch.Tensor,
+                  rate: Callable[[bool], torch.Tensor] | None = None) -> LossFunction:
+    """(MSE + rate, MSE) of ``forward`` on all pixel rows, or on the rows asked for.
+
+    ``forward(rows, hard)`` and ``rate(hard)`` see the tensors as stored; the
+    rate is the whole frame's, so it weighs the same on a batch as on every pixel.
+    """
+
+    def loss_of(rows: torch.Tensor | None, hard: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        distortion = _mse(forward(rows, hard), target if rows is None else target[rows])
+        return (distortion if rate is None else distortion + rate(hard)), distortion
+
+    return loss_of
