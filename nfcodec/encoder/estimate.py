@@ -56,5 +56,7 @@ def estimate_encode(fitter: FrameFitter, first: int, frames: int | None) -> Enco
     iframe_step_s, pframe_step_s, render_s = fitter.time_steps()
     iframe_steps, pframe_steps = fitter.planned_steps()
     count = frames if frames is not None else 1
-    iframes = sum(fitter.settings.starts_group(k) for k in range(first, first + count))
-    return EncodeEstimate(first, frames, iframes, iframe_steps, pframe_steps, iframe_step_s, pframe_step_s, render_s)
+    iframes = sum(fitter.plan.starts_group(k) for k in range(first, first + count))
+    return EncodeEstimate(first=first, frames=frames, iframes=iframes, iframe_steps=iframe_steps,
+                          pframe_steps=pframe_steps, iframe_step_s=iframe_step_s, pframe_step_s=pframe_step_s,
+                          render_s=render_s)

@@ -24,6 +24,7 @@ def fit_base(
     target: torch.Tensor,
     schedule: Schedule,
     generator: torch.Generator,
+    *,
     rate: Rate | None = None,
     on_step: StepCallback | None = None,
 ) -> tuple[list[torch.Tensor], int]:
@@ -40,7 +41,7 @@ def fit_base(
     schedule = schedule.for_pixels(len(target))
     trials = trial_steps(schedule)
     if trials == 0:
-        return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate, on_step)
+        return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate=rate, on_step=on_step)
     trial = replace(schedule, max_steps=trials, min_steps=trials, hard_phase=0.0, large=None, candidates=1)
     batched = schedule.batch_size is not None and schedule.batch_size < len(target)
     rows = pixels.sample(schedule.batch_size, generator) if batched else None  # one batch scores every trial
@@ -48,13 +49,14 @@ def fit_base(
     planned = most_steps(schedule)
     best: tuple[float, list[torch.Tensor]] | None = None
     for k in range(schedule.candidates):
-        weights, _ = fit_full(pixels, target, pixels.fresh(generator), trial, generator, rate,
-                              _shifted(on_step, k * trials, planned))
+        weights, _ = fit_full(pixels, target, pixels.fresh(generator), trial, generator, rate=rate,
+                              on_step=_shifted(on_step, k * trials, planned))
         loss = _loss_now(pixels, target, weights, rows, rate)
         if best is None or loss < best[0]:
             best = (loss, weights)
     assert best is not None
-    weights, steps = fit_full(pixels, target, best[1], schedule, generator, rate, _shifted(on_step, tried, planned))
+    weights, steps = fit_full(pixels, target, best[1], schedule, generator, rate=rate,
+                              on_step=_shifted(on_step, tried, planned))
     return weights, tried + steps
 
 
@@ -80,6 +82,7 @@ def fit_full(
     weights: list[torch.Tensor],
     schedule: Schedule,
     generator: torch.Generator,
+    *,
     rate: Rate | None = None,
     on_step: StepCallback | None = None,
 ) -> tuple[list[torch.Tensor], int]:
@@ -108,6 +111,7 @@ def fit_lora(
     rank: int,
     schedule: Schedule,
     generator: torch.Generator,
+    *,
     target_loss: float | None = None,
     rate: Rate | None = None,
     ranks: list[int] | None = None,
@@ -137,8 +141,8 @@ def fit_lora(
 
     cost = None if rate is None else (lambda hard: rate.cost(views[hard]))
     steps = optimise(trained, loss_function(forward, target, cost), pixels,
-                      schedule.for_pixels(len(target)), generator, target_loss,
-                      hard_phase=rate is not None, on_step=on_step)
+                     schedule.for_pixels(len(target)), generator, target_loss=target_loss,
+                     hard_phase=rate is not None, on_step=on_step)
     fitted = LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank)
     return fitted, moving[0].detach() if moving else None, steps
 

@@ -16,13 +16,12 @@ import numpy as np
 import torch
 
 from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate
-from ..format import Header, IFrame, PFrame, as_stored, pframe_contexts, predicted_grids
-from ..format.entropy import step_size
+from ..format import Header, IFrame, PFrame, as_stored
 from .fits import fit_base, fit_lora
 from .motion import estimate_motion
 from .optimise import StepCallback
+from .plan import FitPlan
 from .presets import Schedule, hard_steps, most_steps
-from .rate import Rate
 from .settings import EncodeSettings
 
 FrameRecord = IFrame | PFrame
@@ -83,7 +82,9 @@ def frame_generator(seed: int, frame: int) -> torch.Generator:
 class FrameFitter:
     """Fits the frames of a stream with ``header`` under ``settings``, one after another.
 
-    A frame starts a group (an I-frame) when ``settings.starts_group`` says so,
+    Every knob it reads is in :attr:`plan` (:class:`~.plan.FitPlan`), made once from
+    ``header`` and ``settings``; the header itself serves only to store and rebuild records.
+    A frame starts a group (an I-frame) when :meth:`~.plan.FitPlan.starts_group` says so,
     or when rate control finds that no update of the last network comes
     within :data:`SCENE_CUT_DB` of the target PSNR; otherwise it is a P-frame
     on its reference: the previous frame (sequential) or the group's I-frame
@@ -96,12 +97,10 @@ class FrameFitter:
 
     def __init__(self, header: Header, settings: EncodeSettings, device: torch.device) -> None:
         self.header = header
-        self.settings = settings
-        self.preset = settings.fits
+        self.plan = FitPlan.of(header, settings)
         self.device = device
         self._extent = frame_extent(header.width, header.height)
-        self._pixels = frame_pixels(header.architecture, header.width, header.height, self._extent, device)
-        self._steps = header.steps or self.preset.step_codes(header.width, header.height)
+        self._pixels = frame_pixels(self.plan.architecture, self.plan.width, self.plan.height, self._extent, device)
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
         #: Hears of every step of every fit, to show progress inside a frame.
@@ -121,10 +120,10 @@ class FrameFitter:
     def fit(self, frame: int, image: np.ndarray) -> tuple[FrameRecord, int]:
         """The record of ``frame`` (before storage) and the steps its fit took."""
         target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
-        if self._key is None or self.settings.starts_group(frame):
+        if self._key is None or self.plan.starts_group(frame):
             return self._fit_iframe(frame, target)
         record, steps, score = self._fit_pframe(frame, target, image)
-        target_psnr = self.settings.target_psnr
+        target_psnr = self.plan.target_psnr
         if target_psnr is not None and score < target_psnr - SCENE_CUT_DB:
             candidate, more = self._fit_iframe(frame, target)  # a scene cut: no update of the last network fits
             steps += more
@@ -151,35 +150,31 @@ class FrameFitter:
 
     def _render(self, weights: list[torch.Tensor]) -> np.ndarray:
         """The field of ``weights`` at the stream size, as decoded frames show it."""
-        return field_of(self.header.architecture, weights, self._extent).render(self.header.width, self.header.height)
+        return field_of(self.plan.architecture, weights, self._extent).render(self.plan.width, self.plan.height)
 
     def _motion_start(self, reference: list[torch.Tensor], image: np.ndarray,
                       shown: np.ndarray | None = None) -> torch.Tensor | None:
         """Where a P-frame's motion grid starts: the flow from the frame of the network
         ``reference`` (``shown``, when already rendered) to ``image``; None for a field without motion."""
-        shape = self.header.architecture.motion_shape(self.header.width, self.header.height)
+        shape = self.plan.architecture.motion_shape(self.plan.width, self.plan.height)
         if shape is None:
             return None
         shown = self._render(reference) if shown is None else shown
         return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
-    def _rate(self, codes: tuple[int, ...], scale: float, predicted: int = 0, contexts: bool = False) -> Rate:
-        """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x lambda,
-        the first ``predicted`` coded as prediction residuals, the rest by contexts where asked."""
-        pixels = self.header.width * self.header.height
-        return Rate(tuple(float(step_size(c)) for c in codes), self.settings.rd_lambda * scale / pixels, predicted,
-                    contexts)
-
-    def _iframe_rate(self) -> Rate:
-        return self._rate(self._steps.iframe, self.preset.iframe_lambda_scale, predicted_grids(self.header))
-
-    def _pframe_rate(self) -> Rate:
-        return self._rate(self._steps.pframe, 1.0, contexts=pframe_contexts(self.header))
-
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
-        weights, steps = fit_base(self._pixels, target, self.preset.iframe, frame_generator(self.settings.seed, frame),
-                                  self._iframe_rate(), self._reporter(frame, IFrame.type))
-        return IFrame(frame, [t.cpu().numpy() for t in weights], list(self._steps.iframe)), steps
+        weights, steps = fit_base(self._pixels, target, self.plan.iframe, frame_generator(self.plan.seed, frame),
+                                  rate=self.plan.iframe_rate, on_step=self._reporter(frame, IFrame.type))
+        return IFrame(frame, [t.cpu().numpy() for t in weights], list(self.plan.iframe_codes)), steps
+
+    def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
+                     generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
+                     on_step: StepCallback | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
+        """:func:`~.fits.fit_lora` of a P-frame of this stream on the network ``reference``,
+        its motion grid (if any) from ``motion``, stopping at the MSE ``goal`` when given."""
+        return fit_lora(self._pixels, target, reference, self.plan.rank, schedule, generator, target_loss=goal,
+                        rate=self.plan.pframe_rate, ranks=self._ranks(self.plan.rank), on_step=on_step, motion=motion,
+                        init_scale=self.plan.factor_init)
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
         """The P-frame of ``frame``, its steps and (under rate control) its PSNR.
@@ -190,16 +185,14 @@ class FrameFitter:
         whose stored form still reaches it.
         """
         assert self._key is not None
-        ref = frame - 1 if self.header.mode == "sequential" else self._key[0]
+        ref = frame - 1 if self.plan.mode == "sequential" else self._key[0]
         reference = self._reference_weights(ref)
-        generator = frame_generator(self.settings.seed, frame)
-        target_psnr = self.settings.target_psnr
-        rate = self._pframe_rate()
+        generator = frame_generator(self.plan.seed, frame)
+        target_psnr = self.plan.target_psnr
+        on_step = self._reporter(frame, PFrame.type)
         if target_psnr is None:
-            lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe,
-                                           generator, rate=rate, ranks=self._ranks(self.header.rank),
-                                           on_step=self._reporter(frame, PFrame.type),
-                                           motion=self._motion_start(reference, image), init_scale=self.preset.factor_init)
+            lora, motion, steps = self._fit_factors(target, reference, self.plan.pframe, generator,
+                                                    self._motion_start(reference, image), on_step=on_step)
             return self._pframe(frame, ref, lora, motion), steps, math.nan
         shown = self._render(reference)
         score = psnr(shown, image)
@@ -207,9 +200,8 @@ class FrameFitter:
             return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
         start = self._motion_start(reference, image, shown)
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
-        lora, motion, steps = fit_lora(self._pixels, target, reference, self.header.rank, self.preset.pframe, generator,
-                                       goal, rate, self._ranks(self.header.rank), self._reporter(frame, PFrame.type),
-                                       start, self.preset.factor_init)
+        lora, motion, steps = self._fit_factors(target, reference, self.plan.pframe, generator, start, goal=goal,
+                                                on_step=on_step)
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
             cut = truncate(lora, rank, self._ranks(rank)) if rank < lora.rank else lora
             record = self._pframe(frame, ref, cut, motion)
@@ -221,8 +213,7 @@ class FrameFitter:
     def planned_steps(self) -> tuple[int, int]:
         """The most steps an I-frame's and a P-frame's fit run at this stream's size,
         their rounded phase included (the default presets run them all)."""
-        pixels = self.header.width * self.header.height
-        schedules = [schedule.for_pixels(pixels) for schedule in (self.preset.iframe, self.preset.pframe)]
+        schedules = [schedule.for_pixels(self.plan.pixels) for schedule in (self.plan.iframe, self.plan.pframe)]
         return tuple(most_steps(s) for s in schedules)
 
     @reproducible_threads()
@@ -234,28 +225,25 @@ class FrameFitter:
         after an untimed one; nothing here touches the stream or the random state of
         its fits.
         """
-        pixels = self.header.width * self.header.height
+        pixels = self.plan.pixels
         target = torch.full((pixels, 3), 0.5, device=self.device)
         generator = torch.Generator().manual_seed(0)
-        iframe_rate, pframe_rate = self._iframe_rate(), self._pframe_rate()
 
         def only(schedule: Schedule, count: int) -> Schedule:
             return replace(schedule.for_pixels(pixels), max_steps=count, min_steps=count, large=None, candidates=1)
 
         def iframe(count: int) -> list[torch.Tensor]:
-            return fit_base(self._pixels, target, only(self.preset.iframe, count), generator, iframe_rate)[0]
+            return fit_base(self._pixels, target, only(self.plan.iframe, count), generator, rate=self.plan.iframe_rate)[0]
 
         weights = iframe(1)
 
-        grey = np.full((self.header.height, self.header.width, 3), 128, np.uint8)
+        grey = np.full((self.plan.height, self.plan.width, 3), 128, np.uint8)
         start = self._motion_start(weights, grey)
 
         def pframe(count: int) -> None:
-            fit_lora(self._pixels, target, weights, self.header.rank, only(self.preset.pframe, count), generator,
-                     rate=pframe_rate, ranks=self._ranks(self.header.rank), motion=start,
-                     init_scale=self.preset.factor_init)
+            self._fit_factors(target, weights, only(self.plan.pframe, count), generator, start)
 
-        taken = [steps + hard_steps(steps, s.for_pixels(pixels)) for s in (self.preset.iframe, self.preset.pframe)]
+        taken = [steps + hard_steps(steps, s.for_pixels(pixels)) for s in (self.plan.iframe, self.plan.pframe)]
         return (_seconds(lambda: iframe(steps), self.device) / taken[0],
                 _seconds(lambda: pframe(steps), self.device, warm=lambda: pframe(1)) / taken[1],
                 _seconds(lambda: self._score(weights, grey), self.device))
@@ -265,18 +253,18 @@ class FrameFitter:
         on_step = self.on_step
         if on_step is None:
             return None
-        return lambda step, steps, mse: on_step(FitProgress(frame, kind, step, steps, mse))
+        return lambda step, steps, mse: on_step(FitProgress(frame=frame, kind=kind, step=step, steps=steps, mse=mse))
 
     def _ranks(self, rank: int) -> list[int]:
         """The factor rank of every matrix in a P-frame of ``rank`` (``factor_shapes``: A's rows)."""
-        shapes = self.header.architecture.factor_shapes(rank, self.header.width, self.header.height)
+        shapes = self.plan.architecture.factor_shapes(rank, self.plan.width, self.plan.height)
         return [rows for rows, _ in shapes[:len(shapes) // 2]]
 
     def _pframe(self, frame: int, ref: int, lora: LoRA, motion: torch.Tensor | None = None) -> PFrame:
         if lora.rank == 0:
             return as_stored(PFrame(frame, ref, 0, [], []), self.header)
         return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
-                      list(self._steps.pframe), None if motion is None else motion.cpu().numpy())
+                      list(self.plan.pframe_codes), None if motion is None else motion.cpu().numpy())
 
     def _reference_weights(self, ref: int) -> list[torch.Tensor]:
         """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""

@@ -137,7 +137,7 @@ def encode_parallel(
     must split (:func:`check_parallel`).
     """
     fitter = encoder.fitter
-    settings: EncodeSettings = fitter.settings
+    settings: EncodeSettings = encoder.settings
     frames = iter(images)
     while not (settings.starts_group(encoder.frames) if settings.keyint else fitter.key is not None):
         image = next(frames, None)
@@ -157,7 +157,8 @@ def encode_parallel(
 
     try:
         for batch in _batches(frames, settings.keyint or RUN_LENGTH):
-            job = Job(encoder.header, settings, str(fitter.device), first, batch, base)
+            job = Job(header=encoder.header, settings=settings, device=str(fitter.device), first=first, images=batch,
+                      base=base)
             pending.append(pool.submit(job))
             first += len(batch)
             if len(pending) > 2 * workers:

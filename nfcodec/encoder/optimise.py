@@ -61,6 +61,7 @@ def optimise(
     pixels: FramePixels,
     schedule: Schedule,
     generator: torch.Generator,
+    *,
     target_loss: float | None = None,
     hard_phase: bool = False,
     on_step: StepCallback | None = None,

@@ -86,9 +86,8 @@ class EncodeSettings:
         return with_steps(PRESETS[self.preset], self.iframe_steps, self.pframe_steps)
 
     def starts_group(self, frame: int) -> bool:
-        """Whether ``frame`` is an I-frame by the group rule: the first frame and,
-        with a keyframe interval N, every N-th frame (rate control may add more)."""
-        return frame == 0 or self.keyint is not None and frame % self.keyint == 0
+        """Whether ``frame`` is an I-frame by the group rule (:func:`starts_group`)."""
+        return starts_group(frame, self.keyint)
 
     def to_header(self, width: int, height: int, fps: tuple[int, int], clip: dict[str, Any] | None = None) -> Header:
         """The header of a stream these settings encode at ``width`` x ``height``.
@@ -150,6 +149,12 @@ class EncodeSettings:
             for f in fields(self)
             if getattr(self, f.name) != getattr(other, f.name)
         ]
+
+
+def starts_group(frame: int, keyint: int | None) -> bool:
+    """Whether ``frame`` is an I-frame by the group rule: the first frame and, with a
+    keyframe interval ``keyint`` N, every N-th frame (rate control may add more)."""
+    return frame == 0 or keyint is not None and frame % keyint == 0
 
 
 def _check_int(name: str, value: Any, low: int, high: int | None) -> None:

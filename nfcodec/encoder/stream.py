@@ -138,7 +138,8 @@ class Encoder:
     @staticmethod
     def _report(size: int, stored: FrameRecord, steps: int, psnr: float, seconds: float) -> FrameReport:
         rank = stored.rank if isinstance(stored, PFrame) else None
-        return FrameReport(stored.frame, stored.type, psnr, size, steps, seconds, rank)
+        return FrameReport(frame=stored.frame, kind=stored.type, psnr=psnr, bytes=size, steps=steps, seconds=seconds,
+                           rank=rank)
 
     def close(self) -> None:
         """Finish the stream: write the index and footer."""

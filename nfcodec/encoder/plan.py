@@ -1,0 +1,85 @@
+"""Everything a :class:`~.frames.FrameFitter` reads to fit a stream's frames, as one value.
+
+The stream header says what a decoder must know (the frame size, the field, the
+mode, the largest rank, the step codes and how each record is coded); the
+settings say how the fits run (seed, groups of pictures, rate control, the
+weight of bits and the preset's schedules). :meth:`FitPlan.of` reads each knob
+from the one of the two that decides it, once, so the fitter has one place to
+look for every knob.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..errors import SettingsError
+from ..format import FieldArchitecture, Header, pframe_contexts, predicted_grids
+from ..format.entropy import step_size
+from .presets import Schedule
+from .rate import Rate
+from .settings import EncodeSettings, starts_group
+
+
+@dataclass(frozen=True)
+class FitPlan:
+    """The knobs of a stream's fits: its frame size, field, mode and largest rank; the
+    step codes of its I- and P-frames' tensors and the rate terms they fit under; the
+    schedules of the two fits and the scale of a P-frame's first draw of A; the seed,
+    the keyframe interval (None: only frame 0) and the target PSNR of rate control."""
+
+    width: int
+    height: int
+    architecture: FieldArchitecture
+    mode: str
+    rank: int
+    iframe_codes: tuple[int, ...]
+    pframe_codes: tuple[int, ...]
+    iframe_rate: Rate
+    pframe_rate: Rate
+    iframe: Schedule
+    pframe: Schedule
+    factor_init: float
+    seed: int
+    keyint: int | None
+    target_psnr: float | None
+
+    @classmethod
+    def of(cls, header: Header, settings: EncodeSettings) -> FitPlan:
+        """The plan of a stream with ``header``, encoded under ``settings``."""
+        if header.steps is None:
+            raise SettingsError(f"a header of format {header.version} has no step codes; this encoder writes "
+                                "only streams that have them")
+        fits = settings.fits
+        pixels = header.width * header.height
+
+        def rate(codes: tuple[int, ...], scale: float, predicted: int = 0, contexts: bool = False) -> Rate:
+            """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x rd_lambda."""
+            return Rate(tuple(float(step_size(c)) for c in codes), settings.rd_lambda * scale / pixels, predicted,
+                        contexts)
+
+        return cls(
+            width=header.width,
+            height=header.height,
+            architecture=header.architecture,
+            mode=header.mode,
+            rank=header.rank,
+            iframe_codes=header.steps.iframe,
+            pframe_codes=header.steps.pframe,
+            iframe_rate=rate(header.steps.iframe, fits.iframe_lambda_scale, predicted_grids(header)),
+            pframe_rate=rate(header.steps.pframe, 1.0, contexts=pframe_contexts(header)),
+            iframe=fits.iframe,
+            pframe=fits.pframe,
+            factor_init=fits.factor_init,
+            seed=settings.seed,
+            keyint=settings.keyint,
+            target_psnr=settings.target_psnr,
+        )
+
+    @property
+    def pixels(self) -> int:
+        """The pixels of a frame."""
+        return self.width * self.height
+
+    def starts_group(self, frame: int) -> bool:
+        """Whether ``frame`` is an I-frame by the group rule (rate control may add more)."""
+        return starts_group(frame, self.keyint)
