@@ -28,7 +28,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def sample_stream(path: str) -> bytes:
-    settings = EncodeSettings(preset="draft", rank=8, keyint=6, iframe_steps=150, pframe_steps=20)
+    settings = EncodeSettings(preset="draft", rank=8, keyint=6, iframe_iterations=150, pframe_iterations=20)
     encode_file(os.path.join(ROOT, "samples", "bbb_calm_128x72.mp4"), path, settings, frames=12, device="cpu",
                 overwrite=True)
     with open(path, "rb") as file:

@@ -85,7 +85,7 @@ LONG_ENCODE_S = 600.0
 
 
 class _Progress:
-    """The encode's status: a line per frame, and within each fit its step, PSNR and
+    """The encode's status: a line per frame, and within each fit its iteration, PSNR and
     the time left for the frame and the clip. On a terminal one line is redrawn in
     place; elsewhere lines are printed (within a fit every :data:`LOG_S`)."""
 
@@ -96,8 +96,8 @@ class _Progress:
         self.total: int | None = None
         self.estimate: EncodeEstimate | None = None
         self.done = {"iframe": 0, "pframe": 0}
-        self.step_s: dict[str, float] = {}  #: measured seconds a step of each kind of fit takes
-        #: The fit under way: its frame, kind, and when it reported which step first.
+        self.iteration_s: dict[str, float] = {}  #: measured seconds an iteration of each kind of fit takes
+        #: The fit under way: its frame, kind, and when it reported which iteration first.
         self.fit: tuple[int, str, float, int] | None = None
         self.shown = 0.0
 
@@ -118,23 +118,23 @@ class _Progress:
                      "(--preset draft) or --device cuda shorten it")
         click.echo(line, err=True)
 
-    def step(self, progress: FitProgress) -> None:
-        """After a step of a fit: redraw (or print) the status when it is due."""
+    def iteration(self, progress: FitProgress) -> None:
+        """After an iteration of a fit: redraw (or print) the status when it is due."""
         now = time.perf_counter()
-        if self.fit is None or self.fit[:2] != (progress.frame, progress.kind) or progress.step == 1:
-            self.fit = (progress.frame, progress.kind, now, progress.step)
-        frame, kind, first_at, first_step = self.fit
-        if progress.step > first_step:  # the pace of the steps since the fit's first report
-            self.step_s[kind] = (now - first_at) / (progress.step - first_step)
+        if self.fit is None or self.fit[:2] != (progress.frame, progress.kind) or progress.iteration == 1:
+            self.fit = (progress.frame, progress.kind, now, progress.iteration)
+        frame, kind, first_at, first_iteration = self.fit
+        if progress.iteration > first_iteration:  # the pace of the iterations since the fit's first report
+            self.iteration_s[kind] = (now - first_at) / (progress.iteration - first_iteration)
         if now - self.shown < (REDRAW_S if self.tty else LOG_S):
             return
         self.shown = now
         pace = self._pace(kind)
-        frame_left = None if pace is None else (progress.steps - progress.step) * pace
+        frame_left = None if pace is None else (progress.iterations - progress.iteration) * pace
         after = self._after(frame, kind)
         left = None if frame_left is None or after is None else frame_left + after
         line = (f"{self._bar(frame)}frame {frame + 1}{self._of()} {kind[0].upper()} "
-                f"step {progress.step}/{progress.steps} fit {progress.psnr:5.2f} dB  frame left {_clock(frame_left)}  "
+                f"step {progress.iteration}/{progress.iterations} fit {progress.psnr:5.2f} dB  frame left {_clock(frame_left)}  "
                 f"elapsed {_clock(now - self.began)}  left {_clock(left)}")
         self._show(line, final=False)
 
@@ -151,27 +151,27 @@ class _Progress:
         rank = f" r{report.rank:<3}" if report.rank is not None else "     "
         line = (
             f"{self._bar(report.frame + 1)}frame {done}{self._of()} {report.kind[0].upper()}{rank} {report.psnr:5.2f} dB "
-            f"{report.bytes:>7} B {report.steps:>5} steps  elapsed {_clock(elapsed)}  left {_clock(left)}"
+            f"{report.bytes:>7} B {report.iterations:>5} steps  elapsed {_clock(elapsed)}  left {_clock(left)}"
         )
         self.shown = time.perf_counter()
         self._show(line, final=total is not None and done >= total)
 
     def _after(self, frame: int, kind: str | None) -> float | None:
         """Seconds the frames after ``frame`` should take (None when their count is unknown):
-        the estimate's, with each kind's steps at the pace measured so far."""
+        the estimate's, with each kind's iterations at the pace measured so far."""
         estimate, total = self.estimate, self.total
         if estimate is None or total is None:
             return None
         later = max(total - frame - 1, 0)
         iframes = min(max(estimate.iframes - self.done["iframe"] - (kind == "iframe"), 0), later)
-        return (iframes * estimate.frame_seconds("iframe", self.step_s.get("iframe"))
-                + (later - iframes) * estimate.frame_seconds("pframe", self.step_s.get("pframe")))
+        return (iframes * estimate.frame_seconds("iframe", self.iteration_s.get("iframe"))
+                + (later - iframes) * estimate.frame_seconds("pframe", self.iteration_s.get("pframe")))
 
     def _pace(self, kind: str) -> float | None:
-        """Seconds a step of a ``kind`` fit takes: as measured so far, else as estimated."""
-        if kind in self.step_s:
-            return self.step_s[kind]
-        return None if self.estimate is None else self.estimate.step_seconds(kind)
+        """Seconds an iteration of a ``kind`` fit takes: as measured so far, else as estimated."""
+        if kind in self.iteration_s:
+            return self.iteration_s[kind]
+        return None if self.estimate is None else self.estimate.iteration_seconds(kind)
 
     def _of(self) -> str:
         return f"/{self.total}" if self.total else ""
@@ -240,7 +240,7 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
               help="Bytes against quality, 0 to 1: every fit minimises MSE + LAMBDA x bits per pixel "
               "(colours in [0, 1]). Larger: smaller streams, lower PSNR; 0: quality only.")
 @click.option("--target-psnr", type=float, metavar="DB",
-              help="Rate control (1 to 100 dB): per P-frame, the smallest rank (up to --rank) and fewest steps "
+              help="Rate control (1 to 100 dB): per P-frame, the smallest rank (up to --rank) and fewest iterations "
               "reaching DB; a frame no P-frame can bring within 3 dB of it becomes an I-frame.")
 @click.option("--jobs", type=int, default=1, show_default=True,
               help="Fit this many independent groups of pictures at once (needs --keyint, or --mode independent); "
@@ -252,15 +252,17 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
               help="Random seed (0 to 2^32 - 1). The same seed and settings give the same stream on this machine, "
               "whatever --jobs or the thread count.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
-@click.option("--iframe-steps", type=int, help="Override the preset's I-frame step budget.")
-@click.option("--pframe-steps", type=int, help="Override the preset's P-frame step budget.")
+@click.option("--iframe-iterations", "--iframe-steps", "iframe_iterations", type=int,
+              help="Override the preset's I-frame iteration budget (--iframe-steps: the same, its old name).")
+@click.option("--pframe-iterations", "--pframe-steps", "pframe_iterations", type=int,
+              help="Override the preset's P-frame iteration budget (--pframe-steps: the same, its old name).")
 @click.option("--resume", is_flag=True, help="Continue the unfinished encode of OUTPUT (same settings) after its last frame.")
 @click.option("-y", "--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
 def encode(source: str, output: str | None, rank: int | None, mode: str, preset: str, size: str | None, start: str,
            frames: int | None, rd_lambda: float, target_psnr: float | None, jobs: int, backend: str, keyint: int | None,
-           seed: int, device: str, iframe_steps: int | None,
-           pframe_steps: int | None, resume: bool, force: bool, quiet: bool) -> None:
+           seed: int, device: str, iframe_iterations: int | None,
+           pframe_iterations: int | None, resume: bool, force: bool, quiet: bool) -> None:
     """Encode a video file (anything FFmpeg reads) into an .nfv stream.
 
     CLIP may be - to read YUV4MPEG2 from stdin, as in
@@ -283,8 +285,8 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
             raise SettingsError("refusing to write a binary stream to a terminal; pipe it or pass -o FILE")
     try:
         settings = EncodeSettings(preset=preset, mode=mode, rank=rank, rd_lambda=rd_lambda, keyint=keyint,
-                                  target_psnr=target_psnr, seed=seed, iframe_steps=iframe_steps,
-                                  pframe_steps=pframe_steps)
+                                  target_psnr=target_psnr, seed=seed, iframe_iterations=iframe_iterations,
+                                  pframe_iterations=pframe_iterations)
     except SettingsError as exc:
         option = OPTION_NAMES.get(exc.setting, f"--{exc.setting.replace('_', '-')}") if exc.setting else "an option"
         raise SettingsError(f"invalid value for {option}: {exc}") from None
@@ -304,7 +306,7 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
                 overwrite=force,
                 resume=resume,
                 on_frame=progress,
-                on_step=None if quiet else progress.step,
+                on_iteration=None if quiet else progress.iteration,
                 on_estimate=None if quiet else progress.started,
             )
         finally:

@@ -17,9 +17,9 @@ BBB_CALM = SAMPLES / "bbb_calm_128x72.mp4"
 BBB_ACTION = SAMPLES / "bbb_action_128x72.mp4"
 
 #: A network and schedule small enough for tests that check behaviour, not quality.
-TINY = EncodeSettings(preset="draft", rank=4, iframe_steps=60, pframe_steps=8)
+TINY = EncodeSettings(preset="draft", rank=4, iframe_iterations=60, pframe_iterations=8)
 #: The default latent-grid field with few steps.
-LATENT = EncodeSettings(iframe_steps=80, pframe_steps=10)
+LATENT = EncodeSettings(iframe_iterations=80, pframe_iterations=10)
 
 
 def encode_frames(path: Path, frames: list[np.ndarray], settings: EncodeSettings = TINY, **changes) -> list:

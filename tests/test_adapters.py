@@ -198,11 +198,12 @@ def test_imageio_declines_other_files_and_leaves_them_to_other_plugins(tmp_path)
 def test_imageio_writes_a_stream(tmp_path, reference):
     frames = np.stack(reference[:3])
     out = tmp_path / "written.nfv"
-    iio.imwrite(out, frames, fps=30, preset="draft", iframe_steps=20, pframe_steps=3, keyint=2)
+    iio.imwrite(out, frames, fps=30, preset="draft", iframe_iterations=20, pframe_iterations=3, keyint=2)
     with nfcodec.open(out) as written:
         assert (len(written), written.width, written.height, float(written.fps)) == (3, 32, 24, 30.0)
         assert written.keyframes == [0, 2]
-    encoded = iio.imwrite("<bytes>", list(frames[:2]), extension=".nfv", preset="draft", iframe_steps=20, pframe_steps=3)
+    encoded = iio.imwrite("<bytes>", list(frames[:2]), extension=".nfv", preset="draft", iframe_iterations=20,
+                          pframe_iterations=3)
     assert len(iio.imread(encoded)) == 2
     with pytest.raises(nfcodec.SettingsError, match="EncodeSettings"):
         iio.imwrite(tmp_path / "bad.nfv", frames, colour="blue")
@@ -325,7 +326,7 @@ def readme_dir(tmp_path, monkeypatch) -> Path:
     (tmp_path / "samples").mkdir()
     shutil.copy(BBB_CALM, tmp_path / "samples" / BBB_CALM.name)
     encode_frames(tmp_path / "samples" / "bbb_calm_128x72.nfv", list(read_frames(str(BBB_CALM), (32, 18))),
-                  iframe_steps=20, pframe_steps=2, keyint=25)
+                  iframe_iterations=20, pframe_iterations=2, keyint=25)
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     (bin_dir / "ffmpeg").symlink_to(FFMPEG)

@@ -21,7 +21,7 @@ from .conftest import SYNTHETIC
 #: The checkout whose nfcodec the subprocesses run, wherever pytest was started.
 ROOT = Path(__file__).resolve().parent.parent
 
-FAST = ["--preset", "draft", "--iframe-steps", "40", "--pframe-steps", "5", "--size", "32x24", "--frames", "4"]
+FAST = ["--preset", "draft", "--iframe-iterations", "40", "--pframe-iterations", "5", "--size", "32x24", "--frames", "4"]
 
 
 def run(*args: str):
@@ -218,7 +218,7 @@ def test_interrupted_encode_keeps_finished_frames(tmp_path):
     assert again.exit_code == 1 and "pass --resume to continue it or --force" in again.output
 
 
-SLOW_ENCODE = ["--preset", "draft", "--size", "96x72", "--iframe-steps", "100", "--pframe-steps", "150",
+SLOW_ENCODE = ["--preset", "draft", "--size", "96x72", "--iframe-iterations", "100", "--pframe-iterations", "150",
                "--frames", "6", "--keyint", "4", "-q"]
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import nfcodec
-from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Schedule, encode_file, partial_path, psnr, with_steps
+from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Schedule, encode_file, partial_path, psnr, with_iterations
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
@@ -85,7 +85,7 @@ def test_encoder_rejects_frames_of_the_wrong_size(tmp_path, synthetic_frames):
     ({"rd_lambda": -1e-4}, "rd_lambda must be a number in \\[0, 1\\]"), ({"rd_lambda": float("nan")}, "rd_lambda must be"),
     ({"rd_lambda": "high"}, "rd_lambda must be"), ({"target_psnr": float("nan")}, "target_psnr must be"),
     ({"target_psnr": 101}, "target_psnr must be"), ({"seed": -1}, "seed must be"), ({"preset": "huge"}, "preset must be"),
-    ({"iframe_steps": 0}, "iframe_steps must be"),
+    ({"iframe_iterations": 0}, "iframe_iterations must be"),
 ])
 def test_settings_are_validated_once_when_made(kwargs, message):
     with pytest.raises(SettingsError, match=message):
@@ -99,7 +99,7 @@ def test_the_encoder_refuses_an_unknown_device(tmp_path):
 
 def test_settings_travel_through_the_header_and_back():
     for settings in (TINY, EncodeSettings(), EncodeSettings(preset="paper", mode="independent", rank=3, rd_lambda=1e-3,
-                                                            keyint=5, target_psnr=31.5, seed=9, pframe_steps=7)):
+                                                            keyint=5, target_psnr=31.5, seed=9, pframe_iterations=7)):
         header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
         assert EncodeSettings.from_header(header) == settings
         moves = settings.fits.architecture.motion_shape(32, 24) is not None  # the default latent field moves
@@ -115,8 +115,8 @@ def test_settings_travel_through_the_header_and_back():
 
 
 def test_a_step_budget_equal_to_the_presets_is_no_override():
-    same = EncodeSettings(iframe_steps=PRESETS["default"].iframe.max_steps)
-    assert same == EncodeSettings() and same.iframe_steps is None
+    same = EncodeSettings(iframe_iterations=PRESETS["default"].iframe.max_iterations)
+    assert same == EncodeSettings() and same.iframe_iterations is None
 
 
 def test_the_group_rule():
@@ -126,24 +126,24 @@ def test_the_group_rule():
 
 @pytest.mark.parametrize("changes, message", [
     ({"patience": 0}, "patience must be at least 1"), ({"lr": 0.0}, "lr must be a positive"),
-    ({"min_steps": 20}, "min_steps must be in"), ({"final_lr": 2.0}, "final_lr must be"),
-    ({"batch_size": 0}, "batch_size must be"), ({"large": Schedule(lr=1.0, max_steps=3)}, "needs a batch_size"),
+    ({"min_iterations": 20}, "min_iterations must be in"), ({"final_lr": 2.0}, "final_lr must be"),
+    ({"batch_size": 0}, "batch_size must be"), ({"large": Schedule(lr=1.0, max_iterations=3)}, "needs a batch_size"),
     ({"beta2": 1.0}, "beta2 must be in"), ({"candidates": 0}, "candidates must be"), ({"trial": 1.5}, "trial must be"),
 ])
 def test_schedules_are_validated(changes, message):
     with pytest.raises(SettingsError, match=message):
-        Schedule(**{"lr": 1e-2, "max_steps": 10, **changes})
+        Schedule(**{"lr": 1e-2, "max_iterations": 10, **changes})
 
 
 def test_with_steps_replaces_budgets():
-    preset = with_steps(PRESETS["default"], iframe_steps=10, pframe_steps=5)
-    assert preset.iframe.max_steps == 10 and preset.iframe.min_steps == 10
-    assert preset.pframe.max_steps == 5 and preset.architecture == PRESETS["default"].architecture
+    preset = with_iterations(PRESETS["default"], iframe_iterations=10, pframe_iterations=5)
+    assert preset.iframe.max_iterations == 10 and preset.iframe.min_iterations == 10
+    assert preset.pframe.max_iterations == 5 and preset.architecture == PRESETS["default"].architecture
     with pytest.raises(SettingsError):
-        with_steps(preset, iframe_steps=0)
+        with_iterations(preset, iframe_iterations=0)
 
 
-@pytest.mark.parametrize("settings", [EncodeSettings(), EncodeSettings(rank=16, iframe_steps=400)],
+@pytest.mark.parametrize("settings", [EncodeSettings(), EncodeSettings(rank=16, iframe_iterations=400)],
                          ids=["default", "rank 16"])
 def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path, settings):
     """The README's claim on a shorter run: 4 frames of the calm BBB sample, the default settings,
@@ -271,10 +271,10 @@ def test_random_batches_train_and_are_seeded(synthetic_frames):
 
     pixels = frame_pixels(TINY.fits.architecture, 32, 24, frame_extent(32, 24), torch.device("cpu"))
     target = torch.from_numpy(synthetic_frames[0]).reshape(-1, 3).float() / 255
-    schedule = replace(TINY.fits.iframe, max_steps=60, min_steps=60, batch_size=64)
+    schedule = replace(TINY.fits.iframe, max_iterations=60, min_iterations=60, batch_size=64)
     first, steps = fit_base(pixels, target, schedule, frame_generator(0, 0))
     again, _ = fit_base(pixels, target, schedule, frame_generator(0, 0))
-    untrained, _ = fit_base(pixels, target, replace(schedule, max_steps=1, min_steps=1), frame_generator(0, 0))
+    untrained, _ = fit_base(pixels, target, replace(schedule, max_iterations=1, min_iterations=1), frame_generator(0, 0))
     assert steps == 60 and all(torch.equal(a, b) for a, b in zip(first, again))
     loss = lambda w: torch.mean((pixels.colours(w) - target) ** 2).item()  # noqa: E731
     assert loss(first) < 0.5 * loss(untrained)
@@ -286,12 +286,12 @@ def test_a_fit_from_fresh_matrices_goes_on_from_its_best_trial(synthetic_frames)
 
     pixels = frame_pixels(TINY.fits.architecture, 32, 24, frame_extent(32, 24), torch.device("cpu"))
     target = torch.from_numpy(synthetic_frames[0]).reshape(-1, 3).float() / 255
-    schedule = replace(TINY.fits.iframe, max_steps=40, min_steps=40, candidates=3, trial=0.25)
+    schedule = replace(TINY.fits.iframe, max_iterations=40, min_iterations=40, candidates=3, trial=0.25)
     weights, steps = fit_base(pixels, target, schedule, frame_generator(0, 0))
     assert steps == 3 * 10 + 40
 
     generator = frame_generator(0, 0)
-    trial = replace(schedule, max_steps=10, min_steps=10, candidates=1, trial=0.0)
+    trial = replace(schedule, max_iterations=10, min_iterations=10, candidates=1, trial=0.0)
     trials = [fit_full(pixels, target, pixels.fresh(generator), trial, generator)[0] for _ in range(3)]
     loss = lambda w: torch.mean((pixels.colours(w) - target) ** 2).item()  # noqa: E731
     assert len({loss(w) for w in trials}) == 3, "the draws should differ"
@@ -307,8 +307,8 @@ def test_the_rounded_phase_ends_on_the_lowest_loss_it_saw():
 
     value = torch.zeros(1, requires_grad=True)
 
-    def loss_of(rows, hard):
-        loss = (((rounded(value, 1.0) if hard else value) - 5.0) ** 2).sum()
+    def loss_of(rows, rounding):
+        loss = (((rounded(value, 1.0) if rounding else value) - 5.0) ** 2).sum()
         return loss, loss
 
     class OnePixel:
@@ -316,9 +316,9 @@ def test_the_rounded_phase_ends_on_the_lowest_loss_it_saw():
         device = torch.device("cpu")
 
     seen = []
-    schedule = Schedule(lr=1.0, max_steps=2, min_steps=2, final_lr=1.0, hard_phase=10)
-    steps = optimise([value], loss_of, OnePixel(), schedule, torch.Generator(), hard_phase=True,
-                      on_step=lambda step, planned, mse: seen.append(float(mse)))
+    schedule = Schedule(lr=1.0, max_iterations=2, min_iterations=2, final_lr=1.0, rounded_phase=10)
+    steps = optimise([value], loss_of, OnePixel(), schedule, torch.Generator(), with_rounded_phase=True,
+                      on_iteration=lambda step, planned, mse: seen.append(float(mse)))
     assert steps == 22 and 0.0 in seen[2:] and seen[-1] > 0, "the rounded phase should pass its optimum and leave it"
     assert loss_of(None, True)[0].item() == 0.0
 
@@ -326,7 +326,7 @@ def test_the_rounded_phase_ends_on_the_lowest_loss_it_saw():
 def test_paper_preset_encodes(tmp_path, synthetic_frames):
     frames = [f[:12, :16].copy() for f in synthetic_frames[:2]]
     path = tmp_path / "paper.nfv"
-    encode_frames(path, frames, EncodeSettings(preset="paper", iframe_steps=3, pframe_steps=3))
+    encode_frames(path, frames, EncodeSettings(preset="paper", iframe_iterations=3, pframe_iterations=3))
     with nfcodec.open(path) as stream:
         assert stream.header.architecture.hidden_width == 256 and len(stream) == 2
         assert stream[1].shape == (12, 16, 3)
@@ -379,7 +379,7 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     action = list(read_frames(str(SAMPLES / "bbb_action_128x72.mp4"), (64, 36), 0, 1))
     frames = [calm[0], calm[1], calm[1], calm[2], calm[3], action[0]]  # a still frame, then a scene cut
     # lambda 0: the rate term can stop a P-frame short of the target (README, "Coding")
-    plain = EncodeSettings(preset="draft", rank=8, iframe_steps=600, pframe_steps=200, rd_lambda=0.0)
+    plain = EncodeSettings(preset="draft", rank=8, iframe_iterations=600, pframe_iterations=200, rd_lambda=0.0)
     # the target lies just above the I-frame (about 26 dB; the fit does not depend on the target),
     # so every P-frame must train on top of it to reach the target. With rate control's 1 dB margin
     # that took about 145 of the 200 steps; 0.2 dB above the I-frame took all 200 on some CPUs.
@@ -392,8 +392,8 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     encoder.close()
     assert [r.kind for r in reports] == ["iframe"] + ["pframe"] * 4 + ["iframe"]
     assert reports[0].psnr < target and all(r.psnr >= target for r in reports[1:5]), [r.psnr for r in reports]
-    assert 0 < reports[1].steps < settings.fits.pframe.max_steps  # stopped once the target was reached
-    assert reports[2].rank == 0 and reports[2].bytes < 100 and reports[2].steps == 0  # the still frame is free
+    assert 0 < reports[1].iterations < settings.fits.pframe.max_iterations  # stopped once the target was reached
+    assert reports[2].rank == 0 and reports[2].bytes < 100 and reports[2].iterations == 0  # the still frame is free
     assert reports[1].bytes > 10 * reports[2].bytes
     buffer.seek(0)
     with nfcodec.open(buffer, device="cpu") as stream:
@@ -406,18 +406,19 @@ def test_large_frames_train_p_frames_on_random_batches():
     assert pframe.for_pixels(128 * 72) is pframe and pframe.batch_size == 128 * 72 // 2  # halves of a small frame
     assert 64 * 48 < pframe.batch_size  # a frame smaller than a batch trains on every pixel
     large = pframe.for_pixels(512 * 512)
-    assert large.batch_size == 1 << 14 and large.max_steps > pframe.max_steps
-    capped = with_steps(PRESETS["mlp"], pframe_steps=5).pframe
-    assert capped.max_steps == 5 and capped.for_pixels(512 * 512).max_steps == 5
+    assert large.batch_size == 1 << 14 and large.max_iterations > pframe.max_iterations
+    capped = with_iterations(PRESETS["mlp"], pframe_iterations=5).pframe
+    assert capped.max_iterations == 5 and capped.for_pixels(512 * 512).max_iterations == 5
 
 
 
-def test_a_rounded_phase_is_a_fraction_of_a_schedules_steps():
-    from nfcodec.encoder.presets import hard_steps
+def test_a_rounded_phase_is_a_fraction_of_a_schedules_iterations():
+    from nfcodec.encoder.presets import rounded_iterations
 
-    assert hard_steps(150, Schedule(lr=1e-2, max_steps=150)) == 15  # a tenth unless a schedule says otherwise
-    assert hard_steps(1000, PRESETS["default"].iframe) == 1500
-    assert hard_steps(1000, PRESETS["default"].iframe.for_pixels(1 << 17)) == 600
-    assert hard_steps(3, Schedule(lr=1e-2, max_steps=3)) == 1 and hard_steps(3, Schedule(lr=1e-2, max_steps=3, hard_phase=0)) == 0
-    with pytest.raises(SettingsError, match="hard_phase must be a fraction"):
-        Schedule(lr=1e-2, max_steps=3, hard_phase=-0.5)
+    assert rounded_iterations(150, Schedule(lr=1e-2, max_iterations=150)) == 15  # a tenth unless a schedule says otherwise
+    assert rounded_iterations(1000, PRESETS["default"].iframe) == 1500
+    assert rounded_iterations(1000, PRESETS["default"].iframe.for_pixels(1 << 17)) == 600
+    assert rounded_iterations(3, Schedule(lr=1e-2, max_iterations=3)) == 1
+    assert rounded_iterations(3, Schedule(lr=1e-2, max_iterations=3, rounded_phase=0)) == 0
+    with pytest.raises(SettingsError, match="rounded_phase must be a fraction"):
+        Schedule(lr=1e-2, max_iterations=3, rounded_phase=-0.5)

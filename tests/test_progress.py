@@ -55,8 +55,8 @@ def test_quiet_encodes_print_only_the_summary(tmp_path):
 
 def test_a_long_encode_is_announced_with_the_ways_out(capsys):
     progress = _Progress(quiet=False)
-    progress.started(EncodeEstimate(first=0, frames=50, iframes=1, iframe_steps=1100, pframe_steps=165,
-                                    iframe_step_s=0.5, pframe_step_s=0.4, render_s=0.2))
+    progress.started(EncodeEstimate(first=0, frames=50, iframes=1, iframe_iterations=1100, pframe_iterations=165,
+                                    iframe_iteration_s=0.5, pframe_iteration_s=0.4, render_s=0.2))
     line = capsys.readouterr().err
     assert line.count("\n") == 1 and "over 10 minutes" in line
     assert "--size" in line and "--preset draft" in line and "--device cuda" in line
@@ -73,20 +73,20 @@ def test_the_estimate_counts_each_kind_of_frame(tmp_path):
         encoder = Encoder(file, EncodeSettings(preset="draft", keyint=3), width=32, height=24, fps=(24, 1), device="cpu")
         estimate = encoder.estimate(7)
     assert (estimate.frames, estimate.iframes) == (7, 3)
-    assert (estimate.iframe_steps, estimate.pframe_steps) == (330, 44)  # the budgets and their rounded phase
-    assert estimate.iframe_step_s > 0 and estimate.pframe_step_s > 0 and estimate.render_s > 0
+    assert (estimate.iframe_iterations, estimate.pframe_iterations) == (330, 44)  # the budgets and their rounded phase
+    assert estimate.iframe_iteration_s > 0 and estimate.pframe_iteration_s > 0 and estimate.render_s > 0
     assert estimate.seconds == pytest.approx(3 * estimate.frame_seconds("iframe") + 4 * estimate.frame_seconds("pframe"))
     assert encoder.estimate(None).seconds is None
 
 
 def test_fits_report_every_step_without_changing_a_byte(tmp_path):
     frames = list(read_frames(str(SYNTHETIC), (32, 24), 0, 2))
-    settings = EncodeSettings(preset="draft", iframe_steps=30, pframe_steps=5)
+    settings = EncodeSettings(preset="draft", iframe_iterations=30, pframe_iterations=5)
     streams, seen = [], []
-    for on_step in (None, seen.append):
+    for on_iteration in (None, seen.append):
         with open(tmp_path / f"s{len(streams)}.nfv", "wb") as file:
             encoder = Encoder(file, settings, width=32, height=24, fps=(24, 1), device="cpu")
-            encoder.fitter.on_step = on_step
+            encoder.fitter.on_iteration = on_iteration
             for image in frames:
                 encoder.encode(image)
             encoder.close()
@@ -94,7 +94,7 @@ def test_fits_report_every_step_without_changing_a_byte(tmp_path):
     assert streams[0] == streams[1]
     assert all(isinstance(p, FitProgress) for p in seen)
     iframe = [p for p in seen if p.kind == "iframe"]
-    assert [p.step for p in iframe] == list(range(1, len(iframe) + 1)) and iframe[-1].step == iframe[-1].steps
+    assert [p.iteration for p in iframe] == list(range(1, len(iframe) + 1)) and iframe[-1].iteration == iframe[-1].iterations
     assert {p.frame for p in seen} == {0, 1} and all(np.isfinite(p.psnr) for p in seen)
 
 
@@ -119,7 +119,7 @@ def test_a_batched_latent_fit_learns():
     image = next(read_frames(str(BBB_CALM), (128, 72), 0, 1))
     target = torch.from_numpy(image).reshape(-1, 3).float() / 255
     pixels = frame_pixels(PRESETS["default"].architecture, 128, 72, frame_extent(128, 72), torch.device("cpu"))
-    schedule = Schedule(lr=3e-2, max_steps=300, min_steps=300, batch_size=128 * 18)
+    schedule = Schedule(lr=3e-2, max_iterations=300, min_iterations=300, batch_size=128 * 18)
     weights = fit_base(pixels, target, schedule, torch.Generator().manual_seed(3))[0]
     decoded = pixels.colours(weights).clamp(0, 1).mul(255).round().reshape(72, 128, 3).to(torch.uint8).numpy()
     assert psnr(decoded, image) > 25.0
@@ -131,7 +131,7 @@ def test_a_frame_past_large_batch_encodes_to_the_same_bytes_every_run(tmp_path):
     once added with atomics from several threads, in a different order each run). The fits
     run on fit_threads() whatever the caller sets, so the caller's count must not matter."""
     image = next(read_frames(str(BBB_CALM), (320, 240), 0, 1))
-    settings = EncodeSettings(iframe_steps=40, pframe_steps=3)
+    settings = EncodeSettings(iframe_iterations=40, pframe_iterations=3)
     streams = []
     threads = torch.get_num_threads()
     try:

@@ -20,7 +20,7 @@ from nfcodec.testing import Pipe, body_of, fake_head, head_length, mutate, read_
 
 #: A network of 99 weights: a whole stream is about 2 kB, so every byte offset can be tried.
 MICRO = Preset("micro", Architecture(frequencies=2, hidden_width=8, hidden_layers=1),
-               Schedule(lr=1e-2, max_steps=20), Schedule(lr=1e-2, max_steps=5), "tests only")
+               Schedule(lr=1e-2, max_iterations=20), Schedule(lr=1e-2, max_iterations=5), "tests only")
 
 
 def encode_micro(frames: list[np.ndarray], mode: str = "sequential", keyint: int | None = 3) -> bytes:

@@ -192,7 +192,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
                f"{'I-frame s (steps)':>18} {'I GFLOP/s':>9} {'P-frame s (steps)':>18} {'P GFLOP/s':>9} {'P PSNR':>7}")
     for preset_name in presets.split(","):
         capped = capped_steps if preset_name == "paper" else None
-        settings = EncodeSettings(preset=preset_name, iframe_steps=capped, pframe_steps=capped)
+        settings = EncodeSettings(preset=preset_name, iframe_iterations=capped, pframe_iterations=capped)
         dec = speed_bench.decoding(preset_name, clip_images, device)
         dec_large = speed_bench.decoding(preset_name, large_images, device)
         enc = speed_bench.encoding(settings, images, device)

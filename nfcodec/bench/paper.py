@@ -57,7 +57,7 @@ def image_pair(clip: str, first: int, second: int, preset: Preset, steps: int = 
     The base is fitted with ``preset``'s I-frame schedule; every update gets
     ``steps`` steps at most, at the paper's learning rates.
     """
-    lora_schedule = Schedule(lr=LORA_LR, max_steps=steps, patience=50, tolerance=1e-4, final_lr=1.0)
+    lora_schedule = Schedule(lr=LORA_LR, max_iterations=steps, patience=50, tolerance=1e-4, final_lr=1.0)
     full_schedule = replace(lora_schedule, lr=FULL_LR)
     a, b = (next(read_frames(clip, None, k, 1)) for k in (first, second))
     height, width = a.shape[:2]

@@ -100,7 +100,7 @@ def _quick_stream(preset: str, images: list[np.ndarray], device: str) -> io.Byte
     decoding and seeking cost the same whatever the quality."""
     height, width = images[0].shape[:2]
     buffer = io.BytesIO()
-    encoder = Encoder(buffer, EncodeSettings(preset=preset, iframe_steps=1, pframe_steps=1),
+    encoder = Encoder(buffer, EncodeSettings(preset=preset, iframe_iterations=1, pframe_iterations=1),
                       width=width, height=height, fps=(25, 1), device=device)
     for image in images:
         encoder.encode(image)
@@ -148,12 +148,12 @@ def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str, es
     arch, rank = settings.fits.architecture, settings.rank
     iframe, pframes = reports[0], reports[1:]
     p_seconds = sum(r.seconds for r in pframes)
-    p_steps = sum(r.steps for r in pframes)
+    p_steps = sum(r.iterations for r in pframes)
     return {
         **figures, "seconds": seconds, "psnr": float(np.mean([r.psnr for r in reports])),
         "bytes": encoder.bytes_written,
-        "iframe_s": iframe.seconds, "iframe_steps": iframe.steps, "iframe_psnr": iframe.psnr,
-        "iframe_gflops": iframe.steps * pixels * iframe_step_flops(arch) / iframe.seconds / 1e9,
+        "iframe_s": iframe.seconds, "iframe_steps": iframe.iterations, "iframe_psnr": iframe.psnr,
+        "iframe_gflops": iframe.iterations * pixels * iframe_step_flops(arch) / iframe.seconds / 1e9,
         "pframe_s": p_seconds / len(pframes) if pframes else math.nan,
         "pframe_steps": p_steps / len(pframes) if pframes else math.nan,
         "pframe_psnr": float(np.mean([r.psnr for r in pframes])) if pframes else math.nan,
@@ -231,7 +231,7 @@ def training_race(clip: str, preset: Preset, rank: int, device: str, base_steps:
     def target(image: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(image).reshape(-1, 3).to(target_device, torch.float32) / 255.0
 
-    base_schedule = replace(preset.iframe, max_steps=base_steps, min_steps=0, large=None)
+    base_schedule = replace(preset.iframe, max_iterations=base_steps, min_iterations=0, large=None)
     base, _ = fit_base(pixels, target(first), base_schedule, frame_generator(0, 0))
 
     def evaluate(lora: LoRA) -> float:

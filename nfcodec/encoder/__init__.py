@@ -11,7 +11,7 @@ parallel, locally or on Ray.
 from .estimate import EncodeEstimate, estimate_encode
 from .fits import fit_base, fit_full, fit_lora
 from .frames import SCENE_CUT_DB, TARGET_MARGIN_DB, FitProgress, FrameFitter, FrameReport, frame_generator, psnr
-from .presets import PRESETS, Preset, Schedule, with_steps
+from .presets import PRESETS, Preset, Schedule, with_iterations
 from .settings import EncodeSettings
 from .stream import Encoder, EncodeSummary, encode_file, partial_path
 
@@ -36,5 +36,5 @@ __all__ = [
     "frame_generator",
     "partial_path",
     "psnr",
-    "with_steps",
+    "with_iterations",
 ]

@@ -14,8 +14,8 @@ from dataclasses import replace
 import torch
 
 from ..field import FramePixels, LoRA, init_lora
-from .optimise import StepCallback, loss_function, optimise
-from .presets import Schedule, most_steps, trial_steps
+from .optimise import IterationCallback, loss_function, optimise
+from .presets import Schedule, most_iterations, trial_iterations
 from .rate import Rate
 
 
@@ -26,7 +26,7 @@ def fit_base(
     generator: torch.Generator,
     *,
     rate: Rate | None = None,
-    on_step: StepCallback | None = None,
+    on_iteration: IterationCallback | None = None,
 ) -> tuple[list[torch.Tensor], int]:
     """Overfit a fresh field to ``target`` (N, 3), the colours of ``pixels``
     (under ``rate``, when given: their bits in the loss, a final phase on rounded values).
@@ -36,43 +36,43 @@ def fit_base(
     1e-4 and 1e-3, seed 1's single draw ended 2.3 to 4.3 dB under the best of the other
     seeds' I-frames (docs/notes.md).
 
-    Returns the field's matrices and the number of steps taken, the trials' included.
+    Returns the field's matrices and the number of iterations taken, the trials' included.
     """
     schedule = schedule.for_pixels(len(target))
-    trials = trial_steps(schedule)
+    trials = trial_iterations(schedule)
     if trials == 0:
-        return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate=rate, on_step=on_step)
-    trial = replace(schedule, max_steps=trials, min_steps=trials, hard_phase=0.0, large=None, candidates=1)
+        return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate=rate, on_iteration=on_iteration)
+    trial = replace(schedule, max_iterations=trials, min_iterations=trials, rounded_phase=0.0, large=None, candidates=1)
     batched = schedule.batch_size is not None and schedule.batch_size < len(target)
     rows = pixels.sample(schedule.batch_size, generator) if batched else None  # one batch scores every trial
     tried = schedule.candidates * trials
-    planned = most_steps(schedule)
+    planned = most_iterations(schedule)
     best: tuple[float, list[torch.Tensor]] | None = None
     for k in range(schedule.candidates):
         weights, _ = fit_full(pixels, target, pixels.fresh(generator), trial, generator, rate=rate,
-                              on_step=_shifted(on_step, k * trials, planned))
+                              on_iteration=_shifted(on_iteration, k * trials, planned))
         loss = _loss_now(pixels, target, weights, rows, rate)
         if best is None or loss < best[0]:
             best = (loss, weights)
     assert best is not None
-    weights, steps = fit_full(pixels, target, best[1], schedule, generator, rate=rate,
-                              on_step=_shifted(on_step, tried, planned))
-    return weights, tried + steps
+    weights, iterations = fit_full(pixels, target, best[1], schedule, generator, rate=rate,
+                              on_iteration=_shifted(on_iteration, tried, planned))
+    return weights, tried + iterations
 
 
-def _shifted(on_step: StepCallback | None, before: int, planned: int) -> StepCallback | None:
-    """``on_step`` for a fit that follows ``before`` steps of one of ``planned`` in all."""
-    if on_step is None:
+def _shifted(on_iteration: IterationCallback | None, before: int, planned: int) -> IterationCallback | None:
+    """``on_iteration`` for a fit that follows ``before`` iterations of one of ``planned`` in all."""
+    if on_iteration is None:
         return None
-    return lambda step, _, mse: on_step(before + step, planned, mse)
+    return lambda iteration, _, mse: on_iteration(before + iteration, planned, mse)
 
 
 def _loss_now(pixels: FramePixels, target: torch.Tensor, weights: list[torch.Tensor], rows: torch.Tensor | None,
               rate: Rate | None) -> float:
     """The loss a fit of ``weights`` minimises (distortion, plus the rate under ``rate``), on pixel ``rows``."""
     with torch.no_grad():
-        loss = loss_function(lambda r, hard: pixels.colours(weights, r), target, None if rate is None else
-                     lambda hard: rate.cost(weights))(rows, False)[0]
+        loss = loss_function(lambda r, rounding: pixels.colours(weights, r), target, None if rate is None else
+                     lambda rounding: rate.cost(weights))(rows, False)[0]
     return float(loss)
 
 
@@ -84,24 +84,24 @@ def fit_full(
     generator: torch.Generator,
     *,
     rate: Rate | None = None,
-    on_step: StepCallback | None = None,
+    on_iteration: IterationCallback | None = None,
 ) -> tuple[list[torch.Tensor], int]:
     """Train every matrix, starting from ``weights`` (left untouched), towards ``target``:
     an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base."""
     trained = [w.detach().clone().requires_grad_() for w in weights]
     if rate is None:
-        loss_of = loss_function(lambda rows, hard: pixels.colours(trained, rows), target)
+        loss_of = loss_function(lambda rows, rounding: pixels.colours(trained, rows), target)
     else:
         views: dict[bool, list[torch.Tensor]] = {}
 
-        def forward(rows: torch.Tensor | None, hard: bool) -> torch.Tensor:
-            views[hard] = rate.view(trained, hard)
-            return pixels.colours(views[hard], rows)
+        def forward(rows: torch.Tensor | None, rounding: bool) -> torch.Tensor:
+            views[rounding] = rate.view(trained, rounding)
+            return pixels.colours(views[rounding], rows)
 
-        loss_of = loss_function(forward, target, lambda hard: rate.cost(views[hard]))
-    steps = optimise(trained, loss_of, pixels, schedule.for_pixels(len(target)), generator,
-                      hard_phase=rate is not None, on_step=on_step)
-    return [w.detach() for w in trained], steps
+        loss_of = loss_function(forward, target, lambda rounding: rate.cost(views[rounding]))
+    iterations = optimise(trained, loss_of, pixels, schedule.for_pixels(len(target)), generator,
+                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
+    return [w.detach() for w in trained], iterations
 
 
 def fit_lora(
@@ -115,7 +115,7 @@ def fit_lora(
     target_loss: float | None = None,
     rate: Rate | None = None,
     ranks: list[int] | None = None,
-    on_step: StepCallback | None = None,
+    on_iteration: IterationCallback | None = None,
     motion: torch.Tensor | None = None,
     init_scale: float = 1.0,
 ) -> tuple[LoRA, torch.Tensor | None, int]:
@@ -124,25 +124,25 @@ def fit_lora(
     ``target_loss``, when given; under ``rate``, when given, the bits of A then B of every
     matrix in the loss, a final phase on rounded values. With ``motion``, a start for the
     latent field's motion grid, the grids are warped by a motion grid trained along
-    (first among the tensors ``rate`` steps). A starts at ``init_scale`` times LoRA's draw.
+    (first among the tensors ``rate`` iterations). A starts at ``init_scale`` times LoRA's draw.
 
-    Returns the factors, the motion grid (None without one) and the number of steps taken.
+    Returns the factors, the motion grid (None without one) and the number of iterations taken.
     """
     lora = init_lora(weights, rank, generator, ranks, init_scale)
     moving = [] if motion is None else [motion.detach().clone().requires_grad_()]
     trained = moving + lora.parameters()
     views: dict[bool, list[torch.Tensor]] = {}
 
-    def forward(rows: torch.Tensor | None, hard: bool) -> torch.Tensor:
-        views[hard] = trained if rate is None else rate.view(trained, hard)
-        factors = views[hard][len(moving):]
+    def forward(rows: torch.Tensor | None, rounding: bool) -> torch.Tensor:
+        views[rounding] = trained if rate is None else rate.view(trained, rounding)
+        factors = views[rounding][len(moving):]
         update = LoRA(factors[:len(weights)], factors[len(weights):], rank)
-        return pixels.adapted(weights, update, rows, views[hard][0] if moving else None)
+        return pixels.adapted(weights, update, rows, views[rounding][0] if moving else None)
 
-    cost = None if rate is None else (lambda hard: rate.cost(views[hard]))
-    steps = optimise(trained, loss_function(forward, target, cost), pixels,
+    cost = None if rate is None else (lambda rounding: rate.cost(views[rounding]))
+    iterations = optimise(trained, loss_function(forward, target, cost), pixels,
                      schedule.for_pixels(len(target)), generator, target_loss=target_loss,
-                     hard_phase=rate is not None, on_step=on_step)
+                     with_rounded_phase=rate is not None, on_iteration=on_iteration)
     fitted = LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank)
-    return fitted, moving[0].detach() if moving else None, steps
+    return fitted, moving[0].detach() if moving else None, iterations
 

@@ -1,4 +1,4 @@
-"""The per-frame decisions: which frames are I- or P-frames, the rate control, and how long a step takes.
+"""The per-frame decisions: which frames are I- or P-frames, the rate control, and how long an iteration takes.
 
 :class:`FrameFitter` decides which a frame is (group starts, rate control,
 scene cuts), runs its fit (:mod:`.fits`) and always fits against the network a
@@ -19,9 +19,9 @@ from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reprodu
 from ..format import Header, IFrame, PFrame, as_stored
 from .fits import fit_base, fit_lora
 from .motion import estimate_motion
-from .optimise import StepCallback
+from .optimise import IterationCallback
 from .plan import FitPlan
-from .presets import Schedule, hard_steps, most_steps
+from .presets import Schedule, most_iterations, rounded_iterations
 from .settings import EncodeSettings
 
 FrameRecord = IFrame | PFrame
@@ -35,21 +35,21 @@ class FrameReport:
     kind: str
     psnr: float
     bytes: int
-    steps: int
+    iterations: int
     seconds: float
     rank: int | None = None  #: a P-frame's rank (0: a repeat of its reference)
 
 
 @dataclass(frozen=True)
 class FitProgress:
-    """Where a frame's fit stands, after each of its steps: step ``step`` of the ``steps``
-    it plans (fewer when it stops early), and ``mse``, the distortion of that step on the
+    """Where a frame's fit stands, after each of its iterations: iteration ``iteration`` of the ``iterations``
+    it plans (fewer when it stops early), and ``mse``, the distortion of that iteration on the
     pixels it trained on (a random batch past the batch size)."""
 
     frame: int
     kind: str
-    step: int
-    steps: int
+    iteration: int
+    iterations: int
     mse: torch.Tensor  #: a 0-d tensor: reading it costs a device sync, so read it only to show it
 
     @property
@@ -103,8 +103,8 @@ class FrameFitter:
         self._pixels = frame_pixels(self.plan.architecture, self.plan.width, self.plan.height, self._extent, device)
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
-        #: Hears of every step of every fit, to show progress inside a frame.
-        self.on_step: Callable[[FitProgress], None] | None = None
+        #: Hears of every iteration of every fit, to show progress inside a frame.
+        self.on_iteration: Callable[[FitProgress], None] | None = None
 
     @property
     def key(self) -> tuple[int, list[torch.Tensor]] | None:
@@ -118,18 +118,18 @@ class FrameFitter:
 
     @reproducible_threads()
     def fit(self, frame: int, image: np.ndarray) -> tuple[FrameRecord, int]:
-        """The record of ``frame`` (before storage) and the steps its fit took."""
+        """The record of ``frame`` (before storage) and the iterations its fit took."""
         target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
         if self._key is None or self.plan.starts_group(frame):
             return self._fit_iframe(frame, target)
-        record, steps, score = self._fit_pframe(frame, target, image)
+        record, iterations, score = self._fit_pframe(frame, target, image)
         target_psnr = self.plan.target_psnr
         if target_psnr is not None and score < target_psnr - SCENE_CUT_DB:
             candidate, more = self._fit_iframe(frame, target)  # a scene cut: no update of the last network fits
-            steps += more
+            iterations += more
             if self._score(self._weights_of(as_stored(candidate, self.header)), image) > score:
                 record = candidate
-        return record, steps
+        return record, iterations
 
     @reproducible_threads()
     def take(self, stored: FrameRecord) -> list[torch.Tensor]:
@@ -163,21 +163,21 @@ class FrameFitter:
         return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
-        weights, steps = fit_base(self._pixels, target, self.plan.iframe, frame_generator(self.plan.seed, frame),
-                                  rate=self.plan.iframe_rate, on_step=self._reporter(frame, IFrame.type))
-        return IFrame(frame, [t.cpu().numpy() for t in weights], list(self.plan.iframe_codes)), steps
+        weights, iterations = fit_base(self._pixels, target, self.plan.iframe, frame_generator(self.plan.seed, frame),
+                                  rate=self.plan.iframe_rate, on_iteration=self._reporter(frame, IFrame.type))
+        return IFrame(frame, [t.cpu().numpy() for t in weights], list(self.plan.iframe_codes)), iterations
 
     def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
-                     on_step: StepCallback | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
+                     on_iteration: IterationCallback | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
         """:func:`~.fits.fit_lora` of a P-frame of this stream on the network ``reference``,
         its motion grid (if any) from ``motion``, stopping at the MSE ``goal`` when given."""
         return fit_lora(self._pixels, target, reference, self.plan.rank, schedule, generator, target_loss=goal,
-                        rate=self.plan.pframe_rate, ranks=self._ranks(self.plan.rank), on_step=on_step, motion=motion,
+                        rate=self.plan.pframe_rate, ranks=self._ranks(self.plan.rank), on_iteration=on_iteration, motion=motion,
                         init_scale=self.plan.factor_init)
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
-        """The P-frame of ``frame``, its steps and (under rate control) its PSNR.
+        """The P-frame of ``frame``, its iterations and (under rate control) its PSNR.
 
         With a target PSNR: a frame the reference already explains costs a
         rank-0 record; otherwise training stops once the target is reached,
@@ -189,36 +189,36 @@ class FrameFitter:
         reference = self._reference_weights(ref)
         generator = frame_generator(self.plan.seed, frame)
         target_psnr = self.plan.target_psnr
-        on_step = self._reporter(frame, PFrame.type)
+        on_iteration = self._reporter(frame, PFrame.type)
         if target_psnr is None:
-            lora, motion, steps = self._fit_factors(target, reference, self.plan.pframe, generator,
-                                                    self._motion_start(reference, image), on_step=on_step)
-            return self._pframe(frame, ref, lora, motion), steps, math.nan
+            lora, motion, iterations = self._fit_factors(target, reference, self.plan.pframe, generator,
+                                                    self._motion_start(reference, image), on_iteration=on_iteration)
+            return self._pframe(frame, ref, lora, motion), iterations, math.nan
         shown = self._render(reference)
         score = psnr(shown, image)
         if score >= target_psnr:
             return self._pframe(frame, ref, LoRA([], [], 0)), 0, score
         start = self._motion_start(reference, image, shown)
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
-        lora, motion, steps = self._fit_factors(target, reference, self.plan.pframe, generator, start, goal=goal,
-                                                on_step=on_step)
+        lora, motion, iterations = self._fit_factors(target, reference, self.plan.pframe, generator, start, goal=goal,
+                                                on_iteration=on_iteration)
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
             cut = truncate(lora, rank, self._ranks(rank)) if rank < lora.rank else lora
             record = self._pframe(frame, ref, cut, motion)
             score = self._score(self._weights_of(as_stored(record, self.header)), image)
             if score >= target_psnr:
                 break
-        return record, steps, score
+        return record, iterations, score
 
-    def planned_steps(self) -> tuple[int, int]:
-        """The most steps an I-frame's and a P-frame's fit run at this stream's size,
+    def planned_iterations(self) -> tuple[int, int]:
+        """The most iterations an I-frame's and a P-frame's fit run at this stream's size,
         their rounded phase included (the default presets run them all)."""
         schedules = [schedule.for_pixels(self.plan.pixels) for schedule in (self.plan.iframe, self.plan.pframe)]
-        return tuple(most_steps(s) for s in schedules)
+        return tuple(most_iterations(s) for s in schedules)
 
     @reproducible_threads()
-    def time_steps(self, steps: int = 3) -> tuple[float, float, float]:
-        """Seconds a step of this stream's I-frame fit and of its P-frame fit take here,
+    def time_iterations(self, iterations: int = 3) -> tuple[float, float, float]:
+        """Seconds an iteration of this stream's I-frame fit and of its P-frame fit take here,
         and the render that scores a frame, for estimating an encode's duration.
 
         Timed on throwaway fits of a grey frame under the stream's own rate terms, each
@@ -230,7 +230,7 @@ class FrameFitter:
         generator = torch.Generator().manual_seed(0)
 
         def only(schedule: Schedule, count: int) -> Schedule:
-            return replace(schedule.for_pixels(pixels), max_steps=count, min_steps=count, large=None, candidates=1)
+            return replace(schedule.for_pixels(pixels), max_iterations=count, min_iterations=count, large=None, candidates=1)
 
         def iframe(count: int) -> list[torch.Tensor]:
             return fit_base(self._pixels, target, only(self.plan.iframe, count), generator, rate=self.plan.iframe_rate)[0]
@@ -243,17 +243,18 @@ class FrameFitter:
         def pframe(count: int) -> None:
             self._fit_factors(target, weights, only(self.plan.pframe, count), generator, start)
 
-        taken = [steps + hard_steps(steps, s.for_pixels(pixels)) for s in (self.plan.iframe, self.plan.pframe)]
-        return (_seconds(lambda: iframe(steps), self.device) / taken[0],
-                _seconds(lambda: pframe(steps), self.device, warm=lambda: pframe(1)) / taken[1],
+        taken = [iterations + rounded_iterations(iterations, s.for_pixels(pixels)) for s in (self.plan.iframe, self.plan.pframe)]
+        return (_seconds(lambda: iframe(iterations), self.device) / taken[0],
+                _seconds(lambda: pframe(iterations), self.device, warm=lambda: pframe(1)) / taken[1],
                 _seconds(lambda: self._score(weights, grey), self.device))
 
-    def _reporter(self, frame: int, kind: str) -> StepCallback | None:
-        """The step callback of a fit of ``frame`` as a ``kind`` record, feeding :attr:`on_step`."""
-        on_step = self.on_step
-        if on_step is None:
+    def _reporter(self, frame: int, kind: str) -> IterationCallback | None:
+        """The iteration callback of a fit of ``frame`` as a ``kind`` record, feeding :attr:`on_iteration`."""
+        on_iteration = self.on_iteration
+        if on_iteration is None:
             return None
-        return lambda step, steps, mse: on_step(FitProgress(frame=frame, kind=kind, step=step, steps=steps, mse=mse))
+        return lambda iteration, iterations, mse: on_iteration(
+            FitProgress(frame=frame, kind=kind, iteration=iteration, iterations=iterations, mse=mse))
 
     def _ranks(self, rank: int) -> list[int]:
         """The factor rank of every matrix in a P-frame of ``rank`` (``factor_shapes``: A's rows)."""

@@ -44,7 +44,7 @@ WORKER_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE"}
 #: Independent-mode P-frames per job when there is no keyframe interval to group by.
 RUN_LENGTH = 8
 
-FittedFrame = tuple[FrameRecord, int, float, float]  # record, steps, PSNR, seconds
+FittedFrame = tuple[FrameRecord, int, float, float]  # record, iterations, PSNR, seconds
 
 
 @dataclass
@@ -67,9 +67,9 @@ def run_job(job: Job) -> list[FittedFrame]:
     fitted = []
     for frame, image in enumerate(job.images, start=job.first):
         began = time.perf_counter()
-        record, steps = fitter.fit(frame, image)
+        record, iterations = fitter.fit(frame, image)
         weights = fitter.take(as_stored(record, job.header))
-        fitted.append((record, steps, fitter.score(weights, image), time.perf_counter() - began))
+        fitted.append((record, iterations, fitter.score(weights, image), time.perf_counter() - began))
     return fitted
 
 
@@ -152,8 +152,8 @@ def encode_parallel(
     first = encoder.frames
 
     def drain() -> None:
-        for record, steps, psnr, seconds in pool.result(pending.popleft()):
-            on_frame(encoder.write(record, steps, psnr, seconds))
+        for record, iterations, psnr, seconds in pool.result(pending.popleft()):
+            on_frame(encoder.write(record, iterations, psnr, seconds))
 
     try:
         for batch in _batches(frames, settings.keyint or RUN_LENGTH):

@@ -15,43 +15,43 @@ from collections.abc import Callable
 import torch
 
 from ..field import FramePixels
-from .presets import Schedule, hard_steps
+from .presets import Schedule, rounded_iterations
 
-#: A fit on random batches with a target checks the whole frame's distortion every this many steps.
-TARGET_CHECK_STEPS = 10
+#: A fit on random batches with a target checks the whole frame's distortion every this many iterations.
+TARGET_CHECK_ITERATIONS = 10
 
-#: ``on_step(step, steps, mse)``: a fit's report after each step (see :class:`~.frames.FitProgress`).
-StepCallback = Callable[[int, int, torch.Tensor], None]
-#: ``loss_of(rows, hard)``: (loss, distortion) on pixel ``rows`` (None: all), the tensors rounded when ``hard``.
+#: ``on_iteration(iteration, iterations, mse)``: a fit's report after each iteration (see :class:`~.frames.FitProgress`).
+IterationCallback = Callable[[int, int, torch.Tensor], None]
+#: ``loss_of(rows, rounding)``: (loss, distortion) on pixel ``rows`` (None: all), the tensors rounded when ``rounding``.
 LossFunction = Callable[[torch.Tensor | None, bool], tuple[torch.Tensor, torch.Tensor]]
 
 
 class _Adam:
-    """Adam steps on ``params`` under ``schedule``, each on a batch of ``pixels`` (or on
-    every pixel), reported to ``on_step``."""
+    """Adam iterations on ``params`` under ``schedule``, each on a batch of ``pixels`` (or on
+    every pixel), reported to ``on_iteration``."""
 
     def __init__(self, params: list[torch.Tensor], loss_of: LossFunction, pixels: FramePixels, schedule: Schedule,
-                 generator: torch.Generator, on_step: StepCallback | None) -> None:
+                 generator: torch.Generator, on_iteration: IterationCallback | None) -> None:
         self.optimizer = torch.optim.Adam(params, lr=schedule.lr, betas=(0.9, schedule.beta2))
         self.loss_of = loss_of
         self.pixels = pixels
         self.schedule = schedule
         self.generator = generator
-        self.on_step = on_step
+        self.on_iteration = on_iteration
         self.floor = schedule.lr * schedule.final_lr
         self.batched = schedule.batch_size is not None and schedule.batch_size < pixels.width * pixels.height
 
-    def step(self, lr: float, hard: bool, step: int, planned: int) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """One Adam step at ``lr``; its loss, and its distortion when it saw every pixel."""
+    def iterate(self, lr: float, rounding: bool, iteration: int, planned: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One Adam step (an iteration) at ``lr``; its loss, and its distortion when it saw every pixel."""
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         rows = self.pixels.sample(self.schedule.batch_size, self.generator) if self.batched else None
-        loss, distortion = self.loss_of(rows, hard)
+        loss, distortion = self.loss_of(rows, rounding)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
-        if self.on_step is not None:
-            self.on_step(step, planned, distortion.detach())
+        if self.on_iteration is not None:
+            self.on_iteration(iteration, planned, distortion.detach())
         return loss.detach(), distortion.detach() if rows is None else None
 
 
@@ -63,66 +63,66 @@ def optimise(
     generator: torch.Generator,
     *,
     target_loss: float | None = None,
-    hard_phase: bool = False,
-    on_step: StepCallback | None = None,
+    with_rounded_phase: bool = False,
+    on_iteration: IterationCallback | None = None,
 ) -> int:
-    """Run Adam on ``params`` per ``schedule``; return the number of steps taken.
+    """Run Adam on ``params`` per ``schedule``; return the number of iterations taken.
 
-    ``loss_of(rows, hard)`` gives (loss, distortion) on pixel rows ``rows``
+    ``loss_of(rows, rounding)`` gives (loss, distortion) on pixel rows ``rows``
     (``None``: all pixels; past the batch size, batches that ``pixels`` draws),
-    the tensors seen rounded when ``hard``. With ``target_loss`` the fit also
+    the tensors seen rounded when ``rounding``. With ``target_loss`` the fit also
     stops as soon as a full-batch distortion reaches it (on random batches,
-    checked every :data:`TARGET_CHECK_STEPS`). With ``hard_phase``, the
-    schedule's rounded phase follows (:func:`~.presets.hard_steps`,
-    :func:`_rounded_phase`). ``on_step`` hears of every step.
+    checked every :data:`TARGET_CHECK_ITERATIONS`). With ``with_rounded_phase``, the
+    schedule's rounded phase follows (:func:`~.presets.rounded_iterations`,
+    :func:`_rounded_phase`). ``on_iteration`` hears of every iteration.
     """
-    adam = _Adam(params, loss_of, pixels, schedule, generator, on_step)
-    planned = schedule.max_steps + (hard_steps(schedule.max_steps, schedule) if hard_phase else 0)
+    adam = _Adam(params, loss_of, pixels, schedule, generator, on_iteration)
+    planned = schedule.max_iterations + (rounded_iterations(schedule.max_iterations, schedule) if with_rounded_phase else 0)
     taken = _first_phase(adam, planned, target_loss)
-    extra = hard_steps(taken, schedule) if hard_phase else 0
+    extra = rounded_iterations(taken, schedule) if with_rounded_phase else 0
     _rounded_phase(adam, params, taken, extra)
     return taken + extra
 
 
 def _first_phase(adam: _Adam, planned: int, target_loss: float | None) -> int:
-    """The steps on values as they are, at a cosine-decayed rate, until the schedule's budget,
+    """The iterations on values as they are, at a cosine-decayed rate, until the schedule's budget,
     its early stop or ``target_loss`` ends them; return how many ran (of ``planned`` in all)."""
     schedule = adam.schedule
     window = torch.zeros((), device=adam.pixels.device)
     previous = math.inf
-    for step in range(schedule.max_steps):
-        progress = step / max(schedule.max_steps - 1, 1)
+    for iteration in range(schedule.max_iterations):
+        progress = iteration / max(schedule.max_iterations - 1, 1)
         lr = adam.floor + (schedule.lr - adam.floor) * 0.5 * (1 + math.cos(math.pi * progress))
-        loss, distortion = adam.step(lr, False, step + 1, planned)
-        if target_loss is not None and distortion is None and (step + 1) % TARGET_CHECK_STEPS == 0:
+        loss, distortion = adam.iterate(lr, False, iteration + 1, planned)
+        if target_loss is not None and distortion is None and (iteration + 1) % TARGET_CHECK_ITERATIONS == 0:
             with torch.no_grad():
                 distortion = adam.loss_of(None, False)[1]
         if target_loss is not None and distortion is not None and float(distortion) <= target_loss:
-            return step + 1
+            return iteration + 1
         window += loss
-        if (step + 1) % schedule.patience == 0:
+        if (iteration + 1) % schedule.patience == 0:
             current = float(window) / schedule.patience
             window.zero_()
-            if step + 1 >= schedule.min_steps and previous - current < schedule.tolerance * previous:
-                return step + 1
+            if iteration + 1 >= schedule.min_iterations and previous - current < schedule.tolerance * previous:
+                return iteration + 1
             previous = current
-    return schedule.max_steps
+    return schedule.max_iterations
 
 
 def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: int) -> None:
-    """``extra`` steps on rounded values at the final rate, after ``taken``.
+    """``extra`` iterations on rounded values at the final rate, after ``taken``.
 
-    Where every step sees every pixel, the fit ends on the values whose rounded loss was
+    Where every iteration sees every pixel, the fit ends on the values whose rounded loss was
     the lowest of this phase: under the straight-through gradient the rounded values jump
-    from step to step, and an I-frame of the calm sample ended 1.8 dB under the best of
-    them (docs/notes.md). On random batches the losses of different steps are not
-    comparable, and it ends on its last step.
+    from iteration to iteration, and an I-frame of the calm sample ended 1.8 dB under the best of
+    them (docs/notes.md). On random batches the losses of different iterations are not
+    comparable, and it ends on its last iteration.
     """
     best: tuple[float, list[torch.Tensor]] = (math.inf, [])
-    for step in range(extra):
+    for iteration in range(extra):
         before = [] if adam.batched else [p.detach().clone() for p in params]
-        loss, _ = adam.step(adam.floor, True, taken + step + 1, taken + extra)
-        if before and float(loss) < best[0]:  # the loss of the values before this step's update
+        loss, _ = adam.iterate(adam.floor, True, taken + iteration + 1, taken + extra)
+        if before and float(loss) < best[0]:  # the loss of the values before this iteration's update
             best = (float(loss), before)
     if best[1]:
         with torch.no_grad():
@@ -139,12 +139,12 @@ def loss_function(forward: Callable[[torch.Tensor | None, bool], torch.Tensor], 
                   rate: Callable[[bool], torch.Tensor] | None = None) -> LossFunction:
     """(MSE + rate, MSE) of ``forward`` on all pixel rows, or on the rows asked for.
 
-    ``forward(rows, hard)`` and ``rate(hard)`` see the tensors as stored; the
+    ``forward(rows, rounding)`` and ``rate(rounding)`` see the tensors as stored; the
     rate is the whole frame's, so it weighs the same on a batch as on every pixel.
     """
 
-    def loss_of(rows: torch.Tensor | None, hard: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        distortion = _mse(forward(rows, hard), target if rows is None else target[rows])
-        return (distortion if rate is None else distortion + rate(hard)), distortion
+    def loss_of(rows: torch.Tensor | None, rounding: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        distortion = _mse(forward(rows, rounding), target if rows is None else target[rows])
+        return (distortion if rate is None else distortion + rate(rounding)), distortion
 
     return loss_of

@@ -65,7 +65,7 @@ class FitPlan:
             rank=header.rank,
             iframe_codes=header.steps.iframe,
             pframe_codes=header.steps.pframe,
-            iframe_rate=rate(header.steps.iframe, fits.iframe_lambda_scale, predicted_grids(header)),
+            iframe_rate=rate(header.steps.iframe, fits.iframe_rd_lambda_scale, predicted_grids(header)),
             pframe_rate=rate(header.steps.pframe, 1.0, contexts=pframe_contexts(header)),
             iframe=fits.iframe,
             pframe=fits.pframe,

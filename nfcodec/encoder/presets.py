@@ -17,39 +17,39 @@ from ..format import Architecture, FieldArchitecture, LatentArchitecture, StepCo
 from ..format.entropy import step_code
 
 #: The weight of bits against distortion: loss = MSE (colours in [0, 1]) + lambda x bits / pixels.
-DEFAULT_LAMBDA = 1e-4
+DEFAULT_RD_LAMBDA = 1e-4
 #: Step codes (``nfcodec.format.entropy``) of P-frame factors A and B.
 PFRAME_STEPS = (step_code(2**-5), step_code(0.02))
-#: The default of :attr:`Schedule.hard_phase`: after its steps a fit trains this fraction more on
+#: The default of :attr:`Schedule.rounded_phase`: after its iterations a fit trains this fraction more on
 #: values rounded to their grids, so the weights it ends on are the ones the stream stores.
-HARD_PHASE = 0.1
+ROUNDED_PHASE = 0.1
 
 
 @dataclass(frozen=True)
 class Schedule:
     """How one fit runs: Adam at ``lr`` (second-moment decay ``beta2``) with cosine decay
-    to ``lr * final_lr`` over ``max_steps``, stopped early once the mean loss of a window of
-    ``patience`` steps improves on the window before by less than ``tolerance``
-    (relative), but never before ``min_steps``. A fit under a rate term then
-    trains ``hard_phase`` times the steps it took more, at the final rate, on
+    to ``lr * final_lr`` over ``max_iterations``, stopped early once the mean loss of a window of
+    ``patience`` iterations improves on the window before by less than ``tolerance``
+    (relative), but never before ``min_iterations``. A fit under a rate term then
+    trains ``rounded_phase`` times the iterations it took more, at the final rate, on
     values rounded to their grids, and on every pixel ends on the values of the
     lowest loss that phase saw (see :func:`~.optimise.optimise`). ``batch_size`` pixels are drawn
-    at random per step; ``None`` trains on every pixel each step. ``large``,
+    at random per iteration; ``None`` trains on every pixel each iteration. ``large``,
     when given, replaces this schedule for frames of more pixels than its
     batch size (see :meth:`for_pixels`). A fit from fresh matrices (an I-frame) first
-    trains ``candidates`` fresh draws for :func:`trial_steps` steps each, on values as
+    trains ``candidates`` fresh draws for :func:`trial_iterations` iterations each, on values as
     they are, and goes on from the trial that ends at the lowest loss."""
 
     lr: float
-    max_steps: int
-    min_steps: int = 0
+    max_iterations: int
+    min_iterations: int = 0
     patience: int = 25
     tolerance: float = 1e-3
     final_lr: float = 0.05
     beta2: float = 0.999
     batch_size: int | None = None
     large: Schedule | None = None
-    hard_phase: float = HARD_PHASE
+    rounded_phase: float = ROUNDED_PHASE
     candidates: int = 1
     trial: float = 0.0
 
@@ -57,26 +57,26 @@ class Schedule:
         problems = []
         if not (math.isfinite(self.lr) and self.lr > 0):
             problems.append(f"lr must be a positive number, got {self.lr!r}")
-        if not 1 <= self.max_steps:
-            problems.append(f"max_steps must be at least 1, got {self.max_steps!r}")
-        if not 0 <= self.min_steps <= self.max_steps:
-            problems.append(f"min_steps must be in [0, max_steps = {self.max_steps}], got {self.min_steps!r}")
+        if not 1 <= self.max_iterations:
+            problems.append(f"max_iterations must be at least 1, got {self.max_iterations!r}")
+        if not 0 <= self.min_iterations <= self.max_iterations:
+            problems.append(f"min_iterations must be in [0, max_iterations = {self.max_iterations}], got {self.min_iterations!r}")
         if not 1 <= self.patience:
-            problems.append(f"patience must be at least 1 step, got {self.patience!r}")
+            problems.append(f"patience must be at least 1 iteration, got {self.patience!r}")
         if not (math.isfinite(self.tolerance) and self.tolerance >= 0):
             problems.append(f"tolerance must be a number >= 0, got {self.tolerance!r}")
         if not 0 <= self.final_lr <= 1:
             problems.append(f"final_lr must be a fraction in [0, 1], got {self.final_lr!r}")
         if not 0 < self.beta2 < 1:
             problems.append(f"beta2 must be in (0, 1), got {self.beta2!r}")
-        if not (math.isfinite(self.hard_phase) and 0 <= self.hard_phase <= 10):
-            problems.append(f"hard_phase must be a fraction of the steps in [0, 10], got {self.hard_phase!r}")
+        if not (math.isfinite(self.rounded_phase) and 0 <= self.rounded_phase <= 10):
+            problems.append(f"rounded_phase must be a fraction of the iterations in [0, 10], got {self.rounded_phase!r}")
         if self.batch_size is not None and not 1 <= self.batch_size:
             problems.append(f"batch_size must be at least 1 pixel, got {self.batch_size!r}")
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 1:
             problems.append(f"candidates must be an integer of at least 1, got {self.candidates!r}")
         if not (math.isfinite(self.trial) and 0 <= self.trial <= 1):
-            problems.append(f"trial must be a fraction of max_steps in [0, 1], got {self.trial!r}")
+            problems.append(f"trial must be a fraction of max_iterations in [0, 1], got {self.trial!r}")
         if self.large is not None and self.large.batch_size is None:
             problems.append("a large-frame schedule needs a batch_size: it applies to frames of more pixels")
         if problems:
@@ -107,7 +107,7 @@ class Preset:
     rank: int = 16
     grid_step: int = step_code(2**-3)
     layer_step: int = step_code(2**-8)
-    iframe_lambda_scale: float = 0.1
+    iframe_rd_lambda_scale: float = 0.1
     grid_factor_steps: tuple[int, int] = PFRAME_STEPS
     layer_factor_steps: tuple[int, int] = PFRAME_STEPS
     motion_step: int = step_code(2**-3)
@@ -126,20 +126,21 @@ class Preset:
 
 
 #: Past this many pixels the latent field's fits (and the draft preset's) train on random batches
-#: of this size, so a step costs the same at 720p as at 256x256.
+#: of this size, so an iteration costs the same at 720p as at 256x256.
 LARGE_BATCH = 1 << 16
 
 
-def _with_large(schedule: Schedule, batch_size: int, hard_phase: float | None = None) -> Schedule:
+def _with_large(schedule: Schedule, batch_size: int, rounded_phase: float | None = None) -> Schedule:
     """``schedule``, and the same on random batches of ``batch_size`` for frames of more pixels
-    (with a rounded phase of ``hard_phase``, when given)."""
-    large = replace(schedule, batch_size=batch_size, hard_phase=schedule.hard_phase if hard_phase is None else hard_phase)
+    (with a rounded phase of ``rounded_phase``, when given)."""
+    rounded = schedule.rounded_phase if rounded_phase is None else rounded_phase
+    large = replace(schedule, batch_size=batch_size, rounded_phase=rounded)
     return replace(schedule, large=large)
 
 
 #: The 0.4 default: the frequency-encoded MLP, its P-frames on random half-frame batches.
-MLP_PFRAME = Schedule(lr=1.5e-2, max_steps=140, min_steps=100, tolerance=2e-3, batch_size=4608,
-                      large=Schedule(lr=1e-2, max_steps=280, min_steps=25, tolerance=2e-3, batch_size=1 << 14))
+MLP_PFRAME = Schedule(lr=1.5e-2, max_iterations=140, min_iterations=100, tolerance=2e-3, batch_size=4608,
+                      large=Schedule(lr=1e-2, max_iterations=280, min_iterations=25, tolerance=2e-3, batch_size=1 << 14))
 
 PRESETS: dict[str, Preset] = {
     preset.name: preset
@@ -147,22 +148,22 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "default",
             LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2, motion_block=4),
-            # I-frames: latents start at zero and need a large step size, so all steps run (on row batches
+            # I-frames: latents start at zero and need a large learning rate, so all iterations run (on row batches
             # of LARGE_BATCH past it); then 1.5 x as many on rounded values, which win back what rounding
             # costs latents driven under half a step (0.6 x on large frames, to keep a 720p I-frame within
-            # 3 minutes); first two trials of 150 steps, as one draw in four ended 2 to 4 dB low (docs/notes.md).
-            _with_large(Schedule(lr=3e-2, max_steps=1000, min_steps=1000, hard_phase=1.5, candidates=2, trial=0.15),
+            # 3 minutes); first two trials of 150 iterations, as one draw in four ended 2 to 4 dB low (docs/notes.md).
+            _with_large(Schedule(lr=3e-2, max_iterations=1000, min_iterations=1000, rounded_phase=1.5, candidates=2, trial=0.15),
                         LARGE_BATCH, 0.6),
-            # P-frames: 100 steps (150 gave the same once motion moves the grids) at 2e-2, with Adam's
-            # second moment over about 100 steps (beta2 0.99): the best bytes at equal PSNR (docs/notes.md).
-            _with_large(Schedule(lr=2e-2, max_steps=100, min_steps=100, beta2=0.99), LARGE_BATCH),
+            # P-frames: 100 iterations (150 gave the same once motion moves the grids) at 2e-2, with Adam's
+            # second moment over about 100 iterations (beta2 0.99): the best bytes at equal PSNR (docs/notes.md).
+            _with_large(Schedule(lr=2e-2, max_iterations=100, min_iterations=100, beta2=0.99), LARGE_BATCH),
             "latent grids (7 levels) moved by 4 x 4-pixel motion, and a 2 x 16 MLP, rank 1 updates: the codec's field",
             # Rank 1, these grid and factor steps, and motion on 4 x 4 blocks of 2^-2 pixels (coded by
             # contexts since format 9) gave the lowest BD-rate on the calm sample (docs/notes.md).
             rank=1,
             grid_step=step_code(2**-5),
             layer_step=step_code(2**-7),
-            iframe_lambda_scale=0.3,
+            iframe_rd_lambda_scale=0.3,
             grid_factor_steps=(step_code(2**-4), step_code(2**-3)),
             layer_factor_steps=(step_code(2**-4), step_code(0.04)),
             # A drawn at a quarter of LoRA's scale: fewer bytes at about equal PSNR (docs/notes.md).
@@ -172,25 +173,25 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "draft",
             Architecture(frequencies=8, hidden_width=32, hidden_layers=2),
-            _with_large(Schedule(lr=5e-3, max_steps=300, min_steps=50), LARGE_BATCH),
-            _with_large(Schedule(lr=1e-2, max_steps=40, min_steps=10), LARGE_BATCH),
-            "tiny frequency MLP, few steps, for previews and tests",
+            _with_large(Schedule(lr=5e-3, max_iterations=300, min_iterations=50), LARGE_BATCH),
+            _with_large(Schedule(lr=1e-2, max_iterations=40, min_iterations=10), LARGE_BATCH),
+            "tiny frequency MLP, few iterations, for previews and tests",
         ),
         Preset(
             "mlp",
             Architecture(frequencies=10, hidden_width=128, hidden_layers=4),
-            # I-frames run all their steps: under the rate term the loss flattens while the fit still gains.
+            # I-frames run all their iterations: under the rate term the loss flattens while the fit still gains.
             # P-frames on random half-frame batches, 2^14 pixels past that: more quality per second (docs/notes.md).
-            _with_large(Schedule(lr=2e-3, max_steps=1000, min_steps=1000), 1 << 14),
+            _with_large(Schedule(lr=2e-3, max_iterations=1000, min_iterations=1000), 1 << 14),
             MLP_PFRAME,
             "nfcodec 0.4's default: frequency MLP of width 128, 4 hidden layers, L = 10",
         ),
         Preset(
             "paper",
             Architecture(frequencies=10, hidden_width=256, hidden_layers=6),
-            Schedule(lr=1e-4, max_steps=30000, min_steps=1000, patience=250, tolerance=1e-4, final_lr=1.0,
+            Schedule(lr=1e-4, max_iterations=30000, min_iterations=1000, patience=250, tolerance=1e-4, final_lr=1.0,
                      batch_size=1 << 18),
-            Schedule(lr=5e-3, max_steps=30000, min_steps=1000, patience=250, tolerance=1e-4, final_lr=1.0,
+            Schedule(lr=5e-3, max_iterations=30000, min_iterations=1000, patience=250, tolerance=1e-4, final_lr=1.0,
                      batch_size=1 << 18),
             "the paper's video setup: width 256, 6 hidden layers, L = 10, its learning rates",
         ),
@@ -198,34 +199,36 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-def trial_steps(schedule: Schedule) -> int:
-    """How many steps each candidate's trial of a fit from fresh matrices takes under
+def trial_iterations(schedule: Schedule) -> int:
+    """How many iterations each candidate's trial of a fit from fresh matrices takes under
     ``schedule`` (0: one draw, no trials)."""
-    return 0 if schedule.candidates == 1 else max(1, round(schedule.max_steps * schedule.trial))
+    return 0 if schedule.candidates == 1 else max(1, round(schedule.max_iterations * schedule.trial))
 
 
-def most_steps(schedule: Schedule) -> int:
-    """The most steps a fit from fresh matrices runs under ``schedule``: its trials, its
-    ``max_steps`` and the rounded phase that follows them."""
-    return schedule.candidates * trial_steps(schedule) + schedule.max_steps + hard_steps(schedule.max_steps, schedule)
+def most_iterations(schedule: Schedule) -> int:
+    """The most iterations a fit from fresh matrices runs under ``schedule``: its trials, its
+    ``max_iterations`` and the rounded phase that follows them."""
+    trials = schedule.candidates * trial_iterations(schedule)
+    return trials + schedule.max_iterations + rounded_iterations(schedule.max_iterations, schedule)
 
 
-def hard_steps(steps: int, schedule: Schedule) -> int:
-    """How many steps on rounded values follow a fit of ``steps`` under ``schedule`` (at least
-    one, unless its ``hard_phase`` is 0)."""
-    return 0 if schedule.hard_phase == 0 else max(1, round(steps * schedule.hard_phase))
+def rounded_iterations(iterations: int, schedule: Schedule) -> int:
+    """How many iterations on rounded values follow a fit of ``iterations`` under ``schedule`` (at least
+    one, unless its ``rounded_phase`` is 0)."""
+    return 0 if schedule.rounded_phase == 0 else max(1, round(iterations * schedule.rounded_phase))
 
 
-def with_steps(preset: Preset, iframe_steps: int | None = None, pframe_steps: int | None = None) -> Preset:
-    """``preset`` with its step budgets replaced where given (for large frames too)."""
-    for steps in (iframe_steps, pframe_steps):
-        if steps is not None and steps < 1:
-            raise SettingsError(f"a step budget must be at least 1, got {steps}")
+def with_iterations(preset: Preset, iframe_iterations: int | None = None, pframe_iterations: int | None = None) -> Preset:
+    """``preset`` with its iteration budgets replaced where given (for large frames too)."""
+    for iterations in (iframe_iterations, pframe_iterations):
+        if iterations is not None and iterations < 1:
+            raise SettingsError(f"an iteration budget must be at least 1, got {iterations}")
 
-    def budget(schedule: Schedule, steps: int | None) -> Schedule:
-        if steps is None:
+    def budget(schedule: Schedule, iterations: int | None) -> Schedule:
+        if iterations is None:
             return schedule
-        large = None if schedule.large is None else budget(schedule.large, steps)
-        return replace(schedule, max_steps=steps, min_steps=min(schedule.min_steps, steps), large=large)
+        large = None if schedule.large is None else budget(schedule.large, iterations)
+        return replace(schedule, max_iterations=iterations, min_iterations=min(schedule.min_iterations, iterations),
+                       large=large)
 
-    return replace(preset, iframe=budget(preset.iframe, iframe_steps), pframe=budget(preset.pframe, pframe_steps))
+    return replace(preset, iframe=budget(preset.iframe, iframe_iterations), pframe=budget(preset.pframe, pframe_iterations))

@@ -94,9 +94,9 @@ class Rate:
     #: Whether the tensors are coded by contexts (a version 9 P-frame's): their rate is :func:`context_bits`.
     contexts: bool = False
 
-    def view(self, tensors: list[torch.Tensor], hard: bool) -> list[torch.Tensor]:
-        """``tensors`` for the forward pass: as they are, or rounded to their grids in the hard phase."""
-        return [rounded(t, s) for t, s in zip(tensors, self.steps)] if hard else tensors
+    def view(self, tensors: list[torch.Tensor], rounding: bool) -> list[torch.Tensor]:
+        """``tensors`` for the forward pass: as they are, or rounded to their grids in the rounded phase."""
+        return [rounded(t, s) for t, s in zip(tensors, self.steps)] if rounding else tensors
 
     def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
         """The rate term of tensors seen through :meth:`view`."""

@@ -2,7 +2,7 @@
 
 :class:`EncodeSettings` holds everything that decides a stream's bytes besides
 the frames themselves (the preset, mode, rank, rate-distortion weight, groups
-of pictures, rate control, seed and step budgets). It is checked once, when it is made,
+of pictures, rate control, seed and iteration budgets). It is checked once, when it is made,
 and it is written to the stream header and read back from it
 (:meth:`EncodeSettings.to_header`, :meth:`EncodeSettings.from_header`), so a
 resumed encode can compare what it is asked for with what the stream holds.
@@ -20,7 +20,7 @@ from ..errors import SettingsError
 from ..format import Header
 from ..format.records import MAX_RANK, MODES
 from ..version import __version__
-from .presets import DEFAULT_LAMBDA, PRESETS, Preset, with_steps
+from .presets import DEFAULT_RD_LAMBDA, PRESETS, Preset, with_iterations
 
 #: Seeds are 32-bit: each frame's generator is seeded with ``seed * 1_000_003 + frame``.
 MAX_SEED = (1 << 32) - 1
@@ -33,7 +33,7 @@ class EncodeSettings:
     """How frames are coded: the same settings and frames give the same stream.
 
     ``preset`` names a :data:`PRESETS` entry (network and schedules);
-    ``iframe_steps`` / ``pframe_steps`` replace its step budgets (None: the
+    ``iframe_iterations`` / ``pframe_iterations`` replace its iteration budgets (None: the
     preset's; a budget equal to the preset's is no change and is stored as
     None). ``mode`` picks each P-frame's reference, ``rank`` is the largest
     LoRA rank (None: the preset's), ``rd_lambda`` the weight of bits against distortion in every
@@ -45,12 +45,12 @@ class EncodeSettings:
     preset: str = "default"
     mode: str = "sequential"
     rank: int | None = None
-    rd_lambda: float = DEFAULT_LAMBDA
+    rd_lambda: float = DEFAULT_RD_LAMBDA
     keyint: int | None = None
     target_psnr: float | None = None
     seed: int = 0
-    iframe_steps: int | None = None
-    pframe_steps: int | None = None
+    iframe_iterations: int | None = None
+    pframe_iterations: int | None = None
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -60,10 +60,11 @@ class EncodeSettings:
         if self.rank is None:
             object.__setattr__(self, "rank", PRESETS[self.preset].rank)
         _check_int("rank", self.rank, 1, MAX_RANK)
-        lam = self.rd_lambda
-        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not (math.isfinite(lam) and 0 <= lam <= 1):
-            raise SettingsError(f"rd_lambda must be a number in [0, 1], got {lam!r}", "rd_lambda")
-        object.__setattr__(self, "rd_lambda", float(lam))
+        rd_lambda = self.rd_lambda
+        if (isinstance(rd_lambda, bool) or not isinstance(rd_lambda, (int, float))
+                or not (math.isfinite(rd_lambda) and 0 <= rd_lambda <= 1)):
+            raise SettingsError(f"rd_lambda must be a number in [0, 1], got {rd_lambda!r}", "rd_lambda")
+        object.__setattr__(self, "rd_lambda", float(rd_lambda))
         if self.keyint is not None:
             _check_int("keyint", self.keyint, 1, None)
         if self.target_psnr is not None:
@@ -73,17 +74,18 @@ class EncodeSettings:
             object.__setattr__(self, "target_psnr", float(target))
         _check_int("seed", self.seed, 0, MAX_SEED)
         preset = PRESETS[self.preset]
-        for name, default in (("iframe_steps", preset.iframe.max_steps), ("pframe_steps", preset.pframe.max_steps)):
-            steps = getattr(self, name)
-            if steps is not None:
-                _check_int(name, steps, 1, None)
-                if steps == default:
+        for name, default in (("iframe_iterations", preset.iframe.max_iterations),
+                              ("pframe_iterations", preset.pframe.max_iterations)):
+            iterations = getattr(self, name)
+            if iterations is not None:
+                _check_int(name, iterations, 1, None)
+                if iterations == default:
                     object.__setattr__(self, name, None)
 
     @property
     def fits(self) -> Preset:
-        """The preset with its step budgets as these settings ask."""
-        return with_steps(PRESETS[self.preset], self.iframe_steps, self.pframe_steps)
+        """The preset with its iteration budgets as these settings ask."""
+        return with_iterations(PRESETS[self.preset], self.iframe_iterations, self.pframe_iterations)
 
     def starts_group(self, frame: int) -> bool:
         """Whether ``frame`` is an I-frame by the group rule (:func:`starts_group`)."""
@@ -109,8 +111,8 @@ class EncodeSettings:
             settings={
                 "preset": self.preset,
                 "lambda": self.rd_lambda,
-                "iframe_steps": fits.iframe.max_steps,
-                "pframe_steps": fits.pframe.max_steps,
+                "iframe_steps": fits.iframe.max_iterations,
+                "pframe_steps": fits.pframe.max_iterations,
                 "seed": self.seed,
                 "keyint": self.keyint or 0,
                 "target_psnr": self.target_psnr,
@@ -138,8 +140,8 @@ class EncodeSettings:
             keyint=recorded["keyint"] or None,
             target_psnr=recorded.get("target_psnr"),
             seed=recorded["seed"],
-            iframe_steps=recorded["iframe_steps"],
-            pframe_steps=recorded["pframe_steps"],
+            iframe_iterations=recorded["iframe_steps"],
+            pframe_iterations=recorded["pframe_steps"],
         )
 
     def differences(self, other: EncodeSettings) -> list[str]:

@@ -125,20 +125,20 @@ class Encoder:
         if image.shape != (h, w, 3) or image.dtype != np.uint8:
             raise SettingsError(f"frame {self.frames}: expected a ({h}, {w}, 3) uint8 image, got {image.shape} {image.dtype}")
         start = time.perf_counter()
-        record, steps = self.fitter.fit(self.frames, image)
+        record, iterations = self.fitter.fit(self.frames, image)
         entry, stored = self._writer.write_frame(record)
         weights = self.fitter.take(stored)
-        return self._report(entry.size, stored, steps, self.fitter.score(weights, image), time.perf_counter() - start)
+        return self._report(entry.size, stored, iterations, self.fitter.score(weights, image), time.perf_counter() - start)
 
-    def write(self, record: FrameRecord, steps: int, psnr: float, seconds: float) -> FrameReport:
+    def write(self, record: FrameRecord, iterations: int, psnr: float, seconds: float) -> FrameReport:
         """Write a record fitted elsewhere (a worker's, see :mod:`.jobs`) as the next frame."""
         entry, stored = self._writer.write_frame(record)
-        return self._report(entry.size, stored, steps, psnr, seconds)
+        return self._report(entry.size, stored, iterations, psnr, seconds)
 
     @staticmethod
-    def _report(size: int, stored: FrameRecord, steps: int, psnr: float, seconds: float) -> FrameReport:
+    def _report(size: int, stored: FrameRecord, iterations: int, psnr: float, seconds: float) -> FrameReport:
         rank = stored.rank if isinstance(stored, PFrame) else None
-        return FrameReport(frame=stored.frame, kind=stored.type, psnr=psnr, bytes=size, steps=steps, seconds=seconds,
+        return FrameReport(frame=stored.frame, kind=stored.type, psnr=psnr, bytes=size, iterations=iterations, seconds=seconds,
                            rank=rank)
 
     def close(self) -> None:
@@ -206,7 +206,7 @@ def encode_file(
     overwrite: bool = False,
     resume: bool = False,
     on_frame: Callable[[FrameReport, int | None], None] | None = None,
-    on_step: Callable[[FitProgress], None] | None = None,
+    on_iteration: Callable[[FitProgress], None] | None = None,
     on_estimate: Callable[[EncodeEstimate], None] | None = None,
 ) -> EncodeSummary:
     """Encode the video file ``source`` into the stream file ``output`` under ``settings``.
@@ -218,10 +218,10 @@ def encode_file(
     ratio). The stream is written to :func:`partial_path`
     with every frame fsynced as it is encoded, then renamed to ``output``;
     ``on_frame(report, total)`` is called after each frame (``total`` may be
-    None when the clip's length is unknown), ``on_step(progress)`` after
-    every step of every fit (not with ``jobs`` > 1: the fits run elsewhere),
+    None when the clip's length is unknown), ``on_iteration(progress)`` after
+    every iteration of every fit (not with ``jobs`` > 1: the fits run elsewhere),
     and ``on_estimate(estimate)`` once before the first frame, with the
-    encode's expected duration from a few timed steps. An existing ``output`` is
+    encode's expected duration from a few timed iterations. An existing ``output`` is
     refused unless ``overwrite``. With ``resume`` an existing partial stream
     is continued from its last intact frame (the settings must match); without
     one the encode starts afresh, and a finished ``output`` with the same
@@ -253,7 +253,7 @@ def encode_file(
             encoder = Encoder(file, settings, width=width, height=height, fps=fps, clip=clip, device=device,
                               durable=durable, resume=partial)
             state.append(encoder)
-            encoder.fitter.on_step = on_step
+            encoder.fitter.on_iteration = on_iteration
             count = None if frames is None else frames - encoder.frames
             if on_estimate is not None:
                 left = None if total is None else total - encoder.frames
