@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import time
 from typing import Any
@@ -48,14 +49,31 @@ class _Cli(click.Group):
             hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
             _fail(f"{exc.format_message()}{hint}", 2)
         except SettingsError as exc:
-            _fail(str(exc), 2)
+            _fail(_with_flags(str(exc)), 2)
         except NfcodecError as exc:
-            _fail(str(exc), 1)
+            _fail(_with_flags(str(exc)), 1)
         except (KeyboardInterrupt, click.Abort):
             _fail("interrupted", 130)
         except click.ClickException as exc:
             _fail(exc.format_message(), exc.exit_code)
         sys.exit(status if isinstance(status, int) else 0)
+
+
+#: The flag of each setting (an :class:`EncodeSettings` field or an argument of ``encode_file``) whose
+#: flag is not --NAME-WITH-DASHES.
+FLAGS = {"rd_lambda": "--lambda", "overwrite": "--force"}
+#: How the library's messages name a setting: in backquotes, as Python spells it.
+_NAMED_SETTING = re.compile(r"`([a-z][a-z0-9_]*)`")
+
+
+def _flag(setting: str) -> str:
+    """The command line's flag for ``setting``."""
+    return FLAGS.get(setting, "--" + setting.replace("_", "-"))
+
+
+def _with_flags(message: str) -> str:
+    """``message`` of a library error with each setting it names (```keyint```) put as its flag (``--keyint``)."""
+    return _NAMED_SETTING.sub(lambda match: _flag(match.group(1)), message)
 
 
 def _fail(message: str, status: int) -> None:
@@ -288,7 +306,7 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
                                   target_psnr=target_psnr, seed=seed, iframe_iterations=iframe_iterations,
                                   pframe_iterations=pframe_iterations)
     except SettingsError as exc:
-        option = OPTION_NAMES.get(exc.setting, f"--{exc.setting.replace('_', '-')}") if exc.setting else "an option"
+        option = _flag(exc.setting) if exc.setting else "an option"
         raise SettingsError(f"invalid value for {option}: {exc}") from None
     progress = _Progress(quiet)
     try:
@@ -326,8 +344,6 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
 
 #: How long ``play --follow`` waits for the stream file to appear.
 FOLLOW_WAIT_S = 30.0
-#: Settings whose option is not --NAME-WITH-DASHES.
-OPTION_NAMES = {"rd_lambda": "--lambda"}
 
 
 @cli.command()

@@ -215,7 +215,7 @@ def test_interrupted_encode_keeps_finished_frames(tmp_path):
         assert stream[-1].shape == (96, 128, 3)
     assert run("info", part).exit_code == 0
     again = run("encode", SYNTHETIC, "-o", out)
-    assert again.exit_code == 1 and "pass --resume to continue it or --force" in again.output
+    assert again.exit_code == 1 and "--resume continues it, --force starts over" in again.output
 
 
 SLOW_ENCODE = ["--preset", "draft", "--size", "96x72", "--iframe-iterations", "100", "--pframe-iterations", "150",

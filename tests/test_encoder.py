@@ -232,7 +232,7 @@ def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, mo
         encode_file(str(SYNTHETIC), str(out), TINY, size=(16, 12), resume=True, device="cpu")
     with pytest.raises(nfcodec.SettingsError, match="preset is 'draft', asked for 'default'"):
         encode_file(str(SYNTHETIC), str(out), LATENT, size=(32, 24), resume=True, device="cpu")
-    with pytest.raises(nfcodec.OutputExistsError, match="--resume"):
+    with pytest.raises(nfcodec.OutputExistsError, match="`resume` continues it"):
         encode_file(str(SYNTHETIC), str(out), TINY, size=(32, 24), device="cpu")
     with nfcodec.open(partial_path(str(out))) as stream:
         assert len(stream) == 2

@@ -79,12 +79,13 @@ def test_threads_left_rounding_downwards_write_the_same_bytes(tmp_path):
 
 
 def test_work_that_does_not_split_is_refused(tmp_path):
-    with pytest.raises(SettingsError, match="--keyint"):
+    with pytest.raises(SettingsError, match="`keyint` N .*, or `mode` independent"):
         encode(tmp_path / "x.nfv", mode="sequential", jobs=2)
-    with pytest.raises(SettingsError, match="--keyint"):
+    with pytest.raises(SettingsError, match=r"`keyint` N \(each group of pictures is a job\)$"):
         encode(tmp_path / "x.nfv", mode="independent", target_psnr=30.0, jobs=2)
     result = CliRunner().invoke(cli, ["encode", str(SYNTHETIC), "-o", str(tmp_path / "y.nfv"), "--jobs", "2"])
-    assert result.exit_code == 2 and "--keyint" in result.output
+    assert result.exit_code == 2 and "--jobs > 1 needs independent work: --keyint N" in result.output
+    assert "--mode independent" in result.output and "`" not in result.output
 
 
 def test_fits_run_on_the_machines_thread_count_whatever_the_caller_set(tmp_path, monkeypatch):

@@ -2,7 +2,7 @@
 
 A job holds everything a worker needs to fit consecutive frames without the
 rest of the stream: the header and settings, the frames, and, for a run of
-independent-mode P-frames, the I-frame network they build on. With ``--keyint``
+independent-mode P-frames, the I-frame network they build on. With a ``keyint``
 every group starts with an I-frame and depends on nothing before it; in
 independent mode without it, every P-frame depends on frame 0 only.
 
@@ -77,8 +77,8 @@ def check_parallel(settings: EncodeSettings) -> None:
     """Refuse settings whose frames do not split into independent jobs."""
     if settings.keyint is None and (settings.mode == "sequential" or settings.target_psnr is not None):
         raise SettingsError(
-            "--jobs needs independent work: add --keyint N (each group of pictures is a job)"
-            + ("" if settings.target_psnr is not None else ", or use --mode independent")
+            "`jobs` > 1 needs independent work: `keyint` N (each group of pictures is a job)"
+            + ("" if settings.target_psnr is not None else ", or `mode` independent")
         )
 
 

@@ -305,7 +305,7 @@ def _finished(output: str, wanted: Header) -> EncodeSummary:
         differences = _header_differences(reader.header, wanted)
         if differences:
             raise SettingsError(f"{output}: is a finished stream with other settings ({'; '.join(differences)}); "
-                                "pass --force to encode it again")
+                                "`overwrite` encodes it again")
         if not reader.complete:
             raise StreamError(f"{output}: has no index, so it is not a finished stream; "
                               "rename it to its .part name to resume it")
@@ -333,11 +333,11 @@ def _encode_to_path(
     rename it into place; an interrupted encode keeps every finished frame there."""
     part = partial_path(output)
     if os.path.exists(output) and not overwrite:
-        raise OutputExistsError(f"{output}: already exists (pass --force to overwrite it)")
+        raise OutputExistsError(f"{output}: already exists (`overwrite` replaces it)")
     unfinished = os.path.exists(part)
     if unfinished and not (resume or overwrite):
         raise OutputExistsError(
-            f"{part}: an unfinished encode of {output} is there; pass --resume to continue it or --force to start over"
+            f"{part}: an unfinished encode of {output} is there; `resume` continues it, `overwrite` starts over"
         )
     with _open_file(part, "r+b") as file:
         if not hold_writer_lock(file):
