@@ -163,7 +163,7 @@ def test_the_training_rate_estimates_the_coders_bits():
     import numpy as np
 
     from nfcodec.coding import entropy
-    from nfcodec.field.rate import laplace_bits
+    from nfcodec.encoder.rate import laplace_bits
 
     rng = np.random.default_rng(3)
     for scale in (0.3, 1.0, 4.0, 20.0):
@@ -179,7 +179,7 @@ def test_rounding_in_training_is_what_the_stream_stores():
     import numpy as np
 
     from nfcodec.coding import step_size
-    from nfcodec.field.rate import rounded
+    from nfcodec.encoder.rate import rounded
 
     step = float(step_size(25))
     x = (torch.randn(64, 33) * 0.1).requires_grad_()

@@ -79,26 +79,27 @@ def test_threads_left_rounding_downwards_write_the_same_bytes(tmp_path):
 
 
 def test_work_that_does_not_split_is_refused(tmp_path):
-    with pytest.raises(SettingsError, match="--keyint"):
+    with pytest.raises(SettingsError, match="`keyint` N .*, or `mode` independent"):
         encode(tmp_path / "x.nfv", mode="sequential", jobs=2)
-    with pytest.raises(SettingsError, match="--keyint"):
+    with pytest.raises(SettingsError, match=r"`keyint` N \(each group of pictures is a job\)$"):
         encode(tmp_path / "x.nfv", mode="independent", target_psnr=30.0, jobs=2)
     result = CliRunner().invoke(cli, ["encode", str(SYNTHETIC), "-o", str(tmp_path / "y.nfv"), "--jobs", "2"])
-    assert result.exit_code == 2 and "--keyint" in result.output
+    assert result.exit_code == 2 and "--jobs > 1 needs independent work: --keyint N" in result.output
+    assert "--mode independent" in result.output and "`" not in result.output
 
 
 def test_fits_run_on_the_machines_thread_count_whatever_the_caller_set(tmp_path, monkeypatch):
     """The mechanism behind reproducible bytes: every fit sees fit_threads() threads."""
-    import nfcodec.encoder.fit as fit
+    import nfcodec.encoder.optimise as optimise
 
     seen = []
-    original = fit._mse
+    original = optimise._mse
 
     def spy(prediction, target):
         seen.append(torch.get_num_threads())
         return original(prediction, target)
 
-    monkeypatch.setattr(fit, "_mse", spy)
+    monkeypatch.setattr(optimise, "_mse", spy)
     before = torch.get_num_threads()
     torch.set_num_threads(1 if fit_threads() > 1 else 2)
     try:

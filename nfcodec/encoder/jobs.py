@@ -2,7 +2,7 @@
 
 A job holds everything a worker needs to fit consecutive frames without the
 rest of the stream: the header and settings, the frames, and, for a run of
-independent-mode P-frames, the I-frame network they build on. With ``--keyint``
+independent-mode P-frames, the I-frame network they build on. With a ``keyint``
 every group starts with an I-frame and depends on nothing before it; in
 independent mode without it, every P-frame depends on frame 0 only.
 
@@ -32,19 +32,19 @@ import numpy as np
 from ..errors import SettingsError
 from ..field import resolve_device
 from ..format import Header, IFrame, as_stored
-from .fit import FrameFitter, FrameRecord, FrameReport
+from .frames import FrameFitter, FrameRecord, FrameReport
 from .settings import EncodeSettings
 
 BACKENDS = ("process", "ray")
 #: The environment workers start in. Each runs fit_threads() threads, so workers together run
 #: more threads than there are cores; OpenMP threads that spin while they wait would take the
 #: cores from the other workers' threads. On 2 cores, 12 frames with --jobs 2 took 2.6x the
-#: serial time with spinning threads and 1.1x with passive ones (README, "Speed").
+#: serial time with spinning threads and 1.1x with passive ones (docs/notes.md).
 WORKER_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE"}
 #: Independent-mode P-frames per job when there is no keyframe interval to group by.
 RUN_LENGTH = 8
 
-FittedFrame = tuple[FrameRecord, int, float, float]  # record, steps, PSNR, seconds
+FittedFrame = tuple[FrameRecord, int, float, float]  # record, iterations, PSNR, seconds
 
 
 @dataclass
@@ -67,9 +67,9 @@ def run_job(job: Job) -> list[FittedFrame]:
     fitted = []
     for frame, image in enumerate(job.images, start=job.first):
         began = time.perf_counter()
-        record, steps = fitter.fit(frame, image)
+        record, iterations = fitter.fit(frame, image)
         weights = fitter.take(as_stored(record, job.header))
-        fitted.append((record, steps, fitter.score(weights, image), time.perf_counter() - began))
+        fitted.append((record, iterations, fitter.score(weights, image), time.perf_counter() - began))
     return fitted
 
 
@@ -77,8 +77,8 @@ def check_parallel(settings: EncodeSettings) -> None:
     """Refuse settings whose frames do not split into independent jobs."""
     if settings.keyint is None and (settings.mode == "sequential" or settings.target_psnr is not None):
         raise SettingsError(
-            "--jobs needs independent work: add --keyint N (each group of pictures is a job)"
-            + ("" if settings.target_psnr is not None else ", or use --mode independent")
+            "`jobs` > 1 needs independent work: `keyint` N (each group of pictures is a job)"
+            + ("" if settings.target_psnr is not None else ", or `mode` independent")
         )
 
 
@@ -137,7 +137,7 @@ def encode_parallel(
     must split (:func:`check_parallel`).
     """
     fitter = encoder.fitter
-    settings: EncodeSettings = fitter.settings
+    settings: EncodeSettings = encoder.settings
     frames = iter(images)
     while not (settings.starts_group(encoder.frames) if settings.keyint else fitter.key is not None):
         image = next(frames, None)
@@ -152,12 +152,13 @@ def encode_parallel(
     first = encoder.frames
 
     def drain() -> None:
-        for record, steps, psnr, seconds in pool.result(pending.popleft()):
-            on_frame(encoder.write(record, steps, psnr, seconds))
+        for record, iterations, psnr, seconds in pool.result(pending.popleft()):
+            on_frame(encoder.write(record, iterations, psnr, seconds))
 
     try:
         for batch in _batches(frames, settings.keyint or RUN_LENGTH):
-            job = Job(encoder.header, settings, str(fitter.device), first, batch, base)
+            job = Job(header=encoder.header, settings=settings, device=str(fitter.device), first=first, images=batch,
+                      base=base)
             pending.append(pool.submit(job))
             first += len(batch)
             if len(pending) > 2 * workers:
