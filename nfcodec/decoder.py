@@ -36,7 +36,7 @@ from .errors import (
     SettingsError,
     StreamError,
 )
-from .field import LatentField, NeuralField, field_of, frame_extent, keep_freed_memory, rebuild, resolve_device
+from .field import Field, field_of, frame_extent, keep_freed_memory, rebuild, resolve_device
 from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader, parameter_count, partial_path
 from .media import to_video_frame
 
@@ -242,7 +242,7 @@ class Stream:
         self._cached = (k, weights)
         return weights
 
-    def field(self, k: int) -> NeuralField | LatentField:
+    def field(self, k: int) -> Field:
         """Frame k as a neural field, to query at any (x, y); the frame spans
         ``stream.extent`` (its longer side [-1, 1])."""
         return field_of(self.header.architecture, self.weights(k), self.extent)

@@ -148,12 +148,12 @@ def test_render_clamps_to_0_255_and_rounds_half_to_even():
 
 
 def test_large_renderings_encode_tile_by_tile_to_the_same_pixels(monkeypatch):
-    import nfcodec.field.network as network
+    import nfcodec.field.frequency as frequency
 
     field = NeuralField(ARCH, _weights(), frame_extent(40, 30))
     cached = field.render(40, 30)
-    monkeypatch.setattr(network, "CACHED_PIXELS", 0)
-    monkeypatch.setattr(network, "RENDER_TILE", 100)
+    monkeypatch.setattr(frequency, "CACHED_PIXELS", 0)
+    monkeypatch.setattr(frequency, "RENDER_TILE", 100)
     assert (field.render(40, 30) == cached).all()
 
 

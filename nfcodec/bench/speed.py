@@ -1,21 +1,11 @@
 """Speed against the machine's ceiling: the float32 matmul rate.
 
 Training and rendering are dense matrix products, so the measured rate of a
-large float32 matmul on the device is the ceiling. FLOPs are counted from the
-network's shapes (a multiply-add is 2 FLOPs; ReLU, bias and the frequency
-encoding are left out, so the fractions slightly understate the work done):
-
-- rendering: 2·Σ in·out per pixel;
-- an I-frame step (every weight trained): 6·Σ in·out per pixel, less 2·in·out
-  for the first layer, whose input needs no gradient;
-- a P-frame step (frozen W, LoRA factors trained, the factored forward of
-  :func:`nfcodec.field.adapted_mlp`): 4·in·out + 6·r·(in + out) per layer,
-  less 2·in·out + 2·r·in for the first layer.
-
-The latent-grid field adds its bicubic reads, 4 multiply-adds along y at the
-level's width and 4 along x per level and pixel (4 + 4·2^-l for level l), and
-its steps train grids and layers through the merged matrices: 3x rendering
-(forward, then the gradients of activations and of parameters).
+large float32 matmul on the device is the ceiling. FLOPs are twice the
+multiply-adds per pixel that each field kind counts from its shapes
+(:class:`~nfcodec.field.FrequencyKind`, :class:`~nfcodec.field.LatentKind`:
+ReLU, bias and the frequency encoding are left out, so the fractions slightly
+understate the work done).
 
 The paper's training loop, for the side-by-side comparison, is its public
 code's: Adam at a constant 5e-3 on random batches of 2^18 pixels (drawn with
@@ -38,8 +28,8 @@ import torch
 from ..decoder import open as open_stream
 from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, fit_base, fit_lora, frame_generator, psnr
 from ..errors import MediaError
-from ..field import FramePixels, LoRA, field_of, frame_extent, frame_pixels, init_lora, resolve_device
-from ..format import Architecture, FieldArchitecture, LatentArchitecture
+from ..field import FramePixels, LoRA, field_of, frame_extent, frame_pixels, init_lora, kind_of, resolve_device
+from ..format import FieldArchitecture
 from ..media import read_frames
 
 
@@ -66,33 +56,19 @@ def matmul_ceiling(device: torch.device, size: int = 2048, repeats: int = 9) -> 
     return 2 * size**3 / _median_seconds(lambda: a @ b, device, repeats) / 1e9
 
 
-def _layers(arch: Architecture) -> list[tuple[int, int]]:
-    return [(i - 1, o) for o, i in arch.layer_shapes()]  # (in, out) without the bias column
-
-
-def render_macs(arch: FieldArchitecture) -> float:
-    """Multiply-adds per rendered pixel: the layers', and the latent field's bicubic reads."""
-    reads = sum(4 + 4 / 2**level for level in range(arch.levels)) if isinstance(arch, LatentArchitecture) else 0
-    return sum(i * o for i, o in _layers(arch)) + reads
-
-
 def render_flops(arch: FieldArchitecture) -> float:
-    return 2 * render_macs(arch)
+    """FLOPs per rendered pixel: twice the field kind's multiply-adds."""
+    return 2 * kind_of(arch).render_macs()
 
 
 def iframe_step_flops(arch: FieldArchitecture) -> float:
-    if isinstance(arch, LatentArchitecture):
-        return 3 * render_flops(arch)
-    layers = _layers(arch)
-    return sum(6 * i * o for i, o in layers) - 2 * layers[0][0] * layers[0][1]
+    """FLOPs per pixel of an I-frame training step of ``arch``."""
+    return 2 * kind_of(arch).iframe_step_macs()
 
 
 def pframe_step_flops(arch: FieldArchitecture, rank: int) -> float:
-    if isinstance(arch, LatentArchitecture):
-        return 3 * render_flops(arch)
-    layers = _layers(arch)
-    first_in, first_out = layers[0]
-    return sum(4 * i * o + 6 * rank * (i + o) for i, o in layers) - 2 * first_in * first_out - 2 * rank * first_in
+    """FLOPs per pixel of a P-frame training step of ``arch`` at ``rank``."""
+    return 2 * kind_of(arch).pframe_step_macs(rank)
 
 
 def _quick_stream(preset: str, images: list[np.ndarray], device: str) -> io.BytesIO:
@@ -129,7 +105,7 @@ def decoding(preset: str, images: list[np.ndarray], device: str, repeats: int = 
     seconds = _median_seconds(decode_all, target, repeats)
     fps = len(images) / seconds
     arch = PRESETS[preset].architecture
-    return {"frames": len(images), "fps": fps, "macs_per_pixel": render_macs(arch),
+    return {"frames": len(images), "fps": fps, "macs_per_pixel": kind_of(arch).render_macs(),
             "gflops": fps * width * height * render_flops(arch) / 1e9}
 
 

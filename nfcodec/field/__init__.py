@@ -1,38 +1,51 @@
-"""The neural field and its LoRA updates (torch)."""
+"""The neural field and its LoRA updates (torch).
+
+Each field kind is a module that registers a :class:`~nfcodec.field.kinds.FieldKind`
+under its header encoding name; importing this package registers them all.
+"""
 
 from .device import DEVICES, fit_threads, keep_freed_memory, reproducible_threads, resolve_device
 from .encoding import frame_extent, frequency_encoding, grid_features, pixel_grid
-from .fields import FramePixels, FrequencyPixels, LatentPixels, field_of, frame_pixels
 from .frames import rebuild
-from .latent import LatentField, latent_features, moved, warp
+from .frequency import FrequencyKind, FrequencyPixels, NeuralField
+from .kinds import Field, FieldKind, FramePixels, encodings, field_of, frame_pixels, kind_named, kind_of, register
+from .latent import LatentField, LatentKind, LatentPixels, latent_features, moved, warp
 from .lora import LoRA, adapted_mlp, factorize, init_lora, merge, truncate
-from .network import NeuralField, init_weights, mlp, to_uint8
+from .network import init_weights, mlp, to_uint8
 
 __all__ = [
     "DEVICES",
+    "Field",
+    "FieldKind",
     "FramePixels",
+    "FrequencyKind",
     "FrequencyPixels",
     "LatentField",
+    "LatentKind",
     "LatentPixels",
     "LoRA",
     "NeuralField",
     "adapted_mlp",
+    "encodings",
     "factorize",
     "field_of",
-    "frame_pixels",
     "fit_threads",
     "frame_extent",
+    "frame_pixels",
     "frequency_encoding",
     "grid_features",
     "init_lora",
     "init_weights",
     "keep_freed_memory",
+    "kind_named",
+    "kind_of",
     "latent_features",
     "merge",
     "mlp",
     "moved",
     "pixel_grid",
     "rebuild",
+    "register",
     "reproducible_threads",
     "resolve_device",
     "to_uint8",

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..format import Header, IFrame, PFrame
-from .latent import moved
+from .kinds import kind_of
 from .lora import LoRA, merge
 
 
@@ -32,8 +32,8 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
     if record.motion is not None:
         if header is None:
             raise ValueError(f"{where}: a P-frame with motion needs its stream's header")
-        levels = len(header.architecture.grid_shapes(header.width, header.height))
-        reference = moved(reference, torch.from_numpy(record.motion).to(device), levels, header.width, header.height)
+        motion = torch.from_numpy(record.motion).to(device)
+        reference = kind_of(header.architecture).moved(reference, motion, header.width, header.height)
     lora = LoRA(_tensors(record.lora_A, device), _tensors(record.lora_B, device), record.rank)
     return merge(reference, lora, where)
 

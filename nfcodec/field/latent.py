@@ -1,4 +1,4 @@
-"""The latent-grid field: multi-resolution grids of latents, upsampled bicubically
+"""The latent-grid field, the field kind 'latent': multi-resolution grids of latents, upsampled bicubically
 to any point, then a tiny ReLU MLP to RGB (SPEC.md, section 3).
 
 Level l of an H x W stream is a grid of ceil(H / 2^l) x ceil(W / 2^l) latents
@@ -18,8 +18,11 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ..errors import SettingsError
 from ..format import LatentArchitecture
-from .network import RENDER_TILE, mlp, to_uint8
+from .kinds import FieldKind, register
+from .lora import LoRA
+from .network import RENDER_TILE, init_weights, mlp, to_uint8
 
 #: Keys' cubic convolution parameter of the coarse levels and of the motion warp (Keys' own choice,
 #: which reproduces quadratics): the reads a fit trains through.
@@ -280,7 +283,8 @@ def reader(length: int, size: int, device: torch.device, a: float = KEYS_A) -> t
 
 class LatentField:
     """A latent-grid field with fixed matrices (its grids, then its layers), queried at any
-    coordinates or rendered at any size; coordinates and colours as :class:`NeuralField`'s."""
+    coordinates or rendered at any size (coordinates and colours as
+    :class:`~nfcodec.field.kinds.Field` states them)."""
 
     def __init__(self, architecture: LatentArchitecture, matrices: list[torch.Tensor],
                  extent: tuple[float, float] = (1.0, 1.0)) -> None:
@@ -291,6 +295,7 @@ class LatentField:
 
     @property
     def device(self) -> torch.device:
+        """The device the matrices (and so the renderings) are on."""
         return self.weights[0].device
 
     def query(self, coords: torch.Tensor) -> torch.Tensor:
@@ -320,3 +325,89 @@ class LatentField:
                 colours = mlp(self.weights, latent_features(self.grids, width, height, rows))
                 to_uint8(colours, out[rows.start:rows.stop].view(-1, 3))
         return out
+
+
+class LatentPixels:
+    """The pixels of a ``width`` x ``height`` frame of the latent-grid field: the grids
+    are read at the pixel centres each step, since the fit trains them."""
+
+    def __init__(self, architecture: LatentArchitecture, width: int, height: int, device: torch.device) -> None:
+        self.architecture = architecture
+        self.width, self.height = width, height
+        self.device = device
+
+    def fresh(self, generator: torch.Generator) -> list[torch.Tensor]:
+        """Zero grids and random layer weights (U(±1/√in), as ``nn.Linear`` draws them)."""
+        grids = [torch.zeros(shape, device=self.device)
+                 for shape in self.architecture.grid_shapes(self.width, self.height)]
+        return grids + init_weights(self.architecture, generator, self.device)
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """A random batch of about ``batch_size`` pixels: whole image rows, distinct and in
+        order, so that the grids are read along rows as when rendering (a few times faster
+        than reading scattered pixels)."""
+        count = min(self.height, max(1, round(batch_size / self.width)))
+        rows = torch.randperm(self.height, generator=generator)[:count].sort().values
+        return (rows[:, None] * self.width + torch.arange(self.width)).reshape(-1).to(self.device)
+
+    def colours(self, matrices: list[torch.Tensor], rows: torch.Tensor | None = None) -> torch.Tensor:
+        """RGB of pixels ``rows`` (all by default; else whole image rows, as :meth:`sample`
+        draws them) of the field of ``matrices``."""
+        levels = self.architecture.levels
+        return mlp(matrices[levels:], latent_features(matrices[:levels], self.width, self.height,
+                                                      None if rows is None else self._image_rows(rows)))
+
+    def _image_rows(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The image rows that ``pixels``, whole rows as :meth:`sample` draws them, consist of."""
+        if pixels.numel() % self.width:
+            raise SettingsError(f"the latent field trains on whole image rows of {self.width} pixels, "
+                                f"as LatentPixels.sample draws them; got {pixels.numel()} pixels")
+        return pixels[::self.width] // self.width
+
+    def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
+                motion: torch.Tensor | None = None) -> torch.Tensor:
+        """RGB of pixels ``rows`` with ``lora`` on top of ``matrices``, their grids first
+        warped by ``motion`` when given (merged: every matrix is small)."""
+        if motion is not None:
+            matrices = moved(matrices, motion, self.architecture.levels, self.width, self.height)
+        return self.colours([m + lora.delta_weight(i) for i, m in enumerate(matrices)], rows)
+
+
+@register
+class LatentKind(FieldKind):
+    """The latent-grid field, :class:`~nfcodec.format.LatentArchitecture`.
+
+    A rendered pixel costs the layers' Σ in·out multiply-adds plus the bicubic reads:
+    4 along y at the level's width and 4 along x per level, 4 + 4·2^-l for level l. A
+    step trains grids and layers through the merged matrices, I- and P-frames alike:
+    3x rendering (forward, then the gradients of activations and of parameters)."""
+
+    encoding = "latent"
+    architecture_type = LatentArchitecture
+    architecture: LatentArchitecture
+
+    def field(self, matrices: list[torch.Tensor], extent: tuple[float, float]) -> LatentField:
+        """The :class:`LatentField` of a frame's grids and layers."""
+        return LatentField(self.architecture, matrices, extent)
+
+    def pixels(self, width: int, height: int, extent: tuple[float, float], device: torch.device) -> LatentPixels:
+        """The :class:`LatentPixels` of a ``width`` x ``height`` frame (the grids span the frame
+        whatever its ``extent``)."""
+        return LatentPixels(self.architecture, width, height, device)
+
+    def moved(self, matrices: list[torch.Tensor], motion: torch.Tensor, width: int, height: int) -> list[torch.Tensor]:
+        """The grids :func:`warp`-ed by ``motion``, the layers as they are."""
+        return moved(matrices, motion, self.architecture.levels, width, height)
+
+    def render_macs(self) -> float:
+        """The layers' Σ in·out plus Σ_l (4 + 4·2^-l) of the bicubic reads."""
+        reads = sum(4 + 4 / 2**level for level in range(self.architecture.levels))
+        return self.layer_macs() + reads
+
+    def iframe_step_macs(self) -> float:
+        """3x :meth:`render_macs`."""
+        return 3 * self.render_macs()
+
+    def pframe_step_macs(self, rank: int) -> float:
+        """3x :meth:`render_macs`, whatever the rank: the factors are merged into the matrices."""
+        return 3 * self.render_macs()

@@ -1,4 +1,4 @@
-"""The neural field f(p) = MLP(γ(p)): a frequency encoding, then a ReLU MLP to RGB.
+"""The ReLU MLP every field kind ends in, from its features to RGB, and 8-bit colours.
 
 Each layer's weight is one (out, in + 1) tensor whose last column is the
 bias, the form the paper writes ("bias terms implicitly") and the stream stores.
@@ -8,21 +8,16 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 
-from ..format import Architecture, LatentArchitecture
-from .encoding import frequency_encoding, grid_features, pixel_grid
+from .kinds import ArchitectureShapes
 
 #: Activation floats one rendering tile may hold (pixels x widest layer): 16 MiB,
 #: so memory stays bounded at any resolution and any network width.
 RENDER_TILE = 1 << 22
-#: Renderings up to this many pixels keep their encoded grid for the next frame;
-#: larger ones encode each tile as they go, so memory stays bounded.
-CACHED_PIXELS = 1 << 18
 
 
-def init_weights(architecture: Architecture | LatentArchitecture, generator: torch.Generator,
+def init_weights(architecture: ArchitectureShapes, generator: torch.Generator,
                  device: torch.device) -> list[torch.Tensor]:
     """Random weights of the architecture's layers as PyTorch's ``nn.Linear`` draws them: U(±1/√in)."""
     weights = []
@@ -50,60 +45,6 @@ def mlp(weights: list[torch.Tensor], features: torch.Tensor) -> torch.Tensor:
         if i < last:
             x = torch.relu_(x)
     return x.t()
-
-
-class NeuralField:
-    """A field with fixed weights, queried at any coordinates or rendered at any size.
-
-    The frame covers x in [-extent[0], extent[0]] and y in [-extent[1], extent[1]]
-    (the longer side spans [-1, 1], see :func:`frame_extent`); colours are RGB
-    in [0, 1] (unclamped from :meth:`query`, clamped and rounded to uint8 by
-    :meth:`render`).
-    """
-
-    def __init__(
-        self, architecture: Architecture, weights: list[torch.Tensor], extent: tuple[float, float] = (1.0, 1.0)
-    ) -> None:
-        self.architecture = architecture
-        self.weights = weights
-        self.extent = extent
-
-    @property
-    def device(self) -> torch.device:
-        return self.weights[0].device
-
-    def query(self, coords: torch.Tensor) -> torch.Tensor:
-        """RGB at (N, 2) coordinates, as (N, 3) floats."""
-        with torch.no_grad():
-            features = frequency_encoding(coords.to(self.device, torch.float32), self.architecture.frequencies)
-            return mlp(self.weights, features)
-
-    def render(self, width: int, height: int) -> np.ndarray:
-        """The whole frame sampled at ``width`` x ``height`` pixel centres, as an
-        (H, W, 3) uint8 RGB array."""
-        return self.render_tensor(width, height).cpu().numpy()
-
-    def render_tensor(self, width: int, height: int) -> torch.Tensor:
-        """:meth:`render` as an (H, W, 3) uint8 tensor on the field's device."""
-        pixels = width * height
-        cached = pixels <= CACHED_PIXELS
-        if cached:
-            features = grid_features(width, height, self.extent, self.architecture.frequencies, self.device)
-        out = torch.empty(pixels, 3, dtype=torch.uint8, device=self.device)
-        widest = max(max(shape) for shape in self.architecture.layer_shapes())
-        step = max(1, RENDER_TILE // widest)
-        with torch.no_grad():
-            for first in range(0, pixels, step):
-                last = min(first + step, pixels)
-                if cached:
-                    tile = features[first:last]
-                else:
-                    rows = range(first // width, (last - 1) // width + 1)
-                    coords = pixel_grid(width, height, self.extent, self.device, rows)
-                    tile = frequency_encoding(coords[first - rows.start * width : last - rows.start * width],
-                                              self.architecture.frequencies)
-                to_uint8(mlp(self.weights, tile), out[first:last])
-        return out.reshape(height, width, 3)
 
 
 def to_uint8(rgb: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
