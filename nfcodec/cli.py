@@ -21,7 +21,7 @@ from .decoder import open as open_stream
 from .encoder import PRESETS, EncodeEstimate, EncodeSettings, EncodeSummary, FitProgress, FrameReport, encode_file, partial_path
 from .encoder.jobs import BACKENDS
 from .errors import CorruptRecordError, NfcodecError, OutputExistsError, SettingsError, StreamError
-from .field import DEVICES
+from .field import DEVICES, kind_of
 from .format.records import MAX_RANK, MODES
 from .media import (
     PIPE_FORMATS,
@@ -451,6 +451,7 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
         if check:
             stream.check()
         facts = stream.describe()
+        inputs = kind_of(stream.header.architecture).inputs()
     if as_json:
         click.echo(json.dumps(facts, indent=2))
         return
@@ -462,10 +463,6 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
     stored = coding if isinstance(coding, str) else \
         f"I-frames {coding['iframe']}, P-frames {coding['pframe']}, {coding['codec'] or 'uncompressed'}"
     click.echo(f"  coding     {facts['mode']}, rank {facts['rank']}, {stored}")
-    inputs = f"{arch['levels']} latent grids" if arch["encoding"] == "latent" else \
-        f"frequency encoding L={arch['frequencies']}"
-    if arch.get("motion_block"):
-        inputs += f" moved by {arch['motion_block']}x{arch['motion_block']}-pixel motion"
     click.echo(f"  field      {inputs}, {arch['hidden_layers']} x {arch['hidden_width']} ReLU, "
                f"{arch['parameters']} parameters")
     for kind, stats in facts["records"].items():

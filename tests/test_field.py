@@ -8,22 +8,30 @@ import numpy as np
 import pytest
 import torch
 
-from nfcodec.errors import NonFiniteWeightsError
+from nfcodec.errors import NonFiniteWeightsError, SettingsError
 from nfcodec.field import (
+    FrequencyKind,
     LatentField,
     LoRA,
     NeuralField,
     adapted_mlp,
+    encodings,
+    field_of,
     frame_extent,
     frame_pixels,
     frequency_encoding,
     init_lora,
     init_weights,
+    kind_named,
+    kind_of,
+    kinds,
     latent_features,
     merge,
     mlp,
     pixel_grid,
+    register,
     reproducible_threads,
+    to_uint8,
     warp,
 )
 from nfcodec.field.latent import cubic_weights, render_taps
@@ -301,3 +309,79 @@ def test_a_fit_through_the_warp_has_the_same_gradient_every_run():
             loss = sum((m ** 2).sum() for m in warp(grids, motion, 256, 144))
             gradients.append([t.detach().clone() for t in torch.autograd.grad(loss, [motion, *grids])])
     assert all(torch.equal(a, b) for other in gradients[1:] for a, b in zip(gradients[0], other))
+
+
+#: An architecture of every registered field kind, by encoding name: a new kind adds one here.
+EXAMPLES = {
+    "frequency": ARCH,
+    "latent": LatentArchitecture(levels=3, hidden_width=8, hidden_layers=1, motion_block=4),
+}
+
+
+def _has_every_capability(architecture, width: int = 12, height: int = 7) -> None:
+    """What the decoder, the encoder and the benches ask of a field kind, checked on ``architecture``:
+    found by its header's encoding name; fresh matrices of its shapes; rendering the colours the fit
+    trains on; a P-frame's motion applied, or refused by a field without motion; a cost per pixel."""
+    kind = kind_of(architecture)
+    assert type(kind) is kind_named(architecture.to_body()["encoding"])
+    assert isinstance(architecture, kind.architecture_type)
+    extent, cpu = frame_extent(width, height), torch.device("cpu")
+    pixels = frame_pixels(architecture, width, height, extent, cpu)
+    generator = torch.Generator().manual_seed(0)
+    fresh = pixels.fresh(generator)
+    assert [tuple(m.shape) for m in fresh] == kind.matrix_shapes(width, height)
+    matrices = [m + torch.randn(m.shape, generator=generator) for m in fresh]
+    field = field_of(architecture, matrices, extent)
+    colours = pixels.colours(matrices)
+    torch.testing.assert_close(field.query(pixel_grid(width, height, extent)), colours, atol=1e-5, rtol=1e-5)
+    rendered = field.render_tensor(width, height).reshape(-1, 3).int()
+    assert (rendered - to_uint8(colours).int()).abs().max() <= 1
+    assert np.array_equal(field.render(width, height), field.render_tensor(width, height).numpy())
+    motion = architecture.motion_shape(width, height)
+    if motion is None:
+        with pytest.raises(SettingsError):
+            kind.moved(matrices, torch.zeros(2, 1), width, height)
+    else:
+        assert all(torch.equal(a, b) for a, b in zip(kind.moved(matrices, torch.zeros(motion), width, height),
+                                                     matrices))
+    assert kind.inputs() and 0 < kind.render_macs() <= kind.iframe_step_macs()
+    assert 0 < kind.pframe_step_macs(1) <= kind.pframe_step_macs(2)
+
+
+def test_every_registered_field_kind_has_every_capability():
+    assert sorted(EXAMPLES) == sorted(encodings())
+    for architecture in EXAMPLES.values():
+        _has_every_capability(architecture)
+    assert [kind_of(a).inputs() for a in EXAMPLES.values()] == ["frequency encoding L=3",
+                                                                 "3 latent grids moved by 4x4-pixel motion"]
+
+
+class _ToyArchitecture(Architecture):
+    """The frequency field's shapes under another header encoding name: the smallest new kind."""
+
+    def to_body(self) -> dict:
+        return {**super().to_body(), "encoding": "toy"}
+
+
+class _ToyKind(FrequencyKind):
+    encoding = "toy"
+    architecture_type = _ToyArchitecture
+
+
+def test_a_new_field_kind_is_one_registration_found_by_its_encoding_name(monkeypatch):
+    monkeypatch.setattr(kinds, "_KINDS", dict(kinds._KINDS))
+    with pytest.raises(SettingsError, match="'toy'"):
+        kind_named("toy")
+    assert register(_ToyKind) is _ToyKind
+    toy = _ToyArchitecture(frequencies=2, hidden_width=4, hidden_layers=1)
+    assert kind_named("toy") is _ToyKind and type(kind_of(toy)) is _ToyKind and "toy" in encodings()
+    _has_every_capability(toy)
+    register(_ToyKind)  # the same kind again changes nothing
+
+    class Impostor(_ToyKind):
+        pass
+
+    with pytest.raises(SettingsError, match="already _ToyKind's"):
+        register(Impostor)
+    with pytest.raises(SettingsError, match="expected a _ToyArchitecture, got Architecture"):
+        _ToyKind(ARCH)

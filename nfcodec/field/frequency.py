@@ -121,6 +121,10 @@ class FrequencyKind(FieldKind):
     architecture_type = Architecture
     architecture: Architecture
 
+    def inputs(self) -> str:
+        """'frequency encoding L=' and the number of octaves."""
+        return f"frequency encoding L={self.architecture.frequencies}"
+
     def field(self, matrices: list[torch.Tensor], extent: tuple[float, float]) -> NeuralField:
         """The :class:`NeuralField` of a frame's layer weights."""
         return NeuralField(self.architecture, matrices, extent)

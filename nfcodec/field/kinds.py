@@ -97,8 +97,8 @@ class FieldKind(ABC):
 
     def __init__(self, architecture: ArchitectureShapes) -> None:
         if not isinstance(architecture, self.architecture_type):
-            raise SettingsError(f"the {self.encoding!r} field kind reads a {self.architecture_type.__name__}, "
-                                f"got a {type(architecture).__name__}")
+            raise SettingsError(f"field kind {self.encoding!r}: expected a {self.architecture_type.__name__}, "
+                                f"got {type(architecture).__name__}")
         self.architecture = architecture
 
     def matrix_shapes(self, width: int, height: int) -> list[tuple[int, int]]:
@@ -112,6 +112,10 @@ class FieldKind(ABC):
     def layer_macs(self) -> int:
         """Multiply-adds per pixel of the field's MLP (bias adds and activations left out)."""
         return sum(i * o for i, o in self.layer_sizes())
+
+    @abstractmethod
+    def inputs(self) -> str:
+        """What the field's MLP reads, in a few words, as ``nfcodec info`` describes the field."""
 
     @abstractmethod
     def field(self, matrices: list[torch.Tensor], extent: tuple[float, float]) -> Field:

@@ -62,6 +62,7 @@ def keys_polynomials(a: float) -> tuple[tuple[float, ...], ...]:
 
 @lru_cache(maxsize=16)
 def _keys_polynomials(a: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """:func:`keys_polynomials` as a (4, 4) tensor, made once per parameter, dtype and device."""
     return torch.tensor(keys_polynomials(a), dtype=dtype, device=device)
 
 
@@ -226,6 +227,7 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
     first_rows = np.cumsum([0] + [h + PAD_BEFORE + PAD_AFTER for h, _ in shapes[:-1]])
 
     def per_sample(values: list[float]) -> torch.Tensor:
+        """One value per level, repeated for each of its samples (float64)."""
         return torch.repeat_interleave(torch.tensor(values, dtype=torch.float64, device=device), repeat)
 
     grid_rows = [torch.arange(h, dtype=torch.float64, device=device)[:, None].expand(h, w).reshape(-1) for h, w in shapes]
@@ -385,6 +387,11 @@ class LatentKind(FieldKind):
     encoding = "latent"
     architecture_type = LatentArchitecture
     architecture: LatentArchitecture
+
+    def inputs(self) -> str:
+        """The number of grids, and the motion's block size when P-frames move them."""
+        block = self.architecture.motion_block
+        return f"{self.architecture.levels} latent grids" + (f" moved by {block}x{block}-pixel motion" if block else "")
 
     def field(self, matrices: list[torch.Tensor], extent: tuple[float, float]) -> LatentField:
         """The :class:`LatentField` of a frame's grids and layers."""
