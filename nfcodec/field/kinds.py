@@ -169,7 +169,7 @@ def kind_named(encoding: str) -> type[FieldKind]:
     try:
         return _KINDS[encoding]
     except KeyError:
-        raise SettingsError(f"a field encoding among {encodings()}, got {encoding!r}") from None
+        raise SettingsError(f"expected a field encoding among {encodings()}, got {encoding!r}") from None
 
 
 def kind_of(architecture: ArchitectureShapes) -> FieldKind:
