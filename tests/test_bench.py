@@ -9,10 +9,13 @@ import math
 import pytest
 from click.testing import CliRunner
 
-from nfcodec.bench.rd import Point, bd_rate, parse_setting
+from nfcodec.bench.rd import OTHER_COLOURS, Point, bd_rate, colours, parse_setting
+from nfcodec.bench.table import FIELDS
+from nfcodec.bench.table import read as read_table
 from nfcodec.cli import cli
 from nfcodec.encoder import EncodeSettings
 from nfcodec.errors import SettingsError
+from nfcodec.version import __version__
 
 from .conftest import SYNTHETIC
 
@@ -68,6 +71,37 @@ def test_bench_rd_prints_writes_and_compares(tmp_path):
                                                 "--psnr-range", "10,60"])
     assert again.exit_code == 0, again.output
     assert "BD-rate of nfcodec against before over 10-60 dB" in again.output
+
+
+def test_bench_rd_appends_to_the_table_and_plots_from_it(tmp_path):
+    """Two runs append to one tidy table; the second compares with the first's release by version,
+    and ``bench plot`` draws and rates a release from the table alone."""
+    table = tmp_path / "rd.csv"
+    args = ["bench", "rd", str(SYNTHETIC), "--frames", "2", "--size", "32x24", "--preset", "draft",
+            "--settings", "l2e-2:r4,l1e-3:r4", "--crf", "20,40", "--table", str(table)]
+    assert CliRunner().invoke(cli, args).exit_code == 0
+    rows = list(csv.DictReader(open(table)))
+    assert tuple(rows[0]) == FIELDS and len(rows) == 6
+    ours = [r for r in rows if r["codec"] == "nfcodec"]
+    assert {r["codec_version"] for r in ours} == {__version__} and {r["size"] for r in rows} == {"32x24"}
+    assert all(r["clip"] == SYNTHETIC.name and r["preset"] == "draft" and int(r["bytes"]) > 0 for r in ours)
+    assert all(r["codec_version"].startswith("x26") for r in rows if r["codec"] != "nfcodec")
+    again = CliRunner().invoke(cli, args + ["--compare", __version__])
+    assert again.exit_code == 0, again.output
+    assert f"BD-rate of nfcodec against nfcodec {__version__}" in again.output
+    assert len(list(csv.DictReader(open(table)))) == 12  # appended, the header once
+    assert read_table(str(table), SYNTHETIC.name, version=__version__)[0].codec == "nfcodec"
+    drawn = CliRunner().invoke(cli, ["bench", "plot", str(table), "--clip", SYNTHETIC.name,
+                                     "--png", str(tmp_path / "rd.png")])
+    assert drawn.exit_code == 0, drawn.output
+    assert f"BD-rate of nfcodec {__version__} against libx264" in drawn.output
+
+
+def test_plot_colours_are_distinct_and_fixed_for_the_references():
+    codecs = ["nfcodec 0.9.6", *(f"nfcodec 0.{k}" for k in range(9)), "libx264", "libx265"]
+    chosen = colours(codecs, current="nfcodec 0.9.6")
+    assert chosen["libx264"] == "tab:blue" and chosen["libx265"] == "tab:green"
+    assert chosen["nfcodec 0.9.6"] == "tab:red" and len(set(chosen.values())) >= len(OTHER_COLOURS) + 3
 
 
 def test_bench_paper_runs_its_tables(tmp_path):

@@ -10,6 +10,7 @@ import click
 
 from ..media import parse_size
 from . import rd as rd_bench
+from . import table as rd_table
 
 
 def _ints(text: str) -> list[int]:
@@ -51,10 +52,15 @@ def bench() -> None:
               help="CSV of an earlier run (--csv) whose nfcodec points are compared too, called LABEL "
                    "(default: --baseline-label); repeat for several.")
 @click.option("--baseline-label", default="nfcodec 0.3", show_default=True, help="What to call --baseline points.")
+@click.option("--table", "table_path", metavar="CSV",
+              help="Append every measured point to this tidy table (e.g. benchmarks/results/rd.csv), one row each.")
+@click.option("--compare", "compare", multiple=True, metavar="VERSION",
+              help="Compare with the nfcodec points that release VERSION measured on this clip, read from --table; "
+                   "repeat for several.")
 @click.option("--psnr-range", help="LOW,HIGH: BD-rates only over this PSNR range (dB) [default: all both cover].")
 def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames: int, preset: str,
        csv_path: str | None, png_path: str | None, json_path: str | None, baselines: tuple[str, ...],
-       baseline_label: str, psnr_range: str | None) -> None:
+       baseline_label: str, table_path: str | None, compare: tuple[str, ...], psnr_range: str | None) -> None:
     """Bytes per frame and PSNR of nfcodec against libx264 and libx265, and BD-rates."""
     span = _span(psnr_range)
     click.echo(f"{'codec':<12} {'setting':<14} {'bytes/frame':>11} {'I bytes':>8} {'P B/frame':>9} {'PSNR mean':>9} "
@@ -71,10 +77,18 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
     for given in baselines:
         path, _, label = given.partition("=")
         baseline += rd_bench.read_csv(path, label or baseline_label)
+    if compare and not table_path:
+        raise click.UsageError("--compare reads the points of earlier releases from --table")
+    for version in compare:
+        baseline += rd_table.read(table_path, clip, version=version, label=f"nfcodec {version}")
     for point in baseline:
         show(point)
-    points = baseline + rd_bench.run(clip, [s for s in settings.split(",") if s], _ints(crfs),
-                                     parse_size(size) if size else (None, None), start, frames, preset, on_point=show)
+    wanted = parse_size(size) if size else (None, None)
+    measured = rd_bench.run(clip, [s for s in settings.split(",") if s], _ints(crfs), wanted, start, frames, preset,
+                            on_point=show)
+    if table_path:
+        rd_table.append(table_path, rd_table.rows(measured, clip, rd_bench.frame_size(clip, wanted), preset))
+    points = baseline + measured
     ours = [p for p in points if p.codec == "nfcodec"]
     rates = {}
     within = "" if span is None else f" over {span[0]:g}-{span[1]:g} dB"
@@ -89,6 +103,34 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
     if json_path:
         with open(json_path, "w") as file:
             json.dump({"points": [p.row() for p in points], "bd_rate_percent": rates}, file, indent=2)
+
+
+@bench.command()
+@click.argument("table_path", metavar="TABLE")
+@click.option("--clip", required=True, help="The clip whose points to draw (its file name in the table).")
+@click.option("--compare", "compare", multiple=True, metavar="VERSION",
+              help="Earlier nfcodec releases to draw beside the current one (at most a few); repeat for several.")
+@click.option("--current", help="The release drawn as the current one [default: the table's latest].")
+@click.option("--png", "png_path", required=True, help="Where to draw the curves.")
+def plot(table_path: str, clip: str, compare: tuple[str, ...], current: str | None, png_path: str) -> None:
+    """Draw a clip's RD curves from the results table, one nfcodec release against libx264, libx265 and
+    the --compare releases, and print its BD-rates against each."""
+    known = rd_table.versions(table_path, clip)
+    if not known:
+        raise click.UsageError(f"{table_path} has no nfcodec points of {clip}")
+    current = current or known[-1]
+    points = [p for version in (current, *compare)
+              for p in rd_table.read(table_path, clip, version=version, label=f"nfcodec {version}")]
+    points += [p for codec in ("libx264", "libx265") for p in rd_table.read(table_path, clip, codec)]
+    ours = [p for p in points if p.codec == f"nfcodec {current}"]
+    for codec in dict.fromkeys(p.codec for p in points if p.codec != f"nfcodec {current}"):
+        rate = rd_bench.bd_rate([p for p in points if p.codec == codec], ours)
+        shown = "no PSNR overlap" if math.isnan(rate) else f"{rate:+.1f} %"
+        click.echo(f"BD-rate of nfcodec {current} against {codec}: {shown}")
+    frames = points[0].frames
+    if not rd_bench.plot(png_path, points, f"{os.path.basename(clip)}, {frames} frames", current=f"nfcodec {current}"):
+        raise click.ClickException("matplotlib is not installed: pip install 'nfcodec[plot]'")
+    click.echo(f"{png_path}: nfcodec {', '.join((current, *compare))} against libx264 and libx265")
 
 
 @bench.command()

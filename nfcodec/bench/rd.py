@@ -66,10 +66,16 @@ class Point:
                 "decode_fps": None if self.decode_fps is None else round(self.decode_fps, 1)}
 
 
+def frame_size(clip: str, size: tuple[int | None, int | None]) -> tuple[int, int]:
+    """The (width, height) every codec sees: ``size`` with its missing sides from the clip's aspect ratio."""
+    info = probe(clip)
+    return fit_size((info.width, info.height), size)
+
+
 def source_frames(clip: str, size: tuple[int | None, int | None], start: int, frames: int) -> tuple[list[np.ndarray], Fraction]:
     """The frames every codec encodes, and the clip's frame rate."""
     info = probe(clip)
-    width, height = fit_size((info.width, info.height), size)
+    width, height = frame_size(clip, size)
     images = list(read_frames(clip, (width, height), start, frames))
     if not images:
         raise MediaError(f"{clip}: no frames from frame {start}")
@@ -259,8 +265,22 @@ def write_csv(path: str, points: list[Point]) -> None:
             writer.writerow(point.row())
 
 
-def plot(path: str, points: list[Point], title: str) -> bool:
-    """Draw the RD curves to a PNG; False when matplotlib is not installed."""
+#: Fixed colours for the reference codecs and this release; earlier releases take the rest in turn,
+#: so no two curves of a plot share a colour (matplotlib's cycle repeats after ten).
+COLOURS = {"libx264": "tab:blue", "libx265": "tab:green"}
+CURRENT_COLOUR = "tab:red"
+OTHER_COLOURS = ("tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+
+
+def colours(codecs: Iterable[str], current: str = "nfcodec") -> dict[str, str]:
+    """A distinct colour for each of ``codecs``: the fixed ones, red for ``current``, then :data:`OTHER_COLOURS`."""
+    fixed, spare = {**COLOURS, current: CURRENT_COLOUR}, iter(OTHER_COLOURS)
+    return {codec: fixed.get(codec) or next(spare, "black") for codec in dict.fromkeys(codecs)}
+
+
+def plot(path: str, points: list[Point], title: str, current: str = "nfcodec") -> bool:
+    """Draw the RD curves to a PNG, each codec in its own colour and ``current`` (this release's
+    label) in red and bolder; False when matplotlib is not installed."""
     try:
         import matplotlib
 
@@ -269,9 +289,12 @@ def plot(path: str, points: list[Point], title: str) -> bool:
     except ImportError:
         return False
     figure, axes = plt.subplots(figsize=(7, 4.5))
-    for codec in dict.fromkeys(p.codec for p in points):
-        curve = sorted((p for p in points if p.codec == codec), key=lambda p: p.bytes_per_frame)
-        axes.plot([p.bytes_per_frame for p in curve], [p.psnr_mean for p in curve], "o-", label=codec)
+    for codec, colour in colours((p.codec for p in points), current).items():
+        own = [p for p in points if p.codec == codec]
+        front = pareto(own)  # the line joins the settings worth picking; every point is drawn
+        axes.plot([p.bytes_per_frame for p in front], [p.psnr_mean for p in front], "-", color=colour, label=codec,
+                  linewidth=2.2 if codec == current else 1.4)
+        axes.plot([p.bytes_per_frame for p in own], [p.psnr_mean for p in own], "o", color=colour)
     axes.set_xscale("log")
     axes.set_xlabel("bytes per frame")
     axes.set_ylabel("PSNR (RGB, dB)")
