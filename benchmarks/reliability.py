@@ -1,4 +1,4 @@
-"""Reliability figures for the README: fuzzing, hostile inputs, cut and damaged streams.
+"""Reliability figures (docs/notes.md#reliability): fuzzing, hostile inputs, cut and damaged streams.
 
     python benchmarks/reliability.py [--inputs 20000] [--stream some.nfv] [--json out.json]
 

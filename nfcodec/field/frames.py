@@ -40,5 +40,5 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
 
 def _tensors(arrays: list[np.ndarray], device: torch.device) -> list[torch.Tensor]:
     """``arrays`` as tensors on ``device``, one conversion each: views of one concatenated
-    tensor took 49 µs a record against 17 in a decode at 128x72 (README, 0.9.3)."""
+    tensor took 49 µs a record against 17 in a decode at 128x72 (docs/notes.md#tried-0.9.3)."""
     return [torch.from_numpy(a).to(device) for a in arrays]
