@@ -77,10 +77,11 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
     for given in baselines:
         path, _, label = given.partition("=")
         baseline += rd_bench.read_csv(path, label or baseline_label)
-    if compare and not table_path:
-        raise click.UsageError("--compare reads the points of earlier releases from --table")
-    for version in compare:
-        baseline += rd_table.read(table_path, clip, version=version, label=f"nfcodec {version}")
+    if compare:
+        if table_path is None:
+            raise click.UsageError("--compare reads the points of earlier releases from --table")
+        baseline += [p for version in compare
+                     for p in rd_table.read(table_path, clip, version=version, label=f"nfcodec {version}")]
     for point in baseline:
         show(point)
     wanted = parse_size(size) if size else (None, None)
@@ -151,12 +152,16 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
     from dataclasses import replace
 
     from ..encoder import PRESETS, EncodeSettings
+    from ..format import Architecture
     from . import paper as paper_bench
 
     first, second = _ints(pair)
     pair_preset = replace(PRESETS[network], iframe=PRESETS["mlp"].iframe)
-    rows, base_psnr = paper_bench.image_pair(clip, first, second, pair_preset, steps)
     arch = pair_preset.architecture
+    if not isinstance(arch, Architecture):
+        raise click.BadParameter(f"expected a frequency-MLP preset (draft, mlp, paper), got {network!r}",
+                                 param_hint="--network")
+    rows, base_psnr = paper_bench.image_pair(clip, first, second, pair_preset, steps)
     click.echo(f"image pair: frames {first} -> {second} of {os.path.basename(clip)}; network L={arch.frequencies}, "
                f"{arch.hidden_layers} x {arch.hidden_width}, {arch.parameter_count()} parameters; base on A: {base_psnr:.2f} dB")
     click.echo(f"{'method':<18} {'params':>8} {'% of FT':>8} {'PSNR':>7} {'steps':>6} {'s':>6}   paper (mean of 8 scenes)")
@@ -224,7 +229,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9)")
     figures: dict = {"device": name, "ceiling_gflops": ceiling, "presets": {}}
     clip_images = list(read_frames(clip))
-    large = parse_size(large_size)
+    large = rd_bench.frame_size(clip, parse_size(large_size))
     large_images = list(read_frames(clip, large))
     images = clip_images[:frames]
     h, w = images[0].shape[:2]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -50,8 +51,8 @@ def _lora_parameters(weights: list[torch.Tensor], rank: int) -> int:
     return sum(rank * (w.shape[0] + w.shape[1]) for w in weights)
 
 
-def image_pair(clip: str, first: int, second: int, preset: Preset, steps: int = 300, ranks=RANKS, seed: int = 0,
-               device: str = "cpu") -> tuple[list[Row], float]:
+def image_pair(clip: str, first: int, second: int, preset: Preset, steps: int = 300, ranks: Sequence[int] = RANKS,
+               seed: int = 0, device: str = "cpu") -> tuple[list[Row], float]:
     """The image-pair table; also returns the base field's PSNR on frame A.
 
     The base is fitted with ``preset``'s I-frame schedule; every update gets

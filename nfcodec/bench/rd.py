@@ -17,10 +17,11 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from fractions import Fraction
-from typing import Protocol
+from typing import Literal, Protocol, cast
 
 import av
 import numpy as np
+from av.video.codeccontext import VideoCodecContext
 
 from ..decoder import open as open_stream
 from ..encoder import Encoder, EncodeSettings, psnr
@@ -135,6 +136,11 @@ class Nfcodec:
         return Encoded(len(buffer.getvalue()), decoded, seconds, kinds["iframe"], kinds["pframe"], decode_seconds, iframes)
 
 
+def video_codec(name: str, mode: Literal["r", "w"]) -> VideoCodecContext:
+    """A PyAV video codec context of ``name`` for ``mode`` "w" (encode) or "r" (decode)."""
+    return cast(VideoCodecContext, av.CodecContext.create(name, mode))
+
+
 class X26x:
     """libx264 or libx265 through PyAV at one CRF (preset medium, 4:2:0); its bytes
     are the coded packets plus the codec's extradata."""
@@ -146,7 +152,7 @@ class X26x:
 
     def encode(self, images: list[np.ndarray], fps: Fraction) -> Encoded:
         height, width = images[0].shape[:2]
-        encoder = av.CodecContext.create(self.name, "w")
+        encoder = video_codec(self.name, "w")
         encoder.width, encoder.height = width + width % 2, height + height % 2
         encoder.pix_fmt = "yuv420p"
         encoder.time_base = 1 / Fraction(fps)
@@ -162,7 +168,7 @@ class X26x:
             packets.extend(encoder.encode(frame))
         packets.extend(encoder.encode(None))
         seconds = time.perf_counter() - began
-        decoder = av.CodecContext.create({"libx264": "h264", "libx265": "hevc"}[self.name], "r")
+        decoder = video_codec({"libx264": "h264", "libx265": "hevc"}[self.name], "r")
         decoder.extradata = encoder.extradata
         frames = [f for packet in [*packets, None] for f in decoder.decode(packet)]
         decoded = [f.to_ndarray(format="rgb24")[:height, :width] for f in frames]
@@ -175,9 +181,9 @@ def measure(codec: Codec, images: list[np.ndarray], fps: Fraction) -> Point:
     if len(encoded.decoded) != len(images):
         raise MediaError(f"{codec.name} {codec.setting}: decoded {len(encoded.decoded)} of {len(images)} frames")
     scores = [psnr(decoded, image) for decoded, image in zip(encoded.decoded, images)]
-    fps = None if encoded.decode_seconds is None else len(images) / max(encoded.decode_seconds, 1e-9)
+    decode_fps = None if encoded.decode_seconds is None else len(images) / max(encoded.decode_seconds, 1e-9)
     return Point(codec.name, codec.setting, len(images), encoded.size, float(np.mean(scores)), float(np.min(scores)),
-                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, fps, encoded.iframes)
+                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, decode_fps, encoded.iframes)
 
 
 def bd_rate(reference: list[Point], test: list[Point], span: tuple[float, float] | None = None) -> float:
@@ -221,12 +227,13 @@ def parse_setting(text: str, preset: str = "default", device: str = "auto") -> N
     """``"l2e-4"``, ``"l1e-3:r8:k10"`` or ``"p30"``: nfcodec with lambda (l), rank (r),
     keyframe interval (k) or target PSNR (p), in any order; the rest as the defaults."""
     options: dict = {}
-    names = {"l": ("rd_lambda", float), "r": ("rank", int), "k": ("keyint", int), "p": ("target_psnr", float)}
+    names: dict[str, tuple[str, Callable[[str], float]]] = {
+        "l": ("rd_lambda", float), "r": ("rank", int), "k": ("keyint", int), "p": ("target_psnr", float)}
     for part in text.split(":"):
-        name, kind = names.get(part[:1], (None, None))
         try:
-            if name is None:
+            if part[:1] not in names:
                 raise ValueError
+            name, kind = names[part[:1]]
             options[name] = kind(part[1:])
         except ValueError:
             raise SettingsError(f"setting {text!r}: expected lLAMBDA, rRANK, kKEYINT or pDB joined by ':', "

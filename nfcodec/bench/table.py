@@ -22,7 +22,7 @@ import av
 import numpy as np
 
 from ..version import __version__
-from .rd import Point
+from .rd import Point, video_codec
 
 #: The table's columns, in order. ``codec_version`` is nfcodec's release or the x26x library's build;
 #: ``commit`` the checkout that measured the point; ``size`` the frames' WxH.
@@ -39,7 +39,7 @@ def codec_version(name: str) -> str:
     or libx265 writes into its stream (found by encoding one small grey frame)."""
     if name == "nfcodec":
         return __version__
-    encoder = av.CodecContext.create(name, "w")
+    encoder = video_codec(name, "w")
     encoder.width = encoder.height = 16
     encoder.pix_fmt, encoder.time_base = "yuv420p", Fraction(1, 25)
     if name == "libx265":
