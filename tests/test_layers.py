@@ -18,7 +18,7 @@ ALLOWED: dict[str, set[str]] = {
     "media": {"errors"},
     "encoder": {"field", "format", "media", "errors", "version"},
     "decoder": {"field", "format", "media", "errors"},
-    "bench": {"encoder", "decoder", "field", "format", "media", "errors"},
+    "bench": {"encoder", "decoder", "field", "format", "media", "errors", "version"},
     "testing": {"", "format", "errors"},
     "torch": {"decoder", "errors"},
     "cv": {"decoder", "errors"},
