@@ -15,11 +15,11 @@ ALLOWED: dict[str, set[str]] = {
     "errors": set(),
     "coding": {"errors"},
     "format": {"coding", "errors", "version"},
-    "field": {"format", "coding", "errors"},  # coding only until field/rate.py moves to encoder/
+    "field": {"format", "errors"},
     "media": {"errors"},
     "encoder": {"field", "format", "coding", "media", "errors", "version"},
     "decoder": {"field", "format", "media", "errors"},
-    "bench": {"encoder", "decoder", "field", "format", "media", "errors"},
+    "bench": {"encoder", "decoder", "field", "format", "media", "errors", "version"},
     "testing": {"", "format", "coding", "errors"},
     "torch": {"decoder", "errors"},
     "cv": {"decoder", "errors"},

@@ -17,10 +17,11 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from fractions import Fraction
-from typing import Protocol
+from typing import Literal, Protocol, cast
 
 import av
 import numpy as np
+from av.video.codeccontext import VideoCodecContext
 
 from ..decoder import open as open_stream
 from ..encoder import Encoder, EncodeSettings, psnr
@@ -66,10 +67,16 @@ class Point:
                 "decode_fps": None if self.decode_fps is None else round(self.decode_fps, 1)}
 
 
+def frame_size(clip: str, size: tuple[int | None, int | None]) -> tuple[int, int]:
+    """The (width, height) every codec sees: ``size`` with its missing sides from the clip's aspect ratio."""
+    info = probe(clip)
+    return fit_size((info.width, info.height), size)
+
+
 def source_frames(clip: str, size: tuple[int | None, int | None], start: int, frames: int) -> tuple[list[np.ndarray], Fraction]:
     """The frames every codec encodes, and the clip's frame rate."""
     info = probe(clip)
-    width, height = fit_size((info.width, info.height), size)
+    width, height = frame_size(clip, size)
     images = list(read_frames(clip, (width, height), start, frames))
     if not images:
         raise MediaError(f"{clip}: no frames from frame {start}")
@@ -129,6 +136,11 @@ class Nfcodec:
         return Encoded(len(buffer.getvalue()), decoded, seconds, kinds["iframe"], kinds["pframe"], decode_seconds, iframes)
 
 
+def video_codec(name: str, mode: Literal["r", "w"]) -> VideoCodecContext:
+    """A PyAV video codec context of ``name`` for ``mode`` "w" (encode) or "r" (decode)."""
+    return cast(VideoCodecContext, av.CodecContext.create(name, mode))
+
+
 class X26x:
     """libx264 or libx265 through PyAV at one CRF (preset medium, 4:2:0); its bytes
     are the coded packets plus the codec's extradata."""
@@ -140,7 +152,7 @@ class X26x:
 
     def encode(self, images: list[np.ndarray], fps: Fraction) -> Encoded:
         height, width = images[0].shape[:2]
-        encoder = av.CodecContext.create(self.name, "w")
+        encoder = video_codec(self.name, "w")
         encoder.width, encoder.height = width + width % 2, height + height % 2
         encoder.pix_fmt = "yuv420p"
         encoder.time_base = 1 / Fraction(fps)
@@ -156,7 +168,7 @@ class X26x:
             packets.extend(encoder.encode(frame))
         packets.extend(encoder.encode(None))
         seconds = time.perf_counter() - began
-        decoder = av.CodecContext.create({"libx264": "h264", "libx265": "hevc"}[self.name], "r")
+        decoder = video_codec({"libx264": "h264", "libx265": "hevc"}[self.name], "r")
         decoder.extradata = encoder.extradata
         frames = [f for packet in [*packets, None] for f in decoder.decode(packet)]
         decoded = [f.to_ndarray(format="rgb24")[:height, :width] for f in frames]
@@ -169,9 +181,9 @@ def measure(codec: Codec, images: list[np.ndarray], fps: Fraction) -> Point:
     if len(encoded.decoded) != len(images):
         raise MediaError(f"{codec.name} {codec.setting}: decoded {len(encoded.decoded)} of {len(images)} frames")
     scores = [psnr(decoded, image) for decoded, image in zip(encoded.decoded, images)]
-    fps = None if encoded.decode_seconds is None else len(images) / max(encoded.decode_seconds, 1e-9)
+    decode_fps = None if encoded.decode_seconds is None else len(images) / max(encoded.decode_seconds, 1e-9)
     return Point(codec.name, codec.setting, len(images), encoded.size, float(np.mean(scores)), float(np.min(scores)),
-                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, fps, encoded.iframes)
+                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, decode_fps, encoded.iframes)
 
 
 def bd_rate(reference: list[Point], test: list[Point], span: tuple[float, float] | None = None) -> float:
@@ -215,12 +227,13 @@ def parse_setting(text: str, preset: str = "default", device: str = "auto") -> N
     """``"l2e-4"``, ``"l1e-3:r8:k10"`` or ``"p30"``: nfcodec with lambda (l), rank (r),
     keyframe interval (k) or target PSNR (p), in any order; the rest as the defaults."""
     options: dict = {}
-    names = {"l": ("rd_lambda", float), "r": ("rank", int), "k": ("keyint", int), "p": ("target_psnr", float)}
+    names: dict[str, tuple[str, Callable[[str], float]]] = {
+        "l": ("rd_lambda", float), "r": ("rank", int), "k": ("keyint", int), "p": ("target_psnr", float)}
     for part in text.split(":"):
-        name, kind = names.get(part[:1], (None, None))
         try:
-            if name is None:
+            if part[:1] not in names:
                 raise ValueError
+            name, kind = names[part[:1]]
             options[name] = kind(part[1:])
         except ValueError:
             raise SettingsError(f"setting {text!r}: expected lLAMBDA, rRANK, kKEYINT or pDB joined by ':', "
@@ -259,8 +272,22 @@ def write_csv(path: str, points: list[Point]) -> None:
             writer.writerow(point.row())
 
 
-def plot(path: str, points: list[Point], title: str) -> bool:
-    """Draw the RD curves to a PNG; False when matplotlib is not installed."""
+#: Fixed colours for the reference codecs and this release; earlier releases take the rest in turn,
+#: so no two curves of a plot share a colour (matplotlib's cycle repeats after ten).
+COLOURS = {"libx264": "tab:blue", "libx265": "tab:green"}
+CURRENT_COLOUR = "tab:red"
+OTHER_COLOURS = ("tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+
+
+def colours(codecs: Iterable[str], current: str = "nfcodec") -> dict[str, str]:
+    """A distinct colour for each of ``codecs``: the fixed ones, red for ``current``, then :data:`OTHER_COLOURS`."""
+    fixed, spare = {**COLOURS, current: CURRENT_COLOUR}, iter(OTHER_COLOURS)
+    return {codec: fixed.get(codec) or next(spare, "black") for codec in dict.fromkeys(codecs)}
+
+
+def plot(path: str, points: list[Point], title: str, current: str = "nfcodec") -> bool:
+    """Draw the RD curves to a PNG, each codec in its own colour and ``current`` (this release's
+    label) in red and bolder; False when matplotlib is not installed."""
     try:
         import matplotlib
 
@@ -269,9 +296,12 @@ def plot(path: str, points: list[Point], title: str) -> bool:
     except ImportError:
         return False
     figure, axes = plt.subplots(figsize=(7, 4.5))
-    for codec in dict.fromkeys(p.codec for p in points):
-        curve = sorted((p for p in points if p.codec == codec), key=lambda p: p.bytes_per_frame)
-        axes.plot([p.bytes_per_frame for p in curve], [p.psnr_mean for p in curve], "o-", label=codec)
+    for codec, colour in colours((p.codec for p in points), current).items():
+        own = [p for p in points if p.codec == codec]
+        front = pareto(own)  # the line joins the settings worth picking; every point is drawn
+        axes.plot([p.bytes_per_frame for p in front], [p.psnr_mean for p in front], "-", color=colour, label=codec,
+                  linewidth=2.2 if codec == current else 1.4)
+        axes.plot([p.bytes_per_frame for p in own], [p.psnr_mean for p in own], "o", color=colour)
     axes.set_xscale("log")
     axes.set_xlabel("bytes per frame")
     axes.set_ylabel("PSNR (RGB, dB)")
