@@ -9,12 +9,19 @@ code that reads and writes its new feature, and its golden stream (tests/golden)
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 from ..coding.entropy import CONTEXT_CODES, PLAIN_CODES, DecayCodes
 
-if TYPE_CHECKING:
-    from .records import Header
+
+class HeaderForm(Protocol):
+    """What :func:`written_version` reads of a header (``records.Header``, which imports this table)."""
+
+    width: int
+    height: int
+    architecture: Any
+    coding: Any
+    steps: Any
 
 
 @dataclass(frozen=True)
@@ -102,7 +109,7 @@ def features(version: int) -> Features:
 WRITTEN_VERSIONS = (STILL_VERSION, VERSION)
 
 
-def written_version(header: Header) -> int:
+def written_version(header: HeaderForm) -> int:
     """The version a stream with ``header`` is written in: the newest whose header has its form
     (a coding or none, step codes or none) and that asks for motion only if it has motion. The
     writer writes 9 (the latent field with motion) and 5 (any field without); a header read from
