@@ -21,10 +21,12 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from typing import cast
 
 import numpy as np
 import torch
 
+from ..decoder import Stream
 from ..decoder import open as open_stream
 from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, fit_base, fit_lora, frame_generator, psnr
 from ..errors import MediaError
@@ -84,7 +86,7 @@ def _quick_stream(preset: str, images: list[np.ndarray], device: str) -> io.Byte
     return buffer
 
 
-def _reopen(buffer: io.BytesIO, device: str):
+def _reopen(buffer: io.BytesIO, device: str) -> Stream:
     """A fresh :class:`~nfcodec.decoder.Stream` over the whole of ``buffer``: nothing cached."""
     buffer.seek(0)
     return open_stream(buffer, device=device)
@@ -121,7 +123,7 @@ def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str, es
     encoder.close()
     seconds = time.perf_counter() - began
     pixels = width * height
-    arch, rank = settings.fits.architecture, settings.rank
+    arch, rank = settings.fits.architecture, cast(int, settings.rank)  # EncodeSettings resolves None to the preset's
     iframe, pframes = reports[0], reports[1:]
     p_seconds = sum(r.seconds for r in pframes)
     p_steps = sum(r.iterations for r in pframes)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 
@@ -96,6 +97,6 @@ class Rate:
 
     def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
         """The rate term of tensors seen through :meth:`view`."""
-        return self.per_pixel * sum(laplace_bits(prediction_residuals(t), s) if i < self.predicted
+        return self.per_pixel * cast(torch.Tensor, sum(laplace_bits(prediction_residuals(t), s) if i < self.predicted
                                     else context_bits(t, s) if self.contexts else laplace_bits(t, s)
-                                    for i, (t, s) in enumerate(zip(stored, self.steps)))
+                                    for i, (t, s) in enumerate(zip(stored, self.steps))))

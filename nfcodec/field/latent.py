@@ -114,7 +114,7 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
     too, summed in the same order in every run (no atomics).
     """
     every = rows is None or (isinstance(rows, range) and rows == range(height))
-    pick = slice(rows.start, rows.stop) if isinstance(rows, range) else rows
+    pick = slice(None) if rows is None else slice(rows.start, rows.stop) if isinstance(rows, range) else rows
     columns = []
     shapes = tuple(tuple(grid.shape) for grid in grids)
     for grid, readers in zip(grids, _level_readers(shapes, width, height, grids[0].device)):
@@ -182,10 +182,10 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
 def _weighted_sum(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """sum_k values[k] * weights[k], accumulated from k = 0: four fused steps over a
     quarter of the data each, where a product and a reduction would make and read it whole."""
-    values, weights = values.unbind(0), weights.unbind(0)
-    total = values[0] * weights[0]
-    for k in range(1, len(values)):
-        total.addcmul_(values[k], weights[k])
+    terms, factors = values.unbind(0), weights.unbind(0)
+    total = terms[0] * factors[0]
+    for k in range(1, len(terms)):
+        total.addcmul_(terms[k], factors[k])
     return total
 
 
