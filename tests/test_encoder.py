@@ -146,7 +146,7 @@ def test_with_steps_replaces_budgets():
 @pytest.mark.parametrize("settings", [EncodeSettings(), EncodeSettings(rank=16, iframe_iterations=400)],
                          ids=["default", "rank 16"])
 def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path, settings):
-    """The README's claim on a shorter run: 4 frames of the calm BBB sample, the default settings,
+    """The claim of docs/notes.md#first-measurements on a shorter run: 4 frames of the calm BBB sample, the default settings,
     and rank 16 (on an I-frame of 400 steps and 600 rounded, to keep the suite short)."""
     frames = list(read_frames(str(BBB_CALM), count=4))
     path = tmp_path / "bbb.nfv"
@@ -378,7 +378,7 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     calm = list(read_frames(str(BBB_CALM), (64, 36), 0, 4))
     action = list(read_frames(str(SAMPLES / "bbb_action_128x72.mp4"), (64, 36), 0, 1))
     frames = [calm[0], calm[1], calm[1], calm[2], calm[3], action[0]]  # a still frame, then a scene cut
-    # lambda 0: the rate term can stop a P-frame short of the target (README, "Coding")
+    # lambda 0: the rate term can stop a P-frame short of the target (docs/notes.md#coding)
     plain = EncodeSettings(preset="draft", rank=8, iframe_iterations=600, pframe_iterations=200, rd_lambda=0.0)
     # the target lies just above the I-frame (about 26 dB; the fit does not depend on the target),
     # so every P-frame must train on top of it to reach the target. With rate control's 1 dB margin

@@ -34,13 +34,13 @@ MAX_PEAK = 1 << 15
 DECAYS = 256
 #: Version 7 P-frames' decays, by 4-bit code: their Laplace scales spaced evenly in log from 0.12
 #: to 60 steps (d = 256 exp(-1 / scale)). On the calm sample's default P-frames they cost 1.0 byte of
-#: code more than free u8 decays and save 10.5 bytes of priors (README, "The latent-grid field").
+#: code more than free u8 decays and save 10.5 bytes of priors (docs/notes.md#release-0.9).
 DECAY_CODES = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250, 252)
 #: Version 8 P-frames code each tensor's decay code k inside the record's rANS stream, at frequency
 #: 4096 x DECAY_CODE_WEIGHTS[k] of 2^24: the codes' shares in the calm and action samples' default
-#: streams, one added to every count (2.6 bits a code where the 4-bit codes took 4; README, "Format 8").
+#: streams, one added to every count (2.6 bits a code where the 4-bit codes took 4; docs/notes.md#format-8).
 DECAY_CODE_WEIGHTS = (1490, 5, 81, 212, 408, 670, 726, 353, 109, 24, 4, 4, 5, 1, 1, 3)
-#: Version 9's frequencies of its 32 decay codes, 4096 x weight of 2^24 (README, "Format 9").
+#: Version 9's frequencies of its 32 decay codes, 4096 x weight of 2^24 (docs/notes.md#release-0.9.6).
 CONTEXT_CODE_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2, 2,
                         2, 2, 78, 214, 439, 141, 14, 2, 2, 2, 2, 2, 2, 2, 2, 2)
 def frequencies(peak: int, decay: int) -> np.ndarray:

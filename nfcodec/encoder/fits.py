@@ -34,7 +34,7 @@ def fit_base(
     Under a schedule with ``candidates`` the fit goes on from the best of that many
     trials (:class:`Schedule`): on the calm and action samples, seeds 0 to 3 at lambda
     1e-4 and 1e-3, seed 1's single draw ended 2.3 to 4.3 dB under the best of the other
-    seeds' I-frames (docs/notes.md).
+    seeds' I-frames (docs/notes.md#release-0.9.4).
 
     Returns the field's matrices and the number of iterations taken, the trials' included.
     """

@@ -39,7 +39,7 @@ BACKENDS = ("process", "ray")
 #: The environment workers start in. Each runs fit_threads() threads, so workers together run
 #: more threads than there are cores; OpenMP threads that spin while they wait would take the
 #: cores from the other workers' threads. On 2 cores, 12 frames with --jobs 2 took 2.6x the
-#: serial time with spinning threads and 1.1x with passive ones (docs/notes.md).
+#: serial time with spinning threads and 1.1x with passive ones (docs/notes.md#parallel-encoding).
 WORKER_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE"}
 #: Independent-mode P-frames per job when there is no keyframe interval to group by.
 RUN_LENGTH = 8

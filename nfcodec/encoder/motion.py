@@ -2,7 +2,7 @@
 
 A fit finds motion by its gradient only within a pixel or so of where it
 starts. On the calm sample a start at zero gave 0.5 dB less (and a worst frame
-2 dB lower) than a start at OpenCV's Farnebäck flow (docs/notes.md), a
+2 dB lower) than a start at OpenCV's Farnebäck flow (docs/notes.md#release-0.8), a
 well-kept estimator the package already depends on for its media I/O.
 """
 

@@ -115,7 +115,7 @@ def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: i
     Where every iteration sees every pixel, the fit ends on the values whose rounded loss was
     the lowest of this phase: under the straight-through gradient the rounded values jump
     from iteration to iteration, and an I-frame of the calm sample ended 1.8 dB under the best of
-    them (docs/notes.md). On random batches the losses of different iterations are not
+    them (docs/notes.md#release-0.9.5). On random batches the losses of different iterations are not
     comparable, and it ends on its last iteration.
     """
     best: tuple[float, list[torch.Tensor]] = (math.inf, [])

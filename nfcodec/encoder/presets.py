@@ -151,22 +151,22 @@ PRESETS: dict[str, Preset] = {
             # I-frames: latents start at zero and need a large learning rate, so all iterations run (on row batches
             # of LARGE_BATCH past it); then 1.5 x as many on rounded values, which win back what rounding
             # costs latents driven under half a step (0.6 x on large frames, to keep a 720p I-frame within
-            # 3 minutes); first two trials of 150 iterations, as one draw in four ended 2 to 4 dB low (docs/notes.md).
+            # 3 minutes); first two trials of 150 iterations, as one draw in four ended 2 to 4 dB low (docs/notes.md#release-0.9.4).
             _with_large(Schedule(lr=3e-2, max_iterations=1000, min_iterations=1000, rounded_phase=1.5, candidates=2, trial=0.15),
                         LARGE_BATCH, 0.6),
             # P-frames: 100 iterations (150 gave the same once motion moves the grids) at 2e-2, with Adam's
-            # second moment over about 100 iterations (beta2 0.99): the best bytes at equal PSNR (docs/notes.md).
+            # second moment over about 100 iterations (beta2 0.99): the best bytes at equal PSNR (docs/notes.md#release-0.9.1).
             _with_large(Schedule(lr=2e-2, max_iterations=100, min_iterations=100, beta2=0.99), LARGE_BATCH),
             "latent grids (7 levels) moved by 4 x 4-pixel motion, and a 2 x 16 MLP, rank 1 updates: the codec's field",
             # Rank 1, these grid and factor steps, and motion on 4 x 4 blocks of 2^-2 pixels (coded by
-            # contexts since format 9) gave the lowest BD-rate on the calm sample (docs/notes.md).
+            # contexts since format 9) gave the lowest BD-rate on the calm sample (docs/notes.md#release-0.9.6).
             rank=1,
             grid_step=step_code(2**-5),
             layer_step=step_code(2**-7),
             iframe_rd_lambda_scale=0.3,
             grid_factor_steps=(step_code(2**-4), step_code(2**-3)),
             layer_factor_steps=(step_code(2**-4), step_code(0.04)),
-            # A drawn at a quarter of LoRA's scale: fewer bytes at about equal PSNR (docs/notes.md).
+            # A drawn at a quarter of LoRA's scale: fewer bytes at about equal PSNR (docs/notes.md#release-0.9).
             factor_init=0.25,
             motion_step=step_code(2**-2),
         ),
@@ -181,7 +181,7 @@ PRESETS: dict[str, Preset] = {
             "mlp",
             Architecture(frequencies=10, hidden_width=128, hidden_layers=4),
             # I-frames run all their iterations: under the rate term the loss flattens while the fit still gains.
-            # P-frames on random half-frame batches, 2^14 pixels past that: more quality per second (docs/notes.md).
+            # P-frames on random half-frame batches, 2^14 pixels past that: more quality per second (docs/notes.md#large-frames).
             _with_large(Schedule(lr=2e-3, max_iterations=1000, min_iterations=1000), 1 << 14),
             MLP_PFRAME,
             "nfcodec 0.4's default: frequency MLP of width 128, 4 hidden layers, L = 10",
