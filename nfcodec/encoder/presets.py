@@ -151,7 +151,8 @@ PRESETS: dict[str, Preset] = {
             # I-frames: latents start at zero and need a large learning rate, so all iterations run (on row batches
             # of LARGE_BATCH past it); then 1.5 x as many on rounded values, which win back what rounding
             # costs latents driven under half a step (0.6 x on large frames, to keep a 720p I-frame within
-            # 3 minutes); first two trials of 150 iterations, as one draw in four ended 2 to 4 dB low (docs/notes.md#release-0.9.4).
+            # 3 minutes); first two trials of 150 iterations, as one draw in four ended 2 to 4 dB low
+            # (docs/notes.md#release-0.9.4).
             _with_large(Schedule(lr=3e-2, max_iterations=1000, min_iterations=1000, rounded_phase=1.5, candidates=2, trial=0.15),
                         LARGE_BATCH, 0.6),
             # P-frames: 100 iterations (150 gave the same once motion moves the grids) at 2e-2, with Adam's

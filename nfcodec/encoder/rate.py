@@ -16,7 +16,7 @@ rate is :func:`context_bits`, a Laplace prior per context.
 
 (Uniform noise of one step in place of the exact values, the usual proxy,
 cost 1.1 dB on the calm sample's I-frame at equal bytes, and quality on the
-P-frames too: docs/notes.md#coding.)
+P-frames too, docs/notes.md#coding)
 """
 
 from __future__ import annotations
