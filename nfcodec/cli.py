@@ -41,7 +41,8 @@ from .version import __version__
 class _Cli(click.Group):
     """A click group that turns every expected failure into one line and an exit status."""
 
-    def main(self, args: Any = None, prog_name: str | None = None, **extra: Any) -> Any:
+    def main(self, args: Any = None, prog_name: str | None = None, **extra: Any) -> Any:  # type: ignore[override]
+        """click's main, always in non-standalone mode, so this group decides every exit status."""
         extra.pop("standalone_mode", None)
         try:
             status = super().main(args, prog_name or "nfcodec", standalone_mode=False, **extra)

@@ -64,7 +64,9 @@ def records(data: bytes) -> list[tuple[int, int]]:
     """(offset, size) of every record of an intact stream, header first."""
     version, spans, offset = _version(data), [], PREAMBLE.size
     while (head := head_length(data, offset)) is not None:
-        length = parse_head(data[offset:offset + head_size(version)], version)[0]
+        parsed = parse_head(data[offset:offset + head_size(version)], version)
+        assert parsed is not None, f"an intact head at byte {offset}"
+        length = parsed[0]
         spans.append((offset, head + length))
         offset += head + length
     return spans
@@ -90,7 +92,9 @@ def reframe(data: bytes, span: tuple[int, int], body: Any) -> bytes:
 def body_of(data: bytes, span: tuple[int, int]) -> Any:
     """The decoded body of the record at ``span``."""
     offset, size = span
-    return msgpack.unpackb(bytes(data[offset + head_length(data, offset) : offset + size]), raw=False)
+    head = head_length(data, offset)
+    assert head is not None, f"a record at byte {offset}"
+    return msgpack.unpackb(bytes(data[offset + head : offset + size]), raw=False)
 
 
 def fake_head(version: int, length: int, crc: int) -> bytes:
@@ -267,6 +271,7 @@ class SpecStream:
         stream, after its peak in one bin (``packed``), a version 9 P-frame's from 32 codes,
         16 of them by contexts (``contexts``)."""
         if packed:
+            assert steps is not None, "packed P-frames take the header's step codes"
             peak, at = _spec_leb128(body[-1], 0)
             code = body[-1][at:]
             assert not code.endswith(b"\0")
@@ -467,7 +472,7 @@ def spec_render(header: Header, weights: list[np.ndarray], width: int, height: i
     the latent-grid field: its grids read by the 4 x 4 sum of section 3.2, then the MLP."""
     if isinstance(header.architecture, LatentArchitecture):
         levels = header.architecture.levels
-        h = np.stack([_spec_grid(g, width, height, -0.75 if level == 0 else -0.5)
+        h: np.ndarray = np.stack([_spec_grid(g, width, height, -0.75 if level == 0 else -0.5)
                       for level, g in enumerate(weights[:levels])], axis=1).astype(dtype)
         weights = weights[levels:]
     else:

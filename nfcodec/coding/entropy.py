@@ -17,14 +17,20 @@ given and never makes more symbols than the record's shapes ask for.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from functools import lru_cache
+from typing import Any
 
 import constriction
 import numpy as np
 
 from ..errors import CorruptRecordError
 from .contexts import CONTEXT_SHIFTS, contexts, neighbour_contexts, saturated
+
+#: constriction's entropy models and rANS coder (the package ships no type information).
+Model = Any
+Coder = Any
 
 #: Bits of precision of the coder's probabilities: frequencies sum to 2^24.
 PRECISION = 24
@@ -171,16 +177,16 @@ def _cheapest_code(q: np.ndarray, step: int, peak: int, codes: DecayCodes, costs
 CACHED_PEAK = 255
 
 
-def _model(prior: Prior):
+def _model(prior: Prior) -> Model:
     """The coder's model of ``prior``; built once per (peak, decay) for small peaks."""
     return _cached_model(prior.peak, prior.decay) if prior.peak <= CACHED_PEAK else _new_model(prior.peak, prior.decay)
 
 
-def _new_model(peak: int, decay: int):
+def _new_model(peak: int, decay: int) -> Model:
     return _categorical(frequencies(peak, decay))
 
 
-def _categorical(frequencies: np.ndarray):
+def _categorical(frequencies: np.ndarray) -> Model:
     """The coder's model of integer ``frequencies`` (each at least 1) summing to 2^24."""
     # Float "probabilities" f - 1 summing to 2^24 - n: constriction's fast quantisation gives each
     # symbol exactly 1 + (f - 1) = f (its scale is exactly 1.0 and every sum is an exact integer).
@@ -191,7 +197,7 @@ _cached_model = lru_cache(maxsize=1024)(_new_model)
 
 
 @lru_cache(maxsize=2)
-def _decay_code_model(codes: DecayCodes):
+def _decay_code_model(codes: DecayCodes) -> Model:
     return _categorical(np.array(codes.weights, np.int64) << 12)
 
 
@@ -217,7 +223,7 @@ def encode(tensors: list[np.ndarray], priors: list[Prior], codes: DecayCodes | N
     return code.rstrip(b"\0") if codes is not None else code
 
 
-def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, where: str) -> list[np.ndarray]:
+def decode(shapes: Sequence[tuple[int, ...]], priors: list[Prior], code: bytes, where: str) -> list[np.ndarray]:
     """The integers of tensors of ``shapes`` from the rANS stream ``code``.
 
     Raises :class:`CorruptRecordError` unless ``code`` is whole 32-bit words
@@ -228,7 +234,7 @@ def decode(shapes: list[tuple[int, ...]], priors: list[Prior], code: bytes, wher
     return _decode_tensors(shapes, priors, _coder(code, _codes_symbols(shapes, priors), where), where)
 
 
-def decode_with_decays(shapes: list[tuple[int, ...]], steps: tuple[int, ...], peak: int, code: bytes,
+def decode_with_decays(shapes: Sequence[tuple[int, ...]], steps: tuple[int, ...], peak: int, code: bytes,
                        where: str, codes: DecayCodes = PLAIN_CODES) -> tuple[list[np.ndarray], list[Prior]]:
     """The integers of tensors of ``shapes`` (step codes ``steps``) under ``peak``, and their
     priors, from a version 8 or 9 P-frame's rANS stream ``code`` (decay codes ``codes``): the
@@ -245,12 +251,12 @@ def decode_with_decays(shapes: list[tuple[int, ...]], steps: tuple[int, ...], pe
     return _decode_tensors(shapes, priors, coder, where), priors
 
 
-def _codes_symbols(shapes: list[tuple[int, ...]], priors: list[Prior]) -> bool:
+def _codes_symbols(shapes: Sequence[tuple[int, ...]], priors: list[Prior]) -> bool:
     """Whether tensors of ``shapes`` under ``priors`` have any symbols in the stream."""
     return any(p.coded and math.prod(shape) for shape, p in zip(shapes, priors))
 
 
-def _coder(code: bytes, symbols_coded: bool, where: str):
+def _coder(code: bytes, symbols_coded: bool, where: str) -> Coder:
     """A rANS decoder of the whole words ``code``, which must be empty exactly when no symbols are coded."""
     if symbols_coded != bool(code):
         raise CorruptRecordError(f"{where}: expected {'coded data' if symbols_coded else 'no coded data'} for these priors")
@@ -260,7 +266,7 @@ def _coder(code: bytes, symbols_coded: bool, where: str):
         raise CorruptRecordError(f"{where}: coded data ends in a zero word") from None
 
 
-def _decode_tensors(shapes: list[tuple[int, ...]], priors: list[Prior], coder, where: str) -> list[np.ndarray]:
+def _decode_tensors(shapes: Sequence[tuple[int, ...]], priors: list[Prior], coder: Coder, where: str) -> list[np.ndarray]:
     """The integers of tensors of ``shapes`` under ``priors`` from ``coder``, which they must empty."""
     counts = [math.prod(shape) for shape in shapes]
     starts = np.cumsum([0] + counts).tolist()
@@ -279,7 +285,7 @@ def _decode_tensors(shapes: list[tuple[int, ...]], priors: list[Prior], coder, w
     return [symbols[start:end].reshape(shape) for start, end, shape in zip(starts, starts[1:], shapes)]
 
 
-def _decode_by_contexts(coder, prior: Prior, shape: tuple[int, ...], out: np.ndarray) -> None:
+def _decode_by_contexts(coder: Coder, prior: Prior, shape: tuple[int, ...], out: np.ndarray) -> None:
     """The symbols (q + peak) of a tensor of ``shape`` coded by contexts, into ``out`` in C
     order: one at a time, as each element's context needs the elements left of and above it;
     row by row into ``out``, so a large tensor never lives as Python integers."""
@@ -298,6 +304,6 @@ def _decode_by_contexts(coder, prior: Prior, shape: tuple[int, ...], out: np.nda
         above = [near[symbol] for symbol in row]
 
 
-def _context_models(prior: Prior) -> list:
+def _context_models(prior: Prior) -> list[Model]:
     """The coder's models of contexts 0 to 3 of ``prior``."""
     return [_model(replace(prior, decay=decay, contexts=False)) for decay in prior.context_decays()]

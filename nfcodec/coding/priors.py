@@ -10,6 +10,7 @@ header (from version 5; read only: version 7 P-frames' decays as 4-bit codes int
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -84,7 +85,7 @@ def code_tensors(arrays: list[np.ndarray], steps: list[int], where: str, predict
     return [pack_shared(peak, priors), entropy.encode(integers, priors)]
 
 
-def decode_tensors(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], steps: tuple[int, ...] | None,
+def decode_tensors(priors_bin: Any, code: Any, shapes: Sequence[tuple[int, ...]], steps: tuple[int, ...] | None,
                    where: str, nibbles: bool = False, predicted: int = 0) -> tuple[list[np.ndarray], list[int]]:
     """The float32 tensors of ``shapes`` (q x step, in float32) and their step codes, under
     shared priors of step codes ``steps`` (``nibbles``: 4-bit decay codes) or, with ``steps``
@@ -100,7 +101,7 @@ def decode_tensors(priors_bin: Any, code: Any, shapes: list[tuple[int, ...]], st
     return scaled(integers, codes), codes
 
 
-def decode_packed(data: Any, shapes: list[tuple[int, ...]], steps: tuple[int, ...], where: str,
+def decode_packed(data: Any, shapes: Sequence[tuple[int, ...]], steps: tuple[int, ...], where: str,
                   codes: DecayCodes) -> tuple[list[np.ndarray], list[int]]:
     """:func:`decode_tensors` of ``data`` that holds the peak (LEB128), then the rANS stream of
     the decay codes (``codes``) and the tensors."""

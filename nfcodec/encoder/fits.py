@@ -10,6 +10,7 @@ they train the latent-grid field and the frequency-encoded MLP alike; each runs
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import cast
 
 import torch
 
@@ -44,7 +45,7 @@ def fit_base(
         return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate=rate, on_iteration=on_iteration)
     trial = replace(schedule, max_iterations=trials, min_iterations=trials, rounded_phase=0.0, large=None, candidates=1)
     batched = schedule.batch_size is not None and schedule.batch_size < len(target)
-    rows = pixels.sample(schedule.batch_size, generator) if batched else None  # one batch scores every trial
+    rows = pixels.sample(cast(int, schedule.batch_size), generator) if batched else None  # one batch scores every trial
     tried = schedule.candidates * trials
     planned = most_iterations(schedule)
     best: tuple[float, list[torch.Tensor]] | None = None

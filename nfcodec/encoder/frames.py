@@ -11,6 +11,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import cast
 
 import numpy as np
 import torch
@@ -122,6 +123,7 @@ class FrameFitter:
         target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
         if self._key is None or self.plan.starts_group(frame):
             return self._fit_iframe(frame, target)
+        record: FrameRecord
         record, iterations, score = self._fit_pframe(frame, target, image)
         target_psnr = self.plan.target_psnr
         if target_psnr is not None and score < target_psnr - SCENE_CUT_DB:
@@ -214,7 +216,8 @@ class FrameFitter:
         """The most iterations an I-frame's and a P-frame's fit run at this stream's size,
         their rounded phase included (the default presets run them all)."""
         schedules = [schedule.for_pixels(self.plan.pixels) for schedule in (self.plan.iframe, self.plan.pframe)]
-        return tuple(most_iterations(s) for s in schedules)
+        iframe, pframe = (most_iterations(s) for s in schedules)
+        return iframe, pframe
 
     @reproducible_threads()
     def time_iterations(self, iterations: int = 3) -> tuple[float, float, float]:
@@ -263,7 +266,7 @@ class FrameFitter:
 
     def _pframe(self, frame: int, ref: int, lora: LoRA, motion: torch.Tensor | None = None) -> PFrame:
         if lora.rank == 0:
-            return as_stored(PFrame(frame, ref, 0, [], []), self.header)
+            return cast(PFrame, as_stored(PFrame(frame, ref, 0, [], []), self.header))
         return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
                       list(self.plan.pframe_codes), None if motion is None else motion.cpu().numpy())
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import cast
 
 import torch
 
@@ -45,7 +46,7 @@ class _Adam:
         """One Adam step (an iteration) at ``lr``; its loss, and its distortion when it saw every pixel."""
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        rows = self.pixels.sample(self.schedule.batch_size, self.generator) if self.batched else None
+        rows = self.pixels.sample(cast(int, self.schedule.batch_size), self.generator) if self.batched else None
         loss, distortion = self.loss_of(rows, rounding)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

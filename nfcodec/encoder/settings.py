@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, cast
 
 from ..errors import SettingsError
 from ..format import Header
@@ -104,7 +104,7 @@ class EncodeSettings:
             height=height,
             fps=fps,
             mode=self.mode,
-            rank=self.rank,
+            rank=cast(int, self.rank),  # __post_init__ resolved None to the preset's
             architecture=fits.architecture,
             steps=fits.step_codes(width, height),
             encoder=f"nfcodec {__version__}",
@@ -126,7 +126,7 @@ class EncodeSettings:
         recorded = header.settings
         missing = [key for key in ("preset", "lambda", "seed", "keyint", "iframe_steps", "pframe_steps")
                    if key not in recorded]
-        preset = PRESETS.get(recorded.get("preset"))
+        preset = PRESETS.get(str(recorded.get("preset")))
         if (missing or header.version < 5 or preset is None or preset.architecture != header.architecture
                 or header.steps != preset.step_codes(header.width, header.height)):
             lacks = (f"settings {', '.join(missing)}" if missing else "version 5 to 7 coding" if header.version < 5

@@ -10,7 +10,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, cast
 
 import numpy as np
 
@@ -316,8 +316,8 @@ def _open_file(path: str, mode: str) -> BinaryIO:
     """``path`` opened in binary ``mode``; a failure is a :class:`MediaError` naming it."""
     try:
         if "+" in mode:
-            return os.fdopen(os.open(path, os.O_RDWR | os.O_CREAT, 0o644), mode)
-        return open(path, mode)
+            return cast(BinaryIO, os.fdopen(os.open(path, os.O_RDWR | os.O_CREAT, 0o644), mode))
+        return cast(BinaryIO, open(path, mode))
     except OSError as exc:
         raise MediaError(f"{path}: cannot open the stream here ({exc.strerror})") from None
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 from ..coding.checks import expect
 
@@ -12,8 +12,9 @@ __all__ = ["defined", "expect", "integer", "name_in", "record_map"]
 def integer(body: dict, key: str, where: str, low: int, high: int) -> int:
     """``body[key]``, which must be an integer in [``low``, ``high``]."""
     value = body.get(key)
-    expect(type(value) is int and low <= value <= high, where, f"{key!r} an integer in [{low}, {high}], got {value!r}")
-    return value
+    if not (type(value) is int and low <= value <= high):
+        expect(False, where, f"{key!r} an integer in [{low}, {high}], got {value!r}")
+    return cast(int, value)
 
 
 def defined(body: dict, key: str, value: int, meaning: str, where: str) -> int:
@@ -21,7 +22,7 @@ def defined(body: dict, key: str, value: int, meaning: str, where: str) -> int:
     got = body.get(key)
     expect(type(got) is int and got == value, where,
            f"{key!r} {value} ({meaning}, the only field this format defines), got {got!r}")
-    return got
+    return value
 
 
 def name_in(value: Any, names: Any) -> bool:

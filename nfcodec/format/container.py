@@ -447,7 +447,7 @@ class StreamReader:
             and len(found) <= len(listed) <= offset // features(self.version).min_frame_record + 1
             and all(e.kind == DAMAGED or (e.kind, e.ref, e.size) == (i.kind, i.ref, i.size) for e, i in zip(found, listed))
         )
-        if agrees:
+        if agrees and listed is not None:
             stop = len(listed)
         else:
             stop = len(found) + (damaged_from is not None)

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import re
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -148,13 +149,13 @@ def header_coding(body: dict, row: Features, where: str) -> Coding | None:
         expect("coding" not in body, where, f"no 'coding' in a version {version} header (it has 'dtype')")
         dtype = body.get("dtype")
         expect(name_in(dtype, ("float32", "float16")), where, f"a version 1 'dtype' float32 or float16, got {dtype!r}")
-        return Coding(dtype, dtype, None)
+        return Coding(cast(str, dtype), cast(str, dtype), None)
     expect("dtype" not in body, where, f"no 'dtype' in a version {version} header (it has 'coding')")
     expect("coding" in body, where, f"'coding' in a version {version} header")
     return Coding.from_body(body["coding"], f"{where}, coding")
 
 
-def tensors(obj: Any, shapes: list[tuple[int, ...]], where: str) -> list[np.ndarray]:
+def tensors(obj: Any, shapes: Sequence[tuple[int, ...]], where: str) -> list[np.ndarray]:
     """The float32 arrays of a list of tensor maps, of ``shapes``, every value finite."""
     expect(isinstance(obj, list) and len(obj) == len(shapes), where, f"a list of {len(shapes)} tensors")
     arrays = []
@@ -166,7 +167,7 @@ def tensors(obj: Any, shapes: list[tuple[int, ...]], where: str) -> list[np.ndar
     return arrays
 
 
-def iframe_map(obj: Any, shapes: list[tuple[int, ...]], where: str) -> tuple[int, list[np.ndarray]]:
+def iframe_map(obj: Any, shapes: Sequence[tuple[int, ...]], where: str) -> tuple[int, list[np.ndarray]]:
     """(frame, matrices) of a version 1 or 2 I-frame map."""
     body = record_map(obj, "iframe", {"frame", "layers"}, where)
     return integer(body, "frame", where, 0, 1 << 40), tensors(body["layers"], shapes, f"{where}, layers")

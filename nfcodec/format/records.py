@@ -391,7 +391,8 @@ def _index_rows(data: bytes, first: int, where: str, folded: bool) -> list[list]
     """Version 7 to 9 index rows as version 2 rows [frame, offset, size, kind, ref], each
     record starting where the one before ends: per frame two LEB128s, size and distance
     (versions 7 and 8), or with ``folded`` (version 9) :func:`_index_entry_v9`."""
-    rows, at, offset = [], 0, first
+    rows: list[list] = []
+    at, offset = 0, first
     while at < len(data):
         here = f"{where}, entry {len(rows)}"
         value, at = read_leb128(data, at, 5 if folded else 4, here)

@@ -17,11 +17,16 @@ from ..coding.entropy import CONTEXT_CODES, PLAIN_CODES, DecayCodes
 class HeaderForm(Protocol):
     """What :func:`written_version` reads of a header (``records.Header``, which imports this table)."""
 
-    width: int
-    height: int
-    architecture: Any
-    coding: Any
-    steps: Any
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+    @property
+    def architecture(self) -> Any: ...
+    @property
+    def coding(self) -> Any: ...
+    @property
+    def steps(self) -> Any: ...
 
 
 @dataclass(frozen=True)
