@@ -1,5 +1,5 @@
 """The readers of versions 1 and 2, whose records are msgpack maps (SPEC.md, section 8).
-Nothing writes these versions any more; the golden streams (tests/golden) hold them in place.
+Nothing writes these versions any more; the golden streams (tests/format/golden) hold them in place.
 
 A header says how its tensors are stored (:class:`Coding`); frame records are maps of tensor
 maps ``{"dtype", "shape", "data"}``, plus ``"scale"`` and ``"scale_axis"`` for integer tensors

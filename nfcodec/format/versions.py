@@ -3,7 +3,7 @@ table by name (``features(version).predicted_grids``) instead of comparing versi
 
 The writer writes the current versions only: 9 for the latent field with motion, 5 for every
 field without motion (:func:`written_version`). A new version is one new row here, the
-code that reads and writes its new feature, and its golden stream (tests/golden).
+code that reads and writes its new feature, and its golden stream (tests/format/golden).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Golden streams of every format version 1 to 9 (tests/golden, made by its make_golden.py with
+"""Golden streams of every format version 1 to 9 (tests/format/golden, made by its make_golden.py with
 0.9.6's writers) decode to the frames and matrices they decoded to when they were written."""
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
-"""Makes the golden streams of tests/golden: small streams of every format version 1 to 9 and
+"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 9 and
 what they decode to. Run by hand only, never by the tests.
 
 These files were made with nfcodec 0.9.6's writers at commit bb0ba5b (the last commit whose
 production code still wrote versions 1 to 8), by::
 
-    git worktree add /tmp/golden bb0ba5b && cp tests/golden/make_golden.py /tmp/golden/tests/golden/
-    cd /tmp/golden && python -m tests.golden.make_golden tests/golden   # then copy the files back
+    git worktree add /tmp/golden bb0ba5b && cp tests/format/golden/make_golden.py /tmp/golden/tests/format/golden/
+    cd /tmp/golden && python -m tests.format.golden.make_golden tests/format/golden   # then copy the files back
 
 Later commits' writers write versions 5 and 9 only, so this script runs at bb0ba5b alone. Each
 stream ``NAME.nfv`` comes with ``NAME.npz``: ``frames`` (every frame as ``nfcodec.open(path)[k]``
@@ -141,7 +141,7 @@ def encoded(preset: str, size: tuple[int, int], count: int, **steps) -> bytes:
     from nfcodec.encoder import Encoder, EncodeSettings
     from nfcodec.media import read_frames
 
-    sample = Path(__file__).resolve().parents[2] / "samples" / "synthetic_64x48.mp4"
+    sample = Path(__file__).resolve().parents[3] / "samples" / "synthetic_64x48.mp4"
     buffer = io.BytesIO()
     encoder = Encoder(buffer, EncodeSettings(preset=preset, **steps), width=size[0], height=size[1], fps=(24, 1),
                       device="cpu")

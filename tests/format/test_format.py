@@ -49,7 +49,7 @@ def _rng_layers(rng, shapes):
 
 
 def golden(name: str) -> tuple[bytes, StreamReader]:
-    """The golden stream ``name`` (tests/golden) and a reader of it."""
+    """The golden stream ``name`` (tests/format/golden) and a reader of it."""
     data = (GOLDEN / f"{name}.nfv").read_bytes()
     return data, StreamReader(io.BytesIO(data), name)
 

@@ -19,7 +19,7 @@ from nfcodec.errors import SettingsError
 from nfcodec.field import device, fit_threads, frame_extent, frame_pixels
 from nfcodec.media import read_frames
 
-from .conftest import BBB_CALM, SYNTHETIC, TINY
+from ..conftest import BBB_CALM, SYNTHETIC, TINY
 
 OPTIONS = dict(size=(32, 24), frames=7, device="cpu")
 

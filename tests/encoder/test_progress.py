@@ -22,9 +22,9 @@ from nfcodec.encoder.presets import LARGE_BATCH
 from nfcodec.field import frame_extent, frame_pixels
 from nfcodec.media import read_frames
 
-from .conftest import BBB_CALM, SYNTHETIC
+from ..conftest import BBB_CALM, SYNTHETIC
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 #: The most seconds the issue allows the terminal to go without a status update.
 MAX_SILENCE_S = 5.0
 

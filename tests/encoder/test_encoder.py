@@ -16,7 +16,7 @@ from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Schedule, encode_f
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
-from .conftest import BBB_CALM, LATENT, SAMPLES, SYNTHETIC, TINY, encode_frames
+from ..conftest import BBB_CALM, LATENT, SAMPLES, SYNTHETIC, TINY, encode_frames
 
 
 def test_same_seed_gives_the_same_bytes(tmp_path, synthetic_frames):

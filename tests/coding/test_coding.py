@@ -35,7 +35,7 @@ def test_the_format_and_coding_layers_load_without_torch_or_pyav():
     import sys
     from pathlib import Path
 
-    package = Path(__file__).resolve().parent.parent / "nfcodec"
+    package = Path(__file__).resolve().parents[2] / "nfcodec"
     code = (
         "import sys, types\n"
         f"face = types.ModuleType('nfcodec'); face.__path__ = [{str(package)!r}]\n"

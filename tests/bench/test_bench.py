@@ -17,7 +17,7 @@ from nfcodec.encoder import EncodeSettings
 from nfcodec.errors import SettingsError
 from nfcodec.version import __version__
 
-from .conftest import SYNTHETIC
+from ..conftest import SYNTHETIC
 
 
 def curve(codec: str, rates: list[float], psnrs: list[float]) -> list[Point]:
