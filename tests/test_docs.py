@@ -52,7 +52,7 @@ def docs_dir(tmp_path_factory) -> Path:
     (root / "samples").mkdir()
     shutil.copy(BBB_CALM, root / "samples" / BBB_CALM.name)
     encode_frames(root / "samples" / "bbb_calm_128x72.nfv", list(read_frames(str(BBB_CALM), (32, 18))),
-                  iframe_steps=20, pframe_steps=2, keyint=25)
+                  iframe_iterations=20, pframe_iterations=2, keyint=25)
     (root / "benchmarks" / "results").mkdir(parents=True)
     shutil.copy(ROOT / "benchmarks" / "results" / "rd.csv", root / "benchmarks" / "results" / "rd.csv")
     return root
