@@ -59,6 +59,7 @@ def run_cli(*args, input: bytes | None = None):
 # -- torchcodec's VideoDecoder -------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_torch_decoder_frames_equal_the_stream(stream, reference):
     decoder = VideoDecoder(stream)
     assert len(decoder) == 7
@@ -292,6 +293,7 @@ def test_play_marks_iframes_as_key_frames_and_y_overwrites(tmp_path, stream):
     assert [k for k, key in enumerate(keys) if key][:3] == [0, 3, 6]
 
 
+@pytest.mark.slow
 def test_a_reader_that_quits_ends_playback_quietly(stream):
     """PyAV reports the closed pipe of a NUT muxer as its own error: still the end of playback."""
     command = f'set -o pipefail; "{sys.executable}" -m nfcodec play "{stream}" --format nut | head -c 10 >/dev/null'
@@ -337,6 +339,7 @@ def readme_dir(tmp_path, monkeypatch) -> Path:
     return tmp_path
 
 
+@pytest.mark.slow
 def test_readme_python_examples_run(readme_dir):
     examples = readme_examples("python")
     assert len(examples) == 3
@@ -345,6 +348,7 @@ def test_readme_python_examples_run(readme_dir):
     assert len(nfcodec.open(readme_dir / "copy.nfv")) == 3
 
 
+@pytest.mark.slow
 def test_readme_pipe_examples_run(readme_dir):
     """The README's pipes with the real ffmpeg: YUV4MPEG2 into ``encode -``, and every ``play``
     format out, NUT and rawvideo losslessly."""

@@ -100,6 +100,7 @@ def test_play_to_a_pipe_writes_y4m(encoded):
     assert result.stdout_bytes.count(b"FRAME\n") == 4
 
 
+@pytest.mark.slow
 def test_play_on_a_terminal_without_a_window_says_so(encoded):
     """stdout a real pseudo-terminal, no DISPLAY: play decodes everything and explains."""
     import pty
@@ -163,6 +164,7 @@ def test_resume_on_a_finished_stream_says_so_and_succeeds(encoded):
     assert out.read_bytes() == before
 
 
+@pytest.mark.slow
 def test_console_script_errors_without_traceback(tmp_path):
     bad = tmp_path / "bad.nfv"
     bad.write_bytes(b"\x89NFV\r\n\x1a\n\x01\x00\x00\x00NFRC\xff\xff\xff\x7f\x00\x00\x00\x00")
@@ -189,6 +191,7 @@ def wait_for_frames(path: Path, count: int, timeout: float = 60) -> None:
     raise AssertionError(f"{path} did not reach {count} frames")
 
 
+@pytest.mark.slow
 def test_interrupted_encode_keeps_finished_frames(tmp_path):
     import signal
 
@@ -227,6 +230,7 @@ def nfcodec_process(*args: str, **kwargs) -> subprocess.Popen:
                             env={**os.environ, "PYTHONPATH": str(ROOT)}, **kwargs)
 
 
+@pytest.mark.slow
 def test_killed_encode_resumes_to_the_same_stream(tmp_path):
     import signal
 
@@ -253,6 +257,7 @@ def test_killed_encode_resumes_to_the_same_stream(tmp_path):
     assert out.read_bytes() == whole.read_bytes()
 
 
+@pytest.mark.slow
 def test_play_reads_a_stream_from_stdin(encoded, tmp_path):
     encoded, _ = encoded
     out = tmp_path / "piped.y4m"
@@ -265,6 +270,7 @@ def test_play_reads_a_stream_from_stdin(encoded, tmp_path):
     assert out.read_bytes().count(b"FRAME\n") == expected
 
 
+@pytest.mark.slow
 def test_encode_to_stdout_pipes_into_play(tmp_path):
     out = tmp_path / "piped.y4m"
     encoder = nfcodec_process("encode", SYNTHETIC, "-o", "-", "--preset", "draft", "--size", "32x24",
@@ -277,6 +283,7 @@ def test_encode_to_stdout_pipes_into_play(tmp_path):
     assert out.read_bytes().count(b"FRAME\n") == 4
 
 
+@pytest.mark.slow
 def test_follow_plays_a_stream_while_it_is_encoded(tmp_path):
     import time
 

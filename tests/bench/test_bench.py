@@ -19,6 +19,9 @@ from nfcodec.version import __version__
 
 from ..conftest import SYNTHETIC
 
+#: Every test here encodes real frames end to end (see pyproject.toml).
+pytestmark = pytest.mark.slow
+
 
 def curve(codec: str, rates: list[float], psnrs: list[float]) -> list[Point]:
     return [Point(codec, str(r), 1, int(r), p, p, 0.0) for r, p in zip(rates, psnrs)]

@@ -19,6 +19,7 @@ from nfcodec.media import read_frames
 from ..conftest import BBB_CALM, LATENT, SAMPLES, SYNTHETIC, TINY, encode_frames
 
 
+@pytest.mark.slow
 def test_same_seed_gives_the_same_bytes(tmp_path, synthetic_frames):
     a, b, c = tmp_path / "a.nfv", tmp_path / "b.nfv", tmp_path / "c.nfv"
     encode_frames(a, synthetic_frames[:3], seed=7)
@@ -145,6 +146,7 @@ def test_with_steps_replaces_budgets():
 
 @pytest.mark.parametrize("settings", [EncodeSettings(), EncodeSettings(rank=16, iframe_iterations=400)],
                          ids=["default", "rank 16"])
+@pytest.mark.slow
 def test_default_preset_reaches_30_db_on_big_buck_bunny(tmp_path, settings):
     """The claim of docs/notes.md#first-measurements on a shorter run: 4 frames of the calm BBB sample, the default settings,
     and rank 16 (on an I-frame of 400 steps and 600 rounded, to keep the suite short)."""
@@ -204,6 +206,7 @@ def encode_interrupted(monkeypatch, out: Path, settings: EncodeSettings, written
 
 @pytest.mark.parametrize("base,mode,keyint", [(TINY, "sequential", None), (TINY, "sequential", 2),
                                               (TINY, "independent", 2), (LATENT, "sequential", 2)])
+@pytest.mark.slow
 def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch, base, mode, keyint):
     settings = replace(base, mode=mode, keyint=keyint, seed=3)
     options = dict(size=(32, 24), frames=5, device="cpu")
@@ -238,6 +241,7 @@ def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, mo
         assert len(stream) == 2
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_stream_of_another_format_version(tmp_path, monkeypatch):
     """A partial version 6 stream (0.8's records) is not continued with version 9 records."""
     out = tmp_path / "clip.nfv"
@@ -372,6 +376,7 @@ def test_lambda_trades_bytes_for_quality(tmp_path, synthetic_frames):
     assert scores[2e-2] < scores[0.0] and scores[1e-3] > scores[0.0] - 3
 
 
+@pytest.mark.slow
 def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     import io
 

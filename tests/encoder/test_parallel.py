@@ -21,6 +21,9 @@ from nfcodec.media import read_frames
 
 from ..conftest import BBB_CALM, SYNTHETIC, TINY
 
+#: Every test here encodes real frames end to end (see pyproject.toml).
+pytestmark = pytest.mark.slow
+
 OPTIONS = dict(size=(32, 24), frames=7, device="cpu")
 
 

@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[2]
 MAX_SILENCE_S = 5.0
 
 
+@pytest.mark.slow
 def test_a_real_encode_never_leaves_the_terminal_silent():
     """An I-frame of the default preset on 400 steps runs 1120 with its two trials of 60 and its
     rounded phase (about 10 s here): its fit must report while it runs, not only once the frame is done."""
@@ -113,6 +114,7 @@ def test_latent_batches_are_whole_rows_and_read_as_rendering_does():
         pixels.colours(matrices, torch.tensor([0, 5, 7]))
 
 
+@pytest.mark.slow
 def test_a_batched_latent_fit_learns():
     """Past LARGE_BATCH pixels the latent field trains on row batches (a small batch stands in
     here): a quarter of the rows a step still fits the frame."""
@@ -125,6 +127,7 @@ def test_a_batched_latent_fit_learns():
     assert psnr(decoded, image) > 25.0
 
 
+@pytest.mark.slow
 def test_a_frame_past_large_batch_encodes_to_the_same_bytes_every_run(tmp_path):
     """320x240 is past LARGE_BATCH: its fits draw row batches of 2^16 pixels, products and
     gathers large enough for the kernels to split work between threads (indexing's gradient

@@ -262,6 +262,7 @@ def test_a_non_seekable_source_is_read_front_to_back(micro):
             stream[1]
 
 
+@pytest.mark.slow
 def test_fuzzed_streams_raise_only_nfcodec_errors(micro):
     """Any other exception propagates and fails the test; the counts show that
     the inputs reach every outcome, not only the first check."""
