@@ -872,33 +872,27 @@ def test_a_moving_pframe_needs_its_motion_grid():
         replace(written[1], motion=np.zeros((4, 2), np.float32)).to_body(still)
 
 
-@pytest.mark.parametrize("version", [7, 6])
-@pytest.mark.parametrize("damage", [
+#: Damage no writer leaves in a version 6 or 7 P-frame (a priors bin beside a code bin).
+SIX_BIN_DAMAGE = [
     lambda b: b[:4] + [b[4][:-1], b[5]],            # the last decay (code) missing
     lambda b: b[:4] + [b[4] + b"\x00", b[5]],       # a decay too many (one per tensor, motion included)
     lambda b: b[:5] + [b[5][:-4]],                  # a word short
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
-])
-def test_hostile_moving_pframes_are_corrupt_records(damage, version):
-
-    data, header = moving(version)
-    body = body_of(data, records(data)[2])  # frame 1
-    PFrame.from_body(body, header, "frame 1", version)  # intact
-    with pytest.raises(CorruptRecordError, match="frame 1"):
-        PFrame.from_body(damage(body), header, "frame 1", version)
-
-
-@pytest.mark.parametrize("version", [9, 8])
-@pytest.mark.parametrize("damage", [
+]
+#: Damage no writer leaves in a version 8 or 9 P-frame (its peak and code in one bin).
+ONE_BIN_DAMAGE = [
     lambda b: b[:4] + [b[4][:-1]],                  # a byte short
     lambda b: b[:4] + [b[4] + b"\x01"],             # a byte too many
     lambda b: b[:4] + [b[4] + b"\x00"],             # a zero byte at the top of the last word
     lambda b: b[:4] + [b[4][:1]],                   # a peak and no code
     lambda b: b[:4] + [b[4], b""],                  # version 7's two bins
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
-])
-def test_hostile_version_8_and_9_pframes_are_corrupt_records(damage, version):
+]
 
+
+@pytest.mark.parametrize("version, damage", [(v, d) for v in (7, 6) for d in SIX_BIN_DAMAGE]
+                         + [(v, d) for v in (9, 8) for d in ONE_BIN_DAMAGE])
+def test_hostile_moving_pframes_are_corrupt_records(damage, version):
     data, header = moving(version)
     body = body_of(data, records(data)[2])  # frame 1
     PFrame.from_body(body, header, "frame 1", version)  # intact
