@@ -23,8 +23,12 @@ from .lora import LoRA
 
 
 class ArchitectureShapes(Protocol):
-    """What a field kind reads of its architecture (a :mod:`nfcodec.format` dataclass): its header
-    map, which names its encoding, and the shapes of its matrices."""
+    """What a field kind reads of its architecture (a :mod:`nfcodec.format` dataclass): the
+    encoding name its header map writes, and the shapes of its matrices."""
+
+    @property
+    def encoding(self) -> str:
+        """The header map's ``encoding`` name."""
 
     def to_body(self) -> dict[str, Any]:
         """The header's architecture map, ``encoding`` among its keys."""
@@ -175,7 +179,7 @@ def kind_named(encoding: str) -> type[FieldKind]:
 def kind_of(architecture: ArchitectureShapes) -> FieldKind:
     """The field kind of ``architecture`` (a header's), found by the encoding name its header map
     writes, bound to it."""
-    return kind_named(architecture.to_body()["encoding"])(architecture)
+    return kind_named(architecture.encoding)(architecture)
 
 
 def field_of(architecture: ArchitectureShapes, matrices: list[torch.Tensor], extent: tuple[float, float]) -> Field:

@@ -4,7 +4,7 @@ the frequency-encoded MLP or the latent-grid field, the shapes of their matrices
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from .checks import defined, expect, integer
 from .versions import Features
@@ -25,6 +25,8 @@ class Architecture:
     per input coordinate, then ``hidden_layers`` ReLU layers of ``hidden_width``
     units and a linear output layer."""
 
+    #: The header map's ``encoding`` name of this field.
+    encoding: ClassVar[str] = "frequency"
     frequencies: int
     hidden_width: int
     hidden_layers: int
@@ -47,7 +49,7 @@ class Architecture:
 
     def to_body(self) -> dict[str, Any]:
         return {
-            "encoding": "frequency",
+            "encoding": self.encoding,
             "activation": "relu",
             "frequencies": self.frequencies,
             "hidden_width": self.hidden_width,
@@ -101,6 +103,8 @@ class LatentArchitecture:
     displacement (dy, dx) per B x B pixels, by which it warps its reference's
     grids before their update (SPEC.md, section 4.1); 0 is no motion."""
 
+    #: The header map's ``encoding`` name of this field.
+    encoding: ClassVar[str] = "latent"
     levels: int
     hidden_width: int
     hidden_layers: int
@@ -135,7 +139,7 @@ class LatentArchitecture:
 
     def to_body(self) -> dict[str, Any]:
         return {
-            "encoding": "latent",
+            "encoding": self.encoding,
             "activation": "relu",
             "levels": self.levels,
             "hidden_width": self.hidden_width,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -323,7 +324,7 @@ def _has_every_capability(architecture, width: int = 12, height: int = 7) -> Non
     found by its header's encoding name; fresh matrices of its shapes; rendering the colours the fit
     trains on; a P-frame's motion applied, or refused by a field without motion; a cost per pixel."""
     kind = kind_of(architecture)
-    assert type(kind) is kind_named(architecture.to_body()["encoding"])
+    assert type(kind) is kind_named(architecture.to_body()["encoding"]) is kind_named(architecture.encoding)
     assert isinstance(architecture, kind.architecture_type)
     extent, cpu = frame_extent(width, height), torch.device("cpu")
     pixels = frame_pixels(architecture, width, height, extent, cpu)
@@ -359,8 +360,7 @@ def test_every_registered_field_kind_has_every_capability():
 class _ToyArchitecture(Architecture):
     """The frequency field's shapes under another header encoding name: the smallest new kind."""
 
-    def to_body(self) -> dict:
-        return {**super().to_body(), "encoding": "toy"}
+    encoding: ClassVar[str] = "toy"
 
 
 class _ToyKind(FrequencyKind):
