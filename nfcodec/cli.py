@@ -266,10 +266,12 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
               "the stream is the same as with one.")
 @click.option("--backend", type=click.Choice(BACKENDS), default="process", show_default=True,
               help="Where --jobs run: local processes, or Ray (pip install 'nfcodec[ray]'; RAY_ADDRESS picks a cluster).")
+@click.option("--threads", type=int, help="Run the fits on at most N threads [default: OMP_NUM_THREADS, else every "
+              "CPU this process may use]; the stream is the same on any number.")
 @click.option("--keyint", type=int, help="Start a new I-frame every N frames [default: only the first].")
 @click.option("--seed", type=int, default=EncodeSettings.seed, show_default=True,
               help="Random seed (0 to 2^32 - 1). The same seed and settings give the same stream on this machine, "
-              "whatever --jobs or the thread count.")
+              "whatever --jobs, --threads or a busy CPU.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
 @click.option("--iframe-iterations", "--iframe-steps", "iframe_iterations", type=int,
               help="Override the preset's I-frame iteration budget (--iframe-steps: the same, its old name).")
@@ -279,8 +281,8 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("-y", "--force", is_flag=True, help="Overwrite OUTPUT if it exists; start over an unfinished encode.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
 def encode(source: str, output: str | None, rank: int | None, mode: str, preset: str, size: str | None, start: str,
-           frames: int | None, rd_lambda: float, target_psnr: float | None, jobs: int, backend: str, keyint: int | None,
-           seed: int, device: str, iframe_iterations: int | None,
+           frames: int | None, rd_lambda: float, target_psnr: float | None, jobs: int, backend: str,
+           threads: int | None, keyint: int | None, seed: int, device: str, iframe_iterations: int | None,
            pframe_iterations: int | None, resume: bool, force: bool, quiet: bool) -> None:
     """Encode a video file (anything FFmpeg reads) into an .nfv stream.
 
@@ -322,6 +324,7 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
                 device=device,
                 jobs=jobs,
                 backend=backend,
+                threads=threads,
                 overwrite=force,
                 resume=resume,
                 on_frame=progress,

@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import os
+
+# Set before anything loads torch, which reads it once: the suite shares the machine with its own
+# subprocesses, and OpenMP threads that wait passively give their core away instead of spinning
+# (docs/notes.md#sharing-the-cpu), as the nfcodec command's do.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from dataclasses import replace
 from pathlib import Path
 

@@ -217,7 +217,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
 
     import torch
 
-    from ..encoder import PRESETS, EncodeSettings
+    from ..encoder import PRESETS
     from ..field import fit_threads, resolve_device
     from ..media import read_frames
     from . import speed as speed_bench
@@ -227,7 +227,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     name = torch.cuda.get_device_name(target) if target.type == "cuda" else cpu
     ceiling = speed_bench.matmul_ceiling(target)
     click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9)")
-    figures: dict = {"device": name, "ceiling_gflops": ceiling, "presets": {}}
+    figures: dict = {"device": name, "ceiling_gflops": ceiling}
     clip_images = list(read_frames(clip))
     large = rd_bench.frame_size(clip, parse_size(large_size))
     large_images = list(read_frames(clip, large))
@@ -237,20 +237,8 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     click.echo(f"{'preset':<8} {'MAC/px':>7} {'decode fps':>10} {'at ' + large_size:>10} {'render GFLOP/s':>15} "
                f"{'of ceiling':>10}  "
                f"{'I-frame s (steps)':>18} {'I GFLOP/s':>9} {'P-frame s (steps)':>18} {'P GFLOP/s':>9} {'P PSNR':>7}")
-    for preset_name in presets.split(","):
-        capped = capped_steps if preset_name == "paper" else None
-        settings = EncodeSettings(preset=preset_name, iframe_iterations=capped, pframe_iterations=capped)
-        dec = speed_bench.decoding(preset_name, clip_images, device)
-        dec_large = speed_bench.decoding(preset_name, large_images, device)
-        enc = speed_bench.encoding(settings, images, device)
-        figures["presets"][preset_name] = {"decode": dec, "decode_large": dec_large, "encode": enc,
-                                           "capped": preset_name == "paper"}
-        cap = "*" if preset_name == "paper" else " "
-        click.echo(f"{preset_name:<8} {dec['macs_per_pixel']:>7.0f} {dec['fps']:>10.1f} {dec_large['fps']:>10.1f} "
-                   f"{dec['gflops']:>15.1f} {dec['gflops'] / ceiling:>9.0%}  "
-                   f"{enc['iframe_s']:>9.2f} ({enc['iframe_steps']:>4}){cap} {enc['iframe_gflops'] / ceiling:>8.0%} "
-                   f"{enc['pframe_s']:>9.2f} ({enc['pframe_steps']:>5.0f}){cap} {enc['pframe_gflops'] / ceiling:>8.0%} "
-                   f"{enc['pframe_psnr']:>7.2f}")
+    figures["presets"] = _preset_speeds(presets.split(","), clip_images, large_images, images, capped_steps,
+                                        device, ceiling)
     if "paper" in presets.split(","):
         click.echo(f"  * paper preset fits capped at {capped_steps} steps: its per-step rate, not its quality")
     long_images = list(read_frames(long_clip, None, 0, 100))
@@ -260,16 +248,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
                f"fresh open: {seek['seek_last_s'] * 1000:.1f} ms; rendering one frame: {seek['render_one_s'] * 1000:.1f} ms "
                f"({seek['seek_last_s'] / seek['render_one_s']:.1f}x)")
     if not skip_native:
-        figures["native"] = []
-        click.echo(f"native size, default preset, {native_frames} frames each, as 'nfcodec encode' runs them:")
-        click.echo(f"{'clip':<24} {'size':>9} {'estimate s':>10} {'encode s':>8} {'of estimate':>11} "
-                   f"{'I-frame s':>9} {'P-frame s':>9} {'PSNR':>6} {'bytes':>8}")
-        for native_clip in native_clips:
-            run = speed_bench.native(EncodeSettings(), native_clip, native_frames, device)
-            figures["native"].append(run)
-            click.echo(f"{run['clip']:<24} {run['width']:>4}x{run['height']:<4} {run['estimate_s']:>10.1f} "
-                       f"{run['seconds']:>8.1f} {run['seconds'] / run['estimate_s']:>10.2f}x {run['iframe_s']:>9.1f} "
-                       f"{run['pframe_s']:>9.1f} {run['psnr']:>6.2f} {run['bytes']:>8}")
+        figures["native"] = _native_speeds(native_clips, native_frames, device)
     if not skip_race:
         race = speed_bench.training_race(race_clip, PRESETS["mlp"], 16, device)
         figures["race"] = race
@@ -282,3 +261,45 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     if json_path:
         with open(json_path, "w") as file:
             json.dump(figures, file, indent=2)
+
+
+def _preset_speeds(presets: list[str], clip_images: list, large_images: list, images: list, capped_steps: int,
+                   device: str, ceiling: float) -> dict:
+    """``bench speed``'s table of each preset's decode and encode speed, printed; its figures by preset."""
+    from ..encoder import EncodeSettings
+    from . import speed as speed_bench
+
+    figures = {}
+    for preset_name in presets:
+        capped = capped_steps if preset_name == "paper" else None
+        settings = EncodeSettings(preset=preset_name, iframe_iterations=capped, pframe_iterations=capped)
+        dec = speed_bench.decoding(preset_name, clip_images, device)
+        dec_large = speed_bench.decoding(preset_name, large_images, device)
+        enc = speed_bench.encoding(settings, images, device)
+        figures[preset_name] = {"decode": dec, "decode_large": dec_large, "encode": enc,
+                                "capped": preset_name == "paper"}
+        cap = "*" if preset_name == "paper" else " "
+        click.echo(f"{preset_name:<8} {dec['macs_per_pixel']:>7.0f} {dec['fps']:>10.1f} {dec_large['fps']:>10.1f} "
+                   f"{dec['gflops']:>15.1f} {dec['gflops'] / ceiling:>9.0%}  "
+                   f"{enc['iframe_s']:>9.2f} ({enc['iframe_steps']:>4}){cap} {enc['iframe_gflops'] / ceiling:>8.0%} "
+                   f"{enc['pframe_s']:>9.2f} ({enc['pframe_steps']:>5.0f}){cap} {enc['pframe_gflops'] / ceiling:>8.0%} "
+                   f"{enc['pframe_psnr']:>7.2f}")
+    return figures
+
+
+def _native_speeds(native_clips: tuple[str, ...], native_frames: int, device: str) -> list:
+    """``bench speed``'s encodes of each clip at its native size, as ``nfcodec encode`` runs them, printed."""
+    from ..encoder import EncodeSettings
+    from . import speed as speed_bench
+
+    runs = []
+    click.echo(f"native size, default preset, {native_frames} frames each, as 'nfcodec encode' runs them:")
+    click.echo(f"{'clip':<24} {'size':>9} {'estimate s':>10} {'encode s':>8} {'of estimate':>11} "
+               f"{'I-frame s':>9} {'P-frame s':>9} {'PSNR':>6} {'bytes':>8}")
+    for native_clip in native_clips:
+        run = speed_bench.native(EncodeSettings(), native_clip, native_frames, device)
+        runs.append(run)
+        click.echo(f"{run['clip']:<24} {run['width']:>4}x{run['height']:<4} {run['estimate_s']:>10.1f} "
+                   f"{run['seconds']:>8.1f} {run['seconds'] / run['estimate_s']:>10.2f}x {run['iframe_s']:>9.1f} "
+                   f"{run['pframe_s']:>9.1f} {run['psnr']:>6.2f} {run['bytes']:>8}")
+    return runs

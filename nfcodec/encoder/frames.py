@@ -7,16 +7,17 @@ decoder rebuilds from the stored records, so encoder and decoder never drift apa
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import cast
+from typing import Concatenate, ParamSpec, TypeVar, cast
 
 import numpy as np
 import torch
 
-from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate
+from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
 from ..format import Header, IFrame, PFrame, as_stored
 from .fits import fit_base, fit_lora
 from .motion import estimate_motion
@@ -26,6 +27,8 @@ from .presets import Schedule, most_iterations, rounded_iterations
 from .settings import EncodeSettings
 
 FrameRecord = IFrame | PFrame
+Arguments = ParamSpec("Arguments")
+Result = TypeVar("Result")
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,18 @@ def frame_generator(seed: int, frame: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + frame)
 
 
+def _on_fit_threads(method: Callable[Concatenate[FrameFitter, Arguments], Result]
+                    ) -> Callable[Concatenate[FrameFitter, Arguments], Result]:
+    """``method`` of a :class:`FrameFitter` run under ``reproducible_threads(fitter.threads)``."""
+
+    @functools.wraps(method)
+    def run(fitter: FrameFitter, *args: Arguments.args, **kwargs: Arguments.kwargs) -> Result:
+        with reproducible_threads(fitter.threads):
+            return method(fitter, *args, **kwargs)
+
+    return run
+
+
 class FrameFitter:
     """Fits the frames of a stream with ``header`` under ``settings``, one after another.
 
@@ -91,9 +106,10 @@ class FrameFitter:
     on its reference: the previous frame (sequential) or the group's I-frame
     (independent). It keeps the decoded networks of the group's I-frame and
     of the last frame, so it must be shown each frame's record as stored
-    (:meth:`take`), in order. Its tensor maths run on a fixed number of
-    threads (:func:`~nfcodec.field.fit_threads`), so its records do not
-    depend on the caller's thread settings.
+    (:meth:`take`), in order. Its tensor maths run on :attr:`threads` threads at
+    most (fewer where the caller allows fewer), rounding the same on any number
+    (:func:`~nfcodec.field.reproducible_threads`), so its records do not depend on
+    the thread count.
     """
 
     def __init__(self, header: Header, settings: EncodeSettings, device: torch.device) -> None:
@@ -104,6 +120,9 @@ class FrameFitter:
         self._pixels = frame_pixels(self.plan.architecture, self.plan.width, self.plan.height, self._extent, device)
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
+        batch = self.plan.iframe.for_pixels(self.plan.pixels).batch_size or self.plan.pixels
+        #: The most threads its fits run on: what the pixels of one iteration are worth.
+        self.threads = useful_threads(min(batch, self.plan.pixels))
         #: Hears of every iteration of every fit, to show progress inside a frame.
         self.on_iteration: Callable[[FitProgress], None] | None = None
 
@@ -117,7 +136,7 @@ class FrameFitter:
         """The decoded network of the last frame taken (None before frame 0)."""
         return self._previous
 
-    @reproducible_threads()
+    @_on_fit_threads
     def fit(self, frame: int, image: np.ndarray) -> tuple[FrameRecord, int]:
         """The record of ``frame`` (before storage) and the iterations its fit took."""
         target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
@@ -133,7 +152,7 @@ class FrameFitter:
                 record = candidate
         return record, iterations
 
-    @reproducible_threads()
+    @_on_fit_threads
     def take(self, stored: FrameRecord) -> list[torch.Tensor]:
         """Move on past ``stored`` (a record as a reader decodes it); return its network."""
         weights = self._weights_of(stored)
@@ -142,7 +161,7 @@ class FrameFitter:
         self._previous = weights
         return weights
 
-    @reproducible_threads()
+    @_on_fit_threads
     def score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
         """PSNR of the network ``weights`` rendered at the stream size, against ``image``."""
         return self._score(weights, image)
@@ -219,7 +238,7 @@ class FrameFitter:
         iframe, pframe = (most_iterations(s) for s in schedules)
         return iframe, pframe
 
-    @reproducible_threads()
+    @_on_fit_threads
     def time_iterations(self, iterations: int = 3) -> tuple[float, float, float]:
         """Seconds an iteration of this stream's I-frame fit and of its P-frame fit take here,
         and the render that scores a frame, for estimating an encode's duration.

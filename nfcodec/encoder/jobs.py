@@ -6,9 +6,9 @@ independent-mode P-frames, the I-frame network they build on. With a ``keyint``
 every group starts with an I-frame and depends on nothing before it; in
 independent mode without it, every P-frame depends on frame 0 only.
 
-Workers run the same :class:`FrameFitter` as a serial encode, on as many
-threads (:func:`~nfcodec.field.fit_threads`), and return the records as
-fitted; the parent writes them in frame order through the same writer, so the
+Workers run the same :class:`FrameFitter` as a serial encode, each on its
+share of the encode's threads (:func:`~nfcodec.field.fit_threads` over the
+workers, at least one), and return the records as fitted; the parent writes them in frame order through the same writer, so the
 stream is byte-identical to the serial one with the same settings.
 Workers are local processes (``backend="process"``) or Ray tasks
 (``backend="ray"``: a local Ray started on demand, or the cluster that
@@ -28,17 +28,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
 from ..errors import SettingsError
-from ..field import resolve_device
+from ..field import fit_threads, resolve_device
 from ..format import Header, IFrame, as_stored
 from .frames import FrameFitter, FrameRecord, FrameReport
 from .settings import EncodeSettings
 
 BACKENDS = ("process", "ray")
-#: The environment workers start in. Each runs fit_threads() threads, so workers together run
-#: more threads than there are cores; OpenMP threads that spin while they wait would take the
-#: cores from the other workers' threads. On 2 cores, 12 frames with --jobs 2 took 2.6x the
+#: The environment workers start in. OpenMP threads that spin while they wait would take the
+#: cores from the other workers' threads: on 2 cores, 12 frames with --jobs 2 took 2.6x the
 #: serial time with spinning threads and 1.1x with passive ones (docs/notes.md#parallel-encoding).
 WORKER_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE"}
 #: Independent-mode P-frames per job when there is no keyframe interval to group by.
@@ -57,10 +57,12 @@ class Job:
     first: int
     images: list[np.ndarray]
     base: IFrame | None = None  #: the stored I-frame that independent P-frames build on
+    threads: int = 1  #: the intra-op threads the worker's fits use
 
 
 def run_job(job: Job) -> list[FittedFrame]:
     """Fit the frames of ``job`` exactly as a serial encode would fit them."""
+    torch.set_num_threads(job.threads)
     fitter = FrameFitter(job.header, job.settings, resolve_device(job.device))
     if job.base is not None:
         fitter.take(job.base)
@@ -148,6 +150,7 @@ def encode_parallel(
     if not settings.keyint:
         base = IFrame(fitter.key[0], [w.cpu().numpy() for w in fitter.key[1]])
     pool = _Pool(workers, backend)
+    threads = max(1, fit_threads() // workers)
     pending: collections.deque = collections.deque()
     first = encoder.frames
 
@@ -158,7 +161,7 @@ def encode_parallel(
     try:
         for batch in _batches(frames, settings.keyint or RUN_LENGTH):
             job = Job(header=encoder.header, settings=settings, device=str(fitter.device), first=first, images=batch,
-                      base=base)
+                      base=base, threads=threads)
             pending.append(pool.submit(job))
             first += len(batch)
             if len(pending) > 2 * workers:

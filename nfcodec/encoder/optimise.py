@@ -15,7 +15,7 @@ from typing import cast
 
 import torch
 
-from ..field import FramePixels
+from ..field import FramePixels, average
 from .presets import Schedule, rounded_iterations
 
 #: A fit on random batches with a target checks the whole frame's distortion every this many iterations.
@@ -133,7 +133,7 @@ def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: i
 
 
 def _mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    return torch.mean((prediction - target) ** 2)
+    return average((prediction - target) ** 2)
 
 
 def loss_function(forward: Callable[[torch.Tensor | None, bool], torch.Tensor], target: torch.Tensor,

@@ -28,6 +28,7 @@ from typing import cast
 import torch
 
 from ..coding.contexts import CONTEXT_SHIFTS, contexts
+from ..field import average, spread, total
 
 #: Smallest bin probability the rate counts: the coder's own floor, 2^-24.
 _FLOOR = math.log(2.0**-24)
@@ -45,7 +46,7 @@ def laplace_bits(x: torch.Tensor, step: float) -> torch.Tensor:
     """Bits to code ``x`` on a grid of ``step`` under a zero-mean Laplace prior whose scale
     is the mean |x| / step: -log2 of each value's mass over its quantisation bin."""
     v = (x / step).abs()
-    return _bits(v, v.mean())
+    return _bits(v, average(v))
 
 
 def context_bits(x: torch.Tensor, step: float) -> torch.Tensor:
@@ -63,11 +64,14 @@ def context_bits(x: torch.Tensor, step: float) -> torch.Tensor:
 def _bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     """Bits of values ``v`` (|x| in steps) under Laplace priors of ``scale`` (one, or one per value)."""
     b = scale.clamp_min(_MIN_SCALE)
+    tail = torch.log(-torch.expm1(-1 / b))
+    if b.dim() == 0:  # one scale: its gradient sums over every value, in chunks
+        b, tail = spread(b, v.shape), spread(tail, v.shape)
     near = v < 0.5
     inner = 1 - 0.5 * (torch.exp(-(0.5 - v.clamp(max=0.5)) / b) + torch.exp(-(0.5 + v) / b))
-    outer_log = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / b + torch.log(-torch.expm1(-1 / b))
+    outer_log = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / b + tail
     log_p = torch.where(near, torch.log(inner.clamp_min(1e-12)), outer_log).clamp_min(_FLOOR)
-    return -log_p.sum() / math.log(2.0)
+    return -total(log_p) / math.log(2.0)
 
 
 def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:

@@ -9,7 +9,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, BinaryIO, cast
 
 import numpy as np
@@ -23,7 +23,7 @@ from ..errors import (
     StreamError,
     TruncatedStreamError,
 )
-from ..field import keep_freed_memory, resolve_device
+from ..field import keep_freed_memory, resolve_device, thread_limit
 from ..format import DAMAGED, Header, IFrame, PFrame, StreamReader, StreamWriter, hold_writer_lock, partial_path
 from ..media import Clip, fit_size
 from .estimate import EncodeEstimate, estimate_encode
@@ -203,6 +203,7 @@ def encode_file(
     device: str = "auto",
     jobs: int = 1,
     backend: str = "process",
+    threads: int | None = None,
     overwrite: bool = False,
     resume: bool = False,
     on_frame: Callable[[FrameReport, int | None], None] | None = None,
@@ -230,7 +231,8 @@ def encode_file(
     resume. With ``jobs`` > 1 independent groups of pictures are fitted by
     that many workers at once (local processes, or Ray with
     ``backend="ray"``; see :mod:`.jobs`), and the stream is the same, byte for
-    byte.
+    byte. ``threads`` limits the threads the fits use (None: ``torch.get_num_threads()``,
+    at most the CPUs available); the stream is the same on any number.
     """
     if frames is not None and (isinstance(frames, bool) or not isinstance(frames, int) or frames < 1):
         raise SettingsError(f"frames must be an integer of at least 1, got {frames!r}")
@@ -238,63 +240,94 @@ def encode_file(
         raise SettingsError(f"jobs must be an integer of at least 1, got {jobs!r}")
     if jobs > 1:
         check_parallel(settings)
-    with Clip(os.fspath(source) if isinstance(source, os.PathLike) else source) as media:
-        info = media.info
-        width, height = fit_size((info.width, info.height), size)
-        fps = (info.fps.numerator, info.fps.denominator)
-        first = start if isinstance(start, int) else round(start * float(info.fps))
-        total = info.frames - first if info.frames is not None else None
-        if frames is not None:
-            total = frames if total is None else min(frames, total)
-        clip = {"source": os.path.basename(media.name), "start": first, "frames": frames or 0}
-        began = time.perf_counter()
-
-        def run(file: BinaryIO, partial: StreamReader | None, durable: bool) -> tuple[Encoder, list[FrameReport]]:
-            encoder = Encoder(file, settings, width=width, height=height, fps=fps, clip=clip, device=device,
-                              durable=durable, resume=partial)
-            state.append(encoder)
-            encoder.fitter.on_iteration = on_iteration
-            count = None if frames is None else frames - encoder.frames
-            if on_estimate is not None:
-                left = None if total is None else total - encoder.frames
-                if left is None or left > 0:
-                    on_estimate(encoder.estimate(left))
-            reports: list[FrameReport] = []
-
-            def done(report: FrameReport) -> None:
-                reports.append(report)
-                if on_frame is not None:
-                    on_frame(report, total)
-
-            if count is None or count > 0:
-                images = media.frames((width, height), first + encoder.frames, count)
-                if jobs > 1:
-                    encode_parallel(encoder, images, jobs, backend, done)
-                else:
-                    for image in images:
-                        done(encoder.encode(image))
-            if encoder.frames == 0:
-                raise MediaError(f"{media.name}: no frames to encode from start {start}")
-            encoder.close()
-            return encoder, reports
-
-        state: list[Encoder] = []
+    with thread_limit(threads), Clip(os.fspath(source) if isinstance(source, os.PathLike) else source) as media:
+        run = _FileEncode.of(media, settings, size, start, frames, device=device, jobs=jobs, backend=backend,
+                             on_frame=on_frame, on_iteration=on_iteration, on_estimate=on_estimate)
         if not isinstance(output, (str, os.PathLike)):
             encoder, reports = run(output, None, False)
         else:
             path = os.fspath(output)
             if resume and os.path.exists(path) and not os.path.exists(partial_path(path)) and not overwrite:
-                return _finished(path, settings.to_header(width, height, fps, clip))
-            encoder, reports = _encode_to_path(path, overwrite, resume, run, state)
+                return _finished(path, settings.to_header(run.width, run.height, run.fps, run.clip))
+            encoder, reports = _encode_to_path(path, overwrite, resume, run)
     return EncodeSummary(
         frames=encoder.frames,
         total_bytes=encoder.bytes_written,
         iframe_bytes=[r.bytes for r in reports if r.kind == IFrame.type],
         pframe_bytes=[r.bytes for r in reports if r.kind == PFrame.type],
         psnr=[r.psnr for r in reports],
-        seconds=time.perf_counter() - began,
+        seconds=time.perf_counter() - run.began,
         resumed_at=encoder.frames - len(reports),
     )
+
+
+@dataclass
+class _FileEncode:
+    """What one :func:`encode_file` call encodes (the clip, its size and frame range) and how;
+    called with the file to write, it runs the encode into it."""
+
+    media: Clip
+    settings: EncodeSettings
+    width: int
+    height: int
+    fps: tuple[int, int]
+    first: int  #: the clip's first frame to encode
+    total: int | None  #: the frames to encode, when known
+    frames: int | None  #: the ``frames`` asked for
+    clip: dict[str, Any]  #: the header's record of the clip (:data:`~.settings.CLIP_KEYS`)
+    device: str
+    jobs: int
+    backend: str
+    on_frame: Callable[[FrameReport, int | None], None] | None
+    on_iteration: Callable[[FitProgress], None] | None
+    on_estimate: Callable[[EncodeEstimate], None] | None
+    began: float = field(default_factory=time.perf_counter)
+    #: The encoder of the last run, once it has started (what an interrupted run had done).
+    encoder: Encoder | None = None
+
+    @classmethod
+    def of(cls, media: Clip, settings: EncodeSettings, size: tuple[int | None, int | None], start: int | float,
+           frames: int | None, **how: Any) -> _FileEncode:
+        """The encode of ``frames`` frames of ``media`` from ``start`` (a frame, or seconds), at ``size``."""
+        info = media.info
+        width, height = fit_size((info.width, info.height), size)
+        first = start if isinstance(start, int) else round(start * float(info.fps))
+        total = info.frames - first if info.frames is not None else None
+        if frames is not None:
+            total = frames if total is None else min(frames, total)
+        clip = {"source": os.path.basename(media.name), "start": first, "frames": frames or 0}
+        return cls(media, settings, width, height, (info.fps.numerator, info.fps.denominator), first, total, frames,
+                   clip, **how)
+
+    def __call__(self, file: BinaryIO, partial: StreamReader | None, durable: bool) -> tuple[Encoder, list[FrameReport]]:
+        """Encode into ``file`` (continuing ``partial``, when given); the encoder and each new frame's report."""
+        encoder = Encoder(file, self.settings, width=self.width, height=self.height, fps=self.fps, clip=self.clip,
+                          device=self.device, durable=durable, resume=partial)
+        self.encoder = encoder
+        encoder.fitter.on_iteration = self.on_iteration
+        count = None if self.frames is None else self.frames - encoder.frames
+        if self.on_estimate is not None:
+            left = None if self.total is None else self.total - encoder.frames
+            if left is None or left > 0:
+                self.on_estimate(encoder.estimate(left))
+        reports: list[FrameReport] = []
+
+        def done(report: FrameReport) -> None:
+            reports.append(report)
+            if self.on_frame is not None:
+                self.on_frame(report, self.total)
+
+        if count is None or count > 0:
+            images = self.media.frames((self.width, self.height), self.first + encoder.frames, count)
+            if self.jobs > 1:
+                encode_parallel(encoder, images, self.jobs, self.backend, done)
+            else:
+                for image in images:
+                    done(encoder.encode(image))
+        if encoder.frames == 0:
+            raise MediaError(f"{self.media.name}: no frames to encode from frame {self.first}")
+        encoder.close()
+        return encoder, reports
 
 
 def _finished(output: str, wanted: Header) -> EncodeSummary:
@@ -322,13 +355,7 @@ def _open_file(path: str, mode: str) -> BinaryIO:
         raise MediaError(f"{path}: cannot open the stream here ({exc.strerror})") from None
 
 
-def _encode_to_path(
-    output: str,
-    overwrite: bool,
-    resume: bool,
-    run: Callable[[BinaryIO, StreamReader | None, bool], tuple[Encoder, list[FrameReport]]],
-    state: list[Encoder],
-) -> tuple[Encoder, list[FrameReport]]:
+def _encode_to_path(output: str, overwrite: bool, resume: bool, run: _FileEncode) -> tuple[Encoder, list[FrameReport]]:
     """Run an encode into ``output``'s partial file under its writer lock, then
     rename it into place; an interrupted encode keeps every finished frame there."""
     part = partial_path(output)
@@ -349,7 +376,7 @@ def _encode_to_path(
         try:
             encoder, reports = run(file, partial, True)
         except BaseException:
-            if partial is None and (not state or state[-1].frames == 0):  # nothing worth keeping
+            if partial is None and (run.encoder is None or run.encoder.frames == 0):  # nothing worth keeping
                 os.remove(part)
             raise
         os.fsync(file.fileno())

@@ -4,7 +4,16 @@ Each field kind is a module that registers a :class:`~nfcodec.field.kinds.FieldK
 under its header encoding name; importing this package registers them all.
 """
 
-from .device import DEVICES, fit_threads, keep_freed_memory, reproducible_threads, resolve_device
+from .device import (
+    DEVICES,
+    available_cpus,
+    fit_threads,
+    keep_freed_memory,
+    reproducible_threads,
+    resolve_device,
+    thread_limit,
+    useful_threads,
+)
 from .encoding import frame_extent, frequency_encoding, grid_features, pixel_grid
 from .frames import rebuild
 from .frequency import FrequencyKind, FrequencyPixels, NeuralField
@@ -12,6 +21,7 @@ from .kinds import Field, FieldKind, FramePixels, encodings, field_of, frame_pix
 from .latent import LatentField, LatentKind, LatentPixels, latent_features, moved, warp
 from .lora import LoRA, adapted_mlp, factorize, init_lora, merge, truncate
 from .network import init_weights, mlp, to_uint8
+from .sums import average, spread, total
 
 __all__ = [
     "DEVICES",
@@ -26,6 +36,8 @@ __all__ = [
     "LoRA",
     "NeuralField",
     "adapted_mlp",
+    "available_cpus",
+    "average",
     "encodings",
     "factorize",
     "field_of",
@@ -48,7 +60,11 @@ __all__ = [
     "register",
     "reproducible_threads",
     "resolve_device",
+    "spread",
+    "thread_limit",
     "to_uint8",
+    "total",
     "truncate",
+    "useful_threads",
     "warp",
 ]

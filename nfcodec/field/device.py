@@ -5,15 +5,19 @@ from __future__ import annotations
 import ctypes
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import cache
+from typing import cast
 
 import torch
 
 from ..errors import SettingsError
 
 DEVICES = ("auto", "cpu", "cuda")
+#: Where the kernel says which cgroups this process is in, and where cgroup files are mounted.
+PROC_CGROUP = "/proc/self/cgroup"
+CGROUP_ROOT = "/sys/fs/cgroup"
 
 
 def resolve_device(name: str) -> torch.device:
@@ -51,21 +55,64 @@ def keep_freed_memory() -> bool:
     return bool(libc.mallopt(m_mmap_threshold, 1 << 30)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
 
 
-@cache
-def fit_threads() -> int:
-    """The intra-op thread count of every encoder computation: the CPUs this process may run on.
-
-    A float reduction that PyTorch or the BLAS splits across threads adds its
-    parts in an order that depends on the thread count, so the same fit run
-    with another count can round differently and end in other bytes. Fixing
-    the count per machine, whatever ``OMP_NUM_THREADS``,
-    ``torch.set_num_threads`` or ``--jobs`` say, makes a seed reproduce a
-    stream on that machine.
-    """
+def available_cpus() -> int:
+    """The CPUs this process may run on: its affinity mask (``taskset``), lowered to a
+    cgroup's CPU quota where one is set (a container given 1 CPU), at least 1."""
     try:
-        return len(os.sched_getaffinity(0))
+        cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+        cpus = os.cpu_count() or 1
+    quota = _cgroup_quota()
+    return max(1, min(cpus, quota) if quota is not None else cpus)
+
+
+def _cgroup_quota() -> int | None:
+    """The CPUs this process's cgroup CPU quota allows (cgroup v2 ``cpu.max``, or v1
+    ``cpu.cfs_quota_us`` over ``cpu.cfs_period_us``), rounded up; None where no quota
+    is set or none can be read."""
+    try:
+        with open(PROC_CGROUP) as file:
+            lines = [line.rstrip("\n").split(":", 2) for line in file]
+    except OSError:
+        return None
+    for fields in lines:
+        if len(fields) != 3:
+            continue
+        hierarchy, controllers, path = fields
+        if hierarchy == "0":
+            quota = _read_quota(os.path.join(CGROUP_ROOT + path, "cpu.max"))
+        elif "cpu" in controllers.split(","):
+            folder = os.path.join(CGROUP_ROOT, controllers) + path
+            quota = _read_quota(os.path.join(folder, "cpu.cfs_quota_us"), os.path.join(folder, "cpu.cfs_period_us"))
+        else:
+            continue
+        if quota is not None:
+            return quota
+    return None
+
+
+def _read_quota(path: str, period_path: str | None = None) -> int | None:
+    """CPUs from a ``cpu.max`` file ("quota period", or "max"), or from a v1 quota file and its
+    period file ("-1": none); None where there is no quota or no file."""
+    try:
+        with open(path) as file:
+            fields = file.read().split()
+        if period_path is not None:
+            with open(period_path) as file:
+                fields.append(file.read().strip())
+        quota, period = fields[0], int(fields[1])
+    except (OSError, IndexError, ValueError):
+        return None
+    if quota in ("max", "-1") or period <= 0 or not quota.isdigit():
+        return None
+    return max(1, -(-int(quota) // period))
+
+
+def fit_threads() -> int:
+    """The intra-op threads a fit runs on: the caller's count (``torch.get_num_threads()``,
+    which ``OMP_NUM_THREADS``, ``torch.set_num_threads`` and ``--threads`` set), at most
+    :func:`available_cpus`. The bytes a fit writes do not depend on it (:func:`reproducible_threads`)."""
+    return max(1, min(torch.get_num_threads(), available_cpus()))
 
 
 @cache
@@ -123,16 +170,78 @@ def round_to_nearest(threads: int) -> bool:
 
 
 @contextmanager
-def reproducible_threads() -> Iterator[None]:
-    """Run the block (or, as a decorator, each call) with :func:`fit_threads` intra-op
-    threads rounding to nearest (:func:`round_to_nearest`), then restore the count."""
+def thread_limit(threads: int | None) -> Iterator[None]:
+    """Run the block on at most ``threads`` intra-op threads (None: the caller's count as it is).
+
+    A limit, not a target: :func:`fit_threads` still caps it at the CPUs available.
+    """
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise SettingsError(f"threads must be an integer of at least 1, got {threads!r}")
     before = torch.get_num_threads()
-    wanted = fit_threads()
+    if threads is not None and threads != before:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+@cache
+def _mkl_local_threads() -> Callable[[int], int] | None:
+    """MKL's ``MKL_Set_Num_Threads_Local`` (the calling thread's BLAS thread count; returns
+    the previous one, 0 for "the global count") from PyTorch's own library, or None
+    where PyTorch's BLAS is not MKL."""
+    if not torch.backends.mkl.is_available():
+        return None
+    folder = os.path.join(os.path.dirname(torch.__file__), "lib")
+    for name in ("libtorch_cpu.so", "libtorch_cpu.dylib", "torch_cpu.dll"):
+        try:
+            function = ctypes.CDLL(os.path.join(folder, name)).MKL_Set_Num_Threads_Local
+        except (OSError, AttributeError):
+            continue
+        function.argtypes, function.restype = [ctypes.c_int], ctypes.c_int
+        return cast(Callable[[int], int], function)
+    return None
+
+
+#: Pixels an iteration must see for each thread it runs on. On 2 cores, with threads that wait
+#: passively, a second thread made the default preset's fits slower at 36 864 pixels an
+#: iteration (256x144: 66 to 71 s against 60 s on one) and no slower at 2^16 (320x240 and
+#: past: 62 s against 58 to 63 s), docs/notes.md#sharing-the-cpu; a thread that is not
+#: started cannot spin or wait for a core either.
+PIXELS_PER_THREAD = 1 << 15
+
+
+def useful_threads(pixels: int) -> int:
+    """The threads worth running a computation over ``pixels`` pixels on (:data:`PIXELS_PER_THREAD`)."""
+    return max(1, pixels // PIXELS_PER_THREAD)
+
+
+@contextmanager
+def reproducible_threads(most: int | None = None) -> Iterator[None]:
+    """Run the block so that its arithmetic rounds the same on any number of threads, on
+    :func:`fit_threads` of them (at most ``most``); then restore the caller's count.
+
+    The matrix products run on one BLAS thread: MKL splits a product such as (7, 16) x
+    (16, 65 600) between threads in a way that rounds differently on one thread and two
+    (MKL's own reproducibility mode, ``MKL_CBWR``, did not help: it made smaller products
+    depend on the thread count instead). Elementwise work and reductions to many values
+    still use every thread; reductions to one value go through :mod:`.sums`. Where the
+    BLAS is not MKL the whole block runs on one thread. Every thread starts rounding to
+    nearest (:func:`round_to_nearest`).
+    """
+    before = torch.get_num_threads()
+    set_blas = _mkl_local_threads()
+    wanted = min(fit_threads(), most or fit_threads()) if set_blas is not None else 1
     if before != wanted:
         torch.set_num_threads(wanted)
+    blas_before = set_blas(1) if set_blas is not None else None
     round_to_nearest(wanted)
     try:
         yield
     finally:
+        if set_blas is not None:
+            set_blas(cast(int, blas_before))
         if before != wanted:
             torch.set_num_threads(before)

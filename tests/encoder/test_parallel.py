@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -14,9 +15,9 @@ import torch
 from click.testing import CliRunner
 
 from nfcodec.cli import cli
-from nfcodec.encoder import PRESETS, Encoder, encode_file
+from nfcodec.encoder import PRESETS, Encoder, FrameFitter, encode_file
 from nfcodec.errors import SettingsError
-from nfcodec.field import device, fit_threads, frame_extent, frame_pixels
+from nfcodec.field import available_cpus, device, fit_threads, frame_extent, frame_pixels
 from nfcodec.media import read_frames
 
 from ..conftest import BBB_CALM, SYNTHETIC, TINY
@@ -27,9 +28,10 @@ pytestmark = pytest.mark.slow
 OPTIONS = dict(size=(32, 24), frames=7, device="cpu")
 
 
-def encode(path: Path, jobs: int = 1, backend: str = "process", resume: bool = False, **changes) -> bytes:
+def encode(path: Path, jobs: int = 1, backend: str = "process", resume: bool = False, threads: int | None = None,
+           **changes) -> bytes:
     encode_file(str(SYNTHETIC), str(path), replace(TINY, seed=5, **changes), jobs=jobs, backend=backend,
-                resume=resume, **OPTIONS)
+                resume=resume, threads=threads, **OPTIONS)
     return path.read_bytes()
 
 
@@ -91,60 +93,91 @@ def test_work_that_does_not_split_is_refused(tmp_path):
     assert "--mode independent" in result.output and "`" not in result.output
 
 
-def test_fits_run_on_the_machines_thread_count_whatever_the_caller_set(tmp_path, monkeypatch):
-    """The mechanism behind reproducible bytes: every fit sees fit_threads() threads."""
-    import nfcodec.encoder.optimise as optimise
+def test_fits_run_on_the_callers_threads_capped_by_their_work(tmp_path, monkeypatch):
+    """A fit runs on the caller's count at most, one thread per PIXELS_PER_THREAD of an
+    iteration's pixels, and the caller's count is restored after it."""
+    seen: list[int] = []
+    original = FrameFitter._fit_iframe
 
-    seen = []
-    original = optimise._mse
-
-    def spy(prediction, target):
+    def spy(self, frame, target):
         seen.append(torch.get_num_threads())
-        return original(prediction, target)
+        return original(self, frame, target)
 
-    monkeypatch.setattr(optimise, "_mse", spy)
+    monkeypatch.setattr(FrameFitter, "_fit_iframe", spy)
     before = torch.get_num_threads()
-    torch.set_num_threads(1 if fit_threads() > 1 else 2)
     try:
-        encode(tmp_path / "x.nfv", mode="independent")
-        assert torch.get_num_threads() == (1 if fit_threads() > 1 else 2)  # the caller's count is restored
+        for caller, per_thread, expected in ((1, 1, 1), (2, 1, min(2, available_cpus())), (2, 1 << 20, 1)):
+            monkeypatch.setattr(device, "PIXELS_PER_THREAD", per_thread)
+            torch.set_num_threads(caller)
+            encode(tmp_path / f"t{caller}_{per_thread}.nfv")
+            assert set(seen) == {expected} and torch.get_num_threads() == caller, (caller, per_thread)
+            seen.clear()
     finally:
         torch.set_num_threads(before)
-    assert seen and set(seen) == {fit_threads()}
 
 
-#: The default preset (no --preset) on frames of 128x96 pixels: a loss over 3 x 12 288 values, past PyTorch's
-#: 32 768-element grain, is summed in per-thread parts, so one thread and two can round it differently.
-BIG = ["--size", "128x96", "--frames", "4", "--mode", "independent", "--rank", "4", "--seed", "2",
-       "--iframe-steps", "12", "--pframe-steps", "6"]
+def test_threads_must_be_a_positive_count(tmp_path):
+    with pytest.raises(SettingsError, match="threads must be an integer of at least 1"):
+        encode(tmp_path / "x.nfv", threads=0)
+
+
+def test_a_cgroup_cpu_quota_caps_the_threads(tmp_path, monkeypatch):
+    """A container given 1.5 CPUs (cgroup v2) or 1 CPU (v1) runs on 2 threads or 1 at most."""
+    (tmp_path / "v2" / "box").mkdir(parents=True)
+    (tmp_path / "v2" / "box" / "cpu.max").write_text("150000 100000\n")
+    (tmp_path / "v1" / "cpu,cpuacct" / "box").mkdir(parents=True)
+    (tmp_path / "v1" / "cpu,cpuacct" / "box" / "cpu.cfs_quota_us").write_text("100000\n")
+    (tmp_path / "v1" / "cpu,cpuacct" / "box" / "cpu.cfs_period_us").write_text("100000\n")
+    for root, lines, quota in (("v2", "0::/box\n", 2), ("v1", "4:memory:/x\n2:cpu,cpuacct:/box\n", 1),
+                               ("v2", "0::/elsewhere\n", None)):
+        (tmp_path / "cgroup").write_text(lines)
+        monkeypatch.setattr(device, "PROC_CGROUP", str(tmp_path / "cgroup"))
+        monkeypatch.setattr(device, "CGROUP_ROOT", str(tmp_path / root))
+        assert device._cgroup_quota() == quota
+        assert device.available_cpus() == min(quota or 1 << 30, len(os.sched_getaffinity(0)))
+
+
+#: The default preset (no --preset) at 320x240: its fits' iterations see 2^16 pixels, two threads' worth
+#: (PIXELS_PER_THREAD), and a loss over its frame, past PyTorch's grain, is summed in per-thread parts.
+BIG = ["--size", "320x240", "--frames", "3", "--mode", "independent", "--rank", "4", "--seed", "2",
+       "--iframe-iterations", "12", "--pframe-iterations", "4"]
 
 
 def _losses_with(threads: int) -> list[float]:
-    """The default field's loss on a 128x96 frame from 16 random starts (grids and layers), on ``threads`` threads."""
-    pixels = frame_pixels(PRESETS["default"].architecture, 128, 96, frame_extent(128, 96), torch.device("cpu"))
-    image = next(read_frames(str(BBB_CALM), (128, 96), 0, 1))
+    """The default field's loss (PyTorch's own mean) on a 320x240 frame from 8 random starts, on ``threads`` threads."""
+    pixels = frame_pixels(PRESETS["default"].architecture, 320, 240, frame_extent(320, 240), torch.device("cpu"))
+    image = next(read_frames(str(BBB_CALM), (320, 240), 0, 1))
     target = torch.from_numpy(image).reshape(-1, 3).float() / 255
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        generators = [torch.Generator().manual_seed(s) for s in range(16)]
+        generators = [torch.Generator().manual_seed(s) for s in range(8)]
         starts = ([torch.randn(m.shape, generator=g) for m in pixels.fresh(g)] for g in generators)
         return [torch.mean((pixels.colours(m) - target) ** 2).item() for m in starts]
     finally:
         torch.set_num_threads(before)
 
 
-def _cli_encode(out: Path, threads: int | None, *extra: str) -> bytes:
+def _cli_encode(out: Path, *extra: str, environment: dict[str, str] | None = None, prefix: tuple[str, ...] = ()) -> bytes:
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-    if threads is not None:
-        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
-    subprocess.run([sys.executable, "-m", "nfcodec", "encode", str(BBB_CALM), "-o", str(out), "-q", *BIG, *extra],
-                   env=env, check=True, capture_output=True, timeout=600)
+    subprocess.run([*prefix, sys.executable, "-m", "nfcodec", "encode", str(BBB_CALM), "-o", str(out), "-q", *BIG,
+                    *extra], env=env | (environment or {}), check=True, capture_output=True, timeout=600)
     return out.read_bytes()
 
 
-def test_the_default_preset_writes_the_same_bytes_at_any_thread_count_and_jobs(tmp_path):
+@pytest.mark.skipif(available_cpus() < 2, reason="needs two CPUs for two threads")
+def test_the_default_preset_writes_the_same_bytes_on_any_threads_beside_any_load(tmp_path):
+    """One thread, two, OMP_NUM_THREADS, a busy neighbour, --jobs 2 and taskset to one CPU: the same bytes."""
     assert _losses_with(1) != _losses_with(2), "the frames are too small for the threads to split the work"
-    default = _cli_encode(tmp_path / "default.nfv", None)
-    assert _cli_encode(tmp_path / "one.nfv", 1) == default
-    assert _cli_encode(tmp_path / "jobs.nfv", None, "--jobs", "2") == default
+    default = _cli_encode(tmp_path / "default.nfv")
+    assert _cli_encode(tmp_path / "one.nfv", "--threads", "1") == default
+    assert _cli_encode(tmp_path / "omp.nfv", environment={"OMP_NUM_THREADS": "1"}) == default
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        assert _cli_encode(tmp_path / "busy.nfv", "--threads", "2") == default
+    finally:
+        busy.kill()
+        busy.wait()
+    assert _cli_encode(tmp_path / "jobs.nfv", "--jobs", "2") == default
+    if shutil.which("taskset"):
+        assert _cli_encode(tmp_path / "taskset.nfv", prefix=("taskset", "-c", "0")) == default

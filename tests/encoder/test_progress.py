@@ -132,7 +132,8 @@ def test_a_frame_past_large_batch_encodes_to_the_same_bytes_every_run(tmp_path):
     """320x240 is past LARGE_BATCH: its fits draw row batches of 2^16 pixels, products and
     gathers large enough for the kernels to split work between threads (indexing's gradient
     once added with atomics from several threads, in a different order each run). The fits
-    run on fit_threads() whatever the caller sets, so the caller's count must not matter."""
+    run on the caller's count, two threads' worth of pixels here, and must round the same on it
+    as on one thread (the Python API's torch.set_num_threads)."""
     image = next(read_frames(str(BBB_CALM), (320, 240), 0, 1))
     settings = EncodeSettings(iframe_iterations=40, pframe_iterations=3)
     streams = []

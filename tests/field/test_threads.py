@@ -1,0 +1,81 @@
+"""Arithmetic that rounds the same on any number of threads: the sums of .sums, and products under reproducible_threads."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from nfcodec.field import available_cpus, average, reproducible_threads, spread, total
+from nfcodec.field.sums import CHUNK
+
+pytestmark = pytest.mark.skipif(available_cpus() < 2, reason="needs two CPUs for two threads")
+
+
+def on_threads(threads: int, work, *args):
+    """``work(*args)`` run on ``threads`` intra-op threads."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return work(*args)
+    finally:
+        torch.set_num_threads(before)
+
+
+def values(count: int, seed: int = 0) -> torch.Tensor:
+    return torch.rand(count, generator=torch.Generator().manual_seed(seed)) * 1000
+
+
+SIZES = (1, CHUNK - 1, CHUNK, CHUNK + 1, 40_000, 196_800, 1_000_003)
+
+
+def test_pytorchs_own_sum_depends_on_the_thread_count():
+    """What the sums here are for: a plain sum past the grain rounds differently on two threads."""
+    assert any(on_threads(1, x.sum).item() != on_threads(2, x.sum).item()
+               for x in (values(196_800, seed) for seed in range(8)))
+
+
+@pytest.mark.parametrize("count", SIZES)
+def test_total_and_average_are_the_same_on_one_thread_and_two_and_close_to_exact(count):
+    for seed in range(4):
+        x = values(count, seed)
+        for reduce in (total, average):
+            assert on_threads(1, reduce, x).item() == on_threads(2, reduce, x).item()
+        exact = x.double().sum().item()
+        assert total(x).item() == pytest.approx(exact, rel=1e-6)
+        assert average(x).item() == pytest.approx(exact / count, rel=1e-6)
+    assert total(torch.ones(3, 4)).item() == 12 and total(torch.zeros(0)).item() == 0
+
+
+@pytest.mark.parametrize("count", SIZES)
+def test_the_gradient_of_a_spread_value_is_the_same_on_one_thread_and_two(count):
+    weights = values(count, 1)
+
+    def gradient() -> torch.Tensor:
+        scale = torch.tensor(0.5, requires_grad=True)
+        spread_ = spread(scale, weights.shape)
+        assert spread_.shape == weights.shape and bool((spread_ == 0.5).all())
+        (gradient_,) = torch.autograd.grad(total(torch.exp(-weights / 1000 / spread_)), [scale])
+        return gradient_
+
+    one, two = on_threads(1, gradient), on_threads(2, gradient)
+    assert one.item() == two.item()
+    scale = torch.tensor(0.5, requires_grad=True)
+    (plain,) = torch.autograd.grad(torch.exp(-weights / 1000 / scale).double().sum(), [scale])
+    assert one.item() == pytest.approx(plain.item(), rel=1e-5)
+
+
+def test_products_under_reproducible_threads_are_the_same_on_one_thread_and_two():
+    """MKL splits a (7, 16) x (16, 65 600) product between threads so that it rounds differently;
+    reproducible_threads runs products on one BLAS thread while the caller's count stays."""
+    generator = torch.Generator().manual_seed(0)
+    a, b = torch.randn(7, 16, generator=generator), torch.randn(16, 65_600, generator=generator)
+
+    def product() -> tuple[torch.Tensor, int]:
+        with reproducible_threads():
+            return a @ b, torch.get_num_threads()
+
+    (one, threads_one), (two, threads_two) = on_threads(1, product), on_threads(2, product)
+    assert (threads_one, threads_two) == (1, 2) and torch.equal(one, two)
+    if torch.backends.mkl.is_available():
+        assert not torch.equal(on_threads(1, lambda: a @ b), on_threads(2, lambda: a @ b)), \
+            "this BLAS no longer splits the product: find another one that it splits"
