@@ -21,7 +21,7 @@ import tracemalloc
 import nfcodec
 from nfcodec.encoder import EncodeSettings, encode_file
 from nfcodec.format import Architecture, Coding, Header
-from nfcodec.format.container import PREAMBLE
+from nfcodec.format.framing import PREAMBLE
 from nfcodec.testing import Pipe, fake_head, mutate, read_everything, records
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

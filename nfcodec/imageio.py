@@ -32,7 +32,7 @@ from imageio.core.v3_plugin_api import ImageProperties, PluginV3
 from numpy.typing import ArrayLike
 
 from .errors import SettingsError
-from .format.container import MAGIC
+from .format.framing import MAGIC
 
 if TYPE_CHECKING:  # the decoder and encoder load torch: imported where a plugin first reads or writes
     from .decoder import Stream

@@ -25,7 +25,7 @@ import numpy as np
 import nfcodec
 from nfcodec.coding.leb128 import leb128
 from nfcodec.format import READABLE_VERSIONS, Header, LatentArchitecture, features
-from nfcodec.format.container import PREAMBLE, head_size, parse_head
+from nfcodec.format.framing import PREAMBLE, head_size, parse_head
 
 #: Values a hostile body may put anywhere.
 NASTY: list[Any] = [

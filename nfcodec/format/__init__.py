@@ -4,8 +4,9 @@ This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
 from .architecture import Architecture, FieldArchitecture, LatentArchitecture, parameter_count
-from .container import DAMAGED, MAGIC, StreamReader, StreamWriter, as_stored
+from .framing import MAGIC, as_stored
 from .legacy import DTYPES, Coding
+from .reader import DAMAGED, StreamReader
 from .records import (
     Header,
     IFrame,
@@ -17,6 +18,7 @@ from .records import (
 )
 from .sources import hold_writer_lock, partial_path, writer_active
 from .versions import READABLE_VERSIONS, VERSION, WRITTEN_VERSIONS, Features, features, written_version
+from .writer import StreamWriter
 
 __all__ = [
     "DAMAGED",

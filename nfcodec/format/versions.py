@@ -118,7 +118,7 @@ def written_version(header: HeaderForm) -> int:
     """The version a stream with ``header`` is written in: the newest whose header has its form
     (a coding or none, step codes or none) and that asks for motion only if it has motion. The
     writer writes 9 (the latent field with motion) and 5 (any field without); a header read from
-    an older stream may say 2 or 4, which :class:`~.container.StreamWriter` refuses."""
+    an older stream may say 2 or 4, which :class:`~.writer.StreamWriter` refuses."""
     moves = header.architecture.motion_shape(header.width, header.height) is not None
     form = (header.coding is not None, header.steps is not None)
     return max(row.version for row in TABLE.values()

@@ -13,7 +13,8 @@ from nfcodec.bench.rd import OTHER_COLOURS, Point, bd_rate, colours, parse_setti
 from nfcodec.bench.table import FIELDS
 from nfcodec.bench.table import read as read_table
 from nfcodec.cli import cli
-from nfcodec.encoder import EncodeSettings
+from nfcodec.encoder import PRESETS, EncodeSettings
+from nfcodec.encoder.presets import with_iterations
 from nfcodec.errors import SettingsError
 from nfcodec.version import __version__
 
@@ -120,7 +121,9 @@ def test_bench_paper_runs_its_tables(tmp_path):
     assert [run["rank"] for run in figures["video"]] == [1, 2] and figures["video"][0]["frames"] == 3
 
 
-def test_bench_speed_reports_against_the_ceiling(tmp_path):
+def test_bench_speed_reports_against_the_ceiling(tmp_path, monkeypatch):
+    for name in ("draft", "default"):  # what is measured, not how well it fits: short fits
+        monkeypatch.setitem(PRESETS, name, with_iterations(PRESETS[name], 30, 4))
     args = ["bench", "speed", "--clip", str(SYNTHETIC), "--long-clip", str(SYNTHETIC), "--presets", "draft",
             "--frames", "2", "--skip-race", "--device", "cpu", "--native", str(SYNTHETIC), "--native-frames", "2",
             "--json", str(tmp_path / "speed.json")]

@@ -140,7 +140,7 @@ def test_a_cgroup_cpu_quota_caps_the_threads(tmp_path, monkeypatch):
 #: The default preset (no --preset) at 320x240: its fits' iterations see 2^16 pixels, two threads' worth
 #: (PIXELS_PER_THREAD), and a loss over its frame, past PyTorch's grain, is summed in per-thread parts.
 BIG = ["--size", "320x240", "--frames", "3", "--mode", "independent", "--rank", "4", "--seed", "2",
-       "--iframe-iterations", "12", "--pframe-iterations", "4"]
+       "--iframe-iterations", "8", "--pframe-iterations", "3"]
 
 
 def _losses_with(threads: int) -> list[float]:

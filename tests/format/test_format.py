@@ -28,7 +28,7 @@ from nfcodec.format import (
     StreamWriter,
     features,
 )
-from nfcodec.format.container import FOOTER, MAGIC, PREAMBLE, pack_record, parse_head
+from nfcodec.format.framing import FOOTER, MAGIC, PREAMBLE, pack_record, parse_head
 from nfcodec.format.legacy import decode_tensor
 from nfcodec.testing import body_of, fake_head, records
 

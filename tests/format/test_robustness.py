@@ -15,7 +15,7 @@ from nfcodec.coding import step_code
 from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Preset, Schedule
 from nfcodec.errors import CorruptRecordError, NfcodecError, StreamError
 from nfcodec.format import Architecture, Header, IFrame, PFrame, StepCodes, StreamWriter, features
-from nfcodec.format.container import PREAMBLE, pack_record
+from nfcodec.format.framing import PREAMBLE, pack_record
 from nfcodec.testing import Pipe, body_of, fake_head, head_length, mutate, read_everything, records, reframe
 
 #: A network of 99 weights: a whole stream is about 2 kB, so every byte offset can be tried.

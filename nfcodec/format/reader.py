@@ -1,4 +1,4 @@
-"""Framing of an .nfv file: preamble, checksummed records, index and footer.
+"""Reading an .nfv stream: preamble, header, the index or a scan of the records, and frame records.
 
 Layout (SPEC.md, "File layout")::
 
@@ -14,215 +14,31 @@ stepping over damaged records by searching for the next intact one.
 
 from __future__ import annotations
 
-import os
-import struct
 import zlib
-from collections.abc import Iterable
 from typing import Any, BinaryIO
 
-import msgpack
-
-from ..coding.leb128 import leb128, read_leb128
-from ..errors import (
-    CorruptRecordError,
-    NotAStreamError,
-    StreamError,
-    TruncatedStreamError,
-    UnsupportedVersionError,
+from ..errors import CorruptRecordError, NotAStreamError, StreamError, TruncatedStreamError, UnsupportedVersionError
+from .framing import (
+    FOOTER,
+    FOOTER_MAGIC,
+    MAGIC,
+    PREAMBLE,
+    RECORD_SYNC,
+    FrameRecord,
+    head_size,
+    parse_head,
+    record_kind,
+    split_body,
+    unpack_body,
 )
-from .legacy import map_split
-from .records import (
-    IFRAME_KIND,
-    INDEX_KIND,
-    PFRAME_KIND,
-    Header,
-    IFrame,
-    Index,
-    IndexEntry,
-    PFrame,
-)
+from .records import Header, IFrame, Index, IndexEntry, PFrame
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
-from .versions import READABLE_VERSIONS, WRITTEN_VERSIONS, features, written_version
+from .versions import READABLE_VERSIONS, features
 
-MAGIC = b"\x89NFV\r\n\x1a\n"
-PREAMBLE = struct.Struct("<8sI")
-RECORD_SYNC = b"NFRC"
-#: Version 1 and 2 record heads: sync, u32 length, u32 CRC-32.
-RECORD_HEAD = struct.Struct("<4sII")
-CRC = struct.Struct("<I")
-#: Longest record head from version 3: sync, a LEB128 length of up to 4 bytes, CRC-32.
-MAX_HEAD = len(RECORD_SYNC) + 4 + CRC.size
-FOOTER_MAGIC = b"NFVINDEX"
-FOOTER = struct.Struct("<Q8s")
-#: Largest record body a reader accepts, whatever the length field says (4 LEB128 bytes hold less).
-MAX_RECORD_BYTES = (1 << 28) - 1
 #: Index kind of a frame whose record was lost to damage (never written to a stream).
 DAMAGED = "damaged"
 #: Bytes (heads and claimed bodies) one reader may checksum while resynchronising, over all resyncs.
 RESYNC_BUDGET = 1 << 30
-
-FrameRecord = IFrame | PFrame
-
-
-def pack_record(body: Any) -> bytes:
-    """Frame one msgpack body as a record: sync, LEB128 length, CRC-32, body."""
-    payload = msgpack.packb(body, use_bin_type=True)
-    if len(payload) > MAX_RECORD_BYTES:
-        raise StreamError(f"record of {len(payload)} bytes exceeds the cap of {MAX_RECORD_BYTES}")
-    return RECORD_SYNC + leb128(len(payload)) + CRC.pack(zlib.crc32(payload)) + payload
-
-
-def parse_head(head: bytes, version: int) -> tuple[int, int, int] | None:
-    """(body length, CRC, head size) of the record head at the start of ``head``;
-    None when ``head`` ends first. Raises :class:`CorruptRecordError` for a bad
-    sync or length field (the caller adds where)."""
-    if features(version).head == "u32":
-        if len(head) < RECORD_HEAD.size:
-            return None
-        sync, length, crc = RECORD_HEAD.unpack_from(head)
-        size = RECORD_HEAD.size
-    else:
-        if len(head) < len(RECORD_SYNC) + 1 + CRC.size:
-            return None
-        sync = head[: len(RECORD_SYNC)]
-        try:
-            length, end = read_leb128(head[: MAX_HEAD - CRC.size], len(RECORD_SYNC), 4, "length")
-        except CorruptRecordError:
-            if len(head) < MAX_HEAD and all(b & 0x80 for b in head[len(RECORD_SYNC):]):
-                return None  # the length field itself is cut short
-            raise CorruptRecordError("expected a length of at most 4 LEB128 bytes") from None
-        if len(head) < end + CRC.size:
-            return None
-        crc, size = CRC.unpack_from(head, end)[0], end + CRC.size
-    if sync != RECORD_SYNC:
-        raise CorruptRecordError(f"expected record sync {RECORD_SYNC!r}")
-    if length > MAX_RECORD_BYTES:
-        raise CorruptRecordError(f"length {length} exceeds {MAX_RECORD_BYTES}")
-    return length, crc, size
-
-
-def head_size(version: int) -> int:
-    """Bytes a reader asks for to hold any record head of format ``version``."""
-    return RECORD_HEAD.size if features(version).head == "u32" else MAX_HEAD
-
-
-def as_stored(record: FrameRecord, header: Header) -> FrameRecord:
-    """``record`` exactly as a reader of a stream with ``header`` decodes it
-    (quantised and rounded as its coding stores it), without writing it."""
-    return type(record).from_body(record.to_body(header), header, f"frame {record.frame} as stored",
-                                  written_version(header))
-
-
-def unpack_body(payload: bytes, where: str) -> Any:
-    """Decode a msgpack body with plain types only (no extension hooks)."""
-    try:
-        return msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
-    except Exception as exc:  # msgpack raises several unrelated types for bad bytes
-        raise CorruptRecordError(f"{where}: body is not valid msgpack ({exc.__class__.__name__})") from None
-
-
-def record_kind(body: Any, version: int) -> Any:
-    """The kind a decoded body says it is: "iframe", "pframe", "index", or what else it holds."""
-    if features(version).body == "array":
-        kind = body[0] if isinstance(body, list) and body else None
-        kinds = {IFRAME_KIND: IFrame.type, PFRAME_KIND: PFrame.type, INDEX_KIND: Index.type}
-        return kinds.get(kind, kind) if type(kind) is int else kind
-    return body.get("type") if isinstance(body, dict) else None
-
-
-def split_body(body: Any, version: int) -> tuple[int, int]:
-    """(scale bytes, payload bytes) of a frame body: of an array body the priors and the coded
-    data (a P-frame's peak and the rest of its data where its decay codes are coded); of a
-    map body the tensors' ``scale`` and ``data`` bins."""
-    row = features(version)
-    if row.body == "map":
-        return map_split(body)
-    if row.decay_codes and isinstance(body, list) and len(body) == 5 and isinstance(body[4], bytes):
-        peak = next((k + 1 for k, byte in enumerate(body[4]) if byte < 0x80), len(body[4]))
-        return peak, len(body[4]) - peak
-    coded = isinstance(body, list) and len(body) in (4, 6) and all(isinstance(b, bytes) for b in body[-2:])
-    return (len(body[-2]), len(body[-1])) if coded else (0, 0)
-
-
-def _writable(header: Header) -> int:
-    """The version a stream of ``header`` is written in; ValueError for one this writer does not write."""
-    version = written_version(header)
-    if version not in WRITTEN_VERSIONS:
-        raise ValueError(f"this writer writes versions {' and '.join(map(str, WRITTEN_VERSIONS))} only; "
-                         f"a header of version {version} (a coding, or no step codes) is read, not written")
-    return version
-
-
-class StreamWriter:
-    """Writes an .nfv stream progressively: each record is flushed when written.
-
-    ``file`` is any binary file object, seekable or not; ``close()`` writes
-    the index and footer (it does not close ``file``). With ``durable`` each
-    record is also fsynced, so it survives a power cut, not only a crash.
-    """
-
-    def __init__(self, file: BinaryIO, header: Header, *, durable: bool = False) -> None:
-        self._file = file
-        self._durable = durable
-        self.header = header
-        self.entries: list[IndexEntry] = []
-        self._offset = 0
-        self.version = _writable(header)
-        self._write(PREAMBLE.pack(MAGIC, self.version))
-        self._write(pack_record(header.to_body()))
-
-    @classmethod
-    def continuing(cls, file: BinaryIO, header: Header, entries: Iterable[IndexEntry], *, durable: bool = False) -> StreamWriter:
-        """A writer that appends to a partial stream already in ``file``.
-
-        ``file`` must hold the header and the records of ``entries`` (at least
-        one) and nothing after them; writing goes on at its current end.
-        """
-        writer = cls.__new__(cls)
-        writer._file, writer._durable, writer.header = file, durable, header
-        writer.version = _writable(header)
-        writer.entries = list(entries)
-        if not writer.entries:
-            raise StreamError("a continued stream needs at least one frame already written")
-        last = writer.entries[-1]
-        writer._offset = last.offset + last.size
-        return writer
-
-    @property
-    def size(self) -> int:
-        """Bytes of the stream written so far."""
-        return self._offset
-
-    def _write(self, data: bytes) -> None:
-        self._file.write(data)
-        self._file.flush()
-        if self._durable:
-            os.fsync(self._file.fileno())
-        self._offset += len(data)
-
-    def write_frame(self, record: FrameRecord) -> tuple[IndexEntry, FrameRecord]:
-        """Append the next frame's record, stored with the header's coding.
-
-        Returns its index entry and the record exactly as a reader will
-        decode it (quantised values included), for the encoder's next reference.
-        """
-        expected = len(self.entries)
-        if record.frame != expected:
-            raise StreamError(f"frames must be written in order: expected frame {expected}, got {record.frame}")
-        body = record.to_body(self.header)
-        decoded = type(record).from_body(body, self.header, f"frame {record.frame} as written", self.version)
-        data = pack_record(body)
-        ref = record.ref if isinstance(record, PFrame) else None
-        entry = IndexEntry(record.frame, self._offset, record.type, ref, len(data))
-        self._write(data)
-        self.entries.append(entry)
-        return entry, decoded
-
-    def close(self) -> None:
-        """Write the index record and the footer that points at it."""
-        offset = self._offset
-        index = pack_record(Index(self.entries).to_body(self.version))
-        self._write(index + FOOTER.pack(offset, FOOTER_MAGIC))
 
 
 class StreamReader:
