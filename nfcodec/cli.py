@@ -153,7 +153,7 @@ class _Progress:
         after = self._after(frame, kind)
         left = None if frame_left is None or after is None else frame_left + after
         line = (f"{self._bar(frame)}frame {frame + 1}{self._of()} {kind[0].upper()} "
-                f"step {progress.iteration}/{progress.iterations} fit {progress.psnr:5.2f} dB  frame left {_clock(frame_left)}  "
+                f"iteration {progress.iteration}/{progress.iterations} fit {progress.psnr:5.2f} dB  frame left {_clock(frame_left)}  "
                 f"elapsed {_clock(now - self.began)}  left {_clock(left)}")
         self._show(line, final=False)
 
@@ -170,7 +170,7 @@ class _Progress:
         rank = f" r{report.rank:<3}" if report.rank is not None else "     "
         line = (
             f"{self._bar(report.frame + 1)}frame {done}{self._of()} {report.kind[0].upper()}{rank} {report.psnr:5.2f} dB "
-            f"{report.bytes:>7} B {report.iterations:>5} steps  elapsed {_clock(elapsed)}  left {_clock(left)}"
+            f"{report.bytes:>7} B {report.iterations:>5} iterations  elapsed {_clock(elapsed)}  left {_clock(left)}"
         )
         self.shown = time.perf_counter()
         self._show(line, final=total is not None and done >= total)

@@ -41,7 +41,7 @@ def test_a_real_encode_never_leaves_the_terminal_silent():
     assert proc.wait(timeout=300) == 0, arrivals
     lines = [line for _, line in arrivals]
     assert lines[0].startswith("nfcodec: estimate: about ")
-    steps = [line for line in lines if re.search(r"frame 1/2 I step \d+/1120 fit +\d+\.\d\d dB", line)]
+    steps = [line for line in lines if re.search(r"frame 1/2 I iteration \d+/1120 fit +\d+\.\d\d dB", line)]
     assert len(steps) >= 2, lines
     gaps = np.diff([t for t, _ in arrivals])
     assert max(gaps) <= MAX_SILENCE_S, list(zip(gaps, lines))
