@@ -153,7 +153,8 @@ class _Progress:
         after = self._after(frame, kind)
         left = None if frame_left is None or after is None else frame_left + after
         line = (f"{self._bar(frame)}frame {frame + 1}{self._of()} {kind[0].upper()} "
-                f"iteration {progress.iteration}/{progress.iterations} fit {progress.psnr:5.2f} dB  frame left {_clock(frame_left)}  "
+                f"iteration {progress.iteration}/{progress.iterations} fit {progress.psnr:5.2f} dB  "
+                f"frame left {_clock(frame_left)}  "
                 f"elapsed {_clock(now - self.began)}  left {_clock(left)}")
         self._show(line, final=False)
 
