@@ -233,7 +233,8 @@ def reproducible_threads(most: int | None = None) -> Iterator[None]:
     """
     before = torch.get_num_threads()
     set_blas = _mkl_local_threads()
-    wanted = min(fit_threads(), most or fit_threads()) if set_blas is not None else 1
+    allowed = fit_threads()
+    wanted = 1 if set_blas is None else min(allowed, most) if most else allowed
     if before != wanted:
         torch.set_num_threads(wanted)
     blas_before = set_blas(1) if set_blas is not None else None
