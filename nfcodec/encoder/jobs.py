@@ -8,8 +8,9 @@ independent mode without it, every P-frame depends on frame 0 only.
 
 Workers run the same :class:`FrameFitter` as a serial encode, each on its
 share of the encode's threads (:func:`~nfcodec.field.fit_threads` over the
-workers, at least one), and return the records as fitted; the parent writes them in frame order through the same writer, so the
-stream is byte-identical to the serial one with the same settings.
+workers, at least one), and return the records as fitted; the parent writes
+them in frame order through the same writer, so the stream is byte-identical
+to the serial one with the same settings.
 Workers are local processes (``backend="process"``) or Ray tasks
 (``backend="ray"``: a local Ray started on demand, or the cluster that
 ``RAY_ADDRESS`` names).
@@ -28,10 +29,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from ..errors import SettingsError
-from ..field import fit_threads, resolve_device
+from ..field import fit_threads, resolve_device, thread_limit
 from ..format import Header, IFrame, as_stored
 from .frames import FrameFitter, FrameRecord, FrameReport
 from .settings import EncodeSettings
@@ -61,17 +61,18 @@ class Job:
 
 
 def run_job(job: Job) -> list[FittedFrame]:
-    """Fit the frames of ``job`` exactly as a serial encode would fit them."""
-    torch.set_num_threads(job.threads)
-    fitter = FrameFitter(job.header, job.settings, resolve_device(job.device))
-    if job.base is not None:
-        fitter.take(job.base)
-    fitted = []
-    for frame, image in enumerate(job.images, start=job.first):
-        began = time.perf_counter()
-        record, iterations = fitter.fit(frame, image)
-        weights = fitter.take(as_stored(record, job.header))
-        fitted.append((record, iterations, fitter.score(weights, image), time.perf_counter() - began))
+    """Fit the frames of ``job`` exactly as a serial encode would fit them, on the job's threads
+    (a Ray worker's process runs other tasks after this one, so its count is restored)."""
+    with thread_limit(job.threads):
+        fitter = FrameFitter(job.header, job.settings, resolve_device(job.device))
+        if job.base is not None:
+            fitter.take(job.base)
+        fitted = []
+        for frame, image in enumerate(job.images, start=job.first):
+            began = time.perf_counter()
+            record, iterations = fitter.fit(frame, image)
+            weights = fitter.take(as_stored(record, job.header))
+            fitted.append((record, iterations, fitter.score(weights, image), time.perf_counter() - began))
     return fitted
 
 
