@@ -64,14 +64,15 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
     """Bytes per frame and PSNR of nfcodec against libx264 and libx265, and BD-rates."""
     span = _span(psnr_range)
     click.echo(f"{'codec':<12} {'setting':<14} {'bytes/frame':>11} {'I bytes':>8} {'P B/frame':>9} {'PSNR mean':>9} "
-               f"{'min':>6} {'enc s/frame':>11} {'dec fps':>7}")
+               f"{'min':>6} {'PSNR-YUV':>8} {'enc s/frame':>11} {'dec fps':>7}")
 
     def show(point: rd_bench.Point) -> None:
         per_p = "" if point.bytes_per_pframe is None else f"{point.bytes_per_pframe:.1f}"
         decode = "" if point.decode_fps is None else f"{point.decode_fps:.1f}"
+        yuv = "" if point.psnr_yuv is None else f"{point.psnr_yuv:.2f}"
         click.echo(f"{point.codec:<12} {point.setting:<14} {point.bytes_per_frame:>11.1f} "
                    f"{'' if point.iframe_bytes is None else point.iframe_bytes:>8} {per_p:>9} {point.psnr_mean:>9.2f} "
-                   f"{point.psnr_min:>6.2f} {point.seconds / point.frames:>11.3f} {decode:>7}")
+                   f"{point.psnr_min:>6.2f} {yuv:>8} {point.seconds / point.frames:>11.3f} {decode:>7}")
 
     baseline = []
     for given in baselines:
@@ -91,11 +92,14 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
         rd_table.append(table_path, rd_table.rows(measured, clip, rd_bench.frame_size(clip, wanted), preset))
     points = baseline + measured
     ours = [p for p in points if p.codec == "nfcodec"]
-    rates = {}
+    rates: dict[str, dict[str, float]] = {"rgb": {}, "yuv": {}}
     within = "" if span is None else f" over {span[0]:g}-{span[1]:g} dB"
     for codec in dict.fromkeys(p.codec for p in points if p.codec != "nfcodec"):
-        rates[codec] = rd_bench.bd_rate([p for p in points if p.codec == codec], ours, span)
-        shown = "no PSNR overlap" if math.isnan(rates[codec]) else f"{rates[codec]:+.1f} %"
+        theirs = [p for p in points if p.codec == codec]
+        for metric, found in rates.items():
+            found[codec] = rd_bench.bd_rate(theirs, ours, span, metric)
+        shown = ", ".join(f"{'no PSNR overlap' if math.isnan(found[codec]) else f'{found[codec]:+.1f} %'} "
+                          f"(PSNR-{metric.upper()})" for metric, found in rates.items())
         click.echo(f"BD-rate of nfcodec against {codec}{within}: {shown} (bytes at equal PSNR; negative is smaller)")
     if csv_path:
         rd_bench.write_csv(csv_path, points)
@@ -103,7 +107,8 @@ def rd(clip: str, settings: str, crfs: str, size: str | None, start: int, frames
         click.echo("matplotlib is not installed: no PNG drawn (pip install 'nfcodec[plot]')", err=True)
     if json_path:
         with open(json_path, "w") as file:
-            json.dump({"points": [p.row() for p in points], "bd_rate_percent": rates}, file, indent=2)
+            json.dump({"points": [p.row() for p in points], "bd_rate_percent": rates["rgb"],
+                       "bd_rate_yuv_percent": rates["yuv"]}, file, indent=2)
 
 
 @bench.command()

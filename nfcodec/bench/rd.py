@@ -48,6 +48,14 @@ class Point:
     pframe_bytes: int | None = None
     decode_fps: float | None = None
     iframes: int | None = None
+    #: PSNR-YUV (:func:`psnr_yuv`), the mean over frames; None for points of tables that predate it.
+    psnr_yuv: float | None = None
+
+    def quality(self, metric: str = "rgb") -> float:
+        """The mean PSNR the point scores under ``metric``: "rgb" (:attr:`psnr_mean`) or "yuv" (:attr:`psnr_yuv`)."""
+        if metric == "rgb":
+            return self.psnr_mean
+        return math.nan if self.psnr_yuv is None else self.psnr_yuv
 
     @property
     def bytes_per_frame(self) -> float:
@@ -63,6 +71,7 @@ class Point:
     def row(self) -> dict:
         return {**asdict(self), "bytes_per_frame": round(self.bytes_per_frame, 1),
                 "psnr_mean": round(self.psnr_mean, 3), "psnr_min": round(self.psnr_min, 3),
+                "psnr_yuv": None if self.psnr_yuv is None else round(self.psnr_yuv, 3),
                 "seconds": round(self.seconds, 2),
                 "decode_fps": None if self.decode_fps is None else round(self.decode_fps, 1)}
 
@@ -181,22 +190,54 @@ def measure(codec: Codec, images: list[np.ndarray], fps: Fraction) -> Point:
     if len(encoded.decoded) != len(images):
         raise MediaError(f"{codec.name} {codec.setting}: decoded {len(encoded.decoded)} of {len(images)} frames")
     scores = [psnr(decoded, image) for decoded, image in zip(encoded.decoded, images)]
+    yuv = [psnr_yuv(decoded, image) for decoded, image in zip(encoded.decoded, images)]
     decode_fps = None if encoded.decode_seconds is None else len(images) / max(encoded.decode_seconds, 1e-9)
     return Point(codec.name, codec.setting, len(images), encoded.size, float(np.mean(scores)), float(np.min(scores)),
-                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, decode_fps, encoded.iframes)
+                 encoded.seconds, encoded.iframe_bytes, encoded.pframe_bytes, decode_fps, encoded.iframes,
+                 float(np.mean(yuv)))
 
 
-def bd_rate(reference: list[Point], test: list[Point], span: tuple[float, float] | None = None) -> float:
+#: JVET's and Cool-chic's weights of the Y, U and V planes' PSNRs in PSNR-YUV.
+YUV_WEIGHTS = (6, 1, 1)
+
+
+def yuv_planes(image: np.ndarray) -> list[np.ndarray]:
+    """The Y, U and V planes of an RGB uint8 image in 4:2:0, BT.601 limited range, as x264 is
+    given the frames (odd sizes padded by their edge, as :class:`X26x` pads them)."""
+    height, width = image.shape[:2]
+    padded = np.pad(image, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge")
+    planar = av.VideoFrame.from_ndarray(padded, format="rgb24").reformat(format="yuv420p", dst_colorspace="ITU601")
+    rows = planar.to_ndarray()
+    luma, chroma = padded.shape[0], padded.shape[0] // 2
+    u = rows[luma:luma + chroma // 2].reshape(chroma, -1)
+    v = rows[luma + chroma // 2:].reshape(chroma, -1)
+    return [rows[:luma], u, v]
+
+
+def psnr_yuv(decoded: np.ndarray, source: np.ndarray) -> float:
+    """PSNR-YUV in dB: the PSNRs of the Y, U and V planes (:func:`yuv_planes` of both RGB images),
+    weighted 6:1:1 (:data:`YUV_WEIGHTS`). A plane that matches exactly counts at 100 dB."""
+    scores = []
+    for got, want in zip(yuv_planes(decoded), yuv_planes(source)):
+        mse = float(np.mean((got.astype(np.float64) - want.astype(np.float64)) ** 2))
+        scores.append(100.0 if mse == 0 else 10.0 * math.log10(255.0**2 / mse))
+    return sum(w * s for w, s in zip(YUV_WEIGHTS, scores)) / sum(YUV_WEIGHTS)
+
+
+def bd_rate(reference: list[Point], test: list[Point], span: tuple[float, float] | None = None,
+            metric: str = "rgb") -> float:
     """Bjøntegaard delta rate of ``test`` against ``reference``, in percent: the
     average bitrate difference at equal PSNR over the PSNR range both cover
     (cubic fits of log-rate against PSNR; lower degree with fewer points),
     each curve taken as its Pareto front (a point that costs more and scores
     less than another is no setting anyone would pick). ``span`` (low, high dB)
-    narrows the range further. NaN when the ranges do not overlap or a curve
-    has fewer than two points."""
+    narrows the range further; ``metric`` is the PSNR (:meth:`Point.quality`). NaN
+    when the ranges do not overlap or a curve has fewer than two points."""
     curves = []
-    for points in (pareto(reference), pareto(test)):
-        psnrs = np.array([p.psnr_mean for p in points])
+    for points in (pareto(reference, metric), pareto(test, metric)):
+        psnrs = np.array([p.quality(metric) for p in points])
+        if np.isnan(psnrs).any():
+            return math.nan
         rates = np.log10([p.bytes_per_frame for p in points])
         if len(points) < 2 or np.ptp(psnrs) == 0:
             return math.nan
@@ -214,11 +255,11 @@ def bd_rate(reference: list[Point], test: list[Point], span: tuple[float, float]
     return float((10 ** (areas[1] - areas[0]) - 1) * 100)
 
 
-def pareto(points: list[Point]) -> list[Point]:
-    """The points not beaten on both bytes and PSNR by another, cheapest first."""
+def pareto(points: list[Point], metric: str = "rgb") -> list[Point]:
+    """The points not beaten on both bytes and PSNR (``metric``) by another, cheapest first."""
     front: list[Point] = []
-    for point in sorted(points, key=lambda p: (p.bytes_per_frame, -p.psnr_mean)):
-        if not front or point.psnr_mean > front[-1].psnr_mean:
+    for point in sorted(points, key=lambda p: (p.bytes_per_frame, -p.quality(metric))):
+        if not front or point.quality(metric) > front[-1].quality(metric):
             front.append(point)
     return front
 
@@ -261,7 +302,8 @@ def read_csv(path: str, label: str) -> list[Point]:
     with open(path, newline="") as file:
         rows = [row for row in csv.DictReader(file) if row["codec"] == "nfcodec"]
     return [Point(label, row["setting"], int(row["frames"]), int(row["bytes_total"]), float(row["psnr_mean"]),
-                  float(row["psnr_min"]), float(row["seconds"])) for row in rows]
+                  float(row["psnr_min"]), float(row["seconds"]),
+                  psnr_yuv=float(row["psnr_yuv"]) if row.get("psnr_yuv") else None) for row in rows]
 
 
 def write_csv(path: str, points: list[Point]) -> None:

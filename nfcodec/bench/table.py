@@ -27,7 +27,7 @@ from .rd import Point, video_codec
 #: The table's columns, in order. ``codec_version`` is nfcodec's release or the x26x library's build;
 #: ``commit`` the checkout that measured the point; ``size`` the frames' WxH.
 FIELDS = ("clip", "codec", "codec_version", "commit", "date", "preset", "setting", "size", "frames", "bytes",
-          "psnr_mean", "psnr_min", "seconds", "iframe_bytes", "pframe_bytes", "iframes", "decode_fps")
+          "psnr_mean", "psnr_min", "seconds", "iframe_bytes", "pframe_bytes", "iframes", "decode_fps", "psnr_yuv")
 
 #: How each x26x build names itself in the SEI of its first packet.
 _BUILD = {"libx264": rb"x264 - core (\d+)", "libx265": rb"x265 \(build \d+\) - ([0-9][\w.+-]*)"}
@@ -93,7 +93,8 @@ def read(path: str, clip: str, codec: str = "nfcodec", version: str | None = Non
         found = {row["setting"]: row for row in csv.DictReader(file) if row["clip"] == os.path.basename(clip)
                  and row["codec"] == codec and (version is None or row["codec_version"] == version)}
     return [Point(label or codec, row["setting"], int(row["frames"]), int(row["bytes"]), float(row["psnr_mean"]),
-                  float(row["psnr_min"]), float(row["seconds"])) for row in found.values()]
+                  float(row["psnr_min"]), float(row["seconds"]),
+                  psnr_yuv=float(row["psnr_yuv"]) if row.get("psnr_yuv") else None) for row in found.values()]
 
 
 def versions(path: str, clip: str) -> list[str]:
