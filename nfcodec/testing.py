@@ -190,24 +190,25 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 
 
 #: SPEC.md section 8 as the spec decoder reads it, kept apart from the reader's own table
-#: (``nfcodec.format.versions``) so that the two are checked against each other: per version 3 to 9,
+#: (``nfcodec.format.versions``) so that the two are checked against each other: per version 3 to 10,
 #: (header steps, motion, predicted grids and an index of sizes, 4-bit decay codes, decay codes
-#: in the rANS stream, contexts and a folded index).
-SPEC_VERSIONS = {3: (False, False, False, False, False, False), 4: (False, False, False, False, False, False),
-                 5: (True, False, False, False, False, False), 6: (True, True, False, False, False, False),
-                 7: (True, True, True, True, False, False), 8: (True, True, True, False, True, False),
-                 9: (True, True, True, False, True, True)}
+#: in the rANS stream, contexts and a folded index, a motion grid that may be predicted).
+SPEC_VERSIONS = {3: (False,) * 7, 4: (False,) * 7,
+                 5: (True, False, False, False, False, False, False), 6: (True, True, False, False, False, False, False),
+                 7: (True, True, True, True, False, False, False), 8: (True, True, True, False, True, False, False),
+                 9: (True, True, True, False, True, True, False), 10: (True, True, True, False, True, True, True)}
 
 
 class SpecStream:
-    """A version 3 to 9 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    """A version 3 to 10 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables and rANS decoder in plain Python (slow, and exact), and the
     motion of section 4.1 in binary64."""
 
     def __init__(self, data: bytes) -> None:
         assert data[:8] == b"\x89NFV\r\n\x1a\n"
         self.version = struct.unpack_from("<I", data, 8)[0]
-        steps, motion, self._predicted, self._nibbles, self._packed, self._contexts = SPEC_VERSIONS[self.version]
+        (steps, motion, self._predicted, self._nibbles, self._packed, self._contexts,
+         self._predicted_motion) = SPEC_VERSIONS[self.version]
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -252,10 +253,14 @@ class SpecStream:
                 ranks = [min(rank, *shape) if self.latent else rank for shape in self.shapes]
                 shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
                          [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
+                flagged = bool(self.motion) and self._predicted_motion
                 factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes, steps.get("pframe"),
-                                        self._nibbles, self._packed, self._contexts)
+                                        self._nibbles, self._packed, self._contexts, flagged)
                 if self.motion:
                     motion = factors.pop(0)
+                    if flagged and _spec_leb128(body[-1], 0)[0] & 1:  # dy rows, then dx rows, each predicted alone
+                        half, code = self.motion[0] // 2, steps["pframe"][0]
+                        motion = np.concatenate([spec_unpredict(motion[:half], code), spec_unpredict(motion[half:], code)])
                     weights = [spec_warp(g, motion, self.header["width"], self.header["height"])
                                for g in weights[:levels]] + weights[levels:]
                 a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
@@ -264,15 +269,20 @@ class SpecStream:
 
     @staticmethod
     def _tensors(body: list, shapes: list[tuple[int, int]], steps: list[int] | None,
-                 coded: bool = False, packed: bool = False, contexts: bool = False) -> list[np.ndarray]:
+                 coded: bool = False, packed: bool = False, contexts: bool = False,
+                 flagged: bool = False) -> list[np.ndarray]:
         """The tensors of a record's priors and code: each with its own step, peak and decay
         (versions 3 and 4), or the header's ``steps`` under one peak (version 5), a version 7
         P-frame's decays given by 4-bit codes (``coded``), a version 8 P-frame's in its rANS
         stream, after its peak in one bin (``packed``), a version 9 P-frame's from 32 codes,
-        16 of them by contexts (``contexts``)."""
+        16 of them by contexts (``contexts``); a version 10 P-frame with motion (``flagged``) has
+        2 P + a flag where the peak P was."""
         if packed:
             assert steps is not None, "packed P-frames take the header's step codes"
             peak, at = _spec_leb128(body[-1], 0)
+            if flagged:
+                assert peak & 1 == 0 or peak > 1, "no prediction flag with a peak of 0"
+                peak >>= 1
             code = body[-1][at:]
             assert not code.endswith(b"\0")
             words = list(struct.unpack(f"<{-(-len(code) // 4)}I", code + bytes(-len(code) % 4)))

@@ -53,6 +53,18 @@ def restore(grids: list[np.ndarray], where: str) -> list[np.ndarray]:
     return [q[place].reshape(shape) for place, shape in zip(plan.places, plan.shapes)]
 
 
+def band_residuals(q: np.ndarray, bands: int) -> np.ndarray:
+    """:func:`residuals` of each of ``bands`` equal bands of rows of ``q``, predicted apart
+    (a motion grid's dy rows, then its dx rows), in place: the shape of ``q``."""
+    return np.concatenate([residuals(band) for band in np.split(q, bands)])
+
+
+def restore_bands(grids: list[np.ndarray], bands: int, where: str) -> list[np.ndarray]:
+    """The integer tensors whose :func:`band_residuals` of ``bands`` bands are ``grids``."""
+    parts = restore([band for grid in grids for band in np.split(grid, bands)], where)
+    return [np.concatenate(parts[k:k + bands]) for k in range(0, len(parts), bands)]
+
+
 class _Wavefront(NamedTuple):
     """Where :func:`restore` reads and writes, for grids of ``shapes``: per anti-diagonal, each
     element's place in the bordered grids laid end to end, in the residuals, its left, upper and

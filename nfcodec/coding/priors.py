@@ -69,19 +69,21 @@ def unpack_shared(data: Any, steps: tuple[int, ...], nibbles: bool, where: str) 
 
 
 def code_tensors(arrays: list[np.ndarray], steps: list[int], where: str, predicted: int = 0,
-                 packed: DecayCodes | None = None) -> list[bytes]:
+                 packed: DecayCodes | None = None, bands: int = 1, flagged: bool | None = None) -> list[bytes]:
     """[priors, code] of ``arrays`` rounded to the grids of their step codes ``steps``, under one
     peak, each with its own u8 decay. The first ``predicted`` tensors are coded as their
-    prediction's residuals. With ``packed``, the decay codes coded in the rANS stream, [data]:
-    the peak, then the code."""
+    prediction's residuals, each in ``bands`` bands of rows predicted apart. With ``packed``,
+    the decay codes coded in the rANS stream, [data]: the peak, then the code; with
+    ``flagged`` (True or False) the peak is written as 2 x peak + ``flagged``."""
     if len(steps) != len(arrays):
         raise ValueError(f"{where}: a record needs one step code per tensor")
     integers = quantised(arrays, steps)
-    integers = [prediction.residuals(q) for q in integers[:predicted]] + integers[predicted:]
+    integers = [prediction.band_residuals(q, bands) for q in integers[:predicted]] + integers[predicted:]
     priors = entropy.fit_shared_priors(integers, steps, codes=packed)
     peak = priors[0].peak if priors else 0
     if packed is not None:
-        return [leb128(peak) + entropy.encode(integers, priors, codes=packed)]
+        head = leb128(peak if flagged is None else 2 * peak + (flagged and peak > 0))
+        return [head + entropy.encode(integers, priors, codes=packed)]
     return [pack_shared(peak, priors), entropy.encode(integers, priors)]
 
 
@@ -102,11 +104,16 @@ def decode_tensors(priors_bin: Any, code: Any, shapes: Sequence[tuple[int, ...]]
 
 
 def decode_packed(data: Any, shapes: Sequence[tuple[int, ...]], steps: tuple[int, ...], where: str,
-                  codes: DecayCodes) -> tuple[list[np.ndarray], list[int]]:
+                  codes: DecayCodes, flagged: int = 0, bands: int = 1) -> tuple[list[np.ndarray], list[int]]:
     """:func:`decode_tensors` of ``data`` that holds the peak (LEB128), then the rANS stream of
-    the decay codes (``codes``) and the tensors."""
+    the decay codes (``codes``) and the tensors. With ``flagged`` > 0 the LEB128 is 2 x peak +
+    a flag, and the flag set says that the first ``flagged`` tensors are prediction residuals
+    in ``bands`` bands of rows (:func:`~.prediction.band_residuals`)."""
     expect(isinstance(data, bytes), where, "the peak and coded data as bin")
-    peak, offset = read_leb128(data, 0, 3, f"{where}, peak")
+    head, offset = read_leb128(data, 0, 3, f"{where}, peak")
+    peak, predicted = (head >> 1, flagged if head & 1 else 0) if flagged else (head, 0)
     expect(peak <= entropy.MAX_PEAK, where, f"a peak of at most {entropy.MAX_PEAK}, got {peak}")
+    expect(bool(peak) or not predicted, where, "no prediction flag with a peak of 0")
     integers, priors = entropy.decode_with_decays(shapes, steps, peak, data[offset:], f"{where}, coded data", codes)
+    integers = prediction.restore_bands(integers[:predicted], bands, where) + integers[predicted:]
     return scaled(integers, [p.step for p in priors]), [p.step for p in priors]

@@ -96,8 +96,10 @@ class Preset:
     codes of an I-frame's latent grids and of its layers, the fraction of lambda an
     I-frame fits under (less than 1: every frame of the group is built on it),
     the step codes of the factors A and B of a P-frame's grids and of its layers,
-    the step code of its motion grid (in pixels), where its field has one, and the
-    scale of a P-frame's first draw of A (:func:`~nfcodec.field.init_lora`)."""
+    the step code of its motion grid (in pixels), where its field has one, the
+    scale of a P-frame's first draw of A (:func:`~nfcodec.field.init_lora`), and the most
+    vectors a motion grid holds (:meth:`architecture_at`; None: the architecture's block
+    at every size)."""
 
     name: str
     architecture: FieldArchitecture
@@ -112,6 +114,18 @@ class Preset:
     layer_factor_steps: tuple[int, int] = PFRAME_STEPS
     motion_step: int = step_code(2**-3)
     factor_init: float = 1.0
+    motion_vectors: int | None = None
+
+    def architecture_at(self, width: int, height: int) -> FieldArchitecture:
+        """The field of a ``width`` x ``height`` stream: the architecture, its motion block
+        doubled until the motion grid holds at most :attr:`motion_vectors` vectors."""
+        arch = self.architecture
+        if self.motion_vectors is None or not isinstance(arch, LatentArchitecture) or not arch.motion_block:
+            return arch
+        block = arch.motion_block
+        while math.ceil(width / block) * math.ceil(height / block) > self.motion_vectors:
+            block *= 2
+        return replace(arch, motion_block=block)
 
     def step_codes(self, width: int, height: int) -> StepCodes:
         """The step codes of every tensor a ``width`` x ``height`` stream codes (the header's
@@ -170,6 +184,9 @@ PRESETS: dict[str, Preset] = {
             # A drawn at a quarter of LoRA's scale: fewer bytes at about equal PSNR (docs/notes.md#release-0.9).
             factor_init=0.25,
             motion_step=step_code(2**-2),
+            # 4 x 4 blocks up to 1024 vectors (128x72: 576), larger blocks past that: on the bikes clip
+            # at 320x136, 8 x 8 blocks took 58 % fewer P-frame bytes for 0.5 dB (docs/notes.md#release-0.9.8).
+            motion_vectors=1024,
         ),
         Preset(
             "draft",

@@ -105,7 +105,7 @@ class EncodeSettings:
             fps=fps,
             mode=self.mode,
             rank=cast(int, self.rank),  # __post_init__ resolved None to the preset's
-            architecture=fits.architecture,
+            architecture=fits.architecture_at(width, height),
             steps=fits.step_codes(width, height),
             encoder=f"nfcodec {__version__}",
             settings={

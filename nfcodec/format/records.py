@@ -32,6 +32,8 @@ MAX_RANK = 4096
 #: Version 3 caps the values one frame record may hold (I-frame weights, or P-frame factors at the
 #: header's rank), since entropy-coded records no longer tie values to bytes.
 MAX_VALUES = 1 << 24
+#: A predicted motion grid (version 10) is predicted in two bands of rows: its dy rows, then its dx rows.
+MOTION_BANDS = 2
 #: Version 3 record kinds, the first element of every frame and index body.
 IFRAME_KIND, PFRAME_KIND, INDEX_KIND = 0, 1, 2
 
@@ -169,7 +171,7 @@ def _stream_steps(header: Header, kind: str) -> tuple[int, ...] | None:
 
 
 def _code(arrays: list[np.ndarray], steps: list[int] | None, header: Header, kind: str, where: str,
-          predicted: int = 0, packed: DecayCodes | None = None) -> list[bytes]:
+          predicted: int = 0, packed: DecayCodes | None = None, bands: int = 1, flagged: bool | None = None) -> list[bytes]:
     """:func:`~nfcodec.coding.priors.code_tensors` of a ``kind`` record's ``arrays`` on the step
     codes ``header`` gives them, which the record's ``steps`` must equal where given."""
     stream_steps = _stream_steps(header, kind)
@@ -177,12 +179,18 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, header: Header, kin
         raise ValueError(f"{where}: this writer writes step codes in the header only")
     if steps is not None and tuple(steps) != stream_steps:
         raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
-    return code_tensors(arrays, list(stream_steps), where, predicted, packed)
+    return code_tensors(arrays, list(stream_steps), where, predicted, packed, bands, flagged)
 
 
 def pframe_contexts(header: Header) -> bool:
     """Whether the P-frames of a stream with ``header`` may code their tensors by contexts."""
     return features(written_version(header)).contexts
+
+
+def predicted_motion(header: Header) -> bool:
+    """Whether the P-frames of a stream with ``header`` have a motion grid they may code predicted."""
+    row = features(written_version(header))
+    return row.predicted_motion and header.architecture.motion_shape(header.width, header.height) is not None
 
 
 def predicted_grids(header: Header) -> int:
@@ -276,8 +284,12 @@ class PFrame:
         moves = header.architecture.motion_shape(header.width, header.height) is not None
         if moves != (self.motion is not None):
             raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if moves else 'no'} motion grid")
-        return head + _code(self.tensors(), self.steps, header, self.type, f"frame {self.frame}",
-                            packed=row.decay_codes)
+        where = f"frame {self.frame}"
+        if not (moves and row.predicted_motion):
+            return head + _code(self.tensors(), self.steps, header, self.type, where, packed=row.decay_codes)
+        forms = [_code(self.tensors(), self.steps, header, self.type, where, predicted=int(predict),
+                       packed=row.decay_codes, bands=MOTION_BANDS, flagged=predict) for predict in (False, True)]
+        return head + min(forms, key=lambda form: len(form[0]))  # the motion grid as it is, or predicted: the shorter
 
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str, version: int) -> PFrame:
@@ -304,7 +316,8 @@ class PFrame:
         steps = _stream_steps(header, cls.type)
         if row.decay_codes is not None:
             assert steps is not None  # headers with decay codes have step codes
-            tensors, codes = decode_packed(body[4], coded, steps, where, row.decay_codes)
+            flagged = int(row.predicted_motion and motion_shape is not None)
+            tensors, codes = decode_packed(body[4], coded, steps, where, row.decay_codes, flagged, MOTION_BANDS)
         else:
             tensors, codes = decode_tensors(body[4], body[5], coded, steps, where, row.pframe_decays == "nibbles")
         motion = tensors.pop(0) if motion_shape is not None else None

@@ -104,7 +104,7 @@ def test_settings_travel_through_the_header_and_back():
         header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
         assert EncodeSettings.from_header(header) == settings
         moves = settings.fits.architecture.motion_shape(32, 24) is not None  # the default latent field moves
-        assert header.coding is None and header.version == (9 if moves else 5)
+        assert header.coding is None and header.version == (10 if moves else 5)
         assert header.steps == settings.fits.step_codes(32, 24)
     assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
     older = EncodeSettings(preset="mlp").to_header(32, 24, (24, 1))  # 0.4 called this field "default"
@@ -243,13 +243,13 @@ def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, mo
 
 @pytest.mark.slow
 def test_resume_refuses_a_stream_of_another_format_version(tmp_path, monkeypatch):
-    """A partial version 6 stream (0.8's records) is not continued with version 9 records."""
+    """A partial version 6 stream (0.8's records) is not continued with version 10 records."""
     out = tmp_path / "clip.nfv"
     encode_interrupted(monkeypatch, out, LATENT, 2, size=(32, 24))
     part = Path(partial_path(str(out)))
     written = part.read_bytes()
     part.write_bytes(written[:8] + struct.pack("<I", 6) + written[12:])
-    with pytest.raises(nfcodec.SettingsError, match="format version is 6, this encoder writes 9"):
+    with pytest.raises(nfcodec.SettingsError, match="format version is 6, this encoder writes 10"):
         encode_file(str(SYNTHETIC), str(out), LATENT, size=(32, 24), resume=True, device="cpu")
     assert part.read_bytes()[12:] == written[12:]
 

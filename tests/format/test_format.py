@@ -566,7 +566,7 @@ def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
         assert peak > 0 and len(priors) == offset + len(steps)
     with pytest.raises(ValueError, match="differ from the stream's"):
         IFrame(0, written[0].matrices, [CODES[1]] * 2).to_body(V5)
-    with pytest.raises(ValueError, match="writes versions 5 and 9 only"):
+    with pytest.raises(ValueError, match="writes versions 5 and 10 only"):
         StreamWriter(io.BytesIO(), V3)
 
 
@@ -654,7 +654,7 @@ def test_record_bytes_split_every_byte_of_a_record():
 # -- versions 6 and 7: motion for the latent-grid field ------------------------------------
 
 MOVING = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1, motion_block=4)
-#: A version 9 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
+#: A version 10 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
 V7 = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=MOVING, encoder="test",
             steps=StepCodes((CODES[0],) * 4, (step_code(2**-3),) + (CODES[0],) * 4 + (CODES[1],) * 4))
 
@@ -673,9 +673,9 @@ def make_moving_stream() -> tuple[bytes, list]:
 
 
 def moving(version: int) -> tuple[bytes, Header]:
-    """A moving stream of ``version`` and its header: :func:`make_moving_stream` (9), or the golden
-    stream of an older version (6, 7 or 8), whose integers are the golden version 9 stream's."""
-    if version == 9:
+    """A moving stream of ``version`` and its header: :func:`make_moving_stream` (10), or the golden
+    stream of an older version (6 to 9; 6 to 8 hold the golden version 9 stream's integers)."""
+    if version == 10:
         return make_moving_stream()[0], V7
     data, reader = golden(f"v{version}_moving")
     return data, reader.header
@@ -689,9 +689,9 @@ def test_moving_pframes_warp_the_reference_grids_before_the_update():
     from nfcodec.testing import SpecStream
 
     data, written = make_moving_stream()
-    assert struct.unpack("<I", data[8:12]) == (9,)
+    assert struct.unpack("<I", data[8:12]) == (10,)
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.header == V7 and reader.header.version == 9
+    assert reader.complete and reader.header == V7 and reader.header.version == 10
     expected = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
     spec = SpecStream(data)
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
@@ -879,7 +879,7 @@ SIX_BIN_DAMAGE = [
     lambda b: b[:5] + [b[5][:-4]],                  # a word short
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
 ]
-#: Damage no writer leaves in a version 8 or 9 P-frame (its peak and code in one bin).
+#: Damage no writer leaves in a version 8 to 10 P-frame (its peak and code in one bin).
 ONE_BIN_DAMAGE = [
     lambda b: b[:4] + [b[4][:-1]],                  # a byte short
     lambda b: b[:4] + [b[4] + b"\x01"],             # a byte too many
@@ -891,7 +891,7 @@ ONE_BIN_DAMAGE = [
 
 
 @pytest.mark.parametrize("version, damage", [(v, d) for v in (7, 6) for d in SIX_BIN_DAMAGE]
-                         + [(v, d) for v in (9, 8) for d in ONE_BIN_DAMAGE])
+                         + [(v, d) for v in (10, 8) for d in ONE_BIN_DAMAGE])
 def test_hostile_moving_pframes_are_corrupt_records(damage, version):
     data, header = moving(version)
     body = body_of(data, records(data)[2])  # frame 1
@@ -900,11 +900,13 @@ def test_hostile_moving_pframes_are_corrupt_records(damage, version):
         PFrame.from_body(damage(body), header, "frame 1", version)
 
 
-@pytest.mark.parametrize("version", [9, 8])
-def test_a_version_8_or_9_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
-    """[1, frame, distance, rank, data]: the peak, then one rANS stream that starts with the
-    9 decay codes, its last word without its zero top bytes (whole words once padded)."""
+@pytest.mark.parametrize("version", [10, 9, 8])
+def test_a_version_8_to_10_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
+    """[1, frame, distance, rank, data]: the peak (version 10: 2 x peak + whether the motion grid
+    is predicted), then one rANS stream that starts with the 9 decay codes, its last word without
+    its zero top bytes (whole words once padded)."""
     from nfcodec.coding.leb128 import read_leb128
+    from nfcodec.coding.prediction import band_residuals
 
     data, header = moving(version)
     codes = features(version).decay_codes
@@ -912,11 +914,15 @@ def test_a_version_8_or_9_pframe_codes_its_decays_with_its_integers_in_one_bin(v
         body = body_of(data, span)
         assert len(body) == 5 and isinstance(body[4], bytes)
         peak, at = read_leb128(body[4], 0, 3, "peak")
+        predicted = version == 10 and peak & 1
+        peak >>= version == 10
         code = body[4][at:]
         assert peak > 0 and code[-1] != 0
         stored = PFrame.from_body(body, header, "frame", version)
         steps = header.steps.pframe
         integers = [np.rint(t / step_size(c)).astype(np.int64) for t, c in zip(stored.tensors(), steps)]
+        if predicted:
+            integers[0] = band_residuals(integers[0], 2)
         priors = entropy.fit_shared_priors(integers, list(steps), codes=codes)
         assert entropy.encode(integers, priors, codes=codes) == code
         padded = code + bytes(-len(code) % 4)
@@ -986,8 +992,9 @@ def test_a_frequency_field_in_versions_6_and_7_is_a_damaged_header(version):
 def test_the_version_table_says_what_each_version_has():
     from nfcodec.format import READABLE_VERSIONS, WRITTEN_VERSIONS, written_version
 
-    assert READABLE_VERSIONS == tuple(range(1, 10)) and WRITTEN_VERSIONS == (5, 9)
-    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9]
+    assert READABLE_VERSIONS == tuple(range(1, 11)) and WRITTEN_VERSIONS == (5, 10)
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9, 10]
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_motion] == [10]
     assert [v for v in READABLE_VERSIONS if features(v).body == "map"] == [1, 2]
-    assert [features(v).decay_codes for v in (7, 8, 9)] == [None, entropy.PLAIN_CODES, entropy.CONTEXT_CODES]
-    assert [written_version(h) for h in (HEADER, V3, V5, V7, replace(V7, steps=None))] == [2, 4, 5, 9, 4]
+    assert [features(v).decay_codes for v in (7, 8, 9, 10)] == [None, entropy.PLAIN_CODES] + [entropy.CONTEXT_CODES] * 2
+    assert [written_version(h) for h in (HEADER, V3, V5, V7, replace(V7, steps=None))] == [2, 4, 5, 10, 4]

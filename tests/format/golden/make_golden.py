@@ -1,4 +1,4 @@
-"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 9 and
+"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 10 and
 what they decode to. Run by hand only, never by the tests.
 
 These files were made with nfcodec 0.9.6's writers at commit bb0ba5b (the last commit whose
@@ -7,7 +7,9 @@ production code still wrote versions 1 to 8), by::
     git worktree add /tmp/golden bb0ba5b && cp tests/format/golden/make_golden.py /tmp/golden/tests/format/golden/
     cd /tmp/golden && python -m tests.format.golden.make_golden tests/format/golden   # then copy the files back
 
-Later commits' writers write versions 5 and 9 only, so this script runs at bb0ba5b alone. Each
+Later commits' writers write versions 5 and 9 (then 10) only, so the streams of versions 1 to 9 come
+from bb0ba5b alone. The version 10 streams were made by nfcodec 0.9.8's writer, the first to write
+it, by ``python -m tests.format.golden.make_golden --current tests/format/golden``. Each
 stream ``NAME.nfv`` comes with ``NAME.npz``: ``frames`` (every frame as ``nfcodec.open(path)[k]``
 renders it, uint8, (n, H, W, 3)) and ``w{k}_{i}`` (matrix i of frame k's field, float32).
 The streams, by version (the versions that have both field kinds have one stream of each):
@@ -21,7 +23,9 @@ The streams, by version (the versions that have both field kinds have one stream
   in each version's records (u8 decays and an index of offsets; 4-bit decay codes, predicted
   grids and an index of sizes; decay codes in the rANS stream);
 - v9_moving: contexted tensors (a clustered motion grid and factors); v9_default: a real
-  encode with the default preset.
+  encode with the default preset;
+- v10_moving: v9_moving's records, frame 2's motion grid made a smooth pan that the writer codes
+  predicted (frame 1's as it is); v10_default: a real encode with the default preset.
 """
 
 from __future__ import annotations
@@ -35,7 +39,6 @@ import numpy as np
 
 import nfcodec
 from nfcodec.format import Architecture, Coding, Header, IFrame, LatentArchitecture, PFrame, StepCodes
-from nfcodec.format.container import FOOTER, FOOTER_MAGIC, MAGIC, PREAMBLE, pack_record
 from nfcodec.format.records import Index, IndexEntry
 
 MLP = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
@@ -55,7 +58,9 @@ def header(architecture, size=SMALL, **changes) -> Header:
 def stream_bytes(version: int, head: Header, records: list, header_body: dict | None = None) -> bytes:
     """The whole stream of ``records`` under ``head`` in format ``version``: its preamble, the
     header (``header_body`` where the version's header is not ``head.to_body()``), the records
-    as that version writes them, the index and the footer."""
+    as that version writes them, the index and the footer (0.9.6's container module)."""
+    from nfcodec.format.container import FOOTER, FOOTER_MAGIC, MAGIC, PREAMBLE, pack_record
+
     out = bytearray(PREAMBLE.pack(MAGIC, version) + pack_record(header_body or head.to_body(), version))
     entries = []
     for record in records:
@@ -162,10 +167,31 @@ def expected(data: bytes) -> dict[str, np.ndarray]:
     return out
 
 
-def main(folder: str) -> None:
-    streams = synthetic()
-    streams["v5_mlp_draft"] = encoded("draft", SMALL, 3, iframe_steps=60, pframe_steps=8)
-    streams["v9_default"] = encoded("default", LARGE, 3, iframe_steps=40, pframe_steps=8)
+def current() -> dict[str, bytes]:
+    """The version 10 streams, written by today's writer."""
+    from nfcodec.format import StreamWriter
+
+    moving = with_steps(header(MOVING, LARGE))
+    records = moving_frames(moving)
+    rows, columns = MOVING.motion_shape(LARGE[0], LARGE[1])
+    pan = np.concatenate([np.full((rows // 2, columns), 1.25), np.linspace(-1, 1, columns)[None].repeat(rows // 2, 0)])
+    records[2] = replace(records[2], motion=pan.astype(np.float32))
+    buffer = io.BytesIO()
+    writer = StreamWriter(buffer, moving)
+    for record in records:
+        writer.write_frame(record)
+    writer.close()
+    return {"v10_moving": buffer.getvalue(),
+            "v10_default": encoded("default", LARGE, 3, iframe_iterations=40, pframe_iterations=8)}
+
+
+def main(folder: str, now: bool) -> None:
+    if now:
+        streams = current()
+    else:
+        streams = synthetic()
+        streams["v5_mlp_draft"] = encoded("draft", SMALL, 3, iframe_steps=60, pframe_steps=8)
+        streams["v9_default"] = encoded("default", LARGE, 3, iframe_steps=40, pframe_steps=8)
     for name, data in streams.items():
         (Path(folder) / f"{name}.nfv").write_bytes(data)
         np.savez_compressed(Path(folder) / f"{name}.npz", **expected(data))
@@ -173,4 +199,5 @@ def main(folder: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else str(Path(__file__).resolve().parent))
+    arguments = [a for a in sys.argv[1:] if a != "--current"]
+    main(arguments[0] if arguments else str(Path(__file__).resolve().parent), "--current" in sys.argv)
