@@ -246,7 +246,8 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("-o", "--output", help="Stream to write, or - for stdout [default: CLIP with the suffix .nfv; "
               "needed when CLIP is -].")
 @click.option("--rank", type=int,
-              help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}  [default: the preset's: "
+              help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}; above the preset's rank each P-frame is "
+                   "fitted at both and the cheaper kept  [default: the preset's: "
                    + ", ".join(f"{name} {preset.rank}" for name, preset in PRESETS.items()) + "]")
 @click.option("--mode", type=click.Choice(MODES), default=EncodeSettings.mode, show_default=True,
               help="sequential: each P-frame adapts the previous frame; independent: the first frame's network.")

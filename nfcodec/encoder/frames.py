@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
-from ..format import Header, IFrame, PFrame, as_stored
+from ..format import Header, IFrame, PFrame, as_stored, stored_with_size
 from .fits import fit_base, fit_lora
 from .motion import estimate_motion
 from .optimise import IterationCallback
@@ -190,12 +190,40 @@ class FrameFitter:
 
     def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
-                     on_iteration: IterationCallback | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
-        """:func:`~.fits.fit_lora` of a P-frame of this stream on the network ``reference``,
-        its motion grid (if any) from ``motion``, stopping at the MSE ``goal`` when given."""
-        return fit_lora(self._pixels, target, reference, self.plan.rank, schedule, generator, target_loss=goal,
-                        rate=self.plan.pframe_rate, ranks=self._ranks(self.plan.rank), on_iteration=on_iteration, motion=motion,
+                     on_iteration: IterationCallback | None = None,
+                     rank: int | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
+        """:func:`~.fits.fit_lora` of a P-frame of this stream on the network ``reference`` at
+        ``rank`` (default: the header's), its motion grid (if any) from ``motion``, stopping at
+        the MSE ``goal`` when given."""
+        rank = self.plan.rank if rank is None else rank
+        return fit_lora(self._pixels, target, reference, rank, schedule, generator, target_loss=goal,
+                        rate=self.plan.pframe_rate, ranks=self._ranks(rank), on_iteration=on_iteration, motion=motion,
                         init_scale=self.plan.factor_init)
+
+    def _cheapest_pframe(self, frame: int, ref: int, target: torch.Tensor, image: np.ndarray,
+                         reference: list[torch.Tensor], on_iteration: IterationCallback | None) -> tuple[PFrame, int]:
+        """The P-frame of ``frame`` on ``reference`` fitted at each of the plan's ranks, the one of
+        the lowest cost kept: the MSE of its stored record's frame plus lambda x its bits per
+        pixel, so that a larger ``--rank`` never gives a frame a higher cost than the preset's rank
+        does. Each fit starts from the frame's own draw; returns the record and all fits' iterations."""
+        start = self._motion_start(reference, image)
+        best: tuple[float, PFrame] | None = None
+        iterations = 0
+        for rank in self.plan.ranks:
+            lora, motion, taken = self._fit_factors(target, reference, self.plan.pframe,
+                                                    frame_generator(self.plan.seed, frame), start,
+                                                    on_iteration=on_iteration, rank=rank)
+            iterations += taken
+            record = self._pframe(frame, ref, lora, motion)
+            if len(self.plan.ranks) == 1:
+                return record, iterations
+            stored, size = stored_with_size(record, self.header)
+            shown = self._render(self._weights_of(stored)).astype(np.float64)
+            cost = float(np.mean((shown - image) ** 2)) / 255.0**2 + self.plan.pframe_rate.per_pixel * 8 * size
+            if best is None or cost < best[0]:
+                best = (cost, record)
+        assert best is not None
+        return best[1], iterations
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
         """The P-frame of ``frame``, its iterations and (under rate control) its PSNR.
@@ -212,9 +240,8 @@ class FrameFitter:
         target_psnr = self.plan.target_psnr
         on_iteration = self._reporter(frame, PFrame.type)
         if target_psnr is None:
-            lora, motion, iterations = self._fit_factors(target, reference, self.plan.pframe, generator,
-                                                    self._motion_start(reference, image), on_iteration=on_iteration)
-            return self._pframe(frame, ref, lora, motion), iterations, math.nan
+            record, iterations = self._cheapest_pframe(frame, ref, target, image, reference, on_iteration)
+            return record, iterations, math.nan
         shown = self._render(reference)
         score = psnr(shown, image)
         if score >= target_psnr:

@@ -24,7 +24,8 @@ from .settings import EncodeSettings, starts_group
 class FitPlan:
     """The knobs of a stream's fits: its frame size, field, mode and largest rank; the
     step codes of its I- and P-frames' tensors and the rate terms they fit under; the
-    schedules of the two fits and the scale of a P-frame's first draw of A; the seed,
+    schedules of the two fits and the scale of a P-frame's first draw of A; the ranks a
+    P-frame tries; the seed,
     the keyframe interval (None: only frame 0) and the target PSNR of rate control."""
 
     width: int
@@ -39,6 +40,9 @@ class FitPlan:
     iframe: Schedule
     pframe: Schedule
     factor_init: float
+    #: The ranks a P-frame's update is fitted at, the one of the lowest cost kept: the preset's rank
+    #: and the header's, when the header allows more (the header's rank is a cap, not a demand).
+    ranks: tuple[int, ...]
     seed: int
     keyint: int | None
     target_psnr: float | None
@@ -71,6 +75,7 @@ class FitPlan:
             iframe=fits.iframe,
             pframe=fits.pframe,
             factor_init=fits.factor_init,
+            ranks=tuple(sorted({min(fits.rank, header.rank), header.rank})),
             seed=settings.seed,
             keyint=settings.keyint,
             target_psnr=settings.target_psnr,

@@ -4,7 +4,7 @@ This layer speaks bytes, msgpack and numpy only; it knows nothing of torch.
 """
 
 from .architecture import Architecture, FieldArchitecture, LatentArchitecture, parameter_count
-from .framing import MAGIC, as_stored
+from .framing import MAGIC, as_stored, stored_with_size
 from .legacy import DTYPES, Coding
 from .reader import DAMAGED, StreamReader
 from .records import (
@@ -41,6 +41,7 @@ __all__ = [
     "StreamReader",
     "StreamWriter",
     "as_stored",
+    "stored_with_size",
     "features",
     "written_version",
     "parameter_count",

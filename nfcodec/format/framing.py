@@ -85,8 +85,14 @@ def head_size(version: int) -> int:
 def as_stored(record: FrameRecord, header: Header) -> FrameRecord:
     """``record`` exactly as a reader of a stream with ``header`` decodes it
     (quantised and rounded as its coding stores it), without writing it."""
-    return type(record).from_body(record.to_body(header), header, f"frame {record.frame} as stored",
-                                  written_version(header))
+    return stored_with_size(record, header)[0]
+
+
+def stored_with_size(record: FrameRecord, header: Header) -> tuple[FrameRecord, int]:
+    """:func:`as_stored` of ``record``, and the bytes its record takes in the stream (its head included)."""
+    body = record.to_body(header)
+    stored = type(record).from_body(body, header, f"frame {record.frame} as stored", written_version(header))
+    return stored, len(pack_record(body))
 
 
 def unpack_body(payload: bytes, where: str) -> Any:

@@ -427,3 +427,18 @@ def test_a_rounded_phase_is_a_fraction_of_a_schedules_iterations():
     assert rounded_iterations(3, Schedule(lr=1e-2, max_iterations=3, rounded_phase=0)) == 0
     with pytest.raises(SettingsError, match="rounded_phase must be a fraction"):
         Schedule(lr=1e-2, max_iterations=3, rounded_phase=-0.5)
+
+
+def test_a_larger_rank_is_a_cap_that_never_costs_a_p_frame_more(tmp_path):
+    """At --rank 4 the default preset fits each P-frame at its own rank 1 and at 4 and keeps the
+    lower cost (MSE + lambda x bits per pixel): frame 1, on the same I-frame as the rank-1
+    stream's, costs at most what it costs there."""
+    frames = list(read_frames(str(BBB_CALM), count=2))
+    costs, ranks = [], []
+    for rank in (1, 4):
+        settings = replace(LATENT, rank=rank)
+        report = encode_frames(tmp_path / f"r{rank}.nfv", frames, settings)[1]
+        ranks.append(report.rank)
+        costs.append(10 ** (-report.psnr / 10) + settings.rd_lambda / (128 * 72) * 8 * report.bytes)
+    assert ranks[0] == 1 and ranks[1] in (1, 4)
+    assert costs[1] <= costs[0]
