@@ -207,11 +207,8 @@ def yuv_planes(image: np.ndarray) -> list[np.ndarray]:
     height, width = image.shape[:2]
     padded = np.pad(image, ((0, height % 2), (0, width % 2), (0, 0)), mode="edge")
     planar = av.VideoFrame.from_ndarray(padded, format="rgb24").reformat(format="yuv420p", dst_colorspace="ITU601")
-    rows = planar.to_ndarray()
-    luma, chroma = padded.shape[0], padded.shape[0] // 2
-    u = rows[luma:luma + chroma // 2].reshape(chroma, -1)
-    v = rows[luma + chroma // 2:].reshape(chroma, -1)
-    return [rows[:luma], u, v]
+    return [np.frombuffer(bytes(plane), np.uint8).reshape(plane.height, plane.line_size)[:, :plane.width]
+            for plane in planar.planes]
 
 
 def psnr_yuv(decoded: np.ndarray, source: np.ndarray) -> float:

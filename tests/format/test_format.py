@@ -998,3 +998,61 @@ def test_the_version_table_says_what_each_version_has():
     assert [v for v in READABLE_VERSIONS if features(v).body == "map"] == [1, 2]
     assert [features(v).decay_codes for v in (7, 8, 9, 10)] == [None, entropy.PLAIN_CODES] + [entropy.CONTEXT_CODES] * 2
     assert [written_version(h) for h in (HEADER, V3, V5, V7, replace(V7, steps=None))] == [2, 4, 5, 10, 4]
+
+
+def test_a_version_10_pframe_codes_its_motion_grid_predicted_where_that_is_shorter():
+    """A smooth motion grid (a pan) is coded as the residuals of its dy and its dx rows'
+    predictions, flagged by the low bit of 2 x peak + flag; a few isolated vectors as they are.
+    Either way the reader, and SPEC.md's decoder, rebuild the same motion, and the record is
+    the shorter of the two forms."""
+    from nfcodec.coding.leb128 import read_leb128
+    from nfcodec.testing import SpecStream
+
+    rng = np.random.default_rng(10)
+    shapes = MOVING.matrix_shapes(8, 6)
+    rows, columns = MOVING.motion_shape(8, 6)
+    pan = np.concatenate([np.full((rows // 2, columns), 2.5), np.tile(np.linspace(-1, 1, columns), (rows // 2, 1))])
+    alone = np.zeros((rows, columns))
+    alone[1, 1] = 1.5
+    records_ = [IFrame(0, [0.3 * t for t in _rng_layers(rng, shapes)])]
+    for k, motion in ((1, pan), (2, alone)):
+        factors = _rng_layers(rng, MOVING.factor_shapes(2, 8, 6))
+        records_.append(PFrame(k, k - 1, 2, factors[:4], [0.05 * b for b in factors[4:]], motion=motion.astype(np.float32)))
+    data = _written(V7, records_)
+    reader = StreamReader(io.BytesIO(data), "mem")
+    spec = SpecStream(data)
+    for k, (span, predicted) in enumerate(zip(records(data)[2:4], (True, False)), start=1):
+        body = body_of(data, span)
+        head, _ = read_leb128(body[4], 0, 3, "peak")
+        assert head & 1 == predicted, k
+        record = reader.read_frame(k)
+        np.testing.assert_array_equal(record.motion, records_[k].motion)  # on the grid of 2^-3 already
+        other = _code_form(record, not predicted)
+        assert len(body[4]) <= len(other), k
+    for k in (1, 2):
+        for mine, theirs in zip(spec.weights(k), nfcodec_weights(data, k)):
+            np.testing.assert_allclose(mine, theirs, rtol=0, atol=1e-5)
+
+
+def _code_form(record: PFrame, predicted: bool) -> bytes:
+    """The ``data`` of ``record`` in a version 10 stream with ``V7``'s header, its motion grid predicted or not."""
+    from nfcodec.coding.entropy import CONTEXT_CODES
+    from nfcodec.coding.priors import code_tensors
+
+    return code_tensors(record.tensors(), list(V7.steps.pframe), "test", int(predicted), CONTEXT_CODES, 2, predicted)[0]
+
+
+def nfcodec_weights(data: bytes, frame: int) -> list[np.ndarray]:
+    """Frame ``frame``'s matrices as nfcodec decodes ``data``."""
+    import nfcodec
+
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        return [w.numpy() for w in stream.weights(frame)]
+
+
+def test_a_version_10_prediction_flag_needs_a_peak():
+    """h = 1 (the flag set, peak 0) is no form a writer leaves: the record is damaged."""
+    data, header = moving(10)
+    body = body_of(data, records(data)[2])
+    with pytest.raises(CorruptRecordError, match="no prediction flag with a peak of 0"):
+        PFrame.from_body(body[:4] + [b"\x01"], header, "frame 1", 10)
