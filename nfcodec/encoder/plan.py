@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from ..coding import step_size
 from ..errors import SettingsError
-from ..format import FieldArchitecture, Header, pframe_contexts, predicted_grids, predicted_motion
+from ..format import FieldArchitecture, Header, pframe_contexts, predicted_grids
 from .presets import Schedule
 from .rate import Rate
 from .settings import EncodeSettings, starts_group
@@ -56,11 +56,10 @@ class FitPlan:
         fits = settings.fits
         pixels = header.width * header.height
 
-        def rate(codes: tuple[int, ...], scale: float, predicted: int = 0, contexts: bool = False,
-                 motion: bool = False) -> Rate:
+        def rate(codes: tuple[int, ...], scale: float, predicted: int = 0, contexts: bool = False) -> Rate:
             """The rate term of tensors stored on the grids of step ``codes``, at ``scale`` x rd_lambda."""
             return Rate(tuple(float(step_size(c)) for c in codes), settings.rd_lambda * scale / pixels, predicted,
-                        contexts, motion)
+                        contexts)
 
         return cls(
             width=header.width,
@@ -71,7 +70,7 @@ class FitPlan:
             iframe_codes=header.steps.iframe,
             pframe_codes=header.steps.pframe,
             iframe_rate=rate(header.steps.iframe, fits.iframe_rd_lambda_scale, predicted_grids(header)),
-            pframe_rate=rate(header.steps.pframe, 1.0, contexts=pframe_contexts(header), motion=predicted_motion(header)),
+            pframe_rate=rate(header.steps.pframe, 1.0, contexts=pframe_contexts(header)),
             iframe=fits.iframe,
             pframe=fits.pframe,
             factor_init=fits.factor_init,

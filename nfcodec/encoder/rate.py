@@ -12,9 +12,9 @@ A version 7 I-frame codes each latent grid as the residuals of a prediction from
 causal neighbours (``nfcodec.coding.prediction``); its rate is then
 :func:`laplace_bits` of :func:`prediction_residuals`, the same prediction without the floor.
 A version 9 P-frame may code a tensor by contexts (``nfcodec.coding.contexts``); its
-rate is :func:`context_bits`, a Laplace prior per context. A version 10 P-frame may code
-its motion grid as the residuals of the same prediction, its dy and dx rows apart, where
-that is shorter; its rate is then :func:`motion_bits`, the fewer of the two.
+rate is :func:`context_bits`, a Laplace prior per context. (A version 10 P-frame may code
+its motion grid as the residuals of a prediction where that is shorter; the rate prices it
+as it is, which gave the better curve on the calm sample: docs/notes.md#release-0.9.8)
 
 (Uniform noise of one step in place of the exact values, the usual proxy,
 cost 1.1 dB on the calm sample's I-frame at equal bytes, and quality on the
@@ -76,24 +76,6 @@ def _bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     return -total(log_p) / math.log(2.0)
 
 
-def motion_bits(motion: torch.Tensor, step: float) -> torch.Tensor:
-    """Bits of a motion grid (dy rows above dx rows) coded by contexts as it is, or as the
-    residuals of each half's prediction (:func:`residual_matrix`), whichever are fewer: a
-    version 10 P-frame codes it the shorter way, so a smooth field (a pan) costs little
-    and a sparse one (a single moving object) no more than before."""
-    half = motion.shape[0] // 2
-    predicted = torch.cat([residual_matrix(motion[:half]), residual_matrix(motion[half:])])
-    return torch.minimum(context_bits(motion, step), context_bits(predicted, step))
-
-
-def residual_matrix(grid: torch.Tensor) -> torch.Tensor:
-    """:func:`prediction_residuals` of ``grid`` in place, a matrix of its shape (its
-    contexts are those of the residuals' neighbours, as a decoder sees them)."""
-    top = torch.cat([grid[:1, :1], grid[:1, 1:] - grid[:1, :-1]], dim=1)
-    inner = grid[1:, 1:] - (3 * grid[1:, :-1] + 2 * grid[:-1, 1:] - grid[:-1, :-1]) / 4
-    return torch.cat([top, torch.cat([grid[1:, :1] - grid[:-1, :1], inner], dim=1)])
-
-
 def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:
     """What the stream's prediction of a latent grid (``nfcodec.coding.prediction``) misses,
     in real arithmetic: the left neighbour along the first row, the upper one down the first
@@ -114,8 +96,6 @@ class Rate:
     predicted: int = 0
     #: Whether the tensors are coded by contexts (a version 9 P-frame's): their rate is :func:`context_bits`.
     contexts: bool = False
-    #: Whether the first tensor is a motion grid that may be coded predicted (version 10): its rate is :func:`motion_bits`.
-    motion: bool = False
 
     def view(self, tensors: list[torch.Tensor], rounding: bool) -> list[torch.Tensor]:
         """``tensors`` for the forward pass: as they are, or rounded to their grids in the rounded phase."""
@@ -124,6 +104,5 @@ class Rate:
     def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
         """The rate term of tensors seen through :meth:`view`."""
         return self.per_pixel * cast(torch.Tensor, sum(laplace_bits(prediction_residuals(t), s) if i < self.predicted
-                                    else motion_bits(t, s) if i == 0 and self.motion
                                     else context_bits(t, s) if self.contexts else laplace_bits(t, s)
                                     for i, (t, s) in enumerate(zip(stored, self.steps))))

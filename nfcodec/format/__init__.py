@@ -15,7 +15,6 @@ from .records import (
     StepCodes,
     pframe_contexts,
     predicted_grids,
-    predicted_motion,
 )
 from .sources import hold_writer_lock, partial_path, writer_active
 from .versions import READABLE_VERSIONS, VERSION, WRITTEN_VERSIONS, Features, features, written_version
@@ -47,7 +46,6 @@ __all__ = [
     "parameter_count",
     "pframe_contexts",
     "predicted_grids",
-    "predicted_motion",
     "hold_writer_lock",
     "partial_path",
     "writer_active",

@@ -187,12 +187,6 @@ def pframe_contexts(header: Header) -> bool:
     return features(written_version(header)).contexts
 
 
-def predicted_motion(header: Header) -> bool:
-    """Whether the P-frames of a stream with ``header`` have a motion grid they may code predicted."""
-    row = features(written_version(header))
-    return row.predicted_motion and header.architecture.motion_shape(header.width, header.height) is not None
-
-
 def predicted_grids(header: Header) -> int:
     """How many leading tensors of an I-frame of a stream with ``header`` are coded as
     prediction residuals: its latent grids where its version predicts them, else none."""
