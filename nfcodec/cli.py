@@ -49,15 +49,29 @@ class _Cli(click.Group):
         except click.UsageError as exc:
             hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
             _fail(f"{exc.format_message()}{hint}", 2)
-        except SettingsError as exc:
-            _fail(_with_flags(str(exc)), 2)
-        except NfcodecError as exc:
-            _fail(_with_flags(str(exc)), 1)
+        except _Failed as failed:
+            _fail(_with_flags(str(failed.error)), 2 if isinstance(failed.error, SettingsError) else 1)
         except (KeyboardInterrupt, click.Abort):
             _fail("interrupted", 130)
         except click.ClickException as exc:
             _fail(exc.format_message(), exc.exit_code)
         sys.exit(status if isinstance(status, int) else 0)
+
+    def invoke(self, ctx: click.Context) -> Any:
+        """Run the command, carrying nfcodec's errors past click's main, which would take a
+        :class:`TruncatedStreamError` (an ``EOFError``) for end of input and report an interrupt."""
+        try:
+            return super().invoke(ctx)
+        except NfcodecError as exc:
+            raise _Failed(exc) from exc
+
+
+class _Failed(Exception):
+    """An error of nfcodec's on its way from a command to :meth:`_Cli.main`."""
+
+    def __init__(self, error: NfcodecError) -> None:
+        super().__init__(str(error))
+        self.error = error
 
 
 #: The flag of each setting (an :class:`EncodeSettings` field or an argument of ``encode_file``) whose

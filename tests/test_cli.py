@@ -140,6 +140,18 @@ def test_errors_are_one_line(args, status, message, tmp_path, monkeypatch):
     assert len(lines) == 1 and lines[0].startswith("nfcodec: error: ") and message in lines[0], result.output
 
 
+def test_a_cut_stream_is_an_error_of_the_file_not_an_interrupt(tmp_path, encoded):
+    """TruncatedStreamError is an EOFError, which click's main takes for end of input (exit 130)."""
+    out, _ = encoded
+    cut = tmp_path / "cut.nfv"
+    cut.write_bytes(out.read_bytes()[:40])
+    result = run("info", cut)
+    assert result.exit_code == 1, result.output
+    assert result.output.strip().splitlines() == [f"nfcodec: error: {cut}: header at byte 12: "
+                                                  f"{result.output.split('header at byte 12: ')[1].strip()}"]
+    assert "interrupted" not in result.output
+
+
 def test_unreadable_video_and_existing_output(tmp_path, encoded):
     junk = tmp_path / "junk.mp4"
     junk.write_bytes(b"\x00" * 500)
