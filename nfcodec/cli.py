@@ -1,4 +1,4 @@
-"""The ``nfcodec`` command: ``encode``, ``play`` and ``info``.
+"""The ``nfcodec`` command: ``encode``, ``play``, ``info``, ``serve`` and ``export-web``.
 
 Every failure the package expects ends in one line on stderr,
 ``nfcodec: error: ...``, and a non-zero exit status: 1 for a bad file or
@@ -521,6 +521,42 @@ def info(stream_path: str, as_json: bool, check: bool) -> None:
         click.echo(f"  note       {facts['note']}")
     elif not facts["complete"]:
         click.echo("  note       no index: the stream is unfinished (still being written, or its encoder stopped)")
+
+
+@cli.command()
+@click.argument("streams", metavar="STREAM...", nargs=-1, required=True)
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to listen on.")
+@click.option("--port", type=click.IntRange(0, 65535), default=8000, show_default=True,
+              help="Port to listen on; 0 picks a free one.")
+def serve(streams: tuple[str, ...], host: str, port: int) -> None:
+    """Serve streams and the browser player over HTTP, with range requests, until interrupted.
+
+    A stream still being encoded (only its NAME.part exists) plays as it grows."""
+    from .web import make_server, player_url, stream_name
+
+    try:
+        server = make_server(streams, host, port)
+    except OSError as exc:
+        raise click.ClickException(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    url = player_url(server)
+    click.echo(f"serving {len(streams)} stream{'s' if len(streams) > 1 else ''} at {url}", err=True)
+    click.echo(url if len(streams) > 1 else f"{url}?src=streams/{stream_name(streams[0])}")
+    sys.stdout.flush()
+    with server:
+        server.serve_forever()
+
+
+@cli.command("export-web")
+@click.argument("streams", metavar="STREAM...", nargs=-1, required=True)
+@click.argument("directory", metavar="DIR")
+@click.option("-y", "--force", is_flag=True, help="Write into DIR even if it is not empty.")
+def export_web(streams: tuple[str, ...], directory: str, force: bool) -> None:
+    """Write the browser player and the streams into DIR, for any static web server (nginx, S3, GitHub Pages)."""
+    from .web import export_web as export
+
+    written = export(streams, directory, overwrite=force)
+    click.echo(f"wrote the player and {len(written)} stream{'s' if len(written) > 1 else ''} to {directory}; "
+               f"serve it and open index.html")
 
 
 cli.add_command(bench)

@@ -24,7 +24,8 @@ ALLOWED: dict[str, set[str]] = {
     "torch": {"decoder", "errors"},
     "cv": {"decoder", "errors"},
     "imageio": {"decoder", "encoder", "format", "errors"},
-    "cli": {"bench", "encoder", "decoder", "field", "format", "media", "errors", "version"},
+    "web": {"decoder", "errors"},
+    "cli": {"bench", "encoder", "decoder", "field", "format", "media", "web", "errors", "version"},
     "__main__": {"cli"},
 }
 
@@ -90,6 +91,7 @@ THIRD_PARTY: dict[str, set[str]] = {
     "torch": {"torch"},
     "cv": {"numpy", "cv2"},
     "imageio": {"numpy", "imageio"},
+    "web": set(),
     "cli": {"click"},
     "__main__": set(),
     "": set(),

@@ -1,0 +1,166 @@
+// The fields of SPEC.md sections 3 and 4 on the CPU: a frame's weights from its chain (LoRA
+// updates, motion), the per-axis tables a renderer reads (grid positions, frequency phases), and
+// a reference renderer. render.js evaluates the same field per pixel on the GPU.
+
+/** Keys' cubic kernel k_a at offset d (SPEC.md 3.2). */
+export function keys(d, a) {
+  const x = Math.abs(d);
+  if (x <= 1) return (a + 2) * x ** 3 - (a + 3) * x ** 2 + 1;
+  if (x < 2) return a * x ** 3 - 5 * a * x ** 2 + 8 * a * x - 4 * a;
+  return 0;
+}
+
+const clamp = (v, low, high) => (v < low ? low : v > high ? high : v);
+
+/** Bicubic read of a (rows, cols) grid at row position v, column position u, indices clamped (SPEC.md 3.2, step 3). */
+function readAt(grid, rows, cols, v, u, a) {
+  const i0 = Math.floor(v);
+  const j0 = Math.floor(u);
+  let sum = 0;
+  for (let m = -1; m <= 2; m++) {
+    const wy = keys(v - i0 - m, a);
+    if (wy === 0) continue;
+    const row = clamp(i0 + m, 0, rows - 1) * cols;
+    let inner = 0;
+    for (let n = -1; n <= 2; n++) inner += keys(u - j0 - n, a) * grid[row + clamp(j0 + n, 0, cols - 1)];
+    sum += wy * inner;
+  }
+  return sum;
+}
+
+/** Position of pixel centre `index` of a rendering `count` long on a grid axis of `samples` (SPEC.md 3.2, step 2). */
+export const gridPosition = (index, samples, count) => ((2 * index + 1) * samples - count) / (2 * count);
+
+/** A grid moved by a (2m, n) motion grid of a `width` x `height` stream (SPEC.md 4.1), in binary64, stored as float32. */
+export function warp(grid, motion, m, n, width, height) {
+  const { rows, cols, data } = grid;
+  const out = new Float32Array(rows * cols);
+  const dy = motion.subarray(0, m * n);
+  const dx = motion.subarray(m * n);
+  for (let i = 0; i < rows; i++) {
+    const mv = gridPosition(i, m, rows);
+    for (let j = 0; j < cols; j++) {
+      const mu = gridPosition(j, n, cols);
+      const v = i + (readAt(dy, m, n, mv, mu, -0.5) * rows) / height;
+      const u = j + (readAt(dx, m, n, mv, mu, -0.5) * cols) / width;
+      out[i * cols + j] = readAt(data, rows, cols, v, u, -0.5);
+    }
+  }
+  return { rows, cols, data: out };
+}
+
+/** The weights of a P-frame from its reference's `weights` and its `update` (SPEC.md section 4), as new arrays. */
+export function applyUpdate(header, weights, update) {
+  if (update.rank === 0) return weights;
+  const moved = weights.map((w, i) => {
+    if (!update.motion || i >= header.levels) return w;
+    const [rows2, cols] = header.motion;
+    return warp(w, update.motion, rows2 / 2, cols, header.width, header.height);
+  });
+  return moved.map((w, i) => {
+    const r = update.ranks[i];
+    const a = update.a[i];
+    const b = update.b[i];
+    const data = new Float32Array(w.data);
+    const { rows, cols } = w;
+    for (let p = 0; p < rows; p++) {
+      for (let q = 0; q < cols; q++) {
+        let s = 0;
+        for (let k = 0; k < r; k++) s = Math.fround(s + Math.fround(b[p * r + k] * a[k * cols + q]));
+        data[p * cols + q] = Math.fround(data[p * cols + q] + Math.fround(s / r));
+      }
+    }
+    return { rows, cols, data };
+  });
+}
+
+/** Pixel-centre coordinates along an axis `count` pixels long, in SPEC.md 3.1's binary32 arithmetic. */
+export function axisCoordinates(count, halfExtent) {
+  const f = Math.fround;
+  const extent = f(halfExtent);
+  return Float64Array.from({ length: count }, (_, j) => f(f(f(f(j * 2) + 1) / count - 1) * extent));
+}
+
+/**
+ * What a renderer reads per axis of a `width` x `height` rendering. The latent field: per grid
+ * the column and row positions u and v (SPEC.md 3.2, step 2); the frequency MLP: per coordinate
+ * its 2L values sin(2^k x) then cos(2^k x) (the encoding is separable by axis, SPEC.md 3.1).
+ * Returns {columns, rows}: Float32Arrays of width x C and height x C values, C per pixel.
+ */
+export function axisTables(header, width, height) {
+  if (header.latent) {
+    const per = (count, sizes) => {
+      const out = new Float32Array(count * sizes.length);
+      for (let p = 0; p < count; p++) sizes.forEach((s, l) => { out[p * sizes.length + l] = gridPosition(p, s, count); });
+      return out;
+    };
+    const grids = header.shapes.slice(0, header.levels);
+    return { columns: per(width, grids.map(([, c]) => c)), rows: per(height, grids.map(([r]) => r)), channels: header.levels };
+  }
+  const longer = Math.max(header.width, header.height);
+  const L = header.frequencies;
+  const phases = (count, extent) => {
+    const coords = axisCoordinates(count, extent);
+    const out = new Float32Array(count * 2 * L);
+    coords.forEach((c, p) => {
+      for (let k = 0; k < L; k++) {
+        const phase = Math.fround(c * 2 ** k);
+        out[p * 2 * L + k] = Math.sin(phase);
+        out[p * 2 * L + L + k] = Math.cos(phase);
+      }
+    });
+    return out;
+  };
+  return { columns: phases(width, header.width / longer), rows: phases(height, header.height / longer), channels: 2 * L };
+}
+
+/** The MLP's input h_0 at pixel (i, j) from the axis tables. */
+function mlpInput(header, weights, tables, i, j) {
+  const C = tables.channels;
+  if (header.latent) {
+    return Float64Array.from({ length: C }, (_, l) => {
+      const { rows, cols, data } = weights[l];
+      return readAt(data, rows, cols, tables.rows[i * C + l], tables.columns[j * C + l], l === 0 ? -0.75 : -0.5);
+    });
+  }
+  // gamma(p): the sines of x then of y, then the cosines of x then of y.
+  const L = header.frequencies;
+  const h = new Float64Array(4 * L);
+  for (let k = 0; k < L; k++) {
+    h[k] = tables.columns[j * C + k];
+    h[L + k] = tables.rows[i * C + k];
+    h[2 * L + k] = tables.columns[j * C + L + k];
+    h[3 * L + k] = tables.rows[i * C + L + k];
+  }
+  return h;
+}
+
+/** A frame rendered at `width` x `height` on the CPU (SPEC.md section 3), as RGBA bytes, row 0 at the top. */
+export function renderCPU(header, weights, width, height) {
+  const tables = axisTables(header, width, height);
+  const layers = weights.slice(header.levels);
+  const out = new Uint8ClampedArray(width * height * 4);
+  for (let i = 0; i < height; i++) {
+    for (let j = 0; j < width; j++) {
+      let h = mlpInput(header, weights, tables, i, j);
+      layers.forEach(({ rows, cols, data }, layer) => {
+        const z = new Float64Array(rows);
+        for (let o = 0; o < rows; o++) {
+          let s = data[o * cols + cols - 1];
+          for (let c = 0; c + 1 < cols; c++) s += data[o * cols + c] * h[c];
+          z[o] = layer + 1 < layers.length ? Math.max(s, 0) : s;
+        }
+        h = z;
+      });
+      const p = (i * width + j) * 4;
+      for (let c = 0; c < 3; c++) out[p + c] = roundHalfEven(clamp(h[c], 0, 1) * 255);
+      out[p + 3] = 255;
+    }
+  }
+  return out;
+}
+
+function roundHalfEven(v) {
+  const r = Math.round(v);
+  return r - v === 0.5 && r % 2 ? r - 1 : r;
+}
