@@ -39,8 +39,9 @@ export class NfvStream {
     /** True once the index or the end of a finished file is known. */
     this.complete = false;
     this.cache = new Map();
-    this.scanAt = 0;
     this.pending = new Uint8Array(0);
+    /** Why the stream is read the way it is, when that is worth saying (no index), else null. */
+    this.note = null;
   }
 
   async start() {
@@ -58,12 +59,20 @@ export class NfvStream {
     this.headerEnd = PREAMBLE_SIZE + header.size;
     const size = this.source.size;
     if (size !== null && size >= this.headerEnd + FOOTER_SIZE && (await this.readIndex(first, size))) return;
-    // No usable index: scan what came, then whatever the file grows by.
-    this.scanAt = this.headerEnd;
+    // No usable index: scan what came and the rest of the file; a NAME.part then grows (refresh).
     this.pending = first.subarray(this.headerEnd);
     this.scanBase = this.headerEnd;
     this.scan();
     if (!this.complete && first.length < (size ?? 0)) await this.refresh();
+    if (!this.live && !this.complete) {
+      this.complete = true;
+      this.note = `no index: the stream is cut or its index is damaged; ${this.frames.length} frames found by scanning`;
+    }
+  }
+
+  /** True while the stream is an encoder's NAME.part, which may grow and is then renamed NAME. */
+  get live() {
+    return this.url.endsWith(".part") && !this.complete;
   }
 
   /** Use the index named by the footer; false where there is none or it is damaged. */
@@ -227,7 +236,8 @@ export class NfvStream {
 
   /**
    * Fetch what a stream without an index has grown by and scan it; true when frames were added.
-   * A file `NAME.part` that is gone has been finished and renamed: reading goes on from `NAME`.
+   * A file `NAME.part` that is gone has been finished and renamed: reading goes on from `NAME`,
+   * to its index.
    */
   async refresh() {
     if (this.complete) return false;
@@ -236,12 +246,12 @@ export class NfvStream {
     try {
       bytes = await this.source.tail(this.scanBase + this.pending.length);
     } catch (error) {
-      if (!this.url.endsWith(".part")) throw error;
+      if (!this.live) throw error;
+      const fetched = this.source.bytesFetched;
       this.url = this.url.slice(0, -".part".length);
       this.source = new HttpSource(this.url, { fetchImpl: this.source.fetch });
-      this.source.size = null;
+      this.source.bytesFetched = fetched;
       bytes = await this.source.tail(this.scanBase + this.pending.length);
-      this.finished = true;
     }
     if (bytes.length) {
       this.pending = join(this.pending, bytes);

@@ -115,7 +115,7 @@ export class NfvPlayer extends HTMLElement {
       this.fitCanvas(false);
       this.updateBar();
       this.emit("loadedmetadata", { width, height, frames: this.frameCount, complete: this.stream.complete });
-      if (!this.stream.complete) this.poll();
+      if (this.stream.live) this.poll();
       if (this.frameCount) await this.seek(0);
       if (this.hasAttribute("autoplay")) this.play();
     } catch (error) {
@@ -148,7 +148,7 @@ export class NfvPlayer extends HTMLElement {
       } catch (error) {
         this.note(`reading ${this.src}: ${error.message}`);
       }
-      if (!this.stream.complete) this.poll();
+      if (this.stream.live) this.poll();
     }, POLL_MS);
   }
 
@@ -168,7 +168,7 @@ export class NfvPlayer extends HTMLElement {
       this.fitCanvas(false);
       this.renderer.render();
       this.shown = frame;
-      this.note("");
+      this.note(this.stream.note ?? "");
     } catch (error) {
       if (error.name !== "DamagedError") throw error;
       const message = `frame ${frame} is damaged: ${this.shown === null ? "nothing to show" : `showing frame ${this.shown}`}`;
@@ -207,7 +207,7 @@ export class NfvPlayer extends HTMLElement {
       const started = performance.now();
       const next = this.currentFrame + 1;
       if (next >= this.frameCount) {
-        if (!this.stream.complete) {
+        if (this.stream.live) {
           this.timer = setTimeout(tick, POLL_MS / 5);
           return;
         }

@@ -77,12 +77,54 @@ test("a stream without its index (cut after a frame) is scanned, and a damaged r
   const full = await NfvStream.open("memory://full.nfv", { fetchImpl: byteRangeFetch(bytes) });
   const cutAt = full.frames[12].offset;
   const cut = await NfvStream.open("memory://cut.nfv", { fetchImpl: byteRangeFetch(bytes.slice(0, cutAt + 5)) });
-  assert.equal(cut.complete, false);
   assert.equal(cut.length, 12);
+  assert.ok(cut.complete && !cut.live && /no index/.test(cut.note), "a cut file under its final name is read once");
+  const growing = await NfvStream.open("memory://cut.nfv.part", { fetchImpl: byteRangeFetch(bytes.slice(0, cutAt + 5)) });
+  assert.ok(!growing.complete && growing.live && growing.length === 12, "an encoder's .part may grow");
   const damaged = bytes.slice();
   damaged[full.frames[3].offset + full.frames[3].size - 2] ^= 0x40;
   const hurt = await NfvStream.open("memory://hurt.nfv", { fetchImpl: byteRangeFetch(damaged) });
   await assert.rejects(hurt.weights(5), { name: "DamagedError" });
   await assert.doesNotReject(hurt.weights(2));
   await assert.doesNotReject(hurt.weights(entry.keyint));
+});
+
+/** A copy of `bytes` damaged the ways storage and networks do: bit flips, random bytes, cuts, lost and repeated spans. */
+function mutate(bytes, random) {
+  let data = Array.from(bytes);
+  const at = Math.floor(random() * data.length);
+  const kind = Math.floor(random() * 5);
+  const span = 1 + Math.floor(random() * 64);
+  if (kind === 0) data[at] ^= 1 << Math.floor(random() * 8);
+  else if (kind === 1) for (let i = at; i < Math.min(data.length, at + span); i++) data[i] = Math.floor(random() * 256);
+  else if (kind === 2) data = data.slice(0, at);
+  else if (kind === 3) data.splice(at, span);
+  else data.splice(at, 0, ...data.slice(at, at + span));
+  return new Uint8Array(data);
+}
+
+test("damaged streams raise only DamagedError, and every intact frame still decodes", async () => {
+  let seed = 7;
+  const random = () => ((seed = (seed * 1103515245 + 12345) % 2 ** 31) / 2 ** 31);
+  const sources = manifest.filter((e) => ["v10_default", "v5_mlp_draft", "default_independent"].includes(e.name));
+  for (const entry of sources) {
+    const bytes = new Uint8Array(readFileSync(join(folder, entry.file)));
+    for (let trial = 0; trial < 150; trial++) {
+      const damaged = mutate(bytes, random);
+      let stream;
+      try {
+        stream = await NfvStream.open("memory://fuzz.nfv", { fetchImpl: byteRangeFetch(damaged) });
+      } catch (error) {
+        assert.equal(error.name, "DamagedError", `${entry.name}, trial ${trial}: ${error.stack}`);
+        continue;
+      }
+      for (let k = 0; k < stream.length; k++) {
+        try {
+          await stream.weights(k);
+        } catch (error) {
+          assert.equal(error.name, "DamagedError", `${entry.name}, trial ${trial}, frame ${k}: ${error.stack}`);
+        }
+      }
+    }
+  }
 });
