@@ -1,6 +1,6 @@
 """Frames per second of the browser player in headless Chromium, beside the Python decoder, on the same streams.
 
-    python benchmarks/web_fps.py [--clip samples/bbb_calm_640x360.mp4] [--sizes 128x72,352x288,640x360]
+    python benchmarks/web_fps.py [--clip samples/bbb_calm_256x144.mp4] [--sizes 128x72,352x288,640x360]
                                  [--frames 20] [--runs 3] [--stream NAME.nfv ...]
 
 Each size gets a default-preset stream of the clip's first frames, encoded with few iterations
@@ -114,7 +114,7 @@ def python_fps(path: Path, runs: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--clip", default="samples/bbb_calm_640x360.mp4")
+    parser.add_argument("--clip", default="samples/bbb_calm_256x144.mp4")
     parser.add_argument("--sizes", default="128x72,352x288,640x360")
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--runs", type=int, default=3)

@@ -31,19 +31,57 @@ function readAt(grid, rows, cols, v, u, a) {
 /** Position of pixel centre `index` of a rendering `count` long on a grid axis of `samples` (SPEC.md 3.2, step 2). */
 export const gridPosition = (index, samples, count) => ((2 * index + 1) * samples - count) / (2 * count);
 
-/** A grid moved by a (2m, n) motion grid of a `width` x `height` stream (SPEC.md 4.1), in binary64, stored as float32. */
+/** Per sample p of an axis of `count` samples: the motion grid's (of `samples` along it) 4 clamped indices and weights at p's position. */
+function motionKernels(count, samples) {
+  const at = new Int32Array(count * 4);
+  const weights = new Float64Array(count * 4);
+  for (let p = 0; p < count; p++) {
+    const u = gridPosition(p, samples, count);
+    const u0 = Math.floor(u);
+    for (let n = 0; n < 4; n++) {
+      at[p * 4 + n] = clamp(u0 + n - 1, 0, samples - 1);
+      weights[p * 4 + n] = keys(u - u0 - (n - 1), -0.5);
+    }
+  }
+  return { at, weights };
+}
+
+/** The (m, n) motion values `half` read bicubically at every sample of a (rows, cols) grid, separably (along x, then y). */
+function motionAtSamples(half, m, n, rows, cols) {
+  const x = motionKernels(cols, n);
+  const y = motionKernels(rows, m);
+  const along = new Float64Array(m * cols);
+  for (let r = 0; r < m; r++) {
+    for (let j = 0; j < cols; j++) {
+      let s = 0;
+      for (let k = 0; k < 4; k++) s += x.weights[j * 4 + k] * half[r * n + x.at[j * 4 + k]];
+      along[r * cols + j] = s;
+    }
+  }
+  const out = new Float64Array(rows * cols);
+  for (let i = 0; i < rows; i++) {
+    for (let j = 0; j < cols; j++) {
+      let s = 0;
+      for (let k = 0; k < 4; k++) s += y.weights[i * 4 + k] * along[y.at[i * 4 + k] * cols + j];
+      out[i * cols + j] = s;
+    }
+  }
+  return out;
+}
+
+/**
+ * A grid moved by a (2m, n) motion grid of a `width` x `height` stream (SPEC.md 4.1), in binary64,
+ * stored as float32. A sample no motion reaches (both displacements exactly 0) keeps its value.
+ */
 export function warp(grid, motion, m, n, width, height) {
   const { rows, cols, data } = grid;
   const out = new Float32Array(rows * cols);
-  const dy = motion.subarray(0, m * n);
-  const dx = motion.subarray(m * n);
+  const dy = motionAtSamples(motion.subarray(0, m * n), m, n, rows, cols);
+  const dx = motionAtSamples(motion.subarray(m * n), m, n, rows, cols);
   for (let i = 0; i < rows; i++) {
-    const mv = gridPosition(i, m, rows);
     for (let j = 0; j < cols; j++) {
-      const mu = gridPosition(j, n, cols);
-      const v = i + (readAt(dy, m, n, mv, mu, -0.5) * rows) / height;
-      const u = j + (readAt(dx, m, n, mv, mu, -0.5) * cols) / width;
-      out[i * cols + j] = readAt(data, rows, cols, v, u, -0.5);
+      const p = i * cols + j;
+      out[p] = dy[p] === 0 && dx[p] === 0 ? data[p] : readAt(data, rows, cols, i + (dy[p] * rows) / height, j + (dx[p] * cols) / width, -0.5);
     }
   }
   return { rows, cols, data: out };
@@ -82,20 +120,39 @@ export function axisCoordinates(count, halfExtent) {
 }
 
 /**
- * What a renderer reads per axis of a `width` x `height` rendering. The latent field: per grid
- * the column and row positions u and v (SPEC.md 3.2, step 2); the frequency MLP: per coordinate
- * its 2L values sin(2^k x) then cos(2^k x) (the encoding is separable by axis, SPEC.md 3.1).
- * Returns {columns, rows}: Float32Arrays of width x C and height x C values, C per pixel.
+ * The bicubic read of grids along one axis of a rendering `count` pixels long (SPEC.md 3.2,
+ * steps 2 and 3): for pixel p and grid l (of `sizes[l]` samples along the axis; grid 0 with
+ * alpha = -3/4, the others -1/2), the 4 kernel weights and the 4 clamped sample indices, at
+ * [(l * count + p) * 4 + n]. The read is separable, so a pixel's value of grid l is
+ * sum_m wy[m] sum_n wx[n] G[iy[m], ix[n]].
+ */
+function axisKernels(count, sizes) {
+  const weights = new Float32Array(count * sizes.length * 4);
+  const indices = new Float32Array(count * sizes.length * 4);
+  sizes.forEach((samples, l) => {
+    const a = l === 0 ? -0.75 : -0.5;
+    for (let p = 0; p < count; p++) {
+      const u = gridPosition(p, samples, count);
+      const u0 = Math.floor(u);
+      for (let n = 0; n < 4; n++) {
+        const at = (l * count + p) * 4 + n;
+        weights[at] = keys(u - u0 - (n - 1), a);
+        indices[at] = clamp(u0 + n - 1, 0, samples - 1);
+      }
+    }
+  });
+  return { weights, indices };
+}
+
+/**
+ * What a renderer reads per axis of a `width` x `height` rendering, {columns, rows, channels}.
+ * The latent field: axisKernels of its grids; the frequency MLP: per coordinate its 2L values
+ * sin(2^k x) then cos(2^k x) (the encoding is separable by axis, SPEC.md 3.1), (count, 2L) row-major.
  */
 export function axisTables(header, width, height) {
   if (header.latent) {
-    const per = (count, sizes) => {
-      const out = new Float32Array(count * sizes.length);
-      for (let p = 0; p < count; p++) sizes.forEach((s, l) => { out[p * sizes.length + l] = gridPosition(p, s, count); });
-      return out;
-    };
     const grids = header.shapes.slice(0, header.levels);
-    return { columns: per(width, grids.map(([, c]) => c)), rows: per(height, grids.map(([r]) => r)), channels: header.levels };
+    return { columns: axisKernels(width, grids.map(([, c]) => c)), rows: axisKernels(height, grids.map(([r]) => r)), channels: header.levels };
   }
   const longer = Math.max(header.width, header.height);
   const L = header.frequencies;
@@ -114,17 +171,27 @@ export function axisTables(header, width, height) {
   return { columns: phases(width, header.width / longer), rows: phases(height, header.height / longer), channels: 2 * L };
 }
 
-/** The MLP's input h_0 at pixel (i, j) from the axis tables. */
-function mlpInput(header, weights, tables, i, j) {
-  const C = tables.channels;
+/** The MLP's input h_0 at pixel (i, j) of a `width` x `height` rendering from its axis tables. */
+function mlpInput(header, weights, tables, i, j, width, height) {
   if (header.latent) {
-    return Float64Array.from({ length: C }, (_, l) => {
-      const { rows, cols, data } = weights[l];
-      return readAt(data, rows, cols, tables.rows[i * C + l], tables.columns[j * C + l], l === 0 ? -0.75 : -0.5);
+    const { columns, rows } = tables;
+    return Float64Array.from({ length: header.levels }, (_, l) => {
+      const { cols, data } = weights[l];
+      const x = (l * width + j) * 4;
+      const y = (l * height + i) * 4;
+      let sum = 0;
+      for (let m = 0; m < 4; m++) {
+        const row = rows.indices[y + m] * cols;
+        let inner = 0;
+        for (let n = 0; n < 4; n++) inner += columns.weights[x + n] * data[row + columns.indices[x + n]];
+        sum += rows.weights[y + m] * inner;
+      }
+      return sum;
     });
   }
   // gamma(p): the sines of x then of y, then the cosines of x then of y.
   const L = header.frequencies;
+  const C = tables.channels;
   const h = new Float64Array(4 * L);
   for (let k = 0; k < L; k++) {
     h[k] = tables.columns[j * C + k];
@@ -142,7 +209,7 @@ export function renderCPU(header, weights, width, height) {
   const out = new Uint8ClampedArray(width * height * 4);
   for (let i = 0; i < height; i++) {
     for (let j = 0; j < width; j++) {
-      let h = mlpInput(header, weights, tables, i, j);
+      let h = mlpInput(header, weights, tables, i, j, width, height);
       layers.forEach(({ rows, cols, data }, layer) => {
         const z = new Float64Array(rows);
         for (let o = 0; o < rows; o++) {

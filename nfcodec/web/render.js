@@ -11,50 +11,81 @@ void main() {
   gl_Position = vec4(corner, 0.0, 1.0);
 }`;
 
-/** The fragment shader of a stream's field; WIDTH is the widest layer input or output. */
-function fragmentSource(header) {
+/**
+ * The MLP as GLSL: h0 in, colour out. With `unrolled` (weights in the uniform block), straight-line
+ * code with every weight at a constant index, which software renderers run far faster than an
+ * indexed uniform array (on SwiftShader, the MLP was most of a frame's time); else loops with
+ * constant bounds over weight(n).
+ */
+function mlpSource(header, unrolled) {
+  const layers = header.shapes.slice(header.levels);
+  const last = layers.length;
+  const out = `  colour = vec4(clamp(vec3(h${last}[0], h${last}[1], h${last}[2]), 0.0, 1.0), 1.0);`;
+  let offset = 0;
+  const code = layers.map(([rows, cols], i) => {
+    const at = offset;
+    offset += rows * cols;
+    const activate = (s) => (i + 1 < last ? `max(${s}, 0.0)` : s);
+    if (unrolled) {
+      const w = (n) => `packed[${n >> 2}].${"xyzw"[n & 3]}`;
+      const lines = Array.from({ length: rows }, (_, o) => {
+        const terms = Array.from({ length: cols - 1 }, (_, c) => ` + ${w(at + o * cols + c)} * h${i}[${c}]`).join("");
+        return `  h${i + 1}[${o}] = ${activate(`${w(at + o * cols + cols - 1)}${terms}`)};`;
+      });
+      return [`  float h${i + 1}[${rows}];`, ...lines].join("\n");
+    }
+    return `  float h${i + 1}[${rows}];
+  for (int o = 0; o < ${rows}; o++) {
+    float s = weight(${at} + o * ${cols} + ${cols - 1});
+    for (int c = 0; c < ${cols - 1}; c++) s += weight(${at} + o * ${cols} + c) * h${i}[c];
+    h${i + 1}[o] = ${activate("s")};
+  }`;
+  });
+  return [...code, out].join("\n");
+}
+
+/** The fragment shader of a stream's field: its weights as a uniform block when `uniformFloats` holds them. */
+function fragmentSource(header, uniformFloats) {
+  const parameters = header.shapes.slice(header.levels).reduce((sum, [r, c]) => sum + r * c, 0);
+  const inUniforms = parameters <= uniformFloats;
   const inputs = header.latent ? header.levels : 4 * header.frequencies;
-  const width = Math.max(inputs, header.hiddenWidth, 3) + 1;
+  const input = header.latent
+    ? `  for (int l = 0; l < ${header.levels}; l++) h0[l] = gridRead(l, i, j);`
+    : `  for (int k = 0; k < ${header.frequencies}; k++) {
+    h0[k] = texelFetch(columns, ivec2(j, k), 0).r;
+    h0[${header.frequencies} + k] = texelFetch(rows, ivec2(i, k), 0).r;
+    h0[${2 * header.frequencies} + k] = texelFetch(columns, ivec2(j, ${header.frequencies} + k), 0).r;
+    h0[${3 * header.frequencies} + k] = texelFetch(rows, ivec2(i, ${header.frequencies} + k), 0).r;
+  }`;
   return `#version 300 es
 precision highp float;
 precision highp int;
 precision highp sampler2D;
-#define LATENT ${header.latent ? 1 : 0}
-#define INPUTS ${inputs}
-#define CHANNELS ${header.latent ? header.levels : 2 * header.frequencies}
-#define OCTAVES ${header.frequencies}
-#define LAYERS ${header.shapes.length - header.levels}
-#define WIDTH ${width}
-uniform sampler2D grids;      // the latent grids stacked by rows: grid l from row gridAt[l].x
-uniform ivec3 gridAt[16];     // (first row, rows, cols) of each grid
-uniform sampler2D columns;    // per column j, texel (j, c): channel c of the axis table
-uniform sampler2D rows;       // per row i, texel (i, c)
-uniform sampler2D layers;     // the MLP's weights stacked by rows: layer i from row layerAt[i].x
-uniform ivec3 layerAt[LAYERS];  // (first row, rows, cols) of each layer; the last column is the bias
+uniform sampler2D grids;      // the latent grids stacked by rows: grid l from row gridAt[l]
+uniform int gridAt[16];
+uniform sampler2D columns;    // the latent field: per column j and grid l, texel (j, l), the bicubic read's 4 weights
+uniform sampler2D columnAt;   //   and its 4 clamped columns; the frequency MLP: texel (j, c), channel c of the phases
+uniform sampler2D rows;       // the same per row i
+uniform sampler2D rowAt;
 uniform int height;
+${inUniforms
+    ? `layout(std140) uniform Weights { vec4 packed[${Math.max(1, Math.ceil(parameters / 4))}]; };
+float weight(int n) { return packed[n >> 2][n & 3]; }`
+    : `uniform sampler2D layers;    // the MLP's weights, layer after layer, row-major, 4096 a texture row
+float weight(int n) { return texelFetch(layers, ivec2(n & 4095, n >> 12), 0).r; }`}
 out vec4 colour;
 
-float keys(float d, float a) {
-  float x = abs(d);
-  if (x <= 1.0) return ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0;
-  if (x < 2.0) return ((a * x - 5.0 * a) * x + 8.0 * a) * x - 4.0 * a;
-  return 0.0;
-}
-
-float gridRead(int l, float v, float u, float a) {
-  ivec3 g = gridAt[l];
-  float fi = floor(v);
-  float fj = floor(u);
-  int i0 = int(fi);
-  int j0 = int(fj);
+float gridRead(int l, int i, int j) {
+  vec4 wx = texelFetch(columns, ivec2(j, l), 0);
+  ivec4 cx = ivec4(texelFetch(columnAt, ivec2(j, l), 0));
+  vec4 wy = texelFetch(rows, ivec2(i, l), 0);
+  ivec4 ry = ivec4(texelFetch(rowAt, ivec2(i, l), 0)) + gridAt[l];
   float sum = 0.0;
-  for (int m = -1; m <= 2; m++) {
-    int row = g.x + clamp(i0 + m, 0, g.y - 1);
-    float inner = 0.0;
-    for (int n = -1; n <= 2; n++) {
-      inner += keys(u - fj - float(n), a) * texelFetch(grids, ivec2(clamp(j0 + n, 0, g.z - 1), row), 0).r;
-    }
-    sum += keys(v - fi - float(m), a) * inner;
+  for (int m = 0; m < 4; m++) {
+    int r = ry[m];
+    vec4 g = vec4(texelFetch(grids, ivec2(cx.x, r), 0).r, texelFetch(grids, ivec2(cx.y, r), 0).r,
+                  texelFetch(grids, ivec2(cx.z, r), 0).r, texelFetch(grids, ivec2(cx.w, r), 0).r);
+    sum += wy[m] * dot(wx, g);
   }
   return sum;
 }
@@ -62,52 +93,39 @@ float gridRead(int l, float v, float u, float a) {
 void main() {
   int j = int(gl_FragCoord.x);
   int i = height - 1 - int(gl_FragCoord.y);
-  float h[WIDTH];
-  float z[WIDTH];
-#if LATENT
-  for (int c = 0; c < CHANNELS; c++) {
-    float v = texelFetch(rows, ivec2(i, c), 0).r;
-    float u = texelFetch(columns, ivec2(j, c), 0).r;
-    h[c] = gridRead(c, v, u, c == 0 ? -0.75 : -0.5);
-  }
-#else
-  for (int k = 0; k < OCTAVES; k++) {
-    h[k] = texelFetch(columns, ivec2(j, k), 0).r;
-    h[OCTAVES + k] = texelFetch(rows, ivec2(i, k), 0).r;
-    h[2 * OCTAVES + k] = texelFetch(columns, ivec2(j, OCTAVES + k), 0).r;
-    h[3 * OCTAVES + k] = texelFetch(rows, ivec2(i, OCTAVES + k), 0).r;
-  }
-#endif
-  int count = INPUTS;
-  for (int layer = 0; layer < LAYERS; layer++) {
-    ivec3 at = layerAt[layer];
-    for (int o = 0; o < at.y; o++) {
-      int row = at.x + o;
-      float s = texelFetch(layers, ivec2(at.z - 1, row), 0).r;
-      for (int c = 0; c < count; c++) s += texelFetch(layers, ivec2(c, row), 0).r * h[c];
-      z[o] = layer + 1 < LAYERS ? max(s, 0.0) : s;
-    }
-    count = at.y;
-    for (int o = 0; o < count; o++) h[o] = z[o];
-  }
-  colour = vec4(clamp(vec3(h[0], h[1], h[2]), 0.0, 1.0), 1.0);
+  float h0[${inputs}];
+${input}
+${mlpSource(header, inUniforms)}
 }`;
 }
 
-/** Matrices {rows, cols, data} stacked by rows into one (sum of rows, widest) float texture's data. */
-function stack(matrices) {
-  const width = Math.max(1, ...matrices.map((m) => m.cols));
-  const height = matrices.reduce((sum, m) => sum + m.rows, 0);
+/** Grids {rows, cols, data} stacked by rows into one (sum of rows, widest) float texture's data. */
+function stack(grids) {
+  const width = Math.max(1, ...grids.map((m) => m.cols));
+  const height = grids.reduce((sum, m) => sum + m.rows, 0);
   const data = new Float32Array(width * height);
   const at = [];
   let row = 0;
-  for (const m of matrices) {
+  for (const m of grids) {
     for (let r = 0; r < m.rows; r++) data.set(m.data.subarray(r * m.cols, (r + 1) * m.cols), (row + r) * width);
-    at.push(row, m.rows, m.cols);
+    at.push(row);
     row += m.rows;
   }
   return { width, height, data, at };
 }
+
+/** The MLP's weights, layer after layer, row-major, in one array of `length` floats (zero-padded). */
+function flatten(layers, length) {
+  const out = new Float32Array(length);
+  let at = 0;
+  for (const m of layers) {
+    out.set(m.data, at);
+    at += m.data.length;
+  }
+  return out;
+}
+
+const UNITS = { grids: 0, columns: 1, columnAt: 2, rows: 3, rowAt: 4, layers: 5 };
 
 /** Renders a stream's frames into a canvas with WebGL2. */
 export class Renderer {
@@ -135,21 +153,29 @@ export class Renderer {
       if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(`shader: ${gl.getShaderInfoLog(s)}`);
       return s;
     };
+    const uniformFloats = gl.getParameter(gl.MAX_UNIFORM_BLOCK_SIZE) / 4;
     const program = gl.createProgram();
     gl.attachShader(program, shader(gl.VERTEX_SHADER, VERTEX));
-    gl.attachShader(program, shader(gl.FRAGMENT_SHADER, fragmentSource(header)));
+    gl.attachShader(program, shader(gl.FRAGMENT_SHADER, fragmentSource(header, uniformFloats)));
     gl.linkProgram(program);
     if (!gl.getProgramParameter(program, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(program)}`);
     if (this.program) gl.deleteProgram(this.program);
     this.program = program;
     this.header = header;
     this.tablesFor = null;
+    this.parameters = header.shapes.slice(header.levels).reduce((sum, [r, c]) => sum + r * c, 0);
+    this.inUniforms = this.parameters <= uniformFloats;
     gl.useProgram(program);
-    ["grids", "columns", "rows", "layers"].forEach((name, unit) => gl.uniform1i(gl.getUniformLocation(program, name), unit));
+    for (const [name, unit] of Object.entries(UNITS)) gl.uniform1i(gl.getUniformLocation(program, name), unit);
+    if (this.inUniforms) {
+      gl.uniformBlockBinding(program, gl.getUniformBlockIndex(program, "Weights"), 0);
+      this.weightBuffer = this.weightBuffer || gl.createBuffer();
+      gl.bindBufferBase(gl.UNIFORM_BUFFER, 0, this.weightBuffer);
+    }
   }
 
-  /** Upload R32F `data` of `width` x `height` texels to texture unit `unit`. */
-  upload(unit, width, height, data) {
+  /** Upload float `data` of `width` x `height` texels (`channels` 1 or 4) to texture unit `unit`. */
+  upload(unit, width, height, data, channels = 1) {
     const gl = this.gl;
     const limit = gl.getParameter(gl.MAX_TEXTURE_SIZE);
     if (width > limit || height > limit) throw new Error(`a ${width} x ${height} table exceeds this GPU's textures (${limit})`);
@@ -163,7 +189,8 @@ export class Renderer {
     }
     gl.bindTexture(gl.TEXTURE_2D, texture);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 4);
-    gl.texImage2D(gl.TEXTURE_2D, 0, gl.R32F, width, height, 0, gl.RED, gl.FLOAT, data);
+    const [internal, format] = channels === 4 ? [gl.RGBA32F, gl.RGBA] : [gl.R32F, gl.RED];
+    gl.texImage2D(gl.TEXTURE_2D, 0, internal, width, height, 0, format, gl.FLOAT, data);
   }
 
   /** Upload a frame's weights (field.js: the K parameter matrices). */
@@ -172,26 +199,43 @@ export class Renderer {
     const levels = this.header.levels;
     if (levels) {
       const grids = stack(weights.slice(0, levels));
-      this.upload(0, grids.width, grids.height, grids.data);
-      gl.uniform3iv(gl.getUniformLocation(this.program, "gridAt"), Int32Array.from(grids.at));
+      this.upload(UNITS.grids, grids.width, grids.height, grids.data);
+      gl.uniform1iv(gl.getUniformLocation(this.program, "gridAt"), Int32Array.from(grids.at));
     } else {
-      this.upload(0, 1, 1, new Float32Array(1));
+      this.upload(UNITS.grids, 1, 1, new Float32Array(1));
     }
-    const layers = stack(weights.slice(levels));
-    this.upload(3, layers.width, layers.height, layers.data);
-    gl.uniform3iv(gl.getUniformLocation(this.program, "layerAt"), Int32Array.from(layers.at));
+    if (this.inUniforms) {
+      gl.bindBuffer(gl.UNIFORM_BUFFER, this.weightBuffer);
+      gl.bufferData(gl.UNIFORM_BUFFER, flatten(weights.slice(levels), 4 * Math.max(1, Math.ceil(this.parameters / 4))), gl.DYNAMIC_DRAW);
+    } else {
+      const rows = Math.ceil(this.parameters / 4096);
+      this.upload(UNITS.layers, 4096, rows, flatten(weights.slice(levels), 4096 * rows));
+    }
+  }
+
+  /** The per-axis tables of a `width` x `height` rendering (field.js), as textures. */
+  uploadTables(width, height) {
+    const tables = axisTables(this.header, width, height);
+    if (this.header.latent) {
+      const levels = this.header.levels;
+      this.upload(UNITS.columns, width, levels, tables.columns.weights, 4);
+      this.upload(UNITS.columnAt, width, levels, tables.columns.indices, 4);
+      this.upload(UNITS.rows, height, levels, tables.rows.weights, 4);
+      this.upload(UNITS.rowAt, height, levels, tables.rows.indices, 4);
+    } else {
+      this.upload(UNITS.columns, width, tables.channels, transpose(tables.columns, width, tables.channels));
+      this.upload(UNITS.rows, height, tables.channels, transpose(tables.rows, height, tables.channels));
+      this.upload(UNITS.columnAt, 1, 1, new Float32Array(1));
+      this.upload(UNITS.rowAt, 1, 1, new Float32Array(1));
+    }
+    this.tablesFor = `${width}x${height}`;
   }
 
   /** Draw the field at the canvas's size (its width and height attributes: its real pixels). */
   render() {
     const gl = this.gl;
     const { width, height } = this.canvas;
-    if (this.tablesFor !== `${width}x${height}`) {
-      const tables = axisTables(this.header, width, height);
-      this.upload(1, width, tables.channels, transpose(tables.columns, width, tables.channels));
-      this.upload(2, height, tables.channels, transpose(tables.rows, height, tables.channels));
-      this.tablesFor = `${width}x${height}`;
-    }
+    if (this.tablesFor !== `${width}x${height}`) this.uploadTables(width, height);
     gl.uniform1i(gl.getUniformLocation(this.program, "height"), height);
     gl.viewport(0, 0, width, height);
     gl.drawArrays(gl.TRIANGLES, 0, 3);

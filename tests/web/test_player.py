@@ -125,7 +125,9 @@ def test_the_page_renders_every_frame_as_nfcodec_does(page, server, web_streams,
     open_player(page, server, name)
     shares = []
     with nfcodec.open(web_streams[name], device="cpu") as stream:
-        for k in range(len(stream)):
+        count = len(stream)
+        out_of_order = sorted(range(count), key=lambda k: (5 * k + 2) % count)  # of six: 2, 1, 0, 5, 4, 3
+        for k in [*out_of_order, *range(count)]:
             shares.append(within_gpu_tolerance(shown_pixels(page, k), stream.frame(k)))
     assert max(shares) <= GPU_SHARE, shares
 
