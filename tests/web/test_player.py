@@ -28,9 +28,9 @@ ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 #: SwiftShader gives WebGL2 with float textures on a machine without a GPU.
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
-#: The GPU's tolerance: one level, on at most 1 % of the pixels (SPEC.md's is 0.1 %; the GPU
-#: computes the bicubic weights and the MLP in float32 with its own fused multiply-adds).
-GPU_SHARE = 0.01
+#: SPEC.md's tolerance, which the GPU meets too: one level, on at most 0.1 % of a frame's pixels
+#: (rounded up: one pixel of the tests' smallest frames is more).
+SPEC_SHARE = 0.001
 #: The page's player element, in the scripts the tests run in it.
 PLAYER = "document.querySelector('nfv-player')"
 
@@ -112,24 +112,22 @@ def shown_pixels(page, frame: int) -> np.ndarray:
     return np.array(data, np.uint8).reshape(height, width, 4)[:, :, :3]
 
 
-def within_gpu_tolerance(ours: np.ndarray, theirs: np.ndarray) -> float:
-    """The share of pixels off by a level (asserting none is off by more)."""
+def assert_within_tolerance(ours: np.ndarray, theirs: np.ndarray) -> None:
+    """At most one level off, on at most SPEC_SHARE of the pixels (rounded up)."""
     delta = np.abs(ours.astype(int) - theirs.astype(int)).max(axis=2)
     assert delta.max() <= 1, f"a pixel {delta.max()} levels off"
-    return float((delta > 0).mean())
+    assert (delta > 0).sum() <= np.ceil(delta.size * SPEC_SHARE), f"{(delta > 0).sum()} of {delta.size} pixels off by a level"
 
 
 @pytest.mark.parametrize("name", ["v10_default", "v10_moving", "v5_mlp_draft", "v5_latent", "default_sequential",
                                   "default_independent", "draft_sequential", "mlp", "paper"])
 def test_the_page_renders_every_frame_as_nfcodec_does(page, server, web_streams, name):
     open_player(page, server, name)
-    shares = []
     with nfcodec.open(web_streams[name], device="cpu") as stream:
         count = len(stream)
         out_of_order = sorted(range(count), key=lambda k: (5 * k + 2) % count)  # of six: 2, 1, 0, 5, 4, 3
         for k in [*out_of_order, *range(count)]:
-            shares.append(within_gpu_tolerance(shown_pixels(page, k), stream.frame(k)))
-    assert max(shares) <= GPU_SHARE, shares
+            assert_within_tolerance(shown_pixels(page, k), stream.frame(k))
 
 
 @pytest.mark.parametrize("name", ["default_sequential", "mlp"])
@@ -139,7 +137,7 @@ def test_a_larger_canvas_renders_more_pixels_of_the_field(page, server, web_stre
         open_player(page, server, name, width=size[0])
         ours = shown_pixels(page, len(stream) - 1)
         assert ours.shape[:2] == (size[1], size[0])
-        assert within_gpu_tolerance(ours, stream.frame(len(stream) - 1, size)) <= GPU_SHARE
+        assert_within_tolerance(ours, stream.frame(len(stream) - 1, size))
 
 
 def test_a_seek_to_the_last_frame_fetches_only_its_chain(page, server, web_streams):
@@ -160,7 +158,7 @@ def test_a_seek_to_the_last_frame_fetches_only_its_chain(page, server, web_strea
     index_record = path.stat().st_size - 16 - (index[-1].offset + index[-1].size)
     total = page.evaluate("() => document.querySelector('nfv-player').stream.bytesFetched")
     assert total <= 4096 + 16 + index_record + needed, ranges
-    assert within_gpu_tolerance(shown_pixels(page, 49), expected_last) <= GPU_SHARE
+    assert_within_tolerance(shown_pixels(page, 49), expected_last)
 
 
 def test_a_stream_still_being_written_plays_as_it_grows(page, server, web_streams):
@@ -176,13 +174,13 @@ def test_a_stream_still_being_written_plays_as_it_grows(page, server, web_stream
     with part.open("ab") as file:  # frames 2 and 3 land, the next one half written
         file.write(source[ends[1]: ends[3] + 7])
     page.wait_for_function("() => document.querySelector('nfv-player').frameCount === 4", timeout=10_000)
-    assert within_gpu_tolerance(shown_pixels(page, 3), expected[3]) <= GPU_SHARE
+    assert_within_tolerance(shown_pixels(page, 3), expected[3])
     with part.open("ab") as file:
         file.write(source[ends[3] + 7:])
     part.rename(server.growing)  # the encoder finished: index, footer, then the final name
     page.wait_for_function("() => document.querySelector('nfv-player').stream.complete", timeout=10_000)
     assert page.evaluate("() => document.querySelector('nfv-player').frameCount") == len(expected)
-    assert within_gpu_tolerance(shown_pixels(page, len(expected) - 1), expected[-1]) <= GPU_SHARE
+    assert_within_tolerance(shown_pixels(page, len(expected) - 1), expected[-1])
 
 
 def test_a_damaged_record_shows_the_last_good_frame_with_a_note(page, server, web_streams, tmp_path):
@@ -198,7 +196,7 @@ def test_a_damaged_record_shows_the_last_good_frame_with_a_note(page, server, we
     shown_pixels(page, 2)
     page.evaluate("""() => { const p = document.querySelector('nfv-player');
         window.damage = null; p.addEventListener('damaged', (e) => { window.damage = e.detail; }); }""")
-    assert within_gpu_tolerance(shown_pixels(page, 4), last_good) <= GPU_SHARE
+    assert_within_tolerance(shown_pixels(page, 4), last_good)
     detail = page.evaluate("() => window.damage")
     assert detail["frame"] == 4 and "frame 3" in detail["message"]
     assert "showing frame 2" in page.evaluate("() => document.querySelector('nfv-player').ui.note.textContent")
@@ -294,7 +292,7 @@ def test_export_web_writes_a_folder_a_static_server_serves(web_streams, tmp_path
         page.goto(f"http://127.0.0.1:{port}/index.html")
         page.wait_for_function("() => document.querySelector('nfv-player').shown === 0")
         with nfcodec.open(web_streams["v10_default"], device="cpu") as stream:
-            assert within_gpu_tolerance(shown_pixels(page, 2), stream.frame(2)) <= GPU_SHARE
+            assert_within_tolerance(shown_pixels(page, 2), stream.frame(2))
         assert page.evaluate("() => document.querySelector('nfv-player').stream.source.whole !== null")
         page.close()
     finally:
