@@ -109,7 +109,6 @@ export class NfvPlayer extends HTMLElement {
       this.renderer = this.renderer || new Renderer(this.canvas);
       this.renderer.setStream(this.stream.header);
       const { width, height } = this.stream.header;
-      this.style.setProperty("--nfv-aspect", `${width} / ${height}`);
       this.canvas.style.aspectRatio = `${width} / ${height}`;
       if (!this.style.width) this.style.width = `${width}px`;
       this.fitCanvas(false);

@@ -44,6 +44,10 @@ function mlpSource(header, unrolled) {
   return [...code, out].join("\n");
 }
 
+/** The most weights an MLP is unrolled for: the default field has 451; unrolled, the draft preset's 2 211 made its
+ * page test (6 frames, 12 draws) take 4.0 s in SwiftShader, against 1.5 s in a loop. */
+const UNROLLED = 1024;
+
 /** The fragment shader of a stream's field: its weights as a uniform block when `uniformFloats` holds them. */
 function fragmentSource(header, uniformFloats) {
   const parameters = header.shapes.slice(header.levels).reduce((sum, [r, c]) => sum + r * c, 0);
@@ -95,7 +99,7 @@ void main() {
   int i = height - 1 - int(gl_FragCoord.y);
   float h0[${inputs}];
 ${input}
-${mlpSource(header, inUniforms)}
+${mlpSource(header, inUniforms && parameters <= UNROLLED)}
 }`;
 }
 

@@ -11,7 +11,6 @@ export const MAGIC = [0x89, 0x4e, 0x46, 0x56, 0x0d, 0x0a, 0x1a, 0x0a];
 export const SYNC = [0x4e, 0x46, 0x52, 0x43];
 export const PREAMBLE_SIZE = 12;
 export const FOOTER_SIZE = 16;
-export const MAX_BODY = 2 ** 28 - 1;
 /** The versions this player reads: those nfcodec writes. */
 export const VERSIONS = [5, 10];
 const MAX_VALUES = 2 ** 24;

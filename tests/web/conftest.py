@@ -12,6 +12,7 @@ import pytest
 
 import nfcodec
 from nfcodec.encoder import EncodeSettings
+from nfcodec.format import StreamReader, StreamWriter
 
 from ..conftest import LATENT, TINY, encode_frames
 
@@ -37,13 +38,30 @@ def web_streams(tmp_path_factory, synthetic_frames) -> dict[str, Path]:
         "default_independent": (latent, synthetic_frames, {"mode": "independent"}),
         "draft_sequential": (TINY, synthetic_frames, {}),
         "mlp": (EncodeSettings(preset="mlp", **QUICK), small[:3], {}),
-        "paper": (EncodeSettings(preset="paper", **QUICK), small[:3], {}),
-        "seek_keyint": (latent, (small * 9)[:50], {"keyint": KEYINT}),
+        # The paper's 256 x 6 MLP is 330 000 multiply-adds a pixel: 8x6 pixels are enough.
+        "paper": (EncodeSettings(preset="paper", **QUICK), [f[::4, ::4] for f in synthetic_frames[:3]], {}),
     }
     for name, (settings, frames, changes) in encodes.items():
         streams[name] = folder / f"{name}.nfv"
         encode_frames(streams[name], frames, settings, **changes)
+    streams["seek_keyint"] = fifty_frames(streams["default_sequential"], folder / "seek_keyint.nfv")
     return streams
+
+
+def fifty_frames(source: Path, path: Path) -> Path:
+    """A 50-frame stream with an I-frame every KEYINT frames, from the records of ``source``
+    (6 frames, sequential) written again with new frame numbers: group g is frames 10 g to
+    10 g + 9, its I-frame ``source``'s and its P-frames ``source``'s 1 to 5 in turn."""
+    with source.open("rb") as stored:
+        reader = StreamReader(stored, str(source))
+        records = [reader.read_frame(k) for k in range(6)]
+    with path.open("wb") as file:
+        writer = StreamWriter(file, reader.header)
+        for k in range(50):
+            record = records[0] if k % KEYINT == 0 else records[1 + (k % KEYINT - 1) % 5]
+            writer.write_frame(replace(record, frame=k, **({} if k % KEYINT == 0 else {"ref": k - 1})))
+        writer.close()
+    return path
 
 
 @pytest.fixture(scope="session")
