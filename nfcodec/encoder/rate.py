@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import cast
 
 import torch
 
@@ -47,8 +46,7 @@ def rounded(x: torch.Tensor, step: float) -> torch.Tensor:
 def laplace_bits(x: torch.Tensor, step: float) -> torch.Tensor:
     """Bits to code ``x`` on a grid of ``step`` under a zero-mean Laplace prior whose scale
     is the mean |x| / step: -log2 of each value's mass over its quantisation bin."""
-    v = (x / step).abs()
-    return _bits(v, average(v))
+    return _bits(*_laplace_scales(x, step))
 
 
 def context_bits(x: torch.Tensor, step: float) -> torch.Tensor:
@@ -56,22 +54,30 @@ def context_bits(x: torch.Tensor, step: float) -> torch.Tensor:
     tensors): each element's scale is the mean |x| / step of the elements of its context,
     min(3, min(|left|, 2) + min(|up|, 2)) of its neighbours rounded (taken as they are, no
     gradient), so a value alone among zeros costs more than one beside others."""
+    return _bits(*_context_scales(x, step))
+
+
+def _laplace_scales(x: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """|x| / step, and its one Laplace scale (the mean) repeated to its shape, the gradient summed as :func:`total` sums."""
+    v = (x / step).abs()
+    return v, spread(average(v).clamp_min(_MIN_SCALE), v.shape)
+
+
+def _context_scales(x: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """|x| / step, and each element's scale: the mean of its context's (:func:`context_bits`)."""
     v = (x / step).abs()
     flat = contexts(torch.round(x.detach() / step).long()).reshape(-1)
     sums = torch.zeros(len(CONTEXT_SHIFTS), dtype=v.dtype, device=v.device).index_add(0, flat, v.reshape(-1))
     counts = torch.bincount(flat, minlength=len(CONTEXT_SHIFTS)).to(v.dtype)
-    return _bits(v, (sums / counts.clamp_min(1))[flat].reshape(v.shape))
+    return v, (sums / counts.clamp_min(1))[flat].reshape(v.shape).clamp_min(_MIN_SCALE)
 
 
 def _bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Bits of values ``v`` (|x| in steps) under Laplace priors of ``scale`` (one, or one per value)."""
-    b = scale.clamp_min(_MIN_SCALE)
-    tail = torch.log(-torch.expm1(-1 / b))
-    if b.dim() == 0:  # one scale: its gradient sums over every value, in chunks
-        b, tail = spread(b, v.shape), spread(tail, v.shape)
+    """Bits of values ``v`` (|x| in steps) under Laplace priors of ``scale`` (one per value, at least _MIN_SCALE)."""
+    tail = torch.log(-torch.expm1(-1 / scale))
     near = v < 0.5
-    inner = 1 - 0.5 * (torch.exp(-(0.5 - v.clamp(max=0.5)) / b) + torch.exp(-(0.5 + v) / b))
-    outer_log = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / b + tail
+    inner = 1 - 0.5 * (torch.exp(-(0.5 - v.clamp(max=0.5)) / scale) + torch.exp(-(0.5 + v) / scale))
+    outer_log = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / scale + tail
     log_p = torch.where(near, torch.log(inner.clamp_min(1e-12)), outer_log).clamp_min(_FLOOR)
     return -total(log_p) / math.log(2.0)
 
@@ -102,7 +108,13 @@ class Rate:
         return [rounded(t, s) for t, s in zip(tensors, self.steps)] if rounding else tensors
 
     def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
-        """The rate term of tensors seen through :meth:`view`."""
-        return self.per_pixel * cast(torch.Tensor, sum(laplace_bits(prediction_residuals(t), s) if i < self.predicted
-                                    else context_bits(t, s) if self.contexts else laplace_bits(t, s)
-                                    for i, (t, s) in enumerate(zip(stored, self.steps))))
+        """The rate term of tensors seen through :meth:`view`: each tensor's values and scales
+        (:func:`laplace_bits`, of :func:`prediction_residuals` for the predicted ones, or
+        :func:`context_bits`), their bits counted at once, since the operators on the small
+        tensors of a fit, one tensor at a time, were a quarter of an iteration (docs/notes.md#fit-profile)."""
+        parts = [_laplace_scales(prediction_residuals(t), s) if i < self.predicted
+                 else _context_scales(t, s) if self.contexts else _laplace_scales(t, s)
+                 for i, (t, s) in enumerate(zip(stored, self.steps))]
+        values = torch.cat([v.reshape(-1) for v, _ in parts])
+        scales = torch.cat([b.reshape(-1) for _, b in parts])
+        return self.per_pixel * _bits(values, scales)
