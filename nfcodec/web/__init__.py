@@ -88,6 +88,19 @@ class PlayerHandler(SimpleHTTPRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:
         """Quiet: the server prints its URL and nothing per request."""
 
+    #: Whether the request is a HEAD: the headers of a GET, no body.
+    head_only = False
+
+    def do_HEAD(self) -> None:
+        """What a GET of the same path would answer, without its body."""
+        self.head_only = True
+        self.do_GET()
+
+    def _write(self, data: bytes) -> None:
+        """Send ``data`` as the body, unless the request is a HEAD."""
+        if not self.head_only:
+            self.wfile.write(data)
+
     def do_GET(self) -> None:
         """A file of the player, the list of streams, or a stream's bytes."""
         path = unquote(urlsplit(self.path).path)
@@ -117,7 +130,7 @@ class PlayerHandler(SimpleHTTPRequestHandler):
         self.send_header("Content-Length", str(len(data)))
         self.send_header("Cache-Control", "no-store")
         self.end_headers()
-        self.wfile.write(data)
+        self._write(data)
 
     def _send_file(self, file: Path) -> None:
         """``file`` whole, or the byte range asked for (206), or 416 past its end."""
@@ -146,7 +159,7 @@ class PlayerHandler(SimpleHTTPRequestHandler):
         self.send_header("Content-Length", str(len(data)))
         self.send_header("Cache-Control", "no-store")
         self.end_headers()
-        self.wfile.write(data)
+        self._write(data)
 
 
 def make_server(streams: Iterable[str | Path], host: str = "127.0.0.1", port: int = 8000) -> ThreadingHTTPServer:

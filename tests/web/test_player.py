@@ -241,6 +241,11 @@ def test_serve_prints_its_url_and_answers_range_requests(web_streams):
             assert response.status == 206
             assert response.headers["Content-Range"] == f"bytes {size - 16}-{size - 1}/{size}"
             assert response.read() == path.read_bytes()[-16:]
+        head = urllib.request.Request(base + "streams/v10_default.nfv", method="HEAD")
+        with urllib.request.urlopen(head) as response:
+            assert response.status == 200 and response.headers["Content-Length"] == str(size) and response.read() == b""
+        with urllib.request.urlopen(urllib.request.Request(base + "player.js", method="HEAD")) as response:
+            assert response.headers["Content-Type"] == "text/javascript"
         past = urllib.request.Request(base + "streams/v10_default.nfv", headers={"Range": f"bytes={size}-"})
         with pytest.raises(urllib.error.HTTPError) as error:
             urllib.request.urlopen(past)
