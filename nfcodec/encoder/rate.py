@@ -12,7 +12,7 @@ A version 7 I-frame codes each latent grid as the residuals of a prediction from
 causal neighbours (``nfcodec.coding.prediction``); its rate is then
 :func:`laplace_bits` of :func:`prediction_residuals`, the same prediction without the floor.
 A version 9 P-frame may code a tensor by contexts (``nfcodec.coding.contexts``); its
-rate is :func:`context_bits`, a Laplace prior per context. (A version 10 P-frame may code
+rate is a Laplace prior per context (:func:`_context_scales`). (A version 10 P-frame may code
 its motion grid as the residuals of a prediction where that is shorter; the rate prices it
 as it is, which gave the better curve on the calm sample: docs/notes.md#release-0.9.8)
 
@@ -49,14 +49,6 @@ def laplace_bits(x: torch.Tensor, step: float) -> torch.Tensor:
     return _bits(*_laplace_scales(x, step))
 
 
-def context_bits(x: torch.Tensor, step: float) -> torch.Tensor:
-    """:func:`laplace_bits` of a matrix ``x`` coded by contexts (a version 9 P-frame's
-    tensors): each element's scale is the mean |x| / step of the elements of its context,
-    min(3, min(|left|, 2) + min(|up|, 2)) of its neighbours rounded (taken as they are, no
-    gradient), so a value alone among zeros costs more than one beside others."""
-    return _bits(*_context_scales(x, step))
-
-
 def _laplace_scales(x: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.Tensor]:
     """|x| / step, and its one Laplace scale (the mean) repeated to its shape, the gradient summed as :func:`total` sums."""
     v = (x / step).abs()
@@ -64,7 +56,10 @@ def _laplace_scales(x: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.T
 
 
 def _context_scales(x: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """|x| / step, and each element's scale: the mean of its context's (:func:`context_bits`)."""
+    """|x| / step of a matrix ``x`` coded by contexts (a version 9 P-frame's tensors), and each
+    element's scale: the mean |x| / step of the elements of its context, min(3, min(|left|, 2) +
+    min(|up|, 2)) of its neighbours rounded (taken as they are, no gradient), so that a value
+    alone among zeros costs more than one beside others."""
     v = (x / step).abs()
     flat = contexts(torch.round(x.detach() / step).long()).reshape(-1)
     sums = torch.zeros(len(CONTEXT_SHIFTS), dtype=v.dtype, device=v.device).index_add(0, flat, v.reshape(-1))
@@ -100,7 +95,7 @@ class Rate:
     steps: tuple[float, ...]
     per_pixel: float
     predicted: int = 0
-    #: Whether the tensors are coded by contexts (a version 9 P-frame's): their rate is :func:`context_bits`.
+    #: Whether the tensors are coded by contexts (a version 9 P-frame's): their rate has a Laplace prior per context.
     contexts: bool = False
 
     def view(self, tensors: list[torch.Tensor], rounding: bool) -> list[torch.Tensor]:
@@ -110,7 +105,7 @@ class Rate:
     def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
         """The rate term of tensors seen through :meth:`view`: each tensor's values and scales
         (:func:`laplace_bits`, of :func:`prediction_residuals` for the predicted ones, or
-        :func:`context_bits`), their bits counted at once, since the operators on the small
+        a prior per context), their bits counted at once, since the operators on the small
         tensors of a fit, one tensor at a time, were a quarter of an iteration (docs/notes.md#fit-profile)."""
         parts = [_laplace_scales(prediction_residuals(t), s) if i < self.predicted
                  else _context_scales(t, s) if self.contexts else _laplace_scales(t, s)
