@@ -89,20 +89,21 @@ def fit_full(
 ) -> tuple[list[torch.Tensor], int]:
     """Train every matrix, starting from ``weights`` (left untouched), towards ``target``:
     an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base."""
-    trained = [w.detach().clone().requires_grad_() for w in weights]
+    packed = Packed(weights)
     if rate is None:
-        loss_of = loss_function(lambda rows, rounding: pixels.colours(trained, rows), target)
+        loss_of = loss_function(lambda rows, rounding: pixels.colours(packed.unpack(), rows), target)
     else:
-        views: dict[bool, list[torch.Tensor]] = {}
+        rated = rate.of(packed.shapes, packed.flat.device)
+        views: dict[bool, torch.Tensor] = {}
 
         def forward(rows: torch.Tensor | None, rounding: bool) -> torch.Tensor:
-            views[rounding] = rate.view(trained, rounding)
-            return pixels.colours(views[rounding], rows)
+            views[rounding] = rated.view(packed.flat, rounding)
+            return pixels.colours(packed.unpack(views[rounding]), rows)
 
-        loss_of = loss_function(forward, target, lambda rounding: rate.cost(views[rounding]))
-    iterations = optimise(trained, loss_of, pixels, schedule.for_pixels(len(target)), generator,
+        loss_of = loss_function(forward, target, lambda rounding: rated.cost(views[rounding]))
+    iterations = optimise([packed.flat], loss_of, pixels, schedule.for_pixels(len(target)), generator,
                       with_rounded_phase=rate is not None, on_iteration=on_iteration)
-    return [w.detach() for w in trained], iterations
+    return [w.detach() for w in packed.unpack()], iterations
 
 
 def fit_lora(
@@ -130,20 +131,42 @@ def fit_lora(
     Returns the factors, the motion grid (None without one) and the number of iterations taken.
     """
     lora = init_lora(weights, rank, generator, ranks, init_scale)
-    moving = [] if motion is None else [motion.detach().clone().requires_grad_()]
-    trained = moving + lora.parameters()
-    views: dict[bool, list[torch.Tensor]] = {}
+    moving = 0 if motion is None else 1
+    packed = Packed(([] if motion is None else [motion]) + lora.parameters())
+    rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
+    views: dict[bool, torch.Tensor] = {}
 
     def forward(rows: torch.Tensor | None, rounding: bool) -> torch.Tensor:
-        views[rounding] = trained if rate is None else rate.view(trained, rounding)
-        factors = views[rounding][len(moving):]
-        update = LoRA(factors[:len(weights)], factors[len(weights):], rank)
-        return pixels.adapted(weights, update, rows, views[rounding][0] if moving else None)
+        views[rounding] = packed.flat if rated is None else rated.view(packed.flat, rounding)
+        tensors = packed.unpack(views[rounding])
+        return pixels.adapted(weights, _factors(tensors[moving:], rank), rows, tensors[0] if moving else None)
 
-    cost = None if rate is None else (lambda rounding: rate.cost(views[rounding]))
-    iterations = optimise(trained, loss_function(forward, target, cost), pixels,
+    cost = None if rated is None else (lambda rounding: rated.cost(views[rounding]))
+    iterations = optimise([packed.flat], loss_function(forward, target, cost), pixels,
                      schedule.for_pixels(len(target)), generator, target_loss=target_loss,
                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
-    fitted = LoRA([a.detach() for a in lora.lora_A], [b.detach() for b in lora.lora_B], rank)
-    return fitted, moving[0].detach() if moving else None, iterations
+    tensors = [t.detach() for t in packed.unpack()]
+    return _factors(tensors[moving:], rank), tensors[0] if moving else None, iterations
 
+
+def _factors(tensors: list[torch.Tensor], rank: int) -> LoRA:
+    """The LoRA of a P-frame's factor tensors, every A then every B."""
+    half = len(tensors) // 2
+    return LoRA(tensors[:half], tensors[half:], rank)
+
+
+class Packed:
+    """A fit's tensors laid end to end in one trained leaf tensor (:attr:`flat`), seen as the
+    tensors through :meth:`unpack`: one rounding, one rate term (:class:`~.rate.RatedTensors`)
+    and one Adam update for all of them, where each tensor had its own operators. Adam is
+    elementwise, so it trains them as it would trained one by one."""
+
+    def __init__(self, tensors: list[torch.Tensor]) -> None:
+        self.shapes = tuple(tuple(t.shape) for t in tensors)
+        self.sizes = [t.numel() for t in tensors]
+        self.flat = torch.cat([t.detach().reshape(-1) for t in tensors]).requires_grad_()
+
+    def unpack(self, flat: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """The tensors of ``flat`` (default :attr:`flat`), views in their shapes; a gradient flows back as one."""
+        parts = (self.flat if flat is None else flat).split(self.sizes)
+        return [part.view(shape) for part, shape in zip(parts, self.shapes)]

@@ -3,18 +3,20 @@
 A fit trains its tensors as they are, then for a final phase sees them
 through :func:`rounded` (rounding to the grid, the gradient passed straight
 through), so it ends on the values the stream stores. Its rate is
-:func:`laplace_bits`: the bits of its values in step units under a Laplace
-prior fitted to them, the continuous counterpart of the coder's two-sided
+:func:`laplace_mass_bits`: the bits of its values in step units under a Laplace
+prior fitted to each tensor, the continuous counterpart of the coder's two-sided
 geometric prior (``nfcodec.coding.entropy``). The loss
 ``MSE + lambda * bits / pixels`` then trades bytes for quality.
 
 A version 7 I-frame codes each latent grid as the residuals of a prediction from its
 causal neighbours (``nfcodec.coding.prediction``); its rate is then
-:func:`laplace_bits` of :func:`prediction_residuals`, the same prediction without the floor.
+those bits of :func:`prediction_residuals`, the same prediction without the floor.
 A version 9 P-frame may code a tensor by contexts (``nfcodec.coding.contexts``); its
-rate is a Laplace prior per context (:func:`_context_scales`). (A version 10 P-frame may code
+rate is a Laplace prior per context (:class:`RatedTensors`). (A version 10 P-frame may code
 its motion grid as the residuals of a prediction where that is shorter; the rate prices it
-as it is, which gave the better curve on the calm sample: docs/notes.md#release-0.9.8)
+as it is, which gave the better curve on the calm sample: docs/notes.md#release-0.9.8) A fit
+trains its tensors laid end to end (:class:`~.fits.Packed`), and :class:`RatedTensors` counts
+their bits in one pass of operators on all of them.
 
 (Uniform noise of one step in place of the exact values, the usual proxy,
 cost 1.1 dB on the calm sample's I-frame at equal bytes, and quality on the
@@ -25,11 +27,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, cast
 
+import numpy as np
 import torch
 
-from ..coding.contexts import CONTEXT_SHIFTS, contexts
-from ..field import average, spread, total
+from ..coding.contexts import CONTEXT_SHIFTS, NEAR
+from ..field import total
 
 #: Smallest bin probability the rate counts: the coder's own floor, 2^-24.
 _FLOOR = math.log(2.0**-24)
@@ -37,44 +42,61 @@ _FLOOR = math.log(2.0**-24)
 _MIN_SCALE = 0.02
 
 
-def rounded(x: torch.Tensor, step: float) -> torch.Tensor:
-    """``x`` rounded to the grid of ``step`` (half to even, as the stream rounds), with
-    the gradient passed straight through."""
+def rounded(x: torch.Tensor, step: float | torch.Tensor) -> torch.Tensor:
+    """``x`` rounded to the grid of ``step`` (one for all, or one per value; half to even, as the
+    stream rounds), with the gradient passed straight through."""
     return x + (torch.round(x / step) * step - x).detach()
 
 
-def laplace_bits(x: torch.Tensor, step: float) -> torch.Tensor:
-    """Bits to code ``x`` on a grid of ``step`` under a zero-mean Laplace prior whose scale
-    is the mean |x| / step: -log2 of each value's mass over its quantisation bin."""
-    return _bits(*_laplace_scales(x, step))
+def laplace_mass_bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Bits of values ``v`` (|x| in steps, flat) under Laplace priors of ``scale`` (one per value, at least
+    _MIN_SCALE): -log2 of each one's mass over its bin, floored at the coder's 2^-24, summed.
+
+    Its gradient is written out (:class:`_LaplaceBits`): autograd through the dozen elementwise
+    operators of the forward pass made a second chain of two dozen, and the rate term was the
+    largest part of a fit's iteration after the backward pass (docs/notes.md#fit-profile).
+    """
+    return cast(torch.Tensor, _LaplaceBits.apply(v, scale))
 
 
-def _laplace_scales(x: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """|x| / step, and its one Laplace scale (the mean) repeated to its shape, the gradient summed as :func:`total` sums."""
-    v = (x / step).abs()
-    return v, spread(average(v).clamp_min(_MIN_SCALE), v.shape)
+class _LaplaceBits(torch.autograd.Function):
+    """:func:`laplace_mass_bits` with the derivatives of each value's log-mass in v and in its scale
+    made in the forward pass, so that the backward pass is two products."""
+
+    @staticmethod
+    def forward(ctx: Any, v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        log_p, d_v, d_scale = _log_mass(v, scale)
+        ctx.save_for_backward(d_v, d_scale)
+        return -total(log_p) / math.log(2.0)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: D102
+        d_v, d_scale = ctx.saved_tensors
+        factor = grad / -math.log(2.0)
+        return d_v * factor, d_scale * factor
 
 
-def _context_scales(x: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """|x| / step of a matrix ``x`` coded by contexts (a version 9 P-frame's tensors), and each
-    element's scale: the mean |x| / step of the elements of its context, min(3, min(|left|, 2) +
-    min(|up|, 2)) of its neighbours rounded (taken as they are, no gradient), so that a value
-    alone among zeros costs more than one beside others."""
-    v = (x / step).abs()
-    flat = contexts(torch.round(x.detach() / step).long()).reshape(-1)
-    sums = torch.zeros(len(CONTEXT_SHIFTS), dtype=v.dtype, device=v.device).index_add(0, flat, v.reshape(-1))
-    counts = torch.bincount(flat, minlength=len(CONTEXT_SHIFTS)).to(v.dtype)
-    return v, (sums / counts.clamp_min(1))[flat].reshape(v.shape).clamp_min(_MIN_SCALE)
+def _log_mass(v: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The natural log of each value's mass, floored, and its derivatives in v and in its scale b.
 
-
-def _bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Bits of values ``v`` (|x| in steps) under Laplace priors of ``scale`` (one per value, at least _MIN_SCALE)."""
-    tail = torch.log(-torch.expm1(-1 / scale))
+    In the bin about zero (v < 1/2) the mass is 1 - (e1 + e2) / 2, e1 = exp(-(1/2 - v) / b) and
+    e2 = exp(-(1/2 + v) / b), more than (1 - exp(-1/b)) / 2 > 0; beyond it the log-mass is
+    log 1/2 - (v - 1/2) / b + log(1 - exp(-1/b)), linear in v. Where the floor holds, both
+    derivatives are zero.
+    """
+    a = scale.reciprocal()
     near = v < 0.5
-    inner = 1 - 0.5 * (torch.exp(-(0.5 - v.clamp(max=0.5)) / scale) + torch.exp(-(0.5 + v) / scale))
-    outer_log = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / scale + tail
-    log_p = torch.where(near, torch.log(inner.clamp_min(1e-12)), outer_log).clamp_min(_FLOOR)
-    return -total(log_p) / math.log(2.0)
+    e1 = torch.exp((v.clamp(max=0.5) - 0.5) * a)
+    e2 = torch.exp((-0.5 - v) * a)
+    inner = 1 - 0.5 * (e1 + e2)
+    beyond = (v - 0.5).clamp_min(0.0)
+    raw = torch.where(near, torch.log(inner.clamp_min(1e-12)), math.log(0.5) - beyond * a + torch.log(-torch.expm1(-a)))
+    per = torch.where(raw >= _FLOOR, a, 0.0)  # 1 / b where the log-mass counts, else 0
+    over_inner = per / inner
+    d_v = torch.where(near, 0.5 * (e2 - e1) * over_inner, -per)
+    d_near = -0.5 * ((0.5 - v) * e1 + (0.5 + v) * e2) * a * over_inner
+    d_scale = torch.where(near, d_near, (beyond - torch.expm1(a).reciprocal()) * a * per)
+    return raw.clamp_min(_FLOOR), d_v, d_scale
 
 
 def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:
@@ -98,18 +120,125 @@ class Rate:
     #: Whether the tensors are coded by contexts (a version 9 P-frame's): their rate has a Laplace prior per context.
     contexts: bool = False
 
-    def view(self, tensors: list[torch.Tensor], rounding: bool) -> list[torch.Tensor]:
-        """``tensors`` for the forward pass: as they are, or rounded to their grids in the rounded phase."""
-        return [rounded(t, s) for t, s in zip(tensors, self.steps)] if rounding else tensors
+    def of(self, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> RatedTensors:
+        """The rate term of tensors of ``shapes`` on ``device``, laid end to end (made once per shapes)."""
+        return _rated(self, shapes, device)
 
-    def cost(self, stored: list[torch.Tensor]) -> torch.Tensor:
-        """The rate term of tensors seen through :meth:`view`: each tensor's values and scales
-        (:func:`laplace_bits`, of :func:`prediction_residuals` for the predicted ones, or
-        a prior per context), their bits counted at once, since the operators on the small
-        tensors of a fit, one tensor at a time, were a quarter of an iteration (docs/notes.md#fit-profile)."""
-        parts = [_laplace_scales(prediction_residuals(t), s) if i < self.predicted
-                 else _context_scales(t, s) if self.contexts else _laplace_scales(t, s)
-                 for i, (t, s) in enumerate(zip(stored, self.steps))]
-        values = torch.cat([v.reshape(-1) for v, _ in parts])
-        scales = torch.cat([b.reshape(-1) for _, b in parts])
-        return self.per_pixel * _bits(values, scales)
+    def cost(self, tensors: list[torch.Tensor]) -> torch.Tensor:
+        """The rate term of ``tensors`` as they are (:meth:`RatedTensors.cost` of them laid end to end)."""
+        shapes = tuple(tuple(t.shape) for t in tensors)
+        return self.of(shapes, tensors[0].device).cost(torch.cat([t.reshape(-1) for t in tensors]))
+
+
+class RatedTensors:
+    """The rate term of a fit's tensors (of :attr:`shapes`, under ``rate``) laid end to end in one
+    flat tensor, as the fit trains them (:class:`~.fits.Packed`).
+
+    The operators run on all values at once: a step per value, each value's Laplace scale as the
+    mean of its tensor's values (or of its tensor's context's, :func:`~nfcodec.coding.contexts.contexts`,
+    its neighbours found by index), where each tensor had its own chain of operators and the
+    rate term was the largest part of a P-frame's iteration (docs/notes.md#fit-profile). The sums
+    are ``index_add``'s, serial in value order, so they round the same on any thread count.
+    """
+
+    def __init__(self, rate: Rate, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> None:
+        self.rate = rate
+        self.shapes = shapes
+        self.sizes = [math.prod(shape) for shape in shapes]
+        tensor = torch.repeat_interleave(torch.arange(len(shapes)), torch.tensor(self.sizes))
+        self.steps = torch.tensor(rate.steps, dtype=torch.float32)[tensor].to(device)
+        coded = [rate.contexts and i >= rate.predicted for i in range(len(shapes))]
+        self.bins = (tensor * (len(CONTEXT_SHIFTS) if rate.contexts else 1)).to(device)
+        self.counts = torch.tensor(self.sizes, dtype=torch.float32, device=device)
+        self.neighbours = _neighbours(shapes, coded, device) if rate.contexts else None
+        self.prediction = _prediction(shapes, rate.predicted, device) if rate.predicted else None
+
+    def view(self, flat: torch.Tensor, rounding: bool) -> torch.Tensor:
+        """``flat`` for the forward pass: as it is, or rounded to each value's grid in the rounded phase."""
+        return rounded(flat, self.steps) if rounding else flat
+
+    def cost(self, flat: torch.Tensor) -> torch.Tensor:
+        """The rate term of values ``flat`` seen through :meth:`view`: :func:`laplace_mass_bits` of each
+        value (of its prediction residual, for the predicted tensors) under its tensor's or context's scale."""
+        v = (self._coded(flat) / self.steps).abs()
+        if self.neighbours is None:
+            bins, counts = self.bins, self.counts
+        else:
+            near = torch.round(flat.detach() / self.steps).abs().clamp_(max=NEAR)
+            padded = torch.cat([near, near.new_zeros(1)])  # the zero every missing neighbour reads
+            left, up = self.neighbours
+            context = (padded.index_select(0, left) + padded.index_select(0, up)).clamp_(max=len(CONTEXT_SHIFTS) - 1)
+            bins = self.bins + context.long()
+            counts = torch.bincount(bins, minlength=len(CONTEXT_SHIFTS) * len(self.shapes)).to(v.dtype)
+        sums = v.new_zeros(len(counts)).index_add(0, bins, v)
+        scales = (sums / counts.clamp_min(1)).clamp_min(_MIN_SCALE)
+        return self.rate.per_pixel * laplace_mass_bits(v, scales.index_select(0, bins))
+
+    def _coded(self, flat: torch.Tensor) -> torch.Tensor:
+        """The values the stream codes: the predicted tensors' :func:`prediction_residuals` (in place,
+        each grid row-major), the rest as they are."""
+        if self.prediction is None:
+            return flat
+        left, up, corner, weights, scale = self.prediction
+        padded = torch.cat([flat, flat.new_zeros(1)])
+        guess = padded.index_select(0, left) * weights[0] + padded.index_select(0, up) * weights[1]
+        return flat - (guess - padded.index_select(0, corner)) * scale
+
+
+@lru_cache(maxsize=32)
+def _rated(rate: Rate, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> RatedTensors:
+    """:meth:`Rate.of`, made once per rate, shapes and device: a fit asks it every frame."""
+    return RatedTensors(rate, shapes, device)
+
+
+def _prediction(shapes: tuple[tuple[int, ...], ...], predicted: int, device: torch.device
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What :meth:`RatedTensors._coded` reads to find the first ``predicted`` grids' residuals in the
+    values laid end to end: each value's left, upper and upper-left neighbours (the zero one past
+    them all where the rule takes none), the weights of the first two (3 and 2 inside a grid, 1 on
+    its first row and column; the upper-left one's is -1 or nothing) and the scale of their sum (1/4
+    inside, 1 on the edges, 0 outside the grids): :func:`prediction_residuals`' arithmetic exactly."""
+    total_size = sum(math.prod(shape) for shape in shapes)
+    left, up, corner, weights, scale = [], [], [], [], []
+    start = 0
+    for k, shape in enumerate(shapes):
+        size = math.prod(shape)
+        if k < predicted:
+            rows, columns = shape
+            i, j = np.divmod(np.arange(size), columns)
+            inside = (i > 0) & (j > 0)
+            left.append(np.where(j > 0, start + np.arange(size) - 1, total_size))
+            up.append(np.where(i > 0, start + np.arange(size) - columns, total_size))
+            corner.append(np.where(inside, start + np.arange(size) - columns - 1, total_size))
+            weights.append(np.stack([np.where(inside, 3.0, j > 0), np.where(inside, 2.0, (i > 0) & (j == 0))]))
+            scale.append(np.where(inside, 0.25, 1.0))
+        else:
+            left.append(np.full(size, total_size))
+            up.append(np.full(size, total_size))
+            corner.append(np.full(size, total_size))
+            weights.append(np.zeros((2, size)))
+            scale.append(np.zeros(size))
+        start += size
+    index = [torch.from_numpy(np.concatenate(part)).to(device) for part in (left, up, corner)]
+    return (*index, torch.from_numpy(np.concatenate(weights, axis=1)).float().to(device),  # type: ignore[return-value]
+            torch.from_numpy(np.concatenate(scale)).float().to(device))
+
+
+def _neighbours(shapes: tuple[tuple[int, ...], ...], coded: list[bool], device: torch.device
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each value's left and upper neighbour (its tensor seen as a matrix of ``len`` rows) in the
+    values laid end to end; the index one past them all (a zero) where it has none, or where its
+    tensor is not ``coded`` by contexts."""
+    total_size = sum(math.prod(shape) for shape in shapes)
+    lefts, ups, start = [], [], 0
+    for shape, by_context in zip(shapes, coded):
+        size = math.prod(shape)
+        rows = shape[0] if shape else 1
+        columns = size // max(rows, 1)
+        place = np.arange(size).reshape(rows, columns)
+        left = np.where(place % columns > 0, start + place - 1, total_size) if by_context else np.full_like(place, total_size)
+        up = np.where(place >= columns, start + place - columns, total_size) if by_context else np.full_like(place, total_size)
+        lefts.append(left.reshape(-1))
+        ups.append(up.reshape(-1))
+        start += size
+    return (torch.from_numpy(np.concatenate(lefts)).to(device), torch.from_numpy(np.concatenate(ups)).to(device))

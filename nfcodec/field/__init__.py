@@ -21,7 +21,7 @@ from .kinds import Field, FieldKind, FramePixels, encodings, field_of, frame_pix
 from .latent import LatentField, LatentKind, LatentPixels, latent_features, moved, warp
 from .lora import LoRA, adapted_mlp, factorize, init_lora, merge, truncate
 from .network import init_weights, mlp, to_uint8
-from .sums import average, spread, total
+from .sums import average, total
 
 __all__ = [
     "DEVICES",
@@ -60,7 +60,6 @@ __all__ = [
     "register",
     "reproducible_threads",
     "resolve_device",
-    "spread",
     "thread_limit",
     "to_uint8",
     "total",

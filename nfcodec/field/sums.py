@@ -36,18 +36,3 @@ def total(x: torch.Tensor) -> torch.Tensor:
 def average(x: torch.Tensor) -> torch.Tensor:
     """The mean of every element of ``x``, the same on any thread count (see :func:`total`)."""
     return total(x) / max(x.numel(), 1)
-
-
-def spread(value: torch.Tensor, shape: torch.Size) -> torch.Tensor:
-    """The 0-dim ``value`` repeated to ``shape``, its gradient summed as :func:`total` sums.
-
-    Broadcasting a single value over a large tensor has a gradient that adds every
-    element's into one value, split by thread; this expands it through a column of
-    one value per chunk instead, so the gradient adds chunk by chunk.
-    """
-    count = shape.numel()
-    if count <= CHUNK:
-        return value.expand(shape)
-    rows = -(-count // CHUNK)
-    column = value.reshape(1, 1).expand(rows, 1)
-    return column.expand(rows, CHUNK).reshape(-1)[:count].view(shape)

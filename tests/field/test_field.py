@@ -172,7 +172,7 @@ def test_the_training_rate_estimates_the_coders_bits():
     import numpy as np
 
     from nfcodec.coding import entropy
-    from nfcodec.encoder.rate import laplace_bits
+    from nfcodec.encoder.rate import Rate
 
     rng = np.random.default_rng(3)
     for scale in (0.3, 1.0, 4.0, 20.0):
@@ -180,7 +180,7 @@ def test_the_training_rate_estimates_the_coders_bits():
         q = np.rint(x).astype(np.int64)
         prior = entropy.fit_prior(q, 0)
         coded = 8 * len(entropy.encode([q], [prior]))
-        estimate = float(laplace_bits(torch.from_numpy(x), 1.0))
+        estimate = float(Rate((1.0,), 1.0).cost([torch.from_numpy(x)]))
         assert estimate == pytest.approx(coded, rel=0.08 if scale >= 1 else 0.2), scale
 
 

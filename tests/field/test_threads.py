@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nfcodec.field import available_cpus, average, reproducible_threads, spread, total
+from nfcodec.field import available_cpus, average, reproducible_threads, total
 from nfcodec.field.sums import CHUNK
 
 pytestmark = pytest.mark.skipif(available_cpus() < 2, reason="needs two CPUs for two threads")
@@ -44,24 +44,6 @@ def test_total_and_average_are_the_same_on_one_thread_and_two_and_close_to_exact
         assert total(x).item() == pytest.approx(exact, rel=1e-6)
         assert average(x).item() == pytest.approx(exact / count, rel=1e-6)
     assert total(torch.ones(3, 4)).item() == 12 and total(torch.zeros(0)).item() == 0
-
-
-@pytest.mark.parametrize("count", SIZES)
-def test_the_gradient_of_a_spread_value_is_the_same_on_one_thread_and_two(count):
-    weights = values(count, 1)
-
-    def gradient() -> torch.Tensor:
-        scale = torch.tensor(0.5, requires_grad=True)
-        spread_ = spread(scale, weights.shape)
-        assert spread_.shape == weights.shape and bool((spread_ == 0.5).all())
-        (gradient_,) = torch.autograd.grad(total(torch.exp(-weights / 1000 / spread_)), [scale])
-        return gradient_
-
-    one, two = on_threads(1, gradient), on_threads(2, gradient)
-    assert one.item() == two.item()
-    scale = torch.tensor(0.5, requires_grad=True)
-    (plain,) = torch.autograd.grad(torch.exp(-weights / 1000 / scale).double().sum(), [scale])
-    assert one.item() == pytest.approx(plain.item(), rel=1e-5)
 
 
 def test_products_under_reproducible_threads_are_the_same_on_one_thread_and_two():

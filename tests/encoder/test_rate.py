@@ -1,0 +1,97 @@
+"""The rate term of the fits: its written-out gradient, and all tensors counted at once as each alone."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from nfcodec.coding.contexts import CONTEXT_SHIFTS, contexts
+from nfcodec.encoder.rate import Rate, laplace_mass_bits, prediction_residuals
+
+#: The floor of a value's log-mass, as the coder's: 2^-24.
+FLOOR = math.log(2.0**-24)
+
+
+def formula_bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """The Laplace bits as the formula reads, for autograd to differentiate."""
+    inner = 1 - 0.5 * (torch.exp(-(0.5 - v.clamp(max=0.5)) / scale) + torch.exp(-(0.5 + v) / scale))
+    beyond = math.log(0.5) - (v.clamp(min=0.5) - 0.5) / scale + torch.log(-torch.expm1(-1 / scale))
+    return -torch.where(v < 0.5, torch.log(inner), beyond).clamp_min(FLOOR).sum() / math.log(2.0)
+
+
+def values_and_scales(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Values in and beyond the bin about zero, at its edge and far enough to be floored; scales from the least up."""
+    generator = torch.Generator().manual_seed(0)
+    v = torch.rand(3000, generator=generator, dtype=torch.float64) ** 3 * 40
+    v[:8] = torch.tensor([0.0, 0.25, 0.49, 0.5, 0.51, 2.0, 400.0, 1e4])
+    scale = torch.rand(3000, generator=generator, dtype=torch.float64) * 5 + 0.02
+    scale[:8] = 0.02
+    return v.to(dtype), scale.to(dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_rate_terms_gradient_is_the_formulas(dtype):
+    v, scale = values_and_scales(dtype)
+    found = []
+    for bits in (formula_bits, laplace_mass_bits):
+        x, b = v.clone().requires_grad_(), scale.clone().requires_grad_()
+        total = bits(x, b)
+        total.backward()
+        found.append((total.item(), x.grad, b.grad))
+    (expected, dv, db), (got, gv, gb) = found
+    tolerance = 1e-12 if dtype == torch.float64 else 1e-5
+    assert got == pytest.approx(expected, rel=tolerance)
+    assert torch.allclose(gv, dv, rtol=tolerance, atol=tolerance) and torch.allclose(gb, db, rtol=tolerance, atol=tolerance)
+    assert dv[6] == 0 and db[6] == 0, "a floored value has no gradient"
+    small = (v[8:40].clone().double().requires_grad_(), scale[8:40].clone().double().requires_grad_())
+    assert torch.autograd.gradcheck(laplace_mass_bits, small)
+
+
+def each_alone(rate: Rate, tensors: list[torch.Tensor]) -> torch.Tensor:
+    """The rate term tensor by tensor, from the stream's own rules: a grid's prediction residuals,
+    a context per value as ``nfcodec.coding.contexts`` gives it, a Laplace scale per tensor or context."""
+    total = torch.zeros((), dtype=torch.float64)
+    for i, (t, step) in enumerate(zip(tensors, rate.steps)):
+        coded = prediction_residuals(t) if i < rate.predicted else t
+        v = (coded / step).abs().reshape(-1)
+        if rate.contexts and i >= rate.predicted:
+            context = torch.from_numpy(contexts(torch.round(t / step).long().numpy())).reshape(-1)
+        else:
+            context = torch.zeros(v.numel(), dtype=torch.int64)
+        scale = torch.empty_like(v)
+        for c in range(len(CONTEXT_SHIFTS)):
+            members = context == c
+            if members.any():
+                scale[members] = v[members].mean().clamp_min(0.02)
+        total = total + laplace_mass_bits(v, scale).double()
+    return rate.per_pixel * total
+
+
+def tensors_with_zeros(shapes: list[tuple[int, ...]], step: float) -> list[torch.Tensor]:
+    """Random tensors, a third of their values rounding to zero, so that every context occurs."""
+    generator = torch.Generator().manual_seed(1)
+    made = []
+    for shape in shapes:
+        t = torch.randn(shape, generator=generator) * 2 * step
+        t[torch.rand(shape, generator=generator) < 0.33] = 0
+        made.append(t)
+    return made
+
+
+@pytest.mark.parametrize("predicted, by_contexts", [(0, False), (2, False), (0, True)])
+def test_all_tensors_at_once_cost_what_each_alone_does(predicted, by_contexts):
+    shapes = [(9, 13), (5, 7), (1, 1), (16, 8), (3, 17), (1, 12), (30,)]
+    steps = (0.01, 0.02, 0.05, 0.01, 0.004, 0.01, 0.03)
+    rate = Rate(steps, 1e-3, predicted, by_contexts)
+    tensors = tensors_with_zeros(shapes, 0.01)
+    expected = each_alone(rate, tensors)
+    assert rate.cost(tensors).item() == pytest.approx(expected.item(), rel=1e-5)
+    rated = rate.of(tuple(shapes), torch.device("cpu"))
+    flat = torch.cat([t.reshape(-1) for t in tensors])
+    stored = rated.view(flat, True)
+    parts = stored.split([t.numel() for t in tensors])
+    assert all(torch.equal(p, torch.round(t.reshape(-1) / s) * s) for p, t, s in zip(parts, tensors, steps))
+    again = each_alone(rate, [p.view(t.shape) for p, t in zip(parts, tensors)])
+    assert rated.cost(stored).item() == pytest.approx(again.item(), rel=1e-5)
