@@ -13,7 +13,7 @@ a = -3/4 (:data:`FINEST_A`), every coarser level with a = -1/2 (:data:`KEYS_A`).
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch
@@ -46,6 +46,13 @@ def cubic_weights(t: torch.Tensor, a: float = KEYS_A) -> torch.Tensor:
     """
     powers = torch.stack([torch.ones_like(t), t, t * t, t * t * t])
     return _keys_polynomials(a, t.dtype, t.device).T @ powers
+
+
+def cubic_slopes(t: torch.Tensor, a: float = KEYS_A) -> torch.Tensor:
+    """The derivatives in t of :func:`cubic_weights`, (N,) to (4, N): the same cubics differentiated."""
+    polynomials = _keys_polynomials(a, t.dtype, t.device)
+    return torch.addcmul(torch.addcmul(polynomials[1, :, None], 2 * polynomials[2, :, None], t),
+                         3 * polynomials[3, :, None], t * t)
 
 
 def keys_polynomials(a: float) -> tuple[tuple[float, ...], ...]:
@@ -155,34 +162,68 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
 
     Every level's samples are read at once, both axes in each operation. The grids,
     padded by their edge values (two samples before, three after) to one row pitch by one
-    gather, are laid end to end four times, each copy one sample further on, so that a
-    sample's 4 x 4 block is four gathers of a column (one per row of the block) at its
-    corner plus a multiple of the pitch. A position clamped to [-1, size] reads, through the
-    padding, exactly what the clamped indices would. The gathers are ``index_select``, whose
-    gradient adds in index order (see :func:`_gather`), so a fit through the warp is reproducible.
+    gather, are read from four starts, each one sample further on, so that a sample's 4 x 4
+    block is four gathers of a column (one per row of the block) at its corner plus a
+    multiple of the pitch. A position clamped to [-1, size] reads, through the padding,
+    exactly what the clamped indices would. The gathers are ``index_select`` of flat tensors,
+    whose gradient adds in index order (see :func:`_gather`), so a fit through the warp is
+    reproducible; of a matrix along its second axis it would add a slice per index, which was
+    most of a 640x360 P-frame's backward pass.
     """
     shapes = tuple(tuple(grid.shape) for grid in grids)
     rows = motion.shape[0] // 2
     layout = _warp_layout(shapes, rows, motion.shape[1], width, height, motion.device)
     along_x = (motion @ layout.along_x).view(2, rows, -1).transpose(0, 1).reshape(rows, -1)
     read = torch.index_select((layout.along_y @ along_x).view(-1), 0, layout.read_at).view(2, -1)
-    place = torch.clamp(layout.places + read.to(torch.float64) * layout.scales, layout.lowest, layout.last)
-    first = torch.floor(place)
-    weights = cubic_weights((place - first).view(-1).to(torch.float32)).view(4, 2, -1)  # offset, axis, sample
-    wy, wx = weights.unbind(1)
-    blocks = torch.addmm(layout.block_starts, layout.strides, first).to(torch.int64)  # exact: integers in binary64
     padded = torch.index_select(torch.cat([grid.reshape(-1) for grid in grids]), 0, layout.padding)
-    length = padded.numel() - 3
-    shifted = torch.stack([padded[x:x + length] for x in range(4)])
-    picked = torch.index_select(shifted, 1, blocks.view(-1)).view(4, 4, -1)  # x, y, sample
-    values = _weighted_sum(_weighted_sum(picked, wx[:, None]), wy)
+    values = cast(torch.Tensor, _MovedRead.apply(read, padded, layout))
     return [part.view(shape) for part, shape in zip(values.split(layout.counts), shapes)]
 
 
-def _weighted_sum(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+class _MovedRead(torch.autograd.Function):
+    """The read of :func:`warp`'s padded grids at the positions that the motion ``read`` gives
+    (in pixels: dy, then dx, at every sample), with its gradient in ``read``.
+
+    A fit trains the motion through the warp of its reference's grids, which are constants;
+    autograd through the positions, the kernel weights and the 4 x 4 sums was most of a
+    P-frame's iteration (3 of 6.7 ms at 128x72, 55 of 77 ms at 640x360). Here the forward
+    pass is the same operators (the same values, bit for bit), and when the motion is trained
+    it also reads each value's derivatives in the two positions (the kernel's derivative on
+    one axis, the kernel on the other), so that the backward pass is one product.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, read: torch.Tensor, padded: torch.Tensor, layout: _WarpLayout) -> torch.Tensor:  # noqa: D102
+        if ctx.needs_input_grad[1]:
+            raise ValueError("the warp's gradient reaches the motion only: the grids it moves are a fit's constants")
+        raw = layout.places + read.to(torch.float64) * layout.scales
+        place = torch.clamp(raw, layout.lowest, layout.last)
+        first = torch.floor(place)
+        fraction = (place - first).view(-1).to(torch.float32)
+        weights = cubic_weights(fraction).view(4, 2, -1)  # offset, axis, sample
+        wy, wx = weights.unbind(1)
+        corner = first.to(torch.int64)
+        blocks = layout.block_starts + (corner[0] * layout.pitch + corner[1])
+        length, at = padded.numel() - 3, blocks.view(-1)
+        picked = [torch.index_select(padded[x:x + length], 0, at).view(4, -1) for x in range(4)]  # per x: y, sample
+        along_x = _weighted_sum(picked, wx[:, None])
+        if ctx.needs_input_grad[0]:
+            slopes = cubic_slopes(fraction).view(4, 2, -1)
+            moving = ((raw >= layout.lowest) & (raw <= layout.last)).to(torch.float32) * layout.scales.to(torch.float32)
+            ctx.save_for_backward(moving * torch.stack([_weighted_sum(along_x, slopes[:, 0]),
+                                                        _weighted_sum(_weighted_sum(picked, slopes[:, 1, None]), wy)]))
+        return _weighted_sum(along_x, wy)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:  # noqa: D102
+        (slope,) = ctx.saved_tensors
+        return slope * grad, None, None
+
+
+def _weighted_sum(values: torch.Tensor | list[torch.Tensor], weights: torch.Tensor) -> torch.Tensor:
     """sum_k values[k] * weights[k], accumulated from k = 0: four fused steps over a
     quarter of the data each, where a product and a reduction would make and read it whole."""
-    terms, factors = values.unbind(0), weights.unbind(0)
+    terms, factors = (values.unbind(0) if isinstance(values, torch.Tensor) else values), weights.unbind(0)
     total = terms[0] * factors[0]
     for k in range(1, len(terms)):
         total.addcmul_(terms[k], factors[k])
@@ -211,8 +252,8 @@ class _WarpLayout(NamedTuple):
     lowest: torch.Tensor  #: -1 (float64, no dimensions, as clamp takes both bounds as tensors): positions clamp to it
     last: torch.Tensor  #: (2, samples): its level's size along y and x (float64): positions clamp to it
     padding: torch.Tensor  #: each padded sample's place in the grids laid end to end (an edge sample for the padding)
-    block_starts: torch.Tensor  #: (4, samples): where a block's rows lie in the padded grids for a position at its level's (0, 0)
-    strides: torch.Tensor  #: (4, 2) of rows (the padded pitch) and 1 (float64): a floored position to its block's offset
+    block_starts: torch.Tensor  #: (4, samples), int64: where a block's rows lie in the padded grids at its level's (0, 0)
+    pitch: int  #: the padded grids' row pitch: a floored position (row, column) moves its block by row * pitch + column
     counts: list[int]  #: samples per level
 
 
@@ -243,8 +284,8 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
         lowest=torch.tensor(-1.0, dtype=torch.float64, device=device),
         last=last,
         padding=_padding(shapes, pitch, device),
-        block_starts=starts + torch.arange(4, dtype=torch.float64, device=device)[:, None] * pitch,
-        strides=torch.tensor([[float(pitch), 1.0]] * 4, dtype=torch.float64, device=device),
+        block_starts=(starts + torch.arange(4, dtype=torch.float64, device=device)[:, None] * pitch).to(torch.int64),
+        pitch=pitch,
         counts=counts,
     )
 

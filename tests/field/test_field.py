@@ -302,14 +302,36 @@ def test_the_warp_is_the_spec_s_warp():
 def test_a_fit_through_the_warp_has_the_same_gradient_every_run():
     """Level 0 of 256 x 144 reads 2^19 samples, far past the 2^15 terms from which indexing by a
     tensor would add its gradient with atomics, in an order that changes from run to run."""
-    grids = [g.requires_grad_() for g in _grids(256, 144, 5)]
+    grids = _grids(256, 144, 5)
     motion = (torch.randn(2 * 18, 32, generator=torch.Generator().manual_seed(3)) * 2).requires_grad_()
     gradients = []
     with reproducible_threads():
         for _ in range(3):
             loss = sum((m ** 2).sum() for m in warp(grids, motion, 256, 144))
-            gradients.append([t.detach().clone() for t in torch.autograd.grad(loss, [motion, *grids])])
-    assert all(torch.equal(a, b) for other in gradients[1:] for a, b in zip(gradients[0], other))
+            gradients.append(torch.autograd.grad(loss, [motion])[0])
+    assert all(torch.equal(gradients[0], other) for other in gradients[1:])
+
+
+def test_the_warps_gradient_in_the_motion_is_its_slope():
+    """The written-out gradient of the warp in its motion against central differences along random
+    directions; the grids it moves take none (a fit's reference), and asking for theirs is refused."""
+    grids = _grids(48, 32, 4)
+    generator = torch.Generator().manual_seed(5)
+    probes = [torch.randn(g.shape, generator=generator) for g in grids]
+    motion = torch.randn(2 * 8, 12, generator=generator, dtype=torch.float64).float() * 1.5
+
+    def loss(m: torch.Tensor) -> torch.Tensor:
+        return sum((moved * probe).double().sum() for moved, probe in zip(warp(grids, m, 48, 32), probes))
+
+    trained = motion.clone().requires_grad_()
+    (gradient,) = torch.autograd.grad(loss(trained), [trained])
+    for _ in range(4):
+        direction = torch.randn(motion.shape, generator=generator)
+        step = 1e-2
+        slope = (loss(motion + step * direction) - loss(motion - step * direction)).item() / (2 * step)
+        assert (gradient * direction).sum().item() == pytest.approx(slope, rel=2e-2, abs=1e-3)
+    with pytest.raises(ValueError, match="motion only"):
+        warp([g.clone().requires_grad_() for g in grids], trained, 48, 32)
 
 
 #: An architecture of every registered field kind, by encoding name: a new kind adds one here.
