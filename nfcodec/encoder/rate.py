@@ -48,55 +48,64 @@ def rounded(x: torch.Tensor, step: float | torch.Tensor) -> torch.Tensor:
     return x + (torch.round(x / step) * step - x).detach()
 
 
-def laplace_mass_bits(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Bits of values ``v`` (|x| in steps, flat) under Laplace priors of ``scale`` (one per value, at least
-    _MIN_SCALE): -log2 of each one's mass over its bin, floored at the coder's 2^-24, summed.
+def laplace_mass_bits(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+    """Bits of values ``v`` (|x| in steps, flat) under Laplace priors of ``scales`` (one per bin, at
+    least _MIN_SCALE; value i's is ``scales[bins[i]]``): -log2 of each one's mass over its
+    quantisation bin, floored at the coder's 2^-24, summed.
 
-    Its gradient is written out (:class:`_LaplaceBits`): autograd through the dozen elementwise
-    operators of the forward pass made a second chain of two dozen, and the rate term was the
-    largest part of a fit's iteration after the backward pass (docs/notes.md#fit-profile).
+    Its gradient is written out (:class:`_LaplaceBits`): autograd through the forward pass's
+    elementwise operators made a second chain of two dozen, and the rate term was the largest
+    part of a fit's iteration after the backward pass (docs/notes.md#fit-profile).
     """
-    return cast(torch.Tensor, _LaplaceBits.apply(v, scale))
+    return cast(torch.Tensor, _LaplaceBits.apply(v, scales, bins))
 
 
 class _LaplaceBits(torch.autograd.Function):
     """:func:`laplace_mass_bits` with the derivatives of each value's log-mass in v and in its scale
-    made in the forward pass, so that the backward pass is two products."""
+    made in the forward pass, so that the backward pass is two products (and the scales' sum per bin,
+    serial in value order: ``index_add``)."""
 
     @staticmethod
-    def forward(ctx: Any, v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:  # noqa: D102
-        log_p, d_v, d_scale = _log_mass(v, scale)
-        ctx.save_for_backward(d_v, d_scale)
+    def forward(ctx: Any, v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        log_p, d_v, d_scale = _log_mass(v, scales, bins)
+        ctx.save_for_backward(d_v, d_scale, bins)
+        ctx.bin_count = len(scales)
         return -total(log_p) / math.log(2.0)
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: D102
-        d_v, d_scale = ctx.saved_tensors
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:  # noqa: D102
+        d_v, d_scale, bins = ctx.saved_tensors
         factor = grad / -math.log(2.0)
-        return d_v * factor, d_scale * factor
+        return d_v * factor, d_scale.new_zeros(ctx.bin_count).index_add_(0, bins, d_scale * factor), None
 
 
-def _log_mass(v: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _log_mass(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The natural log of each value's mass, floored, and its derivatives in v and in its scale b.
 
     In the bin about zero (v < 1/2) the mass is 1 - (e1 + e2) / 2, e1 = exp(-(1/2 - v) / b) and
-    e2 = exp(-(1/2 + v) / b), more than (1 - exp(-1/b)) / 2 > 0; beyond it the log-mass is
-    log 1/2 - (v - 1/2) / b + log(1 - exp(-1/b)), linear in v. Where the floor holds, both
-    derivatives are zero.
+    e2 = exp(-(1/2 + v) / b) = exp(-1/b) / e1, more than (1 - exp(-1/b)) / 2 > 0; beyond it the
+    log-mass is log 1/2 - (v - 1/2) / b + log(1 - exp(-1/b)), linear in v. What depends on b alone
+    is made once per bin, then read per value. Where the floor holds, both derivatives are zero.
     """
-    a = scale.reciprocal()
+    a_bin = scales.reciprocal()
+    per_bin = torch.stack([a_bin, torch.exp(-a_bin), math.log(0.5) + torch.log(-torch.expm1(-a_bin)),
+                           torch.expm1(a_bin).reciprocal()])
+    a, exp_a, tail, inverse = per_bin.index_select(1, bins).unbind(0)  # 1/b, exp(-1/b), the far log-mass at v = 1/2, 1/expm1(1/b)
     near = v < 0.5
     e1 = torch.exp((v.clamp(max=0.5) - 0.5) * a)
-    e2 = torch.exp((-0.5 - v) * a)
-    inner = 1 - 0.5 * (e1 + e2)
-    beyond = (v - 0.5).clamp_min(0.0)
-    raw = torch.where(near, torch.log(inner.clamp_min(1e-12)), math.log(0.5) - beyond * a + torch.log(-torch.expm1(-a)))
+    e2 = exp_a / e1
+    both = e1 + e2
+    inner = 1 - 0.5 * both
+    beyond = (v - 0.5).clamp_min_(0.0)
+    raw = torch.where(near, torch.log(inner.clamp_min(1e-12)), torch.addcmul(tail, beyond, a, value=-1.0))
     per = torch.where(raw >= _FLOOR, a, 0.0)  # 1 / b where the log-mass counts, else 0
     over_inner = per / inner
-    d_v = torch.where(near, 0.5 * (e2 - e1) * over_inner, -per)
-    d_near = -0.5 * ((0.5 - v) * e1 + (0.5 + v) * e2) * a * over_inner
-    d_scale = torch.where(near, d_near, (beyond - torch.expm1(a).reciprocal()) * a * per)
-    return raw.clamp_min(_FLOOR), d_v, d_scale
+    apart = e2 - e1
+    d_v = torch.where(near, 0.5 * apart * over_inner, -per)
+    d_near = torch.addcmul(0.5 * both, v, apart) * over_inner * (-0.5 * a)
+    d_scale = torch.where(near, d_near, (beyond - inverse) * a * per)
+    return raw.clamp_min_(_FLOOR), d_v, d_scale
 
 
 def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:
@@ -172,7 +181,7 @@ class RatedTensors:
             counts = torch.bincount(bins, minlength=len(CONTEXT_SHIFTS) * len(self.shapes)).to(v.dtype)
         sums = v.new_zeros(len(counts)).index_add(0, bins, v)
         scales = (sums / counts.clamp_min(1)).clamp_min(_MIN_SCALE)
-        return self.rate.per_pixel * laplace_mass_bits(v, scales.index_select(0, bins))
+        return self.rate.per_pixel * laplace_mass_bits(v, scales, bins)
 
     def _coded(self, flat: torch.Tensor) -> torch.Tensor:
         """The values the stream codes: the predicted tensors' :func:`prediction_residuals` (in place,

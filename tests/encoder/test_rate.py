@@ -35,7 +35,7 @@ def values_and_scales(dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
 def test_the_rate_terms_gradient_is_the_formulas(dtype):
     v, scale = values_and_scales(dtype)
     found = []
-    for bits in (formula_bits, laplace_mass_bits):
+    for bits in (formula_bits, per_value):
         x, b = v.clone().requires_grad_(), scale.clone().requires_grad_()
         total = bits(x, b)
         total.backward()
@@ -46,7 +46,18 @@ def test_the_rate_terms_gradient_is_the_formulas(dtype):
     assert torch.allclose(gv, dv, rtol=tolerance, atol=tolerance) and torch.allclose(gb, db, rtol=tolerance, atol=tolerance)
     assert dv[6] == 0 and db[6] == 0, "a floored value has no gradient"
     small = (v[8:40].clone().double().requires_grad_(), scale[8:40].clone().double().requires_grad_())
-    assert torch.autograd.gradcheck(laplace_mass_bits, small)
+    assert torch.autograd.gradcheck(per_value, small)
+    bins = torch.arange(len(v)) % 3
+    shared = scale[:3].clone().requires_grad_()
+    laplace_mass_bits(v, shared, bins).backward()
+    spread = scale[:3][bins].clone().requires_grad_()
+    formula_bits(v, spread).backward()
+    assert torch.allclose(shared.grad, torch.stack([spread.grad[bins == k].sum() for k in range(3)]), rtol=tolerance)
+
+
+def per_value(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """:func:`laplace_mass_bits` with a scale of each value's own."""
+    return laplace_mass_bits(v, scale, torch.arange(len(v)))
 
 
 def each_alone(rate: Rate, tensors: list[torch.Tensor]) -> torch.Tensor:
@@ -60,12 +71,9 @@ def each_alone(rate: Rate, tensors: list[torch.Tensor]) -> torch.Tensor:
             context = torch.from_numpy(contexts(torch.round(t / step).long().numpy())).reshape(-1)
         else:
             context = torch.zeros(v.numel(), dtype=torch.int64)
-        scale = torch.empty_like(v)
-        for c in range(len(CONTEXT_SHIFTS)):
-            members = context == c
-            if members.any():
-                scale[members] = v[members].mean().clamp_min(0.02)
-        total = total + laplace_mass_bits(v, scale).double()
+        scales = torch.stack([v[context == c].mean().clamp_min(0.02) if (context == c).any() else torch.tensor(1.0)
+                              for c in range(len(CONTEXT_SHIFTS))])
+        total = total + laplace_mass_bits(v, scales, context).double()
     return rate.per_pixel * total
 
 
