@@ -110,10 +110,11 @@ def _gather(values: torch.Tensor, dim: int, index: torch.Tensor) -> torch.Tensor
 
 
 def latent_features(grids: list[torch.Tensor], width: int, height: int,
-                    rows: range | torch.Tensor | None = None) -> torch.Tensor:
+                    rows: range | torch.Tensor | None = None, finest_picked: bool = False) -> torch.Tensor:
     """Every level's latent at the pixel centres of rows ``rows`` (a range or a tensor of
     row numbers; all by default) of a ``width`` x ``height`` rendering: (pixels, levels),
-    pixels in row-major order.
+    pixels in row-major order. With ``finest_picked``, grid 0 holds those rows only (as
+    :func:`warp` moves them for a fit on a batch).
 
     A level read between its samples is ``along_y @ grid @ along_x.T``, the matrices of
     :func:`reader` holding each pixel's 4 Keys weights: two small products that cost
@@ -124,9 +125,11 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
     pick = slice(None) if rows is None else slice(rows.start, rows.stop) if isinstance(rows, range) else rows
     columns = []
     shapes = tuple(tuple(grid.shape) for grid in grids)
-    for grid, readers in zip(grids, _level_readers(shapes, width, height, grids[0].device)):
+    if finest_picked:
+        shapes = ((height, width),) + shapes[1:]
+    for level, (grid, readers) in enumerate(zip(grids, _level_readers(shapes, width, height, grids[0].device))):
         if readers is None:  # its samples are the pixel centres: the read is exact (k(0) = 1)
-            read = grid if every else _pick(grid, pick)
+            read = grid if every or (finest_picked and level == 0) else _pick(grid, pick)
         else:
             along_y, along_x = readers
             read = (along_y if every else _pick(along_y, pick)) @ grid @ along_x
@@ -151,8 +154,12 @@ def _level_readers(shapes: tuple[tuple[int, ...], ...], width: int, height: int,
             for level, shape in enumerate(shapes)]
 
 
-def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: int) -> list[torch.Tensor]:
-    """The grids of a ``width`` x ``height`` stream moved by a P-frame's ``motion`` (SPEC.md, section 4.1).
+def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: int,
+         finest_rows: torch.Tensor | None = None) -> list[torch.Tensor]:
+    """The grids of a ``width`` x ``height`` stream moved by a P-frame's ``motion`` (SPEC.md, section 4.1);
+    with ``finest_rows``, grid 0 only at those rows (sorted row numbers), each sample as the whole warp
+    gives it: a fit on a batch of image rows reads no other of grid 0's samples, three quarters of
+    all at 640x360.
 
     ``motion`` is (2 m, n): the dy rows above the dx rows of a grid of displacements in
     pixels, read at every level's samples as a rendering of m x n samples at that level's
@@ -173,6 +180,9 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
     shapes = tuple(tuple(grid.shape) for grid in grids)
     rows = motion.shape[0] // 2
     layout = _warp_layout(shapes, rows, motion.shape[1], width, height, motion.device)
+    if finest_rows is not None:
+        layout = _finest_rows(layout, finest_rows, shapes[0][1])
+        shapes = ((len(finest_rows), shapes[0][1]),) + shapes[1:]
     along_x = (motion @ layout.along_x).view(2, rows, -1).transpose(0, 1).reshape(rows, -1)
     read = torch.index_select((layout.along_y @ along_x).view(-1), 0, layout.read_at).view(2, -1)
     padded = torch.index_select(torch.cat([grid.reshape(-1) for grid in grids]), 0, layout.padding)
@@ -230,10 +240,11 @@ def _weighted_sum(values: torch.Tensor | list[torch.Tensor], weights: torch.Tens
     return total
 
 
-def moved(matrices: list[torch.Tensor], motion: torch.Tensor, levels: int, width: int, height: int) -> list[torch.Tensor]:
+def moved(matrices: list[torch.Tensor], motion: torch.Tensor, levels: int, width: int, height: int,
+          finest_rows: torch.Tensor | None = None) -> list[torch.Tensor]:
     """A latent field's ``matrices`` (its ``levels`` grids, then its layers) with the grids
-    :func:`warp`-ed by ``motion`` and the layers as they are."""
-    return warp(matrices[:levels], motion, width, height) + matrices[levels:]
+    :func:`warp`-ed by ``motion`` (grid 0 only at ``finest_rows``, when given) and the layers as they are."""
+    return warp(matrices[:levels], motion, width, height, finest_rows) + matrices[levels:]
 
 
 #: Edge samples :func:`warp` pads a grid with, before and after it on each axis: a tap reaches from
@@ -287,6 +298,22 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
         block_starts=(starts + torch.arange(4, dtype=torch.float64, device=device)[:, None] * pitch).to(torch.int64),
         pitch=pitch,
         counts=counts,
+    )
+
+
+def _finest_rows(layout: _WarpLayout, rows: torch.Tensor, width: int) -> _WarpLayout:
+    """``layout`` for grid 0's samples in ``rows`` (of ``width`` samples each) and every other grid's:
+    each kept sample's position, bounds and block as they were, so that it is moved the same."""
+    samples = layout.places.shape[1]
+    keep = torch.cat([(rows[:, None] * width + torch.arange(width, device=rows.device)).reshape(-1),
+                      torch.arange(layout.counts[0], samples, device=rows.device)])
+    return layout._replace(
+        read_at=layout.read_at.view(2, samples).index_select(1, keep).reshape(-1),
+        places=layout.places.index_select(1, keep),
+        scales=layout.scales.index_select(1, keep),
+        last=layout.last.index_select(1, keep),
+        block_starts=layout.block_starts.index_select(1, keep),
+        counts=[len(rows) * width] + layout.counts[1:],
     )
 
 
@@ -410,10 +437,18 @@ class LatentPixels:
     def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
                 motion: torch.Tensor | None = None) -> torch.Tensor:
         """RGB of pixels ``rows`` with ``lora`` on top of ``matrices``, their grids first
-        warped by ``motion`` when given (merged: every matrix is small)."""
-        if motion is not None:
-            matrices = moved(matrices, motion, self.architecture.levels, self.width, self.height)
-        return self.colours([m + lora.delta_weight(i) for i, m in enumerate(matrices)], rows)
+        warped by ``motion`` when given (merged: every matrix is small). On a batch of rows the
+        warp moves only those rows of grid 0, the only ones the batch reads."""
+        if motion is None:
+            return self.colours([m + lora.delta_weight(i) for i, m in enumerate(matrices)], rows)
+        levels = self.architecture.levels
+        image_rows = None if rows is None else self._image_rows(rows)
+        deltas = [lora.delta_weight(i) for i in range(len(matrices))]
+        if image_rows is not None:
+            deltas[0] = _gather(deltas[0], 0, image_rows)
+        merged = [m + d for m, d in zip(moved(matrices, motion, levels, self.width, self.height, image_rows), deltas)]
+        return mlp(merged[levels:], latent_features(merged[:levels], self.width, self.height, image_rows,
+                                                    finest_picked=image_rows is not None))
 
 
 @register

@@ -334,6 +334,33 @@ def test_the_warps_gradient_in_the_motion_is_its_slope():
         warp([g.clone().requires_grad_() for g in grids], trained, 48, 32)
 
 
+def test_a_batch_of_rows_moves_only_its_rows_of_grid_0_and_sees_what_the_whole_warp_gives():
+    """On a batch, the fit's warp moves grid 0 at the batch's rows only: the same colours and the
+    same gradients, bit for bit, as moving every sample and picking the rows after."""
+    from nfcodec.field import init_lora
+    from nfcodec.field.latent import LatentPixels, moved
+
+    architecture = LatentArchitecture(levels=4, hidden_width=8, hidden_layers=1, motion_block=4)
+    pixels = LatentPixels(architecture, 48, 32, torch.device("cpu"))
+    generator = torch.Generator().manual_seed(2)
+    weights = _grids(48, 32, 4, seed=2) + pixels.fresh(generator)[4:]
+    lora = init_lora(weights, 2, generator)
+    for b in lora.lora_B:
+        b.data.normal_(0, 0.1, generator=generator)
+    motion = (torch.randn(2 * 8, 12, generator=generator) * 2).requires_grad_()
+    rows = pixels.sample(48 * 9, generator)
+    found = []
+    for colours in (lambda: pixels.adapted(weights, lora, rows, motion),
+                    lambda: pixels.colours([w + lora.delta_weight(i) for i, w in
+                                            enumerate(moved(weights, motion, 4, 48, 32))], rows)):
+        trained = [motion, *lora.parameters()]
+        gradients = torch.autograd.grad((colours() ** 2).sum(), trained)
+        found.append((colours().detach(), gradients))
+    (batch, batch_gradients), (whole, whole_gradients) = found
+    assert len(rows) == 48 * 9 and torch.equal(batch, whole)
+    assert all(torch.equal(a, b) for a, b in zip(batch_gradients, whole_gradients))
+
+
 #: An architecture of every registered field kind, by encoding name: a new kind adds one here.
 EXAMPLES = {
     "frequency": ARCH,
