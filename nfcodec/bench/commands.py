@@ -38,7 +38,7 @@ def bench() -> None:
 @bench.command()
 @click.argument("clip")
 @click.option("--settings", default="l1e-3,l4e-4,l2e-4,l1e-4", show_default=True,
-              help="nfcodec settings, comma-separated, each lLAMBDA, rRANK, kKEYINT or pTARGET_PSNR joined by ':'.")
+              help="nfcodec settings, comma-separated, each lLAMBDA, rRANK, kKEYINT, pTARGET_PSNR or sSEED joined by ':'.")
 @click.option("--crf", "crfs", default=",".join(map(str, rd_bench.CRFS)), show_default=True,
               help="CRF values for libx264 and libx265.")
 @click.option("--size", help="Resize to WxH first (all codecs see the same frames) [default: native].")
@@ -253,7 +253,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
                f"fresh open: {seek['seek_last_s'] * 1000:.1f} ms; rendering one frame: {seek['render_one_s'] * 1000:.1f} ms "
                f"({seek['seek_last_s'] / seek['render_one_s']:.1f}x)")
     if not skip_native:
-        figures["native"] = _native_speeds(native_clips, native_frames, device)
+        figures["native"] = _native_speeds(native_clips, native_frames, device, ceiling)
     if not skip_race:
         race = speed_bench.training_race(race_clip, PRESETS["mlp"], 16, device)
         figures["race"] = race
@@ -292,7 +292,7 @@ def _preset_speeds(presets: list[str], clip_images: list, large_images: list, im
     return figures
 
 
-def _native_speeds(native_clips: tuple[str, ...], native_frames: int, device: str) -> list:
+def _native_speeds(native_clips: tuple[str, ...], native_frames: int, device: str, ceiling: float) -> list:
     """``bench speed``'s encodes of each clip at its native size, as ``nfcodec encode`` runs them, printed."""
     from ..encoder import EncodeSettings
     from . import speed as speed_bench
@@ -300,11 +300,13 @@ def _native_speeds(native_clips: tuple[str, ...], native_frames: int, device: st
     runs = []
     click.echo(f"native size, default preset, {native_frames} frames each, as 'nfcodec encode' runs them:")
     click.echo(f"{'clip':<24} {'size':>9} {'estimate s':>10} {'encode s':>8} {'of estimate':>11} "
-               f"{'I-frame s':>9} {'P-frame s':>9} {'PSNR':>6} {'bytes':>8}")
+               f"{'I-frame s':>9} {'I GFLOP/s':>9} {'of ceiling':>10} {'P-frame s':>9} {'P GFLOP/s':>9} {'PSNR':>6} "
+               f"{'bytes':>8}")
     for native_clip in native_clips:
         run = speed_bench.native(EncodeSettings(), native_clip, native_frames, device)
         runs.append(run)
         click.echo(f"{run['clip']:<24} {run['width']:>4}x{run['height']:<4} {run['estimate_s']:>10.1f} "
                    f"{run['seconds']:>8.1f} {run['seconds'] / run['estimate_s']:>10.2f}x {run['iframe_s']:>9.1f} "
-                   f"{run['pframe_s']:>9.1f} {run['psnr']:>6.2f} {run['bytes']:>8}")
+                   f"{run['iframe_gflops']:>9.2f} {run['iframe_gflops'] / ceiling:>10.1%} {run['pframe_s']:>9.1f} "
+                   f"{run['pframe_gflops']:>9.2f} {run['psnr']:>6.2f} {run['bytes']:>8}")
     return runs

@@ -28,7 +28,7 @@ import torch
 
 from ..decoder import Stream
 from ..decoder import open as open_stream
-from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, fit_base, fit_lora, frame_generator, psnr
+from ..encoder import PRESETS, Encoder, EncodeSettings, Preset, Schedule, fit_base, fit_lora, frame_generator, psnr
 from ..errors import MediaError
 from ..field import FramePixels, LoRA, field_of, frame_extent, frame_pixels, init_lora, kind_of, resolve_device
 from ..format import FieldArchitecture
@@ -124,6 +124,7 @@ def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str, es
     seconds = time.perf_counter() - began
     pixels = width * height
     arch, rank = settings.fits.architecture, cast(int, settings.rank)  # EncodeSettings resolves None to the preset's
+    i_pixels, p_pixels = (_pixels_an_iteration(schedule, pixels) for schedule in (settings.fits.iframe, settings.fits.pframe))
     iframe, pframes = reports[0], reports[1:]
     p_seconds = sum(r.seconds for r in pframes)
     p_steps = sum(r.iterations for r in pframes)
@@ -131,12 +132,19 @@ def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str, es
         **figures, "seconds": seconds, "psnr": float(np.mean([r.psnr for r in reports])),
         "bytes": encoder.bytes_written,
         "iframe_s": iframe.seconds, "iframe_steps": iframe.iterations, "iframe_psnr": iframe.psnr,
-        "iframe_gflops": iframe.iterations * pixels * iframe_step_flops(arch) / iframe.seconds / 1e9,
+        "iframe_gflops": iframe.iterations * i_pixels * iframe_step_flops(arch) / iframe.seconds / 1e9,
         "pframe_s": p_seconds / len(pframes) if pframes else math.nan,
         "pframe_steps": p_steps / len(pframes) if pframes else math.nan,
         "pframe_psnr": float(np.mean([r.psnr for r in pframes])) if pframes else math.nan,
-        "pframe_gflops": p_steps * pixels * pframe_step_flops(arch, rank) / p_seconds / 1e9 if pframes else math.nan,
+        "pframe_gflops": p_steps * p_pixels * pframe_step_flops(arch, rank) / p_seconds / 1e9 if pframes else math.nan,
     }
+
+
+def _pixels_an_iteration(schedule: Schedule, pixels: int) -> int:
+    """The pixels an iteration of a fit under ``schedule`` sees in a frame of ``pixels``: all of them,
+    or its batch once the frame outgrows it (whole rows for the latent field, so within a row of it)."""
+    batch = schedule.for_pixels(pixels).batch_size
+    return pixels if batch is None else min(pixels, batch)
 
 
 def native(settings: EncodeSettings, clip: str, frames: int, device: str) -> dict:

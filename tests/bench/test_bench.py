@@ -43,6 +43,7 @@ def test_settings_parse_and_refuse_nonsense():
     assert codec.setting == "l1e-3:r8:k10:p30"
     assert codec.settings == EncodeSettings(preset="draft", rd_lambda=1e-3, rank=8, keyint=10, target_psnr=30.0)
     assert parse_setting("r4").settings == EncodeSettings(rank=4)
+    assert parse_setting("l1e-4:s1").settings == EncodeSettings(rd_lambda=1e-4, seed=1)
     with pytest.raises(SettingsError, match="rank must be"):
         parse_setting("r0")
     with pytest.raises(SettingsError, match="rd_lambda must be"):
@@ -138,6 +139,15 @@ def test_bench_speed_reports_against_the_ceiling(tmp_path, monkeypatch):
     (native,) = figures["native"]
     assert (native["width"], native["height"], native["frames"]) == (64, 48, 2)
     assert native["estimate_s"] > 0 and native["iframe_s"] > 0 and native["psnr"] > 20
+
+
+def test_the_fits_flops_count_the_pixels_an_iteration_sees():
+    """Past 2^16 pixels a default fit trains on a batch: its GFLOP/s count the batch, not the frame."""
+    from nfcodec.bench.speed import _pixels_an_iteration
+
+    fits = PRESETS["default"]
+    assert _pixels_an_iteration(fits.iframe, 128 * 72) == 128 * 72
+    assert _pixels_an_iteration(fits.iframe, 640 * 360) == _pixels_an_iteration(fits.pframe, 640 * 360) == 1 << 16
 
 
 def test_training_race_states_a_psnr_both_loops_are_timed_to():
