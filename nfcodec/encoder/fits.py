@@ -159,7 +159,7 @@ class Packed:
     """A fit's tensors laid end to end in one trained leaf tensor (:attr:`flat`), seen as the
     tensors through :meth:`unpack`: one rounding, one rate term (:class:`~.rate.RatedTensors`)
     and one Adam update for all of them, where each tensor had its own operators. Adam is
-    elementwise, so it trains them as it would trained one by one."""
+    elementwise, so it trains them as it would train them one by one."""
 
     def __init__(self, tensors: list[torch.Tensor]) -> None:
         self.shapes = tuple(tuple(t.shape) for t in tensors)

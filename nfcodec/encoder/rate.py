@@ -100,7 +100,7 @@ def _log_mass(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor
     beyond = (v - 0.5).clamp_min_(0.0)
     raw = torch.where(near, torch.log(inner.clamp_min(1e-12)), torch.addcmul(tail, beyond, a, value=-1.0))
     per = torch.where(raw >= _FLOOR, a, 0.0)  # 1 / b where the log-mass counts, else 0
-    over_inner = per / inner
+    over_inner = per / inner.clamp_min(1e-12)
     apart = e2 - e1
     d_v = torch.where(near, 0.5 * apart * over_inner, -per)
     d_near = torch.addcmul(0.5 * both, v, apart) * over_inner * (-0.5 * a)
@@ -147,20 +147,17 @@ class RatedTensors:
     mean of its tensor's values (or of its tensor's context's, :func:`~nfcodec.coding.contexts.contexts`,
     its neighbours found by index), where each tensor had its own chain of operators and the
     rate term was the largest part of a P-frame's iteration (docs/notes.md#fit-profile). The sums
-    are ``index_add``'s, serial in value order, so they round the same on any thread count.
+    are ``index_add``'s, serial in value order on the CPU, so they round the same on any thread
+    count (on CUDA they add with atomics). What the shapes alone fix is made once per steps and
+    shapes (:func:`_layout`), whatever the λ.
     """
 
     def __init__(self, rate: Rate, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> None:
         self.rate = rate
         self.shapes = shapes
         self.sizes = [math.prod(shape) for shape in shapes]
-        tensor = torch.repeat_interleave(torch.arange(len(shapes)), torch.tensor(self.sizes))
-        self.steps = torch.tensor(rate.steps, dtype=torch.float32)[tensor].to(device)
-        coded = [rate.contexts and i >= rate.predicted for i in range(len(shapes))]
-        self.bins = (tensor * (len(CONTEXT_SHIFTS) if rate.contexts else 1)).to(device)
-        self.counts = torch.tensor(self.sizes, dtype=torch.float32, device=device)
-        self.neighbours = _neighbours(shapes, coded, device) if rate.contexts else None
-        self.prediction = _prediction(shapes, rate.predicted, device) if rate.predicted else None
+        self.steps, self.bins, self.counts, self.neighbours, self.prediction = _layout(
+            rate.steps, rate.predicted, rate.contexts, shapes, device)
 
     def view(self, flat: torch.Tensor, rounding: bool) -> torch.Tensor:
         """``flat`` for the forward pass: as it is, or rounded to each value's grid in the rounded phase."""
@@ -194,10 +191,28 @@ class RatedTensors:
         return flat - (guess - padded.index_select(0, corner)) * scale
 
 
-@lru_cache(maxsize=32)
 def _rated(rate: Rate, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> RatedTensors:
-    """:meth:`Rate.of`, made once per rate, shapes and device: a fit asks it every frame."""
+    """:meth:`Rate.of`: the tensors it reads made once per steps and shapes (:func:`_layout`)."""
     return RatedTensors(rate, shapes, device)
+
+
+@lru_cache(maxsize=4)
+def _layout(steps: tuple[float, ...], predicted: int, contexts: bool, shapes: tuple[tuple[int, ...], ...],
+            device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None,
+                                           tuple[torch.Tensor, ...] | None]:
+    """What :class:`RatedTensors` reads of tensors of ``shapes`` laid end to end: each value's step,
+    its tensor's bin (times the contexts, with them), each tensor's count, the neighbours of
+    :func:`_neighbours` (with contexts) and the prediction of :func:`_prediction` (with predicted
+    grids). Made once per fit's shapes (an I-frame's index tensors are 48 bytes a value, 15 MB at
+    640x360), and kept for a few: an encode asks the same ones every frame."""
+    sizes = [math.prod(shape) for shape in shapes]
+    tensor = torch.repeat_interleave(torch.arange(len(shapes)), torch.tensor(sizes))
+    coded = [contexts and i >= predicted for i in range(len(shapes))]
+    return (torch.tensor(steps, dtype=torch.float32)[tensor].to(device),
+            (tensor * (len(CONTEXT_SHIFTS) if contexts else 1)).to(device),
+            torch.tensor(sizes, dtype=torch.float32, device=device),
+            _neighbours(shapes, coded, device) if contexts else None,
+            _prediction(shapes, predicted, device) if predicted else None)
 
 
 def _prediction(shapes: tuple[tuple[int, ...], ...], predicted: int, device: torch.device

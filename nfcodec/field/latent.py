@@ -126,6 +126,9 @@ def latent_features(grids: list[torch.Tensor], width: int, height: int,
     columns = []
     shapes = tuple(tuple(grid.shape) for grid in grids)
     if finest_picked:
+        picked = 0 if rows is None else len(rows)
+        if shapes[0] != (picked, width):
+            raise ValueError(f"grid 0 picked is {shapes[0]}: expected the {picked} rows asked for, {width} samples each")
         shapes = ((height, width),) + shapes[1:]
     for level, (grid, readers) in enumerate(zip(grids, _level_readers(shapes, width, height, grids[0].device))):
         if readers is None:  # its samples are the pixel centres: the read is exact (k(0) = 1)
@@ -181,6 +184,8 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
     rows = motion.shape[0] // 2
     layout = _warp_layout(shapes, rows, motion.shape[1], width, height, motion.device)
     if finest_rows is not None:
+        if shapes[0] != (height, width):
+            raise ValueError(f"a warp of grid 0's rows needs it at the frame's {height} x {width} pixels, got {shapes[0]}")
         layout = _finest_rows(layout, finest_rows, shapes[0][1])
         shapes = ((len(finest_rows), shapes[0][1]),) + shapes[1:]
     along_x = (motion @ layout.along_x).view(2, rows, -1).transpose(0, 1).reshape(rows, -1)

@@ -88,7 +88,7 @@ def tensors_with_zeros(shapes: list[tuple[int, ...]], step: float) -> list[torch
     return made
 
 
-@pytest.mark.parametrize("predicted, by_contexts", [(0, False), (2, False), (0, True)])
+@pytest.mark.parametrize("predicted, by_contexts", [(0, False), (2, False), (0, True), (2, True)])
 def test_all_tensors_at_once_cost_what_each_alone_does(predicted, by_contexts):
     shapes = [(9, 13), (5, 7), (1, 1), (16, 8), (3, 17), (1, 12), (30,)]
     steps = (0.01, 0.02, 0.05, 0.01, 0.004, 0.01, 0.03)

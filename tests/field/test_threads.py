@@ -61,3 +61,23 @@ def test_products_under_reproducible_threads_are_the_same_on_one_thread_and_two(
     if torch.backends.mkl.is_available():
         assert not torch.equal(on_threads(1, lambda: a @ b), on_threads(2, lambda: a @ b)), \
             "this BLAS no longer splits the product: find another one that it splits"
+
+
+@pytest.mark.parametrize("predicted, by_contexts", [(3, False), (0, True)])
+def test_the_rate_term_and_its_gradient_are_the_same_on_one_thread_and_two(predicted, by_contexts):
+    """An I-frame's grids (2^17 values and more, past PyTorch's grain) and a P-frame's tensors by contexts:
+    the rate term sums per bin with index_add, serially, so neither its value nor its gradient moves."""
+    from nfcodec.encoder.rate import Rate
+
+    shapes = ((288, 512), (144, 256), (72, 128), (16, 8), (3, 17))
+    rate = Rate((0.01, 0.02, 0.03, 0.01, 0.004), 1e-4, predicted, by_contexts)
+    flat = torch.randn(sum(h * w for h, w in shapes), generator=torch.Generator().manual_seed(4)) * 0.02
+
+    def cost_and_gradient() -> tuple[float, torch.Tensor]:
+        trained = flat.clone().requires_grad_()
+        rated = rate.of(shapes, trained.device)
+        cost = rated.cost(rated.view(trained, True))
+        return cost.item(), torch.autograd.grad(cost, [trained])[0]
+
+    (one, one_gradient), (two, two_gradient) = on_threads(1, cost_and_gradient), on_threads(2, cost_and_gradient)
+    assert one == two and torch.equal(one_gradient, two_gradient) and one > 0
