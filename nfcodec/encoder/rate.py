@@ -10,7 +10,7 @@ geometric prior (``nfcodec.coding.entropy``). The loss
 
 A version 7 I-frame codes each latent grid as the residuals of a prediction from its
 causal neighbours (``nfcodec.coding.prediction``); its rate is then
-those bits of :func:`prediction_residuals`, the same prediction without the floor.
+those bits of the residuals of the same prediction in real arithmetic, without the floor.
 A version 9 P-frame may code a tensor by contexts (``nfcodec.coding.contexts``); its
 rate is a Laplace prior per context (:class:`RatedTensors`). (A version 10 P-frame may code
 its motion grid as the residuals of a prediction where that is shorter; the rate prices it
@@ -108,15 +108,6 @@ def _log_mass(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor
     return raw.clamp_min_(_FLOOR), d_v, d_scale
 
 
-def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:
-    """What the stream's prediction of a latent grid (``nfcodec.coding.prediction``) misses,
-    in real arithmetic: the left neighbour along the first row, the upper one down the first
-    column, 0 at the corner, (3 left + 2 up - upper-left) / 4 elsewhere; flattened."""
-    inner = grid[1:, 1:] - (3 * grid[1:, :-1] + 2 * grid[:-1, 1:] - grid[:-1, :-1]) / 4
-    return torch.cat([grid[:1, :1].reshape(-1), (grid[0, 1:] - grid[0, :-1]), (grid[1:, 0] - grid[:-1, 0]),
-                      inner.reshape(-1)])
-
-
 @dataclass(frozen=True)
 class Rate:
     """How a fit sees its tensors stored: a quantisation step per tensor, the
@@ -130,8 +121,9 @@ class Rate:
     contexts: bool = False
 
     def of(self, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> RatedTensors:
-        """The rate term of tensors of ``shapes`` on ``device``, laid end to end (made once per shapes)."""
-        return _rated(self, shapes, device)
+        """The rate term of tensors of ``shapes`` on ``device``, laid end to end (its index tensors made
+        once per steps and shapes, :func:`_layout`)."""
+        return RatedTensors(self, shapes, device)
 
     def cost(self, tensors: list[torch.Tensor]) -> torch.Tensor:
         """The rate term of ``tensors`` as they are (:meth:`RatedTensors.cost` of them laid end to end)."""
@@ -181,19 +173,16 @@ class RatedTensors:
         return self.rate.per_pixel * laplace_mass_bits(v, scales, bins)
 
     def _coded(self, flat: torch.Tensor) -> torch.Tensor:
-        """The values the stream codes: the predicted tensors' :func:`prediction_residuals` (in place,
-        each grid row-major), the rest as they are."""
+        """The values the stream codes: the predicted tensors' residuals of the prediction of
+        ``nfcodec.coding.prediction`` in real arithmetic (the left neighbour along the first row, the
+        upper one down the first column, 0 at the corner, (3 left + 2 up - upper-left) / 4 elsewhere;
+        in place, each grid row-major), the rest as they are."""
         if self.prediction is None:
             return flat
         left, up, corner, weights, scale = self.prediction
         padded = torch.cat([flat, flat.new_zeros(1)])
         guess = padded.index_select(0, left) * weights[0] + padded.index_select(0, up) * weights[1]
         return flat - (guess - padded.index_select(0, corner)) * scale
-
-
-def _rated(rate: Rate, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> RatedTensors:
-    """:meth:`Rate.of`: the tensors it reads made once per steps and shapes (:func:`_layout`)."""
-    return RatedTensors(rate, shapes, device)
 
 
 @lru_cache(maxsize=4)
@@ -221,7 +210,7 @@ def _prediction(shapes: tuple[tuple[int, ...], ...], predicted: int, device: tor
     values laid end to end: each value's left, upper and upper-left neighbours (the zero one past
     them all where the rule takes none), the weights of the first two (3 and 2 inside a grid, 1 on
     its first row and column; the upper-left one's is -1 or nothing) and the scale of their sum (1/4
-    inside, 1 on the edges, 0 outside the grids): :func:`prediction_residuals`' arithmetic exactly."""
+    inside, 1 on the edges, 0 outside the grids)."""
     total_size = sum(math.prod(shape) for shape in shapes)
     left, up, corner, weights, scale = [], [], [], [], []
     start = 0

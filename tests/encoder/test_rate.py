@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from nfcodec.coding.contexts import CONTEXT_SHIFTS, contexts
-from nfcodec.encoder.rate import Rate, laplace_mass_bits, prediction_residuals
+from nfcodec.encoder.rate import Rate, laplace_mass_bits
 
 #: The floor of a value's log-mass, as the coder's: 2^-24.
 FLOOR = math.log(2.0**-24)
@@ -60,6 +60,14 @@ def per_value(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     return laplace_mass_bits(v, scale, torch.arange(len(v)))
 
 
+def prediction_residuals(grid: torch.Tensor) -> torch.Tensor:
+    """What the stream's prediction of a latent grid (``nfcodec.coding.prediction``) misses,
+    in real arithmetic: the left neighbour along the first row, the upper one down the first
+    column, 0 at the corner, (3 left + 2 up - upper-left) / 4 elsewhere; flattened."""
+    inner = grid[1:, 1:] - (3 * grid[1:, :-1] + 2 * grid[:-1, 1:] - grid[:-1, :-1]) / 4
+    return torch.cat([grid[:1, :1].reshape(-1), (grid[0, 1:] - grid[0, :-1]), (grid[1:, 0] - grid[:-1, 0]),
+                      inner.reshape(-1)])
+
 def each_alone(rate: Rate, tensors: list[torch.Tensor]) -> torch.Tensor:
     """The rate term tensor by tensor, from the stream's own rules: a grid's prediction residuals,
     a context per value as ``nfcodec.coding.contexts`` gives it, a Laplace scale per tensor or context."""
@@ -76,7 +84,6 @@ def each_alone(rate: Rate, tensors: list[torch.Tensor]) -> torch.Tensor:
         total = total + laplace_mass_bits(v, scales, context).double()
     return rate.per_pixel * total
 
-
 def tensors_with_zeros(shapes: list[tuple[int, ...]], step: float) -> list[torch.Tensor]:
     """Random tensors, a third of their values rounding to zero, so that every context occurs."""
     generator = torch.Generator().manual_seed(1)
@@ -86,7 +93,6 @@ def tensors_with_zeros(shapes: list[tuple[int, ...]], step: float) -> list[torch
         t[torch.rand(shape, generator=generator) < 0.33] = 0
         made.append(t)
     return made
-
 
 @pytest.mark.parametrize("predicted, by_contexts", [(0, False), (2, False), (0, True), (2, True)])
 def test_all_tensors_at_once_cost_what_each_alone_does(predicted, by_contexts):
