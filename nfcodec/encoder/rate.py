@@ -48,35 +48,49 @@ def rounded(x: torch.Tensor, step: float | torch.Tensor) -> torch.Tensor:
     return x + (torch.round(x / step) * step - x).detach()
 
 
-def laplace_mass_bits(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+def laplace_mass_bits(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor,
+                      runs: torch.Tensor | None = None) -> torch.Tensor:
     """Bits of values ``v`` (|x| in steps, flat) under Laplace priors of ``scales`` (one per bin, at
     least _MIN_SCALE; value i's is ``scales[bins[i]]``): -log2 of each one's mass over its
-    quantisation bin, floored at the coder's 2^-24, summed.
+    quantisation bin, floored at the coder's 2^-24, summed. ``runs``, where each bin's values
+    lie together in bin order, is their counts (int64): the scales' gradient is then summed
+    per run (:func:`sum_by_bin`).
 
     Its gradient is written out (:class:`_LaplaceBits`): autograd through the forward pass's
     elementwise operators made a second chain of two dozen, and the rate term was the largest
     part of a fit's iteration after the backward pass (docs/notes.md#fit-profile).
     """
-    return cast(torch.Tensor, _LaplaceBits.apply(v, scales, bins))
+    return cast(torch.Tensor, _LaplaceBits.apply(v, scales, bins, runs))
 
 
 class _LaplaceBits(torch.autograd.Function):
     """:func:`laplace_mass_bits` with the derivatives of each value's log-mass in v and in its scale
     made in the forward pass, so that the backward pass is two products (and the scales' sum per bin,
-    serial in value order: ``index_add``)."""
+    in value order: :func:`sum_by_bin`)."""
 
     @staticmethod
-    def forward(ctx: Any, v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(ctx: Any, v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor,  # noqa: D102
+                runs: torch.Tensor | None) -> torch.Tensor:
         log_p, d_v, d_scale = _log_mass(v, scales, bins)
         ctx.save_for_backward(d_v, d_scale, bins)
-        ctx.bin_count = len(scales)
+        ctx.bin_count, ctx.runs = len(scales), runs
         return -total(log_p) / math.log(2.0)
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:  # noqa: D102
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None, None]:  # noqa: D102
         d_v, d_scale, bins = ctx.saved_tensors
         factor = grad / -math.log(2.0)
-        return d_v * factor, d_scale.new_zeros(ctx.bin_count).index_add_(0, bins, d_scale * factor), None
+        return d_v * factor, sum_by_bin(d_scale * factor, bins, ctx.bin_count, ctx.runs), None, None
+
+
+def sum_by_bin(x: torch.Tensor, bins: torch.Tensor, count: int, runs: torch.Tensor | None = None) -> torch.Tensor:
+    """The sum of ``x``'s values in each of ``count`` bins (value i's is ``bins[i]``), each added
+    in value order in x's dtype, so the same on any thread count. Given ``runs`` (where each
+    bin's values lie together in bin order: their counts), by ``segment_reduce``: the same
+    sums, bit for bit, 4x as fast as ``index_add``'s."""
+    if runs is not None:
+        return torch.segment_reduce(x, "sum", lengths=runs)
+    return x.new_zeros(count).index_add(0, bins, x)
 
 
 def _log_mass(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor
@@ -87,25 +101,34 @@ def _log_mass(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor
     e2 = exp(-(1/2 + v) / b) = exp(-1/b) / e1, more than (1 - exp(-1/b)) / 2 > 0; beyond it the
     log-mass is log 1/2 - (v - 1/2) / b + log(1 - exp(-1/b)), linear in v. What depends on b alone
     is made once per bin, then read per value. Where the floor holds, both derivatives are zero.
+    Each choice between the two cases is ``near * x + far * y`` of 0/1 floats, the same values as
+    ``torch.where`` (x and y are finite), which on a bool mask took 5x as long as a product.
     """
     a_bin = scales.reciprocal()
     per_bin = torch.stack([a_bin, torch.exp(-a_bin), math.log(0.5) + torch.log(-torch.expm1(-a_bin)),
                            torch.expm1(a_bin).reciprocal()])
     a, exp_a, tail, inverse = per_bin.index_select(1, bins).unbind(0)  # 1/b, exp(-1/b), the far log-mass at v = 1/2, 1/expm1(1/b)
-    near = v < 0.5
+    near = _indicator(torch.lt, v, 0.5)
+    far = 1.0 - near
     e1 = torch.exp((v.clamp(max=0.5) - 0.5) * a)
     e2 = exp_a / e1
     both = e1 + e2
     inner = 1 - 0.5 * both
     beyond = (v - 0.5).clamp_min_(0.0)
-    raw = torch.where(near, torch.log(inner.clamp_min(1e-12)), torch.addcmul(tail, beyond, a, value=-1.0))
-    per = torch.where(raw >= _FLOOR, a, 0.0)  # 1 / b where the log-mass counts, else 0
+    raw = torch.addcmul(near * torch.log(inner.clamp_min(1e-12)), far, torch.addcmul(tail, beyond, a, value=-1.0))
+    per = _indicator(torch.ge, raw, _FLOOR).mul_(a)  # 1 / b where the log-mass counts, else 0
     over_inner = per / inner.clamp_min(1e-12)
     apart = e2 - e1
-    d_v = torch.where(near, 0.5 * apart * over_inner, -per)
+    d_v = torch.addcmul(near * (0.5 * apart * over_inner), far, -per)
     d_near = torch.addcmul(0.5 * both, v, apart) * over_inner * (-0.5 * a)
-    d_scale = torch.where(near, d_near, (beyond - inverse) * a * per)
+    d_scale = torch.addcmul(near * d_near, far, (beyond - inverse) * a * per)
     return raw.clamp_min_(_FLOOR), d_v, d_scale
+
+
+def _indicator(compare: Any, x: torch.Tensor, bound: float) -> torch.Tensor:
+    """1.0 where ``compare(x, bound)`` holds, else 0.0, in x's dtype: a comparison written
+    straight into floats (a bool tensor and its conversion took 4x as long)."""
+    return cast(torch.Tensor, compare(x, bound, out=torch.empty_like(x)))
 
 
 @dataclass(frozen=True)
@@ -139,9 +162,9 @@ class RatedTensors:
     mean of its tensor's values (or of its tensor's context's, :func:`~nfcodec.coding.contexts.contexts`,
     its neighbours found by index), where each tensor had its own chain of operators and the
     rate term was the largest part of a P-frame's iteration (docs/notes.md#fit-profile). The sums
-    are ``index_add``'s, serial in value order on the CPU, so they round the same on any thread
-    count (on CUDA they add with atomics). What the shapes alone fix is made once per steps and
-    shapes (:func:`_layout`), whatever the λ.
+    (:func:`sum_by_bin`) add in value order on the CPU, so they round the same on any thread
+    count (on CUDA a context's add with atomics). What the shapes alone fix is made once per
+    steps and shapes (:func:`_layout`), whatever the λ.
     """
 
     def __init__(self, rate: Rate, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> None:
@@ -150,6 +173,7 @@ class RatedTensors:
         self.sizes = [math.prod(shape) for shape in shapes]
         self.steps, self.bins, self.counts, self.neighbours, self.prediction = _layout(
             rate.steps, rate.predicted, rate.contexts, shapes, device)
+        self.runs = self.counts.to(torch.int64)  # each tensor's values lie together, in order
 
     def view(self, flat: torch.Tensor, rounding: bool) -> torch.Tensor:
         """``flat`` for the forward pass: as it is, or rounded to each value's grid in the rounded phase."""
@@ -160,17 +184,16 @@ class RatedTensors:
         value (of its prediction residual, for the predicted tensors) under its tensor's or context's scale."""
         v = (self._coded(flat) / self.steps).abs()
         if self.neighbours is None:
-            bins, counts = self.bins, self.counts
+            bins, counts, runs = self.bins, self.counts, self.runs
         else:
             near = torch.round(flat.detach() / self.steps).abs().clamp_(max=NEAR)
             padded = torch.cat([near, near.new_zeros(1)])  # the zero every missing neighbour reads
             left, up = self.neighbours
             context = (padded.index_select(0, left) + padded.index_select(0, up)).clamp_(max=len(CONTEXT_SHIFTS) - 1)
             bins = self.bins + context.long()
-            counts = torch.bincount(bins, minlength=len(CONTEXT_SHIFTS) * len(self.shapes)).to(v.dtype)
-        sums = v.new_zeros(len(counts)).index_add(0, bins, v)
-        scales = (sums / counts.clamp_min(1)).clamp_min(_MIN_SCALE)
-        return self.rate.per_pixel * laplace_mass_bits(v, scales, bins)
+            counts, runs = torch.bincount(bins, minlength=len(CONTEXT_SHIFTS) * len(self.shapes)).to(v.dtype), None
+        scales = (sum_by_bin(v, bins, len(counts), runs) / counts.clamp_min(1)).clamp_min(_MIN_SCALE)
+        return self.rate.per_pixel * laplace_mass_bits(v, scales, bins, runs)
 
     def _coded(self, flat: torch.Tensor) -> torch.Tensor:
         """The values the stream codes: the predicted tensors' residuals of the prediction of
@@ -179,10 +202,50 @@ class RatedTensors:
         in place, each grid row-major), the rest as they are."""
         if self.prediction is None:
             return flat
-        left, up, corner, weights, scale = self.prediction
-        padded = torch.cat([flat, flat.new_zeros(1)])
-        guess = padded.index_select(0, left) * weights[0] + padded.index_select(0, up) * weights[1]
-        return flat - (guess - padded.index_select(0, corner)) * scale
+        return cast(torch.Tensor, _Residuals.apply(flat, self.prediction))
+
+
+class _Residuals(torch.autograd.Function):
+    """:meth:`RatedTensors._coded` of the predicted grids with one gather each way.
+
+    A value's left neighbour is the value before it, and its upper-left one is the value
+    before its upper one, so only the upper ones are gathered (by index); the others are
+    the values shifted by one, zeroed where the rule takes none (their weight is 0). The
+    gradient likewise gathers by the values each value is the upper neighbour of, where
+    autograd scattered into three neighbours (``index_add``, 3 of the 15 ms of a 640x360
+    I-frame's rate term and its gradient). The values are the same bit for bit, up to the
+    sign of a zero, and the gradient's sums are added in the order autograd's were.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, flat: torch.Tensor, prediction: tuple[torch.Tensor, ...]) -> torch.Tensor:  # noqa: D102
+        up, _, weights, scale, inside = prediction
+        ctx.prediction = prediction
+        upper = _padded(flat).index_select(0, up)
+        guess = _after_zero(flat) * weights[0] + upper * weights[1]
+        return flat - (guess - _after_zero(upper) * inside) * scale
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # noqa: D102
+        _, down, weights, scale, inside = ctx.prediction
+        guessed = -grad * scale  # the gradient of the guess (3 left + 2 up - upper-left) / 4
+        from_corners_ups = _padded(_before_zero(-guessed * inside) + guessed * weights[1]).index_select(0, down)
+        return grad + (from_corners_ups + _before_zero(guessed * weights[0])), None
+
+
+def _padded(flat: torch.Tensor) -> torch.Tensor:
+    """``flat`` and a zero after it: what an index one past the values reads."""
+    return torch.cat([flat, flat.new_zeros(1)])
+
+
+def _after_zero(flat: torch.Tensor) -> torch.Tensor:
+    """``flat`` moved on by one, a zero first: each value's predecessor."""
+    return torch.cat([flat.new_zeros(1), flat[:-1]])
+
+
+def _before_zero(flat: torch.Tensor) -> torch.Tensor:
+    """``flat`` moved back by one, a zero last: each value's successor."""
+    return torch.cat([flat[1:], flat.new_zeros(1)])
 
 
 @lru_cache(maxsize=4)
@@ -205,36 +268,37 @@ def _layout(steps: tuple[float, ...], predicted: int, contexts: bool, shapes: tu
 
 
 def _prediction(shapes: tuple[tuple[int, ...], ...], predicted: int, device: torch.device
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """What :meth:`RatedTensors._coded` reads to find the first ``predicted`` grids' residuals in the
-    values laid end to end: each value's left, upper and upper-left neighbours (the zero one past
-    them all where the rule takes none), the weights of the first two (3 and 2 inside a grid, 1 on
-    its first row and column; the upper-left one's is -1 or nothing) and the scale of their sum (1/4
-    inside, 1 on the edges, 0 outside the grids)."""
+                ) -> tuple[torch.Tensor, ...]:
+    """What :class:`_Residuals` reads to find the first ``predicted`` grids' residuals in the values
+    laid end to end: each value's upper neighbour and the value it is the upper neighbour of (the
+    zero one past them all where there is none, or outside those grids), the weights of the left
+    and upper neighbours (3 and 2 inside a grid, 1 on its first row and column, 0 where the rule
+    takes none), the scale of the guess (1/4 inside, 1 on the edges, 0 outside the grids) and
+    whether the upper-left neighbour counts (1.0 inside a grid)."""
     total_size = sum(math.prod(shape) for shape in shapes)
-    left, up, corner, weights, scale = [], [], [], [], []
+    up, down, weights, scale, inside = [], [], [], [], []
     start = 0
     for k, shape in enumerate(shapes):
         size = math.prod(shape)
         if k < predicted:
             rows, columns = shape
             i, j = np.divmod(np.arange(size), columns)
-            inside = (i > 0) & (j > 0)
-            left.append(np.where(j > 0, start + np.arange(size) - 1, total_size))
+            within = (i > 0) & (j > 0)
             up.append(np.where(i > 0, start + np.arange(size) - columns, total_size))
-            corner.append(np.where(inside, start + np.arange(size) - columns - 1, total_size))
-            weights.append(np.stack([np.where(inside, 3.0, j > 0), np.where(inside, 2.0, (i > 0) & (j == 0))]))
-            scale.append(np.where(inside, 0.25, 1.0))
+            down.append(np.where(i < rows - 1, start + np.arange(size) + columns, total_size))
+            weights.append(np.stack([np.where(within, 3.0, j > 0), np.where(within, 2.0, (i > 0) & (j == 0))]))
+            scale.append(np.where(within, 0.25, 1.0))
+            inside.append(within.astype(np.float64))
         else:
-            left.append(np.full(size, total_size))
             up.append(np.full(size, total_size))
-            corner.append(np.full(size, total_size))
+            down.append(np.full(size, total_size))
             weights.append(np.zeros((2, size)))
             scale.append(np.zeros(size))
+            inside.append(np.zeros(size))
         start += size
-    index = [torch.from_numpy(np.concatenate(part)).to(device) for part in (left, up, corner)]
-    return (*index, torch.from_numpy(np.concatenate(weights, axis=1)).float().to(device),  # type: ignore[return-value]
-            torch.from_numpy(np.concatenate(scale)).float().to(device))
+    return (*(torch.from_numpy(np.concatenate(part)).to(device) for part in (up, down)),
+            torch.from_numpy(np.concatenate(weights, axis=1)).float().to(device),
+            *(torch.from_numpy(np.concatenate(part)).float().to(device) for part in (scale, inside)))
 
 
 def _neighbours(shapes: tuple[tuple[int, ...], ...], coded: list[bool], device: torch.device

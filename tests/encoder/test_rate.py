@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from nfcodec.coding.contexts import CONTEXT_SHIFTS, contexts
-from nfcodec.encoder.rate import Rate, laplace_mass_bits
+from nfcodec.encoder.rate import Rate, laplace_mass_bits, sum_by_bin
 
 #: The floor of a value's log-mass, as the coder's: 2^-24.
 FLOOR = math.log(2.0**-24)
@@ -53,6 +53,20 @@ def test_the_rate_terms_gradient_is_the_formulas(dtype):
     spread = scale[:3][bins].clone().requires_grad_()
     formula_bits(v, spread).backward()
     assert torch.allclose(shared.grad, torch.stack([spread.grad[bins == k].sum() for k in range(3)]), rtol=tolerance)
+
+
+def test_sums_by_run_are_index_adds_bit_for_bit():
+    generator = torch.Generator().manual_seed(2)
+    runs = torch.tensor([70_000, 0, 3, 40_000, 1])
+    x = torch.randn(int(runs.sum()), generator=generator) * 3
+    bins = torch.repeat_interleave(torch.arange(len(runs)), runs)
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            assert torch.equal(sum_by_bin(x, bins, len(runs), runs), x.new_zeros(len(runs)).index_add(0, bins, x))
+    finally:
+        torch.set_num_threads(before)
 
 
 def per_value(v: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -109,3 +123,8 @@ def test_all_tensors_at_once_cost_what_each_alone_does(predicted, by_contexts):
     assert all(torch.equal(p, torch.round(t.reshape(-1) / s) * s) for p, t, s in zip(parts, tensors, steps))
     again = each_alone(rate, [p.view(t.shape) for p, t in zip(parts, tensors)])
     assert rated.cost(stored).item() == pytest.approx(again.item(), rel=1e-5)
+    at_once, alone = ([t.clone().requires_grad_() for t in tensors] for _ in range(2))
+    rate.cost(at_once).backward()
+    each_alone(rate, alone).backward()
+    for together, apart in zip(at_once, alone):  # the written-out gradients (residuals, log-mass) are autograd's
+        assert torch.allclose(together.grad, apart.grad, rtol=1e-4, atol=1e-7)
