@@ -66,7 +66,7 @@ def test_products_under_reproducible_threads_are_the_same_on_one_thread_and_two(
 @pytest.mark.parametrize("predicted, by_contexts", [(3, False), (0, True)])
 def test_the_rate_term_and_its_gradient_are_the_same_on_one_thread_and_two(predicted, by_contexts):
     """An I-frame's grids (2^17 values and more, past PyTorch's grain) and a P-frame's tensors by contexts:
-    the rate term sums per bin with index_add, serially, so neither its value nor its gradient moves."""
+    the rate term sums per bin in value order (sum_by_bin), so neither its value nor its gradient moves."""
     from nfcodec.encoder.rate import Rate
 
     shapes = ((288, 512), (144, 256), (72, 128), (16, 8), (3, 17))
