@@ -9,15 +9,16 @@ they train the latent-grid field and the frequency-encoded MLP alike; each runs
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from typing import cast
 
 import torch
 
 from ..field import FramePixels, LoRA, init_lora
-from .optimise import IterationCallback, loss_function, optimise
+from .optimise import DISTORTION_PARTS, IterationCallback, loss_function, optimise
 from .presets import Schedule, most_iterations, trial_iterations
-from .rate import Rate
+from .rate import Rate, RatedTensors
 
 
 def fit_base(
@@ -71,9 +72,11 @@ def _shifted(on_iteration: IterationCallback | None, before: int, planned: int) 
 def _loss_now(pixels: FramePixels, target: torch.Tensor, weights: list[torch.Tensor], rows: torch.Tensor | None,
               rate: Rate | None) -> float:
     """The loss a fit of ``weights`` minimises (distortion, plus the rate under ``rate``), on pixel ``rows``."""
+    packed = Packed(weights)
+    rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
     with torch.no_grad():
-        loss = loss_function(lambda r, rounding: pixels.colours(weights, r), target, None if rate is None else
-                     lambda rounding: rate.cost(weights))(rows, False)[0]
+        loss = loss_function(lambda rounding: packed.flat, lambda values, r: pixels.colours(packed.unpack(values), r),
+                             target, rated)(rows, False)[0]
     return float(loss)
 
 
@@ -90,17 +93,9 @@ def fit_full(
     """Train every matrix, starting from ``weights`` (left untouched), towards ``target``:
     an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base."""
     packed = Packed(weights)
-    if rate is None:
-        loss_of = loss_function(lambda rows, rounding: pixels.colours(packed.unpack(), rows), target)
-    else:
-        rated = rate.of(packed.shapes, packed.flat.device)
-        views: dict[bool, torch.Tensor] = {}
-
-        def forward(rows: torch.Tensor | None, rounding: bool) -> torch.Tensor:
-            views[rounding] = rated.view(packed.flat, rounding)
-            return pixels.colours(packed.unpack(views[rounding]), rows)
-
-        loss_of = loss_function(forward, target, lambda rounding: rated.cost(views[rounding]))
+    rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
+    loss_of = loss_function(_seen(packed, rated), lambda values, rows: pixels.colours(packed.unpack(values), rows),
+                            target, rated, pixels.width, DISTORTION_PARTS)
     iterations = optimise([packed.flat], loss_of, pixels, schedule.for_pixels(len(target)), generator,
                       with_rounded_phase=rate is not None, on_iteration=on_iteration)
     return [w.detach() for w in packed.unpack()], iterations
@@ -134,19 +129,23 @@ def fit_lora(
     moving = 0 if motion is None else 1
     packed = Packed(([] if motion is None else [motion]) + lora.parameters())
     rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
-    views: dict[bool, torch.Tensor] = {}
 
-    def forward(rows: torch.Tensor | None, rounding: bool) -> torch.Tensor:
-        views[rounding] = packed.flat if rated is None else rated.view(packed.flat, rounding)
-        tensors = packed.unpack(views[rounding])
+    def colours(values: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+        tensors = packed.unpack(values)
         return pixels.adapted(weights, _factors(tensors[moving:], rank), rows, tensors[0] if moving else None)
 
-    cost = None if rated is None else (lambda rounding: rated.cost(views[rounding]))
-    iterations = optimise([packed.flat], loss_function(forward, target, cost), pixels,
+    loss_of = loss_function(_seen(packed, rated), colours, target, rated, pixels.width)
+    iterations = optimise([packed.flat], loss_of, pixels,
                      schedule.for_pixels(len(target)), generator, target_loss=target_loss,
                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
     tensors = [t.detach() for t in packed.unpack()]
     return _factors(tensors[moving:], rank), tensors[0] if moving else None, iterations
+
+
+def _seen(packed: Packed, rated: RatedTensors | None) -> Callable[[bool], torch.Tensor]:
+    """``packed``'s values as its fit's loss sees them, ``rounding`` or not: as they are, or
+    through the rate term's :meth:`~.rate.RatedTensors.view`."""
+    return lambda rounding: packed.flat if rated is None else rated.view(packed.flat, rounding)
 
 
 def _factors(tensors: list[torch.Tensor], rank: int) -> LoRA:

@@ -9,14 +9,16 @@ stream stores.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
-from typing import cast
+from typing import Any, cast
 
 import torch
 
-from ..field import FramePixels, average
+from ..field import FramePixels, average, run_concurrently, total
 from .presets import Schedule, rounded_iterations
+from .rate import RatedTensors
 
 #: A fit on random batches with a target checks the whole frame's distortion every this many iterations.
 TARGET_CHECK_ITERATIONS = 10
@@ -142,21 +144,109 @@ def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: i
                     param.copy_(kept)
 
 
-def loss_function(forward: Callable[[torch.Tensor | None, bool], torch.Tensor], target: torch.Tensor,
-                  rate: Callable[[bool], torch.Tensor] | None = None) -> LossFunction:
-    """(MSE + rate, MSE) of ``forward`` on all pixel rows, or on the rows asked for.
+#: A term of a loss that a split loss (:func:`loss_function`) makes apart from the others: of the
+#: trained values, its value and the part of the distortion it holds (None for the rate term).
+Term = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor | None]]
+#: The parts an I-frame's batch distortion splits into (:func:`loss_function`): beside the rate
+#: term, three parts let two threads share the work about evenly (the rate term is the longest).
+DISTORTION_PARTS = 3
+#: The least pixels of a batch whose loss is split (:func:`loss_function`): a large frame's batches.
+SPLIT_PIXELS = 1 << 15
 
-    ``forward(rows, rounding)`` and ``rate(rounding)`` see the tensors as stored; the
-    rate is the whole frame's, so it weighs the same on a batch as on every pixel. The
-    MSE is taken a channel per row, the layout of the MLP's output underneath
+
+def loss_function(values_of: Callable[[bool], torch.Tensor],
+                  colours: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor], target: torch.Tensor,
+                  rate: RatedTensors | None = None, row_length: int = 1, parts: int = 1) -> LossFunction:
+    """(MSE + rate, MSE) on all pixel rows, or on the rows asked for, of the trained values.
+
+    ``values_of(rounding)`` gives the trained values as the loss sees them (rounded or not),
+    ``colours(values, rows)`` the colours of pixel ``rows`` and ``rate`` their rate term, the
+    whole frame's, so that it weighs the same on a batch as on every pixel. The MSE is
+    taken a channel per row, the layout of the MLP's output underneath
     (:func:`~nfcodec.field.network.mlp`): against an (N, 3) target it read a transposed
     view, and took 2.5x as long with its gradient (1.25 ms against 0.49 at 2^16 pixels).
+
+    With ``parts`` > 1, on a batch of :data:`SPLIT_PIXELS` or more, with a rate, the loss is
+    split into terms (:func:`sum_of_terms`): the rate, and the distortion of ``parts`` parts of
+    the batch (whole runs of ``row_length`` pixels), each made with its own gradient, on as many
+    threads as the fit runs on. The split does not depend on the thread count, so neither
+    do the bytes. (A P-frame's parts would each warp every coarse grid again, which made a
+    640x360 P-frame slower: it is not split.)
     """
     channels = target.t().contiguous()
 
     def loss_of(rows: torch.Tensor | None, rounding: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        values = values_of(rounding)
+        if parts > 1 and rows is not None and rate is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
+            count = 3 * len(rows)
+            terms: list[Term] = [functools.partial(_rate_term, rate)]  # the longest first
+            terms += [functools.partial(_distortion_part, colours, part, channels.index_select(1, part), count)
+                      for part in _parts(rows, row_length, parts)]
+            return sum_of_terms(values, terms, torch.get_num_threads() if values.device.type == "cpu" else 1)
         wanted = channels if rows is None else channels.index_select(1, rows)
-        distortion = average((forward(rows, rounding).t() - wanted) ** 2)
-        return (distortion if rate is None else distortion + rate(rounding)), distortion
+        distortion = average((colours(values, rows).t() - wanted) ** 2)
+        return (distortion if rate is None else distortion + rate.cost(values)), distortion
 
     return loss_of
+
+
+def _parts(rows: torch.Tensor, row_length: int, parts: int) -> list[torch.Tensor]:
+    """``rows`` in ``parts`` parts of whole runs of ``row_length`` (the first ones longer)."""
+    runs = -(-len(rows) // row_length)
+    each = -(-runs // parts) * row_length
+    return list(rows.split(each))
+
+
+def _distortion_part(colours: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor], rows: torch.Tensor,
+                     wanted: torch.Tensor, count: int, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The squared errors of pixel ``rows`` of ``values`` over ``count`` (the batch's channel values): its part of the MSE."""
+    part = total((colours(values, rows).t() - wanted) ** 2) / count
+    return part, part
+
+
+def _rate_term(rate: RatedTensors, values: torch.Tensor) -> tuple[torch.Tensor, None]:
+    """The rate term of ``values``, which holds no distortion."""
+    return rate.cost(values), None
+
+
+def sum_of_terms(values: torch.Tensor, terms: list[Term], workers: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sum of ``terms`` of ``values`` and the sum of their distortion parts, the terms made
+    with their gradients on ``workers`` threads (:func:`~nfcodec.field.run_concurrently`); the
+    gradient of the first sum reaches ``values`` as the sum of theirs. Values and gradients
+    are added in the terms' order."""
+    return cast(tuple[torch.Tensor, torch.Tensor], _SumOfTerms.apply(values, terms, workers))
+
+
+class _SumOfTerms(torch.autograd.Function):
+    """:func:`sum_of_terms`: each term's value and gradient made in the forward pass, from a
+    leaf of its own on the values, so that the terms can be made at once; the backward pass
+    is one product."""
+
+    @staticmethod
+    def forward(ctx: Any, values: torch.Tensor, terms: list[Term], workers: int  # noqa: D102
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        made = run_concurrently([functools.partial(_with_gradient, term, values) for term in terms], workers)
+        loss, _, gradient = made[0]
+        for value, _, term_gradient in made[1:]:
+            loss, gradient = loss + value, gradient + term_gradient
+        parts = [part for _, part, _ in made if part is not None]
+        distortion = parts[0] if parts else loss.new_zeros(())
+        for part in parts[1:]:
+            distortion = distortion + part
+        ctx.save_for_backward(gradient)
+        ctx.mark_non_differentiable(distortion)
+        return loss, distortion
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor, _: torch.Tensor) -> tuple[torch.Tensor, None, None]:  # noqa: D102
+        (gradient,) = ctx.saved_tensors
+        return grad * gradient, None, None
+
+
+def _with_gradient(term: Term, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """``term``'s value, distortion part and gradient in ``values``, from a leaf of its own on them."""
+    leaf = values.detach().requires_grad_()
+    with torch.enable_grad():
+        value, part = term(leaf)
+        (gradient,) = torch.autograd.grad(value, [leaf])
+    return value.detach(), None if part is None else part.detach(), gradient

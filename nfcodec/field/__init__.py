@@ -11,6 +11,7 @@ from .device import (
     keep_freed_memory,
     reproducible_threads,
     resolve_device,
+    run_concurrently,
     thread_limit,
     useful_threads,
 )
@@ -60,6 +61,7 @@ __all__ = [
     "register",
     "reproducible_threads",
     "resolve_device",
+    "run_concurrently",
     "thread_limit",
     "to_uint8",
     "total",

@@ -6,15 +6,17 @@ import ctypes
 import os
 import sys
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from functools import cache
-from typing import cast
+from typing import TypeVar, cast
 
 import torch
 
 from ..errors import SettingsError
 
 DEVICES = ("auto", "cpu", "cuda")
+Result = TypeVar("Result")
 #: Where the kernel says which cgroups this process is in, and where cgroup files are mounted.
 PROC_CGROUP = "/proc/self/cgroup"
 CGROUP_ROOT = "/sys/fs/cgroup"
@@ -246,3 +248,34 @@ def reproducible_threads(most: int | None = None) -> Iterator[None]:
             set_blas(cast(int, blas_before))
         if before != wanted:
             torch.set_num_threads(before)
+
+
+def run_concurrently(tasks: list[Callable[[], Result]], workers: int) -> list[Result]:
+    """The results of ``tasks``, in order: on ``workers`` threads of one intra-op thread each
+    when more than one (each task on whichever is free), else one after another here.
+
+    A task's arithmetic is the same on one thread as on any count (:func:`reproducible_threads`),
+    so where it ran does not change its result. Two tasks at once each on one core beat one
+    after the other on two: a fit's matrix products run on one BLAS thread, and its elementwise
+    operators over a few hundred thousand values are bound by memory more than by cores.
+    """
+    if workers <= 1 or len(tasks) <= 1:
+        return [task() for task in tasks]
+    return list(_pool(workers).map(_on_one_thread, tasks))
+
+
+@cache
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The process's pool of ``workers`` threads for :func:`run_concurrently`, made on first use."""
+    return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="nfcodec-term")
+
+
+def _on_one_thread(task: Callable[[], Result]) -> Result:
+    """``task()`` run on this thread alone: one intra-op thread, one BLAS thread, rounding to nearest."""
+    if torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+    set_blas = _mkl_local_threads()
+    if set_blas is not None:
+        set_blas(1)
+    round_to_nearest(1)
+    return task()

@@ -1,0 +1,71 @@
+"""A large batch's loss split into terms made at once: the same loss and gradient as whole, the same bits on any thread count."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+import torch
+
+from nfcodec.encoder import PRESETS
+from nfcodec.encoder.fits import Packed
+from nfcodec.encoder.optimise import DISTORTION_PARTS, SPLIT_PIXELS, loss_function
+from nfcodec.encoder.rate import Rate
+from nfcodec.field import available_cpus, frame_extent, frame_pixels, run_concurrently
+
+WIDTH, HEIGHT = 320, 240
+
+
+def loss_and_gradient(parts: int, threads: int, rounding: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The default field's I-frame loss at 320x240 on a batch of 2^15 pixels and more, from
+    random grids, with the batch's distortion in ``parts`` parts, on ``threads`` threads."""
+    architecture = PRESETS["default"].architecture
+    pixels = frame_pixels(architecture, WIDTH, HEIGHT, frame_extent(WIDTH, HEIGHT), torch.device("cpu"))
+    generator = torch.Generator().manual_seed(3)
+    packed = Packed([torch.randn(m.shape, generator=generator) * 0.05 for m in pixels.fresh(generator)])
+    steps = tuple(2.0**-5 if i < architecture.levels else 2.0**-7 for i in range(len(packed.shapes)))
+    rated = Rate(steps, 1e-4, architecture.levels).of(packed.shapes, packed.flat.device)
+    target = torch.rand(WIDTH * HEIGHT, 3, generator=generator)
+    loss_of = loss_function(lambda r: rated.view(packed.flat, r),
+                            lambda values, rows: pixels.colours(packed.unpack(values), rows), target, rated, WIDTH, parts)
+    rows = pixels.sample(SPLIT_PIXELS + 3 * WIDTH, generator)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        loss, distortion = loss_of(rows, rounding)
+        loss.backward()
+    finally:
+        torch.set_num_threads(before)
+    assert packed.flat.grad is not None
+    return loss.detach(), distortion, packed.flat.grad
+
+
+@pytest.mark.parametrize("rounding", [False, True])
+def test_a_split_loss_is_the_whole_one_and_the_same_on_one_thread_and_two(rounding):
+    whole = loss_and_gradient(1, 1, rounding)
+    split = loss_and_gradient(DISTORTION_PARTS, 1, rounding)
+    for together, apart in zip(whole, split):
+        assert torch.allclose(together, apart, rtol=1e-4, atol=1e-6)
+    assert not torch.equal(whole[2], split[2]), "the split should add in other places: is it split at all?"
+    if available_cpus() >= 2:
+        on_two = loss_and_gradient(DISTORTION_PARTS, 2, rounding)
+        assert all(torch.equal(one, two) for one, two in zip(split, on_two))
+
+
+def test_concurrent_tasks_run_on_one_thread_each_and_keep_their_order():
+    caller, threads = threading.get_ident(), torch.get_num_threads()
+
+    def task(k: int):
+        return lambda: (k, threading.get_ident(), torch.get_num_threads())
+
+    ran = run_concurrently([task(k) for k in range(5)], 2)
+    assert [k for k, _, _ in ran] == list(range(5))
+    assert all(ident != caller and count == 1 for _, ident, count in ran)
+    assert torch.get_num_threads() == threads
+    assert [ident for _, ident, _ in run_concurrently([task(k) for k in range(2)], 1)] == [caller, caller]
+
+    def fails():
+        raise ValueError("a term failed")
+
+    with pytest.raises(ValueError, match="a term failed"):
+        run_concurrently([task(0), fails], 2)
