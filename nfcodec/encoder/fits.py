@@ -95,7 +95,7 @@ def fit_full(
     packed = Packed(weights)
     rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
     loss_of = loss_function(_seen(packed, rated), lambda values, rows: pixels.colours(packed.unpack(values), rows),
-                            target, rated, pixels.width, DISTORTION_PARTS)
+                            target, rated, pixels.width, DISTORTION_PARTS, _grid_rows(pixels, packed, rate))
     iterations = optimise([packed.flat], loss_of, pixels, schedule.for_pixels(len(target)), generator,
                       with_rounded_phase=rate is not None, on_iteration=on_iteration)
     return [w.detach() for w in packed.unpack()], iterations
@@ -140,6 +140,14 @@ def fit_lora(
                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
     tensors = [t.detach() for t in packed.unpack()]
     return _factors(tensors[moving:], rank), tensors[0] if moving else None, iterations
+
+
+def _grid_rows(pixels: FramePixels, packed: Packed, rate: Rate | None) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    """Where the first tensor is a predicted grid of the frame's pixels (the latent field's level 0):
+    the rows of it that a batch of whole pixel rows reads, for the batch's estimate of the rate term."""
+    if rate is None or rate.predicted == 0 or packed.shapes[0] != (pixels.height, pixels.width):
+        return None
+    return lambda rows: rows[::pixels.width] // pixels.width
 
 
 def _seen(packed: Packed, rated: RatedTensors | None) -> Callable[[bool], torch.Tensor]:

@@ -156,7 +156,8 @@ SPLIT_PIXELS = 1 << 15
 
 def loss_function(values_of: Callable[[bool], torch.Tensor],
                   colours: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor], target: torch.Tensor,
-                  rate: RatedTensors | None = None, row_length: int = 1, parts: int = 1) -> LossFunction:
+                  rate: RatedTensors | None = None, row_length: int = 1, parts: int = 1,
+                  rate_rows: Callable[[torch.Tensor], torch.Tensor] | None = None) -> LossFunction:
     """(MSE + rate, MSE) on all pixel rows, or on the rows asked for, of the trained values.
 
     ``values_of(rounding)`` gives the trained values as the loss sees them (rounded or not),
@@ -171,21 +172,24 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     the batch (whole runs of ``row_length`` pixels), each made with its own gradient, on as many
     threads as the fit runs on. The split does not depend on the thread count, so neither
     do the bytes. (A P-frame's parts would each warp every coarse grid again, which made a
-    640x360 P-frame slower: it is not split.)
+    640x360 P-frame slower: it is not split.) With ``rate_rows``, a batch's rate term is
+    estimated from the rows of the first tensor (a grid of the frame's pixels) that
+    ``rate_rows(rows)`` gives, the rows the batch reads (:meth:`~.rate.RatedTensors.cost_on_rows`).
     """
     channels = target.t().contiguous()
 
     def loss_of(rows: torch.Tensor | None, rounding: bool) -> tuple[torch.Tensor, torch.Tensor]:
         values = values_of(rounding)
+        read = None if rows is None or rate_rows is None else rate_rows(rows)
         if parts > 1 and rows is not None and rate is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
             count = 3 * len(rows)
-            terms: list[Term] = [functools.partial(_rate_term, rate)]  # the longest first
+            terms: list[Term] = [functools.partial(_rate_term, rate, read)]  # the longest first
             terms += [functools.partial(_distortion_part, colours, part, channels.index_select(1, part), count)
                       for part in _parts(rows, row_length, parts)]
             return sum_of_terms(values, terms, torch.get_num_threads() if values.device.type == "cpu" else 1)
         wanted = channels if rows is None else channels.index_select(1, rows)
         distortion = average((colours(values, rows).t() - wanted) ** 2)
-        return (distortion if rate is None else distortion + rate.cost(values)), distortion
+        return (distortion if rate is None else distortion + _rate_term(rate, read, values)[0]), distortion
 
     return loss_of
 
@@ -204,9 +208,10 @@ def _distortion_part(colours: Callable[[torch.Tensor, torch.Tensor | None], torc
     return part, part
 
 
-def _rate_term(rate: RatedTensors, values: torch.Tensor) -> tuple[torch.Tensor, None]:
-    """The rate term of ``values``, which holds no distortion."""
-    return rate.cost(values), None
+def _rate_term(rate: RatedTensors, read: torch.Tensor | None, values: torch.Tensor) -> tuple[torch.Tensor, None]:
+    """The rate term of ``values`` (estimated from rows ``read`` of the first tensor, when given),
+    which holds no distortion."""
+    return (rate.cost(values) if read is None else rate.cost_on_rows(values, read)), None
 
 
 def sum_of_terms(values: torch.Tensor, terms: list[Term], workers: int) -> tuple[torch.Tensor, torch.Tensor]:

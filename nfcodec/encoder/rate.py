@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Any, cast
 
 import numpy as np
@@ -196,6 +196,28 @@ class RatedTensors:
         scales = (sum_by_bin(v, bins, len(counts), runs) / counts.clamp_min(1)).clamp_min(_MIN_SCALE)
         return self.rate.per_pixel * laplace_mass_bits(v, scales, bins, runs)
 
+    def cost_on_rows(self, flat: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """An estimate of :meth:`cost` from rows ``rows`` (distinct) of the first tensor, a predicted
+        grid, and all of the others: the bits of those rows' prediction residuals under a scale of
+        their own mean, times the grid's rows over ``len(rows)``, and the others' as :meth:`cost`
+        counts them. A fit on a batch of the frame's rows reads only those rows of its grid of
+        pixels (the latent field's level 0); the rate of all its rows was most of an iteration's
+        work at 640x360."""
+        height, width = self.shapes[0]
+        grid = flat[:height * width].view(height, width)
+        residuals = _row_residuals(grid.index_select(0, rows), grid.index_select(0, (rows - 1).clamp_min(0)), rows)
+        v = (residuals / self.rate.steps[0]).abs().reshape(-1)
+        scale = (total(v) / len(v)).clamp_min(_MIN_SCALE).reshape(1)
+        bits = laplace_mass_bits(v, scale, torch.zeros(len(v), dtype=torch.int64, device=v.device)) * (height / len(rows))
+        return self.rate.per_pixel * bits + self._others.cost(flat[height * width:])
+
+    @cached_property
+    def _others(self) -> RatedTensors:
+        """The rate term of every tensor but the first (the first is predicted, when any is)."""
+        rate = self.rate
+        others = Rate(rate.steps[1:], rate.per_pixel, max(0, rate.predicted - 1), rate.contexts)
+        return others.of(self.shapes[1:], self.steps.device)
+
     def _coded(self, flat: torch.Tensor) -> torch.Tensor:
         """The values the stream codes: the predicted tensors' residuals of the prediction of
         ``nfcodec.coding.prediction`` in real arithmetic (the left neighbour along the first row, the
@@ -232,6 +254,17 @@ class _Residuals(torch.autograd.Function):
         guessed = -grad * scale  # the gradient of the guess (3 left + 2 up - upper-left) / 4
         from_corners_ups = _padded(_before_zero(-guessed * inside) + guessed * weights[1]).index_select(0, down)
         return grad + (from_corners_ups + _before_zero(guessed * weights[0])), None
+
+
+def _row_residuals(values: torch.Tensor, uppers: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """The prediction residuals (:meth:`RatedTensors._coded`) of grid rows ``rows`` holding
+    ``values``, below rows holding ``uppers`` (anything for row 0, which has none): the left
+    neighbour along row 0 (0 at its start), else the upper one at a row's start and
+    (3 left + 2 up - upper-left) / 4 along it."""
+    left = torch.nn.functional.pad(values[:, :-1], (1, 0))
+    along = torch.cat([uppers[:, :1], (3 * left[:, 1:] + 2 * uppers[:, 1:] - uppers[:, :-1]) / 4], dim=1)
+    first = torch.eq(rows, 0).to(values.dtype)[:, None]
+    return values - (first * left + (1 - first) * along)
 
 
 def _padded(flat: torch.Tensor) -> torch.Tensor:

@@ -128,3 +128,22 @@ def test_all_tensors_at_once_cost_what_each_alone_does(predicted, by_contexts):
     each_alone(rate, alone).backward()
     for together, apart in zip(at_once, alone):  # the written-out gradients (residuals, log-mass) are autograd's
         assert torch.allclose(together.grad, apart.grad, rtol=1e-4, atol=1e-7)
+
+
+def test_the_rate_on_rows_of_the_first_grid_estimates_the_whole_rate():
+    shapes = [(40, 60), (20, 30), (16, 8), (3, 17)]
+    rate = Rate((0.01, 0.02, 0.01, 0.004), 1e-3, 2)
+    tensors = tensors_with_zeros(shapes, 0.01)
+    rated = rate.of(tuple(shapes), torch.device("cpu"))
+    flat, on_rows = (torch.cat([t.reshape(-1) for t in tensors]).requires_grad_() for _ in range(2))
+    whole = rated.cost(flat)
+    every_row = rated.cost_on_rows(on_rows, torch.arange(40))
+    assert every_row.item() == pytest.approx(whole.item(), rel=1e-5)
+    whole.backward()
+    every_row.backward()
+    assert torch.allclose(flat.grad, on_rows.grad, rtol=1e-4, atol=1e-6)
+    generator = torch.Generator().manual_seed(5)
+    estimates = [rated.cost_on_rows(flat, torch.randperm(40, generator=generator)[:12].sort().values).item()
+                 for _ in range(50)]
+    assert sum(estimates) / len(estimates) == pytest.approx(whole.item(), rel=0.03)
+    assert min(estimates) != max(estimates)
