@@ -231,9 +231,10 @@ class _SumOfTerms(torch.autograd.Function):
     def forward(ctx: Any, values: torch.Tensor, terms: list[Term], workers: int  # noqa: D102
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         made = run_concurrently([functools.partial(_with_gradient, term, values) for term in terms], workers)
-        loss, _, gradient = made[0]
+        loss, _, gradient = made[0]  # the first term's own gradient: the others are added into it
         for value, _, term_gradient in made[1:]:
-            loss, gradient = loss + value, gradient + term_gradient
+            loss = loss + value
+            gradient.add_(term_gradient)
         parts = [part for _, part, _ in made if part is not None]
         distortion = parts[0] if parts else loss.new_zeros(())
         for part in parts[1:]:
