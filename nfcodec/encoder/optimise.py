@@ -58,14 +58,69 @@ class _Adam:
         return loss.detach(), distortion.detach() if rows is None else None
 
 
-def _adam(params: list[torch.Tensor], schedule: Schedule) -> torch.optim.Adam:
-    """Adam on ``params`` at the schedule's rate and beta2: the fused kernel where this torch has it for
-    their device (CPU from torch 2.4), one operator a step where the default made a dozen (2.8 against
-    0.25 ms a step for a 640x360 I-frame's 307 000 values on one core); else the default."""
-    try:
-        return torch.optim.Adam(params, lr=schedule.lr, betas=(0.9, schedule.beta2), fused=True)
-    except (RuntimeError, ValueError):
-        return torch.optim.Adam(params, lr=schedule.lr, betas=(0.9, schedule.beta2))
+def _adam(params: list[torch.Tensor], schedule: Schedule) -> FusedAdam | torch.optim.Adam:
+    """Adam on ``params`` at the schedule's rate and beta2: torch's fused kernel where this torch
+    has it for their device (:class:`FusedAdam`; CPU from torch 2.4), one operator a step where
+    the default made a dozen (2.8 against 0.25 ms a step for a 640x360 I-frame's 307 000 values
+    on one core); else ``torch.optim.Adam``'s default implementation."""
+    if FusedAdam.runs_on(params[0].device):
+        return FusedAdam(params, schedule.lr, (0.9, schedule.beta2))
+    return torch.optim.Adam(params, lr=schedule.lr, betas=(0.9, schedule.beta2))
+
+
+class FusedAdam:
+    """What ``torch.optim.Adam(params, lr, betas, fused=True)`` does, bit for bit, by calling its
+    kernel (``torch._fused_adam_``) directly: ``torch.optim``'s optimisers import TorchDynamo on
+    first use (1.1 s a process here, 3 % of a 640x360 encode) and wrap each step and
+    ``zero_grad`` in it (about 0.1 ms an iteration). ``param_groups[0]["lr"]`` is the rate of
+    the next steps; ``zero_grad`` and ``step`` are Adam's."""
+
+    EPS = 1e-8
+
+    def __init__(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float]) -> None:
+        self.params = params
+        self.param_groups = [{"lr": lr}]
+        self.betas = betas
+        self.exp_avgs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in params]
+        self.exp_avg_sqs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in params]
+        self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in params]
+
+    @staticmethod
+    @functools.cache
+    def runs_on(device: torch.device) -> bool:
+        """Whether this torch has Adam's fused kernel for ``device`` (tried once on a value there)."""
+        value = torch.zeros(1, device=device)
+        try:
+            FusedAdam._kernel([value], [value.clone()], [value.clone()], [value.clone()], [value.new_zeros(())],
+                              0.0, (0.9, 0.999))
+        except (AttributeError, RuntimeError, NotImplementedError):
+            return False
+        return True
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """Forget the gradients (always set to None, as Adam's default does)."""
+        for param in self.params:
+            param.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One Adam step of every parameter that has a gradient, at the group's rate."""
+        trained = [k for k, param in enumerate(self.params) if param.grad is not None]
+        if not trained:
+            return
+        steps = [self.steps[k] for k in trained]
+        torch._foreach_add_(steps, 1)
+        self._kernel([self.params[k] for k in trained], [cast(torch.Tensor, self.params[k].grad) for k in trained],
+                     [self.exp_avgs[k] for k in trained], [self.exp_avg_sqs[k] for k in trained], steps,
+                     self.param_groups[0]["lr"], self.betas)
+
+    @staticmethod
+    def _kernel(params: list[torch.Tensor], grads: list[torch.Tensor], exp_avgs: list[torch.Tensor],
+                exp_avg_sqs: list[torch.Tensor], steps: list[torch.Tensor], lr: float, betas: tuple[float, float]) -> None:
+        """Adam's fused update, as ``torch.optim.Adam`` calls it (no weight decay, no AMSGrad)."""
+        torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=lr, beta1=betas[0],
+                           beta2=betas[1], weight_decay=0.0, eps=FusedAdam.EPS, maximize=False,
+                           grad_scale=None, found_inf=None)
 
 
 def optimise(
