@@ -108,7 +108,8 @@ def _log_mass(v: torch.Tensor, scales: torch.Tensor, bins: torch.Tensor
     a_bin = scales.reciprocal()
     per_bin = torch.stack([a_bin, torch.exp(-a_bin), math.log(0.5) + torch.log(-torch.expm1(-a_bin)),
                            torch.expm1(a_bin).reciprocal()])
-    a, exp_a, tail, inverse = per_bin.index_select(1, bins).unbind(0)  # 1/b, exp(-1/b), the far log-mass at v = 1/2, 1/expm1(1/b)
+    per_value = per_bin if len(scales) == 1 else per_bin.index_select(1, bins)  # one bin's broadcast
+    a, exp_a, tail, inverse = per_value.unbind(0)  # 1/b, exp(-1/b), the far log-mass at v = 1/2, 1/expm1(1/b)
     near = _indicator(torch.lt, v, 0.5)
     far = 1.0 - near
     e1 = v.clamp(max=0.5).sub_(0.5).mul_(a).exp_()
@@ -197,19 +198,13 @@ class RatedTensors:
         return self.rate.per_pixel * laplace_mass_bits(v, scales, bins, runs)
 
     def cost_on_rows(self, flat: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        """An estimate of :meth:`cost` from rows ``rows`` (distinct) of the first tensor, a predicted
-        grid, and all of the others: the bits of those rows' prediction residuals under a scale of
-        their own mean, times the grid's rows over ``len(rows)``, and the others' as :meth:`cost`
-        counts them. A fit on a batch of the frame's rows reads only those rows of its grid of
-        pixels (the latent field's level 0); the rate of all its rows was most of an iteration's
-        work at 640x360."""
-        height, width = self.shapes[0]
-        grid = flat[:height * width].view(height, width)
-        residuals = _row_residuals(grid.index_select(0, rows), grid.index_select(0, (rows - 1).clamp_min(0)), rows)
-        v = (residuals / self.rate.steps[0]).abs().reshape(-1)
-        scale = (total(v) / len(v)).clamp_min(_MIN_SCALE).reshape(1)
-        bits = laplace_mass_bits(v, scale, torch.zeros(len(v), dtype=torch.int64, device=v.device)) * (height / len(rows))
-        return self.rate.per_pixel * bits + self._others.cost(flat[height * width:])
+        """An estimate of :meth:`cost` from rows ``rows`` (distinct, in order) of the first tensor, a
+        predicted grid, and all of the others: the bits of those rows' prediction residuals under
+        a scale of their own mean, times the grid's rows over ``len(rows)``, and the others' as
+        :meth:`cost` counts them. A fit on a batch of the frame's rows reads only those rows of
+        its grid of pixels (the latent field's level 0); the rate of all its rows was most of an
+        iteration's work at 640x360. Its value and gradient are made at once (:class:`_RateOnRows`)."""
+        return cast(torch.Tensor, _RateOnRows.apply(flat, self, rows))
 
     @cached_property
     def _others(self) -> RatedTensors:
@@ -256,6 +251,48 @@ class _Residuals(torch.autograd.Function):
         return grad + (from_corners_ups + _before_zero(guessed * weights[0])), None
 
 
+class _RateOnRows(torch.autograd.Function):
+    """:meth:`RatedTensors.cost_on_rows` with its gradient made in the forward pass: the rows'
+    residuals and their bits differentiated by hand (the prediction is three products), the other
+    tensors' rate by autograd on a leaf of their own, and the whole gradient laid out once. Through
+    autograd, the gathers of the rows and of the rows above them, the residuals' pads and
+    concatenations and the slices of the flat values each made a gradient of every value; this
+    was the longest of a large I-frame's terms (:func:`~.optimise.sum_of_terms`), which the
+    others wait for."""
+
+    @staticmethod
+    def forward(ctx: Any, flat: torch.Tensor, rated: RatedTensors, rows: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        height, width = rated.shapes[0]
+        first = height * width
+        grid = flat[:first].view(height, width)
+        above = (rows - 1).clamp_min(0)
+        residuals = _row_residuals(grid.index_select(0, rows), grid.index_select(0, above), rows)
+        step = rated.rate.steps[0]
+        v = (residuals / step).abs().reshape(-1)
+        mean = total(v) / len(v)
+        log_p, d_v, d_scale = _log_mass(v, mean.clamp_min(_MIN_SCALE).reshape(1), rows.new_zeros(1))
+        weight = rated.rate.per_pixel * height / len(rows)  # per pixel, and the rows' share of the grid
+        bits = -total(log_p) / math.log(2.0) * (height / len(rows))
+        others = flat[first:].detach().requires_grad_()
+        with torch.enable_grad():
+            rest = rated._others.cost(others)
+            (rest_gradient,) = torch.autograd.grad(rest, [others])
+        through_mean = total(d_scale) * (mean >= _MIN_SCALE).to(v.dtype) / len(v)
+        d_residuals = (d_v + through_mean).mul_(-weight / math.log(2.0)).view_as(residuals) * torch.sgn(residuals) / step
+        d_values, d_above = _row_residuals_gradient(d_residuals, rows)
+        gradient = torch.empty_like(flat)
+        rows_part = gradient[:first].zero_().view(height, width)
+        rows_part.index_add_(0, rows, d_values).index_add_(0, above, d_above)
+        gradient[first:] = rest_gradient
+        ctx.save_for_backward(gradient)
+        return rated.rate.per_pixel * bits + rest.detach()
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:  # noqa: D102
+        (gradient,) = ctx.saved_tensors
+        return grad * gradient, None, None
+
+
 def _row_residuals(values: torch.Tensor, uppers: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     """The prediction residuals (:meth:`RatedTensors._coded`) of grid rows ``rows`` holding
     ``values``, below rows holding ``uppers`` (anything for row 0, which has none): the left
@@ -265,6 +302,20 @@ def _row_residuals(values: torch.Tensor, uppers: torch.Tensor, rows: torch.Tenso
     along = torch.cat([uppers[:, :1], (3 * left[:, 1:] + 2 * uppers[:, 1:] - uppers[:, :-1]) / 4], dim=1)
     first = torch.eq(rows, 0).to(values.dtype)[:, None]
     return values - (first * left + (1 - first) * along)
+
+
+def _row_residuals_gradient(d_residuals: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The gradients of :func:`_row_residuals` in its ``values`` and in its ``uppers``, from its
+    gradient ``d_residuals``: a residual is its value less the guess, which on row 0 is the left
+    value and elsewhere the upper one at a row's start, (3 left + 2 up - upper-left) / 4 along it."""
+    first = torch.eq(rows, 0).to(d_residuals.dtype)[:, None]
+    guess = -d_residuals
+    inside = guess * (1 - first)  # below row 0
+    d_left = first * guess[:, 1:] + 0.75 * inside[:, 1:]  # the left value of columns 1 on
+    d_values = d_residuals + torch.nn.functional.pad(d_left, (0, 1))
+    d_above = torch.cat([inside[:, :1], 0.5 * inside[:, 1:]], dim=1)
+    d_above[:, :-1] -= 0.25 * inside[:, 1:]
+    return d_values, d_above
 
 
 def _padded(flat: torch.Tensor) -> torch.Tensor:

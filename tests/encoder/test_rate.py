@@ -147,3 +147,32 @@ def test_the_rate_on_rows_of_the_first_grid_estimates_the_whole_rate():
                  for _ in range(50)]
     assert sum(estimates) / len(estimates) == pytest.approx(whole.item(), rel=0.03)
     assert min(estimates) != max(estimates)
+
+
+@pytest.mark.parametrize("rows", [[0, 1, 2, 17, 39], [3, 4, 20, 38]])
+def test_the_rate_on_rows_has_the_gradient_of_its_formula(rows):
+    """The written-out gradient of the rate on rows (rows 0 and 1 together, runs of rows, the last
+    one) is autograd's through the prediction of the rows from the rows above and the Laplace bits
+    under their mean scale, in binary64; the other tensors' part is :meth:`cost`'s."""
+    shapes = [(40, 60), (20, 30), (16, 8), (3, 17)]
+    rate = Rate((0.01, 0.02, 0.01, 0.004), 1e-3, 2)
+    tensors = tensors_with_zeros(shapes, 0.01)
+    rated = rate.of(tuple(shapes), torch.device("cpu"))
+    picked = torch.tensor(rows)
+    flat, reference = (torch.cat([t.reshape(-1) for t in tensors]).double().requires_grad_() for _ in range(2))
+    rated.cost_on_rows(flat, picked).backward()
+    grid = reference[:2400].view(40, 60)
+    guess = torch.zeros(len(rows), 60, dtype=torch.float64)
+    for k, row in enumerate(rows):
+        if row == 0:
+            guess[k, 1:] = grid[0, :-1]
+        else:
+            guess[k, 0] = grid[row - 1, 0]
+            guess[k, 1:] = (3 * grid[row, :-1] + 2 * grid[row - 1, 1:] - grid[row - 1, :-1]) / 4
+    v = ((grid[picked] - guess) / 0.01).abs().reshape(-1)
+    scale = v.mean().clamp_min(0.02)
+    bits = formula_bits(v, scale) * 40 / len(rows)
+    (1e-3 * bits + rated._others.cost(reference[2400:])).backward()
+    assert torch.allclose(flat.grad, reference.grad, rtol=1e-9, atol=1e-12)
+    untouched = sorted(set(range(40)) - set(rows) - {row - 1 for row in rows})
+    assert flat.grad[:2400].view(40, 60)[untouched].abs().sum() == 0  # rows it neither reads nor predicts from
