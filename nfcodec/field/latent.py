@@ -308,16 +308,27 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
 
 def _finest_rows(layout: _WarpLayout, rows: torch.Tensor, width: int) -> _WarpLayout:
     """``layout`` for grid 0's samples in ``rows`` (of ``width`` samples each) and every other grid's:
-    each kept sample's position, bounds and block as they were, so that it is moved the same."""
+    each kept sample's position, bounds and block as they were, so that it is moved the same.
+
+    A fit asks this every iteration, with new rows: grid 0's rows are copied whole (a gather of
+    rows) and the other grids' samples taken as they are, where a gather of every kept sample took
+    5.6 ms of a 640x360 P-frame's iteration."""
+    first = layout.counts[0]
+    height = first // width
+
+    def kept(per_sample: torch.Tensor) -> torch.Tensor:
+        """The kept samples of a (k, samples) tensor: grid 0's ``rows``, then the other grids'."""
+        count = per_sample.shape[0]
+        finest = per_sample[:, :first].view(count, height, width).index_select(1, rows).reshape(count, -1)
+        return torch.cat([finest, per_sample[:, first:]], dim=1)
+
     samples = layout.places.shape[1]
-    keep = torch.cat([(rows[:, None] * width + torch.arange(width, device=rows.device)).reshape(-1),
-                      torch.arange(layout.counts[0], samples, device=rows.device)])
     return layout._replace(
-        read_at=layout.read_at.view(2, samples).index_select(1, keep).reshape(-1),
-        places=layout.places.index_select(1, keep),
-        scales=layout.scales.index_select(1, keep),
-        last=layout.last.index_select(1, keep),
-        block_starts=layout.block_starts.index_select(1, keep),
+        read_at=kept(layout.read_at.view(2, samples)).reshape(-1),
+        places=kept(layout.places),
+        scales=kept(layout.scales),
+        last=kept(layout.last),
+        block_starts=kept(layout.block_starts),
         counts=[len(rows) * width] + layout.counts[1:],
     )
 
