@@ -208,8 +208,10 @@ def paper(clip: str, pair: str, frames: int, video_ranks: str, network: str, ste
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--skip-race", is_flag=True, help="Leave out the 512x512 training race (minutes on a CPU).")
 @click.option("--native", "native_clips", multiple=True,
-              default=("samples/bbb_calm_640x360.mp4", "samples/bbb_calm_1280x720.mp4"), show_default=True,
-              help="Clips encoded at their own size with the default preset, as 'nfcodec encode' does (repeatable).")
+              default=("samples/bbb_calm_640x360.mp4@352x288", "samples/bbb_calm_640x360.mp4",
+                       "samples/bbb_calm_1280x720.mp4"), show_default=True,
+              help="Clips encoded with the default preset as 'nfcodec encode' does, at their own size, or "
+                   "CLIP@WxH resized as with --size (repeatable).")
 @click.option("--native-frames", type=click.IntRange(min=1), default=3, show_default=True,
               help="Frames of each --native clip.")
 @click.option("--skip-native", is_flag=True, help="Leave out the native-size encodes (minutes on a CPU).")
@@ -292,6 +294,12 @@ def _preset_speeds(presets: list[str], clip_images: list, large_images: list, im
     return figures
 
 
+def _clip_at_size(spec: str) -> tuple[str, tuple[int, int] | None]:
+    """A ``--native`` clip: ``CLIP`` at its own size, or ``CLIP@WxH`` resized to W x H."""
+    path, at, size = spec.rpartition("@")
+    return (path, rd_bench.frame_size(path, parse_size(size))) if at else (spec, None)
+
+
 def _native_speeds(native_clips: tuple[str, ...], native_frames: int, device: str, ceiling: float) -> list:
     """``bench speed``'s encodes of each clip at its native size, as ``nfcodec encode`` runs them, printed."""
     from ..encoder import EncodeSettings
@@ -303,7 +311,8 @@ def _native_speeds(native_clips: tuple[str, ...], native_frames: int, device: st
                f"{'I-frame s':>9} {'I GFLOP/s':>9} {'of ceiling':>10} {'P-frame s':>9} {'P GFLOP/s':>9} {'PSNR':>6} "
                f"{'bytes':>8}")
     for native_clip in native_clips:
-        run = speed_bench.native(EncodeSettings(), native_clip, native_frames, device)
+        path, size = _clip_at_size(native_clip)
+        run = speed_bench.native(EncodeSettings(), path, native_frames, device, size)
         runs.append(run)
         click.echo(f"{run['clip']:<24} {run['width']:>4}x{run['height']:<4} {run['estimate_s']:>10.1f} "
                    f"{run['seconds']:>8.1f} {run['seconds'] / run['estimate_s']:>10.2f}x {run['iframe_s']:>9.1f} "

@@ -147,10 +147,12 @@ def _pixels_an_iteration(schedule: Schedule, pixels: int) -> int:
     return pixels if batch is None else min(pixels, batch)
 
 
-def native(settings: EncodeSettings, clip: str, frames: int, device: str) -> dict:
-    """Encode ``frames`` frames of ``clip`` at its own size as ``nfcodec encode`` does (the
-    duration estimated first): :func:`encoding`'s figures, with the clip's name and size."""
-    images = list(read_frames(clip, None, 0, frames))
+def native(settings: EncodeSettings, clip: str, frames: int, device: str,
+           size: tuple[int, int] | None = None) -> dict:
+    """Encode ``frames`` frames of ``clip`` at its own size (or resized to ``size``) as ``nfcodec
+    encode`` does (the duration estimated first): :func:`encoding`'s figures, with the clip's
+    name and size."""
+    images = list(read_frames(clip, size, 0, frames))
     if not images:
         raise MediaError(f"{clip}: no frames to encode")
     height, width = images[0].shape[:2]

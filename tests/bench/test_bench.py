@@ -126,8 +126,8 @@ def test_bench_speed_reports_against_the_ceiling(tmp_path, monkeypatch):
     for name in ("draft", "default"):  # what is measured, not how well it fits: short fits
         monkeypatch.setitem(PRESETS, name, with_iterations(PRESETS[name], 30, 4))
     args = ["bench", "speed", "--clip", str(SYNTHETIC), "--long-clip", str(SYNTHETIC), "--presets", "draft",
-            "--frames", "2", "--skip-race", "--device", "cpu", "--native", str(SYNTHETIC), "--native-frames", "2",
-            "--json", str(tmp_path / "speed.json")]
+            "--frames", "2", "--skip-race", "--device", "cpu", "--native", str(SYNTHETIC),
+            "--native", f"{SYNTHETIC}@32x", "--native-frames", "2", "--json", str(tmp_path / "speed.json")]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
     figures = json.load(open(tmp_path / "speed.json"))
@@ -136,8 +136,9 @@ def test_bench_speed_reports_against_the_ceiling(tmp_path, monkeypatch):
     assert draft["decode"]["frames"] == 24 and draft["decode"]["fps"] > 0
     assert 0 < draft["encode"]["pframe_gflops"] < 2 * figures["ceiling_gflops"]
     assert figures["seek"]["frames"] == 24 and figures["seek"]["seek_last_s"] > 0
-    (native,) = figures["native"]
+    native, resized = figures["native"]  # the clip at its own size, then resized as --size does (the aspect kept)
     assert (native["width"], native["height"], native["frames"]) == (64, 48, 2)
+    assert (resized["width"], resized["height"]) == (32, 24)
     assert native["estimate_s"] > 0 and native["iframe_s"] > 0 and native["psnr"] > 20
 
 
