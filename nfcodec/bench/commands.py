@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import os
@@ -9,6 +10,7 @@ import os
 import click
 
 from ..media import parse_size
+from ..version import __version__
 from . import rd as rd_bench
 from . import table as rd_table
 
@@ -234,7 +236,9 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     name = torch.cuda.get_device_name(target) if target.type == "cuda" else cpu
     ceiling = speed_bench.matmul_ceiling(target)
     click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9)")
-    figures: dict = {"device": name, "ceiling_gflops": ceiling}
+    figures: dict = {"device": name, "ceiling_gflops": ceiling, "nfcodec": __version__,
+                     "commit": rd_table.current_commit(),
+                     "date": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
     clip_images = list(read_frames(clip))
     large = rd_bench.frame_size(clip, parse_size(large_size))
     large_images = list(read_frames(clip, large))

@@ -132,6 +132,7 @@ def test_bench_speed_reports_against_the_ceiling(tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     figures = json.load(open(tmp_path / "speed.json"))
     assert figures["ceiling_gflops"] > 0 and figures["device"].startswith("CPU")
+    assert figures["nfcodec"] == __version__ and len(figures["date"]) == 10  # what measured them, and when
     draft = figures["presets"]["draft"]
     assert draft["decode"]["frames"] == 24 and draft["decode"]["fps"] > 0
     assert 0 < draft["encode"]["pframe_gflops"] < 2 * figures["ceiling_gflops"]
