@@ -15,7 +15,7 @@ from typing import cast
 
 import torch
 
-from ..field import FramePixels, LoRA, init_lora
+from ..field import FramePixels, LatentPixels, LoRA, init_lora
 from .optimise import DISTORTION_PARTS, IterationCallback, loss_function, optimise
 from .presets import Schedule, most_iterations, trial_iterations
 from .rate import Rate, RatedTensors
@@ -145,9 +145,9 @@ def fit_lora(
 def _grid_rows(pixels: FramePixels, packed: Packed, rate: Rate | None) -> Callable[[torch.Tensor], torch.Tensor] | None:
     """Where the first tensor is a predicted grid of the frame's pixels (the latent field's level 0):
     the rows of it that a batch of whole pixel rows reads, for the batch's estimate of the rate term."""
-    if rate is None or rate.predicted == 0 or packed.shapes[0] != (pixels.height, pixels.width):
+    if rate is None or rate.predicted == 0 or not isinstance(pixels, LatentPixels):
         return None
-    return lambda rows: rows[::pixels.width] // pixels.width
+    return pixels.image_rows
 
 
 def _seen(packed: Packed, rated: RatedTensors | None) -> Callable[[bool], torch.Tensor]:

@@ -441,9 +441,9 @@ class LatentPixels:
         draws them) of the field of ``matrices``."""
         levels = self.architecture.levels
         return mlp(matrices[levels:], latent_features(matrices[:levels], self.width, self.height,
-                                                      None if rows is None else self._image_rows(rows)))
+                                                      None if rows is None else self.image_rows(rows)))
 
-    def _image_rows(self, pixels: torch.Tensor) -> torch.Tensor:
+    def image_rows(self, pixels: torch.Tensor) -> torch.Tensor:
         """The image rows that ``pixels``, whole rows as :meth:`sample` draws them, consist of."""
         if pixels.numel() % self.width:
             raise SettingsError(f"the latent field trains on whole image rows of {self.width} pixels, "
@@ -458,7 +458,7 @@ class LatentPixels:
         if motion is None:
             return self.colours([m + lora.delta_weight(i) for i, m in enumerate(matrices)], rows)
         levels = self.architecture.levels
-        image_rows = None if rows is None else self._image_rows(rows)
+        image_rows = None if rows is None else self.image_rows(rows)
         deltas = [lora.delta_weight(i) for i in range(len(matrices))]
         if image_rows is not None:
             deltas[0] = _gather(deltas[0], 0, image_rows)
