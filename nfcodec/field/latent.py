@@ -188,11 +188,33 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
             raise ValueError(f"a warp of grid 0's rows needs it at the frame's {height} x {width} pixels, got {shapes[0]}")
         layout = _finest_rows(layout, finest_rows, shapes[0][1])
         shapes = ((len(finest_rows), shapes[0][1]),) + shapes[1:]
-    along_x = (motion @ layout.along_x).view(2, rows, -1).transpose(0, 1).reshape(rows, -1)
-    read = torch.index_select((layout.along_y @ along_x).view(-1), 0, layout.read_at).view(2, -1)
+    read = _motion_at_samples(motion, layout)
     padded = torch.index_select(torch.cat([grid.reshape(-1) for grid in grids]), 0, layout.padding)
     values = cast(torch.Tensor, _MovedRead.apply(read, padded, layout))
     return [part.view(shape) for part, shape in zip(values.split(layout.counts), shapes)]
+
+
+def _motion_at_samples(motion: torch.Tensor, layout: _WarpLayout) -> torch.Tensor:
+    """dy, then dx, of ``motion`` (2 m, n) at every sample of :func:`warp`'s grids, (2, samples):
+    the reader along x of every level's columns, then along y of grid 0's rows (those moved picked
+    after, so that a batch's rows move as in the whole warp, bit for bit) and, in one more product,
+    of all coarser levels' rows, whose blocks of their own columns are kept. One product of all
+    rows and all columns took 2.5 ms of a 640x360 P-frame's iteration, its gradient as much, for
+    six times the values read (a level's rows by every level's columns)."""
+    rows, finest = motion.shape[0] // 2, layout.finest_width
+    along_x = (motion @ layout.along_x).view(2, rows, -1)  # dy, dx at every level's columns
+    fine, coarse = along_x.split([finest, along_x.shape[2] - finest], dim=2)
+    fine_read = _along_y(layout.finest_along_y, fine)
+    if layout.finest_rows is not None:
+        fine_read = fine_read.index_select(0, layout.finest_rows)
+    fine_read = fine_read.view(-1, 2, finest).transpose(0, 1).reshape(2, -1)
+    coarse_read = torch.index_select(_along_y(layout.coarse_along_y, coarse).view(-1), 0, layout.coarse_at)
+    return torch.cat([fine_read, coarse_read.view(2, -1)], dim=1)
+
+
+def _along_y(along_y: torch.Tensor, along_x: torch.Tensor) -> torch.Tensor:
+    """``along_y`` (rows, m) times dy and dx along x (2, m, columns): each row's dy values, then its dx."""
+    return along_y @ along_x.transpose(0, 1).reshape(along_x.shape[1], -1)
 
 
 class _MovedRead(torch.autograd.Function):
@@ -261,8 +283,11 @@ class _WarpLayout(NamedTuple):
     """What :func:`warp` needs of the grids' shapes alone, per sample of all levels laid end to end."""
 
     along_x: torch.Tensor  #: (n, all levels' columns): every level's reader of the motion along x, side by side
-    along_y: torch.Tensor  #: (all levels' rows, m): every level's reader along y, one above the other
-    read_at: torch.Tensor  #: each component's and sample's place in along_y @ (dy along_x, dx along_x)
+    finest_width: int  #: grid 0's columns, the first in along_x
+    finest_along_y: torch.Tensor  #: (grid 0's rows, m): grid 0's reader along y
+    finest_rows: torch.Tensor | None  #: the rows of grid 0 moved (None: every row)
+    coarse_along_y: torch.Tensor  #: (the other levels' rows, m): their readers along y, one above the other
+    coarse_at: torch.Tensor  #: dy, then dx, of each coarser sample in coarse_along_y @ (dy, dx along x of their columns)
     places: torch.Tensor  #: (2, samples): each sample's own row and column (float64)
     scales: torch.Tensor  #: (2, samples): pixels to samples of its level, along y and x
     lowest: torch.Tensor  #: -1 (float64, no dimensions, as clamp takes both bounds as tensors): positions clamp to it
@@ -270,7 +295,7 @@ class _WarpLayout(NamedTuple):
     padding: torch.Tensor  #: each padded sample's place in the grids laid end to end (an edge sample for the padding)
     block_starts: torch.Tensor  #: (4, samples), int64: where a block's rows lie in the padded grids at its level's (0, 0)
     pitch: int  #: the padded grids' row pitch: a floored position (row, column) moves its block by row * pitch + column
-    counts: list[int]  #: samples per level
+    counts: tuple[int, ...]  #: samples per level
 
 
 @lru_cache(maxsize=16)
@@ -278,7 +303,7 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
                  device: torch.device) -> _WarpLayout:
     """The :class:`_WarpLayout` of grids of ``shapes`` moved by an (2 ``rows``, ``columns``) motion
     grid in a ``width`` x ``height`` stream: built once per stream size, as a fit warps every step."""
-    counts = [h * w for h, w in shapes]
+    counts = tuple(h * w for h, w in shapes)
     repeat = torch.tensor(counts, device=device)
     pitch = max(w for _, w in shapes) + PAD_BEFORE + PAD_AFTER
     first_rows = np.cumsum([0] + [h + PAD_BEFORE + PAD_AFTER for h, _ in shapes[:-1]])
@@ -293,8 +318,12 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
     last = torch.stack([per_sample([h for h, _ in shapes]), per_sample([w for _, w in shapes])])
     return _WarpLayout(
         along_x=torch.cat([reader(w, columns, device).T for _, w in shapes], dim=1),
-        along_y=torch.cat([reader(h, rows, device) for h, _ in shapes]),
-        read_at=_read_at(shapes, device),
+        finest_width=shapes[0][1],
+        finest_along_y=reader(shapes[0][0], rows, device),
+        finest_rows=None,
+        coarse_along_y=torch.cat([reader(h, rows, device) for h, _ in shapes[1:]]) if len(shapes) > 1
+        else torch.zeros(0, rows, device=device),
+        coarse_at=_coarse_at(shapes[1:], device),
         places=torch.stack([torch.cat(grid_rows), torch.cat(grid_columns)]),
         scales=torch.stack([per_sample([h / height for h, _ in shapes]), per_sample([w / width for _, w in shapes])]),
         lowest=torch.tensor(-1.0, dtype=torch.float64, device=device),
@@ -310,27 +339,28 @@ def _finest_rows(layout: _WarpLayout, rows: torch.Tensor, width: int) -> _WarpLa
     """``layout`` for grid 0's samples in ``rows`` (of ``width`` samples each) and every other grid's:
     each kept sample's position, bounds and block as they were, so that it is moved the same.
 
-    A fit asks this every iteration, with new rows: grid 0's rows are copied whole (a gather of
-    rows) and the other grids' samples taken as they are, where a gather of every kept sample took
-    5.6 ms of a 640x360 P-frame's iteration."""
-    first = layout.counts[0]
-    height = first // width
+    A fit asks this every iteration, with new rows. Only grid 0's own rows depend on which rows
+    they are: its scales, bounds and block starts are the same at every sample, so those of any
+    ``len(rows)`` rows are made once (:func:`_rows_kept`), where gathering them took 2.7 ms of a
+    640x360 P-frame's iteration on one core."""
+    kept = _rows_kept(layout, len(rows), width)
+    places = kept.places.clone()
+    places[0, :len(rows) * width].view(len(rows), width).copy_(rows[:, None])
+    return kept._replace(places=places, finest_rows=rows)
 
-    def kept(per_sample: torch.Tensor) -> torch.Tensor:
-        """The kept samples of a (k, samples) tensor: grid 0's ``rows``, then the other grids'."""
-        count = per_sample.shape[0]
-        finest = per_sample[:, :first].view(count, height, width).index_select(1, rows).reshape(count, -1)
-        return torch.cat([finest, per_sample[:, first:]], dim=1)
 
-    samples = layout.places.shape[1]
-    return layout._replace(
-        read_at=kept(layout.read_at.view(2, samples)).reshape(-1),
-        places=kept(layout.places),
-        scales=kept(layout.scales),
-        last=kept(layout.last),
-        block_starts=kept(layout.block_starts),
-        counts=[len(rows) * width] + layout.counts[1:],
-    )
+@lru_cache(maxsize=16)
+def _rows_kept(layout: _WarpLayout, count: int, width: int) -> _WarpLayout:
+    """``layout`` for ``count`` rows of grid 0 (of ``width`` samples each) and every other grid's
+    samples, the rows' places along y left for :func:`_finest_rows` to fill in."""
+    first, kept = layout.counts[0], count * width
+
+    def cut(per_sample: torch.Tensor) -> torch.Tensor:
+        """Grid 0's first ``count`` rows, then the other grids' samples, of a (k, samples) tensor."""
+        return torch.cat([per_sample[:, :kept], per_sample[:, first:]], dim=1)
+
+    return layout._replace(places=cut(layout.places), scales=cut(layout.scales), last=cut(layout.last),
+                           block_starts=cut(layout.block_starts), counts=(kept,) + layout.counts[1:])
 
 
 def _padding(shapes: tuple[tuple[int, int], ...], pitch: int, device: torch.device) -> torch.Tensor:
@@ -346,15 +376,15 @@ def _padding(shapes: tuple[tuple[int, int], ...], pitch: int, device: torch.devi
     return torch.from_numpy(np.concatenate(places)).to(device)
 
 
-def _read_at(shapes: tuple[tuple[int, int], ...], device: torch.device) -> torch.Tensor:
+def _coarse_at(shapes: tuple[tuple[int, int], ...], device: torch.device) -> torch.Tensor:
     """Where dy, then dx, at each sample of grids of ``shapes`` (in order, row-major) lies in the
-    flattened (all rows, 2 x all columns) product of :class:`_WarpLayout`'s readers: level l's
-    block sits at its first row and, for dx, one width of all columns further on."""
+    flattened (all rows, 2 x all columns) product of :func:`_along_y`: level l's block sits at its
+    first row and, for dx, one width of all columns further on."""
     width = sum(w for _, w in shapes)
     row0, column0 = np.cumsum([0] + [h for h, _ in shapes]), np.cumsum([0] + [w for _, w in shapes])
     places = [((row0[k] + np.arange(h))[:, None] * 2 * width + column0[k] + np.arange(w)).reshape(-1)
               for k, (h, w) in enumerate(shapes)]
-    flat = np.concatenate(places)
+    flat = np.concatenate(places) if places else np.zeros(0, dtype=np.int64)
     return torch.from_numpy(np.concatenate([flat, flat + width])).to(device)
 
 
