@@ -22,6 +22,9 @@ from .rate import RatedTensors
 
 #: A fit on random batches with a target checks the whole frame's distortion every this many iterations.
 TARGET_CHECK_ITERATIONS = 10
+#: A rounded phase on random batches scores its values on every pixel every this many iterations, and
+#: stops once this many more have passed without a lower score (:func:`_rounded_phase`).
+ROUNDED_CHECK_ITERATIONS, ROUNDED_PATIENCE = 10, 200
 
 #: ``on_iteration(iteration, iterations, mse)``: a fit's report after each iteration (see :class:`~.frames.FitProgress`).
 IterationCallback = Callable[[int, int, torch.Tensor], None]
@@ -148,8 +151,7 @@ def optimise(
     planned = schedule.max_iterations + (rounded_iterations(schedule.max_iterations, schedule) if with_rounded_phase else 0)
     taken = _first_phase(adam, planned, target_loss)
     extra = rounded_iterations(taken, schedule) if with_rounded_phase else 0
-    _rounded_phase(adam, params, taken, extra)
-    return taken + extra
+    return taken + _rounded_phase(adam, params, taken, extra)
 
 
 def _first_phase(adam: _Adam, planned: int, target_loss: float | None) -> int:
@@ -177,26 +179,46 @@ def _first_phase(adam: _Adam, planned: int, target_loss: float | None) -> int:
     return schedule.max_iterations
 
 
-def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: int) -> None:
-    """``extra`` iterations on rounded values at the final rate, after ``taken``.
+def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: int) -> int:
+    """At most ``extra`` iterations on rounded values at the final rate, after ``taken``; return how many ran.
 
-    Where every iteration sees every pixel, the fit ends on the values whose rounded loss was
-    the lowest of this phase: under the straight-through gradient the rounded values jump
-    from iteration to iteration, and an I-frame of the calm sample ended 1.8 dB under the best of
-    them (docs/notes.md#release-0.9.5). On random batches the losses of different iterations are not
-    comparable, and it ends on its last iteration.
+    The fit ends on the values whose rounded loss on every pixel was the lowest this phase saw:
+    under the straight-through gradient the rounded values jump from iteration to iteration,
+    and an I-frame of the calm sample ended 1.8 dB under the best of them (docs/notes.md#release-0.9.5).
+    Where every iteration sees every pixel, each iteration's loss is that of the values before
+    its update. On random batches the losses of different iterations are not comparable, so the
+    values before every :data:`ROUNDED_CHECK_ITERATIONS`-th update (the first included) are scored
+    on every pixel, and the phase stops once :data:`ROUNDED_PATIENCE` iterations bring no lower
+    score. Ending on its last iteration, a 640x360 I-frame ended 0.7 to 2.4 dB under the best of
+    its scored values, most often those before the first update; at 352x288 the phase gained
+    until its end (docs/notes.md#batched-rounding).
     """
     best: tuple[float, list[torch.Tensor]] = (math.inf, [])
+    best_at = 0
     for iteration in range(extra):
-        before = [] if adam.batched else [p.detach().clone() for p in params]
+        checked = not adam.batched or iteration % ROUNDED_CHECK_ITERATIONS == 0
+        if checked and adam.batched and iteration - best_at >= ROUNDED_PATIENCE:
+            extra = iteration
+            break
+        before = [p.detach().clone() for p in params] if checked else []
+        score = _rounded_loss(adam) if checked and adam.batched else None
         loss, _ = adam.iterate(adam.floor, True, taken + iteration + 1, taken + extra)
-        if before and float(loss) < best[0]:  # the loss of the values before this iteration's update
-            best = (float(loss), before)
+        if checked:
+            score = float(loss) if score is None else score  # the loss of the values before this update
+            if score < best[0]:
+                best, best_at = (score, before), iteration
     if best[1]:
         with torch.no_grad():
-            if best[0] < float(adam.loss_of(None, True)[0]):
+            if best[0] < _rounded_loss(adam):
                 for param, kept in zip(params, best[1]):
                     param.copy_(kept)
+    return extra
+
+
+def _rounded_loss(adam: _Adam) -> float:
+    """The loss of the fit's values as they are now, rounded, on every pixel."""
+    with torch.no_grad():
+        return float(adam.loss_of(None, True)[0])
 
 
 #: A term of a loss that a split loss (:func:`loss_function`) makes apart from the others: of the

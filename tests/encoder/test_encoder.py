@@ -327,6 +327,40 @@ def test_the_rounded_phase_ends_on_the_lowest_loss_it_saw():
     assert loss_of(None, True)[0].item() == 0.0
 
 
+def test_a_rounded_phase_on_batches_keeps_the_best_values_scored_on_every_pixel_and_stops_after_its_patience():
+    """On random batches the rounded phase scores its values on every pixel every tenth iteration
+    (the first included), ends on the best of them and stops 200 iterations after it."""
+    from nfcodec.encoder.optimise import ROUNDED_CHECK_ITERATIONS, ROUNDED_PATIENCE, optimise
+    from nfcodec.encoder.rate import rounded
+
+    value = torch.zeros(1, requires_grad=True)
+    scored = []  # (value, loss on every pixel) of each score the rounded phase took
+
+    def loss_of(rows, rounding):
+        if rows is not None:  # every batch pulls the value up, past the whole frame's optimum
+            loss = ((value - 1000.0) ** 2).sum()
+            return loss, loss
+        loss = ((rounded(value, 1.0) - 45.0) ** 2).sum()
+        if rounding:
+            scored.append((value.item(), loss.item()))
+        return loss, loss
+
+    class TwoPixels:
+        width, height = 2, 1
+        device = torch.device("cpu")
+
+        def sample(self, batch_size, generator):
+            return torch.tensor([0])
+
+    schedule = Schedule(lr=1.0, max_iterations=30, min_iterations=30, final_lr=1.0, rounded_phase=10, batch_size=1)
+    steps = optimise([value], loss_of, TwoPixels(), schedule, torch.Generator(), with_rounded_phase=True)
+    checks, final = scored[:-1], scored[-1]  # the last score is of the values the phase ended on
+    best = min(range(len(checks)), key=lambda k: checks[k][1])
+    assert 0 < best < len(checks) - 1 and final[1] > checks[best][1], "the values should pass the optimum and leave it"
+    assert steps == 30 + best * ROUNDED_CHECK_ITERATIONS + ROUNDED_PATIENCE < 30 + 300
+    assert value.item() == checks[best][0]
+
+
 def test_paper_preset_encodes(tmp_path, synthetic_frames):
     frames = [f[:12, :16].copy() for f in synthetic_frames[:2]]
     path = tmp_path / "paper.nfv"
