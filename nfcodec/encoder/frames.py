@@ -23,7 +23,7 @@ from .fits import fit_base, fit_lora
 from .motion import estimate_motion
 from .optimise import IterationCallback
 from .plan import FitPlan
-from .presets import Schedule, most_iterations, rounded_iterations
+from .presets import Schedule, most_iterations
 from .settings import EncodeSettings
 
 FrameRecord = IFrame | PFrame
@@ -260,7 +260,8 @@ class FrameFitter:
 
     def planned_iterations(self) -> tuple[int, int]:
         """The most iterations an I-frame's and a P-frame's fit run at this stream's size,
-        their rounded phase included (the default presets run them all)."""
+        their rounded phase included (the default presets run them all, but for the rounded
+        phase on random batches, which stops once it stops gaining)."""
         schedules = [schedule.for_pixels(self.plan.pixels) for schedule in (self.plan.iframe, self.plan.pframe)]
         iframe, pframe = (most_iterations(s) for s in schedules)
         return iframe, pframe
@@ -271,15 +272,17 @@ class FrameFitter:
         and the render that scores a frame, for estimating an encode's duration.
 
         Timed on throwaway fits of a grey frame under the stream's own rate terms, each
-        after an untimed one; nothing here touches the stream or the random state of
-        its fits.
+        after an untimed one, without their rounded phase (its iterations cost as much, and
+        on random batches its scores on every pixel, a tenth of its iterations, would weigh
+        on three); nothing here touches the stream or the random state of its fits.
         """
         pixels = self.plan.pixels
         target = torch.full((pixels, 3), 0.5, device=self.device)
         generator = torch.Generator().manual_seed(0)
 
         def only(schedule: Schedule, count: int) -> Schedule:
-            return replace(schedule.for_pixels(pixels), max_iterations=count, min_iterations=count, large=None, candidates=1)
+            return replace(schedule.for_pixels(pixels), max_iterations=count, min_iterations=count, large=None, candidates=1,
+                           rounded_phase=0.0)
 
         def iframe(count: int) -> list[torch.Tensor]:
             return fit_base(self._pixels, target, only(self.plan.iframe, count), generator, rate=self.plan.iframe_rate)[0]
@@ -292,9 +295,8 @@ class FrameFitter:
         def pframe(count: int) -> None:
             self._fit_factors(target, weights, only(self.plan.pframe, count), generator, start)
 
-        taken = [iterations + rounded_iterations(iterations, s.for_pixels(pixels)) for s in (self.plan.iframe, self.plan.pframe)]
-        return (_seconds(lambda: iframe(iterations), self.device) / taken[0],
-                _seconds(lambda: pframe(iterations), self.device, warm=lambda: pframe(1)) / taken[1],
+        return (_seconds(lambda: iframe(iterations), self.device) / iterations,
+                _seconds(lambda: pframe(iterations), self.device, warm=lambda: pframe(1)) / iterations,
                 _seconds(lambda: self._score(weights, grey), self.device))
 
     def _reporter(self, frame: int, kind: str) -> IterationCallback | None:

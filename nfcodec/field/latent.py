@@ -181,12 +181,12 @@ def warp(grids: list[torch.Tensor], motion: torch.Tensor, width: int, height: in
     most of a 640x360 P-frame's backward pass.
     """
     shapes = tuple(tuple(grid.shape) for grid in grids)
-    rows = motion.shape[0] // 2
-    layout = _warp_layout(shapes, rows, motion.shape[1], width, height, motion.device)
+    stream = (shapes, motion.shape[0] // 2, motion.shape[1], width, height, motion.device)
+    layout = _warp_layout(*stream)
     if finest_rows is not None:
         if shapes[0] != (height, width):
             raise ValueError(f"a warp of grid 0's rows needs it at the frame's {height} x {width} pixels, got {shapes[0]}")
-        layout = _finest_rows(layout, finest_rows, shapes[0][1])
+        layout = _finest_rows(_rows_kept(*stream, len(finest_rows)), finest_rows, width)
         shapes = ((len(finest_rows), shapes[0][1]),) + shapes[1:]
     read = _motion_at_samples(motion, layout)
     padded = torch.index_select(torch.cat([grid.reshape(-1) for grid in grids]), 0, layout.padding)
@@ -280,7 +280,8 @@ PAD_BEFORE, PAD_AFTER = 2, 3
 
 
 class _WarpLayout(NamedTuple):
-    """What :func:`warp` needs of the grids' shapes alone, per sample of all levels laid end to end."""
+    """What :func:`warp` needs of the grids' shapes alone, per sample of all levels laid end to end
+    (and, for a batch, the rows of grid 0 it moves)."""
 
     along_x: torch.Tensor  #: (n, all levels' columns): every level's reader of the motion along x, side by side
     finest_width: int  #: grid 0's columns, the first in along_x
@@ -335,24 +336,26 @@ def _warp_layout(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, w
     )
 
 
-def _finest_rows(layout: _WarpLayout, rows: torch.Tensor, width: int) -> _WarpLayout:
-    """``layout`` for grid 0's samples in ``rows`` (of ``width`` samples each) and every other grid's:
-    each kept sample's position, bounds and block as they were, so that it is moved the same.
+def _finest_rows(kept: _WarpLayout, rows: torch.Tensor, width: int) -> _WarpLayout:
+    """The layout of grid 0's samples in ``rows`` (of ``width`` samples each) and every other grid's,
+    from ``kept``, that of as many rows (:func:`_rows_kept`): each kept sample's position, bounds
+    and block as they were, so that it is moved the same.
 
     A fit asks this every iteration, with new rows. Only grid 0's own rows depend on which rows
     they are: its scales, bounds and block starts are the same at every sample, so those of any
-    ``len(rows)`` rows are made once (:func:`_rows_kept`), where gathering them took 2.7 ms of a
-    640x360 P-frame's iteration on one core."""
-    kept = _rows_kept(layout, len(rows), width)
+    ``len(rows)`` rows are made once, where gathering them took 2.7 ms of a 640x360 P-frame's
+    iteration on one core."""
     places = kept.places.clone()
     places[0, :len(rows) * width].view(len(rows), width).copy_(rows[:, None])
     return kept._replace(places=places, finest_rows=rows)
 
 
 @lru_cache(maxsize=16)
-def _rows_kept(layout: _WarpLayout, count: int, width: int) -> _WarpLayout:
-    """``layout`` for ``count`` rows of grid 0 (of ``width`` samples each) and every other grid's
-    samples, the rows' places along y left for :func:`_finest_rows` to fill in."""
+def _rows_kept(shapes: tuple[tuple[int, int], ...], rows: int, columns: int, width: int, height: int,
+               device: torch.device, count: int) -> _WarpLayout:
+    """:func:`_warp_layout` for ``count`` rows of grid 0 and every other grid's samples, the rows'
+    places along y left for :func:`_finest_rows` to fill in."""
+    layout = _warp_layout(shapes, rows, columns, width, height, device)
     first, kept = layout.counts[0], count * width
 
     def cut(per_sample: torch.Tensor) -> torch.Tensor:

@@ -277,6 +277,18 @@ def test_zero_motion_leaves_every_grid_exactly_as_it_was():
     assert all(torch.equal(m, g) for m, g in zip(moved, grids))
 
 
+def test_a_field_of_one_level_warps_as_a_batch_of_its_rows_and_whole():
+    """With grid 0 alone there is no coarser level to read the motion at: zero motion gives it
+    back, and a whole-pixel motion shifts it, on a batch of its rows as on every row."""
+    grids = _grids(40, 24, 1)
+    assert torch.equal(warp(grids, torch.zeros(2 * 6, 10), 40, 24)[0], grids[0])
+    motion = torch.cat([torch.zeros(6, 10), torch.full((6, 10), 4.0)])
+    whole = warp(grids, motion, 40, 24)[0]
+    assert torch.equal(whole[:, :-4], grids[0][:, 4:])
+    rows = torch.tensor([1, 5, 6, 20])
+    assert torch.equal(warp(grids, motion, 40, 24, rows)[0], whole[rows])
+
+
 def test_a_whole_pixel_motion_shifts_each_level_by_its_own_samples():
     """dx = 4 pixels everywhere: level 0 reads 4 samples to the right, level 1 two, level 2 one
     (the last columns repeat the edge); dy = -4 likewise rows up."""
