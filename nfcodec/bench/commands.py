@@ -228,6 +228,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
 
     from ..encoder import PRESETS
     from ..field import fit_threads, resolve_device
+    from ..field.fused import kernel_available
     from ..media import read_frames
     from . import speed as speed_bench
 
@@ -235,8 +236,10 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     cpu = f"CPU ({platform.processor() or platform.machine()}, {fit_threads()} threads)"
     name = torch.cuda.get_device_name(target) if target.type == "cuda" else cpu
     ceiling = speed_bench.matmul_ceiling(target)
-    click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9)")
-    figures: dict = {"device": name, "ceiling_gflops": ceiling, "nfcodec": __version__,
+    fused = target.type == "cpu" and kernel_available()
+    click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9); "
+               f"large I-frames' distortion by {'the fused kernel' if fused else 'torch operators'}")
+    figures: dict = {"device": name, "ceiling_gflops": ceiling, "fused_kernel": fused, "nfcodec": __version__,
                      "commit": rd_table.current_commit(),
                      "date": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
     clip_images = list(read_frames(clip))

@@ -16,7 +16,7 @@ from typing import Any, cast
 
 import torch
 
-from ..field import FramePixels, average, run_concurrently, total
+from ..field import FramePixels, average, run_concurrently, squared_error
 from .presets import Schedule, rounded_iterations
 from .rate import RatedTensors
 
@@ -224,17 +224,18 @@ def _rounded_loss(adam: _Adam) -> float:
 #: A term of a loss that a split loss (:func:`loss_function`) makes apart from the others: of the
 #: trained values, its value and the part of the distortion it holds (None for the rate term).
 Term = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor | None]]
-#: The parts an I-frame's batch distortion splits into (:func:`loss_function`): beside the rate
-#: term, three parts let two threads share the work about evenly (the rate term is the longest).
-DISTORTION_PARTS = 3
+#: ``errors(values, rows, wanted)``: the sum of squared errors of pixel ``rows`` of the trained values
+#: against ``wanted`` (3, len(rows)), as :meth:`~nfcodec.field.FramePixels.squared_error` makes it.
+SquaredErrors = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 #: The least pixels of a batch whose loss is split (:func:`loss_function`): a large frame's batches.
 SPLIT_PIXELS = 1 << 15
 
 
 def loss_function(values_of: Callable[[bool], torch.Tensor],
                   colours: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor], target: torch.Tensor,
-                  rate: RatedTensors | None = None, row_length: int = 1, parts: int = 1,
-                  rate_rows: Callable[[torch.Tensor], torch.Tensor] | None = None) -> LossFunction:
+                  rate: RatedTensors | None = None, row_length: int = 1, parts: int = 0,
+                  rate_rows: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                  errors: SquaredErrors | None = None) -> LossFunction:
     """(MSE + rate, MSE) on all pixel rows, or on the rows asked for, of the trained values.
 
     ``values_of(rounding)`` gives the trained values as the loss sees them (rounded or not),
@@ -244,12 +245,12 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     (:func:`~nfcodec.field.network.mlp`): against an (N, 3) target it read a transposed
     view, and took 2.5x as long with its gradient (1.25 ms against 0.49 at 2^16 pixels).
 
-    With ``parts`` > 1, on a batch of :data:`SPLIT_PIXELS` or more, with a rate, the loss is
-    split into terms (:func:`sum_of_terms`): the rate, and the distortion of ``parts`` parts of
+    With ``parts`` (1 or more), on a batch of :data:`SPLIT_PIXELS` or more, with a rate, the loss
+    is split into terms (:func:`sum_of_terms`): the rate, and the distortion of ``parts`` parts of
     the batch (whole runs of ``row_length`` pixels), each made with its own gradient, on as many
-    threads as the fit runs on. The split does not depend on the thread count, so neither
-    do the bytes. (A P-frame's parts would each warp every coarse grid again, which made a
-    640x360 P-frame slower: it is not split.) With ``rate_rows``, a batch's rate term is
+    threads as the fit runs on, by ``errors`` when given (else from ``colours``). The split does
+    not depend on the thread count, so neither do the bytes. (A P-frame's parts would each warp
+    every coarse grid again, which made a 640x360 P-frame slower: it is not split.) With ``rate_rows``, a batch's rate term is
     estimated from the rows of the first tensor (a grid of the frame's pixels) that
     ``rate_rows(rows)`` gives, the rows the batch reads (:meth:`~.rate.RatedTensors.cost_on_rows`).
     """
@@ -258,10 +259,11 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     def loss_of(rows: torch.Tensor | None, rounding: bool) -> tuple[torch.Tensor, torch.Tensor]:
         values = values_of(rounding)
         read = None if rows is None or rate_rows is None else rate_rows(rows)
-        if parts > 1 and rows is not None and rate is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
+        if parts and rows is not None and rate is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
             count = 3 * len(rows)
             terms: list[Term] = [functools.partial(_rate_term, rate, read)]  # the longest first
-            terms += [functools.partial(_distortion_part, colours, part, channels.index_select(1, part), count)
+            part_errors = errors or (lambda values, part, wanted: squared_error(colours(values, part), wanted))
+            terms += [functools.partial(_distortion_part, part_errors, part, channels.index_select(1, part), count)
                       for part in _parts(rows, row_length, parts)]
             return sum_of_terms(values, terms, torch.get_num_threads() if values.device.type == "cpu" else 1)
         wanted = channels if rows is None else channels.index_select(1, rows)
@@ -271,6 +273,17 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     return loss_of
 
 
+def distortion_parts(fused: bool) -> int:
+    """The parts an I-frame's batch distortion splits into beside the rate term (:func:`loss_function`).
+
+    Made by torch's operators, three let two threads share the work about evenly (the rate term
+    is the longest); by the fused kernel (``fused``, :mod:`nfcodec.field.fused`), one, since each
+    part's gradient of all the values then costs more than the evening out gains
+    (docs/notes.md#fused-distortion).
+    """
+    return 1 if fused else 3
+
+
 def _parts(rows: torch.Tensor, row_length: int, parts: int) -> list[torch.Tensor]:
     """``rows`` in ``parts`` parts of whole runs of ``row_length`` (the first ones longer)."""
     runs = -(-len(rows) // row_length)
@@ -278,10 +291,10 @@ def _parts(rows: torch.Tensor, row_length: int, parts: int) -> list[torch.Tensor
     return list(rows.split(each))
 
 
-def _distortion_part(colours: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor], rows: torch.Tensor,
-                     wanted: torch.Tensor, count: int, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _distortion_part(errors: SquaredErrors, rows: torch.Tensor, wanted: torch.Tensor, count: int,
+                     values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The squared errors of pixel ``rows`` of ``values`` over ``count`` (the batch's channel values): its part of the MSE."""
-    part = total((colours(values, rows).t() - wanted) ** 2) / count
+    part = errors(values, rows, wanted) / count
     return part, part
 
 

@@ -22,7 +22,7 @@ from .kinds import Field, FieldKind, FramePixels, encodings, field_of, frame_pix
 from .latent import LatentField, LatentKind, LatentPixels, latent_features, moved, warp
 from .lora import LoRA, adapted_mlp, factorize, init_lora, merge, truncate
 from .network import init_weights, mlp, to_uint8
-from .sums import average, total
+from .sums import average, squared_error, total
 
 __all__ = [
     "DEVICES",
@@ -62,6 +62,7 @@ __all__ = [
     "reproducible_threads",
     "resolve_device",
     "run_concurrently",
+    "squared_error",
     "thread_limit",
     "to_uint8",
     "total",

@@ -15,6 +15,7 @@ from .encoding import frequency_encoding, grid_features, pixel_grid
 from .kinds import FieldKind, register
 from .lora import LoRA, adapted_mlp
 from .network import RENDER_TILE, init_weights, mlp, to_uint8
+from .sums import squared_error
 
 #: Renderings up to this many pixels keep their encoded grid for the next frame;
 #: larger ones encode each tile as they go, so memory stays bounded.
@@ -93,6 +94,13 @@ class FrequencyPixels:
     def colours(self, matrices: list[torch.Tensor], rows: torch.Tensor | None = None) -> torch.Tensor:
         """RGB of pixels ``rows`` (all by default) of the field of ``matrices``."""
         return mlp(matrices, self.features if rows is None else self.features[rows])
+
+    #: The frequency-encoded field's squared error is torch's operators'.
+    fused = False
+
+    def squared_error(self, matrices: list[torch.Tensor], rows: torch.Tensor, wanted: torch.Tensor) -> torch.Tensor:
+        """The sum of squared errors of :meth:`colours` of ``rows`` against ``wanted`` (3, len(rows))."""
+        return squared_error(self.colours(matrices, rows), wanted)
 
     def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
                 motion: torch.Tensor | None = None) -> torch.Tensor:

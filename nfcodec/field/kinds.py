@@ -74,6 +74,9 @@ class FramePixels(Protocol):
     width: int
     height: int
     device: torch.device
+    @property
+    def fused(self) -> bool:
+        """Whether :meth:`squared_error` runs as one compiled kernel (:mod:`~nfcodec.field.fused`)."""
 
     def fresh(self, generator: torch.Generator) -> list[torch.Tensor]:
         """The matrices an I-frame's fit starts from (random layers, drawn from ``generator``)."""
@@ -83,6 +86,10 @@ class FramePixels(Protocol):
 
     def colours(self, matrices: list[torch.Tensor], rows: torch.Tensor | None = None) -> torch.Tensor:
         """RGB of pixels ``rows`` (all by default; else as :meth:`sample` draws them) of the field of ``matrices``."""
+
+    def squared_error(self, matrices: list[torch.Tensor], rows: torch.Tensor, wanted: torch.Tensor) -> torch.Tensor:
+        """The sum of squared errors of :meth:`colours` of ``rows`` against ``wanted`` (3, len(rows): a
+        channel per row), with its gradient in ``matrices``."""
 
     def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
                 motion: torch.Tensor | None = None) -> torch.Tensor:

@@ -20,9 +20,11 @@ import torch
 
 from ..errors import SettingsError
 from ..format import LatentArchitecture
+from .fused import ReadLayout, fused_squared_error, kernel_available
 from .kinds import FieldKind, register
 from .lora import LoRA
 from .network import RENDER_TILE, init_weights, mlp, to_uint8
+from .sums import squared_error
 
 #: Keys' cubic convolution parameter of the coarse levels and of the motion warp (Keys' own choice,
 #: which reproduces quadratics): the reads a fit trains through.
@@ -391,6 +393,50 @@ def _coarse_at(shapes: tuple[tuple[int, int], ...], device: torch.device) -> tor
     return torch.from_numpy(np.concatenate([flat, flat + width])).to(device)
 
 
+#: The largest factor between a level's width and the frame's that the fused kernel reads by phases.
+PHASED_FACTOR = 64
+
+
+@lru_cache(maxsize=16)
+def _read_layout(shapes: tuple[tuple[int, ...], ...], width: int, height: int) -> ReadLayout:
+    """How the fused kernel reads the coarse levels of ``shapes`` in a ``width`` x ``height`` frame
+    (:class:`~nfcodec.field.fused.ReadLayout`): along y by :func:`render_taps`; along x where a
+    level's factor f (a power of two up to :data:`PHASED_FACTOR`) divides the width, pixel j f + p
+    reads samples j - 2 to j + 2 with p's weights, the same for every j (with the samples past
+    each end the end's, as :func:`render_taps` clamps them), else by :func:`render_taps`."""
+    cpu = torch.device("cpu")
+    y_taps: list[torch.Tensor] = []
+    y_weights: list[torch.Tensor] = []
+    x_taps: list[torch.Tensor] = []
+    x_weights: list[torch.Tensor] = []
+    factors: list[int] = []
+    coefs: list[torch.Tensor] = []
+    for level, (rows, columns) in enumerate(shapes[1:], start=1):
+        a = level_kernel(level)
+        for (index, weights), taps, into in ((render_taps(height, rows, cpu, a), y_taps, y_weights),
+                                             (render_taps(width, columns, cpu, a), x_taps, x_weights)):
+            taps.append(index.to(torch.int32))
+            into.append(weights)
+        factor = width // columns
+        phased = factor * columns == width and factor <= PHASED_FACTOR and factor & (factor - 1) == 0
+        factors.append(factor if phased else 0)
+        coefs.append(_phase_weights(factor, a).repeat(1, PHASED_FACTOR // factor) if phased else torch.zeros(5, PHASED_FACTOR))
+    if not factors:  # grid 0 alone
+        no_taps, no_weights = torch.zeros(1, dtype=torch.int32), torch.zeros(1)
+        return ReadLayout(no_taps, no_weights, (), no_weights, no_taps, no_weights)
+    return ReadLayout(torch.stack(y_taps).contiguous(), torch.stack(y_weights).contiguous(), tuple(factors),
+                      torch.stack(coefs).contiguous(), torch.stack(x_taps).contiguous(), torch.stack(x_weights).contiguous())
+
+
+def _phase_weights(factor: int, a: float) -> torch.Tensor:
+    """The (5, factor) weights with which pixel j factor + p of an axis reads samples j - 2 to j + 2
+    of a level ``factor`` times coarser (Keys' kernel of parameter ``a``; column p, one per phase)."""
+    u = (2 * torch.arange(factor, dtype=torch.float64) + 1) / (2 * factor) - 0.5  # past sample j, in (-1/2, 1/2)
+    first = torch.floor(u)
+    places = first.to(torch.int64)[None, :] + torch.arange(1, 5)[:, None]  # samples first - 1 to first + 2 of j - 2 to j + 2
+    return torch.zeros(5, factor, dtype=torch.float64).scatter_(0, places, cubic_weights(u - first, a)).to(torch.float32)
+
+
 @lru_cache(maxsize=64)
 def reader(length: int, size: int, device: torch.device, a: float = KEYS_A) -> torch.Tensor:
     """The (length, size) matrix that reads an axis of ``size`` samples at the pixel centres of a
@@ -475,6 +521,25 @@ class LatentPixels:
         levels = self.architecture.levels
         return mlp(matrices[levels:], latent_features(matrices[:levels], self.width, self.height,
                                                       None if rows is None else self.image_rows(rows)))
+
+    @property
+    def fused(self) -> bool:
+        """Whether :meth:`squared_error` runs the fused kernel: on the CPU where it is built, and
+        where every coarse level lies between the pixel centres (all but 1-pixel frames)."""
+        grids = self.architecture.grid_shapes(self.width, self.height)
+        return (self.device.type == "cpu" and kernel_available()
+                and all(shape != (self.height, self.width) for shape in grids[1:]))
+
+    def squared_error(self, matrices: list[torch.Tensor], rows: torch.Tensor, wanted: torch.Tensor) -> torch.Tensor:
+        """The sum of squared errors of :meth:`colours` of ``rows`` (whole image rows) against
+        ``wanted`` (3, len(rows)), with its gradient in ``matrices``: on the CPU by the fused
+        kernel where it is built (:mod:`~nfcodec.field.fused`), else by torch's operators."""
+        if not self.fused:
+            return squared_error(self.colours(matrices, rows), wanted)
+        levels = self.architecture.levels
+        shapes = tuple(tuple(m.shape) for m in matrices[:levels])
+        return fused_squared_error(matrices[:levels], matrices[levels:], self.image_rows(rows), wanted,
+                                   _read_layout(shapes, self.width, self.height))
 
     def image_rows(self, pixels: torch.Tensor) -> torch.Tensor:
         """The image rows that ``pixels``, whole rows as :meth:`sample` draws them, consist of."""

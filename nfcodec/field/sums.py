@@ -36,3 +36,9 @@ def total(x: torch.Tensor) -> torch.Tensor:
 def average(x: torch.Tensor) -> torch.Tensor:
     """The mean of every element of ``x``, the same on any thread count (see :func:`total`)."""
     return total(x) / max(x.numel(), 1)
+
+
+def squared_error(colours: torch.Tensor, wanted: torch.Tensor) -> torch.Tensor:
+    """The sum of squared errors of ``colours`` (N, 3) against ``wanted`` (3, N: a channel per row,
+    the layout of the MLP's output underneath), the same on any thread count."""
+    return total((colours.t() - wanted) ** 2)

@@ -9,16 +9,19 @@ import torch
 
 from nfcodec.encoder import PRESETS
 from nfcodec.encoder.fits import Packed
-from nfcodec.encoder.optimise import DISTORTION_PARTS, SPLIT_PIXELS, loss_function
+from nfcodec.encoder.optimise import SPLIT_PIXELS, distortion_parts, loss_function
 from nfcodec.encoder.rate import Rate
 from nfcodec.field import available_cpus, frame_extent, frame_pixels, run_concurrently
+from nfcodec.field.fused import kernel_available
 
 WIDTH, HEIGHT = 320, 240
 
 
-def loss_and_gradient(parts: int, threads: int, rounding: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def loss_and_gradient(parts: int, threads: int, rounding: bool, fused: bool = False
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The default field's I-frame loss at 320x240 on a batch of 2^15 pixels and more, from
-    random grids, with the batch's distortion in ``parts`` parts, on ``threads`` threads."""
+    random grids, with the batch's distortion in ``parts`` parts (0: not split), on ``threads``
+    threads; its squared errors by the fused kernel with ``fused``."""
     architecture = PRESETS["default"].architecture
     pixels = frame_pixels(architecture, WIDTH, HEIGHT, frame_extent(WIDTH, HEIGHT), torch.device("cpu"))
     generator = torch.Generator().manual_seed(3)
@@ -26,8 +29,10 @@ def loss_and_gradient(parts: int, threads: int, rounding: bool) -> tuple[torch.T
     steps = tuple(2.0**-5 if i < architecture.levels else 2.0**-7 for i in range(len(packed.shapes)))
     rated = Rate(steps, 1e-4, architecture.levels).of(packed.shapes, packed.flat.device)
     target = torch.rand(WIDTH * HEIGHT, 3, generator=generator)
+    errors = (lambda values, rows, wanted: pixels.squared_error(packed.unpack(values), rows, wanted)) if fused else None
     loss_of = loss_function(lambda r: rated.view(packed.flat, r),
-                            lambda values, rows: pixels.colours(packed.unpack(values), rows), target, rated, WIDTH, parts)
+                            lambda values, rows: pixels.colours(packed.unpack(values), rows), target, rated, WIDTH, parts,
+                            errors=errors)
     rows = pixels.sample(SPLIT_PIXELS + 3 * WIDTH, generator)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -40,15 +45,19 @@ def loss_and_gradient(parts: int, threads: int, rounding: bool) -> tuple[torch.T
     return loss.detach(), distortion, packed.flat.grad
 
 
+@pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("rounding", [False, True])
-def test_a_split_loss_is_the_whole_one_and_the_same_on_one_thread_and_two(rounding):
-    whole = loss_and_gradient(1, 1, rounding)
-    split = loss_and_gradient(DISTORTION_PARTS, 1, rounding)
+def test_a_split_loss_is_the_whole_one_and_the_same_on_one_thread_and_two(rounding, fused):
+    if fused and not kernel_available():
+        pytest.skip("no C compiler built the fused kernel here")
+    whole = loss_and_gradient(0, 1, rounding)
+    parts = distortion_parts(fused)
+    split = loss_and_gradient(parts, 1, rounding, fused)
     for together, apart in zip(whole, split):
         assert torch.allclose(together, apart, rtol=1e-4, atol=1e-6)
     assert not torch.equal(whole[2], split[2]), "the split should add in other places: is it split at all?"
     if available_cpus() >= 2:
-        on_two = loss_and_gradient(DISTORTION_PARTS, 2, rounding)
+        on_two = loss_and_gradient(parts, 2, rounding, fused)
         assert all(torch.equal(one, two) for one, two in zip(split, on_two))
 
 

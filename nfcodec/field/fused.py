@@ -1,0 +1,189 @@
+"""The latent field's squared error with its gradient in one compiled pass (CPU).
+
+A fit's distortion on a large frame under torch is some forty operators, each of which
+reads and writes all of a batch's activations: at 2^16 pixels a hidden layer's 16 rows are
+4 MiB, past a core's cache, so most of an iteration waits on memory (ReLU's gradient alone
+took 0.9 ms a call where a product of the same size took 0.1). ``fused.c`` does the same
+arithmetic a pixel row at a time: each coarse level read along y (4 taps), then 64 pixels at a
+time, the tile's activations in the cache, each level read along x (a factor's 5 phase weights
+where the level's factor divides the width, else each pixel's 4 taps), the MLP, the squared
+error, and back through them.
+
+The C source is compiled at first use by the system's C compiler (``$CC``, else ``cc``) with
+``-O3 -march=native`` into the user's cache (``$XDG_CACHE_HOME/nfcodec``, else
+``~/.cache/nfcodec``), one library per source, compiler and CPU. Without a compiler, or with
+``NFCODEC_FUSED=0``, :func:`kernel_available` is False and the fits use torch's operators (a
+compiler that fails to build it says so once, a ``RuntimeWarning``): the same loss to float
+rounding, so an encode's bytes then differ in places (a seed still gives the same bytes on one
+machine, whatever the thread count).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import warnings
+from functools import cache
+from pathlib import Path
+from typing import Any, NamedTuple, cast
+
+import torch
+
+SOURCE = Path(__file__).with_name("fused.c")
+FLAGS = ("-O3", "-march=native", "-shared", "-fPIC", "-std=gnu11")
+#: The environment variable that turns the kernel off ("0").
+SWITCH = "NFCODEC_FUSED"
+_lock = threading.Lock()
+
+
+class ReadLayout(NamedTuple):
+    """How the kernel reads a frame's coarse levels (levels 1 and up, in order): along y each
+    image row's 4 taps and weights (levels - 1, height, 4); along x a level's factor (its width
+    times the factor is the frame's, a power of two up to 64) and its 5 x 64 phase weights, or
+    factor 0 and every pixel's 4 taps and weights (levels - 1, width, 4)."""
+
+    y_taps: torch.Tensor
+    y_weights: torch.Tensor
+    factors: tuple[int, ...]
+    coefs: torch.Tensor
+    x_taps: torch.Tensor
+    x_weights: torch.Tensor
+
+
+def kernel_available() -> bool:
+    """Whether the kernel runs here: built (or found built), and not turned off by ``NFCODEC_FUSED=0``."""
+    return os.environ.get(SWITCH, "1") != "0" and _library() is not None
+
+
+def fused_squared_error(grids: list[torch.Tensor], weights: list[torch.Tensor], image_rows: torch.Tensor,
+                        wanted: torch.Tensor, layout: ReadLayout) -> torch.Tensor:
+    """The sum of squared errors of image rows ``image_rows`` (distinct, int64) of the latent field of
+    ``grids`` (grid 0 the frame's size) and ``weights`` (the layers, (out, in + 1)) against ``wanted``
+    (a channel per row, (3, rows x width)), with its gradient in the grids and the weights: what
+    ``total((mlp(weights, latent_features(grids, width, height, image_rows)).t() - wanted) ** 2)``
+    gives, the levels read as ``layout`` says (:func:`~nfcodec.field.latent_features` reads them
+    with the same weights)."""
+    return cast(torch.Tensor, _SquaredError.apply(image_rows, wanted, layout, len(grids), *grids, *weights))
+
+
+class _SquaredError(torch.autograd.Function):
+    """:func:`fused_squared_error`: the kernel makes the gradients with the value; backward scales them."""
+
+    @staticmethod
+    def forward(ctx: Any, image_rows: torch.Tensor, wanted: torch.Tensor, layout: ReadLayout, levels: int,  # noqa: D102
+                *matrices: torch.Tensor) -> torch.Tensor:
+        inputs = [m.detach().to(torch.float32).contiguous() for m in matrices]
+        grads = [torch.zeros_like(m) for m in inputs]
+        total = _call(image_rows.to(torch.int64).contiguous(), wanted.to(torch.float32).contiguous(), layout,
+                      inputs[:levels], inputs[levels:], grads[:levels], grads[levels:])
+        ctx.save_for_backward(*grads)
+        return inputs[0].new_tensor(total)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:  # noqa: D102
+        return (None, None, None, None, *(grad * g for g in ctx.saved_tensors))
+
+
+def _call(image_rows: torch.Tensor, wanted: torch.Tensor, layout: ReadLayout, grids: list[torch.Tensor],
+          weights: list[torch.Tensor], g_grids: list[torch.Tensor], g_weights: list[torch.Tensor]) -> float:
+    """Run the kernel on contiguous float32 CPU tensors, adding the gradients into ``g_grids`` and ``g_weights``."""
+    library = _library()
+    if library is None:
+        raise RuntimeError("the fused kernel is not built (see nfcodec.field.fused.kernel_available)")
+    height, width = grids[0].shape
+    dims = [weights[0].shape[1] - 1] + [w.shape[0] for w in weights]
+    inside = len(image_rows) == 0 or (int(image_rows.min()) >= 0 and int(image_rows.max()) < height)
+    if (dims[0] != len(grids) or wanted.shape != (dims[-1], len(image_rows) * width) or not inside
+            or len(layout.factors) != len(grids) - 1):
+        raise ValueError(f"fused_squared_error: {len(image_rows)} rows (of {height}) of {len(grids)} grids, {width} "
+                         f"wide, against wanted {tuple(wanted.shape)}, a first layer of {dims[0]} inputs and a layout "
+                         f"of {len(layout.factors) + 1} levels")
+    total = library.nf_squared_error(
+        len(image_rows), _address(image_rows), width, len(grids), _addresses(grids), _ints(g.shape[0] for g in grids),
+        _ints(g.shape[1] for g in grids), _address(layout.y_taps), _address(layout.y_weights), _ints(layout.factors),
+        _address(layout.coefs), _address(layout.x_taps), _address(layout.x_weights), len(weights), _ints(dims),
+        _addresses(weights), _address(wanted), _addresses(g_grids), _addresses(g_weights))
+    if total < 0:
+        raise MemoryError("the fused kernel could not allocate its tiles")
+    return float(total)
+
+
+def _addresses(tensors: list[torch.Tensor]) -> Any:
+    """A C array of the tensors' data pointers (one element at least, as C wants)."""
+    return (ctypes.c_void_p * max(1, len(tensors)))(*(t.data_ptr() for t in tensors))
+
+
+def _ints(values: Any) -> Any:
+    """A C array of ints (one element at least)."""
+    values = list(values)
+    return (ctypes.c_int * max(1, len(values)))(*values)
+
+
+def _address(t: torch.Tensor) -> ctypes.c_void_p:
+    """A tensor's data pointer for C."""
+    return ctypes.c_void_p(t.data_ptr())
+
+
+@cache
+def _library() -> ctypes.CDLL | None:
+    """The compiled kernel, built into the cache on first use; None where it cannot be built or loaded."""
+    with _lock:
+        try:
+            path = _built()
+            if path is None:
+                return None
+            library = ctypes.CDLL(str(path))
+        except OSError:
+            return None
+        library.nf_squared_error.restype = ctypes.c_double
+        return library
+
+
+def _built() -> Path | None:
+    """The library's path in the cache, compiling it there (atomically: concurrent encodes may race) when
+    missing; None without a compiler (``$CC``, which may carry arguments, else ``cc``) or where it fails."""
+    command = shlex.split(os.environ.get("CC", "cc"))
+    compiler = shutil.which(command[0]) if command else None
+    if compiler is None:
+        return None
+    source = SOURCE.read_bytes()
+    command = [compiler, *command[1:], *FLAGS]
+    key = hashlib.sha256(b"\0".join([source, " ".join(command).encode(), _cpu().encode()])).hexdigest()[:16]
+    try:
+        folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "nfcodec"
+        path = folder / f"fused-{key}.so"
+        if path.exists():
+            return path
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as scratch:
+            built = Path(scratch) / path.name
+            done = subprocess.run([*command, "-o", str(built), str(SOURCE)], capture_output=True, timeout=120)
+            if done.returncode != 0:
+                said = [line for line in done.stderr.decode(errors="replace").splitlines() if "error" in line]
+                raise OSError(f"{' '.join(command)} exited {done.returncode}" + (f": {said[0].strip()}" if said else ""))
+            os.replace(built, path)
+    except (OSError, RuntimeError, subprocess.SubprocessError) as error:  # RuntimeError: no home folder
+        warnings.warn(f"nfcodec: the fused kernel did not build ({error}); the fits use torch's operators",
+                      RuntimeWarning, stacklevel=2)
+        return None
+    return path
+
+
+def _cpu() -> str:
+    """What names this CPU for ``-march=native``: the machine and, on Linux, the first core's model and flags."""
+    described = [platform.machine(), sys.platform]
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as info:
+            described += [line for line in info.read().split("\n\n")[0].splitlines()
+                          if line.startswith(("model name", "flags", "Features"))]
+    except OSError:
+        pass
+    return "\n".join(described)
