@@ -25,9 +25,11 @@ P-frames too, docs/notes.md#coding)
 
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
+from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
@@ -35,7 +37,10 @@ import torch
 
 from ..coding.contexts import CONTEXT_SHIFTS, NEAR
 from ..field import total
+from ..field.fused import compiled
 
+#: The C kernel of a large I-frame's rate term (:class:`_RateOnRows`), built at first use (:func:`~nfcodec.field.fused.compiled`).
+RATE_SOURCE = Path(__file__).with_name("rate.c")
 #: Smallest bin probability the rate counts: the coder's own floor, 2^-24.
 _FLOOR = math.log(2.0**-24)
 #: Smallest Laplace scale, in steps, the rate uses: keeps the gradient finite when a tensor is all zeros.
@@ -258,10 +263,16 @@ class _RateOnRows(torch.autograd.Function):
     autograd, the gathers of the rows and of the rows above them, the residuals' pads and
     concatenations and the slices of the flat values each made a gradient of every value; this
     was the longest of a large I-frame's terms (:func:`~.optimise.sum_of_terms`), which the
-    others wait for."""
+    others wait for. On the CPU, where it is built, the kernel of ``rate.c`` makes both
+    (:func:`_rate_on_rows_compiled`)."""
 
     @staticmethod
     def forward(ctx: Any, flat: torch.Tensor, rated: RatedTensors, rows: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        library = compiled(RATE_SOURCE) if flat.device.type == "cpu" and flat.dtype == torch.float32 else None
+        if library is not None:
+            value, gradient = _rate_on_rows_compiled(library, flat.detach().contiguous(), rated, rows)
+            ctx.save_for_backward(gradient)
+            return flat.new_tensor(value)
         height, width = rated.shapes[0]
         first = height * width
         grid = flat[:first].view(height, width)
@@ -291,6 +302,31 @@ class _RateOnRows(torch.autograd.Function):
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:  # noqa: D102
         (gradient,) = ctx.saved_tensors
         return grad * gradient, None, None
+
+
+def _rate_on_rows_compiled(library: ctypes.CDLL, flat: torch.Tensor, rated: RatedTensors, rows: torch.Tensor
+                           ) -> tuple[float, torch.Tensor]:
+    """:class:`_RateOnRows`'s value and gradient by the kernel of ``rate.c``: each tensor (as a
+    matrix of its first dimension's rows) in three passes, the first one's rows ``rows`` only,
+    where torch's operators made about a hundred (docs/notes.md#fused-distortion)."""
+    library.nf_rate.restype = ctypes.c_double
+    gradient = torch.zeros_like(flat)
+    rows = rows.to(torch.int64).contiguous()
+    value, start = 0.0, 0
+    for k, (shape, size) in enumerate(zip(rated.shapes, rated.sizes)):
+        height = shape[0] if shape else 1
+        part, some = slice(start, start + size), k == 0
+        share = height / len(rows) if some else 1.0  # the rows' share of the grid
+        value += library.nf_rate(
+            ctypes.c_void_p(flat[part].data_ptr()), ctypes.c_int64(height), ctypes.c_int64(size // max(height, 1)),
+            ctypes.c_void_p(rows.data_ptr()) if some else None, ctypes.c_int64(len(rows) if some else height),
+            int(k < rated.rate.predicted), ctypes.c_float(rated.rate.steps[k]), ctypes.c_float(_MIN_SCALE),
+            ctypes.c_float(_FLOOR), ctypes.c_double(-rated.rate.per_pixel * share / math.log(2.0)),
+            ctypes.c_void_p(gradient[part].data_ptr()))
+        start += size
+    if math.isnan(value):
+        raise MemoryError("the rate term's kernel could not allocate its buffers")
+    return value, gradient
 
 
 def _row_residuals(values: torch.Tensor, uppers: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,5 @@
-"""The latent field's squared error with its gradient in one compiled pass (CPU).
+"""The latent field's squared error with its gradient in one compiled pass (CPU), and the
+building of such kernels.
 
 A fit's distortion on a large frame under torch is some forty operators, each of which
 reads and writes all of a batch's activations: at 2^16 pixels a hidden layer's 16 rows are
@@ -9,7 +10,8 @@ time, the tile's activations in the cache, each level read along x (a factor's 5
 where the level's factor divides the width, else each pixel's 4 taps), the MLP, the squared
 error, and back through them.
 
-The C source is compiled at first use by the system's C compiler (``$CC``, else ``cc``) with
+A kernel's C source (this one's, and the rate term's in ``nfcodec/encoder/rate.c``) is compiled
+at first use by the system's C compiler (``$CC``, else ``cc``) with
 ``-O3 -march=native`` into the user's cache (``$XDG_CACHE_HOME/nfcodec``, else
 ``~/.cache/nfcodec``), one library per source, compiler and CPU. Without a compiler, or with
 ``NFCODEC_FUSED=0``, :func:`kernel_available` is False and the fits use torch's operators (a
@@ -59,8 +61,8 @@ class ReadLayout(NamedTuple):
 
 
 def kernel_available() -> bool:
-    """Whether the kernel runs here: built (or found built), and not turned off by ``NFCODEC_FUSED=0``."""
-    return os.environ.get(SWITCH, "1") != "0" and _library() is not None
+    """Whether the squared error's kernel runs here: built (or found built), and not turned off by ``NFCODEC_FUSED=0``."""
+    return compiled(SOURCE) is not None
 
 
 def fused_squared_error(grids: list[torch.Tensor], weights: list[torch.Tensor], image_rows: torch.Tensor,
@@ -95,9 +97,10 @@ class _SquaredError(torch.autograd.Function):
 def _call(image_rows: torch.Tensor, wanted: torch.Tensor, layout: ReadLayout, grids: list[torch.Tensor],
           weights: list[torch.Tensor], g_grids: list[torch.Tensor], g_weights: list[torch.Tensor]) -> float:
     """Run the kernel on contiguous float32 CPU tensors, adding the gradients into ``g_grids`` and ``g_weights``."""
-    library = _library()
+    library = compiled(SOURCE)
     if library is None:
         raise RuntimeError("the fused kernel is not built (see nfcodec.field.fused.kernel_available)")
+    library.nf_squared_error.restype = ctypes.c_double
     height, width = grids[0].shape
     dims = [weights[0].shape[1] - 1] + [w.shape[0] for w in weights]
     inside = len(image_rows) == 0 or (int(image_rows.min()) >= 0 and int(image_rows.max()) < height)
@@ -132,46 +135,51 @@ def _address(t: torch.Tensor) -> ctypes.c_void_p:
     return ctypes.c_void_p(t.data_ptr())
 
 
+def compiled(source: Path) -> ctypes.CDLL | None:
+    """The library of the C file ``source``, built into the cache on first use as this module's
+    docstring says; None where it cannot be built or loaded, or where ``NFCODEC_FUSED=0`` turns
+    the compiled kernels off."""
+    return None if os.environ.get(SWITCH, "1") == "0" else _library(source)
+
+
 @cache
-def _library() -> ctypes.CDLL | None:
-    """The compiled kernel, built into the cache on first use; None where it cannot be built or loaded."""
+def _library(source: Path) -> ctypes.CDLL | None:
+    """:func:`compiled`, once a process for each source."""
     with _lock:
+        path = _built(source)
         try:
-            path = _built()
-            if path is None:
-                return None
-            library = ctypes.CDLL(str(path))
-        except OSError:
+            return None if path is None else ctypes.CDLL(str(path))
+        except OSError as error:
+            warnings.warn(f"nfcodec: the compiled kernel {path} did not load ({error}); the fits use torch's operators",
+                          RuntimeWarning, stacklevel=3)
             return None
-        library.nf_squared_error.restype = ctypes.c_double
-        return library
 
 
-def _built() -> Path | None:
+def _built(source_path: Path) -> Path | None:
     """The library's path in the cache, compiling it there (atomically: concurrent encodes may race) when
     missing; None without a compiler (``$CC``, which may carry arguments, else ``cc``) or where it fails."""
     command = shlex.split(os.environ.get("CC", "cc"))
     compiler = shutil.which(command[0]) if command else None
     if compiler is None:
         return None
-    source = SOURCE.read_bytes()
+    source = source_path.read_bytes()
     command = [compiler, *command[1:], *FLAGS]
     key = hashlib.sha256(b"\0".join([source, " ".join(command).encode(), _cpu().encode()])).hexdigest()[:16]
     try:
         folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "nfcodec"
-        path = folder / f"fused-{key}.so"
+        path = folder / f"{source_path.stem}-{key}.so"
         if path.exists():
             return path
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=folder) as scratch:
             built = Path(scratch) / path.name
-            done = subprocess.run([*command, "-o", str(built), str(SOURCE)], capture_output=True, timeout=120)
+            done = subprocess.run([*command, "-o", str(built), str(source_path)], capture_output=True, timeout=120)
             if done.returncode != 0:
                 said = [line for line in done.stderr.decode(errors="replace").splitlines() if "error" in line]
                 raise OSError(f"{' '.join(command)} exited {done.returncode}" + (f": {said[0].strip()}" if said else ""))
             os.replace(built, path)
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:  # RuntimeError: no home folder
-        warnings.warn(f"nfcodec: the fused kernel did not build ({error}); the fits use torch's operators",
+        warnings.warn(f"nfcodec: {source_path.name} did not build ({error}); the fits use torch's operators",
                       RuntimeWarning, stacklevel=2)
         return None
     return path

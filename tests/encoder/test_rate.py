@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from nfcodec.coding.contexts import CONTEXT_SHIFTS, contexts
-from nfcodec.encoder.rate import Rate, laplace_mass_bits, sum_by_bin
+from nfcodec.encoder.rate import RATE_SOURCE, Rate, laplace_mass_bits, sum_by_bin
+from nfcodec.field.fused import SWITCH, compiled
 
 #: The floor of a value's log-mass, as the coder's: 2^-24.
 FLOOR = math.log(2.0**-24)
@@ -176,3 +177,28 @@ def test_the_rate_on_rows_has_the_gradient_of_its_formula(rows):
     assert torch.allclose(flat.grad, reference.grad, rtol=1e-9, atol=1e-12)
     untouched = sorted(set(range(40)) - set(rows) - {row - 1 for row in rows})
     assert flat.grad[:2400].view(40, 60)[untouched].abs().sum() == 0  # rows it neither reads nor predicts from
+
+
+@pytest.mark.skipif(compiled(RATE_SOURCE) is None, reason="no C compiler built the rate term's kernel here")
+@pytest.mark.parametrize("rows", [[0, 1, 2, 17, 39], [3, 4, 20, 38], list(range(40))])
+def test_the_rate_on_rows_by_its_kernel_is_torch_s(rows, monkeypatch):
+    """rate.c's value and gradient of the rate on rows (float32 on the CPU) against torch's operators'."""
+    shapes = [(40, 60), (20, 30), (9, 13), (16, 8), (3, 17)]
+    rate = Rate((0.01, 0.02, 0.05, 0.01, 0.004), 1e-3, 3)
+    tensors = tensors_with_zeros(shapes, 0.01)
+    rated = rate.of(tuple(shapes), torch.device("cpu"))
+    picked = torch.tensor(rows)
+
+    def value_and_gradient() -> tuple[float, torch.Tensor]:
+        flat = torch.cat([t.reshape(-1) for t in tensors]).requires_grad_()
+        cost = rated.cost_on_rows(flat, picked)
+        cost.backward()
+        assert flat.grad is not None
+        return cost.item(), flat.grad
+
+    by_kernel = value_and_gradient()
+    monkeypatch.setenv(SWITCH, "0")
+    by_torch = value_and_gradient()
+    assert by_kernel[0] == pytest.approx(by_torch[0], rel=1e-5)
+    assert torch.allclose(by_kernel[1], by_torch[1], rtol=1e-4, atol=1e-5 * float(by_torch[1].abs().max()))
+    assert not torch.equal(by_kernel[1], by_torch[1]), "the kernel should round differently: did it run?"

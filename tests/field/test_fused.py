@@ -92,7 +92,7 @@ def test_a_compiler_that_fails_leaves_the_kernel_unbuilt_and_says_so(monkeypatch
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     fused._library.cache_clear()
     try:
-        with pytest.warns(RuntimeWarning, match="the fused kernel did not build .*false"):
+        with pytest.warns(RuntimeWarning, match="fused.c did not build .*false"):
             assert not fused.kernel_available()
         assert not any(tmp_path.rglob("*.so"))
         monkeypatch.setenv("CC", "no-such-compiler")  # no compiler at all: quietly torch's operators
