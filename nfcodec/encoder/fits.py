@@ -16,7 +16,7 @@ from typing import cast
 import torch
 
 from ..field import FramePixels, LatentPixels, LoRA, init_lora
-from .optimise import IterationCallback, distortion_parts, loss_function, optimise
+from .optimise import IterationCallback, loss_function, optimise, split_for
 from .presets import Schedule, most_iterations, trial_iterations
 from .rate import Rate, RatedTensors
 
@@ -95,7 +95,7 @@ def fit_full(
     packed = Packed(weights)
     rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
     loss_of = loss_function(_seen(packed, rated), lambda values, rows: pixels.colours(packed.unpack(values), rows),
-                            target, rated, pixels.width, distortion_parts(pixels.fused), _grid_rows(pixels, packed, rate),
+                            target, rated, pixels.width, split_for(pixels.fused), _grid_rows(pixels, packed, rate),
                             lambda values, rows, wanted: pixels.squared_error(packed.unpack(values), rows, wanted))
     iterations = optimise([packed.flat], loss_of, pixels, schedule.for_pixels(len(target)), generator,
                       with_rounded_phase=rate is not None, on_iteration=on_iteration)

@@ -12,6 +12,8 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
+from fractions import Fraction
 from typing import Any, cast
 
 import torch
@@ -233,7 +235,7 @@ SPLIT_PIXELS = 1 << 15
 
 def loss_function(values_of: Callable[[bool], torch.Tensor],
                   colours: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor], target: torch.Tensor,
-                  rate: RatedTensors | None = None, row_length: int = 1, parts: int = 0,
+                  rate: RatedTensors | None = None, row_length: int = 1, split: Split | None = None,
                   rate_rows: Callable[[torch.Tensor], torch.Tensor] | None = None,
                   errors: SquaredErrors | None = None) -> LossFunction:
     """(MSE + rate, MSE) on all pixel rows, or on the rows asked for, of the trained values.
@@ -245,9 +247,9 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     (:func:`~nfcodec.field.network.mlp`): against an (N, 3) target it read a transposed
     view, and took 2.5x as long with its gradient (1.25 ms against 0.49 at 2^16 pixels).
 
-    With ``parts`` (1 or more), on a batch of :data:`SPLIT_PIXELS` or more, with a rate, the loss
-    is split into terms (:func:`sum_of_terms`): the rate, and the distortion of ``parts`` parts of
-    the batch (whole runs of ``row_length`` pixels), each made with its own gradient, on as many
+    With a ``split``, on a batch of :data:`SPLIT_PIXELS` or more, with a rate, the loss is split
+    into terms (:func:`sum_of_terms`): the rate, and the distortion of the split's parts of the
+    batch (whole runs of ``row_length`` pixels), each made with its own gradient, on as many
     threads as the fit runs on, by ``errors`` when given (else from ``colours``). The split does
     not depend on the thread count, so neither do the bytes. (A P-frame's parts would each warp
     every coarse grid again, which made a 640x360 P-frame slower: it is not split.) With ``rate_rows``, a batch's rate term is
@@ -259,12 +261,12 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     def loss_of(rows: torch.Tensor | None, rounding: bool) -> tuple[torch.Tensor, torch.Tensor]:
         values = values_of(rounding)
         read = None if rows is None or rate_rows is None else rate_rows(rows)
-        if parts and rows is not None and rate is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
+        if split and rows is not None and rate is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
             count = 3 * len(rows)
-            terms: list[Term] = [functools.partial(_rate_term, rate, read)]  # the longest first
             part_errors = errors or (lambda values, part, wanted: squared_error(colours(values, part), wanted))
-            terms += [functools.partial(_distortion_part, part_errors, part, channels.index_select(1, part), count)
-                      for part in _parts(rows, row_length, parts)]
+            terms: list[Term] = [functools.partial(_distortion_part, part_errors, part, channels.index_select(1, part), count)
+                                 for part in split.parts(rows, row_length)]
+            terms.insert(split.rate_at, functools.partial(_rate_term, rate, read))
             return sum_of_terms(values, terms, torch.get_num_threads() if values.device.type == "cpu" else 1)
         wanted = channels if rows is None else channels.index_select(1, rows)
         distortion = average((colours(values, rows).t() - wanted) ** 2)
@@ -273,22 +275,40 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     return loss_of
 
 
-def distortion_parts(fused: bool) -> int:
-    """The parts an I-frame's batch distortion splits into beside the rate term (:func:`loss_function`).
+@dataclass(frozen=True)
+class Split:
+    """How a large I-frame's batch loss splits into terms made at once (:func:`loss_function`): the
+    distortion's parts, each a share of the batch's runs of rows (in order; each but the last
+    rounded up), and the rate term's place among them. The threads take the terms in order, each
+    the next as it comes free, so the longest goes first."""
 
-    Made by torch's operators, three let two threads share the work about evenly (the rate term
-    is the longest); by the fused kernel (``fused``, :mod:`nfcodec.field.fused`), one, since each
-    part's gradient of all the values then costs more than the evening out gains
-    (docs/notes.md#fused-distortion).
-    """
-    return 1 if fused else 3
+    shares: tuple[Fraction, ...]
+    rate_at: int
+
+    def parts(self, rows: torch.Tensor, row_length: int) -> list[torch.Tensor]:
+        """``rows`` in the split's parts of whole runs of ``row_length`` (the last may end short; none empty)."""
+        runs = -(-len(rows) // row_length)
+        sizes, left = [], len(rows)
+        for share in self.shares[:-1]:
+            sizes.append(min(left, math.ceil(share * runs) * row_length))
+            left -= sizes[-1]
+        return [part for part in rows.split(sizes + [left]) if len(part)]
 
 
-def _parts(rows: torch.Tensor, row_length: int, parts: int) -> list[torch.Tensor]:
-    """``rows`` in ``parts`` parts of whole runs of ``row_length`` (the first ones longer)."""
-    runs = -(-len(rows) // row_length)
-    each = -(-runs // parts) * row_length
-    return list(rows.split(each))
+#: The split when torch's operators make the distortion: the rate term first (the longest), then
+#: three equal parts, so that two threads share the work about evenly.
+SPLIT_BY_OPERATORS = Split((Fraction(1, 3),) * 3, rate_at=0)
+#: The split when the compiled kernels make the terms (:mod:`nfcodec.field.fused`): the rate term
+#: takes about a third of the distortion's time, so two parts of two thirds and one third with the
+#: rate term between them, one thread making the larger while the other makes the rate term, then
+#: the smaller; each part's own gradient of all the values costs too much for more
+#: (docs/notes.md#fused-distortion).
+SPLIT_BY_KERNELS = Split((Fraction(2, 3), Fraction(1, 3)), rate_at=1)
+
+
+def split_for(fused: bool) -> Split:
+    """:data:`SPLIT_BY_KERNELS` where the fit's squared error is ``fused``, else :data:`SPLIT_BY_OPERATORS`."""
+    return SPLIT_BY_KERNELS if fused else SPLIT_BY_OPERATORS
 
 
 def _distortion_part(errors: SquaredErrors, rows: torch.Tensor, wanted: torch.Tensor, count: int,

@@ -19,9 +19,13 @@ static inline v8 load8(const float *p) { v8 v; memcpy(&v, p, sizeof v); return v
 static inline void store8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
 static inline v8 splat(float x) { return (v8){x, x, x, x, x, x, x, x}; }
 static inline v8 select8(i8 mask, v8 yes, v8 no) { return (v8)((mask & (i8)yes) | (~mask & (i8)no)); }
-static inline v8 max8(v8 a, v8 b) { return select8(a > b, a, b); }
-static inline v8 min8(v8 a, v8 b) { return select8(a < b, a, b); }
+/* The larger and smaller of a and b, NaN where a is NaN (as torch's clamps keep a NaN). */
+static inline v8 max8(v8 a, v8 b) { return select8(a < b, b, a); }
+static inline v8 min8(v8 a, v8 b) { return select8(a > b, b, a); }
 static inline double lanes(v8 v) { return (((double)v[0] + v[1]) + ((double)v[2] + v[3])) + (((double)v[4] + v[5]) + ((double)v[6] + v[7])); }
+/* Vectors summed in float lanes before the lanes are added into a double: the value stays within
+ * about 3e-7 of a sum in binary64 at 2^20 values, at the speed of float lanes. */
+#define FOLD 64
 
 /* e^x for x in [-87, 88]: 2^n times a polynomial on [-ln 2 / 2, ln 2 / 2] (Cephes' expf). */
 static inline v8 exp8(v8 x) {
@@ -63,25 +67,30 @@ static inline v8 log8(v8 x) {
 
 /* The guess the stream's prediction makes of value (r, x) of a matrix `columns` wide from its
  * causal neighbours: the left one along row 0 (0 at its start), the upper one at a row's start,
- * (3 left + 2 up - upper-left) / 4 elsewhere. */
+ * (3 left + 2 up - upper-left) / 4 elsewhere. Written with additions only (l + l + l is 3 l
+ * rounded once, u + u is 2 u exactly), so that no multiply-add fuses: torch's operators round
+ * each step, and a residual that is exactly 0 there is exactly 0 here. */
 static inline float guess(const float *m, size_t columns, size_t r, size_t x) {
-    const float *row = m + r * columns, *up = row - columns;
+    const float *row = m + r * columns;
     if (r == 0) return x ? row[x - 1] : 0.0f;
+    const float *up = row - columns;
     if (x == 0) return up[0];
-    return ((3.0f * row[x - 1] + 2.0f * up[x]) - up[x - 1]) / 4.0f;
+    float left = row[x - 1], three_left = (left + left) + left, two_up = up[x] + up[x];
+    return ((three_left + two_up) - up[x - 1]) / 4.0f;
 }
 
-/* factor times the sum over rows `rows` (n_rows of them, or all `height` where rows is NULL) of
- * the matrix `values` (height x columns) of the natural log-mass of each coded value in steps
- * of `step`, under a Laplace prior whose scale is the mean of those values (at least min_scale);
- * its gradient is added into `gradient` (the matrix's layout). predicted: the coded values are
- * the prediction's residuals. Returns NAN where it could not allocate. */
-double nf_rate(const float *values, int64_t height, int64_t columns, const int64_t *rows, int64_t n_rows,
-               int predicted, float step, float min_scale, float floor_, double factor, float *gradient) {
+/* Into *value: factor times the sum over rows `rows` (n_rows of them, each in [0, height), or all
+ * `height` where rows is NULL) of the matrix `values` (height x columns) of the natural log-mass
+ * of each coded value in steps of `step`, under a Laplace prior whose scale is the mean of those
+ * values (at least min_scale); its gradient is added into `gradient` (the matrix's layout).
+ * predicted: the coded values are the prediction's residuals. Returns 0, or -1 where it could
+ * not allocate. */
+int nf_rate(const float *values, int64_t height, int64_t columns, const int64_t *rows, int64_t n_rows,
+            int predicted, float step, float min_scale, float floor_, double factor, float *gradient, double *value) {
     if (!rows) n_rows = height;
-    size_t n = (size_t)n_rows * columns, padded = (n + 7) / 8 * 8;
+    size_t n = (size_t)n_rows * columns, padded = (n + 7) / 8 * 8 + 8;
     float *coded = calloc(padded, sizeof(float)), *dv = calloc(padded, sizeof(float));
-    if (!coded || !dv) { free(coded); free(dv); return NAN; }
+    if (!coded || !dv) { free(coded); free(dv); return -1; }
     double sum = 0.0;
     for (int64_t i = 0; i < n_rows; i++) {
         size_t r = rows ? (size_t)rows[i] : (size_t)i;
@@ -92,11 +101,12 @@ double nf_rate(const float *values, int64_t height, int64_t columns, const int64
             sum += fabsf(out[x] / step);
         }
     }
-    float mean = (float)(sum / (double)(n ? n : 1)), scale = mean > min_scale ? mean : min_scale;
+    float mean = (float)(sum / (double)(n ? n : 1)), scale = mean < min_scale ? min_scale : mean;
     float a_s = 1.0f / scale;
     v8 a = splat(a_s), exp_a = splat(expf(-a_s)), tail = splat(logf(0.5f) + logf(-expm1f(-a_s)));
     v8 inverse = splat(1.0f / expm1f(a_s)), log_sum = splat(0.0f), scale_sum = splat(0.0f);
-    for (size_t i = 0; i < padded; i += 8) {
+    double log_total = 0.0, scale_total = 0.0;
+    for (size_t i = 0; i < n; i += 8) {
         v8 c = load8(coded + i), x = c / splat(step);
         x = select8(x < splat(0.0f), -x, x);
         i8 real = (i8){0, 1, 2, 3, 4, 5, 6, 7} < (int32_t)(n - i < 8 ? n - i : 8);  /* lanes within the values */
@@ -114,11 +124,16 @@ double nf_rate(const float *values, int64_t height, int64_t columns, const int64
         v8 sign = select8(c > splat(0.0f), splat(1.0f), select8(c < splat(0.0f), splat(-1.0f), splat(0.0f)));
         store8(dv + i, d_v);
         store8(coded + i, sign / splat(step));
+        if ((i / 8) % FOLD == FOLD - 1 || i + 8 >= n) {
+            log_total += lanes(log_sum);
+            scale_total += lanes(scale_sum);
+            log_sum = scale_sum = splat(0.0f);
+        }
     }
-    float through = mean >= min_scale ? (float)(lanes(scale_sum) / (double)(n ? n : 1)) : 0.0f;
+    float through = mean >= min_scale ? (float)(scale_total / (double)(n ? n : 1)) : 0.0f;
     for (int64_t i = 0; i < n_rows; i++) {
         size_t r = rows ? (size_t)rows[i] : (size_t)i;
-        float *g = gradient + r * columns, *up = g - columns;
+        float *g = gradient + r * columns, *up = r ? g - columns : g;  /* the row above, where there is one */
         const float *d = dv + (size_t)i * columns, *s = coded + (size_t)i * columns;
         for (int64_t x = 0; x < columns; x++) {
             float d_coded = (float)factor * (d[x] + through) * s[x];
@@ -131,5 +146,6 @@ double nf_rate(const float *values, int64_t height, int64_t columns, const int64
     }
     free(coded);
     free(dv);
-    return factor * lanes(log_sum);
+    *value = factor * log_total;
+    return 0;
 }

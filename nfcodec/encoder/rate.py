@@ -268,8 +268,8 @@ class _RateOnRows(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, flat: torch.Tensor, rated: RatedTensors, rows: torch.Tensor) -> torch.Tensor:  # noqa: D102
-        library = compiled(RATE_SOURCE) if flat.device.type == "cpu" and flat.dtype == torch.float32 else None
-        if library is not None:
+        library = _rate_library() if flat.device.type == "cpu" and flat.dtype == torch.float32 else None
+        if library is not None and rated.rate.predicted >= 1 and not rated.rate.contexts:  # an I-frame's tensors
             value, gradient = _rate_on_rows_compiled(library, flat.detach().contiguous(), rated, rows)
             ctx.save_for_backward(gradient)
             return flat.new_tensor(value)
@@ -304,28 +304,41 @@ class _RateOnRows(torch.autograd.Function):
         return grad * gradient, None, None
 
 
+def _rate_library() -> ctypes.CDLL | None:
+    """The kernel of ``rate.c`` (:func:`~nfcodec.field.fused.compiled`), its function's C types declared."""
+    library = compiled(RATE_SOURCE)
+    if library is not None:
+        pointer, int64, single = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
+        library.nf_rate.argtypes = [pointer, int64, int64, pointer, int64, ctypes.c_int, single, single, single,
+                                    ctypes.c_double, pointer, ctypes.POINTER(ctypes.c_double)]
+        library.nf_rate.restype = ctypes.c_int
+    return library
+
+
 def _rate_on_rows_compiled(library: ctypes.CDLL, flat: torch.Tensor, rated: RatedTensors, rows: torch.Tensor
                            ) -> tuple[float, torch.Tensor]:
     """:class:`_RateOnRows`'s value and gradient by the kernel of ``rate.c``: each tensor (as a
     matrix of its first dimension's rows) in three passes, the first one's rows ``rows`` only,
     where torch's operators made about a hundred (docs/notes.md#fused-distortion)."""
-    library.nf_rate.restype = ctypes.c_double
-    gradient = torch.zeros_like(flat)
+    grid_rows = rated.shapes[0][0]
     rows = rows.to(torch.int64).contiguous()
+    if len(rows) == 0 or int(rows.min()) < 0 or int(rows.max()) >= grid_rows:
+        raise ValueError(f"the rate on rows: rows {rows.tolist()[:8]}... of a grid of {grid_rows} rows")
+    gradient = torch.zeros_like(flat)
     value, start = 0.0, 0
     for k, (shape, size) in enumerate(zip(rated.shapes, rated.sizes)):
         height = shape[0] if shape else 1
         part, some = slice(start, start + size), k == 0
         share = height / len(rows) if some else 1.0  # the rows' share of the grid
-        value += library.nf_rate(
-            ctypes.c_void_p(flat[part].data_ptr()), ctypes.c_int64(height), ctypes.c_int64(size // max(height, 1)),
-            ctypes.c_void_p(rows.data_ptr()) if some else None, ctypes.c_int64(len(rows) if some else height),
-            int(k < rated.rate.predicted), ctypes.c_float(rated.rate.steps[k]), ctypes.c_float(_MIN_SCALE),
-            ctypes.c_float(_FLOOR), ctypes.c_double(-rated.rate.per_pixel * share / math.log(2.0)),
-            ctypes.c_void_p(gradient[part].data_ptr()))
+        made = ctypes.c_double()
+        status = library.nf_rate(
+            flat[part].data_ptr(), height, size // max(height, 1), rows.data_ptr() if some else None,
+            len(rows) if some else height, int(k < rated.rate.predicted), rated.rate.steps[k], _MIN_SCALE, _FLOOR,
+            -rated.rate.per_pixel * share / math.log(2.0), gradient[part].data_ptr(), ctypes.byref(made))
+        if status != 0:
+            raise MemoryError("the rate term's kernel could not allocate its buffers")
+        value += made.value
         start += size
-    if math.isnan(value):
-        raise MemoryError("the rate term's kernel could not allocate its buffers")
     return value, gradient
 
 

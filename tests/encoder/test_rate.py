@@ -180,12 +180,17 @@ def test_the_rate_on_rows_has_the_gradient_of_its_formula(rows):
 
 
 @pytest.mark.skipif(compiled(RATE_SOURCE) is None, reason="no C compiler built the rate term's kernel here")
+@pytest.mark.parametrize("rounding", [False, True])
 @pytest.mark.parametrize("rows", [[0, 1, 2, 17, 39], [3, 4, 20, 38], list(range(40))])
-def test_the_rate_on_rows_by_its_kernel_is_torch_s(rows, monkeypatch):
-    """rate.c's value and gradient of the rate on rows (float32 on the CPU) against torch's operators'."""
+def test_the_rate_on_rows_by_its_kernel_is_torch_s(rows, rounding, monkeypatch):
+    """rate.c's value and gradient of the rate on rows (float32 on the CPU) against torch's
+    operators', on values as they are and rounded to their steps (where many residuals are 0)."""
     shapes = [(40, 60), (20, 30), (9, 13), (16, 8), (3, 17)]
-    rate = Rate((0.01, 0.02, 0.05, 0.01, 0.004), 1e-3, 3)
+    steps = (0.01, 0.02, 0.05, 0.01, 0.004)
+    rate = Rate(steps, 1e-3, 3)
     tensors = tensors_with_zeros(shapes, 0.01)
+    if rounding:
+        tensors = [torch.round(t / step) * step for t, step in zip(tensors, steps)]
     rated = rate.of(tuple(shapes), torch.device("cpu"))
     picked = torch.tensor(rows)
 
@@ -202,3 +207,18 @@ def test_the_rate_on_rows_by_its_kernel_is_torch_s(rows, monkeypatch):
     assert by_kernel[0] == pytest.approx(by_torch[0], rel=1e-5)
     assert torch.allclose(by_kernel[1], by_torch[1], rtol=1e-4, atol=1e-5 * float(by_torch[1].abs().max()))
     assert not torch.equal(by_kernel[1], by_torch[1]), "the kernel should round differently: did it run?"
+
+
+@pytest.mark.skipif(compiled(RATE_SOURCE) is None, reason="no C compiler built the rate term's kernel here")
+def test_a_nan_makes_the_kernels_rate_nan_as_torch_s_and_rows_outside_the_grid_are_refused():
+    shapes = [(40, 60), (16, 8)]
+    rated = Rate((0.01, 0.01), 1e-3, 1).of(tuple(shapes), torch.device("cpu"))
+    tensors = tensors_with_zeros(shapes, 0.01)
+    for poisoned in (0, 1):
+        broken = [t.clone() for t in tensors]
+        broken[poisoned].view(-1)[7] = float("nan")
+        assert math.isnan(rated.cost_on_rows(torch.cat([t.reshape(-1) for t in broken]), torch.tensor([0, 3])).item())
+    flat = torch.cat([t.reshape(-1) for t in tensors])
+    for rows in ([40], [-1], [3, 41]):
+        with pytest.raises(ValueError, match="of a grid of 40 rows"):
+            rated.cost_on_rows(flat, torch.tensor(rows))

@@ -9,7 +9,7 @@ import torch
 
 from nfcodec.encoder import PRESETS
 from nfcodec.encoder.fits import Packed
-from nfcodec.encoder.optimise import SPLIT_PIXELS, distortion_parts, loss_function
+from nfcodec.encoder.optimise import SPLIT_BY_KERNELS, SPLIT_BY_OPERATORS, SPLIT_PIXELS, Split, loss_function, split_for
 from nfcodec.encoder.rate import Rate
 from nfcodec.field import available_cpus, frame_extent, frame_pixels, run_concurrently
 from nfcodec.field.fused import kernel_available
@@ -17,11 +17,11 @@ from nfcodec.field.fused import kernel_available
 WIDTH, HEIGHT = 320, 240
 
 
-def loss_and_gradient(parts: int, threads: int, rounding: bool, fused: bool = False
+def loss_and_gradient(split: Split | None, threads: int, rounding: bool, fused: bool = False
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The default field's I-frame loss at 320x240 on a batch of 2^15 pixels and more, from
-    random grids, with the batch's distortion in ``parts`` parts (0: not split), on ``threads``
-    threads; its squared errors by the fused kernel with ``fused``."""
+    random grids, split by ``split`` (None: not split), on ``threads`` threads; its squared
+    errors by the fused kernel with ``fused``."""
     architecture = PRESETS["default"].architecture
     pixels = frame_pixels(architecture, WIDTH, HEIGHT, frame_extent(WIDTH, HEIGHT), torch.device("cpu"))
     generator = torch.Generator().manual_seed(3)
@@ -31,7 +31,7 @@ def loss_and_gradient(parts: int, threads: int, rounding: bool, fused: bool = Fa
     target = torch.rand(WIDTH * HEIGHT, 3, generator=generator)
     errors = (lambda values, rows, wanted: pixels.squared_error(packed.unpack(values), rows, wanted)) if fused else None
     loss_of = loss_function(lambda r: rated.view(packed.flat, r),
-                            lambda values, rows: pixels.colours(packed.unpack(values), rows), target, rated, WIDTH, parts,
+                            lambda values, rows: pixels.colours(packed.unpack(values), rows), target, rated, WIDTH, split,
                             errors=errors)
     rows = pixels.sample(SPLIT_PIXELS + 3 * WIDTH, generator)
     before = torch.get_num_threads()
@@ -50,8 +50,8 @@ def loss_and_gradient(parts: int, threads: int, rounding: bool, fused: bool = Fa
 def test_a_split_loss_is_the_whole_one_and_the_same_on_one_thread_and_two(rounding, fused):
     if fused and not kernel_available():
         pytest.skip("no C compiler built the fused kernel here")
-    whole = loss_and_gradient(0, 1, rounding)
-    parts = distortion_parts(fused)
+    whole = loss_and_gradient(None, 1, rounding)
+    parts = split_for(fused)
     split = loss_and_gradient(parts, 1, rounding, fused)
     for together, apart in zip(whole, split):
         assert torch.allclose(together, apart, rtol=1e-4, atol=1e-6)
@@ -59,6 +59,17 @@ def test_a_split_loss_is_the_whole_one_and_the_same_on_one_thread_and_two(roundi
     if available_cpus() >= 2:
         on_two = loss_and_gradient(parts, 2, rounding, fused)
         assert all(torch.equal(one, two) for one, two in zip(split, on_two))
+
+
+def test_a_split_cuts_whole_runs_by_its_shares_and_places_the_rate_term():
+    rows = torch.arange(102 * 5)
+    assert [len(p) // 5 for p in SPLIT_BY_OPERATORS.parts(rows, 5)] == [34, 34, 34]
+    assert [len(p) // 5 for p in SPLIT_BY_OPERATORS.parts(rows[:101 * 5], 5)] == [34, 34, 33]
+    assert [len(p) // 5 for p in SPLIT_BY_KERNELS.parts(rows, 5)] == [68, 34]
+    assert [len(p) // 5 for p in SPLIT_BY_KERNELS.parts(rows[:2 * 5], 5)] == [2]  # no empty part
+    assert torch.equal(torch.cat(SPLIT_BY_KERNELS.parts(rows, 5)), rows)
+    assert [len(p) for p in SPLIT_BY_OPERATORS.parts(rows[:507], 5)] == [170, 170, 167]  # a last run cut short
+    assert (SPLIT_BY_OPERATORS.rate_at, SPLIT_BY_KERNELS.rate_at) == (0, 1)
 
 
 def test_concurrent_tasks_run_on_one_thread_each_and_keep_their_order():
