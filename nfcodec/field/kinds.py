@@ -74,6 +74,7 @@ class FramePixels(Protocol):
     width: int
     height: int
     device: torch.device
+
     @property
     def fused(self) -> bool:
         """Whether :meth:`squared_error` runs as one compiled kernel (:mod:`~nfcodec.field.fused`)."""
