@@ -135,7 +135,13 @@ def fit_lora(
         tensors = packed.unpack(values)
         return pixels.adapted(weights, _factors(tensors[moving:], rank), rows, tensors[0] if moving else None)
 
-    loss_of = loss_function(_seen(packed, rated), colours, target, rated, pixels.width)
+    def errors(values: torch.Tensor, rows: torch.Tensor, wanted: torch.Tensor) -> torch.Tensor:
+        tensors = packed.unpack(values)
+        return pixels.adapted_squared_error(weights, _factors(tensors[moving:], rank), rows, wanted,
+                                            tensors[0] if moving else None)
+
+    loss_of = loss_function(_seen(packed, rated), colours, target, rated, pixels.width,
+                            errors=errors if pixels.fused else None)
     iterations = optimise([packed.flat], loss_of, pixels,
                      schedule.for_pixels(len(target)), generator, target_loss=target_loss,
                      with_rounded_phase=rate is not None, on_iteration=on_iteration)

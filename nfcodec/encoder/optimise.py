@@ -251,8 +251,9 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     into terms (:func:`sum_of_terms`): the rate, and the distortion of the split's parts of the
     batch (whole runs of ``row_length`` pixels), each made with its own gradient, on as many
     threads as the fit runs on, by ``errors`` when given (else from ``colours``). The split does
-    not depend on the thread count, so neither do the bytes. (A P-frame's parts would each warp
-    every coarse grid again, which made a 640x360 P-frame slower: it is not split.) With ``rate_rows``, a batch's rate term is
+    not depend on the thread count, so neither do the bytes. Without a split (a P-frame: its parts
+    would each warp every coarse grid again, which made a 640x360 P-frame slower), the distortion
+    of such a batch is made by ``errors`` when given, whole. With ``rate_rows``, a batch's rate term is
     estimated from the rows of the first tensor (a grid of the frame's pixels) that
     ``rate_rows(rows)`` gives, the rows the batch reads (:meth:`~.rate.RatedTensors.cost_on_rows`).
     """
@@ -269,7 +270,10 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
             terms.insert(split.rate_at, functools.partial(_rate_term, rate, read))
             return sum_of_terms(values, terms, torch.get_num_threads() if values.device.type == "cpu" else 1)
         wanted = channels if rows is None else channels.index_select(1, rows)
-        distortion = average((colours(values, rows).t() - wanted) ** 2)
+        if errors and rows is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
+            distortion = errors(values, rows, wanted) / (3 * len(rows))
+        else:
+            distortion = average((colours(values, rows).t() - wanted) ** 2)
         return (distortion if rate is None else distortion + _rate_term(rate, read, values)[0]), distortion
 
     return loss_of

@@ -110,6 +110,11 @@ class FrequencyPixels:
             raise SettingsError(_NO_MOTION)
         return adapted_mlp(matrices, lora, self.features if rows is None else self.features[rows])
 
+    def adapted_squared_error(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor, wanted: torch.Tensor,
+                              motion: torch.Tensor | None = None) -> torch.Tensor:
+        """The sum of squared errors of :meth:`adapted` of ``rows`` against ``wanted`` (3, len(rows))."""
+        return squared_error(self.adapted(matrices, lora, rows, motion), wanted)
+
 
 _NO_MOTION = "the frequency-encoded field has no motion grid"
 

@@ -167,12 +167,13 @@ static void read_along_y_gradient(float *ggrid, int columns, const int32_t *taps
 
 /* The sum of squared errors of pixel rows image_rows[0 .. rows) of a width x height frame against
  * `wanted` (a channel per row, rows x width values each), and its gradients added into g_grids and
- * g_weights (shaped as grids and weights). grids[0] is height x width; level l > 0 is
+ * g_weights (shaped as grids and weights). Pixel row image_rows[r] reads row finest_rows[r] of
+ * grids[0] (width samples a row: the image row itself, or its place among rows picked); level l > 0 is
  * grid_heights[l] x grid_widths[l], read along y by y_taps and y_weights (levels - 1, height, 4)
  * and along x by factor factors[l - 1] with coefs (levels - 1, 5, 64), or, where the factor is 0,
  * by x_taps and x_weights (levels - 1, width, 4). The layers are weights[k], (dims[k + 1],
  * dims[k] + 1), the bias last. Returns -1 where it could not allocate its buffers. */
-double nf_squared_error(int rows, const int64_t *image_rows, int width, int levels,
+double nf_squared_error(int rows, const int64_t *image_rows, const int64_t *finest_rows, int width, int height, int levels,
                         const float *const *grids, const int *grid_heights, const int *grid_widths,
                         const int32_t *y_taps, const float *y_weights, const int *factors, const float *coefs,
                         const int32_t *x_taps, const float *x_weights, int layers, const int *dims,
@@ -190,18 +191,17 @@ double nf_squared_error(int rows, const int64_t *image_rows, int width, int leve
     if (!act || !grad || !padded || !gpadded) { total = -1.0; rows = 0; }
     for (int r = 0; r < rows; r++) {
         size_t y = (size_t)image_rows[r];
-        const size_t height = (size_t)grid_heights[0];
         for (int l = 1; l < levels; l++) {
             int wl = grid_widths[l];
             float *p = padded + l * pitch;
-            size_t at = ((size_t)(l - 1) * height + y) * 4;
+            size_t at = ((size_t)(l - 1) * (size_t)height + y) * 4;
             read_along_y(grids[l], wl, y_taps + at, y_weights + at, p + PAD);
             p[0] = p[1] = p[PAD];
             p[wl + 2] = p[wl + 3] = p[wl + 4] = p[wl + 1];
             memset(gpadded + l * pitch, 0, sizeof(float) * pitch);
         }
-        const float *row0 = grids[0] + y * width;
-        float *grow0 = g_grids[0] + y * width;
+        const float *row0 = grids[0] + (size_t)finest_rows[r] * width;
+        float *grow0 = g_grids[0] + (size_t)finest_rows[r] * width;
         for (int x0 = 0; x0 < width; x0 += TILE) {
             int nt = width - x0 < TILE ? width - x0 : TILE;
             size_t first = (size_t)r * width + x0;
@@ -245,7 +245,7 @@ double nf_squared_error(int rows, const int64_t *image_rows, int width, int leve
             float *p = gpadded + l * pitch;
             p[PAD] += p[0] + p[1];
             p[wl + 1] += (p[wl + 2] + p[wl + 3]) + p[wl + 4];
-            size_t at = ((size_t)(l - 1) * height + y) * 4;
+            size_t at = ((size_t)(l - 1) * (size_t)height + y) * 4;
             read_along_y_gradient(g_grids[l], wl, y_taps + at, y_weights + at, p + PAD);
         }
     }

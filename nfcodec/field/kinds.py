@@ -77,7 +77,7 @@ class FramePixels(Protocol):
 
     @property
     def fused(self) -> bool:
-        """Whether :meth:`squared_error` runs as one compiled kernel (:mod:`~nfcodec.field.fused`)."""
+        """Whether :meth:`squared_error` and :meth:`adapted_squared_error` run compiled kernels (:mod:`~nfcodec.field.fused`)."""
 
     def fresh(self, generator: torch.Generator) -> list[torch.Tensor]:
         """The matrices an I-frame's fit starts from (random layers, drawn from ``generator``)."""
@@ -95,6 +95,11 @@ class FramePixels(Protocol):
     def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
                 motion: torch.Tensor | None = None) -> torch.Tensor:
         """RGB of pixels ``rows`` with ``lora`` on top of ``matrices`` (moved by ``motion`` first, when given)."""
+
+    def adapted_squared_error(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor, wanted: torch.Tensor,
+                              motion: torch.Tensor | None = None) -> torch.Tensor:
+        """The sum of squared errors of :meth:`adapted` of ``rows`` against ``wanted`` (3, len(rows)),
+        with its gradient in the factors and the motion."""
 
 
 class FieldKind(ABC):

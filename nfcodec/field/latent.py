@@ -20,7 +20,7 @@ import torch
 
 from ..errors import SettingsError
 from ..format import LatentArchitecture
-from .fused import ReadLayout, fused_squared_error, kernel_available
+from .fused import MotionReaders, ReadLayout, fused_squared_error, kernel_available, moved_samples
 from .kinds import FieldKind, register
 from .lora import LoRA
 from .network import RENDER_TILE, init_weights, mlp, to_uint8
@@ -423,8 +423,8 @@ def _read_layout(shapes: tuple[tuple[int, ...], ...], width: int, height: int) -
         coefs.append(_phase_weights(factor, a).repeat(1, PHASED_FACTOR // factor) if phased else torch.zeros(5, PHASED_FACTOR))
     if not factors:  # grid 0 alone
         no_taps, no_weights = torch.zeros(1, dtype=torch.int32), torch.zeros(1)
-        return ReadLayout(no_taps, no_weights, (), no_weights, no_taps, no_weights)
-    return ReadLayout(torch.stack(y_taps).contiguous(), torch.stack(y_weights).contiguous(), tuple(factors),
+        return ReadLayout(height, no_taps, no_weights, (), no_weights, no_taps, no_weights)
+    return ReadLayout(height, torch.stack(y_taps).contiguous(), torch.stack(y_weights).contiguous(), tuple(factors),
                       torch.stack(coefs).contiguous(), torch.stack(x_taps).contiguous(), torch.stack(x_weights).contiguous())
 
 
@@ -435,6 +435,19 @@ def _phase_weights(factor: int, a: float) -> torch.Tensor:
     first = torch.floor(u)
     places = first.to(torch.int64)[None, :] + torch.arange(1, 5)[:, None]  # samples first - 1 to first + 2 of j - 2 to j + 2
     return torch.zeros(5, factor, dtype=torch.float64).scatter_(0, places, cubic_weights(u - first, a)).to(torch.float32)
+
+
+@lru_cache(maxsize=16)
+def _motion_readers(shapes: tuple[tuple[int, ...], ...], rows: int, columns: int) -> MotionReaders:
+    """How :func:`~nfcodec.field.fused.moved_samples` reads an (2 ``rows``, ``columns``) motion grid
+    at the samples of grids of ``shapes``: as :func:`warp` does, by :func:`render_taps` of each level's
+    size, with Keys' kernel of :data:`KEYS_A`."""
+    cpu = torch.device("cpu")
+    along = [[render_taps(size, motion_size, cpu) for size in sizes]
+             for sizes, motion_size in (([h for h, _ in shapes], rows), ([w for _, w in shapes], columns))]
+    (y_taps, y_weights), (x_taps, x_weights) = ((torch.cat([t for t, _ in axis]).t().to(torch.int32).contiguous(),
+                                                 torch.cat([w for _, w in axis]).t().contiguous()) for axis in along)
+    return MotionReaders(y_taps, y_weights, x_taps, x_weights, _keys_polynomials(KEYS_A, torch.float32, cpu).contiguous())
 
 
 @lru_cache(maxsize=64)
@@ -540,6 +553,36 @@ class LatentPixels:
         shapes = tuple(tuple(m.shape) for m in matrices[:levels])
         return fused_squared_error(matrices[:levels], matrices[levels:], self.image_rows(rows), wanted,
                                    _read_layout(shapes, self.width, self.height))
+
+    def adapted_squared_error(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor, wanted: torch.Tensor,
+                              motion: torch.Tensor | None = None) -> torch.Tensor:
+        """The sum of squared errors of :meth:`adapted` of ``rows`` (whole image rows) against
+        ``wanted`` (3, len(rows)), with its gradient in the factors and the motion: where the kernels
+        run (:attr:`fused`), the grids moved by ``warp.c`` (grid 0 at the batch's rows only) and the
+        error made by the fused kernel, the batch's rows in two runs at once (P-frames are not split
+        into terms: each term would warp again); else by torch's operators."""
+        if not self.fused:
+            return squared_error(self.adapted(matrices, lora, rows, motion), wanted)
+        levels = self.architecture.levels
+        image_rows = self.image_rows(rows)
+        layers = [lora.added_to(i, m) for i, m in enumerate(matrices) if i >= levels]
+        if motion is None:
+            grids = [lora.added_to(i, m) for i, m in enumerate(matrices[:levels])]
+        else:
+            grids = self._moved_rows(matrices[:levels], lora, motion, image_rows)
+        shapes = tuple(tuple(grid.shape) for grid in matrices[:levels])
+        return fused_squared_error(grids, layers, image_rows, wanted, _read_layout(shapes, self.width, self.height),
+                                   finest_picked=motion is not None, parts=2)
+
+    def _moved_rows(self, grids: list[torch.Tensor], lora: LoRA, motion: torch.Tensor,
+                    image_rows: torch.Tensor) -> list[torch.Tensor]:
+        """The reference ``grids`` moved by ``motion`` (:func:`~nfcodec.field.fused.moved_samples`),
+        ``lora``'s updates added: grid 0 at ``image_rows`` only, as :meth:`adapted` moves it for a batch."""
+        shapes = tuple(tuple(grid.shape) for grid in grids)
+        samples = moved_samples(grids, motion, _motion_readers(shapes, motion.shape[0] // 2, motion.shape[1]),
+                                self.width, self.height, image_rows)
+        deltas = [lora.delta_rows(0, image_rows)] + [lora.delta_weight(i) for i in range(1, len(grids))]
+        return [part.view(delta.shape) + delta for part, delta in zip(samples.split([d.numel() for d in deltas]), deltas)]
 
     def image_rows(self, pixels: torch.Tensor) -> torch.Tensor:
         """The image rows that ``pixels``, whole rows as :meth:`sample` draws them, consist of."""

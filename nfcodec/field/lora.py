@@ -29,12 +29,20 @@ class LoRA:
     def delta_weight(self, layer: int) -> torch.Tensor:
         """ΔW of matrix ``layer``: (B @ A) / r, r its factors' rank, in the order SPEC.md
         fixes for exact decoding (zero for rank 0, a frame that repeats its reference)."""
-        a = self.lora_A[layer]
-        product = self.lora_B[layer] @ a
-        if a.shape[0] <= 1:  # rank 0 or 1: dividing by r = 1 changes nothing
+        return self._over_rank(self.lora_B[layer] @ self.lora_A[layer], layer)
+
+    def delta_rows(self, layer: int, rows: torch.Tensor) -> torch.Tensor:
+        """Rows ``rows`` of :meth:`delta_weight`: those rows of B times A, over r, for a fit that
+        reads only some rows of a matrix (a batch's rows of a latent grid)."""
+        return self._over_rank(torch.index_select(self.lora_B[layer], 0, rows) @ self.lora_A[layer], layer)
+
+    def _over_rank(self, product: torch.Tensor, layer: int) -> torch.Tensor:
+        """``product`` of matrix ``layer``'s factors divided by their rank r."""
+        r = self.lora_A[layer].shape[0]
+        if r <= 1:  # rank 0 or 1: dividing by r = 1 changes nothing
             return product
         # r as a tensor on the product's device: CUDA would multiply by 1/r for a Python number
-        return product / product.new_tensor(float(a.shape[0]))
+        return product / product.new_tensor(float(r))
 
     def added_to(self, layer: int, weight: torch.Tensor) -> torch.Tensor:
         """``weight`` + ΔW of matrix ``layer``: at rank 1 in one step, ``addcmul``, as B @ A of a
