@@ -238,7 +238,7 @@ def speed(clip: str, long_clip: str, race_clip: str, presets: str, frames: int, 
     ceiling = speed_bench.matmul_ceiling(target)
     fused = target.type == "cpu" and kernel_available()
     click.echo(f"device: {name}; float32 matmul ceiling {ceiling:.1f} GFLOP/s (2048^3, median of 9); "
-               f"large I-frames' distortion by {'the fused kernel' if fused else 'torch operators'}")
+               f"large frames' fits by {'the compiled kernels' if fused else 'torch operators'}")
     figures: dict = {"device": name, "ceiling_gflops": ceiling, "fused_kernel": fused, "nfcodec": __version__,
                      "commit": rd_table.current_commit(),
                      "date": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
@@ -315,8 +315,8 @@ def _native_speeds(native_clips: tuple[str, ...], native_frames: int, device: st
     runs = []
     click.echo(f"native size, default preset, {native_frames} frames each, as 'nfcodec encode' runs them:")
     click.echo(f"{'clip':<24} {'size':>9} {'estimate s':>10} {'encode s':>8} {'of estimate':>11} "
-               f"{'I-frame s':>9} {'I GFLOP/s':>9} {'of ceiling':>10} {'P-frame s':>9} {'P GFLOP/s':>9} {'PSNR':>6} "
-               f"{'bytes':>8}")
+               f"{'I-frame s':>9} {'I GFLOP/s':>9} {'of ceiling':>10} {'P-frame s':>9} {'P GFLOP/s':>9} {'of ceiling':>10} "
+               f"{'PSNR':>6} {'bytes':>8}")
     for native_clip in native_clips:
         path, size = _clip_at_size(native_clip)
         run = speed_bench.native(EncodeSettings(), path, native_frames, device, size)
@@ -324,5 +324,5 @@ def _native_speeds(native_clips: tuple[str, ...], native_frames: int, device: st
         click.echo(f"{run['clip']:<24} {run['width']:>4}x{run['height']:<4} {run['estimate_s']:>10.1f} "
                    f"{run['seconds']:>8.1f} {run['seconds'] / run['estimate_s']:>10.2f}x {run['iframe_s']:>9.1f} "
                    f"{run['iframe_gflops']:>9.2f} {run['iframe_gflops'] / ceiling:>10.1%} {run['pframe_s']:>9.1f} "
-                   f"{run['pframe_gflops']:>9.2f} {run['psnr']:>6.2f} {run['bytes']:>8}")
+                   f"{run['pframe_gflops']:>9.2f} {run['pframe_gflops'] / ceiling:>10.1%} {run['psnr']:>6.2f} {run['bytes']:>8}")
     return runs

@@ -218,9 +218,12 @@ def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: i
 
 
 def _rounded_loss(adam: _Adam) -> float:
-    """The loss of the fit's values as they are now, rounded, on every pixel."""
+    """The loss of the fit's values as they are now, rounded, on every pixel: in a fit on batches,
+    as one batch of every pixel, so that its distortion is made as a batch's is (by the compiled
+    kernels where they run: a 640x360 P-frame's score took 47 ms under torch's operators)."""
+    every = torch.arange(adam.pixels.width * adam.pixels.height, device=adam.pixels.device) if adam.batched else None
     with torch.no_grad():
-        return float(adam.loss_of(None, True)[0])
+        return float(adam.loss_of(every, True)[0])
 
 
 #: A term of a loss that a split loss (:func:`loss_function`) makes apart from the others: of the
@@ -255,13 +258,14 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     would each warp every coarse grid again, which made a 640x360 P-frame slower), the distortion
     of such a batch is made by ``errors`` when given, whole. With ``rate_rows``, a batch's rate term is
     estimated from the rows of the first tensor (a grid of the frame's pixels) that
-    ``rate_rows(rows)`` gives, the rows the batch reads (:meth:`~.rate.RatedTensors.cost_on_rows`).
+    ``rate_rows(rows)`` gives, the rows the batch reads (:meth:`~.rate.RatedTensors.cost_on_rows`), unless it
+    is every pixel (a batched fit's score, :func:`_rounded_loss`).
     """
     channels = target.t().contiguous()
 
     def loss_of(rows: torch.Tensor | None, rounding: bool) -> tuple[torch.Tensor, torch.Tensor]:
         values = values_of(rounding)
-        read = None if rows is None or rate_rows is None else rate_rows(rows)
+        read = None if rows is None or rate_rows is None or len(rows) == len(target) else rate_rows(rows)
         if split and rows is not None and rate is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
             count = 3 * len(rows)
             part_errors = errors or (lambda values, part, wanted: squared_error(colours(values, part), wanted))
@@ -270,7 +274,7 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
             terms.insert(split.rate_at, functools.partial(_rate_term, rate, read))
             return sum_of_terms(values, terms, torch.get_num_threads() if values.device.type == "cpu" else 1)
         wanted = channels if rows is None else channels.index_select(1, rows)
-        if errors and rows is not None and len(rows) >= SPLIT_PIXELS and torch.is_grad_enabled():
+        if errors and rows is not None and len(rows) >= SPLIT_PIXELS:
             distortion = errors(values, rows, wanted) / (3 * len(rows))
         else:
             distortion = average((colours(values, rows).t() - wanted) ** 2)

@@ -171,8 +171,9 @@ def moved_samples(grids: list[torch.Tensor], motion: torch.Tensor, readers: Moti
     pixels) in a ``width`` x ``height`` frame, laid end to end: grid 0 at rows ``finest_rows`` only,
     then every coarser grid's, row-major. What :func:`~nfcodec.field.latent.warp` gives, a sample at a
     time in ``warp.c``, with its gradient in the motion."""
-    return cast(torch.Tensor, _Warp.apply(motion, readers, (width, height), finest_rows.to(torch.int64).contiguous(),
-                                          *grids))
+    trained = torch.is_grad_enabled() and motion.requires_grad  # Function.forward runs with grad off: asked here
+    return cast(torch.Tensor, _Warp.apply(motion, readers, (width, height, trained),
+                                          finest_rows.to(torch.int64).contiguous(), *grids))
 
 
 class _Warp(torch.autograd.Function):
@@ -182,8 +183,9 @@ class _Warp(torch.autograd.Function):
     at once on the fit's threads, each backward pass into a gradient of its own, added in order."""
 
     @staticmethod
-    def forward(ctx: Any, motion: torch.Tensor, readers: MotionReaders, size: tuple[int, int],  # noqa: D102
+    def forward(ctx: Any, motion: torch.Tensor, readers: MotionReaders, how: tuple[int, int, bool],  # noqa: D102
                 finest_rows: torch.Tensor, *grids: torch.Tensor) -> torch.Tensor:
+        width, height, trained = how
         if any(ctx.needs_input_grad[4:]):
             raise ValueError("the warp's gradient reaches the motion only: the grids it moves are a fit's constants")
         grids = tuple(g.detach().to(torch.float32).contiguous() for g in grids)
@@ -191,11 +193,11 @@ class _Warp(torch.autograd.Function):
         shapes = (_ints(g.shape[0] for g in grids), _ints(g.shape[1] for g in grids))
         samples = len(finest_rows) * grids[0].shape[1] + sum(g.numel() for g in grids[1:])
         values = torch.empty(samples)
-        slopes = torch.empty(2, samples) if ctx.needs_input_grad[0] else None
+        slopes = torch.empty(2, samples) if trained else None
         library, addresses = _loaded(WARP_SOURCE), _addresses(list(grids))
 
         def part(first: int, last: int) -> int:
-            return library.nf_warp(len(grids), first, last, addresses, *shapes, size[1], size[0], _address(moving),
+            return library.nf_warp(len(grids), first, last, addresses, *shapes, height, width, _address(moving),
                                    moving.shape[0] // 2, moving.shape[1], *(_address(t) for t in readers),
                                    len(finest_rows), _address(finest_rows), _address(values),
                                    None if slopes is None else _address(slopes))

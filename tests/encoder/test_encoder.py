@@ -337,9 +337,10 @@ def test_a_rounded_phase_on_batches_keeps_the_best_values_scored_on_every_pixel_
     scored = []  # (value, loss on every pixel) of each score the rounded phase took
 
     def loss_of(rows, rounding):
-        if rows is not None:  # every batch pulls the value up, past the whole frame's optimum
+        if len(rows) == 1:  # every batch (of one of the two pixels) pulls the value up, past the whole frame's optimum
             loss = ((value - 1000.0) ** 2).sum()
             return loss, loss
+        assert rows.tolist() == [0, 1], "a batched fit scores its values as one batch of every pixel, in order"
         loss = ((rounded(value, 1.0) - 45.0) ** 2).sum()
         if rounding:
             scored.append((value.item(), loss.item()))
