@@ -171,9 +171,13 @@ def moved_samples(grids: list[torch.Tensor], motion: torch.Tensor, readers: Moti
     pixels) in a ``width`` x ``height`` frame, laid end to end: grid 0 at rows ``finest_rows`` only,
     then every coarser grid's, row-major. What :func:`~nfcodec.field.latent.warp` gives, a sample at a
     time in ``warp.c``, with its gradient in the motion."""
+    rows = finest_rows.to(torch.int64).contiguous()
+    inside = len(rows) == 0 or (int(rows.min()) >= 0 and int(rows.max()) < height)
+    if tuple(grids[0].shape) != (height, width) or motion.shape[0] % 2 or not inside:
+        raise ValueError(f"moved_samples: grid 0 of {tuple(grids[0].shape)} in a {width} x {height} frame, a motion grid "
+                         f"of {tuple(motion.shape)} (2 m rows), {len(rows)} rows of grid 0 (each under {height})")
     trained = torch.is_grad_enabled() and motion.requires_grad  # Function.forward runs with grad off: asked here
-    return cast(torch.Tensor, _Warp.apply(motion, readers, (width, height, trained),
-                                          finest_rows.to(torch.int64).contiguous(), *grids))
+    return cast(torch.Tensor, _Warp.apply(motion, readers, (width, height, trained), rows, *grids))
 
 
 class _Warp(torch.autograd.Function):

@@ -227,3 +227,15 @@ def test_the_kernel_reads_grid_0_at_the_rows_picked_as_at_those_rows_of_the_whol
     in_parts = fused.fused_squared_error(grids, layers, image_rows, wanted, layout, parts=3)
     assert torch.equal(whole, picked)
     assert torch.allclose(whole, in_parts, rtol=1e-6)
+
+
+@needs_kernel
+def test_the_warp_kernel_refuses_rows_outside_grid_0_and_a_grid_0_not_of_the_frame_s_size():
+    architecture = LatentArchitecture(levels=3, hidden_width=8, hidden_layers=1, motion_block=4)
+    _, matrices, _, _ = random_case(architecture, 40, 24, 4, seed=6)
+    grids = matrices[:3]
+    motion = random_motion(architecture, 40, 24, 1.0, seed=6)
+    readers = _motion_readers(tuple(tuple(g.shape) for g in grids), motion.shape[0] // 2, motion.shape[1])
+    for rows, width in ((torch.tensor([3, 24]), 40), (torch.tensor([-1]), 40), (torch.tensor([3]), 39)):
+        with pytest.raises(ValueError, match="moved_samples"):
+            fused.moved_samples(grids, motion, readers, width, 24, rows)
