@@ -218,10 +218,11 @@ def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: i
 
 
 def _rounded_loss(adam: _Adam) -> float:
-    """The loss of the fit's values as they are now, rounded, on every pixel: in a fit on batches,
-    as one batch of every pixel, so that its distortion is made as a batch's is (by the compiled
-    kernels where they run: a 640x360 P-frame's score took 47 ms under torch's operators)."""
-    every = torch.arange(adam.pixels.width * adam.pixels.height, device=adam.pixels.device) if adam.batched else None
+    """The loss of the fit's values as they are now, rounded, on every pixel: in a fit on batches
+    where the compiled kernels run, as one batch of every pixel, so that they make its distortion
+    (a 640x360 P-frame's score took 47 ms under torch's operators, 25 by the kernels)."""
+    pixels = adam.pixels
+    every = torch.arange(pixels.width * pixels.height, device=pixels.device) if adam.batched and pixels.fused else None
     with torch.no_grad():
         return float(adam.loss_of(every, True)[0])
 
@@ -230,7 +231,8 @@ def _rounded_loss(adam: _Adam) -> float:
 #: trained values, its value and the part of the distortion it holds (None for the rate term).
 Term = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor | None]]
 #: ``errors(values, rows, wanted)``: the sum of squared errors of pixel ``rows`` of the trained values
-#: against ``wanted`` (3, len(rows)), as :meth:`~nfcodec.field.FramePixels.squared_error` makes it.
+#: against ``wanted`` (3, len(rows)), as :meth:`~nfcodec.field.FramePixels.squared_error` (an I-frame's)
+#: or :meth:`~nfcodec.field.FramePixels.adapted_squared_error` (a P-frame's) makes it.
 SquaredErrors = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 #: The least pixels of a batch whose loss is split (:func:`loss_function`): a large frame's batches.
 SPLIT_PIXELS = 1 << 15
@@ -255,8 +257,9 @@ def loss_function(values_of: Callable[[bool], torch.Tensor],
     batch (whole runs of ``row_length`` pixels), each made with its own gradient, on as many
     threads as the fit runs on, by ``errors`` when given (else from ``colours``). The split does
     not depend on the thread count, so neither do the bytes. Without a split (a P-frame: its parts
-    would each warp every coarse grid again, which made a 640x360 P-frame slower), the distortion
-    of such a batch is made by ``errors`` when given, whole. With ``rate_rows``, a batch's rate term is
+    would each warp every coarse grid again, which made a 640x360 P-frame slower), or without a
+    gradient (a batched fit's score of every pixel), the distortion of such a batch is made by
+    ``errors`` when given, whole. With ``rate_rows``, a batch's rate term is
     estimated from the rows of the first tensor (a grid of the frame's pixels) that
     ``rate_rows(rows)`` gives, the rows the batch reads (:meth:`~.rate.RatedTensors.cost_on_rows`), unless it
     is every pixel (a batched fit's score, :func:`_rounded_loss`).

@@ -169,12 +169,12 @@ static void read_along_y_gradient(float *ggrid, int columns, const int32_t *taps
  * `wanted` (a channel per row, rows x width values each), and its gradients added into g_grids and
  * g_weights (shaped as grids and weights). Pixel row image_rows[r] reads row finest_rows[r] of
  * grids[0] (width samples a row: the image row itself, or its place among rows picked); level l > 0 is
- * grid_heights[l] x grid_widths[l], read along y by y_taps and y_weights (levels - 1, height, 4)
+ * grid_widths[l] wide, read along y by y_taps and y_weights (levels - 1, height, 4)
  * and along x by factor factors[l - 1] with coefs (levels - 1, 5, 64), or, where the factor is 0,
  * by x_taps and x_weights (levels - 1, width, 4). The layers are weights[k], (dims[k + 1],
  * dims[k] + 1), the bias last. Returns -1 where it could not allocate its buffers. */
 double nf_squared_error(int rows, const int64_t *image_rows, const int64_t *finest_rows, int width, int height, int levels,
-                        const float *const *grids, const int *grid_heights, const int *grid_widths,
+                        const float *const *grids, const int *grid_widths,
                         const int32_t *y_taps, const float *y_weights, const int *factors, const float *coefs,
                         const int32_t *x_taps, const float *x_weights, int layers, const int *dims,
                         const float *const *weights, const float *wanted, float *const *g_grids, float *const *g_weights) {

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any, NamedTuple, cast
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from .device import run_concurrently
 
@@ -123,6 +124,7 @@ class _SquaredError(torch.autograd.Function):
         return inputs[0].new_tensor(total)
 
     @staticmethod
+    @once_differentiable
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:  # noqa: D102
         return (None, None, None, None, *(grad * g for g in ctx.saved_tensors))
 
@@ -143,7 +145,7 @@ def _call(image_rows: torch.Tensor, finest_rows: torch.Tensor, wanted: torch.Ten
                          f"of {len(layout.factors) + 1} levels")
     total = library.nf_squared_error(
         len(image_rows), _address(image_rows), _address(finest_rows), width, height, len(grids), _addresses(grids),
-        _ints(g.shape[0] for g in grids), _ints(g.shape[1] for g in grids), _address(layout.y_taps),
+        _ints(g.shape[1] for g in grids), _address(layout.y_taps),
         _address(layout.y_weights), _ints(layout.factors), _address(layout.coefs), _address(layout.x_taps),
         _address(layout.x_weights), len(weights), _ints(dims), _addresses(weights), _address(wanted),
         _addresses(g_grids), _addresses(g_weights))
@@ -170,14 +172,34 @@ def moved_samples(grids: list[torch.Tensor], motion: torch.Tensor, readers: Moti
     """The samples of ``grids`` (constants) moved by ``motion`` (2 m, n: dy rows above dx rows, in
     pixels) in a ``width`` x ``height`` frame, laid end to end: grid 0 at rows ``finest_rows`` only,
     then every coarser grid's, row-major. What :func:`~nfcodec.field.latent.warp` gives, a sample at a
-    time in ``warp.c``, with its gradient in the motion."""
+    time in ``warp.c``, with its gradient in the motion; ``readers`` are the motion's readers at the
+    grids' samples. ValueError where the arguments do not fit together (the kernel trusts them)."""
     rows = finest_rows.to(torch.int64).contiguous()
-    inside = len(rows) == 0 or (int(rows.min()) >= 0 and int(rows.max()) < height)
-    if tuple(grids[0].shape) != (height, width) or motion.shape[0] % 2 or not inside:
-        raise ValueError(f"moved_samples: grid 0 of {tuple(grids[0].shape)} in a {width} x {height} frame, a motion grid "
-                         f"of {tuple(motion.shape)} (2 m rows), {len(rows)} rows of grid 0 (each under {height})")
+    _check_warp(grids, motion, readers, width, height, rows)
     trained = torch.is_grad_enabled() and motion.requires_grad  # Function.forward runs with grad off: asked here
     return cast(torch.Tensor, _Warp.apply(motion, readers, (width, height, trained), rows, *grids))
+
+
+def _check_warp(grids: list[torch.Tensor], motion: torch.Tensor, readers: MotionReaders, width: int, height: int,
+                rows: torch.Tensor) -> None:
+    """ValueError unless :func:`moved_samples`' arguments fit together: CPU tensors, grid 0 of the frame's
+    size, a motion grid of 2 m x n (m, n >= 1), readers of every grid row and column with taps inside the
+    motion grid, rows of grid 0, and grids that need no gradient."""
+    m, n = (motion.shape[0] // 2, motion.shape[1]) if motion.dim() == 2 else (0, 0)
+    taps = [(readers.y_taps, sum(g.shape[0] for g in grids), m), (readers.x_taps, sum(g.shape[1] for g in grids), n)]
+    fits = (all(t.device.type == "cpu" for t in [motion, rows, *grids, *readers]) and all(g.dim() == 2 for g in grids)
+            and tuple(grids[0].shape) == (height, width) and m >= 1 and n >= 1 and motion.shape[0] == 2 * m
+            and all(t.dtype == torch.int32 and tuple(t.shape) == (4, count) and int(t.min()) >= 0 and int(t.max()) < size
+                    for t, count, size in taps)
+            and tuple(readers.y_weights.shape) == (4, taps[0][1]) and tuple(readers.x_weights.shape) == (4, taps[1][1])
+            and tuple(readers.kernel.shape) == (4, 4)
+            and (len(rows) == 0 or (int(rows.min()) >= 0 and int(rows.max()) < height)))
+    if not fits:
+        raise ValueError(f"moved_samples: grids {[tuple(g.shape) for g in grids]} in a {width} x {height} frame, a "
+                         f"motion grid of {tuple(motion.shape)} (2 m x n), readers of {tuple(readers.y_taps.shape)} and "
+                         f"{tuple(readers.x_taps.shape)} taps, {len(rows)} rows of grid 0 (each under {height}), on the CPU")
+    if torch.is_grad_enabled() and any(g.requires_grad for g in grids):
+        raise ValueError("moved_samples: the warp's gradient reaches the motion only, and the grids it moves need one")
 
 
 class _Warp(torch.autograd.Function):
@@ -190,14 +212,12 @@ class _Warp(torch.autograd.Function):
     def forward(ctx: Any, motion: torch.Tensor, readers: MotionReaders, how: tuple[int, int, bool],  # noqa: D102
                 finest_rows: torch.Tensor, *grids: torch.Tensor) -> torch.Tensor:
         width, height, trained = how
-        if any(ctx.needs_input_grad[4:]):
-            raise ValueError("the warp's gradient reaches the motion only: the grids it moves are a fit's constants")
         grids = tuple(g.detach().to(torch.float32).contiguous() for g in grids)
         moving = motion.detach().to(torch.float32).contiguous()
         shapes = (_ints(g.shape[0] for g in grids), _ints(g.shape[1] for g in grids))
         samples = len(finest_rows) * grids[0].shape[1] + sum(g.numel() for g in grids[1:])
-        values = torch.empty(samples)
-        slopes = torch.empty(2, samples) if trained else None
+        values = torch.empty(samples, dtype=torch.float32)
+        slopes = torch.empty(2, samples, dtype=torch.float32) if trained else None
         library, addresses = _loaded(WARP_SOURCE), _addresses(list(grids))
 
         def part(first: int, last: int) -> int:
@@ -208,24 +228,26 @@ class _Warp(torch.autograd.Function):
 
         _in_parts(part, len(grids))
         if slopes is not None:
-            ctx.save_for_backward(slopes, finest_rows, moving)
-            ctx.readers, ctx.shapes = readers, shapes
+            ctx.save_for_backward(slopes, finest_rows)
+            ctx.readers, ctx.shapes, ctx.motion = readers, shapes, (tuple(motion.shape), motion.dtype)
         return values
 
     @staticmethod
+    @once_differentiable
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:  # noqa: D102
-        slopes, finest_rows, moving = ctx.saved_tensors
-        levels, grad = len(ctx.shapes[0]), grad.to(torch.float32).contiguous()
-        g_motion = [torch.zeros_like(moving), torch.zeros_like(moving)]
+        slopes, finest_rows = ctx.saved_tensors
+        (rows, columns), dtype = ctx.motion
+        levels, grad, library = len(ctx.shapes[0]), grad.to(torch.float32).contiguous(), _loaded(WARP_SOURCE)
+        g_motion = [torch.zeros(rows, columns, dtype=torch.float32) for _ in range(2)]
 
         def part(first: int, last: int) -> int:
-            return _loaded(WARP_SOURCE).nf_warp_gradient(
-                levels, first, last, *ctx.shapes, moving.shape[0] // 2, moving.shape[1],
-                *(_address(t) for t in ctx.readers[:4]), len(finest_rows), _address(finest_rows), _address(grad),
-                _address(slopes), _address(g_motion[0 if first == 0 else 1]))
+            return library.nf_warp_gradient(
+                levels, first, last, *ctx.shapes, rows // 2, columns, *(_address(t) for t in ctx.readers[:4]),
+                len(finest_rows), _address(finest_rows), _address(grad), _address(slopes),
+                _address(g_motion[0 if first == 0 else 1]))
 
         _in_parts(part, levels)
-        return (g_motion[0].add_(g_motion[1]), None, None, None, *(None for _ in range(levels)))
+        return (g_motion[0].add_(g_motion[1]).to(dtype), None, None, None, *(None for _ in range(levels)))
 
 
 def _in_parts(part: Callable[[int, int], int], levels: int) -> None:

@@ -437,6 +437,12 @@ def _phase_weights(factor: int, a: float) -> torch.Tensor:
     return torch.zeros(5, factor, dtype=torch.float64).scatter_(0, places, cubic_weights(u - first, a)).to(torch.float32)
 
 
+def _parts() -> int:
+    """The runs an I-frame's squared error is made in: 1 in a fit's step, whose split loss already
+    runs its terms on the fit's threads; 2 at once for a score, made without a gradient and alone."""
+    return 1 if torch.is_grad_enabled() else 2
+
+
 @lru_cache(maxsize=16)
 def _motion_readers(shapes: tuple[tuple[int, ...], ...], rows: int, columns: int) -> MotionReaders:
     """How :func:`~nfcodec.field.fused.moved_samples` reads an (2 ``rows``, ``columns``) motion grid
@@ -537,8 +543,9 @@ class LatentPixels:
 
     @property
     def fused(self) -> bool:
-        """Whether :meth:`squared_error` runs the fused kernel: on the CPU where it is built, and
-        where every coarse level lies between the pixel centres (all but 1-pixel frames)."""
+        """Whether :meth:`squared_error` and :meth:`adapted_squared_error` run the compiled kernels:
+        on the CPU where they are built, and where every coarse level lies between the pixel centres
+        (all but 1-pixel frames)."""
         grids = self.architecture.grid_shapes(self.width, self.height)
         return (self.device.type == "cpu" and kernel_available()
                 and all(shape != (self.height, self.width) for shape in grids[1:]))
@@ -552,7 +559,7 @@ class LatentPixels:
         levels = self.architecture.levels
         shapes = tuple(tuple(m.shape) for m in matrices[:levels])
         return fused_squared_error(matrices[:levels], matrices[levels:], self.image_rows(rows), wanted,
-                                   _read_layout(shapes, self.width, self.height))
+                                   _read_layout(shapes, self.width, self.height), parts=_parts())
 
     def adapted_squared_error(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor, wanted: torch.Tensor,
                               motion: torch.Tensor | None = None) -> torch.Tensor:
@@ -565,9 +572,9 @@ class LatentPixels:
             return squared_error(self.adapted(matrices, lora, rows, motion), wanted)
         levels = self.architecture.levels
         image_rows = self.image_rows(rows)
-        layers = [lora.added_to(i, m) for i, m in enumerate(matrices) if i >= levels]
+        layers = [m + lora.delta_weight(i) for i, m in enumerate(matrices) if i >= levels]
         if motion is None:
-            grids = [lora.added_to(i, m) for i, m in enumerate(matrices[:levels])]
+            grids = [m + lora.delta_weight(i) for i, m in enumerate(matrices[:levels])]
         else:
             grids = self._moved_rows(matrices[:levels], lora, motion, image_rows)
         shapes = tuple(tuple(grid.shape) for grid in matrices[:levels])

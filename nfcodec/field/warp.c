@@ -126,8 +126,9 @@ static void warp_row(const float *grid, int h, int w, int row, float scale_y, fl
             store8(oy + j, dy * splat(scale_y)), store8(ox + j, dx * splat(scale_x));
         }
         /* The position (row + o_y, j + o_x) is clamped and floored by its offsets o from the sample's
-         * own row and column, integers: the fractions are those of o, as exact in binary32 as in
-         * binary64 for offsets of a few samples. A NaN offset reads at -1 with NaN weights. */
+         * own row and column, integers, in binary32: for offsets of a few samples the fractions are
+         * within an ulp or two of latent.warp's, made in binary64. A NaN offset reads at -1 with NaN
+         * weights. */
         for (int j = 0; j < nb; j++) {
             float y = oy[j], x = ox[j], low_x = -1.0f - (j0 + j), high_x = (float)(w - j0 - j);
             my[j] = (float)((y >= low_y) & (y <= high_y)) * scale_y;

@@ -349,6 +349,7 @@ def test_a_rounded_phase_on_batches_keeps_the_best_values_scored_on_every_pixel_
     class TwoPixels:
         width, height = 2, 1
         device = torch.device("cpu")
+        fused = True  # the kernels run: a score is one batch of every pixel
 
         def sample(self, batch_size, generator):
             return torch.tensor([0])

@@ -230,7 +230,7 @@ def test_the_kernel_reads_grid_0_at_the_rows_picked_as_at_those_rows_of_the_whol
 
 
 @needs_kernel
-def test_the_warp_kernel_refuses_rows_outside_grid_0_and_a_grid_0_not_of_the_frame_s_size():
+def test_the_warp_kernel_refuses_arguments_that_do_not_fit_together():
     architecture = LatentArchitecture(levels=3, hidden_width=8, hidden_layers=1, motion_block=4)
     _, matrices, _, _ = random_case(architecture, 40, 24, 4, seed=6)
     grids = matrices[:3]
@@ -239,3 +239,13 @@ def test_the_warp_kernel_refuses_rows_outside_grid_0_and_a_grid_0_not_of_the_fra
     for rows, width in ((torch.tensor([3, 24]), 40), (torch.tensor([-1]), 40), (torch.tensor([3]), 39)):
         with pytest.raises(ValueError, match="moved_samples"):
             fused.moved_samples(grids, motion, readers, width, 24, rows)
+    rows = torch.tensor([3])
+    other = _motion_readers(tuple(tuple(g.shape) for g in grids), motion.shape[0] // 2 + 1, motion.shape[1] + 1)
+    for bad_motion, bad_readers in ((torch.zeros(0, motion.shape[1]), readers), (motion, other),
+                                    (motion[:, :-1], readers), (motion[1:], readers)):
+        with pytest.raises(ValueError, match="moved_samples"):
+            fused.moved_samples(grids, bad_motion, bad_readers, 40, 24, rows)
+    with pytest.raises(ValueError, match="gradient reaches the motion only"):
+        fused.moved_samples([g.clone().requires_grad_() for g in grids], motion, readers, 40, 24, rows)
+    with torch.no_grad():
+        fused.moved_samples([g.clone().requires_grad_() for g in grids], motion, readers, 40, 24, rows)
