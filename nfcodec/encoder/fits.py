@@ -140,8 +140,7 @@ def fit_lora(
         return pixels.adapted_squared_error(weights, _factors(tensors[moving:], rank), rows, wanted,
                                             tensors[0] if moving else None)
 
-    loss_of = loss_function(_seen(packed, rated), colours, target, rated, pixels.width,
-                            errors=errors if pixels.fused else None)
+    loss_of = loss_function(_seen(packed, rated), colours, target, rated, pixels.width, errors=errors)
     iterations = optimise([packed.flat], loss_of, pixels,
                      schedule.for_pixels(len(target)), generator, target_loss=target_loss,
                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
