@@ -260,9 +260,10 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("-o", "--output", help="Stream to write, or - for stdout [default: CLIP with the suffix .nfv; "
               "needed when CLIP is -].")
 @click.option("--rank", type=int,
-              help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}; above the preset's rank each P-frame is "
-                   "fitted at both and the cheaper kept  [default: the preset's: "
-                   + ", ".join(f"{name} {preset.rank}" for name, preset in PRESETS.items()) + "]")
+              help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}: a cap. From the preset's rank each P-frame "
+                   "climbs x4 at a time to it while the cost (MSE + lambda x bits) falls  [default: "
+                   + ", ".join(f"{name} {preset.largest_rank or preset.rank}" for name, preset in PRESETS.items())
+                   + "; --rank 1 fits once]")
 @click.option("--mode", type=click.Choice(MODES), default=EncodeSettings.mode, show_default=True,
               help="sequential: each P-frame adapts the previous frame; independent: the first frame's network.")
 @click.option("--preset", type=click.Choice(sorted(PRESETS)), default=EncodeSettings.preset, show_default=True,

@@ -19,6 +19,19 @@ from .presets import Schedule
 from .rate import Rate
 from .settings import EncodeSettings, starts_group
 
+#: Each rung of a P-frame's ladder of ranks is this many times the one below (:func:`rank_ladder`).
+RANK_RUNG = 4
+
+
+def rank_ladder(first: int, cap: int) -> tuple[int, ...]:
+    """The ranks a P-frame climbs from ``first`` (the preset's) to ``cap`` (the header's): each
+    :data:`RANK_RUNG` times the one before while under the cap, then the cap, so rank 1 under a
+    cap of 16 tries 1, 4 and 16."""
+    ladder = [first]
+    while ladder[-1] * RANK_RUNG < cap:
+        ladder.append(ladder[-1] * RANK_RUNG)
+    return tuple(ladder + [cap] if cap > first else ladder)
+
 
 @dataclass(frozen=True)
 class FitPlan:
@@ -40,8 +53,8 @@ class FitPlan:
     iframe: Schedule
     pframe: Schedule
     factor_init: float
-    #: The ranks a P-frame's update is fitted at, the one of the lowest cost kept: the preset's rank
-    #: and the header's, when the header allows more (the header's rank is a cap, not a demand).
+    #: The ladder of ranks a P-frame's update climbs, the one of the lowest cost kept (the header's rank
+    #: is a cap, not a demand): :func:`rank_ladder` of the preset's rank and the header's.
     ranks: tuple[int, ...]
     seed: int
     keyint: int | None
@@ -74,7 +87,7 @@ class FitPlan:
             iframe=fits.iframe,
             pframe=fits.pframe,
             factor_init=fits.factor_init,
-            ranks=tuple(sorted({min(fits.rank, header.rank), header.rank})),
+            ranks=rank_ladder(min(fits.rank, header.rank), header.rank),
             seed=settings.seed,
             keyint=settings.keyint,
             target_psnr=settings.target_psnr,

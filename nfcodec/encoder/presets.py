@@ -92,7 +92,8 @@ class Schedule:
 @dataclass(frozen=True)
 class Preset:
     """A named field architecture with the schedules that fit its I- and P-frames, the
-    rank a P-frame gets unless asked otherwise, and how frames are coded: the step
+    rank a P-frame is fitted at first and the largest it may climb to (the header's rank)
+    unless ``--rank`` says (None: the first), and how frames are coded: the step
     codes of an I-frame's latent grids and of its layers, the fraction of lambda an
     I-frame fits under (less than 1: every frame of the group is built on it),
     the step codes of the factors A and B of a P-frame's grids and of its layers,
@@ -107,6 +108,7 @@ class Preset:
     pframe: Schedule
     description: str
     rank: int = 16
+    largest_rank: int | None = None
     grid_step: int = step_code(2**-3)
     layer_step: int = step_code(2**-8)
     iframe_rd_lambda_scale: float = 0.1
@@ -176,6 +178,10 @@ PRESETS: dict[str, Preset] = {
             # Rank 1, these grid and factor steps, and motion on 4 x 4 blocks of 2^-2 pixels (coded by
             # contexts since format 9) gave the lowest BD-rate on the calm sample (docs/notes.md#release-0.9.6).
             rank=1,
+            # Up to rank 16 where the rate pays for it: at --lambda 1e-7 the calm sample's frames took
+            # rank 16 and reached 38.79 dB, above x264's CRF 18, where rank 1 stopped at 35.16 dB
+            # (docs/notes.md#rank-ladder).
+            largest_rank=16,
             grid_step=step_code(2**-5),
             layer_step=step_code(2**-7),
             iframe_rd_lambda_scale=0.3,

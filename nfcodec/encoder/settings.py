@@ -36,7 +36,7 @@ class EncodeSettings:
     ``iframe_iterations`` / ``pframe_iterations`` replace its iteration budgets (None: the
     preset's; a budget equal to the preset's is no change and is stored as
     None). ``mode`` picks each P-frame's reference, ``rank`` is the largest
-    LoRA rank (None: the preset's), ``rd_lambda`` the weight of bits against distortion in every
+    LoRA rank (None: the preset's largest), ``rd_lambda`` the weight of bits against distortion in every
     fit (larger: fewer bytes, lower quality), ``keyint`` N starts a
     group of pictures every N frames (None: only frame 0), ``target_psnr``
     turns on rate control, and ``seed`` makes the fits' random draws.
@@ -58,7 +58,8 @@ class EncodeSettings:
         if self.mode not in MODES:
             raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}", "mode")
         if self.rank is None:
-            object.__setattr__(self, "rank", PRESETS[self.preset].rank)
+            preset = PRESETS[self.preset]
+            object.__setattr__(self, "rank", preset.largest_rank or preset.rank)
         _check_int("rank", self.rank, 1, MAX_RANK)
         rd_lambda = self.rd_lambda
         if (isinstance(rd_lambda, bool) or not isinstance(rd_lambda, (int, float))

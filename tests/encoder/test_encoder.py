@@ -478,3 +478,25 @@ def test_a_larger_rank_is_a_cap_that_never_costs_a_p_frame_more(tmp_path):
         costs.append(10 ** (-report.psnr / 10) + settings.rd_lambda / (128 * 72) * 8 * report.bytes)
     assert ranks[0] == 1 and ranks[1] in (1, 4)
     assert costs[1] <= costs[0]
+
+
+def test_near_lambda_zero_the_default_climbs_to_a_larger_rank_and_reaches_a_higher_psnr(tmp_path):
+    """The default preset's cap is rank 16: at --lambda 1e-7 frame 1 climbs past rank 1 and its
+    stored frame is closer to the source than under --rank 1 (a single fit) at that lambda."""
+    frames = list(read_frames(str(BBB_CALM), (64, 36), 0, 2))
+    reports = {rank: encode_frames(tmp_path / f"{rank}.nfv", frames, LATENT, rd_lambda=1e-7, rank=rank)[1]
+               for rank in (None, 1)}
+    assert reports[1].rank == 1 and reports[None].rank > 1
+    assert reports[None].psnr > reports[1].psnr and reports[None].iterations > reports[1].iterations
+
+
+def test_a_p_frame_climbs_after_one_that_climbed_and_every_eighth_frame(tmp_path):
+    """The whole ladder is tried by the group's first P-frame, by a frame whose predecessor kept a
+    rank above the first, and every CLIMB_EVERY-th frame after the last that climbed; else rank 1 alone."""
+    from nfcodec.encoder.frames import CLIMB_EVERY
+
+    with open(tmp_path / "a.nfv", "wb") as file:
+        fitter = Encoder(file, LATENT, width=64, height=36, fps=(24, 1), device="cpu").fitter
+        ladders = [fitter._ladder(frame) for frame in range(1, 2 * CLIMB_EVERY + 2)]
+    climbs = [frame for frame, ladder in enumerate(ladders, 1) if ladder == (1, 4, 16)]
+    assert climbs == [1, CLIMB_EVERY, 2 * CLIMB_EVERY] and all(ladder in ((1,), (1, 4, 16)) for ladder in ladders)
