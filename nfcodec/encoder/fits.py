@@ -16,7 +16,7 @@ from typing import cast
 import torch
 
 from ..field import FramePixels, LatentPixels, LoRA, init_lora
-from .optimise import IterationCallback, Race, loss_function, optimise, split_for
+from .optimise import IterationCallback, loss_function, optimise, split_for
 from .presets import Schedule, most_iterations, trial_iterations
 from .rate import Rate, RatedTensors
 
@@ -116,7 +116,6 @@ def fit_lora(
     on_iteration: IterationCallback | None = None,
     motion: torch.Tensor | None = None,
     init_scale: float = 1.0,
-    race: Race | None = None,
 ) -> tuple[LoRA, torch.Tensor | None, int]:
     """Train factors on every matrix of the frozen ``weights`` towards ``target``, of rank
     ``rank`` (matrix i of ``ranks[i]``, when given), stopping early once the MSE reaches
@@ -124,7 +123,6 @@ def fit_lora(
     matrix in the loss, a final phase on rounded values. With ``motion``, a start for the
     latent field's motion grid, the grids are warped by a motion grid trained along
     (first among the tensors ``rate`` iterations). A starts at ``init_scale`` times LoRA's draw.
-    With a ``race`` the fit gives up once it falls behind the race's rival (:class:`~.optimise.Race`).
 
     Returns the factors, the motion grid (None without one) and the number of iterations taken.
     """
@@ -145,7 +143,7 @@ def fit_lora(
     loss_of = loss_function(_seen(packed, rated), colours, target, rated, pixels.width, errors=errors)
     iterations = optimise([packed.flat], loss_of, pixels,
                      schedule.for_pixels(len(target)), generator, target_loss=target_loss,
-                     with_rounded_phase=rate is not None, on_iteration=on_iteration, race=race)
+                     with_rounded_phase=rate is not None, on_iteration=on_iteration)
     tensors = [t.detach() for t in packed.unpack()]
     return _factors(tensors[moving:], rank), tensors[0] if moving else None, iterations
 

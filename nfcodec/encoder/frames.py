@@ -21,7 +21,7 @@ from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reprodu
 from ..format import Header, IFrame, PFrame, as_stored, stored_with_size
 from .fits import fit_base, fit_lora
 from .motion import estimate_motion
-from .optimise import IterationCallback, Race
+from .optimise import IterationCallback
 from .plan import FitPlan
 from .presets import Schedule, most_iterations
 from .settings import EncodeSettings
@@ -198,36 +198,31 @@ class FrameFitter:
     def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
                      on_iteration: IterationCallback | None = None,
-                     rank: int | None = None, race: Race | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
+                     rank: int | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
         """:func:`~.fits.fit_lora` of a P-frame of this stream on the network ``reference`` at
         ``rank`` (default: the header's), its motion grid (if any) from ``motion``, stopping at
-        the MSE ``goal`` when given, or once it loses its ``race``."""
+        the MSE ``goal`` when given."""
         rank = self.plan.rank if rank is None else rank
         return fit_lora(self._pixels, target, reference, rank, schedule, generator, target_loss=goal,
                         rate=self.plan.pframe_rate, ranks=self._ranks(rank), on_iteration=on_iteration, motion=motion,
-                        init_scale=self.plan.factor_init, race=race)
+                        init_scale=self.plan.factor_init)
 
     def _cheapest_pframe(self, frame: int, ref: int, target: torch.Tensor, image: np.ndarray,
                          reference: list[torch.Tensor], on_iteration: IterationCallback | None) -> tuple[PFrame, int]:
         """The P-frame of ``frame`` on ``reference`` fitted up the plan's ladder of ranks, the one of
         the lowest cost kept: the MSE of its stored record's frame plus lambda x its bits per
         pixel, so that a larger ``--rank`` never gives a frame a higher cost than the preset's rank
-        does. Each rank's fit races the one below it (:class:`~.optimise.Race`) and the climb stops
-        at the first rank that loses its race or ends with the higher cost. Each fit starts from
-        the frame's own draw; returns the record and all fits' iterations."""
+        does. The climb stops at the first rank whose record costs more than the one below. Each
+        fit starts from the frame's own draw; returns the record and all fits' iterations."""
         start = self._motion_start(reference, image)
         best: tuple[float, PFrame] | None = None
-        rival: tuple[float, ...] = ()
         iterations = 0
         ladder = self._ladder(frame)
         for rank in ladder:
-            race = Race(rival)
             lora, motion, taken = self._fit_factors(target, reference, self.plan.pframe,
                                                     frame_generator(self.plan.seed, frame), start,
-                                                    on_iteration=on_iteration, rank=rank, race=race)
+                                                    on_iteration=on_iteration, rank=rank)
             iterations += taken
-            if race.lost:
-                break
             record = self._pframe(frame, ref, lora, motion)
             if len(ladder) == 1:
                 return record, iterations
@@ -236,7 +231,7 @@ class FrameFitter:
             cost = float(np.mean((shown - image) ** 2)) / 255.0**2 + self.plan.pframe_rate.per_pixel * 8 * size
             if best is not None and cost >= best[0]:
                 break
-            best, rival = (cost, record), tuple(race.windows)
+            best = (cost, record)
         assert best is not None
         return best[1], iterations
 
@@ -245,9 +240,8 @@ class FrameFitter:
         before it climbed (kept a rank above the first) or started the group, or when it lies
         :data:`CLIMB_EVERY` frames past the last that did; else the first rank alone. The rank
         that pays moves slowly along a clip: on the calm sample no P-frame climbed at ``--lambda
-        1e-4`` and every one at 1e-7, and trying the ladder on every frame made the default's
-        encode 1.6x as long (docs/notes.md#rank-ladder). A resumed encode has taken the same
-        records, so it climbs where the first run did."""
+        1e-4`` and every one at 1e-7 (docs/notes.md#rank-ladder). A resumed encode has taken the
+        same records, so it climbs where the first run did."""
         since = frame - self._climbed
         return self.plan.ranks if since == 1 or since % CLIMB_EVERY == 0 else self.plan.ranks[:1]
 

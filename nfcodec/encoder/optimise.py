@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, cast
 
@@ -27,8 +27,6 @@ TARGET_CHECK_ITERATIONS = 10
 #: A rounded phase on random batches scores its values on every pixel every this many iterations, and
 #: stops once this many more have passed without a lower score (:func:`_rounded_phase`).
 ROUNDED_CHECK_ITERATIONS, ROUNDED_PATIENCE = 10, 200
-#: How far a fit's first window of losses may lie above its rival's before it gives up (:class:`Race`).
-FIRST_WINDOW_MARGIN = 1.02
 
 #: ``on_iteration(iteration, iterations, mse)``: a fit's report after each iteration (see :class:`~.frames.FitProgress`).
 IterationCallback = Callable[[int, int, torch.Tensor], None]
@@ -130,33 +128,6 @@ class FusedAdam:
                            grad_scale=None, found_inf=None)
 
 
-@dataclass
-class Race:
-    """A fit raced against a rival fit of the same loss (a P-frame's update at a larger rank against
-    the one at a smaller), which gives up as soon as it falls behind.
-
-    ``rival`` holds the rival's mean losses over each window of ``patience`` iterations of its first
-    phase, ``windows`` this fit's. The fit is ``lost`` once a window's mean is above the rival's at
-    the same window: in the first window by more than :data:`FIRST_WINDOW_MARGIN`, as a larger rank
-    starts slower, then by any amount. On the calm and bikes samples' first P-frames, rank 16 was
-    behind rank 1 by 3 to 18 % in the first window at ``--lambda 1e-4``, where it ended with the
-    higher cost on every frame, and within 1 % (or ahead) at 1e-6, where it won every frame
-    (docs/notes.md#rank-ladder). A lost fit stops there and skips its rounded phase.
-    """
-
-    rival: tuple[float, ...] = ()
-    windows: list[float] = field(default_factory=list)
-    lost: bool = False
-
-    def behind(self, current: float) -> bool:
-        """Record the mean loss ``current`` of this fit's next window; whether it has now lost."""
-        k = len(self.windows)
-        self.windows.append(current)
-        margin = FIRST_WINDOW_MARGIN if k == 0 else 1.0
-        self.lost = k < len(self.rival) and current > self.rival[k] * margin
-        return self.lost
-
-
 def optimise(
     params: list[torch.Tensor],
     loss_of: LossFunction,
@@ -167,7 +138,6 @@ def optimise(
     target_loss: float | None = None,
     with_rounded_phase: bool = False,
     on_iteration: IterationCallback | None = None,
-    race: Race | None = None,
 ) -> int:
     """Run Adam on ``params`` per ``schedule``; return the number of iterations taken.
 
@@ -177,22 +147,18 @@ def optimise(
     stops as soon as a full-batch distortion reaches it (on random batches,
     checked every :data:`TARGET_CHECK_ITERATIONS`). With ``with_rounded_phase``, the
     schedule's rounded phase follows (:func:`~.presets.rounded_iterations`,
-    :func:`_rounded_phase`). ``on_iteration`` hears of every iteration. With a ``race``, the
-    first phase's window losses go into it, and the fit stops, without a rounded phase, once
-    it has lost.
+    :func:`_rounded_phase`). ``on_iteration`` hears of every iteration.
     """
     adam = _Adam(params, loss_of, pixels, schedule, generator, on_iteration)
     planned = schedule.max_iterations + (rounded_iterations(schedule.max_iterations, schedule) if with_rounded_phase else 0)
-    taken = _first_phase(adam, planned, target_loss, race)
-    if race is not None and race.lost:
-        return taken
+    taken = _first_phase(adam, planned, target_loss)
     extra = rounded_iterations(taken, schedule) if with_rounded_phase else 0
     return taken + _rounded_phase(adam, params, taken, extra)
 
 
-def _first_phase(adam: _Adam, planned: int, target_loss: float | None, race: Race | None = None) -> int:
+def _first_phase(adam: _Adam, planned: int, target_loss: float | None) -> int:
     """The iterations on values as they are, at a cosine-decayed rate, until the schedule's budget,
-    its early stop, ``target_loss`` or a lost ``race`` ends them; return how many ran (of ``planned`` in all)."""
+    its early stop or ``target_loss`` ends them; return how many ran (of ``planned`` in all)."""
     schedule = adam.schedule
     window = torch.zeros((), device=adam.pixels.device)
     previous = math.inf
@@ -209,8 +175,6 @@ def _first_phase(adam: _Adam, planned: int, target_loss: float | None, race: Rac
         if (iteration + 1) % schedule.patience == 0:
             current = float(window) / schedule.patience
             window.zero_()
-            if race is not None and race.behind(current):
-                return iteration + 1
             if iteration + 1 >= schedule.min_iterations and previous - current < schedule.tolerance * previous:
                 return iteration + 1
             previous = current
