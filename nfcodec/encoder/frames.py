@@ -69,8 +69,8 @@ class FitProgress:
 TARGET_MARGIN_DB = 1.0
 #: Rate control makes a frame an I-frame when its best P-frame misses the target by more than this.
 SCENE_CUT_DB = 3.0
-#: A P-frame whose predecessor kept the first rank still climbs the ladder of ranks when it is
-#: this many P-frames after the last that climbed (or after the group's start): :meth:`FrameFitter._ladder`.
+#: Every this many frames of a group, from its first P-frame on, a P-frame climbs the ladder of
+#: ranks; the others take the rank the frame before them kept (:meth:`FrameFitter._ladder`).
 CLIMB_EVERY = 8
 
 
@@ -123,8 +123,8 @@ class FrameFitter:
         self._pixels = frame_pixels(self.plan.architecture, self.plan.width, self.plan.height, self._extent, device)
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
-        #: The last frame taken that climbed the ladder of ranks (or started the group): :meth:`_ladder`.
-        self._climbed = 0
+        #: The rank of the last P-frame taken (the ladder's first after an I-frame): :meth:`_ladder`.
+        self._kept = self.plan.ranks[0]
         batch = self.plan.iframe.for_pixels(self.plan.pixels).batch_size or self.plan.pixels
         #: The most threads its fits run on: what the pixels of one iteration are worth.
         self.threads = useful_threads(min(batch, self.plan.pixels))
@@ -163,8 +163,7 @@ class FrameFitter:
         weights = self._weights_of(stored)
         if isinstance(stored, IFrame):
             self._key = (stored.frame, weights)
-        if isinstance(stored, IFrame) or stored.rank > self.plan.ranks[0]:
-            self._climbed = stored.frame
+        self._kept = stored.rank if isinstance(stored, PFrame) and stored.rank else self.plan.ranks[0]
         self._previous = weights
         return weights
 
@@ -236,14 +235,16 @@ class FrameFitter:
         return best[1], iterations
 
     def _ladder(self, frame: int) -> tuple[int, ...]:
-        """The ranks the P-frame of ``frame`` climbs: the plan's whole ladder when the frame taken
-        before it climbed (kept a rank above the first) or started the group, or when it lies
-        :data:`CLIMB_EVERY` frames past the last that did; else the first rank alone. The rank
-        that pays moves slowly along a clip: on the calm sample no P-frame climbed at ``--lambda
-        1e-4`` and every one at 1e-7 (docs/notes.md#rank-ladder). A resumed encode has taken the
-        same records, so it climbs where the first run did."""
-        since = frame - self._climbed
-        return self.plan.ranks if since == 1 or since % CLIMB_EVERY == 0 else self.plan.ranks[:1]
+        """The ranks the P-frame of ``frame`` climbs: the plan's whole ladder on its group's first
+        P-frame and every :data:`CLIMB_EVERY` frames after it, else the rank the frame before it
+        kept, alone. The rank that pays moves slowly along a clip (on the calm sample no P-frame
+        climbed at ``--lambda 1e-4``, every one at 1e-7), and climbing on every frame made the
+        bikes clip's default encode 1.7x as long (docs/notes.md#rank-ladder). A resumed encode
+        has taken the same records, so it climbs where the first run did."""
+        assert self._key is not None
+        if (frame - self._key[0]) % CLIMB_EVERY == 1:
+            return self.plan.ranks
+        return (self._kept,)
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
         """The P-frame of ``frame``, its iterations and (under rate control) its PSNR.

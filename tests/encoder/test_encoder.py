@@ -490,13 +490,19 @@ def test_near_lambda_zero_the_default_climbs_to_a_larger_rank_and_reaches_a_high
     assert reports[None].psnr > reports[1].psnr and reports[None].iterations > reports[1].iterations
 
 
-def test_a_p_frame_climbs_after_one_that_climbed_and_every_eighth_frame(tmp_path):
-    """The whole ladder is tried by the group's first P-frame, by a frame whose predecessor kept a
-    rank above the first, and every CLIMB_EVERY-th frame after the last that climbed; else rank 1 alone."""
+def test_a_p_frame_climbs_every_eighth_frame_and_else_keeps_the_rank_before(tmp_path):
+    """The whole ladder is tried by the group's first P-frame and every CLIMB_EVERY-th frame after
+    it; any other P-frame is fitted at the rank the frame taken before it kept."""
     from nfcodec.encoder.frames import CLIMB_EVERY
 
+    frames = list(read_frames(str(BBB_CALM), (64, 36), 0, 2))
     with open(tmp_path / "a.nfv", "wb") as file:
-        fitter = Encoder(file, LATENT, width=64, height=36, fps=(24, 1), device="cpu").fitter
+        encoder = Encoder(file, replace(LATENT, rd_lambda=1e-7), width=64, height=36, fps=(24, 1), device="cpu")
+        encoder.encode(frames[0])
+        fitter = encoder.fitter
         ladders = [fitter._ladder(frame) for frame in range(1, 2 * CLIMB_EVERY + 2)]
+        kept = encoder.encode(frames[1]).rank
+        after = [fitter._ladder(frame) for frame in (2, CLIMB_EVERY + 1)]
     climbs = [frame for frame, ladder in enumerate(ladders, 1) if ladder == (1, 4, 16)]
-    assert climbs == [1, CLIMB_EVERY, 2 * CLIMB_EVERY] and all(ladder in ((1,), (1, 4, 16)) for ladder in ladders)
+    assert climbs == [1, CLIMB_EVERY + 1, 2 * CLIMB_EVERY + 1] and all(ladder in ((1,), (1, 4, 16)) for ladder in ladders)
+    assert kept > 1 and after == [(kept,), (1, 4, 16)]
