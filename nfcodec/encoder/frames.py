@@ -70,7 +70,7 @@ TARGET_MARGIN_DB = 1.0
 #: Rate control makes a frame an I-frame when its best P-frame misses the target by more than this.
 SCENE_CUT_DB = 3.0
 #: Every this many frames of a group, from its first P-frame on, a P-frame climbs the ladder of
-#: ranks; the others take the rank the frame before them kept (:meth:`FrameFitter._ladder`).
+#: ranks; the others try its first rank and the one the frame before kept (:meth:`FrameFitter._ladder`).
 CLIMB_EVERY = 8
 
 
@@ -208,11 +208,12 @@ class FrameFitter:
 
     def _cheapest_pframe(self, frame: int, ref: int, target: torch.Tensor, image: np.ndarray,
                          reference: list[torch.Tensor], on_iteration: IterationCallback | None) -> tuple[PFrame, int]:
-        """The P-frame of ``frame`` on ``reference`` fitted up the plan's ladder of ranks, the one of
-        the lowest cost kept: the MSE of its stored record's frame plus lambda x its bits per
-        pixel, so that a larger ``--rank`` never gives a frame a higher cost than the preset's rank
-        does. The climb stops at the first rank whose record costs more than the one below. Each
-        fit starts from the frame's own draw; returns the record and all fits' iterations."""
+        """The P-frame of ``frame`` on ``reference`` fitted at the ranks of its :meth:`_ladder` in
+        turn, the one of the lowest cost kept: the MSE of its stored record's frame plus lambda x
+        its bits per pixel. Every ladder starts at the preset's rank, so a larger ``--rank`` never
+        gives a frame a higher cost than the preset's rank does; the climb stops at the first rank
+        whose record costs more than the one below. Each fit starts from the frame's own draw;
+        returns the record and all fits' iterations."""
         start = self._motion_start(reference, image)
         best: tuple[float, PFrame] | None = None
         iterations = 0
@@ -236,15 +237,16 @@ class FrameFitter:
 
     def _ladder(self, frame: int) -> tuple[int, ...]:
         """The ranks the P-frame of ``frame`` climbs: the plan's whole ladder on its group's first
-        P-frame and every :data:`CLIMB_EVERY` frames after it, else the rank the frame before it
-        kept, alone. The rank that pays moves slowly along a clip (on the calm sample no P-frame
-        climbed at ``--lambda 1e-4``, every one at 1e-7), and climbing on every frame made the
-        bikes clip's default encode 1.7x as long (docs/notes.md#rank-ladder). A resumed encode
-        has taken the same records, so it climbs where the first run did."""
+        P-frame and every :data:`CLIMB_EVERY` frames after it; else the ladder's first rank and
+        the rank the frame before it kept, when that is larger. The rank that pays moves slowly
+        along a clip (on the calm sample no P-frame climbed at ``--lambda 1e-4``, every one at
+        1e-7), and climbing on every frame made the bikes clip's default encode 1.7x as long
+        (docs/notes.md#rank-ladder). A resumed encode has taken the same records, so it climbs
+        where the first run did."""
         assert self._key is not None
         if (frame - self._key[0]) % CLIMB_EVERY == 1:
             return self.plan.ranks
-        return (self._kept,)
+        return tuple(sorted({self.plan.ranks[0], self._kept}))
 
     def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
         """The P-frame of ``frame``, its iterations and (under rate control) its PSNR.

@@ -174,7 +174,7 @@ PRESETS: dict[str, Preset] = {
             # P-frames: 100 iterations (150 gave the same once motion moves the grids) at 2e-2, with Adam's
             # second moment over about 100 iterations (beta2 0.99): the best bytes at equal PSNR (docs/notes.md#release-0.9.1).
             _with_large(Schedule(lr=2e-2, max_iterations=100, min_iterations=100, beta2=0.99), LARGE_BATCH),
-            "latent grids (7 levels) moved by 4 x 4-pixel motion, and a 2 x 16 MLP, rank 1 updates: the codec's field",
+            "latent grids (7 levels) moved by 4 x 4-pixel motion, and a 2 x 16 MLP, rank 1 to 16 updates: the codec's field",
             # Rank 1, these grid and factor steps, and motion on 4 x 4 blocks of 2^-2 pixels (coded by
             # contexts since format 9) gave the lowest BD-rate on the calm sample (docs/notes.md#release-0.9.6).
             rank=1,

@@ -492,7 +492,7 @@ def test_near_lambda_zero_the_default_climbs_to_a_larger_rank_and_reaches_a_high
 
 def test_a_p_frame_climbs_every_eighth_frame_and_else_keeps_the_rank_before(tmp_path):
     """The whole ladder is tried by the group's first P-frame and every CLIMB_EVERY-th frame after
-    it; any other P-frame is fitted at the rank the frame taken before it kept."""
+    it; any other P-frame at rank 1 and at the rank the frame taken before it kept."""
     from nfcodec.encoder.frames import CLIMB_EVERY
 
     frames = list(read_frames(str(BBB_CALM), (64, 36), 0, 2))
@@ -505,4 +505,4 @@ def test_a_p_frame_climbs_every_eighth_frame_and_else_keeps_the_rank_before(tmp_
         after = [fitter._ladder(frame) for frame in (2, CLIMB_EVERY + 1)]
     climbs = [frame for frame, ladder in enumerate(ladders, 1) if ladder == (1, 4, 16)]
     assert climbs == [1, CLIMB_EVERY + 1, 2 * CLIMB_EVERY + 1] and all(ladder in ((1,), (1, 4, 16)) for ladder in ladders)
-    assert kept > 1 and after == [(kept,), (1, 4, 16)]
+    assert kept > 1 and after == [(1, kept), (1, 4, 16)]
