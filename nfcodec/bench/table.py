@@ -87,11 +87,16 @@ def append(path: str, table: list[dict]) -> None:
 
 def read(path: str, clip: str, codec: str = "nfcodec", version: str | None = None,
          label: str | None = None) -> list[Point]:
-    """The points of ``codec`` (at ``version``, if given) on ``clip`` (its file name), called ``label``;
-    of a setting measured more than once, the last row (the table is in the order it was measured)."""
+    """The points of ``codec`` (at ``version``, if given) on ``clip`` (its file name), called ``label``:
+    those of the last commit that measured them (the table is in the order it was measured), a
+    setting it measured more than once by its last row. A release measured again during its
+    development is its last run: the settings an earlier run had and the last dropped are not
+    its curve."""
     with open(path, newline="") as file:
-        found = {row["setting"]: row for row in csv.DictReader(file) if row["clip"] == os.path.basename(clip)
-                 and row["codec"] == codec and (version is None or row["codec_version"] == version)}
+        rows = [row for row in csv.DictReader(file) if row["clip"] == os.path.basename(clip)
+                and row["codec"] == codec and (version is None or row["codec_version"] == version)]
+    last = rows[-1]["commit"] if rows else None
+    found = {row["setting"]: row for row in rows if row["commit"] == last}
     return [Point(label or codec, row["setting"], int(row["frames"]), int(row["bytes"]), float(row["psnr_mean"]),
                   float(row["psnr_min"]), float(row["seconds"]),
                   psnr_yuv=float(row["psnr_yuv"]) if row.get("psnr_yuv") else None) for row in found.values()]

@@ -159,3 +159,21 @@ def test_training_race_states_a_psnr_both_loops_are_timed_to():
     race = training_race(str(SYNTHETIC), PRESETS["draft"], 2, "cpu", base_steps=20, cap_ratio=2.0)
     assert race["ours_psnr"] >= race["goal_psnr"] and race["pixels"] == 64 * 48
     assert race["paper_s"] > 0 and race["speedup"] == pytest.approx(race["paper_s"] / race["ours_s"])
+
+
+def test_a_release_s_curve_in_the_table_is_its_last_commit_s_run(tmp_path):
+    """Of a release measured at two commits, the table gives the second run's points alone, the
+    last row of a setting measured twice in it; another release's points are its own."""
+    table = tmp_path / "rd.csv"
+    rows = [("0.9", "aaa", "l1e-3", 100), ("1.0", "bbb", "l1e-3", 200), ("1.0", "bbb", "r16:l1e-4", 300),
+            ("1.0", "ccc", "l1e-3", 210), ("1.0", "ccc", "l1e-4", 250), ("1.0", "ccc", "l1e-4", 260)]
+    with open(table, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=FIELDS)
+        writer.writeheader()
+        for version, commit, setting, size in rows:
+            writer.writerow({field: "" for field in FIELDS} | {
+                "clip": "c.mp4", "codec": "nfcodec", "codec_version": version, "commit": commit, "setting": setting,
+                "frames": 1, "bytes": size, "psnr_mean": 30.0, "psnr_min": 30.0, "seconds": 1.0})
+    current = {p.setting: p.bytes_total for p in read_table(str(table), "c.mp4", version="1.0")}
+    assert current == {"l1e-3": 210, "l1e-4": 260}
+    assert [p.bytes_total for p in read_table(str(table), "c.mp4", version="0.9")] == [100]
