@@ -262,7 +262,7 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--rank", type=int,
               help=f"Largest LoRA rank of a P-frame, 1 to {MAX_RANK}: a cap. From the preset's rank each P-frame "
                    "climbs x4 at a time to it while the cost (MSE + lambda x bits) falls  [default: "
-                   + ", ".join(f"{name} {preset.largest_rank or preset.rank}" for name, preset in PRESETS.items())
+                   + ", ".join(f"{name} {preset.cap}" for name, preset in PRESETS.items())
                    + "; --rank 1 fits once]")
 @click.option("--mode", type=click.Choice(MODES), default=EncodeSettings.mode, show_default=True,
               help="sequential: each P-frame adapts the previous frame; independent: the first frame's network.")

@@ -240,8 +240,8 @@ class FrameFitter:
         P-frame and every :data:`CLIMB_EVERY` frames after it; else the ladder's first rank and
         the rank the frame before it kept, when that is larger. The rank that pays moves slowly
         along a clip (on the calm sample no P-frame climbed at ``--lambda 1e-4``, every one at
-        1e-7), and climbing on every frame made the bikes clip's default encode 1.7x as long
-        (docs/notes.md#rank-ladder). A resumed encode has taken the same records, so it climbs
+        1e-7), and climbing wherever the frame before had climbed made the bikes clip's default
+        encode 1.7x as long (docs/notes.md#rank-ladder). A resumed encode has taken the same records, so it climbs
         where the first run did."""
         assert self._key is not None
         if (frame - self._key[0]) % CLIMB_EVERY == 1:

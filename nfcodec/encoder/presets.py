@@ -118,6 +118,11 @@ class Preset:
     factor_init: float = 1.0
     motion_vectors: int | None = None
 
+    @property
+    def cap(self) -> int:
+        """The largest rank a P-frame may take where ``--rank`` does not say: the header's rank."""
+        return self.largest_rank or self.rank
+
     def architecture_at(self, width: int, height: int) -> FieldArchitecture:
         """The field of a ``width`` x ``height`` stream: the architecture, its motion block
         doubled until the motion grid holds at most :attr:`motion_vectors` vectors."""

@@ -58,8 +58,7 @@ class EncodeSettings:
         if self.mode not in MODES:
             raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}", "mode")
         if self.rank is None:
-            preset = PRESETS[self.preset]
-            object.__setattr__(self, "rank", preset.largest_rank or preset.rank)
+            object.__setattr__(self, "rank", PRESETS[self.preset].cap)
         _check_int("rank", self.rank, 1, MAX_RANK)
         rd_lambda = self.rd_lambda
         if (isinstance(rd_lambda, bool) or not isinstance(rd_lambda, (int, float))
