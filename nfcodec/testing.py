@@ -196,13 +196,14 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 SPEC_VERSIONS = {3: (False,) * 7, 4: (False,) * 7,
                  5: (True, False, False, False, False, False, False), 6: (True, True, False, False, False, False, False),
                  7: (True, True, True, True, False, False, False), 8: (True, True, True, False, True, False, False),
-                 9: (True, True, True, False, True, True, False), 10: (True, True, True, False, True, True, True)}
+                 9: (True, True, True, False, True, True, False), 10: (True, True, True, False, True, True, True),
+                 11: (True, True, True, False, True, True, True)}
 
 
 class SpecStream:
-    """A version 3 to 10 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
-    priors, frequency tables and rANS decoder in plain Python (slow, and exact), and the
-    motion of section 4.1 in binary64."""
+    """A version 3 to 11 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    priors, frequency tables, context model and rANS decoder in plain Python (slow, and exact),
+    and the motion of section 4.1 in binary64."""
 
     def __init__(self, data: bytes) -> None:
         assert data[:8] == b"\x89NFV\r\n\x1a\n"
@@ -243,9 +244,14 @@ class SpecStream:
             chain.append(chain[-1] - self.frames[chain[-1]][2])
         steps = self.header["steps"] if self._steps else {}
         levels = self.header["architecture"]["levels"] if self.latent else 0
-        weights = self._tensors(self.frames[chain.pop()], self.shapes, steps.get("iframe"))
-        if self._predicted:
-            weights = [spec_unpredict(g, s) for g, s in zip(weights[:levels], steps["iframe"])] + weights[levels:]
+        key = self.frames[chain.pop()]
+        if len(key) == 5:  # modelled grids (version 11)
+            assert self.version >= 11
+            weights = _spec_modelled(key, self.shapes, steps["iframe"], levels)
+        else:
+            weights = self._tensors(key, self.shapes, steps.get("iframe"))
+            if self._predicted:
+                weights = [spec_unpredict(g, s) for g, s in zip(weights[:levels], steps["iframe"])] + weights[levels:]
         for k in reversed(chain):
             body = self.frames[k]
             rank = body[3]
@@ -370,6 +376,48 @@ def _spec_decode(state: int, words: list[int], shapes: list[tuple[int, int]],
     return out
 
 
+def _spec_modelled(body: list, shapes: list[tuple[int, int]], steps: list[int], levels: int) -> list[np.ndarray]:
+    """A version 11 I-frame of 5 elements by SPEC.md section 2.5, "Modelled grids": its grids
+    rebuilt front by front from the context model's predictions and tables, then its layers."""
+    priors, code, model = body[2], body[3], body[4]
+    assert len(model) == 164
+    peak, at = _spec_leb128(priors, 0)
+    decays = list(priors[at:]) if peak else [0] * len(steps)
+    assert len(decays) == len(steps) and all(d == 0 for d in decays[:levels])
+    signed = [b - 256 if b > 127 else b for b in model[:128]]
+    w1, w2, w3 = signed[:48], signed[48:112], signed[112:128]
+    biases = [int.from_bytes(model[128 + 2 * i:130 + 2 * i], "little", signed=True) for i in range(18)]
+    layers = [(w1, biases[:8], 6, True), (w2, biases[8:16], 8, True), (w3, biases[16:], 8, False)]
+    table_of: dict[tuple[int, int], list[int]] = {}
+    words = list(struct.unpack(f"<{len(code) // 4}I", code))
+    state = _spec_start(words)
+    out = []
+    for (rows, cols), step in zip(shapes[:levels], steps):
+        q = [[0] * cols for _ in range(rows)]
+        for t in range(2 * (rows - 1) + cols):
+            for i in range(max(0, -(-(t - cols + 1) // 2)), min(rows - 1, t // 2) + 1):
+                j = t - 2 * i
+                a = [256 * max(-255, min(255, q[i + di][j + dj] if 0 <= i + di and 0 <= j + dj < cols else 0))
+                     for di, dj in ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, -2), (-2, 0))]
+                for weights, bias, inputs, relu in layers:
+                    a = [(sum(weights[o * inputs + n] * a[n] for n in range(inputs)) + 32 * bias[o]) // 32
+                         for o in range(len(bias))]
+                    a = [max(0, v) for v in a] if relu else a
+                h = max(-(1 << 16), min(1 << 16, (a[0] + 64) // 128))
+                k = max(0, min(31, (a[1] + 128) // 256))
+                e = 0
+                if peak:
+                    if (k, h % 2) not in table_of:
+                        table_of[(k, h % 2)] = _spec_frequencies(peak, SPEC_MODEL_DECAYS[k], split=h % 2 == 1)
+                    (index,), state = _spec_symbols(state, words, table_of[(k, h % 2)], 1)
+                    e = index - peak
+                q[i][j] = h // 2 + e
+                assert abs(q[i][j]) <= 1 << 15
+        value = np.float32((4 + step % 4) * 2.0 ** -(step // 4 + 2))
+        out.append(np.array(q, np.float32) * value)
+    return out + _spec_decode(state, words, shapes[levels:], [(s, peak, d) for s, d in zip(steps[levels:], decays[levels:])])
+
+
 def spec_unpredict(grid: np.ndarray, step: int) -> np.ndarray:
     """A version 7 I-frame's grid from the residuals it stores (as values e x step), by SPEC.md
     section 2, "Predicted grids": each integer rebuilt in row-major order from its prediction."""
@@ -392,6 +440,9 @@ def spec_unpredict(grid: np.ndarray, step: int) -> np.ndarray:
 SPEC_DECAYS = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250, 252)
 #: SPEC.md's weights of the 16 decay codes in a version 8 P-frame (each code's frequency is 4096 x its weight).
 SPEC_DECAY_WEIGHTS = (1490, 5, 81, 212, 408, 670, 726, 353, 109, 24, 4, 4, 5, 1, 1, 3)
+#: SPEC.md section 2.5, "Modelled grids": the decay of each of the context model's 32 codes.
+SPEC_MODEL_DECAYS = (0, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
+                     191, 200, 208, 214, 220, 225, 230, 233, 237, 239, 242, 244, 246, 247, 249, 250)
 #: SPEC.md's weights of the 32 decay codes in a version 9 P-frame.
 SPEC_CONTEXT_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2, 2,
                         2, 2, 78, 214, 439, 141, 14, 2, 2, 2, 2, 2, 2, 2, 2, 2)
@@ -423,11 +474,11 @@ def _spec_leb128(data: bytes, at: int) -> tuple[int, int]:
             return value, at
 
 
-def _spec_frequencies(peak: int, decay: int) -> list[int]:
+def _spec_frequencies(peak: int, decay: int, split: bool = False) -> list[int]:
     w = [1 << 32]
     for _ in range(peak):
         w.append(w[-1] * decay >> 8)
-    weights = w[:0:-1] + w
+    weights = w[::-1] + w[:-1] if split else w[:0:-1] + w
     free = (1 << 24) - len(weights)
     total = sum(weights)
     shares = [x * free // total for x in weights]

@@ -26,6 +26,7 @@ import constriction
 import numpy as np
 
 from ..errors import CorruptRecordError
+from .context_model import MODEL_DECAYS, ContextModel, restore_modelled
 from .contexts import CONTEXT_SHIFTS, contexts, neighbour_contexts, saturated
 
 #: constriction's entropy models and rANS coder (the package ships no type information).
@@ -60,14 +61,33 @@ def frequencies(peak: int, decay: int) -> np.ndarray:
     return np.concatenate([half[:0:-1], half])
 
 
-def _tables(peak: int, decays: np.ndarray) -> np.ndarray:
-    """The frequencies of |q| = 0 ... peak under each of ``decays`` (one row per decay)."""
+def split_frequencies(peak: int, decay: int) -> np.ndarray:
+    """Integer frequencies of the symbols -peak ... peak of a table centred half a step above 0
+    (version 11's modelled grids): symbol e weighs w_(e - 1) for e >= 1 and w_(-e) for e <= 0,
+    the weights of :func:`frequencies`; each gets 1 + floor(w x F / W) and what the floors leave
+    of F goes to symbol 0."""
+    weights = _weights(peak, np.array([decay], np.int64))[0]
+    both = np.concatenate([weights[::-1], weights[:-1]])
+    free = (1 << PRECISION) - (2 * peak + 1)
+    shares = both * free // both.sum()
+    shares[peak] += free - shares.sum()
+    return shares + 1
+
+
+def _weights(peak: int, decays: np.ndarray) -> np.ndarray:
+    """The weights w_0 = 2^32, w_k = floor(w_(k-1) x decay / 256) of |q| = 0 ... peak, a row per decay."""
     weights = np.zeros((len(decays), peak + 1), np.int64)
     weights[:, 0] = 1 << 32
     for k in range(1, peak + 1):
         weights[:, k] = (weights[:, k - 1] * decays) >> 8
         if not weights[:, k].any():  # every later weight is 0 too: at most ~5700 steps at decay 255
             break
+    return weights
+
+
+def _tables(peak: int, decays: np.ndarray) -> np.ndarray:
+    """The frequencies of |q| = 0 ... peak under each of ``decays`` (one row per decay)."""
+    weights = _weights(peak, decays)
     free = (1 << PRECISION) - (2 * peak + 1)
     total = weights[:, :1] + 2 * weights[:, 1:].sum(axis=1, keepdims=True)
     shares = weights * free // total
@@ -201,17 +221,25 @@ def _decay_code_model(codes: DecayCodes) -> Model:
     return _categorical(np.array(codes.weights, np.int64) << 12)
 
 
-def encode(tensors: list[np.ndarray], priors: list[Prior], codes: DecayCodes | None = None) -> bytes:
+def encode(tensors: list[np.ndarray], priors: list[Prior], codes: DecayCodes | None = None,
+           tables: Sequence[np.ndarray | None] = ()) -> bytes:
     """One rANS stream of every coded tensor's integers, tensor 0 first, each in C order.
 
     With ``codes`` (version 8 and 9 P-frames) the stream starts with every tensor's decay
     code (when the peak is not 0) and ends without the zero bytes at the top of its last word.
+    A tensor given ``tables`` (version 11's modelled grids) is the residuals in coding order,
+    each coded under its own table of :func:`modelled_models`.
     """
     coder = constriction.stream.stack.AnsCoder()
-    for q, prior in reversed(list(zip(tensors, priors))):
+    padded = list(tables) + [None] * (len(tensors) - len(tables))
+    for q, prior, table in reversed(list(zip(tensors, priors, padded))):
         if prior.coded and q.size:
             symbols = (q.ravel() + prior.peak).astype(np.int32)
-            if prior.contexts:
+            if table is not None:
+                models = modelled_models(prior.peak)
+                for symbol, t in zip(symbols[::-1].tolist(), table[::-1].tolist()):
+                    coder.encode_reverse(symbol, models[t])
+            elif prior.contexts:
                 models = _context_models(prior)
                 for symbol, c in zip(symbols[::-1].tolist(), contexts(q).ravel()[::-1].tolist()):
                     coder.encode_reverse(symbol, models[c])
@@ -223,15 +251,25 @@ def encode(tensors: list[np.ndarray], priors: list[Prior], codes: DecayCodes | N
     return code.rstrip(b"\0") if codes is not None else code
 
 
-def decode(shapes: Sequence[tuple[int, ...]], priors: list[Prior], code: bytes, where: str) -> list[np.ndarray]:
-    """The integers of tensors of ``shapes`` from the rANS stream ``code``.
+@lru_cache(maxsize=8)
+def modelled_models(peak: int) -> list[Model]:
+    """The coder's models of a modelled grid's tables under ``peak``: table 2 k + s is decay
+    code k of :data:`~.context_model.MODEL_DECAYS`, centred on the prediction (s = 0) or half a step above it."""
+    return [_categorical(split_frequencies(peak, decay) if split else frequencies(peak, decay))
+            for decay in MODEL_DECAYS for split in (0, 1)]
+
+
+def decode(shapes: Sequence[tuple[int, ...]], priors: list[Prior], code: bytes, where: str,
+           model: ContextModel | None = None, modelled: int = 0) -> list[np.ndarray]:
+    """The integers of tensors of ``shapes`` from the rANS stream ``code``; the first ``modelled``
+    coded by ``model`` (:func:`~.context_model.restore_modelled`: their integers, not residuals).
 
     Raises :class:`CorruptRecordError` unless ``code`` is whole 32-bit words
     that decode to exactly these symbols with every word used.
     """
     if len(code) % 4:
         raise CorruptRecordError(f"{where}: coded data of {len(code)} bytes is not whole 32-bit words")
-    return _decode_tensors(shapes, priors, _coder(code, _codes_symbols(shapes, priors), where), where)
+    return _decode_tensors(shapes, priors, _coder(code, _codes_symbols(shapes, priors), where), where, model, modelled)
 
 
 def decode_with_decays(shapes: Sequence[tuple[int, ...]], steps: tuple[int, ...], peak: int, code: bytes,
@@ -266,14 +304,20 @@ def _coder(code: bytes, symbols_coded: bool, where: str) -> Coder:
         raise CorruptRecordError(f"{where}: coded data ends in a zero word") from None
 
 
-def _decode_tensors(shapes: Sequence[tuple[int, ...]], priors: list[Prior], coder: Coder, where: str) -> list[np.ndarray]:
-    """The integers of tensors of ``shapes`` under ``priors`` from ``coder``, which they must empty."""
+def _decode_tensors(shapes: Sequence[tuple[int, ...]], priors: list[Prior], coder: Coder, where: str,
+                    model: ContextModel | None = None, modelled: int = 0) -> list[np.ndarray]:
+    """The integers of tensors of ``shapes`` under ``priors`` from ``coder``, which they must empty;
+    the first ``modelled`` coded by ``model``."""
     counts = [math.prod(shape) for shape in shapes]
     starts = np.cumsum([0] + counts).tolist()
     symbols = np.zeros(starts[-1], np.int64)  # one array for the record, every tensor a view of it
     peaks = np.zeros(len(counts), np.int64)
     for k, (prior, count) in enumerate(zip(priors, counts)):
-        if prior.coded and count:
+        if k < modelled and model is not None:  # rebuilt from the model even where every residual is 0 (peak 0)
+            grid = _decode_modelled(coder, model, prior.peak, (shapes[k][0], shapes[k][1]), f"{where}, grid {k}")
+            symbols[starts[k]:starts[k + 1]] = grid.reshape(-1) + prior.peak
+            peaks[k] = prior.peak
+        elif prior.coded and count:
             if prior.contexts:
                 _decode_by_contexts(coder, prior, shapes[k], symbols[starts[k]:starts[k + 1]])
             else:
@@ -283,6 +327,19 @@ def _decode_tensors(shapes: Sequence[tuple[int, ...]], priors: list[Prior], code
         raise CorruptRecordError(f"{where}: coded data does not end with the last symbol")
     symbols -= np.repeat(peaks, counts)
     return [symbols[start:end].reshape(shape) for start, end, shape in zip(starts, starts[1:], shapes)]
+
+
+def _decode_modelled(coder: Coder, model: ContextModel, peak: int, shape: tuple[int, int], where: str) -> np.ndarray:
+    """The integers of a grid of ``shape`` coded by ``model`` under ``peak``, a front at a time
+    (:func:`~.context_model.restore_modelled`), each residual under its own table."""
+    models, decode = (modelled_models(peak) if peak else []), coder.decode
+
+    def residuals_of(tables: np.ndarray) -> np.ndarray:
+        if not peak:
+            return np.zeros(len(tables), np.int64)
+        return np.array([decode(models[t]) for t in tables.tolist()], np.int64) - peak
+
+    return restore_modelled(model, shape, residuals_of, where)
 
 
 def _decode_by_contexts(coder: Coder, prior: Prior, shape: tuple[int, ...], out: np.ndarray) -> None:

@@ -11,11 +11,13 @@ header (from version 5; read only: version 7 P-frames' decays as 4-bit codes int
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from . import entropy, prediction
+from .context_model import ContextModel, modelled_residuals
 from .checks import expect
 from .entropy import DecayCodes, Prior
 from .leb128 import leb128, read_leb128
@@ -69,36 +71,50 @@ def unpack_shared(data: Any, steps: tuple[int, ...], nibbles: bool, where: str) 
 
 
 def code_tensors(arrays: list[np.ndarray], steps: list[int], where: str, predicted: int = 0,
-                 packed: DecayCodes | None = None, bands: int = 1, flagged: bool | None = None) -> list[bytes]:
+                 packed: DecayCodes | None = None, bands: int = 1, flagged: bool | None = None,
+                 model: ContextModel | None = None) -> list[bytes]:
     """[priors, code] of ``arrays`` rounded to the grids of their step codes ``steps``, under one
     peak, each with its own u8 decay. The first ``predicted`` tensors are coded as their
-    prediction's residuals, each in ``bands`` bands of rows predicted apart. With ``packed``,
-    the decay codes coded in the rANS stream, [data]: the peak, then the code; with
-    ``flagged`` (True or False) the peak is written as 2 x peak + ``flagged``."""
+    prediction's residuals, each in ``bands`` bands of rows predicted apart, or with ``model``
+    as its residuals in coding order, each under its own table (:mod:`.context_model`; their decays 0).
+    With ``packed``, the decay codes coded in the rANS stream, [data]: the peak, then the code;
+    with ``flagged`` (True or False) the peak is written as 2 x peak + ``flagged``."""
     if len(steps) != len(arrays):
         raise ValueError(f"{where}: a record needs one step code per tensor")
     integers = quantised(arrays, steps)
-    integers = [prediction.band_residuals(q, bands) for q in integers[:predicted]] + integers[predicted:]
+    tables: list[np.ndarray | None] = []
+    if model is not None:
+        forms = [modelled_residuals(model, q) for q in integers[:predicted]]
+        integers = [e for e, _ in forms] + integers[predicted:]
+        tables = [t for _, t in forms]
+    else:
+        integers = [prediction.band_residuals(q, bands) for q in integers[:predicted]] + integers[predicted:]
     priors = entropy.fit_shared_priors(integers, steps, codes=packed)
+    if tables:
+        priors = [replace(p, decay=0) if k < len(tables) else p for k, p in enumerate(priors)]
     peak = priors[0].peak if priors else 0
     if packed is not None:
         head = leb128(peak if flagged is None else 2 * peak + (flagged and peak > 0))
         return [head + entropy.encode(integers, priors, codes=packed)]
-    return [pack_shared(peak, priors), entropy.encode(integers, priors)]
+    return [pack_shared(peak, priors), entropy.encode(integers, priors, tables=tables)]
 
 
 def decode_tensors(priors_bin: Any, code: Any, shapes: Sequence[tuple[int, ...]], steps: tuple[int, ...] | None,
-                   where: str, nibbles: bool = False, predicted: int = 0) -> tuple[list[np.ndarray], list[int]]:
+                   where: str, nibbles: bool = False, predicted: int = 0,
+                   model: ContextModel | None = None) -> tuple[list[np.ndarray], list[int]]:
     """The float32 tensors of ``shapes`` (q x step, in float32) and their step codes, under
     shared priors of step codes ``steps`` (``nibbles``: 4-bit decay codes) or, with ``steps``
-    None, each tensor's own prior; the first ``predicted`` coded as residuals."""
+    None, each tensor's own prior; the first ``predicted`` coded as residuals (by ``model``, when given)."""
     if steps is None:
         priors = unpack_priors(priors_bin, len(shapes), f"{where}, priors")
     else:
         priors = unpack_shared(priors_bin, steps, nibbles, f"{where}, priors")
     expect(isinstance(code, bytes), where, "the coded data as bin")
-    integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
-    integers = prediction.restore(integers[:predicted], where) + integers[predicted:]
+    if model is not None:
+        integers = entropy.decode(shapes, priors, code, f"{where}, coded data", model, predicted)
+    else:
+        integers = entropy.decode(shapes, priors, code, f"{where}, coded data")
+        integers = prediction.restore(integers[:predicted], where) + integers[predicted:]
     codes = [p.step for p in priors]
     return scaled(integers, codes), codes
 

@@ -17,8 +17,11 @@ from typing import Concatenate, ParamSpec, TypeVar, cast
 import numpy as np
 import torch
 
+from ..coding.context_model import ContextModel
+from ..coding.steps import quantised
 from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
 from ..format import Header, IFrame, PFrame, as_stored, stored_with_size
+from .context_fit import FEWEST_LATENTS, fit_context_model
 from .fits import fit_base, fit_lora
 from .motion import estimate_motion
 from .optimise import IterationCallback
@@ -190,9 +193,32 @@ class FrameFitter:
         return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
+        reporter = self._reporter(frame, IFrame.type)
+        last: list[torch.Tensor] = []
+
+        def report(iteration: int, iterations: int, mse: torch.Tensor) -> None:
+            last[:] = [mse]
+            if reporter is not None:
+                reporter(iteration, iterations, mse)
+
         weights, iterations = fit_base(self._pixels, target, self.plan.iframe, frame_generator(self.plan.seed, frame),
-                                  rate=self.plan.iframe_rate, on_iteration=self._reporter(frame, IFrame.type))
-        return IFrame(frame, [t.cpu().numpy() for t in weights], list(self.plan.iframe_codes)), iterations
+                                       rate=self.plan.iframe_rate, on_iteration=report)
+        matrices = [t.cpu().numpy() for t in weights]
+        after = None if reporter is None or not last else (
+            lambda k, count: reporter(iterations + k, iterations + count, last[0]))
+        return IFrame(frame, matrices, list(self.plan.iframe_codes), self._context_model(frame, matrices, after)), iterations
+
+    def _context_model(self, frame: int, matrices: list[np.ndarray],
+                       on_iteration: Callable[[int, int], None] | None = None) -> ContextModel | None:
+        """The context model fitted to the latent grids of ``frame``'s I-frame ``matrices``, as
+        stored; None where the stream's version has none or the grids have fewer than
+        :data:`~.context_fit.FEWEST_LATENTS` latents. The record keeps it only where it codes the
+        grids in fewer bytes. Its iterations report to ``on_iteration`` as the frame's, after its fit's."""
+        grids = self.plan.modelled_grids
+        if not grids or sum(m.size for m in matrices[:grids]) < FEWEST_LATENTS:
+            return None
+        return fit_context_model(quantised(matrices[:grids], list(self.plan.iframe_codes[:grids])),
+                                 self.plan.seed * 1_000_003 + frame, on_iteration)
 
     def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from ..coding import step_size
 from ..errors import SettingsError
-from ..format import FieldArchitecture, Header, pframe_contexts, predicted_grids
+from ..format import FieldArchitecture, Header, modelled_grids, pframe_contexts, predicted_grids
 from .presets import Schedule
 from .rate import Rate
 from .settings import EncodeSettings, starts_group
@@ -39,7 +39,8 @@ class FitPlan:
     step codes of its I- and P-frames' tensors and the rate terms they fit under; the
     schedules of the two fits and the scale of a P-frame's first draw of A; the ranks a
     P-frame tries; the seed,
-    the keyframe interval (None: only frame 0) and the target PSNR of rate control."""
+    the keyframe interval (None: only frame 0) and the target PSNR of rate control; and how many
+    latent grids an I-frame's context model may code (0: the stream's version has none)."""
 
     width: int
     height: int
@@ -59,6 +60,7 @@ class FitPlan:
     seed: int
     keyint: int | None
     target_psnr: float | None
+    modelled_grids: int = 0
 
     @classmethod
     def of(cls, header: Header, settings: EncodeSettings) -> FitPlan:
@@ -91,6 +93,7 @@ class FitPlan:
             seed=settings.seed,
             keyint=settings.keyint,
             target_psnr=settings.target_psnr,
+            modelled_grids=predicted_grids(header) if modelled_grids(header) else 0,
         )
 
     @property

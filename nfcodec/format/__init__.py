@@ -14,6 +14,7 @@ from .records import (
     PFrame,
     StepCodes,
     pframe_contexts,
+    modelled_grids,
     predicted_grids,
 )
 from .sources import hold_writer_lock, partial_path, writer_active
@@ -45,6 +46,7 @@ __all__ = [
     "written_version",
     "parameter_count",
     "pframe_contexts",
+    "modelled_grids",
     "predicted_grids",
     "hold_writer_lock",
     "partial_path",

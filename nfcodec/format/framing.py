@@ -114,11 +114,14 @@ def record_kind(body: Any, version: int) -> Any:
 
 def split_body(body: Any, version: int) -> tuple[int, int]:
     """(scale bytes, payload bytes) of a frame body: of an array body the priors and the coded
-    data (a P-frame's peak and the rest of its data where its decay codes are coded); of a
-    map body the tensors' ``scale`` and ``data`` bins."""
+    data (a P-frame's peak and the rest of its data where its decay codes are coded; an I-frame's
+    context model counts with its priors); of a map body the tensors' ``scale`` and ``data`` bins."""
     row = features(version)
     if row.body == "map":
         return map_split(body)
+    if (row.modelled_grids and isinstance(body, list) and len(body) == 5 and body[0] == 0
+            and all(isinstance(b, bytes) for b in body[2:])):
+        return len(body[2]) + len(body[4]), len(body[3])
     if row.decay_codes and isinstance(body, list) and len(body) == 5 and isinstance(body[4], bytes):
         peak = next((k + 1 for k, byte in enumerate(body[4]) if byte < 0x80), len(body[4]))
         return peak, len(body[4]) - peak

@@ -15,6 +15,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ..coding.context_model import ContextModel
 from ..coding.entropy import DecayCodes
 from ..coding.leb128 import leb128, read_leb128
 from ..coding.priors import code_tensors, decode_packed, decode_tensors
@@ -171,7 +172,8 @@ def _stream_steps(header: Header, kind: str) -> tuple[int, ...] | None:
 
 
 def _code(arrays: list[np.ndarray], steps: list[int] | None, header: Header, kind: str, where: str,
-          predicted: int = 0, packed: DecayCodes | None = None, bands: int = 1, flagged: bool | None = None) -> list[bytes]:
+          predicted: int = 0, packed: DecayCodes | None = None, bands: int = 1, flagged: bool | None = None,
+          model: ContextModel | None = None) -> list[bytes]:
     """:func:`~nfcodec.coding.priors.code_tensors` of a ``kind`` record's ``arrays`` on the step
     codes ``header`` gives them, which the record's ``steps`` must equal where given."""
     stream_steps = _stream_steps(header, kind)
@@ -179,7 +181,7 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, header: Header, kin
         raise ValueError(f"{where}: this writer writes step codes in the header only")
     if steps is not None and tuple(steps) != stream_steps:
         raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
-    return code_tensors(arrays, list(stream_steps), where, predicted, packed, bands, flagged)
+    return code_tensors(arrays, list(stream_steps), where, predicted, packed, bands, flagged, model)
 
 
 def pframe_contexts(header: Header) -> bool:
@@ -191,6 +193,12 @@ def predicted_grids(header: Header) -> int:
     """How many leading tensors of an I-frame of a stream with ``header`` are coded as
     prediction residuals: its latent grids where its version predicts them, else none."""
     return _predicted(header, features(written_version(header)))
+
+
+def modelled_grids(header: Header) -> bool:
+    """Whether the I-frames of a stream with ``header`` may code their latent grids by a context model."""
+    row = features(written_version(header))
+    return row.modelled_grids and _predicted(header, row) > 0
 
 
 def _predicted(header: Header, row: Features) -> int:
@@ -212,20 +220,29 @@ class IFrame:
 
     ``steps`` are the matrices' step codes (``nfcodec.coding.steps``): the header's (or None
     for those) where the header has them, else the record's own (versions 3 and 4); versions
-    1 and 2 have none.
+    1 and 2 have none. ``context_model``, where given, may code the latent grids (version 11):
+    the writer keeps whichever of the two forms is shorter, and a record read back has the
+    model only where its grids were coded by it.
     """
 
     type: ClassVar[str] = "iframe"
     frame: int
     matrices: list[np.ndarray] = field(repr=False)
     steps: list[int] | None = None
+    context_model: ContextModel | None = field(default=None, repr=False)
 
     def to_body(self, header: Header) -> Any:
         """The body of this I-frame in a stream with ``header``, in the version it is written in."""
         row = features(written_version(header))
         where = f"frame {self.frame}"
-        return [IFRAME_KIND, self.frame, *_code(self.matrices, self.steps, header, self.type, where,
-                                                predicted=_predicted(header, row))]
+        predicted = _predicted(header, row)
+        body = [IFRAME_KIND, self.frame, *_code(self.matrices, self.steps, header, self.type, where, predicted=predicted)]
+        if self.context_model is None or not (row.modelled_grids and predicted):
+            return body
+        model = self.context_model
+        modelled = [IFRAME_KIND, self.frame, *_code(self.matrices, self.steps, header, self.type, where,
+                                                    predicted=predicted, model=model), model.to_bytes()]
+        return min(body, modelled, key=lambda form: sum(len(part) for part in form[2:]))
 
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str, version: int) -> IFrame:
@@ -235,11 +252,12 @@ class IFrame:
         if row.body == "map":
             frame, matrices = legacy.iframe_map(obj, shapes, where)
             return cls(frame, matrices)
-        body = _array(obj, IFRAME_KIND, (4,), where)
+        body = _array(obj, IFRAME_KIND, (4, 5) if row.modelled_grids else (4,), where)
         frame = integer({"frame": body[1]}, "frame", where, 0, 1 << 40)
+        model = ContextModel.from_bytes(body[4], f"{where}, context model") if len(body) == 5 else None
         matrices, steps = decode_tensors(body[2], body[3], shapes, _stream_steps(header, cls.type), where,
-                                       predicted=_predicted(header, row))
-        return cls(frame, matrices, steps)
+                                         predicted=_predicted(header, row), model=model)
+        return cls(frame, matrices, steps, model)
 
 
 @dataclass

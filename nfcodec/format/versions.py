@@ -1,7 +1,7 @@
 """What each format version has, one row a version (SPEC.md, section 8): the readers ask this
 table by name (``features(version).predicted_grids``) instead of comparing version numbers.
 
-The writer writes the current versions only: 10 for the latent field with motion, 5 for every
+The writer writes the current versions only: 11 for the latent field with motion, 5 for every
 field without motion (:func:`written_version`). A new version is one new row here, the
 code that reads and writes its new feature, and its golden stream (tests/format/golden).
 """
@@ -59,6 +59,8 @@ class Features:
     #: Whether a P-frame may code its motion grid as prediction residuals (dy and dx rows apart),
     #: which a flag in its peak's LEB128 says.
     predicted_motion: bool = False
+    #: Whether an I-frame may code its latent grids by a context model it carries (version 11).
+    modelled_grids: bool = False
 
     @property
     def value_cap(self) -> bool:
@@ -83,13 +85,15 @@ class Features:
 
 
 def _row(version: int, head: str, body: str, coding: str | None, latent: bool, motion: bool, steps: bool,
-         predicted: bool, decays: str | None, index: str, predicted_motion: bool = False) -> Features:
-    return Features(version, head, body, coding, latent, motion, steps, predicted, decays, index, predicted_motion)
+         predicted: bool, decays: str | None, index: str, predicted_motion: bool = False,
+         modelled_grids: bool = False) -> Features:
+    return Features(version, head, body, coding, latent, motion, steps, predicted, decays, index, predicted_motion,
+                    modelled_grids)
 
 
 #: Every version this reader reads, and what it has.
 TABLE: dict[int, Features] = {row.version: row for row in (
-    #    version head      body     coding    latent motion steps  predicted decays      index  predicted motion
+    #    version head      body     coding    latent motion steps  predicted decays      index  predicted motion, modelled grids
     _row(1, "u32", "map", "dtype", False, False, False, False, None, "map"),
     _row(2, "u32", "map", "coding", False, False, False, False, None, "map"),
     _row(3, "leb128", "array", None, False, False, False, False, "own", "rows"),
@@ -100,11 +104,12 @@ TABLE: dict[int, Features] = {row.version: row for row in (
     _row(8, "leb128", "array", None, True, True, True, True, "coded", "sizes"),
     _row(9, "leb128", "array", None, True, True, True, True, "contexts", "folded"),
     _row(10, "leb128", "array", None, True, True, True, True, "contexts", "folded", True),
+    _row(11, "leb128", "array", None, True, True, True, True, "contexts", "folded", True, True),
 )}
 #: The versions this reader reads.
 READABLE_VERSIONS = tuple(TABLE)
 #: The newest version: what a stream of the latent field with motion is written in.
-VERSION = 10
+VERSION = 11
 #: What a stream of a field without motion is written in (the mlp, draft and paper presets).
 STILL_VERSION = 5
 
@@ -121,7 +126,7 @@ WRITTEN_VERSIONS = (STILL_VERSION, VERSION)
 def written_version(header: HeaderForm) -> int:
     """The version a stream with ``header`` is written in: the newest whose header has its form
     (a coding or none, step codes or none) and that asks for motion only if it has motion. The
-    writer writes 10 (the latent field with motion) and 5 (any field without); a header read from
+    writer writes 11 (the latent field with motion) and 5 (any field without); a header read from
     an older stream may say 2 or 4, which :class:`~.writer.StreamWriter` refuses."""
     moves = header.architecture.motion_shape(header.width, header.height) is not None
     form = (header.coding is not None, header.steps is not None)

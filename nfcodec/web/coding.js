@@ -70,17 +70,22 @@ function table(freq) {
 const CODE_TABLE = table(CODE_WEIGHTS.map((u) => u * 4096));
 const tables = new Map();
 
-/** The table of integers in [-peak, peak] under `decay` (SPEC.md 2.5, "Frequencies"), exact, cached. */
-export function frequencies(peak, decay) {
-  const key = peak * 256 + decay;
+/**
+ * The table of integers in [-peak, peak] under `decay` (SPEC.md 2.5, "Frequencies"), exact, cached;
+ * `split`: centred half a step above 0 (SPEC.md 2.5, "Modelled grids").
+ */
+export function frequencies(peak, decay, split = false) {
+  const key = (peak * 256 + decay) * 2 + (split ? 1 : 0);
   let found = tables.get(key);
   if (found) return found;
   const w = [1n << 32n];
   for (let j = 1; j <= peak; j++) w.push((w[j - 1] * BigInt(decay)) >> 8n);
   const free = BigInt(PRECISION - (2 * peak + 1));
-  const total = w.reduce((sum, x, j) => sum + (j ? 2n * x : x), 0n);
+  const weight = (q) => (split ? w[q >= 1 ? q - 1 : -q] : w[Math.abs(q)]);
+  let total = 0n;
+  for (let q = -peak; q <= peak; q++) total += weight(q);
   const shares = [];
-  for (let q = -peak; q <= peak; q++) shares.push(Number((w[Math.abs(q)] * free) / total));
+  for (let q = -peak; q <= peak; q++) shares.push(Number((weight(q) * free) / total));
   shares[peak] += Number(free) - shares.reduce((a, b) => a + b, 0);
   found = table(shares.map((g) => g + 1));
   tables.set(key, found);
@@ -176,6 +181,54 @@ export function integers(rans, rows, cols, peak, { decay = 0, code = null } = {}
   }
   const tab = frequencies(peak, code === null ? decay : DECAYS[code]);
   for (let n = 0; n < q.length; n++) q[n] = rans.symbol(tab) - peak;
+  return q;
+}
+
+/** The decays of the context model's 32 codes (SPEC.md 2.5, "Modelled grids"). */
+const MODEL_DECAYS = [0, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
+  191, 200, 208, 214, 220, 225, 230, 233, 237, 239, 242, 244, 246, 247, 249, 250];
+const NEIGHBOURS = [[-1, -1], [-1, 0], [-1, 1], [0, -1], [0, -2], [-2, 0]];
+
+/** A context model's layers ([weights, biases, inputs]) from its 164 bytes (SPEC.md 2.5, "Modelled grids"). */
+export function contextModel(bytes) {
+  check(bytes instanceof Uint8Array && bytes.length === 164, "a context model that is not 164 bytes");
+  const view = new DataView(bytes.buffer, bytes.byteOffset, bytes.byteLength);
+  const int8 = (at, n) => Array.from({ length: n }, (_, i) => view.getInt8(at + i));
+  const int16 = (at, n) => Array.from({ length: n }, (_, i) => view.getInt16(at + 2 * i, true));
+  return [[int8(0, 48), int16(128, 8), 6], [int8(48, 64), int16(144, 8), 8], [int8(112, 16), int16(160, 2), 8]];
+}
+
+/**
+ * A modelled grid's integers (rows, cols) as an Int32Array, front by front, each element's
+ * prediction and table from `model` (contextModel()) and its residual from `rans` under `peak`.
+ */
+export function modelledGrid(rans, rows, cols, peak, model) {
+  const q = new Int32Array(rows * cols);
+  for (let t = 0; t < 2 * (rows - 1) + cols; t++) {
+    for (let i = Math.max(0, Math.ceil((t - cols + 1) / 2)); i <= Math.min(rows - 1, t >> 1); i++) {
+      const j = t - 2 * i;
+      let a = NEIGHBOURS.map(([di, dj]) => {
+        const y = i + di;
+        const x = j + dj;
+        return 256 * (y >= 0 && x >= 0 && x < cols ? Math.max(-255, Math.min(255, q[y * cols + x])) : 0);
+      });
+      model.forEach(([weights, biases, inputs], layer) => {
+        a = biases.map((b, o) => {
+          let sum = 32 * b;
+          for (let n = 0; n < inputs; n++) sum += weights[o * inputs + n] * a[n];
+          const v = Math.floor(sum / 32);
+          return layer < 2 ? Math.max(0, v) : v;
+        });
+      });
+      const h = Math.max(-(2 ** 16), Math.min(2 ** 16, Math.floor((a[0] + 64) / 128)));
+      const k = Math.max(0, Math.min(31, Math.floor((a[1] + 128) / 256)));
+      const split = ((h % 2) + 2) % 2 === 1;
+      const e = peak ? rans.symbol(frequencies(peak, MODEL_DECAYS[k], split)) - peak : 0;
+      const value = Math.floor(h / 2) + e;
+      check(Math.abs(value) <= MAX_PEAK, "a modelled grid rebuilds a value above 2^15");
+      q[i * cols + j] = value;
+    }
+  }
   return q;
 }
 

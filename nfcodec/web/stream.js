@@ -1,18 +1,20 @@
-// The stream format of SPEC.md (sections 1, 2, 6 and 7) for versions 10 and 5, the ones nfcodec
-// writes: preamble, record framing and CRC, header, I-frame and P-frame records, the index.
+// The stream format of SPEC.md (sections 1, 2, 6 and 7) for versions 11 and 5, the ones nfcodec
+// writes, and version 10 (11 without modelled grids): preamble, record framing and CRC, header,
+// I-frame and P-frame records, the index.
 // Records come in as bytes; where the bytes come from is fetch.js's business.
 
 import { decode as unpackMsgpack } from "./vendor/msgpack/index.mjs";
 import {
-  DamagedError, MAX_PEAK, Rans, check, crc32, decayCodes, integers, leb128, stepValue, unpredict, words,
+  DamagedError, MAX_PEAK, Rans, check, contextModel, crc32, decayCodes, integers, leb128, modelledGrid, stepValue,
+  unpredict, words,
 } from "./coding.js";
 
 export const MAGIC = [0x89, 0x4e, 0x46, 0x56, 0x0d, 0x0a, 0x1a, 0x0a];
 export const SYNC = [0x4e, 0x46, 0x52, 0x43];
 export const PREAMBLE_SIZE = 12;
 export const FOOTER_SIZE = 16;
-/** The versions this player reads: those nfcodec writes. */
-export const VERSIONS = [5, 10];
+/** The versions this player reads: those nfcodec writes, and 10. */
+export const VERSIONS = [5, 10, 11];
 const MAX_VALUES = 2 ** 24;
 const RECORD_KINDS = { 0: "iframe", 1: "pframe", 2: "index" };
 
@@ -20,7 +22,7 @@ const RECORD_KINDS = { 0: "iframe", 1: "pframe", 2: "index" };
 export function preambleVersion(bytes) {
   check(bytes.length >= PREAMBLE_SIZE && MAGIC.every((b, i) => bytes[i] === b), "not an .nfv stream");
   const version = new DataView(bytes.buffer, bytes.byteOffset, bytes.byteLength).getUint32(8, true);
-  check(VERSIONS.includes(version), `format version ${version}: this player reads versions 5 and 10`);
+  check(VERSIONS.includes(version), `format version ${version}: this player reads versions 5, 10 and 11`);
   return version;
 }
 
@@ -83,7 +85,7 @@ export function parseHeader(body, version) {
   if (latent) check(inRange(arch.levels, 1, 16), "the header's levels are out of range");
   else check(inRange(arch.frequencies, 1, 32), "the header's frequencies are out of range");
   const block = arch.motion_block;
-  check(version === 10 ? latent && block !== undefined : block === undefined,
+  check(version >= 10 ? latent && block !== undefined : block === undefined,
     `a version ${version} header with ${block === undefined ? "no" : "a"} motion block`);
   if (block !== undefined) check(inRange(block, 1, 32768), "the header's motion block is out of range");
   const levels = latent ? arch.levels : 0;
@@ -121,13 +123,13 @@ export function frameOf(header, body) {
   check(kind !== "index", "the index where a frame was expected");
   const frame = body[1];
   if (kind === "iframe") {
-    check(body.length === 4 && inRange(frame, 0, 2 ** 40) && body[2] instanceof Uint8Array && body[3] instanceof Uint8Array,
-      "an I-frame record of the wrong form");
+    check((body.length === 4 || (body.length === 5 && header.version === 11)) && inRange(frame, 0, 2 ** 40)
+      && body.slice(2).every((b) => b instanceof Uint8Array), "an I-frame record of the wrong form");
     return { frame, distance: 0, rank: 0 };
   }
   const [, , distance, rank] = body;
   check(inRange(frame, 1, 2 ** 40) && inRange(distance, 1, frame) && inRange(rank, 0, header.rank), "a P-frame record out of range");
-  const elements = rank === 0 ? 4 : header.version === 10 ? 5 : 6;
+  const elements = rank === 0 ? 4 : header.version >= 10 ? 5 : 6;
   check(body.length === elements && body.slice(4).every((b) => b instanceof Uint8Array), "a P-frame record of the wrong form");
   return { frame, distance, rank };
 }
@@ -147,22 +149,28 @@ function priors(bytes, count) {
   return { peak, decays: Array.from({ length: count }, (_, i) => (peak ? bytes[at + i] : 0)) };
 }
 
-/** The tensors of a record of whole-word `priors` and `code` (I-frames; version 5 P-frames). */
-function wholeWordTensors(priorBytes, code, shapes, steps) {
+/**
+ * The tensors of a record of whole-word `priors` and `code` (I-frames; version 5 P-frames), the
+ * first `modelled` coded by the context `model` (a version 11 I-frame's grids).
+ */
+function wholeWordTensors(priorBytes, code, shapes, steps, model = null, modelled = 0) {
   const { peak, decays } = priors(priorBytes, shapes.length);
   check(code.length % 4 === 0 && (code.length === 0) === (peak === 0), "a rANS stream of the wrong length");
   const rans = new Rans(words(code));
-  const out = shapes.map(([rows, cols], i) => integers(rans, rows, cols, peak, { decay: decays[i] }));
+  const out = shapes.map(([rows, cols], i) => (i < modelled ? modelledGrid(rans, rows, cols, peak, model)
+    : integers(rans, rows, cols, peak, { decay: decays[i] })));
   rans.finish();
   return out.map((q, i) => ({ q, step: stepValue(steps[i]) }));
 }
 
 /** The K parameter matrices of an I-frame record (SPEC.md 2.3), each {rows, cols, data: Float32Array}. */
 export function iframeWeights(header, body) {
-  const tensors = wholeWordTensors(body[2], body[3], header.shapes, header.steps.iframe);
+  const model = body.length === 5 ? contextModel(body[4]) : null;
+  const modelled = model ? header.levels : 0;
+  const tensors = wholeWordTensors(body[2], body[3], header.shapes, header.steps.iframe, model, modelled);
   return tensors.map(({ q, step }, i) => {
     const [rows, cols] = header.shapes[i];
-    if (header.version === 10 && i < header.levels) unpredict(q, rows, cols);
+    if (header.version >= 10 && !model && i < header.levels) unpredict(q, rows, cols);
     return { rows, cols, data: scaled(q, step) };
   });
 }
@@ -240,7 +248,7 @@ export function parseIndex(header, body, headerEnd, indexOffset) {
     return entries;
   }
   const bytes = body[1];
-  check(bytes instanceof Uint8Array, "a version 10 index that is not a bin");
+  check(bytes instanceof Uint8Array, "a version 10 or 11 index that is not a bin");
   let at = 0;
   let offset = headerEnd;
   while (at < bytes.length) {

@@ -13,6 +13,7 @@ import torch
 
 import nfcodec
 from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Schedule, encode_file, partial_path, psnr, with_iterations
+from nfcodec.format import VERSION
 from nfcodec.errors import SettingsError
 from nfcodec.media import read_frames
 
@@ -104,7 +105,7 @@ def test_settings_travel_through_the_header_and_back():
         header = settings.to_header(32, 24, (24, 1), {"source": "clip.mp4", "start": 0, "frames": 3})
         assert EncodeSettings.from_header(header) == settings
         moves = settings.fits.architecture.motion_shape(32, 24) is not None  # the default latent field moves
-        assert header.coding is None and header.version == (10 if moves else 5)
+        assert header.coding is None and header.version == (VERSION if moves else 5)
         assert header.steps == settings.fits.step_codes(32, 24)
     assert TINY.to_header(32, 24, (24, 1)).settings["keyint"] == 0  # "no keyframe interval" has one spelling
     older = EncodeSettings(preset="mlp").to_header(32, 24, (24, 1))  # 0.4 called this field "default"
@@ -249,7 +250,7 @@ def test_resume_refuses_a_stream_of_another_format_version(tmp_path, monkeypatch
     part = Path(partial_path(str(out)))
     written = part.read_bytes()
     part.write_bytes(written[:8] + struct.pack("<I", 6) + written[12:])
-    with pytest.raises(nfcodec.SettingsError, match="format version is 6, this encoder writes 10"):
+    with pytest.raises(nfcodec.SettingsError, match=f"format version is 6, this encoder writes {VERSION}"):
         encode_file(str(SYNTHETIC), str(out), LATENT, size=(32, 24), resume=True, device="cpu")
     assert part.read_bytes()[12:] == written[12:]
 

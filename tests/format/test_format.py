@@ -566,7 +566,7 @@ def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
         assert peak > 0 and len(priors) == offset + len(steps)
     with pytest.raises(ValueError, match="differ from the stream's"):
         IFrame(0, written[0].matrices, [CODES[1]] * 2).to_body(V5)
-    with pytest.raises(ValueError, match="writes versions 5 and 10 only"):
+    with pytest.raises(ValueError, match="writes versions 5 and 11 only"):
         StreamWriter(io.BytesIO(), V3)
 
 
@@ -654,7 +654,7 @@ def test_record_bytes_split_every_byte_of_a_record():
 # -- versions 6 and 7: motion for the latent-grid field ------------------------------------
 
 MOVING = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1, motion_block=4)
-#: A version 10 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
+#: A version 11 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
 V7 = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=MOVING, encoder="test",
             steps=StepCodes((CODES[0],) * 4, (step_code(2**-3),) + (CODES[0],) * 4 + (CODES[1],) * 4))
 
@@ -673,9 +673,9 @@ def make_moving_stream() -> tuple[bytes, list]:
 
 
 def moving(version: int) -> tuple[bytes, Header]:
-    """A moving stream of ``version`` and its header: :func:`make_moving_stream` (10), or the golden
-    stream of an older version (6 to 9; 6 to 8 hold the golden version 9 stream's integers)."""
-    if version == 10:
+    """A moving stream of ``version`` and its header: :func:`make_moving_stream` (11), or the golden
+    stream of an older version (6 to 10; 6 to 8 hold the golden version 9 stream's integers)."""
+    if version == 11:
         return make_moving_stream()[0], V7
     data, reader = golden(f"v{version}_moving")
     return data, reader.header
@@ -689,9 +689,9 @@ def test_moving_pframes_warp_the_reference_grids_before_the_update():
     from nfcodec.testing import SpecStream
 
     data, written = make_moving_stream()
-    assert struct.unpack("<I", data[8:12]) == (10,)
+    assert struct.unpack("<I", data[8:12]) == (11,)
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.header == V7 and reader.header.version == 10
+    assert reader.complete and reader.header == V7 and reader.header.version == 11
     expected = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
     spec = SpecStream(data)
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
@@ -879,7 +879,7 @@ SIX_BIN_DAMAGE = [
     lambda b: b[:5] + [b[5][:-4]],                  # a word short
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
 ]
-#: Damage no writer leaves in a version 8 to 10 P-frame (its peak and code in one bin).
+#: Damage no writer leaves in a version 8 to 11 P-frame (its peak and code in one bin).
 ONE_BIN_DAMAGE = [
     lambda b: b[:4] + [b[4][:-1]],                  # a byte short
     lambda b: b[:4] + [b[4] + b"\x01"],             # a byte too many
@@ -891,7 +891,7 @@ ONE_BIN_DAMAGE = [
 
 
 @pytest.mark.parametrize("version, damage", [(v, d) for v in (7, 6) for d in SIX_BIN_DAMAGE]
-                         + [(v, d) for v in (10, 8) for d in ONE_BIN_DAMAGE])
+                         + [(v, d) for v in (11, 8) for d in ONE_BIN_DAMAGE])
 def test_hostile_moving_pframes_are_corrupt_records(damage, version):
     data, header = moving(version)
     body = body_of(data, records(data)[2])  # frame 1
@@ -900,9 +900,9 @@ def test_hostile_moving_pframes_are_corrupt_records(damage, version):
         PFrame.from_body(damage(body), header, "frame 1", version)
 
 
-@pytest.mark.parametrize("version", [10, 9, 8])
-def test_a_version_8_to_10_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
-    """[1, frame, distance, rank, data]: the peak (version 10: 2 x peak + whether the motion grid
+@pytest.mark.parametrize("version", [11, 10, 9, 8])
+def test_a_version_8_to_11_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
+    """[1, frame, distance, rank, data]: the peak (versions 10 and 11: 2 x peak + whether the motion grid
     is predicted), then one rANS stream that starts with the 9 decay codes, its last word without
     its zero top bytes (whole words once padded)."""
     from nfcodec.coding.leb128 import read_leb128
@@ -914,8 +914,8 @@ def test_a_version_8_to_10_pframe_codes_its_decays_with_its_integers_in_one_bin(
         body = body_of(data, span)
         assert len(body) == 5 and isinstance(body[4], bytes)
         peak, at = read_leb128(body[4], 0, 3, "peak")
-        predicted = version == 10 and peak & 1
-        peak >>= version == 10
+        predicted = version >= 10 and peak & 1
+        peak >>= version >= 10
         code = body[4][at:]
         assert peak > 0 and code[-1] != 0
         stored = PFrame.from_body(body, header, "frame", version)
@@ -992,15 +992,16 @@ def test_a_frequency_field_in_versions_6_and_7_is_a_damaged_header(version):
 def test_the_version_table_says_what_each_version_has():
     from nfcodec.format import READABLE_VERSIONS, WRITTEN_VERSIONS, written_version
 
-    assert READABLE_VERSIONS == tuple(range(1, 11)) and WRITTEN_VERSIONS == (5, 10)
-    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9, 10]
-    assert [v for v in READABLE_VERSIONS if features(v).predicted_motion] == [10]
+    assert READABLE_VERSIONS == tuple(range(1, 12)) and WRITTEN_VERSIONS == (5, 11)
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9, 10, 11]
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_motion] == [10, 11]
+    assert [v for v in READABLE_VERSIONS if features(v).modelled_grids] == [11]
     assert [v for v in READABLE_VERSIONS if features(v).body == "map"] == [1, 2]
-    assert [features(v).decay_codes for v in (7, 8, 9, 10)] == [None, entropy.PLAIN_CODES] + [entropy.CONTEXT_CODES] * 2
-    assert [written_version(h) for h in (HEADER, V3, V5, V7, replace(V7, steps=None))] == [2, 4, 5, 10, 4]
+    assert [features(v).decay_codes for v in (7, 8, 9, 10, 11)] == [None, entropy.PLAIN_CODES] + [entropy.CONTEXT_CODES] * 3
+    assert [written_version(h) for h in (HEADER, V3, V5, V7, replace(V7, steps=None))] == [2, 4, 5, 11, 4]
 
 
-def test_a_version_10_pframe_codes_its_motion_grid_predicted_where_that_is_shorter():
+def test_a_pframe_codes_its_motion_grid_predicted_where_that_is_shorter():
     """A smooth motion grid (a pan) is coded as the residuals of its dy and its dx rows'
     predictions, flagged by the low bit of 2 x peak + flag; a few isolated vectors as they are.
     Either way the reader, and SPEC.md's decoder, rebuild the same motion, and the record is
@@ -1035,7 +1036,7 @@ def test_a_version_10_pframe_codes_its_motion_grid_predicted_where_that_is_short
 
 
 def _code_form(record: PFrame, predicted: bool) -> bytes:
-    """The ``data`` of ``record`` in a version 10 stream with ``V7``'s header, its motion grid predicted or not."""
+    """The ``data`` of ``record`` in a version 11 stream with ``V7``'s header, its motion grid predicted or not."""
     from nfcodec.coding.entropy import CONTEXT_CODES
     from nfcodec.coding.priors import code_tensors
 

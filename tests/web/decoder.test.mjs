@@ -106,7 +106,7 @@ function mutate(bytes, random) {
 test("damaged streams raise only DamagedError, and every intact frame still decodes", async () => {
   let seed = 7;
   const random = () => ((seed = (seed * 1103515245 + 12345) % 2 ** 31) / 2 ** 31);
-  const sources = manifest.filter((e) => ["v10_default", "v5_mlp_draft", "default_independent"].includes(e.name));
+  const sources = manifest.filter((e) => ["v11_modelled", "v10_default", "v5_mlp_draft", "default_independent"].includes(e.name));
   for (const entry of sources) {
     const bytes = new Uint8Array(readFileSync(join(folder, entry.file)));
     for (let trial = 0; trial < 150; trial++) {

@@ -1,4 +1,4 @@
-"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 10 and
+"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 11 and
 what they decode to. Run by hand only, never by the tests.
 
 These files were made with nfcodec 0.9.6's writers at commit bb0ba5b (the last commit whose
@@ -8,8 +8,9 @@ production code still wrote versions 1 to 8), by::
     cd /tmp/golden && python -m tests.format.golden.make_golden tests/format/golden   # then copy the files back
 
 Later commits' writers write versions 5 and 9 (then 10) only, so the streams of versions 1 to 9 come
-from bb0ba5b alone. The version 10 streams were made by nfcodec 0.9.8's writer, the first to write
-it, by ``python -m tests.format.golden.make_golden --current tests/format/golden``. Each
+from bb0ba5b alone. The version 10 streams were made by nfcodec 0.9.8's writer at 4deba92, the
+first to write it, and the version 11 streams by the writer after it, each by
+``python -m tests.format.golden.make_golden --current tests/format/golden``. Each
 stream ``NAME.nfv`` comes with ``NAME.npz``: ``frames`` (every frame as ``nfcodec.open(path)[k]``
 renders it, uint8, (n, H, W, 3)) and ``w{k}_{i}`` (matrix i of frame k's field, float32).
 The streams, by version (the versions that have both field kinds have one stream of each):
@@ -25,7 +26,11 @@ The streams, by version (the versions that have both field kinds have one stream
 - v9_moving: contexted tensors (a clustered motion grid and factors); v9_default: a real
   encode with the default preset;
 - v10_moving: v9_moving's records, frame 2's motion grid made a smooth pan that the writer codes
-  predicted (frame 1's as it is); v10_default: a real encode with the default preset.
+  predicted (frame 1's as it is); v10_default: a real encode with the default preset;
+- v11_moving: v10_moving's records as today's writer writes them; v11_modelled: at 48x32, an
+  I-frame of a noisy checkerboard that a context model made by hand codes (modelled grids), then
+  P-frames without motion; v11_default: a real encode with the default preset (its I-frame, too
+  small for a model to pay, has predicted grids).
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ MOVING = replace(LATENT, motion_block=4)
 #: Step codes of I-frame matrices (2^-6), factors A (2^-6) and B (0.01), and motion (2^-3).
 MATRIX, A, B, MOTION = 24, 24, 29, 12
 SMALL, LARGE = (8, 6), (16, 12)
+#: The version 11 stream's size: grids large enough for a context model to pay for its 164 bytes.
+WIDE = (48, 32)
 
 
 def header(architecture, size=SMALL, **changes) -> Header:
@@ -167,22 +174,58 @@ def expected(data: bytes) -> dict[str, np.ndarray]:
     return out
 
 
-def current() -> dict[str, bytes]:
-    """The version 10 streams, written by today's writer."""
-    from nfcodec.format import StreamWriter
+def checkerboard_model():
+    """A context model made by hand for a checkerboard: the mean -3/4 of the left neighbour plus
+    1/4 of the one two to the left (each through a ReLU pair, odd half steps where they disagree),
+    decay code 14 everywhere."""
+    from nfcodec.coding.context_model import ContextModel
 
+    w1, w2, w3 = np.zeros((8, 6), np.int64), np.zeros((8, 8), np.int64), np.zeros((2, 8), np.int64)
+    w1[0, 3], w1[1, 3], w1[2, 4], w1[3, 4] = 32, -32, 32, -32  # relu(left), relu(-left), the same of (0, -2)
+    w2[np.arange(4), np.arange(4)] = 32
+    w3[0, :4] = (-24, 24, 8, -8)
+    return ContextModel((w1, w2, w3), (np.zeros(8, np.int64), np.zeros(8, np.int64), np.array([0, 14 * 256])))
+
+
+def current() -> dict[str, bytes]:
+    """The version 11 streams, written by today's writer."""
     moving = with_steps(header(MOVING, LARGE))
     records = moving_frames(moving)
     rows, columns = MOVING.motion_shape(LARGE[0], LARGE[1])
     pan = np.concatenate([np.full((rows // 2, columns), 1.25), np.linspace(-1, 1, columns)[None].repeat(rows // 2, 0)])
     records[2] = replace(records[2], motion=pan.astype(np.float32))
+    streams = {"v11_moving": written(moving, records), "v11_modelled": modelled(),
+               "v11_default": encoded("default", LARGE, 3, iframe_iterations=40, pframe_iterations=8)}
+    return streams
+
+
+def written(head: Header, records: list) -> bytes:
+    """The stream of ``records`` under ``head``, by today's writer."""
+    from nfcodec.format import StreamWriter
+
     buffer = io.BytesIO()
-    writer = StreamWriter(buffer, moving)
+    writer = StreamWriter(buffer, head)
     for record in records:
         writer.write_frame(record)
     writer.close()
-    return {"v10_moving": buffer.getvalue(),
-            "v10_default": encoded("default", LARGE, 3, iframe_iterations=40, pframe_iterations=8)}
+    return buffer.getvalue()
+
+
+def modelled() -> bytes:
+    """v11_modelled: at WIDE, an I-frame of a noisy checkerboard coded by :func:`checkerboard_model`,
+    then P-frames of v11_moving's kind whose motion is 0 (a warp of alternating values in binary32
+    and binary64 would part by more ulps than the golden test allows)."""
+    moving = with_steps(header(MOVING, WIDE))
+    records = moving_frames(moving)
+    levels, step = MOVING.levels, 2.0**-6
+    rng = np.random.default_rng(11)
+    grids = [(40 * (-1) ** np.add.outer(np.arange(h), np.arange(w)) + rng.integers(-3, 4, (h, w))) * step
+             for h, w in MOVING.grid_shapes(*WIDE)]
+    records[0] = IFrame(0, [g.astype(np.float32) for g in grids] + records[0].matrices[levels:],
+                        context_model=checkerboard_model())
+    for k in (1, 2):
+        records[k] = replace(records[k], motion=np.zeros_like(records[k].motion))
+    return written(moving, records)
 
 
 def main(folder: str, now: bool) -> None:

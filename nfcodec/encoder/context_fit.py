@@ -1,0 +1,103 @@
+"""Fitting an I-frame's context model (:mod:`nfcodec.coding.context_model`) to its grids' integers.
+
+The model is fitted after the frame's own fit, to the integers the record stores: Adam on the
+bits a Laplace of the model's mean and scale gives every latent, in floats, then rounded to the
+model's integer weights. The record codes its grids by the model only where that is shorter
+(``IFrame.to_body``), so a poor fit costs encode time, never bytes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from ..coding.context_model import (ACTIVATION_BITS, INPUT_LIMIT, LAYER_SHAPES, MODEL_DECAYS, NEIGHBOURS, WEIGHT_BITS,
+                          ContextModel, fronts)
+from ..field.sums import total
+
+#: Adam's iterations and learning rate: on the bikes clip's I-frame 800 iterations gave a record
+#: 0.8 % longer than 1500 did, 400 1.8 % (docs/notes.md#context-model).
+ITERATIONS = 1000
+LEARNING_RATE = 1e-2
+#: The most latents a fit reads: past it, a random draw of this many (a 640x360 frame has 307 000).
+MOST_LATENTS = 1 << 16
+#: The fewest latents a model is fitted for. Its 164 bytes are 0.1 bit a latent of a 128x72 frame's
+#: 12 300, where the calm sample's I-frame came out 26 B (0.4 %) shorter and the action sample's kept
+#: the fixed form; on smaller frames (64x48: 4 100 latents) a fit takes longer than the frame's own.
+FEWEST_LATENTS = 1 << 13
+#: The Laplace scale (in steps) of each decay code of :data:`MODEL_DECAYS`, which the fit reads
+#: between codes as a geometric series.
+SCALES = tuple(-1 / math.log(d / 256) if d else 0.0 for d in MODEL_DECAYS)
+
+
+def neighbour_values(grids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Every latent of the integer ``grids`` with its neighbours (:data:`NEIGHBOURS`, 0 outside
+    its grid): (N,) integers and (N, 6), all grids end to end."""
+    values, near = [], []
+    for q in grids:
+        plan = fronts(tuple(int(n) for n in q.shape))
+        bordered = np.zeros(plan.bordered_size, np.int64)
+        rows, columns = q.shape
+        bordered.reshape(rows + 2, columns + 4)[2:, 2:-2] = q
+        flat = q.reshape(-1)
+        i, j = np.divmod(np.arange(flat.size), columns)
+        at = (i + 2) * plan.pitch + j + 2
+        values.append(flat)
+        near.append(np.stack([bordered[at + dy * plan.pitch + dx] for dy, dx in NEIGHBOURS], axis=1))
+    return np.concatenate(values), np.concatenate(near)
+
+
+def fit_context_model(grids: list[np.ndarray], seed: int,
+                      on_iteration: Callable[[int, int], None] | None = None) -> ContextModel:
+    """The context model fitted to an I-frame's integer ``grids`` (``seed``: its first draw),
+    telling ``on_iteration`` (iteration, iterations) after each iteration."""
+    values, near = neighbour_values(grids)
+    q = torch.from_numpy(values.astype(np.float32))
+    x = torch.from_numpy(np.clip(near, -INPUT_LIMIT, INPUT_LIMIT).astype(np.float32))
+    generator = torch.Generator().manual_seed(seed)
+    if len(q) > MOST_LATENTS:
+        drawn = torch.randperm(len(q), generator=generator)[:MOST_LATENTS]
+        q, x = q[drawn], x[drawn]
+    layers = [torch.cat([torch.empty(rows, columns).uniform_(-1, 1, generator=generator) / math.sqrt(columns),
+                         torch.zeros(rows, 1)], dim=1).requires_grad_() for rows, columns in LAYER_SHAPES]
+    optimiser = torch.optim.Adam(layers, lr=LEARNING_RATE)
+    ones = torch.ones(len(q), 1)
+    for iteration in range(1, ITERATIONS + 1):
+        optimiser.zero_grad()
+        _bits(layers, x, q, ones).backward()
+        optimiser.step()
+        if on_iteration is not None:
+            on_iteration(iteration, ITERATIONS)
+    return _rounded(layers)
+
+
+def _bits(layers: list[torch.Tensor], x: torch.Tensor, q: torch.Tensor, ones: torch.Tensor) -> torch.Tensor:
+    """Bits of ``q`` under a Laplace of the float model's mean and scale, its code read
+    between the scales of :data:`SCALES` geometrically. Each layer is (out, in + 1), its bias
+    last, read through a column of ``ones``: its gradient is then a matrix product, which
+    rounds the same on any thread count, as the sum of the bits does (:func:`~nfcodec.field.sums.total`)."""
+    a = x
+    for k, layer in enumerate(layers):
+        a = torch.cat([a, ones], dim=1) @ layer.T
+        if k < len(layers) - 1:
+            a = torch.relu(a)
+    mean, code = a[:, 0], a[:, 1].clamp(0, len(SCALES) - 1)
+    centre = mean + (torch.round(2 * mean) / 2 - mean).detach()  # the coder's centre, its gradient the mean's
+    low, high = math.log(SCALES[1]), math.log(SCALES[-1])
+    scale = torch.exp(low + (code - 1) * (high - low) / (len(SCALES) - 2)).clamp_min(SCALES[1])
+    decay = torch.exp(-1 / scale)
+    split = (torch.round(2 * mean) % 2).detach()  # centred half a step off the integers
+    norm = torch.where(split > 0, (1 - decay) / (2 * decay.sqrt()), (1 - decay) / (1 + decay))
+    return -total(torch.log2(norm) - (q - centre).abs() / (scale * math.log(2)))  # in logs: far misses keep a gradient
+
+
+def _rounded(layers: list[torch.Tensor]) -> ContextModel:
+    """The float model's weights and biases rounded to the integer model's grids."""
+    weights = tuple(np.clip(np.rint(w.detach()[:, :-1].numpy() * 2**WEIGHT_BITS), -128, 127).astype(np.int64)
+                    for w in layers)
+    biases = tuple(np.clip(np.rint(w.detach()[:, -1].numpy() * 2**ACTIVATION_BITS), -32768, 32767).astype(np.int64)
+                   for w in layers)
+    return ContextModel(weights, biases)
