@@ -14,8 +14,8 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from ..coding.context_model import (ACTIVATION_BITS, INPUT_LIMIT, LAYER_SHAPES, MODEL_DECAYS, NEIGHBOURS, WEIGHT_BITS,
-                          ContextModel, fronts)
+from ..coding.context_model import (ACTIVATION_BITS, INPUT_LIMIT, LAYER_SHAPES, MODEL_DECAYS, NEIGHBOURS,
+                                    WEIGHT_BITS, ContextModel, fronts)
 from ..field.sums import total
 
 #: Adam's iterations and learning rate: on the bikes clip's I-frame 800 iterations gave a record
@@ -28,9 +28,9 @@ MOST_LATENTS = 1 << 16
 #: 12 300, where the calm sample's I-frame came out 26 B (0.4 %) shorter and the action sample's kept
 #: the fixed form; on smaller frames (64x48: 4 100 latents) a fit takes longer than the frame's own.
 FEWEST_LATENTS = 1 << 13
-#: The Laplace scale (in steps) of each decay code of :data:`MODEL_DECAYS`, which the fit reads
-#: between codes as a geometric series.
-SCALES = tuple(-1 / math.log(d / 256) if d else 0.0 for d in MODEL_DECAYS)
+#: The Laplace scales (in steps) of decay codes 1 and 31 (:data:`MODEL_DECAYS`): the fit reads a code
+#: between them geometrically, as the table spaces them, and code 0 (a decay of 0) as code 1.
+LOW_SCALE, HIGH_SCALE = (-1 / math.log(MODEL_DECAYS[k] / 256) for k in (1, -1))
 
 
 def neighbour_values(grids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -75,8 +75,8 @@ def fit_context_model(grids: list[np.ndarray], seed: int,
 
 
 def _bits(layers: list[torch.Tensor], x: torch.Tensor, q: torch.Tensor, ones: torch.Tensor) -> torch.Tensor:
-    """Bits of ``q`` under a Laplace of the float model's mean and scale, its code read
-    between the scales of :data:`SCALES` geometrically. Each layer is (out, in + 1), its bias
+    """Bits of ``q`` under the float model: a two-sided geometric about the coder's centre (the
+    mean in half steps), its scale from the code between :data:`LOW_SCALE` and :data:`HIGH_SCALE`. Each layer is (out, in + 1), its bias
     last, read through a column of ``ones``: its gradient is then a matrix product, which
     rounds the same on any thread count, as the sum of the bits does (:func:`~nfcodec.field.sums.total`)."""
     a = x
@@ -84,10 +84,11 @@ def _bits(layers: list[torch.Tensor], x: torch.Tensor, q: torch.Tensor, ones: to
         a = torch.cat([a, ones], dim=1) @ layer.T
         if k < len(layers) - 1:
             a = torch.relu(a)
-    mean, code = a[:, 0], a[:, 1].clamp(0, len(SCALES) - 1)
+    codes = len(MODEL_DECAYS)
+    mean, code = a[:, 0], a[:, 1].clamp(0, codes - 1)
     centre = mean + (torch.round(2 * mean) / 2 - mean).detach()  # the coder's centre, its gradient the mean's
-    low, high = math.log(SCALES[1]), math.log(SCALES[-1])
-    scale = torch.exp(low + (code - 1) * (high - low) / (len(SCALES) - 2)).clamp_min(SCALES[1])
+    low, high = math.log(LOW_SCALE), math.log(HIGH_SCALE)
+    scale = torch.exp(low + (code - 1) * (high - low) / (codes - 2)).clamp_min(LOW_SCALE)
     decay = torch.exp(-1 / scale)
     split = (torch.round(2 * mean) % 2).detach()  # centred half a step off the integers
     norm = torch.where(split > 0, (1 - decay) / (2 * decay.sqrt()), (1 - decay) / (1 + decay))
