@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from . import entropy, prediction
-from .context_model import ContextModel, modelled_residuals
 from .checks import expect
+from .context_model import ContextModel, modelled_residuals
 from .entropy import DecayCodes, Prior
 from .leb128 import leb128, read_leb128
 from .steps import quantised, scaled

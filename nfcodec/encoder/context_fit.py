@@ -14,8 +14,16 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from ..coding.context_model import (ACTIVATION_BITS, INPUT_LIMIT, LAYER_SHAPES, MODEL_DECAYS, NEIGHBOURS,
-                                    WEIGHT_BITS, ContextModel, fronts)
+from ..coding.context_model import (
+    ACTIVATION_BITS,
+    INPUT_LIMIT,
+    LAYER_SHAPES,
+    MODEL_DECAYS,
+    NEIGHBOURS,
+    WEIGHT_BITS,
+    ContextModel,
+    fronts,
+)
 from ..field.sums import total
 
 #: Adam's iterations and learning rate: on the bikes clip's I-frame 800 iterations gave a record
@@ -76,7 +84,8 @@ def fit_context_model(grids: list[np.ndarray], seed: int,
 
 def _bits(layers: list[torch.Tensor], x: torch.Tensor, q: torch.Tensor, ones: torch.Tensor) -> torch.Tensor:
     """Bits of ``q`` under the float model: a two-sided geometric about the coder's centre (the
-    mean in half steps), its scale from the code between :data:`LOW_SCALE` and :data:`HIGH_SCALE`. Each layer is (out, in + 1), its bias
+    mean in half steps), its scale from the code between :data:`LOW_SCALE` and :data:`HIGH_SCALE`.
+    Each layer is (out, in + 1), its bias
     last, read through a column of ``ones``: its gradient is then a matrix product, which
     rounds the same on any thread count, as the sum of the bits does (:func:`~nfcodec.field.sums.total`)."""
     a = x

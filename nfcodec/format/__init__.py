@@ -13,8 +13,8 @@ from .records import (
     IndexEntry,
     PFrame,
     StepCodes,
-    pframe_contexts,
     modelled_grids,
+    pframe_contexts,
     predicted_grids,
 )
 from .sources import hold_writer_lock, partial_path, writer_active

@@ -236,13 +236,13 @@ class IFrame:
         row = features(written_version(header))
         where = f"frame {self.frame}"
         predicted = _predicted(header, row)
-        body = [IFRAME_KIND, self.frame, *_code(self.matrices, self.steps, header, self.type, where, predicted=predicted)]
-        if self.context_model is None or not (row.modelled_grids and predicted):
-            return body
-        model = self.context_model
-        modelled = [IFRAME_KIND, self.frame, *_code(self.matrices, self.steps, header, self.type, where,
-                                                    predicted=predicted, model=model), model.to_bytes()]
-        return min(body, modelled, key=lambda form: sum(len(part) for part in form[2:]))
+        coded = _code(self.matrices, self.steps, header, self.type, where, predicted=predicted)
+        if self.context_model is not None and row.modelled_grids and predicted:
+            model = self.context_model
+            modelled = [*_code(self.matrices, self.steps, header, self.type, where, predicted=predicted, model=model),
+                        model.to_bytes()]
+            coded = min(coded, modelled, key=lambda parts: sum(len(part) for part in parts))
+        return [IFRAME_KIND, self.frame, *coded]
 
     @classmethod
     def from_body(cls, obj: Any, header: Header, where: str, version: int) -> IFrame:

@@ -13,8 +13,8 @@ import torch
 
 import nfcodec
 from nfcodec.encoder import PRESETS, Encoder, EncodeSettings, Schedule, encode_file, partial_path, psnr, with_iterations
-from nfcodec.format import VERSION
 from nfcodec.errors import SettingsError
+from nfcodec.format import VERSION
 from nfcodec.media import read_frames
 
 from ..conftest import BBB_CALM, LATENT, SAMPLES, SYNTHETIC, TINY, encode_frames
