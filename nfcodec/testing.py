@@ -441,7 +441,7 @@ SPEC_DECAYS = (0, 1, 7, 23, 52, 90, 128, 162, 189, 210, 224, 235, 242, 246, 250,
 #: SPEC.md's weights of the 16 decay codes in a version 8 P-frame (each code's frequency is 4096 x its weight).
 SPEC_DECAY_WEIGHTS = (1490, 5, 81, 212, 408, 670, 726, 353, 109, 24, 4, 4, 5, 1, 1, 3)
 #: SPEC.md section 2.5, "Modelled grids": the decay of each of the context model's 32 codes.
-SPEC_MODEL_DECAYS = (0, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
+SPEC_MODEL_DECAYS = (5, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
                      191, 200, 208, 214, 220, 225, 230, 233, 237, 239, 242, 244, 246, 247, 249, 250)
 #: SPEC.md's weights of the 32 decay codes in a version 9 P-frame.
 SPEC_CONTEXT_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2, 2,

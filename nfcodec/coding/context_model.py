@@ -36,8 +36,9 @@ WEIGHT_BITS = 5
 #: The model reads neighbours clamped to +-this.
 INPUT_LIMIT = 255
 #: The decay of each of the model's 32 codes: Laplace scales spaced evenly in log from 0.25 to 40
-#: steps (d = 256 exp(-1 / scale)), code 0 a decay of 0 (a latent that is all but surely predicted).
-MODEL_DECAYS = (0, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
+#: steps (d = 256 exp(-1 / scale)). A decay of 0 for code 0, which a fit reads as its lowest scale,
+#: made the fits that drove codes below 0 cost 3.7x the fixed form (docs/notes.md#context-model).
+MODEL_DECAYS = (5, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
                 191, 200, 208, 214, 220, 225, 230, 233, 237, 239, 242, 244, 246, 247, 249, 250)
 #: Bytes of a stored model: int8 weights of the three layers, then int16 biases, little-endian.
 MODEL_BYTES = sum(o * i for o, i in LAYER_SHAPES) + 2 * sum(o for o, _ in LAYER_SHAPES)

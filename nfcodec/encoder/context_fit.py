@@ -26,19 +26,22 @@ from ..coding.context_model import (
 )
 from ..field.sums import total
 
-#: Adam's iterations and learning rate: on the bikes clip's I-frame 800 iterations gave a record
-#: 0.8 % longer than 1500 did, 400 1.8 % (docs/notes.md#context-model).
+#: Adam's iterations and learning rate of each draw, and the draws: one draw of 600 iterations came
+#: out -1.5 % to -13.5 % against the fixed form over five seeds (the calm sample at 352x288), the
+#: better of two draws of 1000 -11.4 % to -15.2 % (docs/notes.md#context-model).
 ITERATIONS = 1000
 LEARNING_RATE = 1e-2
-#: The most latents a fit reads: past it, a random draw of this many (a 640x360 frame has 307 000).
-MOST_LATENTS = 1 << 16
+DRAWS = 2
+#: The most latents a fit reads: past it, a random draw of this many (a 640x360 frame has 307 000;
+#: 16 384 coded the bikes clip's I-frame as well as all its 58 000).
+MOST_LATENTS = 1 << 14
 #: The fewest latents a model is fitted for. Its 164 bytes are 0.1 bit a latent of a 128x72 frame's
 #: 12 300, where the calm sample's I-frame came out 26 B (0.4 %) shorter and the action sample's kept
 #: the fixed form; on smaller frames (64x48: 4 100 latents) a fit takes longer than the frame's own.
 FEWEST_LATENTS = 1 << 13
-#: The Laplace scales (in steps) of decay codes 1 and 31 (:data:`MODEL_DECAYS`): the fit reads a code
-#: between them geometrically, as the table spaces them, and code 0 (a decay of 0) as code 1.
-LOW_SCALE, HIGH_SCALE = (-1 / math.log(MODEL_DECAYS[k] / 256) for k in (1, -1))
+#: The Laplace scales (in steps) of decay codes 0 and 31 (:data:`MODEL_DECAYS`): the fit reads a code
+#: between them geometrically, as the table spaces them.
+LOW_SCALE, HIGH_SCALE = (-1 / math.log(MODEL_DECAYS[k] / 256) for k in (0, -1))
 
 
 def neighbour_values(grids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -60,8 +63,9 @@ def neighbour_values(grids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 def fit_context_model(grids: list[np.ndarray], seed: int,
                       on_iteration: Callable[[int, int], None] | None = None) -> ContextModel:
-    """The context model fitted to an I-frame's integer ``grids`` (``seed``: its first draw),
-    telling ``on_iteration`` (iteration, iterations) after each iteration."""
+    """The context model fitted to an I-frame's integer ``grids`` (``seed``: its draws): of
+    :data:`DRAWS` fits from fresh weights, the one whose rounded weights code the latents read in
+    the fewest bits; ``on_iteration`` (iteration, iterations) hears of every iteration of all."""
     values, near = neighbour_values(grids)
     q = torch.from_numpy(values.astype(np.float32))
     x = torch.from_numpy(np.clip(near, -INPUT_LIMIT, INPUT_LIMIT).astype(np.float32))
@@ -69,17 +73,47 @@ def fit_context_model(grids: list[np.ndarray], seed: int,
     if len(q) > MOST_LATENTS:
         drawn = torch.randperm(len(q), generator=generator)[:MOST_LATENTS]
         q, x = q[drawn], x[drawn]
+    ones = torch.ones(len(q), 1)
+    best: tuple[float, ContextModel] | None = None
+    for draw in range(DRAWS):
+        done = draw * ITERATIONS
+
+        def report(k: int, done: int = done) -> None:
+            if on_iteration is not None:
+                on_iteration(done + k, DRAWS * ITERATIONS)
+
+        model = _fitted(x, q, ones, generator, report)
+        with torch.no_grad():
+            bits = float(_bits(_as_layers(model), x, q, ones))
+        if best is None or bits < best[0]:
+            best = (bits, model)
+    assert best is not None
+    return best[1]
+
+
+def _fitted(x: torch.Tensor, q: torch.Tensor, ones: torch.Tensor, generator: torch.Generator,
+            on_iteration: Callable[[int], None]) -> ContextModel:
+    """One fit of the model from a fresh draw, Adam on :func:`_bits`, the weights kept within the
+    integer model's ranges; its weights rounded."""
     layers = [torch.cat([torch.empty(rows, columns).uniform_(-1, 1, generator=generator) / math.sqrt(columns),
                          torch.zeros(rows, 1)], dim=1).requires_grad_() for rows, columns in LAYER_SHAPES]
     optimiser = torch.optim.Adam(layers, lr=LEARNING_RATE)
-    ones = torch.ones(len(q), 1)
     for iteration in range(1, ITERATIONS + 1):
         optimiser.zero_grad()
         _bits(layers, x, q, ones).backward()
         optimiser.step()
-        if on_iteration is not None:
-            on_iteration(iteration, ITERATIONS)
+        with torch.no_grad():  # the integer model's ranges: int8 weights, int16 biases
+            for layer in layers:
+                layer[:, :-1].clamp_(-128 / 2**WEIGHT_BITS, 127 / 2**WEIGHT_BITS)
+                layer[:, -1].clamp_(-32768 / 2**ACTIVATION_BITS, 32767 / 2**ACTIVATION_BITS)
+        on_iteration(iteration)
     return _rounded(layers)
+
+
+def _as_layers(model: ContextModel) -> list[torch.Tensor]:
+    """The float layers (out, in + 1) whose rounding ``model`` is."""
+    return [torch.cat([torch.from_numpy(w / 2**WEIGHT_BITS), torch.from_numpy(b / 2**ACTIVATION_BITS)[:, None]],
+                      dim=1).float() for w, b in zip(model.weights, model.biases)]
 
 
 def _bits(layers: list[torch.Tensor], x: torch.Tensor, q: torch.Tensor, ones: torch.Tensor) -> torch.Tensor:
@@ -97,7 +131,7 @@ def _bits(layers: list[torch.Tensor], x: torch.Tensor, q: torch.Tensor, ones: to
     mean, code = a[:, 0], a[:, 1].clamp(0, codes - 1)
     centre = mean + (torch.round(2 * mean) / 2 - mean).detach()  # the coder's centre, its gradient the mean's
     low, high = math.log(LOW_SCALE), math.log(HIGH_SCALE)
-    scale = torch.exp(low + (code - 1) * (high - low) / (codes - 2)).clamp_min(LOW_SCALE)
+    scale = torch.exp(low + code * (high - low) / (codes - 1))
     decay = torch.exp(-1 / scale)
     split = (torch.round(2 * mean) % 2).detach()  # centred half a step off the integers
     norm = torch.where(split > 0, (1 - decay) / (2 * decay.sqrt()), (1 - decay) / (1 + decay))

@@ -185,7 +185,7 @@ export function integers(rans, rows, cols, peak, { decay = 0, code = null } = {}
 }
 
 /** The decays of the context model's 32 codes (SPEC.md 2.5, "Modelled grids"). */
-const MODEL_DECAYS = [0, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
+const MODEL_DECAYS = [5, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
   191, 200, 208, 214, 220, 225, 230, 233, 237, 239, 242, 244, 246, 247, 249, 250];
 const NEIGHBOURS = [[-1, -1], [-1, 0], [-1, 1], [0, -1], [0, -2], [-2, 0]];
 
