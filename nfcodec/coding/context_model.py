@@ -6,7 +6,7 @@ model, made bit-exact).
 The fixed prediction of :mod:`.prediction` and one decay a grid code camera footage's grids at
 about 1.8 bits a latent; a model fitted to the frame's own integers (its weights stored in the
 record) predicts each latent in half steps and picks its decay from six neighbours, which made
-the bikes clip's I-frame 15 % shorter (docs/notes.md#context-model).
+the bikes clip's I-frame 16 % shorter (docs/notes.md#context-model).
 
 A grid is coded in the order of its fronts: front t holds the elements (i, j) with 2 i + j = t,
 by increasing i. Every neighbour the model reads lies on an earlier front, so a decoder
