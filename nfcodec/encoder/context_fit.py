@@ -61,11 +61,12 @@ def neighbour_values(grids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(values), np.concatenate(near)
 
 
-def fit_context_model(grids: list[np.ndarray], seed: int,
-                      on_iteration: Callable[[int, int], None] | None = None) -> ContextModel:
+def fit_context_model(grids: list[np.ndarray], seed: int, on_iteration: Callable[[int, int], None] | None = None,
+                      iterations: int = ITERATIONS, draws: int = DRAWS) -> ContextModel:
     """The context model fitted to an I-frame's integer ``grids`` (``seed``: its draws): of
-    :data:`DRAWS` fits from fresh weights, the one whose rounded weights code the latents read in
-    the fewest bits; ``on_iteration`` (iteration, iterations) hears of every iteration of all."""
+    ``draws`` fits of ``iterations`` from fresh weights, the one whose rounded weights code the
+    latents read in the fewest bits; ``on_iteration`` (iteration, iterations) hears of every
+    iteration of all."""
     values, near = neighbour_values(grids)
     q = torch.from_numpy(values.astype(np.float32))
     x = torch.from_numpy(np.clip(near, -INPUT_LIMIT, INPUT_LIMIT).astype(np.float32))
@@ -75,14 +76,14 @@ def fit_context_model(grids: list[np.ndarray], seed: int,
         q, x = q[drawn], x[drawn]
     ones = torch.ones(len(q), 1)
     best: tuple[float, ContextModel] | None = None
-    for draw in range(DRAWS):
-        done = draw * ITERATIONS
+    for draw in range(draws):
+        done = draw * iterations
 
         def report(k: int, done: int = done) -> None:
             if on_iteration is not None:
-                on_iteration(done + k, DRAWS * ITERATIONS)
+                on_iteration(done + k, draws * iterations)
 
-        model = _fitted(x, q, ones, generator, report)
+        model = _fitted(x, q, ones, generator, iterations, report)
         with torch.no_grad():
             bits = float(_bits(_as_layers(model), x, q, ones))
         if best is None or bits < best[0]:
@@ -91,14 +92,14 @@ def fit_context_model(grids: list[np.ndarray], seed: int,
     return best[1]
 
 
-def _fitted(x: torch.Tensor, q: torch.Tensor, ones: torch.Tensor, generator: torch.Generator,
+def _fitted(x: torch.Tensor, q: torch.Tensor, ones: torch.Tensor, generator: torch.Generator, iterations: int,
             on_iteration: Callable[[int], None]) -> ContextModel:
     """One fit of the model from a fresh draw, Adam on :func:`_bits`, the weights kept within the
     integer model's ranges; its weights rounded."""
     layers = [torch.cat([torch.empty(rows, columns).uniform_(-1, 1, generator=generator) / math.sqrt(columns),
                          torch.zeros(rows, 1)], dim=1).requires_grad_() for rows, columns in LAYER_SHAPES]
     optimiser = torch.optim.Adam(layers, lr=LEARNING_RATE)
-    for iteration in range(1, ITERATIONS + 1):
+    for iteration in range(1, iterations + 1):
         optimiser.zero_grad()
         _bits(layers, x, q, ones).backward()
         optimiser.step()

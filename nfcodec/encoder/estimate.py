@@ -18,8 +18,8 @@ from .frames import FrameFitter
 class EncodeEstimate:
     """An encode's expected duration: ``frames`` to encode from frame number ``first``
     (None when the clip's length is unknown), ``iframes`` of them I-frames by the group rule, the iterations
-    each kind of frame plans and the seconds an iteration of each takes here, and the
-    seconds of the render that scores every frame."""
+    each kind of frame plans and the seconds an iteration of each takes here, the
+    seconds of the render that scores every frame, and those of an I-frame's context model fit."""
 
     first: int
     frames: int | None
@@ -29,6 +29,7 @@ class EncodeEstimate:
     iframe_iteration_s: float
     pframe_iteration_s: float
     render_s: float
+    model_s: float = 0.0
 
     def iterations(self, kind: str) -> int:
         """The iterations a frame of ``kind`` (``"iframe"`` or ``"pframe"``) plans."""
@@ -41,7 +42,8 @@ class EncodeEstimate:
     def frame_seconds(self, kind: str, iteration_s: float | None = None) -> float:
         """Seconds a frame of ``kind`` should take, at ``iteration_s`` an iteration when given
         (a pace measured since), else at the timed one."""
-        return self.iterations(kind) * (self.iteration_seconds(kind) if iteration_s is None else iteration_s) + self.render_s
+        fit = self.iterations(kind) * (self.iteration_seconds(kind) if iteration_s is None else iteration_s)
+        return fit + self.render_s + (self.model_s if kind == IFrame.type else 0.0)
 
     @property
     def seconds(self) -> float | None:
@@ -59,4 +61,5 @@ def estimate_encode(fitter: FrameFitter, first: int, frames: int | None) -> Enco
     iframes = sum(fitter.plan.starts_group(k) for k in range(first, first + count))
     return EncodeEstimate(first=first, frames=frames, iframes=iframes, iframe_iterations=iframe_iterations,
                           pframe_iterations=pframe_iterations, iframe_iteration_s=iframe_iteration_s,
-                          pframe_iteration_s=pframe_iteration_s, render_s=render_s)
+                          pframe_iteration_s=pframe_iteration_s, render_s=render_s,
+                          model_s=fitter.time_context_model())

@@ -21,7 +21,7 @@ from ..coding.context_model import ContextModel
 from ..coding.steps import quantised
 from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
 from ..format import Header, IFrame, PFrame, as_stored, stored_with_size
-from .context_fit import FEWEST_LATENTS, fit_context_model
+from .context_fit import DRAWS, FEWEST_LATENTS, ITERATIONS, fit_context_model
 from .fits import fit_base, fit_lora
 from .motion import estimate_motion
 from .optimise import IterationCallback
@@ -347,6 +347,22 @@ class FrameFitter:
         return (_seconds(lambda: iframe(iterations), self.device) / iterations,
                 _seconds(lambda: pframe(iterations), self.device, warm=lambda: pframe(1)) / iterations,
                 _seconds(lambda: self._score(weights, grey), self.device))
+
+    @_on_fit_threads
+    def time_context_model(self, iterations: int = 6) -> float:
+        """Seconds an I-frame's context model fit should take here (0 where none is fitted), from
+        throwaway fits on random grids of this stream's shapes: one of 1 iteration (after an untimed
+        one), then one of ``iterations`` more, their difference an iteration's cost and the first the
+        fit's set-up."""
+        grids = self.plan.architecture.grid_shapes(self.plan.width, self.plan.height)[:self.plan.modelled_grids]
+        if not grids or sum(h * w for h, w in grids) < FEWEST_LATENTS:
+            return 0.0
+        latents = [np.random.default_rng(0).integers(-8, 9, shape) for shape in grids]
+        one = _seconds(lambda: fit_context_model(latents, 0, iterations=1, draws=1), self.device,
+                       warm=lambda: fit_context_model(latents, 0, iterations=1, draws=1))
+        more = _seconds(lambda: fit_context_model(latents, 0, iterations=1 + iterations, draws=1), self.device)
+        each = max(more - one, 0.0) / iterations
+        return max(one - each, 0.0) + each * ITERATIONS * DRAWS
 
     def _reporter(self, frame: int, kind: str) -> IterationCallback | None:
         """The iteration callback of a fit of ``frame`` as a ``kind`` record, feeding :attr:`on_iteration`."""

@@ -79,6 +79,18 @@ def test_the_estimate_counts_each_kind_of_frame(tmp_path):
     assert estimate.iframe_iteration_s > 0 and estimate.pframe_iteration_s > 0 and estimate.render_s > 0
     assert estimate.seconds == pytest.approx(3 * estimate.frame_seconds("iframe") + 4 * estimate.frame_seconds("pframe"))
     assert encoder.estimate(None).seconds is None
+    assert estimate.model_s == 0  # the draft preset's field has no context model
+
+
+def test_the_estimate_counts_an_iframe_s_context_model():
+    """The default field at 128x72 fits a model after each I-frame: the estimate's I-frames count it, P-frames not."""
+    with open(os.devnull, "wb") as file:
+        encoder = Encoder(file, EncodeSettings(), width=128, height=72, fps=(24, 1), device="cpu")
+        estimate = encoder.estimate(2)
+    assert estimate.model_s > 0
+    fits = [estimate.iterations(kind) * estimate.iteration_seconds(kind) + estimate.render_s for kind in ("iframe", "pframe")]
+    assert estimate.frame_seconds("iframe") == pytest.approx(fits[0] + estimate.model_s)
+    assert estimate.frame_seconds("pframe") == pytest.approx(fits[1])
 
 
 def test_fits_report_every_step_without_changing_a_byte(tmp_path):
