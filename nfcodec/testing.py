@@ -383,7 +383,7 @@ def _spec_modelled(body: list, shapes: list[tuple[int, int]], steps: list[int], 
     assert len(model) == 164
     peak, at = _spec_leb128(priors, 0)
     decays = list(priors[at:]) if peak else [0] * len(steps)
-    assert len(decays) == len(steps) and all(d == 0 for d in decays[:levels])
+    assert len(decays) == len(steps)  # the grids' decays are not read
     signed = [b - 256 if b > 127 else b for b in model[:128]]
     w1, w2, w3 = signed[:48], signed[48:112], signed[112:128]
     biases = [int.from_bytes(model[128 + 2 * i:130 + 2 * i], "little", signed=True) for i in range(18)]

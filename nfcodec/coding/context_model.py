@@ -15,9 +15,8 @@ evaluates the model on a whole front at once.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
@@ -36,8 +35,8 @@ WEIGHT_BITS = 5
 #: The model reads neighbours clamped to +-this.
 INPUT_LIMIT = 255
 #: The decay of each of the model's 32 codes: Laplace scales spaced evenly in log from 0.25 to 40
-#: steps (d = 256 exp(-1 / scale)). A decay of 0 for code 0, which a fit reads as its lowest scale,
-#: made the fits that drove codes below 0 cost 3.7x the fixed form (docs/notes.md#context-model).
+#: steps (d = 256 exp(-1 / scale)), code 0 the lowest: where code 0 had been a decay of 0, fits that
+#: drove their codes below 0 cost 3.7x to 3.9x the fixed form (docs/notes.md#context-model).
 MODEL_DECAYS = (5, 9, 14, 22, 32, 44, 57, 72, 87, 102, 118, 132, 146, 159, 171, 182,
                 191, 200, 208, 214, 220, 225, 230, 233, 237, 239, 242, 244, 246, 247, 249, 250)
 #: Bytes of a stored model: int8 weights of the three layers, then int16 biases, little-endian.
@@ -82,7 +81,8 @@ class ContextModel:
     def outputs(self, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each element's prediction and table from its (N, 6) neighbours' integers: activations
         with ACTIVATION_BITS fractional bits, each layer floor((W a + b 2^WEIGHT_BITS) /
-        2^WEIGHT_BITS), ReLU between. The first output rounded half up to half steps, h, gives
+        2^WEIGHT_BITS), ReLU between. The first output rounded half up to half steps and clamped
+        to +-2 PREDICTION_LIMIT, h, gives
         the prediction floor(h / 2) and, in the table's low bit, whether h is odd (the table
         centred half a step above the prediction); the second, rounded half up and clamped to
         [0, 31], the decay code in the table's other bits (:func:`table_index`)."""
@@ -103,44 +103,49 @@ def table_index(code: np.ndarray, split: np.ndarray) -> np.ndarray:
 
 
 class Fronts:
-    """The coding order of an H x W grid: per front, the flat places of its elements in the grid
-    and of each element's neighbours in the grid bordered by two zero rows above and two zero
-    columns each side (:data:`NEIGHBOURS` order)."""
+    """The coding order of an H x W grid, front by front (fronts without elements left out): each
+    front's elements' flat places in the grid, and theirs and their neighbours' (:data:`NEIGHBOURS`
+    order) in the grid bordered by two zero rows above and two zero columns each side. Made on
+    demand, a front at a time: a plan held for every latent took about 70 bytes each."""
 
     def __init__(self, shape: tuple[int, int]) -> None:
-        rows, columns = shape
         self.shape = shape
-        self.pitch = columns + 4
-        self.fronts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        for t in range(2 * (rows - 1) + columns if rows and columns else 0):
-            i = np.arange(max(0, -(-(t - columns + 1) // 2)), min(rows - 1, t // 2) + 1)
-            j = t - 2 * i
-            bordered = (i + 2) * self.pitch + j + 2
-            near = np.stack([bordered + dy * self.pitch + dx for dy, dx in NEIGHBOURS], axis=1)
-            self.fronts.append((i * columns + j, bordered, near))
-        self.order = np.concatenate([place for place, _, _ in self.fronts]) if self.fronts else np.zeros(0, np.int64)
+        self.pitch = shape[1] + 4
+        self.offsets = np.array([dy * self.pitch + dx for dy, dx in NEIGHBOURS], np.int64)
 
     @property
     def bordered_size(self) -> int:
+        """The elements of the bordered grid."""
         return (self.shape[0] + 2) * self.pitch
 
+    def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        rows, columns = self.shape
+        for t in range(2 * (rows - 1) + columns if rows and columns else 0):
+            i = np.arange(max(0, -(-(t - columns + 1) // 2)), min(rows - 1, t // 2) + 1)
+            if i.size:
+                yield self._places(i, t - 2 * i)
 
-@lru_cache(maxsize=32)
-def fronts(shape: tuple[int, int]) -> Fronts:
-    """The :class:`Fronts` of a grid of ``shape``, planned once per shape."""
-    return Fronts(shape)
+    def all(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every element's places at once, in coding order: the fronts laid end to end."""
+        rows, columns = self.shape
+        i, j = np.divmod(np.arange(rows * columns, dtype=np.int64), max(columns, 1))
+        order = np.lexsort((i, 2 * i + j))
+        return self._places(i[order], j[order])
+
+    def _places(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        bordered = (i + 2) * self.pitch + j + 2
+        return i * self.shape[1] + j, bordered, bordered[:, None] + self.offsets
 
 
 def modelled_residuals(model: ContextModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """What the model's predictions miss of the integer grid ``q``, and each element's decay
     code, both in coding order (:class:`Fronts`)."""
-    plan = fronts(tuple(int(n) for n in q.shape))
+    plan = Fronts((int(q.shape[0]), int(q.shape[1])))
+    place, at, near = plan.all()
     bordered = np.zeros(plan.bordered_size, np.int64)
-    order = np.concatenate([b for _, b, _ in plan.fronts]) if plan.fronts else np.zeros(0, np.int64)
-    near = np.concatenate([n for _, _, n in plan.fronts]) if plan.fronts else np.zeros((0, len(NEIGHBOURS)), np.int64)
-    bordered[order] = q.reshape(-1)[plan.order]
+    bordered[at] = q.reshape(-1)[place]
     prediction, code = model.outputs(bordered[near])
-    return q.reshape(-1)[plan.order] - prediction, code
+    return q.reshape(-1)[place] - prediction, code
 
 
 def restore_modelled(model: ContextModel, shape: tuple[int, int], residuals_of: Callable[[np.ndarray], np.ndarray],
@@ -148,10 +153,10 @@ def restore_modelled(model: ContextModel, shape: tuple[int, int], residuals_of: 
     """The integer grid of ``shape`` whose :func:`modelled_residuals` ``residuals_of`` gives, a
     front at a time: it is handed the front's decay codes and returns its residuals. Raises
     :class:`CorruptRecordError`, naming ``where``, when a latent rebuilds past PREDICTION_LIMIT."""
-    plan = fronts(shape)
+    plan = Fronts(shape)
     bordered = np.zeros(plan.bordered_size, np.int64)
     q = np.zeros(shape[0] * shape[1], np.int64)
-    for place, at, near in plan.fronts:
+    for place, at, near in plan:
         prediction, code = model.outputs(bordered[near])
         value = prediction + residuals_of(code)
         if np.abs(value).max() > PREDICTION_LIMIT:

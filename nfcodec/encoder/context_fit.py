@@ -19,10 +19,9 @@ from ..coding.context_model import (
     INPUT_LIMIT,
     LAYER_SHAPES,
     MODEL_DECAYS,
-    NEIGHBOURS,
     WEIGHT_BITS,
     ContextModel,
-    fronts,
+    Fronts,
 )
 from ..field.sums import total
 
@@ -33,7 +32,9 @@ ITERATIONS = 1000
 LEARNING_RATE = 1e-2
 DRAWS = 2
 #: The most latents a fit reads: past it, a random draw of this many (a 640x360 frame has 307 000;
-#: 16 384 coded the bikes clip's I-frame as well as all its 58 000).
+#: 16 384 coded the bikes clip's I-frame as well as all its 58 000). Below PyTorch's grain of 32 768
+#: elements its elementwise exp and log2 run on one thread, as the fit's rounding the same on any
+#: thread count needs.
 MOST_LATENTS = 1 << 14
 #: The fewest latents a model is fitted for. Its 164 bytes are 0.1 bit a latent of a 128x72 frame's
 #: 12 300, where the calm sample's I-frame came out 26 B (0.4 %) shorter and the action sample's kept
@@ -46,26 +47,24 @@ LOW_SCALE, HIGH_SCALE = (-1 / math.log(MODEL_DECAYS[k] / 256) for k in (0, -1))
 
 def neighbour_values(grids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Every latent of the integer ``grids`` with its neighbours (:data:`NEIGHBOURS`, 0 outside
-    its grid): (N,) integers and (N, 6), all grids end to end."""
+    its grid): (N,) integers and (N, 6), all grids end to end, each in row-major order."""
     values, near = [], []
     for q in grids:
-        plan = fronts(tuple(int(n) for n in q.shape))
+        plan = Fronts((int(q.shape[0]), int(q.shape[1])))
+        place, at, around = plan.all()
         bordered = np.zeros(plan.bordered_size, np.int64)
-        rows, columns = q.shape
-        bordered.reshape(rows + 2, columns + 4)[2:, 2:-2] = q
-        flat = q.reshape(-1)
-        i, j = np.divmod(np.arange(flat.size), columns)
-        at = (i + 2) * plan.pitch + j + 2
-        values.append(flat)
-        near.append(np.stack([bordered[at + dy * plan.pitch + dx] for dy, dx in NEIGHBOURS], axis=1))
+        bordered[at] = q.reshape(-1)[place]
+        raster = np.argsort(place)
+        values.append(q.reshape(-1))
+        near.append(bordered[around[raster]])
     return np.concatenate(values), np.concatenate(near)
 
 
 def fit_context_model(grids: list[np.ndarray], seed: int, on_iteration: Callable[[int, int], None] | None = None,
                       iterations: int = ITERATIONS, draws: int = DRAWS) -> ContextModel:
     """The context model fitted to an I-frame's integer ``grids`` (``seed``: its draws): of
-    ``draws`` fits of ``iterations`` from fresh weights, the one whose rounded weights code the
-    latents read in the fewest bits; ``on_iteration`` (iteration, iterations) hears of every
+    ``draws`` fits of ``iterations`` from fresh weights, the one whose rounded weights give the
+    latents read the fewest bits under :func:`_bits`; ``on_iteration`` (iteration, iterations) hears of every
     iteration of all."""
     values, near = neighbour_values(grids)
     q = torch.from_numpy(values.astype(np.float32))

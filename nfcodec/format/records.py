@@ -239,8 +239,11 @@ class IFrame:
         coded = _code(self.matrices, self.steps, header, self.type, where, predicted=predicted)
         if self.context_model is not None and row.modelled_grids and predicted:
             model = self.context_model
-            modelled = [*_code(self.matrices, self.steps, header, self.type, where, predicted=predicted, model=model),
-                        model.to_bytes()]
+            try:
+                modelled = [*_code(self.matrices, self.steps, header, self.type, where, predicted=predicted,
+                                   model=model), model.to_bytes()]
+            except ValueError:  # residuals past the largest peak: a model that cannot code these grids
+                return [IFRAME_KIND, self.frame, *coded]
             coded = min(coded, modelled, key=lambda parts: sum(len(part) for part in parts))
         return [IFRAME_KIND, self.frame, *coded]
 

@@ -8,7 +8,7 @@ import io
 import numpy as np
 import pytest
 
-from nfcodec.coding.context_model import LAYER_SHAPES, MODEL_BYTES, NEIGHBOURS, ContextModel, fronts, modelled_residuals
+from nfcodec.coding.context_model import LAYER_SHAPES, MODEL_BYTES, NEIGHBOURS, ContextModel, Fronts, modelled_residuals
 from nfcodec.coding.priors import code_tensors, decode_tensors
 from nfcodec.coding.steps import quantised, step_code
 from nfcodec.errors import CorruptRecordError
@@ -47,10 +47,13 @@ def test_the_integer_network_is_the_spec_s_arithmetic():
 
 def test_fronts_visit_every_element_once_after_every_neighbour_it_reads():
     for shape in [(1, 1), (1, 7), (6, 1), (5, 9), (12, 3)]:
-        plan = fronts(shape)
-        assert sorted(plan.order.tolist()) == list(range(shape[0] * shape[1]))
+        plan = Fronts(shape)
+        fronts = list(plan)
+        assert all(place.size for place, _, _ in fronts)
+        assert np.array_equal(np.concatenate([p for p, _, _ in fronts]), plan.all()[0])
+        assert sorted(plan.all()[0].tolist()) == list(range(shape[0] * shape[1]))
         seen = set()
-        for place, _, _ in plan.fronts:
+        for place, _, _ in fronts:
             for p in place.tolist():
                 i, j = divmod(p, shape[1])
                 for di, dj in NEIGHBOURS:
@@ -67,7 +70,8 @@ def checkerboard(shape: tuple[int, int], seed: int) -> np.ndarray:
 
 def test_modelled_grids_decode_to_their_integers_under_any_model():
     """Any model, even a poor one, codes grids that decode exactly (the peak covers its residuals)."""
-    grids = [checkerboard((9, 13), 0) * 2.0**-6, checkerboard((5, 7), 1) * 2.0**-6, np.zeros((3, 4))]
+    grids = [checkerboard((9, 13), 0) * 2.0**-6, checkerboard((5, 7), 1) * 2.0**-6, np.zeros((3, 4)),
+             checkerboard((6, 1), 2) * 2.0**-6, checkerboard((1, 5), 3) * 2.0**-6]
     layers = [np.random.default_rng(2).normal(0, 0.3, (4, 4))]
     arrays = [a.astype(np.float32) for a in grids + layers]
     steps = [STEP] * len(arrays)
