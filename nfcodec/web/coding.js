@@ -69,6 +69,8 @@ function table(freq) {
 
 const CODE_TABLE = table(CODE_WEIGHTS.map((u) => u * 4096));
 const tables = new Map();
+/** The most tables kept: a modelled record at peak 2^15 asks for 64 of about 1 MB each. */
+const MOST_TABLES = 96;
 
 /**
  * The table of integers in [-peak, peak] under `decay` (SPEC.md 2.5, "Frequencies"), exact, cached;
@@ -88,6 +90,7 @@ export function frequencies(peak, decay, split = false) {
   for (let q = -peak; q <= peak; q++) shares.push(Number((weight(q) * free) / total));
   shares[peak] += Number(free) - shares.reduce((a, b) => a + b, 0);
   found = table(shares.map((g) => g + 1));
+  if (tables.size >= MOST_TABLES) tables.clear();
   tables.set(key, found);
   return found;
 }
