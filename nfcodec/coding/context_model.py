@@ -137,14 +137,23 @@ class Fronts:
         return i * self.shape[1] + j, bordered, bordered[:, None] + self.offsets
 
 
+def causal_neighbours(q: np.ndarray) -> np.ndarray:
+    """The (H x W, 6) integers the model reads for every element of the integer grid ``q``, in
+    row-major order (:data:`NEIGHBOURS`, 0 outside the grid): what a decoder has rebuilt when it
+    reaches the element."""
+    rows, columns = (int(n) for n in q.shape)
+    plan = Fronts((rows, columns))
+    bordered = np.zeros((rows + 2, plan.pitch), np.int64)
+    bordered[2:, 2:columns + 2] = q
+    i, j = np.divmod(np.arange(rows * columns, dtype=np.int64), max(columns, 1))
+    return bordered.reshape(-1)[((i + 2) * plan.pitch + j + 2)[:, None] + plan.offsets]
+
+
 def modelled_residuals(model: ContextModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """What the model's predictions miss of the integer grid ``q``, and each element's decay
     code, both in coding order (:class:`Fronts`)."""
-    plan = Fronts((int(q.shape[0]), int(q.shape[1])))
-    place, at, near = plan.all()
-    bordered = np.zeros(plan.bordered_size, np.int64)
-    bordered[at] = q.reshape(-1)[place]
-    prediction, code = model.outputs(bordered[near])
+    place = Fronts((int(q.shape[0]), int(q.shape[1]))).all()[0]
+    prediction, code = model.outputs(causal_neighbours(q)[place])
     return q.reshape(-1)[place] - prediction, code
 
 

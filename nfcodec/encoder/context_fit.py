@@ -21,7 +21,7 @@ from ..coding.context_model import (
     MODEL_DECAYS,
     WEIGHT_BITS,
     ContextModel,
-    Fronts,
+    causal_neighbours,
 )
 from ..field.sums import total
 
@@ -45,28 +45,14 @@ FEWEST_LATENTS = 1 << 13
 LOW_SCALE, HIGH_SCALE = (-1 / math.log(MODEL_DECAYS[k] / 256) for k in (0, -1))
 
 
-def neighbour_values(grids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Every latent of the integer ``grids`` with its neighbours (:data:`NEIGHBOURS`, 0 outside
-    its grid): (N,) integers and (N, 6), all grids end to end, each in row-major order."""
-    values, near = [], []
-    for q in grids:
-        plan = Fronts((int(q.shape[0]), int(q.shape[1])))
-        place, at, around = plan.all()
-        bordered = np.zeros(plan.bordered_size, np.int64)
-        bordered[at] = q.reshape(-1)[place]
-        raster = np.argsort(place)
-        values.append(q.reshape(-1))
-        near.append(bordered[around[raster]])
-    return np.concatenate(values), np.concatenate(near)
-
-
 def fit_context_model(grids: list[np.ndarray], seed: int, on_iteration: Callable[[int, int], None] | None = None,
                       iterations: int = ITERATIONS, draws: int = DRAWS) -> ContextModel:
     """The context model fitted to an I-frame's integer ``grids`` (``seed``: its draws): of
     ``draws`` fits of ``iterations`` from fresh weights, the one whose rounded weights give the
     latents read the fewest bits under :func:`_bits`; ``on_iteration`` (iteration, iterations) hears of every
     iteration of all."""
-    values, near = neighbour_values(grids)
+    values = np.concatenate([g.reshape(-1) for g in grids])
+    near = np.concatenate([causal_neighbours(g) for g in grids])
     q = torch.from_numpy(values.astype(np.float32))
     x = torch.from_numpy(np.clip(near, -INPUT_LIMIT, INPUT_LIMIT).astype(np.float32))
     generator = torch.Generator().manual_seed(seed)
