@@ -16,7 +16,7 @@ from typing import cast
 import torch
 
 from ..field import FramePixels, LatentPixels, LoRA, init_lora
-from .optimise import IterationCallback, loss_function, optimise, split_for
+from .optimise import IterationCallback, LossFunction, loss_function, optimise, optimise_rounded, split_for
 from .presets import Schedule, most_iterations, trial_iterations
 from .rate import Rate, RatedTensors
 
@@ -93,13 +93,30 @@ def fit_full(
     """Train every matrix, starting from ``weights`` (left untouched), towards ``target``:
     an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base."""
     packed = Packed(weights)
-    rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
-    loss_of = loss_function(_seen(packed, rated), lambda values, rows: pixels.colours(packed.unpack(values), rows),
-                            target, rated, pixels.width, split_for(pixels.fused), _grid_rows(pixels, packed, rate),
-                            lambda values, rows, wanted: pixels.squared_error(packed.unpack(values), rows, wanted))
+    loss_of = _field_loss(pixels, target, packed, rate)
     iterations = optimise([packed.flat], loss_of, pixels, schedule.for_pixels(len(target)), generator,
                       with_rounded_phase=rate is not None, on_iteration=on_iteration)
     return [w.detach() for w in packed.unpack()], iterations
+
+
+def fit_rounded(pixels: FramePixels, target: torch.Tensor, weights: list[torch.Tensor], schedule: Schedule,
+                generator: torch.Generator, rate: Rate, iterations: int, *,
+                on_iteration: IterationCallback | None = None) -> tuple[list[torch.Tensor], int]:
+    """Train every matrix from ``weights`` (left untouched) towards ``target`` on their rounded values
+    alone, at most ``iterations`` (:func:`~.optimise.optimise_rounded`) under ``rate``: an I-frame's
+    fit gone on under its grids' context model. Returns the matrices and the iterations taken."""
+    packed = Packed(weights)
+    taken = optimise_rounded([packed.flat], _field_loss(pixels, target, packed, rate), pixels,
+                             schedule.for_pixels(len(target)), generator, iterations, on_iteration=on_iteration)
+    return [w.detach() for w in packed.unpack()], taken
+
+
+def _field_loss(pixels: FramePixels, target: torch.Tensor, packed: Packed, rate: Rate | None) -> LossFunction:
+    """The loss of a fit of every matrix of a field, ``packed``, towards ``target`` (under ``rate``, when given)."""
+    rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
+    return loss_function(_seen(packed, rated), lambda values, rows: pixels.colours(packed.unpack(values), rows),
+                         target, rated, pixels.width, split_for(pixels.fused), _grid_rows(pixels, packed, rate),
+                         lambda values, rows, wanted: pixels.squared_error(packed.unpack(values), rows, wanted))
 
 
 def fit_lora(

@@ -21,12 +21,12 @@ from ..coding.context_model import ContextModel
 from ..coding.steps import quantised
 from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
 from ..format import Header, IFrame, PFrame, as_stored, stored_with_size
-from .context_fit import DRAWS, FEWEST_LATENTS, ITERATIONS, fit_context_model
-from .fits import fit_base, fit_lora
+from .context_fit import DRAWS, FEWEST_LATENTS, ITERATIONS, REFIT_ITERATIONS, fit_context_model, grid_bits
+from .fits import fit_base, fit_lora, fit_rounded
 from .motion import estimate_motion
 from .optimise import IterationCallback
 from .plan import FitPlan
-from .presets import Schedule, most_iterations
+from .presets import Schedule, before_model, modelled_iterations, most_iterations
 from .settings import EncodeSettings
 
 FrameRecord = IFrame | PFrame
@@ -193,6 +193,10 @@ class FrameFitter:
         return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
+        """The I-frame of ``frame`` and the iterations its fit took: the field's fit, then, where its
+        grids have a context model (:meth:`_context_model`), the last share of the rounded phase under
+        the model's rate (:attr:`~.presets.Schedule.modelled`) and the model fitted on from where
+        the grids moved to (docs/notes.md#modelled-phase)."""
         reporter = self._reporter(frame, IFrame.type)
         last: list[torch.Tensor] = []
 
@@ -201,24 +205,46 @@ class FrameFitter:
             if reporter is not None:
                 reporter(iteration, iterations, mse)
 
-        weights, iterations = fit_base(self._pixels, target, self.plan.iframe, frame_generator(self.plan.seed, frame),
-                                       rate=self.plan.iframe_rate, on_iteration=report)
+        modelled = modelled_iterations(self.plan.iframe.for_pixels(self.plan.pixels)) if self._models_grids() else 0
+        schedule = before_model(self.plan.iframe) if modelled else self.plan.iframe
+        generator = frame_generator(self.plan.seed, frame)
+        weights, iterations = fit_base(self._pixels, target, schedule, generator, rate=self.plan.iframe_rate,
+                                       on_iteration=report)
         matrices = [t.cpu().numpy() for t in weights]
         after = None if reporter is None or not last else (
             lambda k, count: reporter(iterations + k, iterations + count, last[0]))
-        return IFrame(frame, matrices, list(self.plan.iframe_codes), self._context_model(frame, matrices, after)), iterations
+        model = self._context_model(frame, matrices, after)
+        if model is not None and modelled:
+            weights, more = fit_rounded(self._pixels, target, weights, schedule, generator,
+                                        replace(self.plan.iframe_rate, model=model), modelled,
+                                        on_iteration=None if reporter is None else (
+                                            lambda k, count, mse: reporter(iterations + k, iterations + count, mse)))
+            iterations += more
+            matrices = [t.cpu().numpy() for t in weights]
+            model = self._context_model(frame, matrices, start=model)
+        return IFrame(frame, matrices, list(self.plan.iframe_codes), model), iterations
+
+    def _models_grids(self) -> bool:
+        """Whether this stream's I-frames fit a context model of their grids: its version has them,
+        and the grids have :data:`~.context_fit.FEWEST_LATENTS` or more latents."""
+        grids = self.plan.architecture.grid_shapes(self.plan.width, self.plan.height)[:self.plan.modelled_grids]
+        return sum(h * w for h, w in grids) >= FEWEST_LATENTS
 
     def _context_model(self, frame: int, matrices: list[np.ndarray],
-                       on_iteration: Callable[[int, int], None] | None = None) -> ContextModel | None:
+                       on_iteration: Callable[[int, int], None] | None = None,
+                       start: ContextModel | None = None) -> ContextModel | None:
         """The context model fitted to the latent grids of ``frame``'s I-frame ``matrices``, as
-        stored; None where the stream's version has none or the grids have fewer than
-        :data:`~.context_fit.FEWEST_LATENTS` latents. The record keeps it only where it codes the
+        stored (None where :meth:`_models_grids` says none is); from ``start``, when given, a fit of
+        :data:`~.context_fit.REFIT_ITERATIONS` on from it. The record keeps it only where it codes the
         grids in fewer bytes. Its iterations report to ``on_iteration`` as the frame's, after its fit's."""
-        grids = self.plan.modelled_grids
-        if not grids or sum(m.size for m in matrices[:grids]) < FEWEST_LATENTS:
+        if not self._models_grids():
             return None
-        return fit_context_model(quantised(matrices[:grids], list(self.plan.iframe_codes[:grids])),
-                                 self.plan.seed * 1_000_003 + frame, on_iteration)
+        grids = self.plan.modelled_grids
+        latents = quantised(matrices[:grids], list(self.plan.iframe_codes[:grids]))
+        seed = self.plan.seed * 1_000_003 + frame
+        if start is not None:
+            return fit_context_model(latents, seed, on_iteration, iterations=REFIT_ITERATIONS, draws=1, start=start)
+        return fit_context_model(latents, seed, on_iteration)
 
     def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
@@ -350,19 +376,25 @@ class FrameFitter:
 
     @_on_fit_threads
     def time_context_model(self, iterations: int = 6) -> float:
-        """Seconds an I-frame's context model fit should take here (0 where none is fitted), from
-        throwaway fits on random grids of this stream's shapes: one of 1 iteration (after an untimed
-        one), then one of ``iterations`` more, their difference an iteration's cost and the first the
-        fit's set-up."""
-        grids = self.plan.architecture.grid_shapes(self.plan.width, self.plan.height)[:self.plan.modelled_grids]
-        if not grids or sum(h * w for h, w in grids) < FEWEST_LATENTS:
+        """Seconds an I-frame's context model adds here (0 where none is fitted): its two fits, from
+        throwaway fits on random grids of this stream's shapes (one of 1 iteration after an untimed
+        one, then one of ``iterations`` more: their difference an iteration's cost, the first the
+        fit's set-up), and what its rate adds to each iteration of the phase under it (timed on
+        those grids, after an untimed one)."""
+        if not self._models_grids():
             return 0.0
+        grids = self.plan.architecture.grid_shapes(self.plan.width, self.plan.height)[:self.plan.modelled_grids]
         latents = [np.random.default_rng(0).integers(-8, 9, shape) for shape in grids]
-        one = _seconds(lambda: fit_context_model(latents, 0, iterations=1, draws=1), self.device,
-                       warm=lambda: fit_context_model(latents, 0, iterations=1, draws=1))
+        model = fit_context_model(latents, 0, iterations=1, draws=1)
+        one = _seconds(lambda: fit_context_model(latents, 0, iterations=1, draws=1), self.device)
         more = _seconds(lambda: fit_context_model(latents, 0, iterations=1 + iterations, draws=1), self.device)
         each = max(more - one, 0.0) / iterations
-        return max(one - each, 0.0) + each * ITERATIONS * DRAWS
+        values = [torch.from_numpy(g.astype(np.float32)).to(self.device).requires_grad_() for g in latents]
+        rate = _seconds(lambda: grid_bits(model, values).backward(), self.device,
+                        warm=lambda: grid_bits(model, values).backward())
+        modelled = modelled_iterations(self.plan.iframe.for_pixels(self.plan.pixels))
+        fits = 2 * max(one - each, 0.0) + each * (ITERATIONS * DRAWS + (REFIT_ITERATIONS if modelled else 0))
+        return fits + rate * modelled
 
     def _reporter(self, frame: int, kind: str) -> IterationCallback | None:
         """The iteration callback of a fit of ``frame`` as a ``kind`` record, feeding :attr:`on_iteration`."""

@@ -156,6 +156,16 @@ def optimise(
     return taken + _rounded_phase(adam, params, taken, extra)
 
 
+def optimise_rounded(params: list[torch.Tensor], loss_of: LossFunction, pixels: FramePixels, schedule: Schedule,
+                     generator: torch.Generator, iterations: int, *,
+                     on_iteration: IterationCallback | None = None) -> int:
+    """Only a rounded phase (:func:`_rounded_phase`) of at most ``iterations`` on ``params``, at the
+    schedule's final rate, from a fresh Adam: a fit that goes on under another rate term
+    (an I-frame's grids under their context model); return how many ran."""
+    adam = _Adam(params, loss_of, pixels, schedule, generator, on_iteration)
+    return _rounded_phase(adam, params, 0, iterations)
+
+
 def _first_phase(adam: _Adam, planned: int, target_loss: float | None) -> int:
     """The iterations on values as they are, at a cosine-decayed rate, until the schedule's budget,
     its early stop or ``target_loss`` ends them; return how many ran (of ``planned`` in all)."""

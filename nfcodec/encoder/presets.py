@@ -52,6 +52,9 @@ class Schedule:
     rounded_phase: float = ROUNDED_PHASE
     candidates: int = 1
     trial: float = 0.0
+    #: The share of the rounded phase that a fit whose grids a context model codes (a version 11
+    #: I-frame's) runs under the model's rate, once the model is fitted to the values the rest ended on.
+    modelled: float = 0.0
 
     def __post_init__(self) -> None:
         problems = []
@@ -77,6 +80,8 @@ class Schedule:
             problems.append(f"candidates must be an integer of at least 1, got {self.candidates!r}")
         if not (math.isfinite(self.trial) and 0 <= self.trial <= 1):
             problems.append(f"trial must be a fraction of max_iterations in [0, 1], got {self.trial!r}")
+        if not (math.isfinite(self.modelled) and 0 <= self.modelled <= 1):
+            problems.append(f"modelled must be a share of the rounded phase in [0, 1], got {self.modelled!r}")
         if self.large is not None and self.large.batch_size is None:
             problems.append("a large-frame schedule needs a batch_size: it applies to frames of more pixels")
         if problems:
@@ -174,8 +179,11 @@ PRESETS: dict[str, Preset] = {
             # costs latents driven under half a step (0.6 x on large frames, to keep a 720p I-frame within
             # 3 minutes); first two trials of 150 iterations, as one draw in four ended 2 to 4 dB low
             # (docs/notes.md#release-0.9.4).
-            _with_large(Schedule(lr=3e-2, max_iterations=1000, min_iterations=1000, rounded_phase=1.5, candidates=2, trial=0.15),
-                        LARGE_BATCH, 0.6),
+            # The last three quarters of the rounded phase run under the grids' context model, fitted to where the
+            # first quarter ended: on the bikes clip 5 % to 14 % fewer I-frame bytes at equal PSNR
+            # (docs/notes.md#modelled-phase).
+            _with_large(Schedule(lr=3e-2, max_iterations=1000, min_iterations=1000, rounded_phase=1.5, candidates=2, trial=0.15,
+                                 modelled=0.75), LARGE_BATCH, 0.6),
             # P-frames: 100 iterations (150 gave the same once motion moves the grids) at 2e-2, with Adam's
             # second moment over about 100 iterations (beta2 0.99): the best bytes at equal PSNR (docs/notes.md#release-0.9.1).
             _with_large(Schedule(lr=2e-2, max_iterations=100, min_iterations=100, beta2=0.99), LARGE_BATCH),
@@ -245,6 +253,19 @@ def rounded_iterations(iterations: int, schedule: Schedule) -> int:
     """How many iterations on rounded values follow a fit of ``iterations`` under ``schedule`` (at least
     one, unless its ``rounded_phase`` is 0)."""
     return 0 if schedule.rounded_phase == 0 else max(1, round(iterations * schedule.rounded_phase))
+
+
+def modelled_iterations(schedule: Schedule) -> int:
+    """The iterations of a rounded phase under ``schedule`` that run under a context model (:attr:`Schedule.modelled`),
+    after a first phase of all its iterations (an I-frame's)."""
+    return round(schedule.modelled * rounded_iterations(schedule.max_iterations, schedule))
+
+
+def before_model(schedule: Schedule) -> Schedule:
+    """``schedule`` (and its ``large`` one) with its rounded phase cut to the share before a context
+    model takes over (:attr:`Schedule.modelled`)."""
+    cut = replace(schedule, rounded_phase=schedule.rounded_phase * (1 - schedule.modelled))
+    return cut if schedule.large is None else replace(cut, large=before_model(schedule.large))
 
 
 def with_iterations(preset: Preset, iframe_iterations: int | None = None, pframe_iterations: int | None = None) -> Preset:

@@ -35,9 +35,11 @@ from typing import Any, cast
 import numpy as np
 import torch
 
+from ..coding.context_model import ContextModel
 from ..coding.contexts import CONTEXT_SHIFTS, NEAR
 from ..field import total
 from ..field.fused import compiled
+from .context_fit import grid_bits
 
 #: The C kernel of a large I-frame's rate term (:class:`_RateOnRows`), built at first use (:func:`~nfcodec.field.fused.compiled`).
 RATE_SOURCE = Path(__file__).with_name("rate.c")
@@ -149,6 +151,9 @@ class Rate:
     predicted: int = 0
     #: Whether the tensors are coded by contexts (a version 9 P-frame's): their rate has a Laplace prior per context.
     contexts: bool = False
+    #: The context model the predicted grids are coded by (a version 11 I-frame's), in place of the fixed
+    #: prediction: their rate is then their bits under it (:func:`~.context_fit.grid_bits`).
+    model: ContextModel | None = None
 
     def of(self, shapes: tuple[tuple[int, ...], ...], device: torch.device) -> RatedTensors:
         """The rate term of tensors of ``shapes`` on ``device``, laid end to end (its index tensors made
@@ -188,7 +193,10 @@ class RatedTensors:
 
     def cost(self, flat: torch.Tensor) -> torch.Tensor:
         """The rate term of values ``flat`` seen through :meth:`view`: :func:`laplace_mass_bits` of each
-        value (of its prediction residual, for the predicted tensors) under its tensor's or context's scale."""
+        value (of its prediction residual, for the predicted tensors) under its tensor's or context's scale;
+        under a context model, the predicted grids' bits under it."""
+        if self.rate.model is not None:
+            return self._modelled_cost(flat)
         v = (self._coded(flat) / self.steps).abs()
         if self.neighbours is None:
             bins, counts, runs = self.bins, self.counts, self.runs
@@ -208,7 +216,10 @@ class RatedTensors:
         a scale of their own mean, times the grid's rows over ``len(rows)``, and the others' as
         :meth:`cost` counts them. A fit on a batch of the frame's rows reads only those rows of
         its grid of pixels (the latent field's level 0); the rate of all its rows was most of an
-        iteration's work at 640x360. Its value and gradient are made at once (:class:`_RateOnRows`)."""
+        iteration's work at 640x360. Its value and gradient are made at once (:class:`_RateOnRows`).
+        Under a context model, whose bits of a row depend on the rows before it, the whole :meth:`cost`."""
+        if self.rate.model is not None:
+            return self.cost(flat)
         return cast(torch.Tensor, _RateOnRows.apply(flat, self, rows))
 
     @cached_property
@@ -217,6 +228,24 @@ class RatedTensors:
         rate = self.rate
         others = Rate(rate.steps[1:], rate.per_pixel, max(0, rate.predicted - 1), rate.contexts)
         return others.of(self.shapes[1:], self.steps.device)
+
+    def _modelled_cost(self, flat: torch.Tensor) -> torch.Tensor:
+        """:meth:`cost` of the predicted grids coded by the rate's context model, the others as they are."""
+        assert self.rate.model is not None
+        predicted = self.rate.predicted
+        parts = flat.split(self.sizes)
+        grids = [part.view(shape) / step for part, shape, step in zip(parts, self.shapes, self.rate.steps[:predicted])]
+        bits = grid_bits(self.rate.model, grids)
+        first = sum(self.sizes[:predicted])
+        if first == len(flat):
+            return self.rate.per_pixel * bits
+        return self.rate.per_pixel * bits + self._modelled_others.cost(flat[first:])
+
+    @cached_property
+    def _modelled_others(self) -> RatedTensors:
+        """The rate term of the tensors after a context model's grids."""
+        rate, predicted = self.rate, self.rate.predicted
+        return Rate(rate.steps[predicted:], rate.per_pixel, 0, rate.contexts).of(self.shapes[predicted:], self.steps.device)
 
     def _coded(self, flat: torch.Tensor) -> torch.Tensor:
         """The values the stream codes: the predicted tensors' residuals of the prediction of
