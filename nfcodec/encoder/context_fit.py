@@ -108,32 +108,45 @@ def _fitted(x: torch.Tensor, q: torch.Tensor, ones: torch.Tensor, generator: tor
     return _rounded(layers)
 
 
-def grid_bits(model: ContextModel, grids: list[torch.Tensor]) -> torch.Tensor:
+def grid_bits(model: ContextModel, grids: list[torch.Tensor], first_rows: torch.Tensor | None = None) -> torch.Tensor:
     """Bits of ``grids`` (each H x W, in steps: the integers a record stores, or values on their way
     there) under ``model`` in floats (:func:`_code_bits`), each latent's neighbours read from the grids
     themselves, so that the gradient reaches a latent both as the value coded and as the context of
-    the ones after it, as Cool-chic trains its latents under its autoregressive model.
+    the ones after it, as Cool-chic trains its latents under its autoregressive model. Given
+    ``first_rows`` (distinct), the first grid's bits are estimated from those rows alone, times
+    its rows over theirs: a large frame's fit on a batch of rows (:meth:`~.rate.RatedTensors.cost_on_rows`).
 
     The model's weights are fixed here, so its layers run on the latents as columns: (out, in)
     times (in, N) took a third of the time of (N, in) times (in, out) (2.6 against 7.7 ms with
     the gradient, 58 000 latents on one thread), and no sum runs over the latents but the last."""
     device = grids[0].device
-    x = torch.cat([_neighbours_of(grid) for grid in grids], dim=1).clamp(-INPUT_LIMIT, INPUT_LIMIT)
+    rows = [None] * len(grids) if first_rows is None else [first_rows] + [None] * (len(grids) - 1)
+    x = torch.cat([_neighbours_of(grid, r) for grid, r in zip(grids, rows)], dim=1).clamp(-INPUT_LIMIT, INPUT_LIMIT)
     for k, layer in enumerate(_as_layers(model)):
         layer = layer.to(device)
         x = torch.addmm(layer[:, -1:], layer[:, :-1], x)
         if k < len(LAYER_SHAPES) - 1:
             x = torch.relu(x)
-    return _code_bits(x[0], x[1], torch.cat([grid.reshape(-1) for grid in grids]))
+    values = [(grid if r is None else grid.index_select(0, r)).reshape(-1) for grid, r in zip(grids, rows)]
+    if first_rows is None:
+        return _code_bits(x[0], x[1], torch.cat(values))
+    first = len(values[0])
+    share = grids[0].shape[0] / len(first_rows)
+    return _code_bits(x[0, :first], x[1, :first], values[0]) * share + \
+        _code_bits(x[0, first:], x[1, first:], torch.cat(values[1:]))
 
 
-def _neighbours_of(grid: torch.Tensor) -> torch.Tensor:
+def _neighbours_of(grid: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
     """Each element's causal neighbours (:data:`NEIGHBOURS` order, 0 outside the grid) as the
     columns of a (6, H W) tensor of slices of the bordered grid: the differentiable form of
-    :func:`~nfcodec.coding.context_model.causal_neighbours`."""
+    :func:`~nfcodec.coding.context_model.causal_neighbours`; of rows ``rows`` alone, when given."""
     height, width = grid.shape
     bordered = torch.nn.functional.pad(grid, (2, 2, 2, 0))
-    return torch.stack([bordered[2 + dy:2 + dy + height, 2 + dx:2 + dx + width].reshape(-1) for dy, dx in NEIGHBOURS])
+    if rows is None:
+        return torch.stack([bordered[2 + dy:2 + dy + height, 2 + dx:2 + dx + width].reshape(-1)
+                            for dy, dx in NEIGHBOURS])
+    return torch.stack([bordered.index_select(0, rows + 2 + dy)[:, 2 + dx:2 + dx + width].reshape(-1)
+                        for dy, dx in NEIGHBOURS])
 
 
 def _as_layers(model: ContextModel) -> list[torch.Tensor]:

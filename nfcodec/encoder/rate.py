@@ -217,9 +217,9 @@ class RatedTensors:
         :meth:`cost` counts them. A fit on a batch of the frame's rows reads only those rows of
         its grid of pixels (the latent field's level 0); the rate of all its rows was most of an
         iteration's work at 640x360. Its value and gradient are made at once (:class:`_RateOnRows`).
-        Under a context model, whose bits of a row depend on the rows before it, the whole :meth:`cost`."""
+        Under a context model, the grid's rows' bits under it (:func:`~.context_fit.grid_bits`)."""
         if self.rate.model is not None:
-            return self.cost(flat)
+            return self._modelled_cost(flat, rows)
         return cast(torch.Tensor, _RateOnRows.apply(flat, self, rows))
 
     @cached_property
@@ -229,13 +229,14 @@ class RatedTensors:
         others = Rate(rate.steps[1:], rate.per_pixel, max(0, rate.predicted - 1), rate.contexts)
         return others.of(self.shapes[1:], self.steps.device)
 
-    def _modelled_cost(self, flat: torch.Tensor) -> torch.Tensor:
-        """:meth:`cost` of the predicted grids coded by the rate's context model, the others as they are."""
+    def _modelled_cost(self, flat: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`cost` of the predicted grids coded by the rate's context model (the first one's
+        estimated from ``rows``, when given), the others as they are."""
         assert self.rate.model is not None
         predicted = self.rate.predicted
         parts = flat.split(self.sizes)
         grids = [part.view(shape) / step for part, shape, step in zip(parts, self.shapes, self.rate.steps[:predicted])]
-        bits = grid_bits(self.rate.model, grids)
+        bits = grid_bits(self.rate.model, grids, rows)
         first = sum(self.sizes[:predicted])
         if first == len(flat):
             return self.rate.per_pixel * bits
