@@ -10,13 +10,13 @@ they train the latent-grid field and the frequency-encoded MLP alike; each runs
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import cast
 
 import torch
 
 from ..field import FramePixels, LatentPixels, LoRA, init_lora
-from .optimise import IterationCallback, LossFunction, loss_function, optimise, optimise_rounded, split_for
+from .optimise import Handover, IterationCallback, LossFunction, loss_function, optimise, split_for
 from .presets import Schedule, most_iterations, trial_iterations
 from .rate import Rate, RatedTensors
 
@@ -29,9 +29,11 @@ def fit_base(
     *,
     rate: Rate | None = None,
     on_iteration: IterationCallback | None = None,
+    switch: RateSwitch | None = None,
 ) -> tuple[list[torch.Tensor], int]:
     """Overfit a fresh field to ``target`` (N, 3), the colours of ``pixels``
-    (under ``rate``, when given: their bits in the loss, a final phase on rounded values).
+    (under ``rate``, when given: their bits in the loss, a final phase on rounded values, its
+    last iterations under the rate of a ``switch``, when given).
 
     Under a schedule with ``candidates`` the fit goes on from the best of that many
     trials (:class:`Schedule`): on the calm and action samples, seeds 0 to 3 at lambda
@@ -43,7 +45,8 @@ def fit_base(
     schedule = schedule.for_pixels(len(target))
     trials = trial_iterations(schedule)
     if trials == 0:
-        return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate=rate, on_iteration=on_iteration)
+        return fit_full(pixels, target, pixels.fresh(generator), schedule, generator, rate=rate, on_iteration=on_iteration,
+                        switch=switch)
     trial = replace(schedule, max_iterations=trials, min_iterations=trials, rounded_phase=0.0, large=None, candidates=1)
     batched = schedule.batch_size is not None and schedule.batch_size < len(target)
     rows = pixels.sample(cast(int, schedule.batch_size), generator) if batched else None  # one batch scores every trial
@@ -58,7 +61,7 @@ def fit_base(
             best = (loss, weights)
     assert best is not None
     weights, iterations = fit_full(pixels, target, best[1], schedule, generator, rate=rate,
-                              on_iteration=_shifted(on_iteration, tried, planned))
+                                   on_iteration=_shifted(on_iteration, tried, planned), switch=switch)
     return weights, tried + iterations
 
 
@@ -89,26 +92,32 @@ def fit_full(
     *,
     rate: Rate | None = None,
     on_iteration: IterationCallback | None = None,
+    switch: RateSwitch | None = None,
 ) -> tuple[list[torch.Tensor], int]:
     """Train every matrix, starting from ``weights`` (left untouched), towards ``target``:
-    an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base."""
+    an I-frame fit from fresh matrices, or the paper's full fine-tuning from a base (the last
+    iterations of its rounded phase under the rate of a ``switch``, when given)."""
     packed = Packed(weights)
-    loss_of = _field_loss(pixels, target, packed, rate)
-    iterations = optimise([packed.flat], loss_of, pixels, schedule.for_pixels(len(target)), generator,
-                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
+
+    def switched() -> LossFunction | None:
+        assert switch is not None
+        then = switch.rate_of([w.detach() for w in packed.unpack()])
+        return None if then is None else _field_loss(pixels, target, packed, then)
+
+    iterations = optimise([packed.flat], _field_loss(pixels, target, packed, rate), pixels,
+                          schedule.for_pixels(len(target)), generator, with_rounded_phase=rate is not None,
+                          on_iteration=on_iteration, handover=None if switch is None else Handover(switch.iterations, switched))
     return [w.detach() for w in packed.unpack()], iterations
 
 
-def fit_rounded(pixels: FramePixels, target: torch.Tensor, weights: list[torch.Tensor], schedule: Schedule,
-                generator: torch.Generator, rate: Rate, iterations: int, *,
-                on_iteration: IterationCallback | None = None) -> tuple[list[torch.Tensor], int]:
-    """Train every matrix from ``weights`` (left untouched) towards ``target`` on their rounded values
-    alone, at most ``iterations`` (:func:`~.optimise.optimise_rounded`) under ``rate``: an I-frame's
-    fit gone on under its grids' context model. Returns the matrices and the iterations taken."""
-    packed = Packed(weights)
-    taken = optimise_rounded([packed.flat], _field_loss(pixels, target, packed, rate), pixels,
-                             schedule.for_pixels(len(target)), generator, iterations, on_iteration=on_iteration)
-    return [w.detach() for w in packed.unpack()], taken
+@dataclass(frozen=True)
+class RateSwitch:
+    """The rate that the last ``iterations`` of a fit's rounded phase run under (an I-frame's grids
+    under their context model): ``rate_of(weights)``, made from the values the iterations before
+    them ended on (None: the rate stays)."""
+
+    iterations: int
+    rate_of: Callable[[list[torch.Tensor]], Rate | None]
 
 
 def _field_loss(pixels: FramePixels, target: torch.Tensor, packed: Packed, rate: Rate | None) -> LossFunction:

@@ -22,11 +22,12 @@ from ..coding.steps import quantised
 from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
 from ..format import Header, IFrame, PFrame, as_stored, stored_with_size
 from .context_fit import DRAWS, FEWEST_LATENTS, ITERATIONS, REFIT_ITERATIONS, fit_context_model, grid_bits
-from .fits import fit_base, fit_lora, fit_rounded
+from .fits import RateSwitch, fit_base, fit_lora
 from .motion import estimate_motion
 from .optimise import IterationCallback
 from .plan import FitPlan
-from .presets import Schedule, before_model, modelled_iterations, most_iterations
+from .presets import Schedule, modelled_iterations, most_iterations
+from .rate import Rate
 from .settings import EncodeSettings
 
 FrameRecord = IFrame | PFrame
@@ -193,35 +194,31 @@ class FrameFitter:
         return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
     def _fit_iframe(self, frame: int, target: torch.Tensor) -> tuple[IFrame, int]:
-        """The I-frame of ``frame`` and the iterations its fit took: the field's fit, then, where its
-        grids have a context model (:meth:`_context_model`), the last share of the rounded phase under
-        the model's rate (:attr:`~.presets.Schedule.modelled`) and the model fitted on from where
-        the grids moved to (docs/notes.md#modelled-phase)."""
+        """The I-frame of ``frame`` and the iterations its fit took. Where its grids have a context
+        model (:meth:`_models_grids`), the model is fitted to where the fit's rounded phase stands
+        before its last share (:attr:`~.presets.Schedule.modelled`), which then runs under the
+        model's rate, and the model is fitted on from where the grids moved to
+        (docs/notes.md#modelled-phase); without that share, to where the fit ended. The model's
+        fit reports as iterations of the frame's, after those before it."""
         reporter = self._reporter(frame, IFrame.type)
-        last: list[torch.Tensor] = []
+        models = self._models_grids()
+        progress = _IFrameProgress(reporter, DRAWS * ITERATIONS if models else 0)
+        fitted: list[ContextModel] = []
 
-        def report(iteration: int, iterations: int, mse: torch.Tensor) -> None:
-            last[:] = [mse]
-            if reporter is not None:
-                reporter(iteration, iterations, mse)
+        def rate_of(weights: list[torch.Tensor]) -> Rate | None:
+            model = self._context_model(frame, [t.cpu().numpy() for t in weights], progress.model())
+            fitted[:] = [] if model is None else [model]
+            return None if model is None else replace(self.plan.iframe_rate, model=model)
 
-        modelled = modelled_iterations(self.plan.iframe.for_pixels(self.plan.pixels)) if self._models_grids() else 0
-        schedule = before_model(self.plan.iframe) if modelled else self.plan.iframe
-        generator = frame_generator(self.plan.seed, frame)
-        weights, iterations = fit_base(self._pixels, target, schedule, generator, rate=self.plan.iframe_rate,
-                                       on_iteration=report)
+        modelled = modelled_iterations(self.plan.iframe.for_pixels(self.plan.pixels)) if models else 0
+        weights, iterations = fit_base(self._pixels, target, self.plan.iframe, frame_generator(self.plan.seed, frame),
+                                       rate=self.plan.iframe_rate, on_iteration=progress.fit,
+                                       switch=RateSwitch(modelled, rate_of) if modelled else None)
         matrices = [t.cpu().numpy() for t in weights]
-        after = None if reporter is None or not last else (
-            lambda k, count: reporter(iterations + k, iterations + count, last[0]))
-        model = self._context_model(frame, matrices, after)
-        if model is not None and modelled:
-            weights, more = fit_rounded(self._pixels, target, weights, schedule, generator,
-                                        replace(self.plan.iframe_rate, model=model), modelled,
-                                        on_iteration=None if reporter is None else (
-                                            lambda k, count, mse: reporter(iterations + k, iterations + count, mse)))
-            iterations += more
-            matrices = [t.cpu().numpy() for t in weights]
-            model = self._context_model(frame, matrices, start=model)
+        if fitted:
+            model = self._context_model(frame, matrices, start=fitted[0])
+        else:
+            model = self._context_model(frame, matrices, progress.model())
         return IFrame(frame, matrices, list(self.plan.iframe_codes), model), iterations
 
     def _models_grids(self) -> bool:
@@ -424,6 +421,32 @@ class FrameFitter:
         """The network a decoder builds from the stored ``record``."""
         reference = None if isinstance(record, IFrame) else self._reference_weights(record.ref)
         return rebuild(record, reference, self.device, f"frame {record.frame}", self.header)
+
+
+class _IFrameProgress:
+    """An I-frame's reports to ``reporter`` (None: none): its fit's iterations, and ``model_iterations`` of
+    its context model's fit among them, wherever that runs (:meth:`FrameFitter._fit_iframe`)."""
+
+    def __init__(self, reporter: IterationCallback | None, model_iterations: int) -> None:
+        self.reporter = reporter
+        self.model_iterations = model_iterations
+        self.shift = 0  #: the model's iterations, once it has been fitted
+        self.at, self.planned = 0, model_iterations
+        self.mse: torch.Tensor | None = None
+
+    def fit(self, iteration: int, iterations: int, mse: torch.Tensor) -> None:
+        """After an iteration of the field's fit (``iteration`` of ``iterations``)."""
+        self.at, self.planned, self.mse = iteration + self.shift, iterations + self.model_iterations, mse
+        if self.reporter is not None:
+            self.reporter(self.at, self.planned, mse)
+
+    def model(self) -> Callable[[int, int], None] | None:
+        """The callback of the model's fit, which runs now: its iterations follow the last reported."""
+        self.shift = self.model_iterations
+        reporter, mse, at, planned = self.reporter, self.mse, self.at, self.planned
+        if reporter is None or mse is None:
+            return None
+        return lambda k, _: reporter(at + k, planned, mse)
 
 
 def _seconds(work: Callable[[], object], device: torch.device, warm: Callable[[], object] | None = None) -> float:

@@ -138,6 +138,7 @@ def optimise(
     target_loss: float | None = None,
     with_rounded_phase: bool = False,
     on_iteration: IterationCallback | None = None,
+    handover: Handover | None = None,
 ) -> int:
     """Run Adam on ``params`` per ``schedule``; return the number of iterations taken.
 
@@ -147,23 +148,33 @@ def optimise(
     stops as soon as a full-batch distortion reaches it (on random batches,
     checked every :data:`TARGET_CHECK_ITERATIONS`). With ``with_rounded_phase``, the
     schedule's rounded phase follows (:func:`~.presets.rounded_iterations`,
-    :func:`_rounded_phase`). ``on_iteration`` hears of every iteration.
+    :func:`_rounded_phase`), its last iterations under the loss of a ``handover``, when
+    given. ``on_iteration`` hears of every iteration.
     """
     adam = _Adam(params, loss_of, pixels, schedule, generator, on_iteration)
     planned = schedule.max_iterations + (rounded_iterations(schedule.max_iterations, schedule) if with_rounded_phase else 0)
     taken = _first_phase(adam, planned, target_loss)
     extra = rounded_iterations(taken, schedule) if with_rounded_phase else 0
-    return taken + _rounded_phase(adam, params, taken, extra)
+    later = 0 if handover is None else min(handover.iterations, extra)
+    if handover is None or later == 0:
+        return taken + _rounded_phase(adam, params, taken, extra)
+    ran = _rounded_phase(adam, params, taken, extra - later, taken + extra)
+    loss_then = handover.loss()
+    if loss_then is not None:
+        adam.loss_of = loss_then
+    return taken + ran + _rounded_phase(adam, params, taken + ran, later)
 
 
-def optimise_rounded(params: list[torch.Tensor], loss_of: LossFunction, pixels: FramePixels, schedule: Schedule,
-                     generator: torch.Generator, iterations: int, *,
-                     on_iteration: IterationCallback | None = None) -> int:
-    """Only a rounded phase (:func:`_rounded_phase`) of at most ``iterations`` on ``params``, at the
-    schedule's final rate, from a fresh Adam: a fit that goes on under another rate term
-    (an I-frame's grids under their context model); return how many ran."""
-    adam = _Adam(params, loss_of, pixels, schedule, generator, on_iteration)
-    return _rounded_phase(adam, params, 0, iterations)
+@dataclass(frozen=True)
+class Handover:
+    """The loss that the last ``iterations`` of a fit's rounded phase run under: ``loss()``, asked
+    once the iterations before them have ended on their best values (None: the loss stays). The
+    same Adam goes on, its moments carried over: a fresh one's first steps move every value by
+    the whole rate, and on the bikes clip an I-frame whose last three quarters restarted Adam
+    ended 0.2 dB lower at ``--lambda 1e-5`` (docs/notes.md#modelled-phase)."""
+
+    iterations: int
+    loss: Callable[[], LossFunction | None]
 
 
 def _first_phase(adam: _Adam, planned: int, target_loss: float | None) -> int:
@@ -191,8 +202,9 @@ def _first_phase(adam: _Adam, planned: int, target_loss: float | None) -> int:
     return schedule.max_iterations
 
 
-def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: int) -> int:
-    """At most ``extra`` iterations on rounded values at the final rate, after ``taken``; return how many ran.
+def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: int, planned: int | None = None) -> int:
+    """At most ``extra`` iterations on rounded values at the final rate, after ``taken`` (of
+    ``planned`` in all, default ``taken + extra``); return how many ran.
 
     The fit ends on the values whose rounded loss on every pixel was the lowest this phase saw:
     under the straight-through gradient the rounded values jump from iteration to iteration,
@@ -214,7 +226,7 @@ def _rounded_phase(adam: _Adam, params: list[torch.Tensor], taken: int, extra: i
             break
         before = [p.detach().clone() for p in params] if checked else []
         score = _rounded_loss(adam) if checked and adam.batched else None
-        loss, _ = adam.iterate(adam.floor, True, taken + iteration + 1, taken + extra)
+        loss, _ = adam.iterate(adam.floor, True, taken + iteration + 1, taken + extra if planned is None else planned)
         if checked:
             score = float(loss) if score is None else score  # the loss of the values before this update
             if score < best[0]:

@@ -256,16 +256,9 @@ def rounded_iterations(iterations: int, schedule: Schedule) -> int:
 
 
 def modelled_iterations(schedule: Schedule) -> int:
-    """The iterations of a rounded phase under ``schedule`` that run under a context model (:attr:`Schedule.modelled`),
-    after a first phase of all its iterations (an I-frame's)."""
+    """The last iterations of a rounded phase under ``schedule`` that run under a context model
+    (:attr:`Schedule.modelled`), after a first phase of all its iterations (an I-frame's)."""
     return round(schedule.modelled * rounded_iterations(schedule.max_iterations, schedule))
-
-
-def before_model(schedule: Schedule) -> Schedule:
-    """``schedule`` (and its ``large`` one) with its rounded phase cut to the share before a context
-    model takes over (:attr:`Schedule.modelled`)."""
-    cut = replace(schedule, rounded_phase=schedule.rounded_phase * (1 - schedule.modelled))
-    return cut if schedule.large is None else replace(cut, large=before_model(schedule.large))
 
 
 def with_iterations(preset: Preset, iframe_iterations: int | None = None, pframe_iterations: int | None = None) -> Preset:

@@ -3,14 +3,16 @@ themselves, their gradient, the estimate on a batch's rows, and the phase that t
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 from nfcodec.coding.context_model import INPUT_LIMIT, NEIGHBOURS, causal_neighbours
 from nfcodec.encoder.context_fit import _as_layers, _bits, fit_context_model, grid_bits
-from nfcodec.encoder.fits import fit_rounded
-from nfcodec.encoder.presets import PRESETS, Schedule, before_model, modelled_iterations
+from nfcodec.encoder.fits import RateSwitch, fit_full
+from nfcodec.encoder.presets import PRESETS, Schedule, modelled_iterations
 from nfcodec.encoder.rate import Rate
 from nfcodec.errors import SettingsError
 from nfcodec.field import frame_extent, frame_pixels
@@ -117,20 +119,25 @@ def test_the_phase_under_a_model_moves_the_grids_to_what_it_codes_in_fewer_bits(
         generator = torch.Generator().manual_seed(0)
         weights = [torch.from_numpy(g.astype(np.float32) * step) for g in GRIDS] + pixels.fresh(generator)[2:]
         target = torch.rand(width * height, 3, generator=generator)
-        rate = Rate((step, step) + (2.0**-7,) * (len(weights) - 2), per_pixel=1.0, predicted=2, model=model)
-        fitted, taken = fit_rounded(pixels, target, weights, Schedule(lr=3e-2, max_iterations=100, final_lr=1.0),
-                                    generator, rate, 60)
-        assert taken == 60
+        rate = Rate((step, step) + (2.0**-7,) * (len(weights) - 2), per_pixel=1.0, predicted=2)
+        seen: list[list[torch.Tensor]] = []
+
+        def rate_of(values: list[torch.Tensor], model=model, rate=rate, seen=seen) -> Rate | None:
+            seen.append(values)
+            return None if model is None else replace(rate, model=model)
+
+        schedule = Schedule(lr=3e-2, max_iterations=10, min_iterations=10, final_lr=1.0, rounded_phase=7.0)
+        fitted, taken = fit_full(pixels, target, weights, schedule, generator, rate=rate,
+                                 switch=RateSwitch(60, rate_of))
+        assert taken == 80 and len(seen) == 1
         found.append(bits(fitted))
+        start = bits(seen[0])
     modelled, fixed = found
-    assert modelled < 0.6 * bits(weights) and modelled < 0.9 * fixed, (modelled, fixed, bits(weights))
+    assert modelled < 0.9 * start and modelled < 0.9 * fixed, (modelled, fixed, start)
 
 
 def test_the_default_i_frames_run_three_quarters_of_their_rounded_phase_under_the_model():
     iframe = PRESETS["default"].iframe
     assert modelled_iterations(iframe) == 1125 and modelled_iterations(iframe.for_pixels(1 << 20)) == 450
-    before = before_model(iframe)
-    assert before.rounded_phase == pytest.approx(0.375) and before.large is not None
-    assert before.large.rounded_phase == pytest.approx(0.15)
     with pytest.raises(SettingsError, match="modelled must be a share"):
         Schedule(lr=1e-2, max_iterations=10, modelled=1.5)
