@@ -156,11 +156,13 @@ class Preset:
 LARGE_BATCH = 1 << 16
 
 
-def _with_large(schedule: Schedule, batch_size: int, rounded_phase: float | None = None) -> Schedule:
+def _with_large(schedule: Schedule, batch_size: int, rounded_phase: float | None = None,
+                modelled: float | None = None) -> Schedule:
     """``schedule``, and the same on random batches of ``batch_size`` for frames of more pixels
-    (with a rounded phase of ``rounded_phase``, when given)."""
+    (with a rounded phase of ``rounded_phase`` and its ``modelled`` share, when given)."""
     rounded = schedule.rounded_phase if rounded_phase is None else rounded_phase
-    large = replace(schedule, batch_size=batch_size, rounded_phase=rounded)
+    large = replace(schedule, batch_size=batch_size, rounded_phase=rounded,
+                    modelled=schedule.modelled if modelled is None else modelled)
     return replace(schedule, large=large)
 
 
@@ -180,10 +182,11 @@ PRESETS: dict[str, Preset] = {
             # 3 minutes); first two trials of 150 iterations, as one draw in four ended 2 to 4 dB low
             # (docs/notes.md#release-0.9.4).
             # The last three quarters of the rounded phase run under the grids' context model, fitted to where the
-            # first quarter ended: on the bikes clip 5 % to 14 % fewer I-frame bytes at equal PSNR
-            # (docs/notes.md#modelled-phase).
+            # first quarter ended: the bikes clip's BD-rate against libx264 +198.2 % where it was +211.0 %. Not on
+            # batches: there the rounded phase ends on its first values, and so did the share under the model, for
+            # 4 to 8 s more at 640x360 (docs/notes.md#modelled-phase).
             _with_large(Schedule(lr=3e-2, max_iterations=1000, min_iterations=1000, rounded_phase=1.5, candidates=2, trial=0.15,
-                                 modelled=0.75), LARGE_BATCH, 0.6),
+                                 modelled=0.75), LARGE_BATCH, 0.6, modelled=0.0),
             # P-frames: 100 iterations (150 gave the same once motion moves the grids) at 2e-2, with Adam's
             # second moment over about 100 iterations (beta2 0.99): the best bytes at equal PSNR (docs/notes.md#release-0.9.1).
             _with_large(Schedule(lr=2e-2, max_iterations=100, min_iterations=100, beta2=0.99), LARGE_BATCH),
