@@ -202,7 +202,7 @@ class FrameFitter:
         fit reports as iterations of the frame's, after those before it."""
         reporter = self._reporter(frame, IFrame.type)
         models = self._models_grids()
-        progress = _IFrameProgress(reporter, DRAWS * ITERATIONS if models else 0)
+        progress = _IFrameProgress(reporter, DRAWS * self._model_iterations() if models else 0)
         fitted: list[ContextModel] = []
 
         def rate_of(weights: list[torch.Tensor]) -> Rate | None:
@@ -241,7 +241,13 @@ class FrameFitter:
         seed = self.plan.seed * 1_000_003 + frame
         if start is not None:
             return fit_context_model(latents, seed, on_iteration, iterations=REFIT_ITERATIONS, draws=1, start=start)
-        return fit_context_model(latents, seed, on_iteration)
+        return fit_context_model(latents, seed, on_iteration, iterations=self._model_iterations())
+
+    def _model_iterations(self) -> int:
+        """The iterations of each draw of an I-frame's context model fit: :data:`~.context_fit.ITERATIONS`,
+        or as many as the I-frame's own fit plans where that is fewer (a preview's budget of a few
+        iterations, as the tests run, would otherwise spend seconds on a model of grids still near zero)."""
+        return min(ITERATIONS, most_iterations(self.plan.iframe.for_pixels(self.plan.pixels)))
 
     def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
@@ -390,7 +396,7 @@ class FrameFitter:
         rate = _seconds(lambda: grid_bits(model, values).backward(), self.device,
                         warm=lambda: grid_bits(model, values).backward())
         modelled = modelled_iterations(self.plan.iframe.for_pixels(self.plan.pixels))
-        fits = 2 * max(one - each, 0.0) + each * (ITERATIONS * DRAWS + (REFIT_ITERATIONS if modelled else 0))
+        fits = 2 * max(one - each, 0.0) + each * (self._model_iterations() * DRAWS + (REFIT_ITERATIONS if modelled else 0))
         return fits + rate * modelled
 
     def _reporter(self, frame: int, kind: str) -> IterationCallback | None:
