@@ -170,8 +170,8 @@ class Handover:
     """The loss that the last ``iterations`` of a fit's rounded phase run under: ``loss()``, asked
     once the iterations before them have ended on their best values (None: the loss stays). The
     same Adam goes on, its moments carried over: a fresh one's first steps move every value by
-    the whole rate, and on the bikes clip an I-frame whose last three quarters restarted Adam
-    ended 0.2 dB lower at ``--lambda 1e-5`` (docs/notes.md#modelled-phase)."""
+    the whole rate, and the bikes clip's encode at ``--lambda 1e-5`` whose I-frame restarted Adam
+    for the last three quarters ended 0.2 dB lower (docs/notes.md#modelled-phase)."""
 
     iterations: int
     loss: Callable[[], LossFunction | None]
