@@ -60,7 +60,13 @@ class ContextModel:
         return hash(self.to_bytes())
 
     def to_bytes(self) -> bytes:
-        """The stored form: every weight as int8, row-major, layer by layer, then every bias as int16."""
+        """The stored form: every weight as int8, row-major, layer by layer, then every bias as int16
+        (a weight or bias outside those ranges is a ValueError: stored, it would wrap to another model)."""
+        for kind, values, (low, high) in (("weight", self.weights, (-128, 127)), ("bias", self.biases, (-32768, 32767))):
+            for layer, v in enumerate(values):
+                if v.size and (int(v.min()) < low or int(v.max()) > high):
+                    raise ValueError(f"context model layer {layer}: a {kind} of {int(v.min())} to {int(v.max())}, "
+                                     f"outside [{low}, {high}]")
         return b"".join(w.astype(np.int8).tobytes() for w in self.weights) + \
             b"".join(b.astype("<i2").tobytes() for b in self.biases)
 

@@ -155,3 +155,18 @@ def test_a_stream_with_modelled_grids_reads_back_through_the_reader():
     writer.close()
     reader = StreamReader(io.BytesIO(buffer.getvalue()), "mem")
     assert reader.version == 11 and reader.read_frame(0).context_model == checkerboard_model()
+
+
+def test_a_model_outside_its_integer_ranges_is_refused_not_wrapped():
+    model = random_model(3)
+    assert ContextModel.from_bytes(model.to_bytes(), "test") == model
+    weights = list(model.weights)
+    weights[1] = weights[1].copy()
+    weights[1][0, 0] = 128
+    with pytest.raises(ValueError, match="layer 1: a weight of .* outside \\[-128, 127\\]"):
+        ContextModel(tuple(weights), model.biases).to_bytes()
+    biases = list(model.biases)
+    biases[2] = biases[2].copy()
+    biases[2][0] = -32769
+    with pytest.raises(ValueError, match="layer 2: a bias"):
+        ContextModel(model.weights, tuple(biases)).to_bytes()
