@@ -225,9 +225,13 @@ class RatedTensors:
     @cached_property
     def _others(self) -> RatedTensors:
         """The rate term of every tensor but the first (the first is predicted, when any is)."""
+        return self._after(1)
+
+    def _after(self, count: int) -> RatedTensors:
+        """The rate term of the tensors after the first ``count``, as this one counts them (without a model)."""
         rate = self.rate
-        others = Rate(rate.steps[1:], rate.per_pixel, max(0, rate.predicted - 1), rate.contexts)
-        return others.of(self.shapes[1:], self.steps.device)
+        after = Rate(rate.steps[count:], rate.per_pixel, max(0, rate.predicted - count), rate.contexts)
+        return after.of(self.shapes[count:], self.steps.device)
 
     def _modelled_cost(self, flat: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`cost` of the predicted grids coded by the rate's context model (the first one's
@@ -245,8 +249,7 @@ class RatedTensors:
     @cached_property
     def _modelled_others(self) -> RatedTensors:
         """The rate term of the tensors after a context model's grids."""
-        rate, predicted = self.rate, self.rate.predicted
-        return Rate(rate.steps[predicted:], rate.per_pixel, 0, rate.contexts).of(self.shapes[predicted:], self.steps.device)
+        return self._after(self.rate.predicted)
 
     def _coded(self, flat: torch.Tensor) -> torch.Tensor:
         """The values the stream codes: the predicted tensors' residuals of the prediction of
