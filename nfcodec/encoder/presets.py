@@ -157,12 +157,15 @@ LARGE_BATCH = 1 << 16
 
 
 def _with_large(schedule: Schedule, batch_size: int, rounded_phase: float | None = None,
-                modelled: float | None = None) -> Schedule:
+                modelled: float | None = None, iterations: int | None = None) -> Schedule:
     """``schedule``, and the same on random batches of ``batch_size`` for frames of more pixels
-    (with a rounded phase of ``rounded_phase`` and its ``modelled`` share, when given)."""
-    rounded = schedule.rounded_phase if rounded_phase is None else rounded_phase
-    large = replace(schedule, batch_size=batch_size, rounded_phase=rounded,
+    (with a rounded phase of ``rounded_phase``, its ``modelled`` share and a budget of ``iterations``,
+    all of them run, when given)."""
+    large = replace(schedule, batch_size=batch_size,
+                    rounded_phase=schedule.rounded_phase if rounded_phase is None else rounded_phase,
                     modelled=schedule.modelled if modelled is None else modelled)
+    if iterations is not None:
+        large = replace(large, max_iterations=iterations, min_iterations=iterations)
     return replace(schedule, large=large)
 
 
@@ -176,20 +179,23 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "default",
             LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2, motion_block=4),
-            # I-frames: latents start at zero and need a large learning rate, so all iterations run (on row batches
-            # of LARGE_BATCH past it); then 1.5 x as many on rounded values, which win back what rounding
-            # costs latents driven under half a step (0.6 x on large frames, to keep a 720p I-frame within
-            # 3 minutes); first two trials of 150 iterations, as one draw in four ended 2 to 4 dB low
-            # (docs/notes.md#release-0.9.4).
+            # I-frames: latents start at zero and need a large learning rate, so all iterations run; then 3 x as
+            # many on rounded values, which win back what rounding costs latents driven under half a step; first
+            # two trials of 300 iterations, as one draw in four ended 2 to 4 dB low (docs/notes.md#release-0.9.4).
+            # 2 000 and 3 x where 1 000 and 1.5 x had run: the bikes clip's I-frame 11 952 B at 46.22 dB in place of
+            # 11 080 B at 44.38 dB (docs/notes.md#longer-fits). On row batches of LARGE_BATCH past it 1 000 and
+            # 0.6 x, to keep a 720p I-frame within 3 minutes.
             # The last three quarters of the rounded phase run under the grids' context model, fitted to where the
             # first quarter ended: the bikes clip's BD-rate against libx264 +198.2 % where it was +211.0 %. Not on
             # batches: there the rounded phase ends on its first values, and so did the share under the model, for
             # 4 to 8 s more at 640x360 (docs/notes.md#modelled-phase).
-            _with_large(Schedule(lr=3e-2, max_iterations=1000, min_iterations=1000, rounded_phase=1.5, candidates=2, trial=0.15,
-                                 modelled=0.75), LARGE_BATCH, 0.6, modelled=0.0),
-            # P-frames: 100 iterations (150 gave the same once motion moves the grids) at 2e-2, with Adam's
-            # second moment over about 100 iterations (beta2 0.99): the best bytes at equal PSNR (docs/notes.md#release-0.9.1).
-            _with_large(Schedule(lr=2e-2, max_iterations=100, min_iterations=100, beta2=0.99), LARGE_BATCH),
+            _with_large(Schedule(lr=3e-2, max_iterations=2000, min_iterations=2000, rounded_phase=3.0, candidates=2, trial=0.15,
+                                 modelled=0.75), LARGE_BATCH, 0.6, modelled=0.0, iterations=1000),
+            # P-frames: 100 iterations at 4e-2, with Adam's second moment over about 100 iterations (beta2 0.99). On
+            # the bikes clip 2e-2 had stopped its factors short (4 P-frames 4 902 B at 41.37 dB, at 4e-2 4 824 B at
+            # 41.95 dB; 400 iterations at 2e-2 5 237 B at 42.47 dB); on the calm sample 4e-2 was 0.1 dB better too,
+            # where 3e-2 had lost in 0.9.1 (docs/notes.md#longer-fits).
+            _with_large(Schedule(lr=4e-2, max_iterations=100, min_iterations=100, beta2=0.99), LARGE_BATCH),
             "latent grids (7 levels) moved by 4 x 4-pixel motion, and a 2 x 16 MLP, rank 1 to 16 updates: the codec's field",
             # Rank 1, these grid and factor steps, and motion on 4 x 4 blocks of 2^-2 pixels (coded by
             # contexts since format 9) gave the lowest BD-rate on the calm sample (docs/notes.md#release-0.9.6).

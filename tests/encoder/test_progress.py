@@ -31,10 +31,10 @@ MAX_SILENCE_S = 5.0
 
 @pytest.mark.slow
 def test_a_real_encode_never_leaves_the_terminal_silent():
-    """An I-frame of the default preset on 1600 steps runs 4480 with its two trials of 240 and its
-    rounded phase (about 6 s here), its context model's two draws of 1000 counted among them (6480):
+    """An I-frame of the default preset on 800 steps runs 3440 with its two trials of 120 and its
+    rounded phase of 3 x 800 (about 6 s here), its context model's two draws of 1000 counted among them (5440):
     its fits must report while they run, not only once the frame is done."""
-    args = [sys.executable, "-m", "nfcodec", "encode", str(BBB_CALM), "-o", "-", "--frames", "2", "--iframe-steps", "1600"]
+    args = [sys.executable, "-m", "nfcodec", "encode", str(BBB_CALM), "-o", "-", "--frames", "2", "--iframe-steps", "800"]
     began = time.monotonic()
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -42,7 +42,7 @@ def test_a_real_encode_never_leaves_the_terminal_silent():
     assert proc.wait(timeout=300) == 0, arrivals
     lines = [line for _, line in arrivals]
     assert lines[0].startswith("nfcodec: estimate: about ")
-    steps = [line for line in lines if re.search(r"frame 1/2 I iteration \d+/6480 fit +\d+\.\d\d dB", line)]
+    steps = [line for line in lines if re.search(r"frame 1/2 I iteration \d+/5440 fit +\d+\.\d\d dB", line)]
     assert len(steps) >= 2, lines
     gaps = np.diff([t for t, _ in arrivals])
     assert max(gaps) <= MAX_SILENCE_S, list(zip(gaps, lines))
