@@ -32,8 +32,8 @@ MAX_SILENCE_S = 5.0
 @pytest.mark.slow
 def test_a_real_encode_never_leaves_the_terminal_silent():
     """An I-frame of the default preset on 800 steps runs 3440 with its two trials of 120 and its
-    rounded phase of 3 x 800 (about 6 s here), its context model's two draws of 1000 counted among them (5440):
-    its fits must report while they run, not only once the frame is done."""
+    rounded phase of 3 x 800, its context model's two draws of 1000 counted among them (5440):
+    its fits must report while they run, not only once the frame is done (the test takes about 20 s here)."""
     args = [sys.executable, "-m", "nfcodec", "encode", str(BBB_CALM), "-o", "-", "--frames", "2", "--iframe-steps", "800"]
     began = time.monotonic()
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
