@@ -190,18 +190,23 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 
 
 #: SPEC.md section 8 as the spec decoder reads it, kept apart from the reader's own table
-#: (``nfcodec.format.versions``) so that the two are checked against each other: per version 3 to 10,
+#: (``nfcodec.format.versions``) so that the two are checked against each other: per version 3 to 12,
 #: (header steps, motion, predicted grids and an index of sizes, 4-bit decay codes, decay codes
-#: in the rANS stream, contexts and a folded index, a motion grid that may be predicted).
-SPEC_VERSIONS = {3: (False,) * 7, 4: (False,) * 7,
-                 5: (True, False, False, False, False, False, False), 6: (True, True, False, False, False, False, False),
-                 7: (True, True, True, True, False, False, False), 8: (True, True, True, False, True, False, False),
-                 9: (True, True, True, False, True, True, False), 10: (True, True, True, False, True, True, True),
-                 11: (True, True, True, False, True, True, True)}
+#: in the rANS stream, contexts and a folded index, a motion grid that may be predicted, a P-frame's
+#: residual of its finest grid).
+SPEC_VERSIONS = {3: (False,) * 8, 4: (False,) * 8,
+                 5: (True, False, False, False, False, False, False, False),
+                 6: (True, True, False, False, False, False, False, False),
+                 7: (True, True, True, True, False, False, False, False),
+                 8: (True, True, True, False, True, False, False, False),
+                 9: (True, True, True, False, True, True, False, False),
+                 10: (True, True, True, False, True, True, True, False),
+                 11: (True, True, True, False, True, True, True, False),
+                 12: (True, True, True, False, True, True, True, True)}
 
 
 class SpecStream:
-    """A version 3 to 11 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    """A version 3 to 12 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables, context model and rANS decoder in plain Python (slow, and exact),
     and the motion of section 4.1 in binary64."""
 
@@ -209,7 +214,7 @@ class SpecStream:
         assert data[:8] == b"\x89NFV\r\n\x1a\n"
         self.version = struct.unpack_from("<I", data, 8)[0]
         (steps, motion, self._predicted, self._nibbles, self._packed, self._contexts,
-         self._predicted_motion) = SPEC_VERSIONS[self.version]
+         self._predicted_motion, self._residual) = SPEC_VERSIONS[self.version]
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -238,7 +243,8 @@ class SpecStream:
 
     def weights(self, frame: int) -> list[np.ndarray]:
         """Parameter matrices of ``frame`` by SPEC.md section 4, in numpy float32: the I-frame's,
-        then each update (B @ A) / r_i of the chain, in chain order."""
+        then each update (B @ A) / r_i of the chain (and a version 12 P-frame's residual R of the
+        first matrix after it), in chain order."""
         chain = [frame]
         while self.frames[chain[-1]][0] != 0:
             chain.append(chain[-1] - self.frames[chain[-1]][2])
@@ -260,8 +266,11 @@ class SpecStream:
                 shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
                          [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
                 flagged = bool(self.motion) and self._predicted_motion
-                factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes, steps.get("pframe"),
+                dense = bool(self.motion) and self._residual
+                factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes
+                                        + ([self.shapes[0]] if dense else []), steps.get("pframe"),
                                         self._nibbles, self._packed, self._contexts, flagged)
+                residual = factors.pop() if dense else None
                 if self.motion:
                     motion = factors.pop(0)
                     if flagged and _spec_leb128(body[-1], 0)[0] & 1:  # dy rows, then dx rows, each predicted alone
@@ -271,6 +280,8 @@ class SpecStream:
                                for g in weights[:levels]] + weights[levels:]
                 a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
                 weights = [w + (bb @ aa) / np.float32(r) for w, aa, bb, r in zip(weights, a, b, ranks)]
+                if residual is not None:
+                    weights[0] = weights[0] + residual
         return weights
 
     @staticmethod

@@ -57,7 +57,7 @@ def test_weights_accumulate_the_factors(tiny_stream, latent_stream):
 
 def _weights_accumulate_the_factors(tiny_stream) -> None:
     """Each matrix adds (B @ A) / r, r its own factors' rank (a latent grid's may be below the record's),
-    after the record's motion has moved the reference's grids."""
+    after the record's motion has moved the reference's grids, and the finest grid its residual after that."""
     with nfcodec.open(tiny_stream, device="cpu") as stream:
         reader = stream._reader
         base = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
@@ -70,6 +70,8 @@ def _weights_accumulate_the_factors(tiny_stream) -> None:
                 ref = moved(ref, torch.from_numpy(record.motion), levels, stream.width, stream.height)
             expected = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / a.shape[0]
                         for w, a, b in zip(ref, record.lora_A, record.lora_B)]
+            if record.residual is not None:
+                expected[0] = expected[0] + torch.from_numpy(record.residual)
             got = stream.weights(k)
             assert all(torch.equal(g, e) for g, e in zip(got, expected)), k
 

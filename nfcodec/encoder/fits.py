@@ -142,36 +142,46 @@ def fit_lora(
     on_iteration: IterationCallback | None = None,
     motion: torch.Tensor | None = None,
     init_scale: float = 1.0,
+    residual: bool = False,
 ) -> tuple[LoRA, torch.Tensor | None, int]:
     """Train factors on every matrix of the frozen ``weights`` towards ``target``, of rank
     ``rank`` (matrix i of ``ranks[i]``, when given), stopping early once the MSE reaches
     ``target_loss``, when given; under ``rate``, when given, the bits of A then B of every
     matrix in the loss, a final phase on rounded values. With ``motion``, a start for the
     latent field's motion grid, the grids are warped by a motion grid trained along
-    (first among the tensors ``rate`` iterations). A starts at ``init_scale`` times LoRA's draw.
+    (first among the tensors ``rate`` iterations). With ``residual``, a dense update of matrix 0
+    (the latent field's finest grid) is trained along from zero, last among the tensors ``rate``
+    sees. A starts at ``init_scale`` times LoRA's draw.
 
-    Returns the factors, the motion grid (None without one) and the number of iterations taken.
+    Returns the factors (and the residual), the motion grid (None without one) and the number of
+    iterations taken.
     """
     lora = init_lora(weights, rank, generator, ranks, init_scale)
     moving = 0 if motion is None else 1
-    packed = Packed(([] if motion is None else [motion]) + lora.parameters())
+    dense = [torch.zeros_like(weights[0])] if residual else []
+    packed = Packed(([] if motion is None else [motion]) + lora.parameters() + dense)
     rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
+
+    def update(tensors: list[torch.Tensor]) -> LoRA:
+        """The update of the fit's ``tensors``: the factors after the motion grid, the residual last."""
+        factors = tensors[moving:len(tensors) - len(dense)]
+        half = len(factors) // 2
+        return LoRA(factors[:half], factors[half:], rank, tensors[-1] if dense else None)
 
     def colours(values: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
         tensors = packed.unpack(values)
-        return pixels.adapted(weights, _factors(tensors[moving:], rank), rows, tensors[0] if moving else None)
+        return pixels.adapted(weights, update(tensors), rows, tensors[0] if moving else None)
 
     def errors(values: torch.Tensor, rows: torch.Tensor, wanted: torch.Tensor) -> torch.Tensor:
         tensors = packed.unpack(values)
-        return pixels.adapted_squared_error(weights, _factors(tensors[moving:], rank), rows, wanted,
-                                            tensors[0] if moving else None)
+        return pixels.adapted_squared_error(weights, update(tensors), rows, wanted, tensors[0] if moving else None)
 
     loss_of = loss_function(_seen(packed, rated), colours, target, rated, pixels.width, errors=errors)
     iterations = optimise([packed.flat], loss_of, pixels,
                      schedule.for_pixels(len(target)), generator, target_loss=target_loss,
                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
     tensors = [t.detach() for t in packed.unpack()]
-    return _factors(tensors[moving:], rank), tensors[0] if moving else None, iterations
+    return update(tensors), tensors[0] if moving else None, iterations
 
 
 def _grid_rows(pixels: FramePixels, packed: Packed, rate: Rate | None) -> Callable[[torch.Tensor], torch.Tensor] | None:
@@ -186,12 +196,6 @@ def _seen(packed: Packed, rated: RatedTensors | None) -> Callable[[bool], torch.
     """``packed``'s values as its fit's loss sees them, ``rounding`` or not: as they are, or
     through the rate term's :meth:`~.rate.RatedTensors.view`."""
     return lambda rounding: packed.flat if rated is None else rated.view(packed.flat, rounding)
-
-
-def _factors(tensors: list[torch.Tensor], rank: int) -> LoRA:
-    """The LoRA of a P-frame's factor tensors, every A then every B."""
-    half = len(tensors) // 2
-    return LoRA(tensors[:half], tensors[half:], rank)
 
 
 class Packed:

@@ -129,6 +129,8 @@ class FrameFitter:
         self._previous: list[torch.Tensor] | None = None
         #: The rank of the last P-frame taken (the ladder's first after an I-frame): :meth:`_ladder`.
         self._kept = self.plan.ranks[0]
+        #: Whether the last P-frame taken kept a residual (not after an I-frame): :meth:`_residual_options`.
+        self._dense = False
         batch = self.plan.iframe.for_pixels(self.plan.pixels).batch_size or self.plan.pixels
         #: The most threads its fits run on: what the pixels of one iteration are worth.
         self.threads = useful_threads(min(batch, self.plan.pixels))
@@ -168,6 +170,7 @@ class FrameFitter:
         if isinstance(stored, IFrame):
             self._key = (stored.frame, weights)
         self._kept = stored.rank if isinstance(stored, PFrame) and stored.rank else self.plan.ranks[0]
+        self._dense = isinstance(stored, PFrame) and stored.residual is not None and bool(np.any(stored.residual))
         self._previous = weights
         return weights
 
@@ -252,43 +255,69 @@ class FrameFitter:
     def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
                      on_iteration: IterationCallback | None = None,
-                     rank: int | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
+                     rank: int | None = None, residual: bool | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
         """:func:`~.fits.fit_lora` of a P-frame of this stream on the network ``reference`` at
-        ``rank`` (default: the header's), its motion grid (if any) from ``motion``, stopping at
-        the MSE ``goal`` when given."""
+        ``rank`` (default: the header's), its motion grid (if any) from ``motion``, with a residual
+        of its finest grid where ``residual`` says (default: where the stream's P-frames have one),
+        stopping at the MSE ``goal`` when given."""
         rank = self.plan.rank if rank is None else rank
         return fit_lora(self._pixels, target, reference, rank, schedule, generator, target_loss=goal,
                         rate=self.plan.pframe_rate, ranks=self._ranks(rank), on_iteration=on_iteration, motion=motion,
-                        init_scale=self.plan.factor_init)
+                        init_scale=self.plan.factor_init, residual=self.plan.residual if residual is None else residual)
 
     def _cheapest_pframe(self, frame: int, ref: int, target: torch.Tensor, image: np.ndarray,
                          reference: list[torch.Tensor], on_iteration: IterationCallback | None) -> tuple[PFrame, int]:
         """The P-frame of ``frame`` on ``reference`` fitted at the ranks of its :meth:`_ladder` in
-        turn, the one of the lowest cost kept: the MSE of its stored record's frame plus lambda x
-        its bits per pixel. Every ladder starts at the preset's rank, so a larger ``--rank`` never
-        gives a frame a higher cost than the preset's rank does; the climb stops at the first rank
-        whose record costs more than the one below. Each fit starts from the frame's own draw;
-        returns the record and all fits' iterations."""
+        turn, each with and without a residual where :meth:`_residual_options` says, the one of the
+        lowest cost kept: the MSE of its stored record's frame plus lambda x its bits per pixel.
+        Every ladder starts at the preset's rank, so a larger ``--rank`` never gives a frame a
+        higher cost than the preset's rank does; the climb stops at the first rank whose best
+        record costs more than the one below. Each fit starts from the frame's own draw; returns
+        the record and all fits' iterations."""
         start = self._motion_start(reference, image)
         best: tuple[float, PFrame] | None = None
         iterations = 0
-        ladder = self._ladder(frame)
+        ladder, options = self._ladder(frame), self._residual_options(frame)
         for rank in ladder:
-            lora, motion, taken = self._fit_factors(target, reference, self.plan.pframe,
-                                                    frame_generator(self.plan.seed, frame), start,
-                                                    on_iteration=on_iteration, rank=rank)
-            iterations += taken
-            record = self._pframe(frame, ref, lora, motion)
-            if len(ladder) == 1:
-                return record, iterations
-            stored, size = stored_with_size(record, self.header)
-            shown = self._render(self._weights_of(stored)).astype(np.float64)
-            cost = float(np.mean((shown - image) ** 2)) / 255.0**2 + self.plan.pframe_rate.per_pixel * 8 * size
-            if best is not None and cost >= best[0]:
+            at_rank: tuple[float, PFrame] | None = None
+            for residual in options:
+                lora, motion, taken = self._fit_factors(target, reference, self.plan.pframe,
+                                                        frame_generator(self.plan.seed, frame), start,
+                                                        on_iteration=on_iteration, rank=rank, residual=residual)
+                iterations += taken
+                record = self._pframe(frame, ref, lora, motion)
+                if len(ladder) == 1 and len(options) == 1:
+                    return record, iterations
+                cost = self._cost(record, image)
+                if at_rank is None or cost < at_rank[0]:
+                    at_rank = (cost, record)
+            assert at_rank is not None
+            if best is not None and at_rank[0] >= best[0]:
                 break
-            best = (cost, record)
+            best = at_rank
         assert best is not None
         return best[1], iterations
+
+    def _cost(self, record: PFrame, image: np.ndarray) -> float:
+        """The cost a P-frame's choices minimise: the MSE of its stored record's frame against
+        ``image`` (colours in [0, 1]) plus lambda x its bits per pixel."""
+        stored, size = stored_with_size(record, self.header)
+        shown = self._render(self._weights_of(stored)).astype(np.float64)
+        return float(np.mean((shown - image) ** 2)) / 255.0**2 + self.plan.pframe_rate.per_pixel * 8 * size
+
+    def _residual_options(self, frame: int) -> tuple[bool, ...]:
+        """Whether the P-frame of ``frame`` is fitted without a residual of its finest grid, with
+        one, or both (the cheaper kept): both where the ladder climbs (:meth:`_ladder`), else what
+        the frame before kept; without one where the stream's P-frames have none. On the calm
+        sample a residual took 39 816 B at 38.81 dB where the curve without gives about 111 000 B,
+        but on the bikes clip at ``--lambda 1e-4`` it cost 0.95 dB at equal bytes when every frame
+        had one (docs/notes.md#residual)."""
+        if not self.plan.residual:
+            return (False,)
+        assert self._key is not None
+        if (frame - self._key[0]) % CLIMB_EVERY == 1:
+            return (False, True)
+        return (self._dense,)
 
     def _ladder(self, frame: int) -> tuple[int, ...]:
         """The ranks the P-frame of ``frame`` climbs: the plan's whole ladder on its group's first
@@ -415,8 +444,12 @@ class FrameFitter:
     def _pframe(self, frame: int, ref: int, lora: LoRA, motion: torch.Tensor | None = None) -> PFrame:
         if lora.rank == 0:
             return cast(PFrame, as_stored(PFrame(frame, ref, 0, [], []), self.header))
+        residual = None
+        if self.plan.residual:
+            finest = self.plan.architecture.grid_shapes(self.plan.width, self.plan.height)[0]
+            residual = np.zeros(finest, np.float32) if lora.residual is None else lora.residual.cpu().numpy()
         return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
-                      list(self.plan.pframe_codes), None if motion is None else motion.cpu().numpy())
+                      list(self.plan.pframe_codes), None if motion is None else motion.cpu().numpy(), residual)
 
     def _reference_weights(self, ref: int) -> list[torch.Tensor]:
         """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from ..coding import step_size
 from ..errors import SettingsError
-from ..format import FieldArchitecture, Header, modelled_grids, pframe_contexts, predicted_grids
+from ..format import FieldArchitecture, Header, modelled_grids, pframe_contexts, predicted_grids, residual_shape
 from .presets import Schedule
 from .rate import Rate
 from .settings import EncodeSettings, starts_group
@@ -39,8 +39,9 @@ class FitPlan:
     step codes of its I- and P-frames' tensors and the rate terms they fit under; the
     schedules of the two fits and the scale of a P-frame's first draw of A; the ranks a
     P-frame tries; the seed,
-    the keyframe interval (None: only frame 0) and the target PSNR of rate control; and how many
-    latent grids an I-frame's context model may code (0: the stream's version has none)."""
+    the keyframe interval (None: only frame 0) and the target PSNR of rate control; how many
+    latent grids an I-frame's context model may code (0: the stream's version has none); and
+    whether a P-frame fits a residual of its finest grid (the stream's version has them)."""
 
     width: int
     height: int
@@ -61,6 +62,7 @@ class FitPlan:
     keyint: int | None
     target_psnr: float | None
     modelled_grids: int = 0
+    residual: bool = False
 
     @classmethod
     def of(cls, header: Header, settings: EncodeSettings) -> FitPlan:
@@ -94,6 +96,7 @@ class FitPlan:
             keyint=settings.keyint,
             target_psnr=settings.target_psnr,
             modelled_grids=predicted_grids(header) if modelled_grids(header) else 0,
+            residual=residual_shape(header) is not None,
         )
 
     @property

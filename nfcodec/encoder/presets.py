@@ -103,9 +103,10 @@ class Preset:
     I-frame fits under (less than 1: every frame of the group is built on it),
     the step codes of the factors A and B of a P-frame's grids and of its layers,
     the step code of its motion grid (in pixels), where its field has one, the
-    scale of a P-frame's first draw of A (:func:`~nfcodec.field.init_lora`), and the most
+    scale of a P-frame's first draw of A (:func:`~nfcodec.field.init_lora`), the most
     vectors a motion grid holds (:meth:`architecture_at`; None: the architecture's block
-    at every size)."""
+    at every size), and the step code of a P-frame's residual of its finest grid, where its field
+    has motion (format 12)."""
 
     name: str
     architecture: FieldArchitecture
@@ -122,6 +123,7 @@ class Preset:
     motion_step: int = step_code(2**-3)
     factor_init: float = 1.0
     motion_vectors: int | None = None
+    residual_step: int = step_code(2**-4)
 
     @property
     def cap(self) -> int:
@@ -142,13 +144,15 @@ class Preset:
     def step_codes(self, width: int, height: int) -> StepCodes:
         """The step codes of every tensor a ``width`` x ``height`` stream codes (the header's
         ``steps``): an I-frame's grids then layers; a P-frame's motion grid (if its field
-        has one), then factors A, then B."""
+        has one), then factors A, then B, then the residual of its finest grid (where it has motion)."""
         grids = len(self.architecture.grid_shapes(width, height))
         layers = len(self.architecture.layer_shapes())
         (grid_a, grid_b), (layer_a, layer_b) = self.grid_factor_steps, self.layer_factor_steps
-        motion = (self.motion_step,) if self.architecture.motion_shape(width, height) else ()
+        moves = self.architecture.motion_shape(width, height) is not None
+        motion, residual = ((self.motion_step,), (self.residual_step,)) if moves else ((), ())
         return StepCodes((self.grid_step,) * grids + (self.layer_step,) * layers,
-                         motion + (grid_a,) * grids + (layer_a,) * layers + (grid_b,) * grids + (layer_b,) * layers)
+                         motion + (grid_a,) * grids + (layer_a,) * layers + (grid_b,) * grids + (layer_b,) * layers
+                         + residual)
 
 
 #: Past this many pixels the latent field's fits (and the draft preset's) train on random batches

@@ -21,7 +21,8 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
 
     An I-frame is its matrices; a P-frame is ``reference`` (the matrices of its
     ``ref`` frame), its grids warped by its motion when it has one (which needs
-    the stream's ``header``), plus its update B·A/r on every matrix. Raises
+    the stream's ``header``), plus its update B·A/r on every matrix and its residual, where
+    it has one, on the first (version 12). Raises
     :class:`~nfcodec.errors.NonFiniteWeightsError`, naming ``where``, when
     the update makes a weight non-finite.
     """
@@ -34,7 +35,8 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
             raise ValueError(f"{where}: a P-frame with motion needs its stream's header")
         motion = torch.from_numpy(record.motion).to(device)
         reference = kind_of(header.architecture).moved(reference, motion, header.width, header.height)
-    lora = LoRA(_tensors(record.lora_A, device), _tensors(record.lora_B, device), record.rank)
+    residual = None if record.residual is None else torch.from_numpy(record.residual).to(device)
+    lora = LoRA(_tensors(record.lora_A, device), _tensors(record.lora_B, device), record.rank, residual)
     return merge(reference, lora, where)
 
 

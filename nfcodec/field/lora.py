@@ -4,7 +4,9 @@ Every matrix i (a linear layer's (out, in + 1) weight whose last column is the
 bias, or a latent grid) carries factors ``lora_A[i]`` (r_i x columns) and
 ``lora_B[i]`` (rows x r_i); its update is ``delta_weight(i) = lora_B[i] @ lora_A[i] / r_i``.
 r_i is the stream's rank, or less for a matrix narrower than it (the latent field's
-coarse grids). Nothing here depends on which field the matrices belong to.
+coarse grids). A ``residual``, where given, is a dense update of matrix 0 (the latent field's
+finest grid, in a version 12 P-frame) added after its factors'. Nothing here depends on which
+field the matrices belong to.
 """
 
 from __future__ import annotations
@@ -25,16 +27,30 @@ class LoRA:
     lora_A: list[torch.Tensor]
     lora_B: list[torch.Tensor]
     rank: int
+    #: A dense update of matrix 0, of its shape, added after its factors' (None: none).
+    residual: torch.Tensor | None = None
 
     def delta_weight(self, layer: int) -> torch.Tensor:
         """ΔW of matrix ``layer``: (B @ A) / r, r its factors' rank, in the order SPEC.md
-        fixes for exact decoding (zero for rank 0, a frame that repeats its reference)."""
+        fixes for exact decoding (zero for rank 0, a frame that repeats its reference), plus
+        the residual for matrix 0."""
+        return self._with_residual(layer, self.low_rank(layer), None)
+
+    def low_rank(self, layer: int) -> torch.Tensor:
+        """The factors' part of :meth:`delta_weight`: (B @ A) / r, without the residual."""
         return self._over_rank(self.lora_B[layer] @ self.lora_A[layer], layer)
 
     def delta_rows(self, layer: int, rows: torch.Tensor) -> torch.Tensor:
-        """Rows ``rows`` of :meth:`delta_weight`: those rows of B times A, over r, for a fit that
-        reads only some rows of a matrix (a batch's rows of a latent grid)."""
-        return self._over_rank(torch.index_select(self.lora_B[layer], 0, rows) @ self.lora_A[layer], layer)
+        """Rows ``rows`` of :meth:`delta_weight`: those rows of B times A, over r (and of the
+        residual), for a fit that reads only some rows of a matrix (a batch's rows of a latent grid)."""
+        product = self._over_rank(torch.index_select(self.lora_B[layer], 0, rows) @ self.lora_A[layer], layer)
+        return self._with_residual(layer, product, rows)
+
+    def _with_residual(self, layer: int, update: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+        """``update`` of matrix ``layer`` (its ``rows``, when given) plus the residual, for matrix 0."""
+        if layer != 0 or self.residual is None:
+            return update
+        return update + (self.residual if rows is None else torch.index_select(self.residual, 0, rows))
 
     def _over_rank(self, product: torch.Tensor, layer: int) -> torch.Tensor:
         """``product`` of matrix ``layer``'s factors divided by their rank r."""
@@ -48,11 +64,11 @@ class LoRA:
         """``weight`` + ΔW of matrix ``layer``: at rank 1 in one step, ``addcmul``, as B @ A of a
         column by a row is their elementwise products. That step may round once where adding
         :meth:`delta_weight` rounds twice (SPEC.md, section 4); where each product is exact in
-        binary32, as a stream's quantised factors make it, the two give the same bits."""
+        binary32, as a stream's quantised factors make it, the two give the same bits. The residual
+        of matrix 0 is added to the sum after."""
         a, b = self.lora_A[layer], self.lora_B[layer]
-        if a.shape[0] == 1:
-            return torch.addcmul(weight, b, a)
-        return weight + self.delta_weight(layer)
+        updated = torch.addcmul(weight, b, a) if a.shape[0] == 1 else weight + self.low_rank(layer)
+        return updated if layer != 0 or self.residual is None else updated + self.residual
 
     def parameters(self) -> list[torch.Tensor]:
         """All factor tensors, for an optimizer."""
@@ -122,5 +138,5 @@ def factorize(delta: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tenso
 
 def truncate(lora: LoRA, rank: int, ranks: list[int] | None = None) -> LoRA:
     """``lora`` cut to rank ``rank`` (matrix i to ``ranks[i]``, when given), by :func:`factorize`."""
-    factors = [factorize(lora.delta_weight(i), rank if ranks is None else ranks[i]) for i in range(len(lora.lora_A))]
-    return LoRA([a for a, _ in factors], [b for _, b in factors], rank)
+    factors = [factorize(lora.low_rank(i), rank if ranks is None else ranks[i]) for i in range(len(lora.lora_A))]
+    return LoRA([a for a, _ in factors], [b for _, b in factors], rank, lora.residual)

@@ -16,6 +16,7 @@ from .records import (
     modelled_grids,
     pframe_contexts,
     predicted_grids,
+    residual_shape,
 )
 from .sources import hold_writer_lock, partial_path, writer_active
 from .versions import READABLE_VERSIONS, VERSION, WRITTEN_VERSIONS, Features, features, written_version
@@ -48,6 +49,7 @@ __all__ = [
     "pframe_contexts",
     "modelled_grids",
     "predicted_grids",
+    "residual_shape",
     "hold_writer_lock",
     "partial_path",
     "writer_active",

@@ -44,7 +44,7 @@ class StepCodes:
     """The step codes (``nfcodec.coding.steps``) of every coded tensor of a version 5
     stream, given once in its header: an I-frame's parameter matrices, in their order,
     and a P-frame's tensors: its motion grid first where the field has one (version 6),
-    then its factors, A of every matrix then B of every matrix."""
+    then its factors, A of every matrix then B of every matrix, then its residual (version 12)."""
 
     iframe: tuple[int, ...]
     pframe: tuple[int, ...]
@@ -53,12 +53,12 @@ class StepCodes:
         return {"iframe": list(self.iframe), "pframe": list(self.pframe)}
 
     @classmethod
-    def from_body(cls, obj: Any, matrices: int, motion: bool, where: str) -> StepCodes:
+    def from_body(cls, obj: Any, matrices: int, motion: bool, residual: bool, where: str) -> StepCodes:
         """Validate the header's ``steps`` map for a field of ``matrices`` parameter matrices
-        (and a motion grid, with ``motion``)."""
+        (and a motion grid, with ``motion``, and a P-frame residual, with ``residual``)."""
         expect(isinstance(obj, dict), where, "a steps map")
         codes = []
-        for key, count in (("iframe", matrices), ("pframe", 2 * matrices + motion)):
+        for key, count in (("iframe", matrices), ("pframe", 2 * matrices + motion + residual)):
             listed = obj.get(key)
             expect(isinstance(listed, list) and len(listed) == count
                     and all(type(c) is int and 0 <= c < STEP_CODES for c in listed),
@@ -144,8 +144,9 @@ class Header:
         steps = None
         if row.header_steps:
             expect("steps" in body, where, f"'steps' in a version {version} header")
-            steps = StepCodes.from_body(body["steps"], len(architecture.matrix_shapes(width, height)),
-                                        architecture.motion_shape(width, height) is not None, f"{where}, steps")
+            moves = architecture.motion_shape(width, height) is not None
+            steps = StepCodes.from_body(body["steps"], len(architecture.matrix_shapes(width, height)), moves,
+                                        row.residual and moves, f"{where}, steps")
         header = cls(
             width=width,
             height=height,
@@ -160,7 +161,7 @@ class Header:
         )
         if row.value_cap:
             factors = header.architecture.factor_shapes(header.rank, width, height)
-            factors += [header.architecture.motion_shape(width, height) or (0, 0)]
+            factors += [header.architecture.motion_shape(width, height) or (0, 0), residual_shape(header) or (0, 0)]
             values = max(parameter_count(header.architecture, width, height), sum(r * c for r, c in factors))
             expect(values <= MAX_VALUES, where, f"a field and rank of at most {MAX_VALUES} values a frame, got {values}")
         return header
@@ -182,6 +183,14 @@ def _code(arrays: list[np.ndarray], steps: list[int] | None, header: Header, kin
     if steps is not None and tuple(steps) != stream_steps:
         raise ValueError(f"{where}: step codes {list(steps)} differ from the stream's {list(stream_steps)}")
     return code_tensors(arrays, list(stream_steps), where, predicted, packed, bands, flagged, model)
+
+
+def residual_shape(header: Header) -> tuple[int, int] | None:
+    """The shape of a P-frame's residual in a stream with ``header``: its field's first matrix (the
+    latent field's finest grid) where its version has residuals (12), else None."""
+    if not features(written_version(header)).residual:
+        return None
+    return header.architecture.matrix_shapes(header.width, header.height)[0]
 
 
 def pframe_contexts(header: Header) -> bool:
@@ -273,7 +282,9 @@ class PFrame:
     field's layers, capped at the matrix's smaller side for the latent field
     (``factor_shapes``). Rank 0 is no update: the frame repeats ``ref``.
     ``steps`` are the step codes of :meth:`tensors` (the motion grid, A of every matrix,
-    then B of every matrix), as :class:`IFrame` has them. A rank-0 frame has no motion either.
+    then B of every matrix, then the residual), as :class:`IFrame` has them. In version 12 the
+    ``residual``, a dense update of the first matrix (the finest grid), is added after its
+    factors' update. A rank-0 frame has no motion and no residual either.
     """
 
     type: ClassVar[str] = "pframe"
@@ -285,10 +296,14 @@ class PFrame:
     steps: list[int] | None = None
     #: The (dy, dx) grid of ``motion_shape``, in pixels; None without motion or at rank 0.
     motion: np.ndarray | None = field(default=None, repr=False)
+    #: The residual of the first matrix, of its shape (version 12); None before version 12 or at rank 0.
+    residual: np.ndarray | None = field(default=None, repr=False)
 
     def tensors(self) -> list[np.ndarray]:
-        """The coded tensors, in the stream's order: the motion grid (if any), A of every matrix, B of every matrix."""
-        return ([] if self.motion is None else [self.motion]) + [*self.lora_A, *self.lora_B]
+        """The coded tensors, in the stream's order: the motion grid (if any), A of every matrix, B of
+        every matrix, the residual (if any)."""
+        return (([] if self.motion is None else [self.motion]) + [*self.lora_A, *self.lora_B]
+                + ([] if self.residual is None else [self.residual]))
 
     def to_body(self, header: Header) -> Any:
         """The body of this P-frame in a stream with ``header``, in the version it is written in."""
@@ -299,6 +314,10 @@ class PFrame:
         moves = header.architecture.motion_shape(header.width, header.height) is not None
         if moves != (self.motion is not None):
             raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if moves else 'no'} motion grid")
+        residual = residual_shape(header)
+        if (residual is not None) != (self.residual is not None):
+            raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if residual else 'no'} residual "
+                             f"of its first matrix, this record {'none' if residual else 'one'}")
         where = f"frame {self.frame}"
         if not (moves and row.predicted_motion):
             return head + _code(self.tensors(), self.steps, header, self.type, where, packed=row.decay_codes)
@@ -328,6 +347,9 @@ class PFrame:
         motion_shape = header.architecture.motion_shape(header.width, header.height)
         coded = [] if motion_shape is None else [motion_shape]
         coded += header.architecture.factor_shapes(rank, header.width, header.height)
+        residual = row.residual and motion_shape is not None
+        if residual:
+            coded.append(shapes[0])
         steps = _stream_steps(header, cls.type)
         if row.decay_codes is not None:
             assert steps is not None  # headers with decay codes have step codes
@@ -336,7 +358,8 @@ class PFrame:
         else:
             tensors, codes = decode_tensors(body[4], body[5], coded, steps, where, row.pframe_decays == "nibbles")
         motion = tensors.pop(0) if motion_shape is not None else None
-        return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], codes, motion)
+        dense = tensors.pop() if residual else None
+        return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], codes, motion, dense)
 
     @classmethod
     def _repeat(cls, frame: int, ref: int, shapes: list[tuple[int, int]]) -> PFrame:

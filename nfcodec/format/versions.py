@@ -1,7 +1,7 @@
 """What each format version has, one row a version (SPEC.md, section 8): the readers ask this
 table by name (``features(version).predicted_grids``) instead of comparing version numbers.
 
-The writer writes the current versions only: 11 for the latent field with motion, 5 for every
+The writer writes the current versions only: 12 for the latent field with motion, 5 for every
 field without motion (:func:`written_version`). A new version is one new row here, the
 code that reads and writes its new feature, and its golden stream (tests/format/golden).
 """
@@ -61,6 +61,9 @@ class Features:
     predicted_motion: bool = False
     #: Whether an I-frame may code its latent grids by a context model it carries (version 11).
     modelled_grids: bool = False
+    #: Whether a P-frame of the latent field with motion adds a residual to its finest grid (version 12),
+    #: its step code the last of the header's P-frame steps.
+    residual: bool = False
 
     @property
     def value_cap(self) -> bool:
@@ -86,14 +89,15 @@ class Features:
 
 def _row(version: int, head: str, body: str, coding: str | None, latent: bool, motion: bool, steps: bool,
          predicted: bool, decays: str | None, index: str, predicted_motion: bool = False,
-         modelled_grids: bool = False) -> Features:
+         modelled_grids: bool = False, residual: bool = False) -> Features:
     return Features(version, head, body, coding, latent, motion, steps, predicted, decays, index, predicted_motion,
-                    modelled_grids)
+                    modelled_grids, residual)
 
 
 #: Every version this reader reads, and what it has.
 TABLE: dict[int, Features] = {row.version: row for row in (
-    #    version head      body     coding    latent motion steps  predicted decays      index  predicted motion, modelled grids
+    #    version head      body     coding    latent motion steps  predicted decays      index  predicted motion,
+    #    modelled grids, residual
     _row(1, "u32", "map", "dtype", False, False, False, False, None, "map"),
     _row(2, "u32", "map", "coding", False, False, False, False, None, "map"),
     _row(3, "leb128", "array", None, False, False, False, False, "own", "rows"),
@@ -105,11 +109,12 @@ TABLE: dict[int, Features] = {row.version: row for row in (
     _row(9, "leb128", "array", None, True, True, True, True, "contexts", "folded"),
     _row(10, "leb128", "array", None, True, True, True, True, "contexts", "folded", True),
     _row(11, "leb128", "array", None, True, True, True, True, "contexts", "folded", True, True),
+    _row(12, "leb128", "array", None, True, True, True, True, "contexts", "folded", True, True, True),
 )}
 #: The versions this reader reads.
 READABLE_VERSIONS = tuple(TABLE)
 #: The newest version: what a stream of the latent field with motion is written in.
-VERSION = 11
+VERSION = 12
 #: What a stream of a field without motion is written in (the mlp, draft and paper presets).
 STILL_VERSION = 5
 
@@ -125,10 +130,21 @@ WRITTEN_VERSIONS = (STILL_VERSION, VERSION)
 
 def written_version(header: HeaderForm) -> int:
     """The version a stream with ``header`` is written in: the newest whose header has its form
-    (a coding or none, step codes or none) and that asks for motion only if it has motion. The
-    writer writes 11 (the latent field with motion) and 5 (any field without); a header read from
-    an older stream may say 2 or 4, which :class:`~.writer.StreamWriter` refuses."""
+    (a coding or none, step codes or none, a step code for a P-frame's residual or none) and that
+    asks for motion only if it has motion. The writer writes 12 (the latent field with motion) and 5
+    (any field without); a header read from an older stream may say 2, 4 or 11, which
+    :class:`~.writer.StreamWriter` refuses."""
     moves = header.architecture.motion_shape(header.width, header.height) is not None
-    form = (header.coding is not None, header.steps is not None)
+    form = (header.coding is not None, header.steps is not None, has_residual_step(header))
     return max(row.version for row in TABLE.values()
-               if (row.header_coding == "coding", row.header_steps) == form and (moves or not row.motion))
+               if (row.header_coding == "coding", row.header_steps, row.residual) == form and (moves or not row.motion))
+
+
+def has_residual_step(header: HeaderForm) -> bool:
+    """Whether ``header``'s P-frame step codes end with one for a residual (version 12): one code
+    more than the motion grid's and the factors' of its matrices."""
+    if header.steps is None:
+        return False
+    matrices = len(header.architecture.matrix_shapes(header.width, header.height))
+    moves = header.architecture.motion_shape(header.width, header.height) is not None
+    return len(header.steps.pframe) == 2 * matrices + moves + 1

@@ -17,7 +17,8 @@ def _writable(header: Header) -> int:
     version = written_version(header)
     if version not in WRITTEN_VERSIONS:
         raise ValueError(f"this writer writes versions {' and '.join(map(str, WRITTEN_VERSIONS))} only; "
-                         f"a header of version {version} (a coding, or no step codes) is read, not written")
+                         f"a header of version {version} (a coding, no step codes, or none for a residual) is read, "
+                         "not written")
     return version
 
 

@@ -87,7 +87,10 @@ export function warp(grid, motion, m, n, width, height) {
   return { rows, cols, data: out };
 }
 
-/** The weights of a P-frame from its reference's `weights` and its `update` (SPEC.md section 4), as new arrays. */
+/**
+ * The weights of a P-frame from its reference's `weights` and its `update` (SPEC.md section 4), as new arrays:
+ * moved, plus B·A/r, plus a version 12 residual on grid 0.
+ */
 export function applyUpdate(header, weights, update) {
   if (update.rank === 0) return weights;
   const moved = weights.map((w, i) => {
@@ -107,6 +110,9 @@ export function applyUpdate(header, weights, update) {
         for (let k = 0; k < r; k++) s = Math.fround(s + Math.fround(b[p * r + k] * a[k * cols + q]));
         data[p * cols + q] = Math.fround(data[p * cols + q] + Math.fround(s / r));
       }
+    }
+    if (i === 0 && update.residual) {
+      for (let n = 0; n < data.length; n++) data[n] = Math.fround(data[n] + update.residual[n]);
     }
     return { rows, cols, data };
   });

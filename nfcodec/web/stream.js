@@ -1,6 +1,6 @@
-// The stream format of SPEC.md (sections 1, 2, 6 and 7) for versions 11 and 5, the ones nfcodec
-// writes, and version 10 (11 without modelled grids): preamble, record framing and CRC, header,
-// I-frame and P-frame records, the index.
+// The stream format of SPEC.md (sections 1, 2, 6 and 7) for versions 12 and 5, the ones nfcodec
+// writes, and versions 10 and 11 (12 without modelled grids, and without P-frame residuals):
+// preamble, record framing and CRC, header, I-frame and P-frame records, the index.
 // Records come in as bytes; where the bytes come from is fetch.js's business.
 
 import { decode as unpackMsgpack } from "./vendor/msgpack/index.mjs";
@@ -13,8 +13,8 @@ export const MAGIC = [0x89, 0x4e, 0x46, 0x56, 0x0d, 0x0a, 0x1a, 0x0a];
 export const SYNC = [0x4e, 0x46, 0x52, 0x43];
 export const PREAMBLE_SIZE = 12;
 export const FOOTER_SIZE = 16;
-/** The versions this player reads: those nfcodec writes, and 10. */
-export const VERSIONS = [5, 10, 11];
+/** The versions this player reads: those nfcodec writes, and 10 and 11. */
+export const VERSIONS = [5, 10, 11, 12];
 const MAX_VALUES = 2 ** 24;
 const RECORD_KINDS = { 0: "iframe", 1: "pframe", 2: "index" };
 
@@ -22,7 +22,7 @@ const RECORD_KINDS = { 0: "iframe", 1: "pframe", 2: "index" };
 export function preambleVersion(bytes) {
   check(bytes.length >= PREAMBLE_SIZE && MAGIC.every((b, i) => bytes[i] === b), "not an .nfv stream");
   const version = new DataView(bytes.buffer, bytes.byteOffset, bytes.byteLength).getUint32(8, true);
-  check(VERSIONS.includes(version), `format version ${version}: this player reads versions 5, 10 and 11`);
+  check(VERSIONS.includes(version), `format version ${version}: this player reads versions 5, 10, 11 and 12`);
   return version;
 }
 
@@ -94,18 +94,21 @@ export function parseHeader(body, version) {
   for (let l = 0; l < levels; l++) shapes.push([ceilDiv(height, 2 ** l), ceilDiv(width, 2 ** l)]);
   for (let i = 0; i + 1 < dims.length; i++) shapes.push([dims[i + 1], dims[i] + 1]);
   const motion = block === undefined ? null : [2 * ceilDiv(height, block), ceilDiv(width, block)];
+  const residual = version >= 12 && motion ? shapes[0] : null;
   const k = shapes.length;
   const codes = (list, n) => Array.isArray(list) && list.length === n && list.every((v) => inRange(v, 0, 255));
-  check(steps && codes(steps.iframe, k) && codes(steps.pframe, 2 * k + (motion ? 1 : 0)), "the header's steps do not fit its field");
+  check(steps && codes(steps.iframe, k) && codes(steps.pframe, 2 * k + (motion ? 1 : 0) + (residual ? 1 : 0)),
+    "the header's steps do not fit its field");
   const count = (list) => list.reduce((sum, [r, c]) => sum + r * c, 0);
   const factors = shapes.reduce((sum, [r, c]) => {
     const ri = latent ? Math.min(rank, r, c) : rank;
     return sum + ri * (r + c);
   }, 0);
-  check(count(shapes) <= MAX_VALUES && factors + (motion ? motion[0] * motion[1] : 0) <= MAX_VALUES,
+  const moving = (motion ? motion[0] * motion[1] : 0) + (residual ? residual[0] * residual[1] : 0);
+  check(count(shapes) <= MAX_VALUES && factors + moving <= MAX_VALUES,
     "the header's field holds more than 2^24 values a frame");
   return {
-    version, width, height, fps, mode, rank, latent, levels, shapes, motion, block,
+    version, width, height, fps, mode, rank, latent, levels, shapes, motion, residual, block,
     frequencies: latent ? 0 : arch.frequencies, hiddenLayers: arch.hidden_layers, hiddenWidth: arch.hidden_width,
     steps: { iframe: steps.iframe, pframe: steps.pframe }, encoder: body.encoder, settings: body.settings ?? {},
   };
@@ -123,7 +126,7 @@ export function frameOf(header, body) {
   check(kind !== "index", "the index where a frame was expected");
   const frame = body[1];
   if (kind === "iframe") {
-    check((body.length === 4 || (body.length === 5 && header.version === 11)) && inRange(frame, 0, 2 ** 40)
+    check((body.length === 4 || (body.length === 5 && header.version >= 11)) && inRange(frame, 0, 2 ** 40)
       && body.slice(2).every((b) => b instanceof Uint8Array), "an I-frame record of the wrong form");
     return { frame, distance: 0, rank: 0 };
   }
@@ -186,11 +189,12 @@ function factorShapes(header, rank) {
 
 /**
  * A P-frame record's update (SPEC.md 2.4 and 2.5): {rank, ranks, motion (Float32Array of the
- * (2m, n) grid, or null), a, b (Float32Arrays)}; rank 0 (a repeat) has no factors.
+ * (2m, n) grid, or null), a, b (Float32Arrays), residual (Float32Array of grid 0's shape, version
+ * 12, or null)}; rank 0 (a repeat) has no factors.
  */
 export function pframeUpdate(header, body) {
   const rank = body[3];
-  if (rank === 0) return { rank, ranks: [], motion: null, a: [], b: [] };
+  if (rank === 0) return { rank, ranks: [], motion: null, a: [], b: [], residual: null };
   const { ranks, shapes } = factorShapes(header, rank);
   const steps = header.steps.pframe;
   let tensors;
@@ -199,7 +203,7 @@ export function pframeUpdate(header, body) {
     tensors = wholeWordTensors(body[4], body[5], shapes, steps);
   } else {
     const data = body[4];
-    const all = [header.motion, ...shapes];
+    const all = [header.motion, ...shapes, ...(header.residual ? [header.residual] : [])];
     const [h, at] = leb128(data, 0, 3);
     const peak = Math.floor(h / 2);
     predicted = h % 2 === 1;
@@ -225,8 +229,9 @@ export function pframeUpdate(header, body) {
     motion = scaled(q, step);
   }
   const values = tensors.map(({ q, step }) => scaled(q, step));
+  const residual = header.residual ? values.pop() : null;
   const k = header.shapes.length;
-  return { rank, ranks, motion, a: values.slice(0, k), b: values.slice(k) };
+  return { rank, ranks, motion, a: values.slice(0, k), b: values.slice(k), residual };
 }
 
 /**

@@ -12,7 +12,7 @@ from nfcodec.coding.context_model import LAYER_SHAPES, MODEL_BYTES, NEIGHBOURS, 
 from nfcodec.coding.priors import code_tensors, decode_tensors
 from nfcodec.coding.steps import quantised, step_code
 from nfcodec.errors import CorruptRecordError
-from nfcodec.format import Header, IFrame, LatentArchitecture, StepCodes, StreamReader, StreamWriter
+from nfcodec.format import VERSION, Header, IFrame, LatentArchitecture, StepCodes, StreamReader, StreamWriter
 
 STEP = step_code(2**-6)
 
@@ -104,7 +104,7 @@ ARCH = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1, motion_bloc
 def header(width: int, height: int) -> Header:
     count = len(ARCH.matrix_shapes(width, height))
     return Header(width=width, height=height, fps=(25, 1), mode="sequential", rank=2, architecture=ARCH,
-                  encoder="test", steps=StepCodes((STEP,) * count, (step_code(2**-3),) + (STEP,) * (2 * count)))
+                  encoder="test", steps=StepCodes((STEP,) * count, (step_code(2**-3),) + (STEP,) * (2 * count) + (STEP,)))
 
 
 def iframe(width: int, height: int, model: ContextModel | None) -> IFrame:
@@ -154,7 +154,7 @@ def test_a_stream_with_modelled_grids_reads_back_through_the_reader():
     writer.write_frame(iframe(48, 32, checkerboard_model()))
     writer.close()
     reader = StreamReader(io.BytesIO(buffer.getvalue()), "mem")
-    assert reader.version == 11 and reader.read_frame(0).context_model == checkerboard_model()
+    assert reader.version == VERSION and reader.read_frame(0).context_model == checkerboard_model()
 
 
 def test_a_model_outside_its_integer_ranges_is_refused_not_wrapped():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import struct
 from dataclasses import replace
 from pathlib import Path
 
@@ -243,16 +242,19 @@ def test_resume_refuses_other_settings_and_keeps_the_partial_stream(tmp_path, mo
 
 
 @pytest.mark.slow
-def test_resume_refuses_a_stream_of_another_format_version(tmp_path, monkeypatch):
-    """A partial version 6 stream (0.8's records) is not continued with version 10 records."""
+def test_resume_refuses_a_stream_of_another_format_version(tmp_path):
+    """A partial version 11 stream (the golden one of the default preset, cut before its index as if
+    its writer died) is not continued with version 12 records, and is left as it was."""
+    from nfcodec.testing import records
+
     out = tmp_path / "clip.nfv"
-    encode_interrupted(monkeypatch, out, LATENT, 2, size=(32, 24))
+    data = (Path(__file__).resolve().parents[1] / "format" / "golden" / "v11_default.nfv").read_bytes()
     part = Path(partial_path(str(out)))
-    written = part.read_bytes()
-    part.write_bytes(written[:8] + struct.pack("<I", 6) + written[12:])
-    with pytest.raises(nfcodec.SettingsError, match=f"format version is 6, this encoder writes {VERSION}"):
-        encode_file(str(SYNTHETIC), str(out), LATENT, size=(32, 24), resume=True, device="cpu")
-    assert part.read_bytes()[12:] == written[12:]
+    cut = data[:records(data)[-1][0]]
+    part.write_bytes(cut)
+    with pytest.raises(nfcodec.SettingsError, match=f"format version is 11, this encoder writes {VERSION}"):
+        encode_file(str(SYNTHETIC), str(out), LATENT, size=(16, 12), resume=True, device="cpu")
+    assert part.read_bytes() == cut
 
 
 def test_a_forced_encode_leaves_the_finished_stream_until_it_finishes(tmp_path, monkeypatch):
@@ -508,3 +510,52 @@ def test_a_p_frame_climbs_every_eighth_frame_and_else_keeps_the_rank_before(tmp_
     climbs = [frame for frame, ladder in enumerate(ladders, 1) if ladder == (1, 4, 16)]
     assert climbs == [1, CLIMB_EVERY + 1, 2 * CLIMB_EVERY + 1] and all(ladder in ((1,), (1, 4, 16)) for ladder in ladders)
     assert kept > 1 and after == [(1, kept), (1, 4, 16)]
+
+
+def test_a_p_frame_keeps_a_residual_of_its_finest_grid_where_that_costs_less(tmp_path, monkeypatch):
+    """Format 12: where the ladder climbs, a P-frame is fitted with and without a residual of its
+    finest grid and the cheaper kept. A patch of noise that the frame before lacks (of full rank,
+    which a low-rank update pays for row by row) keeps a residual at --lambda 1e-6, and the stream
+    costs less (MSE plus lambda x bits per pixel) than the same encode without the choice."""
+    from nfcodec.encoder.frames import FrameFitter
+    from nfcodec.format import StreamReader
+
+    frames = list(read_frames(str(BBB_CALM), (64, 36), 0, 2))
+    frames[1] = frames[0].copy()
+    frames[1][10:18, 20:28] = np.random.default_rng(0).integers(0, 256, (8, 8, 3), dtype=np.uint8)
+
+    def encoded(name: str) -> tuple[float, np.ndarray]:
+        report = encode_frames(tmp_path / name, frames, LATENT, rd_lambda=1e-6)[1]
+        with open(tmp_path / name, "rb") as file:
+            residual = StreamReader(file, name).read_frame(1).residual
+        return 10 ** (-report.psnr / 10) + 1e-6 / (64 * 36) * 8 * report.bytes, residual
+
+    chosen, residual = encoded("chosen.nfv")
+    monkeypatch.setattr(FrameFitter, "_residual_options", lambda self, frame: (False,))
+    without, none = encoded("without.nfv")
+    assert residual.shape == (36, 64) and np.count_nonzero(residual) > 0 and not np.any(none)
+    assert chosen < without
+
+
+def test_between_climbs_a_p_frame_fits_the_residual_choice_the_frame_before_kept(tmp_path):
+    """Only where the ladder climbs are both fits made; the frames between fit with a residual
+    exactly when the frame taken before them kept a non-zero one."""
+    from nfcodec.encoder.frames import CLIMB_EVERY
+    from nfcodec.format import PFrame
+
+    frames = list(read_frames(str(BBB_CALM), (64, 36), 0, 1))
+    with open(tmp_path / "a.nfv", "wb") as file:
+        encoder = Encoder(file, LATENT, width=64, height=36, fps=(24, 1), device="cpu")
+        encoder.encode(frames[0])
+        fitter = encoder.fitter
+        assert [fitter._residual_options(k) for k in (1, 2, CLIMB_EVERY + 1)] == [(False, True), (False,), (False, True)]
+        shapes = fitter.plan.architecture.factor_shapes(1, 64, 36)
+        half = len(shapes) // 2
+        factors = [np.zeros(shape, np.float32) for shape in shapes]
+        motion = np.zeros(fitter.plan.architecture.motion_shape(64, 36), np.float32)
+        residual = np.zeros((36, 64), np.float32)
+        residual[3, 5] = 0.0625
+        fitter.take(PFrame(1, 0, 1, factors[:half], factors[half:], list(fitter.plan.pframe_codes), motion, residual))
+        assert [fitter._residual_options(k) for k in (2, CLIMB_EVERY + 1)] == [(True,), (False, True)]
+        fitter.take(PFrame(2, 1, 1, factors[:half], factors[half:], list(fitter.plan.pframe_codes), motion, 0 * residual))
+        assert fitter._residual_options(3) == (False,)

@@ -566,7 +566,7 @@ def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
         assert peak > 0 and len(priors) == offset + len(steps)
     with pytest.raises(ValueError, match="differ from the stream's"):
         IFrame(0, written[0].matrices, [CODES[1]] * 2).to_body(V5)
-    with pytest.raises(ValueError, match="writes versions 5 and 11 only"):
+    with pytest.raises(ValueError, match="writes versions 5 and 12 only"):
         StreamWriter(io.BytesIO(), V3)
 
 
@@ -654,44 +654,53 @@ def test_record_bytes_split_every_byte_of_a_record():
 # -- versions 6 and 7: motion for the latent-grid field ------------------------------------
 
 MOVING = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1, motion_block=4)
-#: A version 11 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2.
+#: A version 12 stream of 8 x 6 pixels: grids of 6 x 8 and 3 x 4, a motion grid of (2 x 2) x 2, a
+#: P-frame residual of grid 0 on a step of 2^-5.
 V7 = Header(width=8, height=6, fps=(25, 1), mode="sequential", rank=2, architecture=MOVING, encoder="test",
-            steps=StepCodes((CODES[0],) * 4, (step_code(2**-3),) + (CODES[0],) * 4 + (CODES[1],) * 4))
+            steps=StepCodes((CODES[0],) * 4, (step_code(2**-3),) + (CODES[0],) * 4 + (CODES[1],) * 4
+                            + (step_code(2**-5),)))
+#: V7 as a version 11 stream's header: no step code for a residual.
+V11 = replace(V7, steps=replace(V7.steps, pframe=V7.steps.pframe[:-1]))
 
 
 def make_moving_stream() -> tuple[bytes, list]:
-    """An I-frame, two moving P-frames on the previous frame, and a rank-0 repeat."""
+    """An I-frame, two moving P-frames on the previous frame (the first with a residual of grid 0,
+    the second with an all-zero one), and a rank-0 repeat."""
     rng = np.random.default_rng(6)
     shapes = MOVING.matrix_shapes(8, 6)
     records = [IFrame(0, [0.3 * t for t in _rng_layers(rng, shapes)])]
     for k in (1, 2):
         factors = _rng_layers(rng, MOVING.factor_shapes(2, 8, 6))
         motion = rng.normal(0, 1.5, MOVING.motion_shape(8, 6)).astype(np.float32)
-        records.append(PFrame(k, k - 1, 2, factors[:4], [0.05 * b for b in factors[4:]], motion=motion))
+        residual = np.zeros(shapes[0], np.float32)
+        if k == 1:  # a draw whose damaged forms the coder's end state finds (as most, not all, are: the CRC finds all)
+            residual[2:4, 3:6] = np.random.default_rng(1).integers(-4, 5, (2, 3)) * 2.0**-5
+        records.append(PFrame(k, k - 1, 2, factors[:4], [0.05 * b for b in factors[4:]], motion=motion,
+                              residual=residual))
     records.append(PFrame(3, 2, 0, [], []))
     return _written(V7, records), records
 
 
 def moving(version: int) -> tuple[bytes, Header]:
-    """A moving stream of ``version`` and its header: :func:`make_moving_stream` (11), or the golden
-    stream of an older version (6 to 10; 6 to 8 hold the golden version 9 stream's integers)."""
-    if version == 11:
+    """A moving stream of ``version`` and its header: :func:`make_moving_stream` (12), or the golden
+    stream of an older version (6 to 11; 6 to 8 hold the golden version 9 stream's integers)."""
+    if version == 12:
         return make_moving_stream()[0], V7
     data, reader = golden(f"v{version}_moving")
     return data, reader.header
 
 
 def test_moving_pframes_warp_the_reference_grids_before_the_update():
-    """The motion grid is coded first on its step; the decoder warps, then adds B·A/r, and
-    SPEC.md's decoder (binary64) agrees; a repeat carries no motion."""
+    """The motion grid is coded first on its step; the decoder warps, then adds B·A/r and the
+    residual of grid 0, and SPEC.md's decoder (binary64) agrees; a repeat carries no motion."""
     import nfcodec
     from nfcodec.field import warp
     from nfcodec.testing import SpecStream
 
     data, written = make_moving_stream()
-    assert struct.unpack("<I", data[8:12]) == (11,)
+    assert struct.unpack("<I", data[8:12]) == (12,)
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.header == V7 and reader.header.version == 11
+    assert reader.complete and reader.header == V7 and reader.header.version == 12
     expected = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
     spec = SpecStream(data)
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
@@ -705,8 +714,11 @@ def test_moving_pframes_warp_the_reference_grids_before_the_update():
                 assert not torch.equal(moved[0], expected[0])
                 expected = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / a.shape[0]
                             for w, a, b in zip(moved, record.lora_A, record.lora_B)]
+                np.testing.assert_array_equal(record.residual, written[k].residual)  # on the grid of 2^-5 already
+                assert np.any(record.residual) == (k == 1)
+                expected[0] = expected[0] + torch.from_numpy(record.residual)
             else:
-                assert record.rank == 0 and record.motion is None
+                assert record.rank == 0 and record.motion is None and record.residual is None
             for got, want, mine in zip(stream.weights(k), expected, spec.weights(k)):
                 assert torch.equal(got, want), k
                 np.testing.assert_allclose(mine, want.numpy(), rtol=0, atol=1e-5)
@@ -803,7 +815,7 @@ def test_a_version_7_iframe_stores_what_the_prediction_of_its_grids_misses():
     ramp = np.add.outer(np.arange(6), np.arange(8)).astype(np.float32) * np.float32(steps[0]) * 5
     smooth = IFrame(0, [ramp, ramp[::2, ::2].copy(), *written[0].matrices[2:]])
     five = replace(V7, architecture=replace(MOVING, motion_block=0),
-                   steps=StepCodes(V7.steps.iframe, V7.steps.pframe[1:]))
+                   steps=StepCodes(V7.steps.iframe, V11.steps.pframe[1:]))
     assert five.version == 5 and len(smooth.to_body(V7)[3]) < len(smooth.to_body(five)[3])
     restored = IFrame.from_body(smooth.to_body(V7), V7, "frame 0", 9)
     np.testing.assert_array_equal(restored.matrices[0], ramp)
@@ -879,7 +891,7 @@ SIX_BIN_DAMAGE = [
     lambda b: b[:5] + [b[5][:-4]],                  # a word short
     lambda b: b[:3] + [0] + b[4:],                  # rank 0 with motion and factors
 ]
-#: Damage no writer leaves in a version 8 to 11 P-frame (its peak and code in one bin).
+#: Damage no writer leaves in a version 8 to 12 P-frame (its peak and code in one bin).
 ONE_BIN_DAMAGE = [
     lambda b: b[:4] + [b[4][:-1]],                  # a byte short
     lambda b: b[:4] + [b[4] + b"\x01"],             # a byte too many
@@ -891,7 +903,7 @@ ONE_BIN_DAMAGE = [
 
 
 @pytest.mark.parametrize("version, damage", [(v, d) for v in (7, 6) for d in SIX_BIN_DAMAGE]
-                         + [(v, d) for v in (11, 8) for d in ONE_BIN_DAMAGE])
+                         + [(v, d) for v in (12, 8) for d in ONE_BIN_DAMAGE])
 def test_hostile_moving_pframes_are_corrupt_records(damage, version):
     data, header = moving(version)
     body = body_of(data, records(data)[2])  # frame 1
@@ -900,11 +912,11 @@ def test_hostile_moving_pframes_are_corrupt_records(damage, version):
         PFrame.from_body(damage(body), header, "frame 1", version)
 
 
-@pytest.mark.parametrize("version", [11, 10, 9, 8])
-def test_a_version_8_to_11_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
-    """[1, frame, distance, rank, data]: the peak (versions 10 and 11: 2 x peak + whether the motion grid
-    is predicted), then one rANS stream that starts with the 9 decay codes, its last word without
-    its zero top bytes (whole words once padded)."""
+@pytest.mark.parametrize("version", [12, 11, 10, 9, 8])
+def test_a_version_8_to_12_pframe_codes_its_decays_with_its_integers_in_one_bin(version):
+    """[1, frame, distance, rank, data]: the peak (versions 10 to 12: 2 x peak + whether the motion grid
+    is predicted), then one rANS stream that starts with the 9 decay codes (10 with version 12's
+    residual), its last word without its zero top bytes (whole words once padded)."""
     from nfcodec.coding.leb128 import read_leb128
     from nfcodec.coding.prediction import band_residuals
 
@@ -978,9 +990,9 @@ def test_a_version_7_pframe_of_an_odd_count_of_decays_ends_in_a_zero_nibble():
     (lambda b: {**b, "steps": {**b["steps"], "pframe": b["steps"]["pframe"][1:]}}, False, "'pframe' as 9 step codes"),
 ])
 def test_versions_6_and_7_headers_are_the_moving_latent_field(change, five, message, version):
-    assert Header.from_body(V7.to_body(), "header", version=version) == V7
+    assert Header.from_body(V11.to_body(), "header", version=version) == V11
     with pytest.raises(CorruptRecordError, match=message.format(version=version)):
-        Header.from_body(change(V7.to_body()), "header", version=5 if five else version)
+        Header.from_body(change(V11.to_body()), "header", version=5 if five else version)
 
 
 @pytest.mark.parametrize("version", [6, 7])
@@ -992,13 +1004,14 @@ def test_a_frequency_field_in_versions_6_and_7_is_a_damaged_header(version):
 def test_the_version_table_says_what_each_version_has():
     from nfcodec.format import READABLE_VERSIONS, WRITTEN_VERSIONS, written_version
 
-    assert READABLE_VERSIONS == tuple(range(1, 12)) and WRITTEN_VERSIONS == (5, 11)
-    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9, 10, 11]
-    assert [v for v in READABLE_VERSIONS if features(v).predicted_motion] == [10, 11]
-    assert [v for v in READABLE_VERSIONS if features(v).modelled_grids] == [11]
+    assert READABLE_VERSIONS == tuple(range(1, 13)) and WRITTEN_VERSIONS == (5, 12)
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9, 10, 11, 12]
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_motion] == [10, 11, 12]
+    assert [v for v in READABLE_VERSIONS if features(v).modelled_grids] == [11, 12]
+    assert [v for v in READABLE_VERSIONS if features(v).residual] == [12]
     assert [v for v in READABLE_VERSIONS if features(v).body == "map"] == [1, 2]
-    assert [features(v).decay_codes for v in (7, 8, 9, 10, 11)] == [None, entropy.PLAIN_CODES] + [entropy.CONTEXT_CODES] * 3
-    assert [written_version(h) for h in (HEADER, V3, V5, V7, replace(V7, steps=None))] == [2, 4, 5, 11, 4]
+    assert [features(v).decay_codes for v in (7, 8, 9, 10, 11, 12)] == [None, entropy.PLAIN_CODES] + [entropy.CONTEXT_CODES] * 4
+    assert [written_version(h) for h in (HEADER, V3, V5, V7, V11, replace(V7, steps=None))] == [2, 4, 5, 12, 11, 4]
 
 
 def test_a_pframe_codes_its_motion_grid_predicted_where_that_is_shorter():
@@ -1018,7 +1031,8 @@ def test_a_pframe_codes_its_motion_grid_predicted_where_that_is_shorter():
     records_ = [IFrame(0, [0.3 * t for t in _rng_layers(rng, shapes)])]
     for k, motion in ((1, pan), (2, alone)):
         factors = _rng_layers(rng, MOVING.factor_shapes(2, 8, 6))
-        records_.append(PFrame(k, k - 1, 2, factors[:4], [0.05 * b for b in factors[4:]], motion=motion.astype(np.float32)))
+        records_.append(PFrame(k, k - 1, 2, factors[:4], [0.05 * b for b in factors[4:]], motion=motion.astype(np.float32),
+                               residual=np.zeros(shapes[0], np.float32)))
     data = _written(V7, records_)
     reader = StreamReader(io.BytesIO(data), "mem")
     spec = SpecStream(data)
@@ -1036,7 +1050,7 @@ def test_a_pframe_codes_its_motion_grid_predicted_where_that_is_shorter():
 
 
 def _code_form(record: PFrame, predicted: bool) -> bytes:
-    """The ``data`` of ``record`` in a version 11 stream with ``V7``'s header, its motion grid predicted or not."""
+    """The ``data`` of ``record`` in a version 12 stream with ``V7``'s header, its motion grid predicted or not."""
     from nfcodec.coding.entropy import CONTEXT_CODES
     from nfcodec.coding.priors import code_tensors
 

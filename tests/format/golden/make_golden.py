@@ -1,4 +1,4 @@
-"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 11 and
+"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 12 and
 what they decode to. Run by hand only, never by the tests.
 
 These files were made with nfcodec 0.9.6's writers at commit bb0ba5b (the last commit whose
@@ -9,8 +9,10 @@ production code still wrote versions 1 to 8), by::
 
 Later commits' writers write versions 5 and 9 (then 10) only, so the streams of versions 1 to 9 come
 from bb0ba5b alone. The version 10 streams were made by nfcodec 0.9.8's writer at 4deba92, the
-first to write it, and the version 11 streams by the writer after it, each by
-``python -m tests.format.golden.make_golden --current tests/format/golden``. Each
+first to write it, the version 11 streams by the writer after it, and the version 12 streams by the
+writer of nfcodec 0.9.8 after that, each by
+``python -m tests.format.golden.make_golden --current tests/format/golden`` (which makes the
+current version's streams only). Each
 stream ``NAME.nfv`` comes with ``NAME.npz``: ``frames`` (every frame as ``nfcodec.open(path)[k]``
 renders it, uint8, (n, H, W, 3)) and ``w{k}_{i}`` (matrix i of frame k's field, float32).
 The streams, by version (the versions that have both field kinds have one stream of each):
@@ -30,7 +32,9 @@ The streams, by version (the versions that have both field kinds have one stream
 - v11_moving: v10_moving's records as today's writer writes them; v11_modelled: at 48x32, an
   I-frame of a noisy checkerboard that a context model made by hand codes (modelled grids), then
   P-frames without motion; v11_default: a real encode with the default preset (its I-frame, too
-  small for a model to pay, has predicted grids).
+  small for a model to pay, has predicted grids);
+- v12_moving: v11_moving's records, each P-frame with a residual of grid 0 (a clustered patch in
+  frame 1, none in frame 2); v12_default: a real encode with the default preset.
 """
 
 from __future__ import annotations
@@ -49,8 +53,8 @@ from nfcodec.format.records import Index, IndexEntry
 MLP = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
 LATENT = LatentArchitecture(levels=2, hidden_width=4, hidden_layers=1)
 MOVING = replace(LATENT, motion_block=4)
-#: Step codes of I-frame matrices (2^-6), factors A (2^-6) and B (0.01), and motion (2^-3).
-MATRIX, A, B, MOTION = 24, 24, 29, 12
+#: Step codes of I-frame matrices (2^-6), factors A (2^-6) and B (0.01), motion (2^-3) and a residual (2^-5).
+MATRIX, A, B, MOTION, RESIDUAL = 24, 24, 29, 12, 20
 SMALL, LARGE = (8, 6), (16, 12)
 #: The version 11 stream's size: grids large enough for a context model to pay for its 164 bytes.
 WIDE = (48, 32)
@@ -188,15 +192,20 @@ def checkerboard_model():
 
 
 def current() -> dict[str, bytes]:
-    """The version 11 streams, written by today's writer."""
+    """The version 12 streams, written by today's writer."""
     moving = with_steps(header(MOVING, LARGE))
+    moving = replace(moving, steps=replace(moving.steps, pframe=moving.steps.pframe + (RESIDUAL,)))
     records = moving_frames(moving)
     rows, columns = MOVING.motion_shape(LARGE[0], LARGE[1])
     pan = np.concatenate([np.full((rows // 2, columns), 1.25), np.linspace(-1, 1, columns)[None].repeat(rows // 2, 0)])
     records[2] = replace(records[2], motion=pan.astype(np.float32))
-    streams = {"v11_moving": written(moving, records), "v11_modelled": modelled(),
-               "v11_default": encoded("default", LARGE, 3, iframe_iterations=40, pframe_iterations=8)}
-    return streams
+    finest = MOVING.grid_shapes(*LARGE)[0]
+    patch = np.zeros(finest, np.float32)
+    patch[3:6, 4:9] = np.random.default_rng(12).integers(-6, 7, (3, 5)) * 2.0**-5
+    records[1] = replace(records[1], residual=patch)
+    records[2] = replace(records[2], residual=np.zeros(finest, np.float32))
+    return {"v12_moving": written(moving, records),
+            "v12_default": encoded("default", LARGE, 3, iframe_iterations=40, pframe_iterations=8)}
 
 
 def written(head: Header, records: list) -> bytes:
