@@ -338,7 +338,9 @@ class FrameFitter:
         With a target PSNR: a frame the reference already explains costs a
         rank-0 record; otherwise training stops once the target is reached,
         and the record keeps the smallest rank (truncating the update by SVD)
-        whose stored form still reaches it.
+        whose stored form still reaches it. Its fit has no residual: one stopped at
+        the target before the rate term had pruned it took the action sample's
+        ``--target-psnr 27`` from 408 B a frame to 1 670 (docs/notes.md#residual).
         """
         assert self._key is not None
         ref = frame - 1 if self.plan.mode == "sequential" else self._key[0]
@@ -356,7 +358,7 @@ class FrameFitter:
         start = self._motion_start(reference, image, shown)
         goal = 10 ** (-(target_psnr + TARGET_MARGIN_DB) / 10)
         lora, motion, iterations = self._fit_factors(target, reference, self.plan.pframe, generator, start, goal=goal,
-                                                on_iteration=on_iteration)
+                                                     on_iteration=on_iteration, residual=False)
         for rank in [r for r in (1, 2, 4, 8, 16, 32, 64, 128) if r < lora.rank] + [lora.rank]:
             cut = truncate(lora, rank, self._ranks(rank)) if rank < lora.rank else lora
             record = self._pframe(frame, ref, cut, motion)

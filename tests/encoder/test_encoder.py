@@ -559,3 +559,16 @@ def test_between_climbs_a_p_frame_fits_the_residual_choice_the_frame_before_kept
         assert [fitter._residual_options(k) for k in (2, CLIMB_EVERY + 1)] == [(True,), (False, True)]
         fitter.take(PFrame(2, 1, 1, factors[:half], factors[half:], list(fitter.plan.pframe_codes), motion, 0 * residual))
         assert fitter._residual_options(3) == (False,)
+
+
+def test_rate_control_fits_p_frames_without_a_residual(tmp_path):
+    """Under --target-psnr a P-frame's fit stops at the target, before the rate term would have
+    pruned a residual, so it fits none: its record's residual is all zeros (format 12)."""
+    from nfcodec.format import StreamReader
+
+    frames = list(read_frames(str(BBB_CALM), (64, 36), 0, 2))
+    reports = encode_frames(tmp_path / "a.nfv", frames, LATENT, target_psnr=40.0)
+    with open(tmp_path / "a.nfv", "rb") as file:
+        record = StreamReader(file, "a.nfv").read_frame(1)
+    assert reports[1].kind == "pframe" and record.rank > 0
+    assert record.residual is not None and not np.any(record.residual)
