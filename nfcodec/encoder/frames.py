@@ -20,7 +20,7 @@ import torch
 from ..coding.context_model import ContextModel
 from ..coding.steps import quantised
 from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
-from ..format import Header, IFrame, PFrame, as_stored, stored_with_size
+from ..format import Header, IFrame, PFrame, as_stored, residual_shape, stored_with_size
 from .context_fit import DRAWS, FEWEST_LATENTS, ITERATIONS, REFIT_ITERATIONS, fit_context_model, grid_bits
 from .fits import RateSwitch, fit_base, fit_lora
 from .motion import estimate_motion
@@ -446,9 +446,8 @@ class FrameFitter:
     def _pframe(self, frame: int, ref: int, lora: LoRA, motion: torch.Tensor | None = None) -> PFrame:
         if lora.rank == 0:
             return cast(PFrame, as_stored(PFrame(frame, ref, 0, [], []), self.header))
-        residual = None
-        if self.plan.residual:
-            finest = self.plan.architecture.grid_shapes(self.plan.width, self.plan.height)[0]
+        finest, residual = residual_shape(self.header), None
+        if finest is not None:
             residual = np.zeros(finest, np.float32) if lora.residual is None else lora.residual.cpu().numpy()
         return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
                       list(self.plan.pframe_codes), None if motion is None else motion.cpu().numpy(), residual)

@@ -68,7 +68,7 @@ class LoRA:
         of matrix 0 is added to the sum after."""
         a, b = self.lora_A[layer], self.lora_B[layer]
         updated = torch.addcmul(weight, b, a) if a.shape[0] == 1 else weight + self.low_rank(layer)
-        return updated if layer != 0 or self.residual is None else updated + self.residual
+        return self._with_residual(layer, updated, None)
 
     def parameters(self) -> list[torch.Tensor]:
         """All factor tensors, for an optimizer."""
