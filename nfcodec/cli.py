@@ -286,6 +286,13 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("--threads", type=int, help="Run the fits on at most N threads [default: OMP_NUM_THREADS, else every "
               "CPU this process may use]; the stream is the same on any number.")
 @click.option("--keyint", type=int, help="Start a new I-frame every N frames [default: only the first].")
+@click.option("--bframes", type=int,
+              help="B-frames between two P-frames, each on the blend of the two (0: low delay, every frame on the one "
+              "before)  [default: " + ", ".join(f"{name} {preset.bframes}" for name, preset in PRESETS.items())
+              + "; 0 with --mode independent or --target-psnr]")
+@click.option("--b-adapt/--no-b-adapt", "adapt_bframes", default=True, show_default=True,
+              help="Try each group's first frames with B-frames and without and keep the cheaper order; "
+              "--no-b-adapt: every group has them.")
 @click.option("--seed", type=int, default=EncodeSettings.seed, show_default=True,
               help="Random seed (0 to 2^32 - 1). The same seed and settings give the same stream on this machine, "
               "whatever --jobs, --threads or a busy CPU.")
@@ -299,8 +306,8 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
 @click.option("-q", "--quiet", is_flag=True, help="No progress, only the summary.")
 def encode(source: str, output: str | None, rank: int | None, mode: str, preset: str, size: str | None, start: str,
            frames: int | None, rd_lambda: float, target_psnr: float | None, jobs: int, backend: str,
-           threads: int | None, keyint: int | None, seed: int, device: str, iframe_iterations: int | None,
-           pframe_iterations: int | None, resume: bool, force: bool, quiet: bool) -> None:
+           threads: int | None, keyint: int | None, bframes: int | None, adapt_bframes: bool, seed: int, device: str,
+           iframe_iterations: int | None, pframe_iterations: int | None, resume: bool, force: bool, quiet: bool) -> None:
     """Encode a video file (anything FFmpeg reads) into an .nfv stream.
 
     CLIP may be - to read YUV4MPEG2 from stdin, as in
@@ -324,7 +331,8 @@ def encode(source: str, output: str | None, rank: int | None, mode: str, preset:
     try:
         settings = EncodeSettings(preset=preset, mode=mode, rank=rank, rd_lambda=rd_lambda, keyint=keyint,
                                   target_psnr=target_psnr, seed=seed, iframe_iterations=iframe_iterations,
-                                  pframe_iterations=pframe_iterations)
+                                  pframe_iterations=pframe_iterations, bframes=bframes,
+                                  adapt_bframes=adapt_bframes)
     except SettingsError as exc:
         option = _flag(exc.setting) if exc.setting else "an option"
         raise SettingsError(f"invalid value for {option}: {exc}") from None

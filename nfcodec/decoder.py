@@ -14,6 +14,7 @@ back as their records arrive.
 
 from __future__ import annotations
 
+import collections
 import io
 import math
 import os
@@ -37,8 +38,19 @@ from .errors import (
     StreamError,
 )
 from .field import Field, field_of, frame_extent, keep_freed_memory, rebuild, resolve_device
-from .format import DAMAGED, Header, IFrame, IndexEntry, StreamReader, parameter_count, partial_path
+from .format import DAMAGED, BFrame, Header, IFrame, IndexEntry, StreamReader, parameter_count, partial_path
 from .media import to_video_frame
+
+#: How many decoded frames' weights a stream keeps: a B-frame's two references and the B-frame.
+RECENT = 3
+
+
+class _Damage(Exception):
+    """Frame ``frame`` cannot be decoded, for ``error``: raised inside :meth:`Stream.weights`."""
+
+    def __init__(self, frame: int, error: CorruptRecordError) -> None:
+        super().__init__(frame, error)
+        self.frame, self.error = frame, error
 
 
 class Stream:
@@ -81,7 +93,8 @@ class Stream:
         self.device = resolve_device(device)
         keep_freed_memory()
         self._keyframe_cache: tuple[int, list[torch.Tensor]] | None = None
-        self._cached: tuple[int, list[torch.Tensor]] | None = None
+        #: The weights of the frames decoded last, the latest last (:meth:`_remember`).
+        self._recent: collections.OrderedDict[int, list[torch.Tensor]] = collections.OrderedDict()
 
     # -- what the stream is ------------------------------------------------
 
@@ -209,40 +222,94 @@ class Stream:
         """Layer weights of frame k, each (out, in + 1) with the bias last.
 
         Follows references back from k to the nearest frame whose weights are
-        known (the last frame decoded, when it is on k's chain, else the
-        I-frame), then adds the updates forward in chain order (SPEC.md, section 4).
+        known (one of the last few decoded, when it is on k's chain, else the
+        I-frame), then adds the updates forward in chain order; a B-frame's update
+        is added to the blend of its two references (SPEC.md, section 4).
         """
         k = self.frame_number(k)
-        entries = self._reader.entries
+        try:
+            weights = self._decoded(k)
+        except _Damage as damage:
+            if damage.frame == k:
+                raise damage.error from None
+            raise CorruptRecordError(f"{self.name}: frame {k} depends on damaged frame {damage.frame}: "
+                                     f"{damage.error}") from None
+        self._remember(k, weights)
+        return weights
+
+    def _remember(self, k: int, weights: list[torch.Tensor]) -> None:
+        """Keep frame k's weights among the :data:`RECENT` last decoded."""
+        self._recent[k] = weights
+        self._recent.move_to_end(k)
+        while len(self._recent) > RECENT:
+            self._recent.popitem(last=False)
+
+    def _decoded(self, k: int) -> list[torch.Tensor]:
+        """The weights of frame k; a B-frame's references are decoded first (and kept)."""
+        if k in self._recent:
+            return self._recent[k]
+        entry = self._entry(k)
+        if entry.kind != BFrame.type:
+            return self._chain(k)
+        assert entry.ref is not None and entry.forward is not None, "a B-frame's entry has both references"
+        references = []
+        for ref in (entry.ref, entry.forward):
+            if not self._reader.ensure(ref):
+                raise _Damage(k, CorruptRecordError(f"{self.name}: frame {k} is a B-frame on frame {ref}, "
+                                                    f"which the stream does not have"))
+            if self._entry(ref).kind == BFrame.type:
+                raise _Damage(k, CorruptRecordError(f"{self.name}: frame {k} refers to frame {ref}, "
+                                                    f"expected an I- or P-frame, found a B-frame"))
+            references.append(self._chain(ref))
+            self._remember(ref, references[-1])
+        return self._built(k, references[0], references[1])
+
+    def _chain(self, k: int) -> list[torch.Tensor]:
+        """The weights of I- or P-frame k: its chain of P-frames back to a known frame, added forward."""
         pending = [k]
         frame = k
-        try:
-            while True:
-                if self._cached is not None and self._cached[0] == frame:
-                    weights = self._cached[1]
-                    break
-                if entries[frame].kind == IFrame.type:
-                    weights = self._keyframe(frame)
-                    break
-                if entries[frame].kind == DAMAGED:
-                    self._reader.read_frame(frame)  # raises with the reason
-                ref = entries[frame].ref
-                assert ref is not None, "only an I-frame's entry has no reference"
-                frame = ref
-                pending.append(frame)
-            for frame in reversed(pending[:-1]):
-                record = self._reader.read_frame(frame)
+        while True:
+            if frame in self._recent:
+                weights = self._recent[frame]
+                break
+            entry = self._entry(frame)
+            if entry.kind == IFrame.type:
                 try:
-                    weights = rebuild(record, weights, self.device, f"{self.name}: frame {frame}", self._reader.header)
-                except NonFiniteWeightsError as exc:
-                    self._reader.damage[frame] = str(exc)
-                    raise CorruptRecordError(str(exc)) from None
-        except CorruptRecordError as exc:
-            if frame == k:
-                raise
-            raise CorruptRecordError(f"{self.name}: frame {k} depends on damaged frame {frame}: {exc}") from None
-        self._cached = (k, weights)
+                    weights = self._keyframe(frame)
+                except CorruptRecordError as exc:
+                    raise _Damage(frame, exc) from None
+                break
+            if entry.kind == BFrame.type:
+                raise _Damage(pending[-2], CorruptRecordError(
+                    f"{self.name}: frame {pending[-2]} refers to frame {frame}, expected an I- or P-frame, found a B-frame"))
+            assert entry.ref is not None, "only an I-frame's entry has no reference"
+            frame = entry.ref
+            pending.append(frame)
+        for frame in reversed(pending[:-1]):
+            weights = self._built(frame, weights)
         return weights
+
+    def _entry(self, k: int) -> IndexEntry:
+        """Frame k's index entry; a damaged frame's raises its reason."""
+        entry = self._reader.entries[k]
+        if entry.kind == DAMAGED:
+            try:
+                self._reader.read_frame(k)  # raises with the reason
+            except CorruptRecordError as exc:
+                raise _Damage(k, exc) from None
+        return entry
+
+    def _built(self, k: int, reference: list[torch.Tensor], forward: list[torch.Tensor] | None = None) -> list[torch.Tensor]:
+        """Frame k's record added to the weights of its reference (and of its later one, for a B-frame)."""
+        try:
+            record = self._reader.read_frame(k)
+            try:
+                return rebuild(record, reference, self.device, f"{self.name}: frame {k}", self._reader.header, forward)
+            except NonFiniteWeightsError as exc:
+                self._reader.damage[k] = str(exc)
+                raise CorruptRecordError(str(exc)) from None
+        except CorruptRecordError as exc:
+            raise _Damage(k, exc) from None
 
     def field(self, k: int) -> Field:
         """Frame k as a neural field, to query at any (x, y); the frame spans

@@ -190,23 +190,24 @@ def spec_axis(count: int, half_extent: float) -> np.ndarray:
 
 
 #: SPEC.md section 8 as the spec decoder reads it, kept apart from the reader's own table
-#: (``nfcodec.format.versions``) so that the two are checked against each other: per version 3 to 12,
+#: (``nfcodec.format.versions``) so that the two are checked against each other: per version 3 to 13,
 #: (header steps, motion, predicted grids and an index of sizes, 4-bit decay codes, decay codes
 #: in the rANS stream, contexts and a folded index, a motion grid that may be predicted, a P-frame's
-#: residual of its finest grid).
-SPEC_VERSIONS = {3: (False,) * 8, 4: (False,) * 8,
-                 5: (True, False, False, False, False, False, False, False),
-                 6: (True, True, False, False, False, False, False, False),
-                 7: (True, True, True, True, False, False, False, False),
-                 8: (True, True, True, False, True, False, False, False),
-                 9: (True, True, True, False, True, True, False, False),
-                 10: (True, True, True, False, True, True, True, False),
-                 11: (True, True, True, False, True, True, True, False),
-                 12: (True, True, True, False, True, True, True, True)}
+#: residual of its finest grid, B-frames and an index of kinds).
+SPEC_VERSIONS = {3: (False,) * 9, 4: (False,) * 9,
+                 5: (True, False, False, False, False, False, False, False, False),
+                 6: (True, True, False, False, False, False, False, False, False),
+                 7: (True, True, True, True, False, False, False, False, False),
+                 8: (True, True, True, False, True, False, False, False, False),
+                 9: (True, True, True, False, True, True, False, False, False),
+                 10: (True, True, True, False, True, True, True, False, False),
+                 11: (True, True, True, False, True, True, True, False, False),
+                 12: (True, True, True, False, True, True, True, True, False),
+                 13: (True, True, True, False, True, True, True, True, True)}
 
 
 class SpecStream:
-    """A version 3 to 12 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    """A version 3 to 13 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables, context model and rANS decoder in plain Python (slow, and exact),
     and the motion of section 4.1 in binary64."""
 
@@ -214,7 +215,7 @@ class SpecStream:
         assert data[:8] == b"\x89NFV\r\n\x1a\n"
         self.version = struct.unpack_from("<I", data, 8)[0]
         (steps, motion, self._predicted, self._nibbles, self._packed, self._contexts,
-         self._predicted_motion, self._residual) = SPEC_VERSIONS[self.version]
+         self._predicted_motion, self._residual, self._bframes) = SPEC_VERSIONS[self.version]
         bodies, offset = [], 12
         while offset < len(data) and data[offset:offset + 4] == b"NFRC":
             length, at = _spec_leb128(data, offset + 4)
@@ -224,10 +225,11 @@ class SpecStream:
             bodies.append(msgpack.unpackb(body, raw=False))
             offset = at + 4 + length
         self.header = bodies[0]
-        self.frames = [b for b in bodies[1:] if b[0] in (0, 1)]
+        self.frames = [b for b in bodies[1:] if b[0] in ((0, 1, 3) if self._bframes else (0, 1))]
         listed = [b[1] for b in bodies[1:] if b[0] == 2]
-        #: From version 7, the index's (size, distance) per frame, as SPEC.md's "Index record" reads them.
-        self.index = _spec_index(listed[0], self._contexts) if listed and self._predicted else None
+        #: From version 7, the index's (size, distance) per frame (and a B-frame's distance ahead), as
+        #: SPEC.md's "Index record" reads them.
+        self.index = _spec_index(listed[0], self._contexts, self._bframes) if listed and self._predicted else None
         arch = self.header["architecture"]
         self.latent = arch["encoding"] == "latent"
         first = arch["levels"] if self.latent else 4 * arch["frequencies"]
@@ -240,48 +242,59 @@ class SpecStream:
         assert (block is not None) == motion
         self._steps = steps
         self.motion = None if block is None else (2 * -(-self.header["height"] // block), -(-self.header["width"] // block))
+        self._decoded: dict[int, list[np.ndarray]] = {}
 
     def weights(self, frame: int) -> list[np.ndarray]:
-        """Parameter matrices of ``frame`` by SPEC.md section 4, in numpy float32: the I-frame's,
-        then each update (B @ A) / r_i of the chain (and a version 12 P-frame's residual R of the
-        first matrix after it), in chain order."""
-        chain = [frame]
-        while self.frames[chain[-1]][0] != 0:
-            chain.append(chain[-1] - self.frames[chain[-1]][2])
+        """Parameter matrices of ``frame`` by SPEC.md section 4, in numpy float32: an I-frame's, a
+        P-frame's reference's plus its update (B @ A) / r_i (and a version 12 P-frame's residual R of
+        the first matrix after it), a B-frame's update added to the blend of its two references."""
+        if frame not in self._decoded:
+            self._decoded[frame] = self._weights(frame)
+        return self._decoded[frame]
+
+    def _weights(self, frame: int) -> list[np.ndarray]:
+        body = self.frames[frame]
         steps = self.header["steps"] if self._steps else {}
         levels = self.header["architecture"]["levels"] if self.latent else 0
-        key = self.frames[chain.pop()]
-        if len(key) == 5:  # modelled grids (version 11)
-            assert self.version >= 11
-            weights = _spec_modelled(key, self.shapes, steps["iframe"], levels)
-        else:
-            weights = self._tensors(key, self.shapes, steps.get("iframe"))
+        if body[0] == 0:
+            if len(body) == 5:  # modelled grids (version 11)
+                assert self.version >= 11
+                return _spec_modelled(body, self.shapes, steps["iframe"], levels)
+            weights = self._tensors(body, self.shapes, steps.get("iframe"))
             if self._predicted:
                 weights = [spec_unpredict(g, s) for g, s in zip(weights[:levels], steps["iframe"])] + weights[levels:]
-        for k in reversed(chain):
-            body = self.frames[k]
-            rank = body[3]
-            if rank:
-                ranks = [min(rank, *shape) if self.latent else rank for shape in self.shapes]
-                shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + \
-                         [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
-                flagged = bool(self.motion) and self._predicted_motion
-                dense = bool(self.motion) and self._residual
-                factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes
-                                        + ([self.shapes[0]] if dense else []), steps.get("pframe"),
-                                        self._nibbles, self._packed, self._contexts, flagged)
-                residual = factors.pop() if dense else None
-                if self.motion:
-                    motion = factors.pop(0)
-                    if flagged and _spec_leb128(body[-1], 0)[0] & 1:  # dy rows, then dx rows, each predicted alone
-                        half, code = self.motion[0] // 2, steps["pframe"][0]
-                        motion = np.concatenate([spec_unpredict(motion[:half], code), spec_unpredict(motion[half:], code)])
-                    weights = [spec_warp(g, motion, self.header["width"], self.header["height"])
-                               for g in weights[:levels]] + weights[levels:]
-                a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
-                weights = [w + (bb @ aa) / np.float32(r) for w, aa, bb, r in zip(weights, a, b, ranks)]
-                if residual is not None:
-                    weights[0] = weights[0] + residual
+            return weights
+        if body[0] == 3:  # a B-frame: [3, frame, back, ahead, rank, data]
+            back, ahead = body[2], body[3]
+            for ref in (frame - back, frame + ahead):
+                assert self.frames[ref][0] in (0, 1), "a B-frame refers to I- and P-frames only"
+            a, b = np.float32(ahead / (back + ahead)), np.float32(back / (back + ahead))
+            weights = [x * a + y * b for x, y in zip(self.weights(frame - back), self.weights(frame + ahead))]
+            rank = body[4]
+        else:
+            assert self.frames[frame - body[2]][0] in (0, 1), "a P-frame refers to an I- or P-frame"
+            weights, rank = self.weights(frame - body[2]), body[3]
+        if not rank:
+            return weights
+        ranks = [min(rank, *shape) if self.latent else rank for shape in self.shapes]
+        shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
+        flagged = bool(self.motion) and self._predicted_motion
+        dense = bool(self.motion) and self._residual
+        factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes
+                                + ([self.shapes[0]] if dense else []), steps.get("pframe"),
+                                self._nibbles, self._packed, self._contexts, flagged)
+        residual = factors.pop() if dense else None
+        if self.motion:
+            motion = factors.pop(0)
+            if flagged and _spec_leb128(body[-1], 0)[0] & 1:  # dy rows, then dx rows, each predicted alone
+                half, code = self.motion[0] // 2, steps["pframe"][0]
+                motion = np.concatenate([spec_unpredict(motion[:half], code), spec_unpredict(motion[half:], code)])
+            weights = [spec_warp(g, motion, self.header["width"], self.header["height"])
+                       for g in weights[:levels]] + weights[levels:]
+        a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
+        weights = [w + (bb @ aa) / np.float32(r) for w, aa, bb, r in zip(weights, a, b, ranks)]
+        if residual is not None:
+            weights[0] = weights[0] + residual
         return weights
 
     @staticmethod
@@ -459,16 +472,24 @@ SPEC_CONTEXT_WEIGHTS = (715, 4, 2, 157, 65, 461, 1633, 133, 4, 2, 2, 2, 2, 2, 2,
                         2, 2, 78, 214, 439, 141, 14, 2, 2, 2, 2, 2, 2, 2, 2, 2)
 
 
-def _spec_index(entries: bytes, folded: bool) -> list[tuple[int, int]]:
-    """(size, distance) per frame of a version 7 to 9 index's bin: two LEB128s (7, 8), or t
-    alone for a P-frame at distance 1 (t odd, size t // 2), else t and the distance (9)."""
-    rows, at = [], 0
+def _spec_index(entries: bytes, folded: bool, kinds: bool = False) -> list[tuple[int, ...]]:
+    """(size, distance) per frame of a version 7 to 13 index's bin: two LEB128s (7, 8), or t
+    alone for a P-frame at distance 1 (t odd, size t // 2), else t and the distance (9 to 12);
+    in version 13 (``kinds``) t and u, the distance u // 2, and for u odd a B-frame's distance ahead
+    after them, as (size, distance, ahead)."""
+    rows: list[tuple[int, ...]] = []
+    at = 0
     while at < len(entries):
         value, at = _spec_leb128(entries, at)
         if folded and value % 2:
             rows.append((value // 2, 1))
             continue
         distance, at = _spec_leb128(entries, at)
+        if kinds and distance % 2:
+            ahead, at = _spec_leb128(entries, at)
+            rows.append((value // 2, distance // 2, ahead))
+            continue
+        distance = distance // 2 if kinds else distance
         assert not folded or distance != 1
         rows.append((value // 2 if folded else value, distance))
     return rows

@@ -35,7 +35,7 @@ def encode_frames(path: Path, frames: list[np.ndarray], settings: EncodeSettings
     h, w = frames[0].shape[:2]
     with open(path, "wb") as file:
         encoder = Encoder(file, replace(settings, **changes), width=w, height=h, fps=(24, 1), device="cpu")
-        reports = [encoder.encode(f) for f in frames]
+        reports = [report for f in frames for report in encoder.encode(f)] + encoder.flush()
         encoder.close()
     return reports
 
@@ -56,7 +56,8 @@ def tiny_stream(request, tmp_path_factory, synthetic_frames) -> Path:
 
 @pytest.fixture(scope="session", params=["sequential", "independent"])
 def latent_stream(request, tmp_path_factory, synthetic_frames) -> Path:
-    """A six-frame stream of the synthetic clip in each mode, of the default latent-grid field."""
+    """A six-frame stream of the synthetic clip in each mode, of the default latent-grid field (in the
+    sequential mode with B-frames in every group: frames 1 and 3 B-frames, 5 a P-frame on 4)."""
     path = tmp_path_factory.mktemp("streams") / f"latent_{request.param}.nfv"
-    encode_frames(path, synthetic_frames, LATENT, mode=request.param)
+    encode_frames(path, synthetic_frames, LATENT, mode=request.param, adapt_bframes=False)
     return path

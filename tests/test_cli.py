@@ -129,6 +129,9 @@ def test_play_on_a_terminal_without_a_window_says_so(encoded):
         (["encode", SYNTHETIC, "--size", "big"], 2, "size 'big'"),
         (["encode", SYNTHETIC, "--mode", "sideways"], 2, "--mode"),
         (["encode", SYNTHETIC, "--start", "later"], 2, "start 'later'"),
+        (["encode", SYNTHETIC, "--bframes", "1", "--mode", "independent"], 2,
+         "--bframes needs the sequential mode without rate control (--target-psnr); set --bframes 0"),
+        (["encode", SYNTHETIC, "--bframes", "16"], 2, "--bframes: bframes must be an integer in [0, 15]"),
         (["frobnicate"], 2, "No such command"),
     ],
 )

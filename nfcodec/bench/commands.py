@@ -40,7 +40,8 @@ def bench() -> None:
 @bench.command()
 @click.argument("clip")
 @click.option("--settings", default="l1e-3,l4e-4,l2e-4,l1e-4", show_default=True,
-              help="nfcodec settings, comma-separated, each lLAMBDA, rRANK, kKEYINT, pTARGET_PSNR or sSEED joined by ':'.")
+              help="nfcodec settings, comma-separated, each lLAMBDA, rRANK, kKEYINT, pTARGET_PSNR, sSEED or bBFRAMES "
+              "joined by ':'.")
 @click.option("--crf", "crfs", default=",".join(map(str, rd_bench.CRFS)), show_default=True,
               help="CRF values for libx264 and libx265.")
 @click.option("--size", help="Resize to WxH first (all codecs see the same frames) [default: native].")

@@ -98,7 +98,7 @@ def sequence(clip: str, frames: int, settings: EncodeSettings, device: str = "au
     height, width = images[0].shape[:2]
     began = time.perf_counter()
     encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device=device)
-    scores = [encoder.encode(image).psnr for image in images]
+    scores = [report.psnr for image in images for report in encoder.encode(image)] + [r.psnr for r in encoder.flush()]
     return {
         "rank": settings.rank, "frames": len(scores), "psnr": [round(s, 3) for s in scores],
         "mean": float(np.mean(scores)), "std": float(np.std(scores)),

@@ -263,11 +263,11 @@ def pareto(points: list[Point], metric: str = "rgb") -> list[Point]:
 
 def parse_setting(text: str, preset: str = "default", device: str = "auto") -> Nfcodec:
     """``"l2e-4"``, ``"l1e-3:r8:k10"`` or ``"p30"``: nfcodec with lambda (l), rank (r),
-    keyframe interval (k), target PSNR (p) or seed (s), in any order; the rest as the defaults."""
+    keyframe interval (k), target PSNR (p), seed (s) or B-frames (b), in any order; the rest as the defaults."""
     options: dict = {}
     names: dict[str, tuple[str, Callable[[str], float]]] = {
         "l": ("rd_lambda", float), "r": ("rank", int), "k": ("keyint", int), "p": ("target_psnr", float),
-        "s": ("seed", int)}
+        "s": ("seed", int), "b": ("bframes", int)}
     for part in text.split(":"):
         try:
             if part[:1] not in names:
@@ -275,7 +275,7 @@ def parse_setting(text: str, preset: str = "default", device: str = "auto") -> N
             name, kind = names[part[:1]]
             options[name] = kind(part[1:])
         except ValueError:
-            raise SettingsError(f"setting {text!r}: expected lLAMBDA, rRANK, kKEYINT, pDB or sSEED joined by ':', "
+            raise SettingsError(f"setting {text!r}: expected lLAMBDA, rRANK, kKEYINT, pDB, sSEED or bBFRAMES joined by ':', "
                                 "e.g. l2e-4:r16") from None
     return Nfcodec(EncodeSettings(preset=preset, **options), text, device)
 

@@ -119,7 +119,7 @@ def encoding(settings: EncodeSettings, images: list[np.ndarray], device: str, es
     encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device=device)
     figures = {"estimate_s": encoder.estimate(len(images)).seconds} if estimate else {}
     began = time.perf_counter()
-    reports = [encoder.encode(image) for image in images]
+    reports = [report for image in images for report in encoder.encode(image)] + encoder.flush()
     encoder.close()
     seconds = time.perf_counter() - began
     pixels = width * height

@@ -19,8 +19,8 @@ import torch
 
 from ..coding.context_model import ContextModel
 from ..coding.steps import quantised
-from ..field import LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
-from ..format import Header, IFrame, PFrame, as_stored, residual_shape, stored_with_size
+from ..field import LoRA, blend, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
+from ..format import BFrame, Header, IFrame, PFrame, as_stored, residual_shape, stored_with_size
 from .context_fit import DRAWS, FEWEST_LATENTS, ITERATIONS, REFIT_ITERATIONS, fit_context_model, grid_bits
 from .fits import RateSwitch, fit_base, fit_lora
 from .motion import estimate_motion
@@ -110,10 +110,12 @@ class FrameFitter:
     A frame starts a group (an I-frame) when :meth:`~.plan.FitPlan.starts_group` says so,
     or when rate control finds that no update of the last network comes
     within :data:`SCENE_CUT_DB` of the target PSNR; otherwise it is a P-frame
-    on its reference: the previous frame (sequential) or the group's I-frame
-    (independent). It keeps the decoded networks of the group's I-frame and
-    of the last frame, so it must be shown each frame's record as stored
-    (:meth:`take`), in order. Its tensor maths run on :attr:`threads` threads at
+    on its reference: the previous frame (sequential; with B-frames the P-frame
+    :attr:`~.plan.FitPlan.bframes` + 1 frames before) or the group's I-frame
+    (independent), and a B-frame (:meth:`fit_bframe`) is fitted on the blend of
+    the P- or I-frames either side of it. It keeps the decoded networks of the
+    group's I-frame and of the last two I- or P-frames, so it must be shown each
+    frame's record as stored (:meth:`take`), in the order they were fitted. Its tensor maths run on :attr:`threads` threads at
     most (fewer where the caller allows fewer), rounding the same on any number
     (:func:`~nfcodec.field.reproducible_threads`), so its records do not depend on
     the thread count.
@@ -127,6 +129,8 @@ class FrameFitter:
         self._pixels = frame_pixels(self.plan.architecture, self.plan.width, self.plan.height, self._extent, device)
         self._key: tuple[int, list[torch.Tensor]] | None = None
         self._previous: list[torch.Tensor] | None = None
+        #: The last two I- or P-frames taken, by frame: a B-frame's references.
+        self._anchors: dict[int, list[torch.Tensor]] = {}
         #: The rank of the last P-frame taken (the ladder's first after an I-frame): :meth:`_ladder`.
         self._kept = self.plan.ranks[0]
         #: Whether the last P-frame taken kept a residual (not after an I-frame): :meth:`_residual_options`.
@@ -148,13 +152,14 @@ class FrameFitter:
         return self._previous
 
     @_on_fit_threads
-    def fit(self, frame: int, image: np.ndarray) -> tuple[FrameRecord, int]:
-        """The record of ``frame`` (before storage) and the iterations its fit took."""
-        target = torch.from_numpy(image).to(self.device).reshape(-1, 3).to(torch.float32) / 255.0
+    def fit(self, frame: int, image: np.ndarray, distance: int = 1) -> tuple[FrameRecord, int]:
+        """The record of ``frame`` (before storage) and the iterations its fit took; a sequential
+        P-frame refers to the frame ``distance`` before it (the last I- or P-frame taken)."""
+        target = _target(image, self.device)
         if self._key is None or self.plan.starts_group(frame):
             return self._fit_iframe(frame, target)
         record: FrameRecord
-        record, iterations, score = self._fit_pframe(frame, target, image)
+        record, iterations, score = self._fit_pframe(frame, target, image, distance)
         target_psnr = self.plan.target_psnr
         if target_psnr is not None and score < target_psnr - SCENE_CUT_DB:
             candidate, more = self._fit_iframe(frame, target)  # a scene cut: no update of the last network fits
@@ -164,15 +169,40 @@ class FrameFitter:
         return record, iterations
 
     @_on_fit_threads
+    def fit_bframe(self, frame: int, image: np.ndarray, ref: int, forward: int) -> tuple[BFrame, int]:
+        """The B-frame of ``frame`` on the blend of I- or P-frames ``ref`` and ``forward``, both taken,
+        and the iterations its fit took: the ladder's first rank under the B-frames' rate
+        (:attr:`~.plan.FitPlan.bframe_rate`), with a residual where the last P-frame kept one, or a
+        repeat of the blend (rank 0), whichever costs less."""
+        reference = blend(self._anchors[ref], self._anchors[forward], frame - ref, forward - frame)
+        record, iterations = self._cheapest_pframe(frame, ref, _target(image, self.device), image, reference,
+                                                   self._reporter(frame, BFrame.type), forward)
+        return cast(BFrame, record), iterations
+
+    @_on_fit_threads
     def take(self, stored: FrameRecord) -> list[torch.Tensor]:
-        """Move on past ``stored`` (a record as a reader decodes it); return its network."""
+        """Move on past ``stored`` (a record as a reader decodes it); return its network.
+        A B-frame changes nothing the frames after it are fitted on."""
         weights = self._weights_of(stored)
+        if isinstance(stored, BFrame):
+            return weights
+        last = max(self._anchors, default=None)
+        self._anchors = ({} if last is None else {last: self._anchors[last]}) | {stored.frame: weights}
         if isinstance(stored, IFrame):
             self._key = (stored.frame, weights)
         self._kept = stored.rank if isinstance(stored, PFrame) and stored.rank else self.plan.ranks[0]
         self._dense = isinstance(stored, PFrame) and stored.residual is not None and bool(np.any(stored.residual))
         self._previous = weights
         return weights
+
+    def checkpoint(self) -> tuple:
+        """What the frames taken so far have left in this fitter, for :meth:`restore`."""
+        return self._key, self._previous, dict(self._anchors), self._kept, self._dense
+
+    def restore(self, checkpoint: tuple) -> None:
+        """Go back to where :meth:`checkpoint` was taken: the frames taken since are forgotten."""
+        self._key, self._previous, anchors, self._kept, self._dense = checkpoint
+        self._anchors = dict(anchors)
 
     @_on_fit_threads
     def score(self, weights: list[torch.Tensor], image: np.ndarray) -> float:
@@ -254,41 +284,53 @@ class FrameFitter:
 
     def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
-                     on_iteration: IterationCallback | None = None,
-                     rank: int | None = None, residual: bool | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
+                     on_iteration: IterationCallback | None = None, rank: int | None = None,
+                     residual: bool | None = None, rate: Rate | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
         """:func:`~.fits.fit_lora` of a P-frame of this stream on the network ``reference`` at
         ``rank`` (default: the header's), its motion grid (if any) from ``motion``, with a residual
         of its finest grid where ``residual`` says (default: where the stream's P-frames have one),
-        stopping at the MSE ``goal`` when given."""
+        under ``rate`` (default: the P-frames'), stopping at the MSE ``goal`` when given."""
         rank = self.plan.rank if rank is None else rank
         return fit_lora(self._pixels, target, reference, rank, schedule, generator, target_loss=goal,
-                        rate=self.plan.pframe_rate, ranks=self._ranks(rank), on_iteration=on_iteration, motion=motion,
+                        rate=rate or self.plan.pframe_rate, ranks=self._ranks(rank), on_iteration=on_iteration, motion=motion,
                         init_scale=self.plan.factor_init, residual=self.plan.residual if residual is None else residual)
 
     def _cheapest_pframe(self, frame: int, ref: int, target: torch.Tensor, image: np.ndarray,
-                         reference: list[torch.Tensor], on_iteration: IterationCallback | None) -> tuple[PFrame, int]:
+                         reference: list[torch.Tensor], on_iteration: IterationCallback | None,
+                         forward: int | None = None, distance: int = 1) -> tuple[PFrame, int]:
         """The P-frame of ``frame`` on ``reference`` fitted at the ranks of its :meth:`_ladder` in
         turn, each with and without a residual where :meth:`_residual_options` says, the one of the
         lowest cost kept: the MSE of its stored record's frame plus lambda x its bits per pixel.
         Every ladder starts at the preset's rank, so a larger ``--rank`` never gives a frame a
         higher cost than the preset's rank does; the climb stops at the first rank whose best
         record costs more than the one below. Each fit starts from the frame's own draw; returns
-        the record and all fits' iterations."""
+        the record and all fits' iterations. ``distance`` is the P-frames' spacing, whose ladder
+        climbs as :meth:`_climbs` says. With ``forward``, the B-frame on ``ref`` and ``forward``
+        (``reference`` their blend): the ladder's first rank and the last P-frame's residual choice,
+        under the B-frames' rate, or the blend repeated, whichever costs less."""
         start = self._motion_start(reference, image)
         best: tuple[float, PFrame] | None = None
         iterations = 0
-        ladder, options = self._ladder(frame), self._residual_options(frame)
+        if forward is None:
+            ladder, options = self._ladder(frame, distance), self._residual_options(frame, distance)
+            rate = self.plan.pframe_rate
+        else:
+            assert self.plan.bframe_rate is not None
+            ladder, options, rate = self.plan.ranks[:1], (self._dense,), self.plan.bframe_rate
+            repeat = self._pframe(frame, ref, LoRA([], [], 0), forward=forward)
+            best = (self._cost(repeat, image, rate), repeat)
         for rank in ladder:
             at_rank: tuple[float, PFrame] | None = None
             for residual in options:
                 lora, motion, taken = self._fit_factors(target, reference, self.plan.pframe,
                                                         frame_generator(self.plan.seed, frame), start,
-                                                        on_iteration=on_iteration, rank=rank, residual=residual)
+                                                        on_iteration=on_iteration, rank=rank, residual=residual,
+                                                        rate=rate)
                 iterations += taken
-                record = self._pframe(frame, ref, lora, motion)
-                if len(ladder) == 1 and len(options) == 1:
+                record = self._pframe(frame, ref, lora, motion, forward)
+                if best is None and len(ladder) == 1 and len(options) == 1:
                     return record, iterations
-                cost = self._cost(record, image)
+                cost = self._cost(record, image, rate)
                 if at_rank is None or cost < at_rank[0]:
                     at_rank = (cost, record)
             assert at_rank is not None
@@ -298,14 +340,21 @@ class FrameFitter:
         assert best is not None
         return best[1], iterations
 
-    def _cost(self, record: PFrame, image: np.ndarray) -> float:
+    def _cost(self, record: PFrame, image: np.ndarray, rate: Rate) -> float:
         """The cost a P-frame's choices minimise: the MSE of its stored record's frame against
-        ``image`` (colours in [0, 1]) plus lambda x its bits per pixel."""
+        ``image`` (colours in [0, 1]) plus lambda x its bits per pixel, under ``rate``."""
         stored, size = stored_with_size(record, self.header)
         shown = self._render(self._weights_of(stored)).astype(np.float64)
-        return float(np.mean((shown - image) ** 2)) / 255.0**2 + self.plan.pframe_rate.per_pixel * 8 * size
+        return float(np.mean((shown - image) ** 2)) / 255.0**2 + rate.per_pixel * 8 * size
 
-    def _residual_options(self, frame: int) -> tuple[bool, ...]:
+    def _climbs(self, frame: int, distance: int) -> bool:
+        """Whether the P-frame of ``frame``, ``distance`` frames after the P-frame before it, climbs the
+        rank ladder and tries both residual choices: its group's first P-frame and every
+        :data:`CLIMB_EVERY` frames after it."""
+        assert self._key is not None
+        return (frame - distance - self._key[0]) % CLIMB_EVERY == 0
+
+    def _residual_options(self, frame: int, distance: int) -> tuple[bool, ...]:
         """Whether the P-frame of ``frame`` is fitted without a residual of its finest grid, with
         one, or both (the cheaper kept): both where the ladder climbs (:meth:`_ladder`), else what
         the frame before kept; without one where the stream's P-frames have none. On the calm
@@ -314,12 +363,9 @@ class FrameFitter:
         had one (docs/notes.md#residual)."""
         if not self.plan.residual:
             return (False,)
-        assert self._key is not None
-        if (frame - self._key[0]) % CLIMB_EVERY == 1:
-            return (False, True)
-        return (self._dense,)
+        return (False, True) if self._climbs(frame, distance) else (self._dense,)
 
-    def _ladder(self, frame: int) -> tuple[int, ...]:
+    def _ladder(self, frame: int, distance: int) -> tuple[int, ...]:
         """The ranks the P-frame of ``frame`` climbs: the plan's whole ladder on its group's first
         P-frame and every :data:`CLIMB_EVERY` frames after it; else the ladder's first rank and
         the rank the frame before it kept, when that is larger. The rank that pays moves slowly
@@ -327,13 +373,14 @@ class FrameFitter:
         1e-7), and climbing wherever the frame before had climbed made the bikes clip's default
         encode 1.7x as long (docs/notes.md#rank-ladder). A resumed encode has taken the same records, so it climbs
         where the first run did."""
-        assert self._key is not None
-        if (frame - self._key[0]) % CLIMB_EVERY == 1:
+        if self._climbs(frame, distance):
             return self.plan.ranks
         return tuple(sorted({self.plan.ranks[0], self._kept}))
 
-    def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray) -> tuple[PFrame, int, float]:
-        """The P-frame of ``frame``, its iterations and (under rate control) its PSNR.
+    def _fit_pframe(self, frame: int, target: torch.Tensor, image: np.ndarray,
+                    distance: int = 1) -> tuple[PFrame, int, float]:
+        """The P-frame of ``frame`` (in sequential mode on the frame ``distance`` before it), its
+        iterations and (under rate control) its PSNR.
 
         With a target PSNR: a frame the reference already explains costs a
         rank-0 record; otherwise training stops once the target is reached,
@@ -343,13 +390,14 @@ class FrameFitter:
         ``--target-psnr 27`` from 408 B a frame to 1 670 (docs/notes.md#residual).
         """
         assert self._key is not None
-        ref = frame - 1 if self.plan.mode == "sequential" else self._key[0]
+        ref = frame - distance if self.plan.mode == "sequential" else self._key[0]
         reference = self._reference_weights(ref)
         generator = frame_generator(self.plan.seed, frame)
         target_psnr = self.plan.target_psnr
         on_iteration = self._reporter(frame, PFrame.type)
         if target_psnr is None:
-            record, iterations = self._cheapest_pframe(frame, ref, target, image, reference, on_iteration)
+            record, iterations = self._cheapest_pframe(frame, ref, target, image, reference, on_iteration,
+                                                       distance=distance)
             return record, iterations, math.nan
         shown = self._render(reference)
         score = psnr(shown, image)
@@ -443,24 +491,28 @@ class FrameFitter:
         shapes = self.plan.architecture.factor_shapes(rank, self.plan.width, self.plan.height)
         return [rows for rows, _ in shapes[:len(shapes) // 2]]
 
-    def _pframe(self, frame: int, ref: int, lora: LoRA, motion: torch.Tensor | None = None) -> PFrame:
+    def _pframe(self, frame: int, ref: int, lora: LoRA, motion: torch.Tensor | None = None,
+                forward: int | None = None) -> PFrame:
+        """The record of ``lora`` (and ``motion``) on ``ref``: a P-frame, or with ``forward`` a B-frame."""
+        made = PFrame if forward is None else functools.partial(BFrame, forward=forward)
         if lora.rank == 0:
-            return cast(PFrame, as_stored(PFrame(frame, ref, 0, [], []), self.header))
+            return cast(PFrame, as_stored(made(frame, ref, 0, [], []), self.header))
         finest, residual = residual_shape(self.header), None
         if finest is not None:
             residual = np.zeros(finest, np.float32) if lora.residual is None else lora.residual.cpu().numpy()
-        return PFrame(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
-                      list(self.plan.pframe_codes), None if motion is None else motion.cpu().numpy(), residual)
+        return made(frame, ref, lora.rank, [a.cpu().numpy() for a in lora.lora_A], [b.cpu().numpy() for b in lora.lora_B],
+                    list(self.plan.pframe_codes), None if motion is None else motion.cpu().numpy(), residual)
 
     def _reference_weights(self, ref: int) -> list[torch.Tensor]:
-        """The decoded network of frame ``ref``: the group's I-frame or the previous frame."""
-        assert self._key is not None and self._previous is not None
-        return self._key[1] if ref == self._key[0] else self._previous
+        """The decoded network of frame ``ref``: the group's I-frame, or one of the last two I- or P-frames."""
+        assert self._key is not None
+        return self._key[1] if ref == self._key[0] else self._anchors[ref]
 
     def _weights_of(self, record: FrameRecord) -> list[torch.Tensor]:
         """The network a decoder builds from the stored ``record``."""
         reference = None if isinstance(record, IFrame) else self._reference_weights(record.ref)
-        return rebuild(record, reference, self.device, f"frame {record.frame}", self.header)
+        forward = self._anchors[record.forward] if isinstance(record, BFrame) else None
+        return rebuild(record, reference, self.device, f"frame {record.frame}", self.header, forward)
 
 
 class _IFrameProgress:
@@ -487,6 +539,11 @@ class _IFrameProgress:
         if reporter is None or mse is None:
             return None
         return lambda k, _: reporter(at + k, planned, mse)
+
+
+def _target(image: np.ndarray, device: torch.device) -> torch.Tensor:
+    """The (pixels, 3) colours in [0, 1] a fit of ``image`` (uint8 RGB) trains on."""
+    return torch.from_numpy(image).to(device).reshape(-1, 3).to(torch.float32) / 255.0
 
 
 def _seconds(work: Callable[[], object], device: torch.device, warm: Callable[[], object] | None = None) -> float:

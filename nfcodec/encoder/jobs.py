@@ -22,7 +22,6 @@ import collections
 import itertools
 import multiprocessing
 import os
-import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -32,8 +31,9 @@ import numpy as np
 
 from ..errors import SettingsError
 from ..field import fit_threads, resolve_device, thread_limit
-from ..format import Header, IFrame, as_stored
+from ..format import Header, IFrame
 from .frames import FrameFitter, FrameRecord, FrameReport
+from .order import FrameOrder
 from .settings import EncodeSettings
 
 BACKENDS = ("process", "ray")
@@ -67,13 +67,9 @@ def run_job(job: Job) -> list[FittedFrame]:
         fitter = FrameFitter(job.header, job.settings, resolve_device(job.device))
         if job.base is not None:
             fitter.take(job.base)
-        fitted = []
-        for frame, image in enumerate(job.images, start=job.first):
-            began = time.perf_counter()
-            record, iterations = fitter.fit(frame, image)
-            weights = fitter.take(as_stored(record, job.header))
-            fitted.append((record, iterations, fitter.score(weights, image), time.perf_counter() - began))
-    return fitted
+        order = FrameOrder(fitter, job.header, job.first)
+        fitted = [f for image in job.images for f in order.push(image)] + order.flush()
+    return [(f.record, f.iterations, f.psnr, f.seconds) for f in fitted]
 
 
 def check_parallel(settings: EncodeSettings) -> None:
@@ -142,18 +138,21 @@ def encode_parallel(
     fitter = encoder.fitter
     settings: EncodeSettings = encoder.settings
     frames = iter(images)
-    while not (settings.starts_group(encoder.frames) if settings.keyint else fitter.key is not None):
+    while not (settings.starts_group(encoder.shown) if settings.keyint else fitter.key is not None):
         image = next(frames, None)
         if image is None:
             return
-        on_frame(encoder.encode(image))
+        for report in encoder.encode(image):
+            on_frame(report)
+    for report in encoder.flush():  # the end of a resumed group, before the jobs' groups
+        on_frame(report)
     base = None
     if not settings.keyint:
         base = IFrame(fitter.key[0], [w.cpu().numpy() for w in fitter.key[1]])
     pool = _Pool(workers, backend)
     threads = max(1, fit_threads() // workers)
     pending: collections.deque = collections.deque()
-    first = encoder.frames
+    first = encoder.shown
 
     def drain() -> None:
         for record, iterations, psnr, seconds in pool.result(pending.popleft()):

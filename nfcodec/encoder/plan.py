@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from ..coding import step_size
 from ..errors import SettingsError
-from ..format import FieldArchitecture, Header, modelled_grids, pframe_contexts, predicted_grids, residual_shape
+from ..format import FieldArchitecture, Header, features, modelled_grids, pframe_contexts, predicted_grids, residual_shape
 from .presets import Schedule
 from .rate import Rate
 from .settings import EncodeSettings, starts_group
@@ -40,8 +40,9 @@ class FitPlan:
     schedules of the two fits and the scale of a P-frame's first draw of A; the ranks a
     P-frame tries; the seed,
     the keyframe interval (None: only frame 0) and the target PSNR of rate control; how many
-    latent grids an I-frame's context model may code (0: the stream's version has none); and
-    whether a P-frame fits a residual of its finest grid (the stream's version has them)."""
+    latent grids an I-frame's context model may code (0: the stream's version has none);
+    whether a P-frame fits a residual of its finest grid (the stream's version has them); and how
+    many B-frames lie between two P-frames, and the rate term they fit under."""
 
     width: int
     height: int
@@ -63,6 +64,10 @@ class FitPlan:
     target_psnr: float | None
     modelled_grids: int = 0
     residual: bool = False
+    bframes: int = 0
+    bframe_rate: Rate | None = None
+    #: Whether each group tries its first frames with B-frames and without (else it has them).
+    adapt_bframes: bool = True
 
     @classmethod
     def of(cls, header: Header, settings: EncodeSettings) -> FitPlan:
@@ -97,6 +102,9 @@ class FitPlan:
             target_psnr=settings.target_psnr,
             modelled_grids=predicted_grids(header) if modelled_grids(header) else 0,
             residual=residual_shape(header) is not None,
+            bframes=settings.bframe_count if features(header.version).bframes else 0,
+            bframe_rate=rate(header.steps.pframe, fits.bframe_rd_lambda_scale, contexts=pframe_contexts(header)),
+            adapt_bframes=settings.adapt_bframes,
         )
 
     @property

@@ -105,8 +105,9 @@ class Preset:
     the step code of its motion grid (in pixels), where its field has one, the
     scale of a P-frame's first draw of A (:func:`~nfcodec.field.init_lora`), the most
     vectors a motion grid holds (:meth:`architecture_at`; None: the architecture's block
-    at every size), and the step code of a P-frame's residual of its finest grid, where its field
-    has motion (format 12)."""
+    at every size), the step code of a P-frame's residual of its finest grid, where its field
+    has motion (format 12), how many B-frames lie between two P-frames by default (format 13,
+    a field with motion only), and how much more their rate weighs than a P-frame's."""
 
     name: str
     architecture: FieldArchitecture
@@ -124,6 +125,8 @@ class Preset:
     factor_init: float = 1.0
     motion_vectors: int | None = None
     residual_step: int = step_code(2**-4)
+    bframes: int = 0
+    bframe_rd_lambda_scale: float = 2.0
 
     @property
     def cap(self) -> int:
@@ -219,6 +222,9 @@ PRESETS: dict[str, Preset] = {
             # 4 x 4 blocks up to 1024 vectors (128x72: 576), larger blocks past that: on the bikes clip
             # at 320x136, 8 x 8 blocks took 58 % fewer P-frame bytes for 0.5 dB (docs/notes.md#release-0.9.8).
             motion_vectors=1024,
+            # One B-frame between P-frames, its rate weighed 2x: calm −6.0 % and action −11 % of bytes at equal
+            # PSNR (docs/notes.md#bframes).
+            bframes=1,
         ),
         Preset(
             "draft",

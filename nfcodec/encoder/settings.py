@@ -17,7 +17,7 @@ from dataclasses import dataclass, fields
 from typing import Any, cast
 
 from ..errors import SettingsError
-from ..format import Header
+from ..format import MAX_BFRAME_DISTANCE, Header, LatentArchitecture
 from ..format.records import MAX_RANK, MODES
 from ..version import __version__
 from .presets import DEFAULT_RD_LAMBDA, PRESETS, Preset, with_iterations
@@ -39,7 +39,11 @@ class EncodeSettings:
     LoRA rank (None: the preset's largest), ``rd_lambda`` the weight of bits against distortion in every
     fit (larger: fewer bytes, lower quality), ``keyint`` N starts a
     group of pictures every N frames (None: only frame 0), ``target_psnr``
-    turns on rate control, and ``seed`` makes the fits' random draws.
+    turns on rate control, and ``seed`` makes the fits' random draws. ``bframes`` N codes N
+    B-frames between two P-frames (None: the preset's, where it has any; 0: low delay, every frame
+    on the one before); B-frames need a sequential encode without rate control. Each group tries
+    its first frames with B-frames and without and keeps the cheaper order, unless ``adapt_bframes``
+    is False: then every group has them.
     """
 
     preset: str = "default"
@@ -51,6 +55,8 @@ class EncodeSettings:
     seed: int = 0
     iframe_iterations: int | None = None
     pframe_iterations: int | None = None
+    bframes: int | None = None
+    adapt_bframes: bool = True
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -73,6 +79,8 @@ class EncodeSettings:
                 raise SettingsError(f"target_psnr must be a number of dB in [1, 100], got {target!r}", "target_psnr")
             object.__setattr__(self, "target_psnr", float(target))
         _check_int("seed", self.seed, 0, MAX_SEED)
+        if not isinstance(self.adapt_bframes, bool):
+            raise SettingsError(f"adapt_bframes must be True or False, got {self.adapt_bframes!r}", "adapt_bframes")
         preset = PRESETS[self.preset]
         for name, default in (("iframe_iterations", preset.iframe.max_iterations),
                               ("pframe_iterations", preset.pframe.max_iterations)):
@@ -81,6 +89,36 @@ class EncodeSettings:
                 _check_int(name, iterations, 1, None)
                 if iterations == default:
                     object.__setattr__(self, name, None)
+        self._resolve_bframes(preset)
+
+    def _resolve_bframes(self, preset: Preset) -> None:
+        """Refuse a number of B-frames that the rest forbids: B-frames need a field with motion, the
+        sequential mode and no rate control (:attr:`bframe_count` gives the number). The number these
+        settings take without one is stored as None, as the iteration budgets are."""
+        if self.bframes is None:
+            return
+        _check_int("bframes", self.bframes, 0, MAX_BFRAME_DISTANCE - 1)
+        bframes = self.bframes
+        object.__setattr__(self, "bframes", None)
+        if bframes == self.bframe_count:
+            return
+        object.__setattr__(self, "bframes", bframes)
+        if not self.bframes:
+            return
+        if not _moves(preset.architecture):
+            raise SettingsError(f"`bframes` needs a field with motion (the default preset), not preset {self.preset!r}",
+                                "bframes")
+        if self.mode != "sequential" or self.target_psnr is not None:
+            raise SettingsError("`bframes` needs the sequential mode without rate control (`target_psnr`); "
+                                "set `bframes` 0", "bframes")
+
+    @property
+    def bframe_count(self) -> int:
+        """The B-frames between two P-frames: ``bframes``, or where None the preset's where B-frames can be
+        (a sequential encode without rate control), else none."""
+        if self.bframes is not None:
+            return self.bframes
+        return PRESETS[self.preset].bframes if self.mode == "sequential" and self.target_psnr is None else 0
 
     @property
     def fits(self) -> Preset:
@@ -116,6 +154,8 @@ class EncodeSettings:
                 "seed": self.seed,
                 "keyint": self.keyint or 0,
                 "target_psnr": self.target_psnr,
+                **({"bframes": self.bframe_count} if _moves(fits.architecture) else {}),  # version 13
+                **({} if self.adapt_bframes else {"adapt_bframes": False}),
                 **(clip or {}),
             },
         )
@@ -142,6 +182,8 @@ class EncodeSettings:
             seed=recorded["seed"],
             iframe_iterations=recorded["iframe_steps"],
             pframe_iterations=recorded["pframe_steps"],
+            bframes=recorded.get("bframes", 0),
+            adapt_bframes=recorded.get("adapt_bframes", True),
         )
 
     def differences(self, other: EncodeSettings) -> list[str]:
@@ -157,6 +199,11 @@ def starts_group(frame: int, keyint: int | None) -> bool:
     """Whether ``frame`` is an I-frame by the group rule: the first frame and, with a
     keyframe interval ``keyint`` N, every N-th frame (rate control may add more)."""
     return frame == 0 or keyint is not None and frame % keyint == 0
+
+
+def _moves(architecture: Any) -> bool:
+    """Whether a field of ``architecture`` has motion, and so streams that may hold B-frames (version 13)."""
+    return isinstance(architecture, LatentArchitecture) and bool(architecture.motion_block)
 
 
 def _check_int(name: str, value: Any, low: int, high: int | None) -> None:

@@ -24,11 +24,23 @@ from ..errors import (
     TruncatedStreamError,
 )
 from ..field import keep_freed_memory, resolve_device, thread_limit
-from ..format import DAMAGED, Header, IFrame, PFrame, StreamReader, StreamWriter, hold_writer_lock, partial_path
+from ..format import (
+    DAMAGED,
+    BFrame,
+    Header,
+    IFrame,
+    IndexEntry,
+    PFrame,
+    StreamReader,
+    StreamWriter,
+    hold_writer_lock,
+    partial_path,
+)
 from ..media import Clip, fit_size
 from .estimate import EncodeEstimate, estimate_encode
 from .frames import FitProgress, FrameFitter, FrameRecord, FrameReport
 from .jobs import check_parallel, encode_parallel
+from .order import FrameOrder, group_order
 from .settings import CLIP_KEYS, EncodeSettings
 
 
@@ -70,6 +82,9 @@ class Encoder:
             self._writer = StreamWriter(file, self.header, durable=durable)
         else:
             self._writer = self._continue(file, resume, durable)
+        self._order = FrameOrder(self.fitter, self.header, self.frames,
+                                 None if resume is None else group_order(self._writer.entries, self.fitter.plan.bframes,
+                                                                          self.fitter.plan.adapt_bframes))
 
     def _continue(self, file: BinaryIO, reader: StreamReader, durable: bool) -> StreamWriter:
         """Cut ``file`` after the last intact frame that ``reader`` finds and take up its networks."""
@@ -79,12 +94,12 @@ class Encoder:
         if differences:
             raise SettingsError(f"{reader.name}: cannot resume with other settings ({'; '.join(differences)})")
         entries = reader.entries
-        intact = next((k for k, e in enumerate(entries) if e.kind == DAMAGED), len(entries))
+        intact = self._whole(entries, next((k for k, e in enumerate(entries) if e.kind == DAMAGED), len(entries)))
         while intact > 0:
             failed = self._replay(reader, intact)
             if failed is None:
                 break
-            intact = failed  # damaged where only decoding could tell: resume before it
+            intact = self._whole(entries, failed)  # damaged where only decoding could tell: resume before it
         if intact == 0:
             raise StreamError(f"{reader.name}: holds no intact frame to resume from")
         end = entries[intact - 1].offset + entries[intact - 1].size
@@ -92,15 +107,34 @@ class Encoder:
         file.seek(end)
         return StreamWriter.continuing(file, self.header, entries[:intact], durable=durable)
 
+    def _whole(self, entries: list[IndexEntry], intact: int) -> int:
+        """The frames of ``entries[:intact]`` that a resumed encode keeps: up to the first B-frame
+        whose later reference is not among them, and not the frames of a group's trial of B-frames
+        (:mod:`.order`) that did not all land (its encode stopped before writing them)."""
+        while cut := [e.frame for e in entries[:intact] if e.forward is not None and e.forward >= intact]:
+            intact = min(cut)
+        bframes = self.fitter.plan.bframes
+        key = max((e.frame for e in entries[:intact] if e.kind == IFrame.type), default=None)
+        if key is not None and self.fitter.plan.adapt_bframes and 0 < intact - key - 1 <= bframes:
+            intact = key + 1
+        return intact
+
     def _replay(self, reader: StreamReader, intact: int) -> int | None:
-        """Show the fitter the records of the group before frame ``intact``, in order,
-        as the interrupted encode showed them; return the first frame whose record
-        fails to decode (None when all do)."""
+        """Show the fitter the records of the group before frame ``intact`` as the interrupted
+        encode showed them: its I- and P-frames in order, each B-frame after its later reference;
+        return the first frame whose record fails to decode (None when all do)."""
         entries = reader.entries
         key = max(k for k in range(intact) if entries[k].kind == IFrame.type)
+        waiting: list[BFrame] = []
         for frame in range(key, intact):
             try:
-                self.fitter.take(reader.read_frame(frame))
+                record = reader.read_frame(frame)
+                if isinstance(record, BFrame):
+                    waiting.append(record)
+                    continue
+                self.fitter.take(record)
+                for bframe in [b for b in waiting if b.forward == frame]:
+                    self.fitter.take(bframe)
             except (StreamError, NonFiniteWeightsError):
                 return frame
         return None
@@ -119,16 +153,25 @@ class Encoder:
         """How long encoding the next ``frames`` frames (None: an unknown number) should take here."""
         return estimate_encode(self.fitter, self.frames, frames)
 
-    def encode(self, image: np.ndarray) -> FrameReport:
-        """Fit and write the next frame; ``image`` is (H, W, 3) uint8 RGB at the stream size."""
+    @property
+    def shown(self) -> int:
+        """Number of frames shown to :meth:`encode` so far, in the stream or held for the P-frame after them."""
+        return self._order.next
+
+    def encode(self, image: np.ndarray) -> list[FrameReport]:
+        """Show the next frame, ``image``, (H, W, 3) uint8 RGB at the stream size; fit and write
+        the frames that lets the encoder code, in order, and return their reports. With B-frames a
+        frame waits for the P-frame after it, so a call may write none, as a PyAV encoder with
+        B-frames returns no packet for a while; :meth:`flush` writes the frames held."""
         h, w = self.header.height, self.header.width
         if image.shape != (h, w, 3) or image.dtype != np.uint8:
-            raise SettingsError(f"frame {self.frames}: expected a ({h}, {w}, 3) uint8 image, got {image.shape} {image.dtype}")
-        start = time.perf_counter()
-        record, iterations = self.fitter.fit(self.frames, image)
-        entry, stored = self._writer.write_frame(record)
-        weights = self.fitter.take(stored)
-        return self._report(entry.size, stored, iterations, self.fitter.score(weights, image), time.perf_counter() - start)
+            raise SettingsError(f"frame {self.shown}: expected a ({h}, {w}, 3) uint8 image, got {image.shape} {image.dtype}")
+        return [self.write(f.record, f.iterations, f.psnr, f.seconds) for f in self._order.push(image)]
+
+    def flush(self) -> list[FrameReport]:
+        """Fit and write the frames held for a P-frame that will not come (each a P-frame on the one
+        before); their reports."""
+        return [self.write(f.record, f.iterations, f.psnr, f.seconds) for f in self._order.flush()]
 
     def write(self, record: FrameRecord, iterations: int, psnr: float, seconds: float) -> FrameReport:
         """Write a record fitted elsewhere (a worker's, see :mod:`.jobs`) as the next frame."""
@@ -142,7 +185,8 @@ class Encoder:
                            rank=rank)
 
     def close(self) -> None:
-        """Finish the stream: write the index and footer."""
+        """Finish the stream: write the frames held (:meth:`flush`), the index and the footer."""
+        self.flush()
         self._writer.close()
 
 
@@ -323,7 +367,10 @@ class _FileEncode:
                 encode_parallel(encoder, images, self.jobs, self.backend, done)
             else:
                 for image in images:
-                    done(encoder.encode(image))
+                    for report in encoder.encode(image):
+                        done(report)
+            for report in encoder.flush():
+                done(report)
         if encoder.frames == 0:
             raise MediaError(f"{self.media.name}: no frames to encode from frame {self.first}")
         encoder.close()

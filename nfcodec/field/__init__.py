@@ -16,7 +16,7 @@ from .device import (
     useful_threads,
 )
 from .encoding import frame_extent, frequency_encoding, grid_features, pixel_grid
-from .frames import rebuild
+from .frames import blend, rebuild
 from .frequency import FrequencyKind, FrequencyPixels, NeuralField
 from .kinds import Field, FieldKind, FramePixels, encodings, field_of, frame_pixels, kind_named, kind_of, register
 from .latent import LatentField, LatentKind, LatentPixels, latent_features, moved, warp
@@ -58,6 +58,7 @@ __all__ = [
     "moved",
     "pixel_grid",
     "rebuild",
+    "blend",
     "register",
     "reproducible_threads",
     "resolve_device",

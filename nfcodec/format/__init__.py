@@ -8,6 +8,8 @@ from .framing import MAGIC, as_stored, stored_with_size
 from .legacy import DTYPES, Coding
 from .reader import DAMAGED, StreamReader
 from .records import (
+    MAX_BFRAME_DISTANCE,
+    BFrame,
     Header,
     IFrame,
     IndexEntry,
@@ -23,6 +25,8 @@ from .versions import READABLE_VERSIONS, VERSION, WRITTEN_VERSIONS, Features, fe
 from .writer import StreamWriter
 
 __all__ = [
+    "MAX_BFRAME_DISTANCE",
+    "BFrame",
     "DAMAGED",
     "DTYPES",
     "MAGIC",

@@ -21,7 +21,7 @@ import msgpack
 from ..coding.leb128 import leb128, read_leb128
 from ..errors import CorruptRecordError, StreamError
 from .legacy import map_split
-from .records import IFRAME_KIND, INDEX_KIND, PFRAME_KIND, Header, IFrame, Index, PFrame
+from .records import BFRAME_KIND, IFRAME_KIND, INDEX_KIND, PFRAME_KIND, BFrame, Header, IFrame, Index, PFrame
 from .versions import features, written_version
 
 MAGIC = b"\x89NFV\r\n\x1a\n"
@@ -37,7 +37,7 @@ FOOTER = struct.Struct("<Q8s")
 #: Largest record body a reader accepts, whatever the length field says (4 LEB128 bytes hold less).
 MAX_RECORD_BYTES = (1 << 28) - 1
 
-FrameRecord = IFrame | PFrame
+FrameRecord = IFrame | PFrame  #: a BFrame is a PFrame
 
 
 def pack_record(body: Any) -> bytes:
@@ -104,10 +104,13 @@ def unpack_body(payload: bytes, where: str) -> Any:
 
 
 def record_kind(body: Any, version: int) -> Any:
-    """The kind a decoded body says it is: "iframe", "pframe", "index", or what else it holds."""
+    """The kind a decoded body says it is: "iframe", "pframe", "bframe" (from version 13), "index",
+    or what else it holds."""
     if features(version).body == "array":
         kind = body[0] if isinstance(body, list) and body else None
         kinds = {IFRAME_KIND: IFrame.type, PFRAME_KIND: PFrame.type, INDEX_KIND: Index.type}
+        if features(version).bframes:
+            kinds[BFRAME_KIND] = BFrame.type
         return kinds.get(kind, kind) if type(kind) is int else kind
     return body.get("type") if isinstance(body, dict) else None
 
@@ -122,8 +125,9 @@ def split_body(body: Any, version: int) -> tuple[int, int]:
     if (row.modelled_grids and isinstance(body, list) and len(body) == 5 and body[0] == 0
             and all(isinstance(b, bytes) for b in body[2:])):
         return len(body[2]) + len(body[4]), len(body[3])
-    if row.decay_codes and isinstance(body, list) and len(body) == 5 and isinstance(body[4], bytes):
-        peak = next((k + 1 for k, byte in enumerate(body[4]) if byte < 0x80), len(body[4]))
-        return peak, len(body[4]) - peak
+    coded_length = 6 if row.bframes and isinstance(body, list) and body and body[0] == BFRAME_KIND else 5
+    if row.decay_codes and isinstance(body, list) and len(body) == coded_length and isinstance(body[-1], bytes):
+        peak = next((k + 1 for k, byte in enumerate(body[-1]) if byte < 0x80), len(body[-1]))
+        return peak, len(body[-1]) - peak
     coded = isinstance(body, list) and len(body) in (4, 6) and all(isinstance(b, bytes) for b in body[-2:])
     return (len(body[-2]), len(body[-1])) if coded else (0, 0)

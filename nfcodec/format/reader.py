@@ -14,6 +14,7 @@ stepping over damaged records by searching for the next intact one.
 
 from __future__ import annotations
 
+import collections
 import zlib
 from typing import Any, BinaryIO
 
@@ -31,7 +32,7 @@ from .framing import (
     split_body,
     unpack_body,
 )
-from .records import Header, IFrame, Index, IndexEntry, PFrame
+from .records import MAX_BFRAME_DISTANCE, BFrame, Header, IFrame, Index, IndexEntry, PFrame
 from .sources import CHUNK, FileSource, GrowingSource, PipeSource, is_seekable
 from .versions import READABLE_VERSIONS, features
 
@@ -68,7 +69,9 @@ class StreamReader:
         self.ended = False
         #: Why the index was not used, or where reading stopped early; None when all is well.
         self.note: str | None = None
-        self._recent: tuple[int, FrameRecord] | None = None
+        #: The records scanned last, which a non-seekable stream can still give: as many as a
+        #: B-frame's later reference lies ahead of it, and one more.
+        self._recent: collections.OrderedDict[int, FrameRecord] = collections.OrderedDict()
         self._resync_budget = RESYNC_BUDGET
         self._read_preamble()
         body, self._scan_offset = self._read_record(PREAMBLE.size, "header")
@@ -231,9 +234,10 @@ class StreamReader:
         after = f"frame {frame - 1}" if frame else "the header"
         missing = f"frame {record.frame} follows {after} at byte {offset}"
         self._enter_lost(record.frame, damaged_from, offset, reason, missing)
-        ref = record.ref if isinstance(record, PFrame) else None
-        self.entries.append(IndexEntry(record.frame, offset, record.type, ref, end - offset))
-        self._recent = (record.frame, record)
+        self.entries.append(IndexEntry.of(record, offset, end - offset))
+        self._recent[record.frame] = record
+        if len(self._recent) > MAX_BFRAME_DISTANCE + 1:
+            self._recent.popitem(last=False)
 
     def _enter_lost(self, stop: int, damaged_from: int | None, offset: int, reason: str, missing: str) -> None:
         """Enter the frames before ``stop`` not yet found as :data:`DAMAGED`: lost in
@@ -261,7 +265,8 @@ class StreamReader:
         agrees = (
             listed is not None
             and len(found) <= len(listed) <= offset // features(self.version).min_frame_record + 1
-            and all(e.kind == DAMAGED or (e.kind, e.ref, e.size) == (i.kind, i.ref, i.size) for e, i in zip(found, listed))
+            and all(e.kind == DAMAGED or (e.kind, e.ref, e.forward, e.size) == (i.kind, i.ref, i.forward, i.size)
+                    for e, i in zip(found, listed))
         )
         if agrees and listed is not None:
             stop = len(listed)
@@ -317,10 +322,10 @@ class StreamReader:
         kind = record_kind(body, self.version)
         if kind == IFrame.type:
             record: FrameRecord = IFrame.from_body(body, self.header, where, self.version)
-        elif kind == PFrame.type:
-            record = PFrame.from_body(body, self.header, where, self.version)
+        elif kind in (PFrame.type, BFrame.type):
+            record = (PFrame if kind == PFrame.type else BFrame).from_body(body, self.header, where, self.version)
         else:
-            raise CorruptRecordError(f"{where}: expected an iframe or pframe record, got {kind!r}")
+            raise CorruptRecordError(f"{where}: expected an iframe, pframe or bframe record, got {kind!r}")
         if frame is not None and record.frame != frame:
             raise CorruptRecordError(f"{where}: record says frame {record.frame}")
         return record
@@ -329,14 +334,14 @@ class StreamReader:
         """Read and validate the record of ``frame`` (0-based).
 
         Raises :class:`CorruptRecordError` for a damaged frame, and remembers
-        it; on a non-seekable stream only the frame scanned last can be read.
+        it; on a non-seekable stream only the frames scanned last can be read (:attr:`_recent`).
         A record the index places inside the file that cannot be read whole
         (its length field damaged) is damaged too, not a truncated stream.
         """
         if frame in self.damage:
             raise CorruptRecordError(self.damage[frame])
-        if self._recent is not None and self._recent[0] == frame:
-            return self._recent[1]
+        if frame in self._recent:
+            return self._recent[frame]
         if not self.seekable:
             raise StreamError(
                 f"{self.name}: frame {frame} has gone by in this non-seekable stream; "
@@ -346,8 +351,8 @@ class StreamReader:
         try:
             body, end = self._read_record(entry.offset, f"frame {frame}")
             record = self._parse(body, entry.offset, frame)
-            ref = record.ref if isinstance(record, PFrame) else None
-            if record.type != entry.kind or ref != entry.ref or end - entry.offset != entry.size:
+            found = IndexEntry.of(record, entry.offset, end - entry.offset)
+            if (found.kind, found.ref, found.forward, found.size) != (entry.kind, entry.ref, entry.forward, entry.size):
                 raise CorruptRecordError(f"{self._where(entry.offset, f'frame {frame}')}: record disagrees with the index")
         except StreamError as exc:
             self.damage[frame] = str(exc)

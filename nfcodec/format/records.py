@@ -27,7 +27,7 @@ from .legacy import Coding
 from .versions import Features, features, written_version
 
 MODES = ("sequential", "independent")
-KINDS = ("iframe", "pframe")
+KINDS = ("iframe", "pframe", "bframe")
 MAX_PIXELS = 1 << 26
 MAX_RANK = 4096
 #: Version 3 caps the values one frame record may hold (I-frame weights, or P-frame factors at the
@@ -35,8 +35,11 @@ MAX_RANK = 4096
 MAX_VALUES = 1 << 24
 #: A predicted motion grid (version 10) is predicted in two bands of rows: its dy rows, then its dx rows.
 MOTION_BANDS = 2
-#: Version 3 record kinds, the first element of every frame and index body.
-IFRAME_KIND, PFRAME_KIND, INDEX_KIND = 0, 1, 2
+#: Version 3 record kinds, the first element of every frame and index body (B-frames from version 13).
+IFRAME_KIND, PFRAME_KIND, INDEX_KIND, BFRAME_KIND = 0, 1, 2, 3
+#: The most frames a B-frame lies from either of its references (version 13), which bounds what a
+#: reader holds to decode one.
+MAX_BFRAME_DISTANCE = 16
 
 
 @dataclass(frozen=True)
@@ -305,10 +308,18 @@ class PFrame:
         return (([] if self.motion is None else [self.motion]) + [*self.lora_A, *self.lora_B]
                 + ([] if self.residual is None else [self.residual]))
 
+    def references(self) -> tuple[int, ...]:
+        """The frames whose networks this update is added to: ``ref`` (a B-frame adds ``forward``)."""
+        return (self.ref,)
+
+    def _head(self) -> list:
+        """The body's elements before its rank."""
+        return [PFRAME_KIND, self.frame, self.frame - self.ref]
+
     def to_body(self, header: Header) -> Any:
         """The body of this P-frame in a stream with ``header``, in the version it is written in."""
         row = features(written_version(header))
-        head = [PFRAME_KIND, self.frame, self.frame - self.ref, self.rank]
+        head = [*self._head(), self.rank]
         if not self.rank:
             return head
         moves = header.architecture.motion_shape(header.width, header.height) is not None
@@ -320,8 +331,8 @@ class PFrame:
                              f"of its first matrix, this record {'none' if residual else 'one'}")
         where = f"frame {self.frame}"
         if not (moves and row.predicted_motion):
-            return head + _code(self.tensors(), self.steps, header, self.type, where, packed=row.decay_codes)
-        forms = [_code(self.tensors(), self.steps, header, self.type, where, predicted=int(predict),
+            return head + _code(self.tensors(), self.steps, header, PFrame.type, where, packed=row.decay_codes)
+        forms = [_code(self.tensors(), self.steps, header, PFrame.type, where, predicted=int(predict),
                        packed=row.decay_codes, bands=MOTION_BANDS, flagged=predict) for predict in (False, True)]
         return head + min(forms, key=lambda form: len(form[0]))  # the motion grid as it is, or predicted: the shorter
 
@@ -336,47 +347,98 @@ class PFrame:
                 return cls._repeat(frame, ref, shapes)
             return cls(frame, ref, rank, lora_A, lora_B)
         coded_length = 5 if row.decay_codes else 6
-        body = _array(obj, PFRAME_KIND, (4, coded_length), where)
-        fields = {"frame": body[1], "distance": body[2], "rank": body[3]}
-        frame = integer(fields, "frame", where, 1, 1 << 40)
-        ref = frame - integer(fields, "distance", where, 1, frame)
-        rank = integer(fields, "rank", where, 0, header.rank)
-        expect((len(body) == 4) == (rank == 0), where, f"4 elements for rank 0, {coded_length} for a rank above 0")
+        body, frame, ref, forward = cls._read_head(obj, coded_length, where)
+        rank = integer({"rank": body[0]}, "rank", where, 0, header.rank)
+        expect((len(body) == 1) == (rank == 0), where,
+               f"{len(obj) - len(body) + 1} elements for rank 0, {len(obj) - len(body) + 2} for a rank above 0")
         if rank == 0:
-            return cls._repeat(frame, ref, shapes)
+            return cls._repeat(frame, ref, shapes, forward)
         motion_shape = header.architecture.motion_shape(header.width, header.height)
         coded = [] if motion_shape is None else [motion_shape]
         coded += header.architecture.factor_shapes(rank, header.width, header.height)
         residual = row.residual and motion_shape is not None
         if residual:
             coded.append(shapes[0])
-        steps = _stream_steps(header, cls.type)
+        steps = _stream_steps(header, PFrame.type)
         if row.decay_codes is not None:
             assert steps is not None  # headers with decay codes have step codes
             flagged = int(row.predicted_motion and motion_shape is not None)
-            tensors, codes = decode_packed(body[4], coded, steps, where, row.decay_codes, flagged, MOTION_BANDS)
+            tensors, codes = decode_packed(body[1], coded, steps, where, row.decay_codes, flagged, MOTION_BANDS)
         else:
-            tensors, codes = decode_tensors(body[4], body[5], coded, steps, where, row.pframe_decays == "nibbles")
+            tensors, codes = decode_tensors(body[1], body[2], coded, steps, where, row.pframe_decays == "nibbles")
         motion = tensors.pop(0) if motion_shape is not None else None
         dense = tensors.pop() if residual else None
-        return cls(frame, ref, rank, tensors[:len(shapes)], tensors[len(shapes):], codes, motion, dense)
+        return cls._made(frame, ref, forward, rank, tensors[:len(shapes)], tensors[len(shapes):], codes, motion, dense)
 
     @classmethod
-    def _repeat(cls, frame: int, ref: int, shapes: list[tuple[int, int]]) -> PFrame:
-        return cls(frame, ref, 0, [np.zeros((0, i), np.float32) for _, i in shapes],
-                   [np.zeros((o, 0), np.float32) for o, _ in shapes])
+    def _read_head(cls, obj: Any, coded_length: int, where: str) -> tuple[list, int, int, int | None]:
+        """The elements of a P-frame body from its rank on, its frame, reference and (None) forward reference."""
+        body = _array(obj, PFRAME_KIND, (4, coded_length), where)
+        fields = {"frame": body[1], "distance": body[2]}
+        frame = integer(fields, "frame", where, 1, 1 << 40)
+        return body[3:], frame, frame - integer(fields, "distance", where, 1, frame), None
+
+    @classmethod
+    def _made(cls, frame: int, ref: int, forward: int | None, *args: Any) -> PFrame:
+        """The record of ``frame`` on ``ref`` (and ``forward``, for a B-frame) from the other fields, in order."""
+        return cls(frame, ref, *args)
+
+    @classmethod
+    def _repeat(cls, frame: int, ref: int, shapes: list[tuple[int, int]], forward: int | None = None) -> PFrame:
+        return cls._made(frame, ref, forward, 0, [np.zeros((0, i), np.float32) for _, i in shapes],
+                         [np.zeros((o, 0), np.float32) for o, _ in shapes])
+
+
+@dataclass
+class BFrame(PFrame):
+    """A bidirectional frame (version 13): a :class:`PFrame`'s update added to the blend of
+    two networks, of frame ``ref`` before it and frame ``forward`` after it, each weighed by
+    how near it lies (SPEC.md, section 4). Both references are I- or P-frames, at most
+    :data:`MAX_BFRAME_DISTANCE` frames away; no frame refers to a B-frame."""
+
+    type: ClassVar[str] = "bframe"
+    forward: int = 0  #: the later reference, after ``frame``
+
+    def references(self) -> tuple[int, ...]:
+        return (self.ref, self.forward)
+
+    def _head(self) -> list:
+        return [BFRAME_KIND, self.frame, self.frame - self.ref, self.forward - self.frame]
+
+    @classmethod
+    def _read_head(cls, obj: Any, coded_length: int, where: str) -> tuple[list, int, int, int | None]:
+        body = _array(obj, BFRAME_KIND, (5, coded_length + 1), where)
+        fields = {"frame": body[1], "distance": body[2], "ahead": body[3]}
+        frame = integer(fields, "frame", where, 1, 1 << 40)
+        back = integer(fields, "distance", where, 1, min(frame, MAX_BFRAME_DISTANCE))
+        return body[4:], frame, frame - back, frame + integer(fields, "ahead", where, 1, MAX_BFRAME_DISTANCE)
+
+    @classmethod
+    def _made(cls, frame: int, ref: int, forward: int | None, *args: Any) -> PFrame:
+        assert forward is not None
+        record = cls(frame, ref, *args)
+        record.forward = forward
+        return record
 
 
 @dataclass(frozen=True)
 class IndexEntry:
     """Where frame ``frame`` lives: byte offset of its record, its kind, and
-    the frame it builds on (``None`` for an I-frame)."""
+    the frame it builds on (``None`` for an I-frame; a B-frame builds on ``forward`` too)."""
 
     frame: int
     offset: int
     kind: str
     ref: int | None
     size: int
+    forward: int | None = None
+
+    @classmethod
+    def of(cls, record: IFrame | PFrame, offset: int, size: int) -> IndexEntry:
+        """The entry of ``record``, whose record takes ``size`` bytes from byte ``offset``."""
+        if isinstance(record, IFrame):
+            return cls(record.frame, offset, record.type, None, size)
+        return cls(record.frame, offset, record.type, record.ref, size, record.forward if isinstance(record, BFrame) else None)
 
 
 @dataclass
@@ -390,6 +452,8 @@ class Index:
         """The body of this index in a stream of ``version`` (5 or 9: the versions this writer writes)."""
         form = features(version).index
         distances = [0 if e.ref is None else e.frame - e.ref for e in self.entries]
+        if form == "kinds":
+            return [INDEX_KIND, b"".join(_index_entry_v13(e) for e in self.entries)]
         if form == "folded":
             return [INDEX_KIND, b"".join(_index_entry_v9(e.size, d) for e, d in zip(self.entries, distances))]
         if form == "rows":
@@ -408,9 +472,9 @@ class Index:
         """Validate an index body of format ``version``. Where it lists sizes alone, the
         records lie end to end from byte ``first`` (where the header record ends)."""
         form = features(version).index
-        if form in ("sizes", "folded"):
+        if form in ("sizes", "folded", "kinds"):
             expect(cls.is_index(obj, version) and isinstance(obj[1], bytes), where, f"an index array [{INDEX_KIND}, bin]")
-            rows = _index_rows(obj[1], first, where, folded=form == "folded")
+            rows = _index_rows(obj[1], first, where, form)
         elif form == "rows":
             expect(cls.is_index(obj, version), where, f"an index array [{INDEX_KIND}, entries]")
             rows = [_index_row_v3(i, row, f"{where}, entry {i}") for i, row in enumerate(_list(obj[1], where))]
@@ -419,8 +483,9 @@ class Index:
         entries = []
         for i, row in enumerate(rows):
             here = f"{where}, entry {i}"
-            expect(isinstance(row, list) and len(row) == 5, here, "[frame, offset, size, kind, ref]")
-            frame, offset, size, kind, ref = row
+            expect(isinstance(row, list) and len(row) in (5, 6), here, "[frame, offset, size, kind, ref]")
+            frame, offset, size, kind, ref = row[:5]
+            forward = row[5] if len(row) == 6 else None
             expect(frame == i and type(frame) is int, here, f"frame {i}")
             expect(type(offset) is int and offset >= 0, here, "a non-negative offset")
             expect(type(size) is int and size > 0, here, "a positive record size")
@@ -429,7 +494,8 @@ class Index:
                 expect(ref is None, here, "no reference for an I-frame")
             else:
                 expect(type(ref) is int and 0 <= ref < frame, here, "a reference to an earlier frame")
-            entries.append(IndexEntry(frame, offset, kind, ref, size))
+            expect((kind == "bframe") == (forward is not None), here, "a later reference for a B-frame only")
+            entries.append(IndexEntry(frame, offset, kind, ref, size, forward))
         return cls(entries)
 
 
@@ -438,22 +504,33 @@ def _list(obj: Any, where: str) -> list:
     return obj
 
 
-def _index_rows(data: bytes, first: int, where: str, folded: bool) -> list[list]:
-    """Version 7 to 9 index rows as version 2 rows [frame, offset, size, kind, ref], each
-    record starting where the one before ends: per frame two LEB128s, size and distance
-    (versions 7 and 8), or with ``folded`` (version 9) :func:`_index_entry_v9`."""
+def _index_rows(data: bytes, first: int, where: str, form: str) -> list[list]:
+    """Version 7 to 13 index rows as version 2 rows [frame, offset, size, kind, ref] (and a
+    B-frame's forward reference), each record starting where the one before ends: per frame
+    two LEB128s, size and distance (versions 7 and 8, form "sizes"), :func:`_index_entry_v9`
+    (form "folded") or :func:`_index_entry_v13` (form "kinds")."""
     rows: list[list] = []
     at, offset = 0, first
+    folded = form != "sizes"
     while at < len(data):
         here = f"{where}, entry {len(rows)}"
         value, at = read_leb128(data, at, 5 if folded else 4, here)
         size, listed = (value >> 1, not value & 1) if folded else (value, True)  # else distance 1
-        distance = 1
+        distance, ahead = 1, None
         if listed:
             expect(at < len(data), here, "a distance after the size, found the end of the index")
             distance, at = read_leb128(data, at, 4, here)
-            expect(not folded or distance != 1, here, "a distance other than 1 after an even size (1 is in the size)")
-        rows.append(_index_row_v3(len(rows), [offset, size, distance], here))
+            if form == "kinds":
+                distance, bidirectional = distance >> 1, distance & 1
+                if bidirectional:
+                    expect(at < len(data), here, "a B-frame's distance ahead, found the end of the index")
+                    ahead, at = read_leb128(data, at, 1, here)
+                    expect(1 <= min(distance, ahead) and max(distance, ahead) <= MAX_BFRAME_DISTANCE, here,
+                           f"a B-frame's distances in [1, {MAX_BFRAME_DISTANCE}]")
+            expect(not folded or distance != 1 or ahead is not None, here,
+                   "a distance other than 1 after an even size (1 is in the size)")
+        row = _index_row_v3(len(rows), [offset, size, distance], here)
+        rows.append(row if ahead is None else [*row[:3], "bframe", row[4], len(rows) + ahead])
         offset += size
     return rows
 
@@ -462,6 +539,17 @@ def _index_entry_v9(size: int, distance: int) -> bytes:
     """A version 9 index entry: 2 x size + 1 for a P-frame on the frame before (distance 1),
     else 2 x size and then the distance (0 for an I-frame), each a LEB128."""
     return leb128(2 * size + 1) if distance == 1 else leb128(2 * size) + leb128(distance)
+
+
+def _index_entry_v13(entry: IndexEntry) -> bytes:
+    """A version 13 index entry: :func:`_index_entry_v9` with the distance doubled, and a B-frame's
+    entry 2 x size, then 2 x its distance back + 1, then its distance ahead, each a LEB128."""
+    if entry.ref is not None and entry.frame - entry.ref == 1 and entry.forward is None:
+        return leb128(2 * entry.size + 1)
+    if entry.forward is None:
+        return leb128(2 * entry.size) + leb128(0 if entry.ref is None else 2 * (entry.frame - entry.ref))
+    assert entry.ref is not None
+    return leb128(2 * entry.size) + leb128(2 * (entry.frame - entry.ref) + 1) + leb128(entry.forward - entry.frame)
 
 
 def _index_row_v3(frame: int, row: Any, where: str) -> list:

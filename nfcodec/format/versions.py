@@ -1,7 +1,7 @@
 """What each format version has, one row a version (SPEC.md, section 8): the readers ask this
 table by name (``features(version).predicted_grids``) instead of comparing version numbers.
 
-The writer writes the current versions only: 12 for the latent field with motion, 5 for every
+The writer writes the current versions only: 13 for the latent field with motion, 5 for every
 field without motion (:func:`written_version`). A new version is one new row here, the
 code that reads and writes its new feature, and its golden stream (tests/format/golden).
 """
@@ -54,7 +54,8 @@ class Features:
     #: "contexts" (coded, codes by contexts among them). None before entropy coding.
     pframe_decays: str | None
     #: The index: "map" (rows of [frame, offset, size, kind, ref]), "rows" ([offset, size,
-    #: distance]), "sizes" (LEB128 size and distance) or "folded" (a distance of 1 in the size).
+    #: distance]), "sizes" (LEB128 size and distance), "folded" (a distance of 1 in the size) or
+    #: "kinds" (folded, and a B-frame's two distances after its size).
     index: str
     #: Whether a P-frame may code its motion grid as prediction residuals (dy and dx rows apart),
     #: which a flag in its peak's LEB128 says.
@@ -64,6 +65,8 @@ class Features:
     #: Whether a P-frame of the latent field with motion adds a residual to its finest grid (version 12),
     #: its step code the last of the header's P-frame steps.
     residual: bool = False
+    #: Whether a frame may be a B-frame: an update of the blend of an earlier and a later frame (version 13).
+    bframes: bool = False
 
     @property
     def value_cap(self) -> bool:
@@ -89,15 +92,15 @@ class Features:
 
 def _row(version: int, head: str, body: str, coding: str | None, latent: bool, motion: bool, steps: bool,
          predicted: bool, decays: str | None, index: str, predicted_motion: bool = False,
-         modelled_grids: bool = False, residual: bool = False) -> Features:
+         modelled_grids: bool = False, residual: bool = False, bframes: bool = False) -> Features:
     return Features(version, head, body, coding, latent, motion, steps, predicted, decays, index, predicted_motion,
-                    modelled_grids, residual)
+                    modelled_grids, residual, bframes)
 
 
 #: Every version this reader reads, and what it has.
 TABLE: dict[int, Features] = {row.version: row for row in (
     #    version head      body     coding    latent motion steps  predicted decays      index  predicted motion,
-    #    modelled grids, residual
+    #    modelled grids, residual, B-frames
     _row(1, "u32", "map", "dtype", False, False, False, False, None, "map"),
     _row(2, "u32", "map", "coding", False, False, False, False, None, "map"),
     _row(3, "leb128", "array", None, False, False, False, False, "own", "rows"),
@@ -110,11 +113,12 @@ TABLE: dict[int, Features] = {row.version: row for row in (
     _row(10, "leb128", "array", None, True, True, True, True, "contexts", "folded", True),
     _row(11, "leb128", "array", None, True, True, True, True, "contexts", "folded", True, True),
     _row(12, "leb128", "array", None, True, True, True, True, "contexts", "folded", True, True, True),
+    _row(13, "leb128", "array", None, True, True, True, True, "contexts", "kinds", True, True, True, True),
 )}
 #: The versions this reader reads.
 READABLE_VERSIONS = tuple(TABLE)
 #: The newest version: what a stream of the latent field with motion is written in.
-VERSION = 12
+VERSION = 13
 #: What a stream of a field without motion is written in (the mlp, draft and paper presets).
 STILL_VERSION = 5
 
@@ -131,8 +135,8 @@ WRITTEN_VERSIONS = (STILL_VERSION, VERSION)
 def written_version(header: HeaderForm) -> int:
     """The version a stream with ``header`` is written in: the newest whose header has its form
     (a coding or none, step codes or none, a step code for a P-frame's residual or none) and that
-    asks for motion only if it has motion. The writer writes 12 (the latent field with motion) and 5
-    (any field without); a header read from an older stream may say 2, 4 or 11, which
+    asks for motion only if it has motion. The writer writes 13 (the latent field with motion) and 5
+    (any field without); a header read from an older stream may say 2, 4, 11 or 12, which
     :class:`~.writer.StreamWriter` refuses."""
     moves = header.architecture.motion_shape(header.width, header.height) is not None
     form = (header.coding is not None, header.steps is not None, has_residual_step(header))

@@ -8,7 +8,7 @@ from typing import BinaryIO
 
 from ..errors import StreamError
 from .framing import FOOTER, FOOTER_MAGIC, MAGIC, PREAMBLE, FrameRecord, pack_record
-from .records import Header, Index, IndexEntry, PFrame
+from .records import Header, Index, IndexEntry
 from .versions import WRITTEN_VERSIONS, written_version
 
 
@@ -81,8 +81,7 @@ class StreamWriter:
         body = record.to_body(self.header)
         decoded = type(record).from_body(body, self.header, f"frame {record.frame} as written", self.version)
         data = pack_record(body)
-        ref = record.ref if isinstance(record, PFrame) else None
-        entry = IndexEntry(record.frame, self._offset, record.type, ref, len(data))
+        entry = IndexEntry.of(record, self._offset, len(data))
         self._write(data)
         self.entries.append(entry)
         return entry, decoded

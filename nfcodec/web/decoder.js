@@ -5,7 +5,7 @@
 
 import { DamagedError, leb128 } from "./coding.js";
 import { HttpSource } from "./fetch.js";
-import { applyUpdate } from "./field.js";
+import { applyUpdate, blend } from "./field.js";
 import {
   FOOTER_SIZE, PREAMBLE_SIZE, SYNC, frameOf, iframeWeights, parseHeader, parseIndex, pframeUpdate, preambleVersion,
   readRecord, recordKind,
@@ -101,19 +101,23 @@ export class NfvStream {
     return true;
   }
 
-  /** The number of frames known so far. */
+  /** The number of frames known so far that can be shown: of a growing stream, up to a B-frame whose later reference has yet to come. */
   get length() {
-    return this.frames.length;
+    let n = this.frames.length;
+    while (!this.complete && n > 0 && this.frames[n - 1].ahead && n - 1 + this.frames[n - 1].ahead >= this.frames.length) n--;
+    return n;
   }
 
-  /** Frame k's chain: k, its reference, ..., back to its I-frame (SPEC.md section 4). */
+  /** Frame k's chain: k, its reference, ..., back to its I-frame (SPEC.md section 4); every frame on it an I- or P-frame. */
   chain(k) {
     const out = [k];
     for (;;) {
-      const entry = this.frames[out[out.length - 1]];
-      if (!entry || entry.damaged) throw new DamagedError(`frame ${out[out.length - 1]}: ${entry?.damaged ?? "not in the stream"}`);
+      const f = out[out.length - 1];
+      const entry = this.frames[f];
+      if (!entry || entry.damaged) throw new DamagedError(`frame ${f}: ${entry?.damaged ?? "not in the stream"}`);
+      if (entry.ahead) throw new DamagedError(`frame ${out[out.length - 2]}: refers to frame ${f}, a B-frame`);
       if (entry.distance === 0) return out;
-      out.push(out[out.length - 1] - entry.distance);
+      out.push(f - entry.distance);
     }
   }
 
@@ -143,7 +147,9 @@ export class NfvStream {
       const record = readRecord(entry.bytes, 0, entry.offset);
       if (!record || record.size !== entry.size) throw new DamagedError(`the record at byte ${entry.offset} is cut`);
       const frame = frameOf(this.header, record.body);
-      if (frame.frame !== k || frame.distance !== entry.distance) throw new DamagedError(`the record at byte ${entry.offset} is not the index's`);
+      if (frame.frame !== k || frame.distance !== entry.distance || frame.ahead !== (entry.ahead ?? 0)) {
+        throw new DamagedError(`the record at byte ${entry.offset} is not the index's`);
+      }
       entry.body = record.body;
       delete entry.bytes;
       return entry.body;
@@ -156,6 +162,7 @@ export class NfvStream {
   async weights(k) {
     if (!(k >= 0 && k < this.frames.length)) throw new RangeError(`frame ${k} of ${this.frames.length}`);
     if (this.cache.has(k)) return this.cache.get(k);
+    if (this.frames[k].ahead && !this.frames[k].damaged) return this.bframeWeights(k);
     const chain = this.chain(k);
     const start = chain.findIndex((f) => this.cache.has(f));
     const todo = start < 0 ? chain : chain.slice(0, start);
@@ -170,6 +177,29 @@ export class NfvStream {
       }
       if (this.frames[f].distance === 0 || f === k) this.remember(f, weights);
     }
+    return weights;
+  }
+
+  /** B-frame k's weights: its update added to the blend of its two references' (SPEC.md section 4). */
+  async bframeWeights(k) {
+    const { distance, ahead } = this.frames[k];
+    const refs = [k - distance, k + ahead];
+    for (const r of refs) {
+      const entry = this.frames[r];
+      if (!entry) throw new DamagedError(`frame ${k}: its reference, frame ${r}, is not in the stream`);
+      if (entry.ahead) throw new DamagedError(`frame ${k}: refers to frame ${r}, a B-frame`);
+    }
+    const before = await this.weights(refs[0]);
+    const after = await this.weights(refs[1]);
+    await this.fetchRecords([k]);
+    const body = this.body(k);
+    let weights;
+    try {
+      weights = applyUpdate(this.header, blend(before, after, distance, ahead), pframeUpdate(this.header, body));
+    } catch (error) {
+      throw this.damage(k, error);
+    }
+    this.remember(k, weights);
     return weights;
   }
 
@@ -211,8 +241,8 @@ export class NfvStream {
         }
         const frame = frameOf(this.header, record.body);
         if (frame.frame < this.frames.length || offset < 8 * frame.frame) throw new DamagedError(`a frame ${frame.frame} out of order`);
-        for (let e = this.frames.length; e < frame.frame; e++) this.frames.push({ offset, size: 0, distance: 0, damaged: "its record is lost" });
-        this.frames.push({ offset, size: record.size, distance: frame.distance, body: record.body });
+        for (let e = this.frames.length; e < frame.frame; e++) this.frames.push({ offset, size: 0, distance: 0, ahead: 0, damaged: "its record is lost" });
+        this.frames.push({ offset, size: record.size, distance: frame.distance, ahead: frame.ahead, body: record.body });
       } catch (error) {
         if (!(error instanceof DamagedError)) throw error;
       }

@@ -91,6 +91,21 @@ export function warp(grid, motion, m, n, width, height) {
  * The weights of a P-frame from its reference's `weights` and its `update` (SPEC.md section 4), as new arrays:
  * moved, plus B·A/r, plus a version 12 residual on grid 0.
  */
+/**
+ * A B-frame's reference (SPEC.md section 4): each weight before x a + after x b, a = ahead /
+ * (back + ahead) and b = back / (back + ahead) rounded to binary32, every product and sum too.
+ */
+export function blend(before, after, back, ahead) {
+  const a = Math.fround(ahead / (back + ahead));
+  const b = Math.fround(back / (back + ahead));
+  return before.map((w, i) => {
+    const other = after[i].data;
+    const data = new Float32Array(w.data.length);
+    for (let n = 0; n < data.length; n++) data[n] = Math.fround(w.data[n] * a) + Math.fround(other[n] * b);
+    return { rows: w.rows, cols: w.cols, data };
+  });
+}
+
 export function applyUpdate(header, weights, update) {
   if (update.rank === 0) return weights;
   const moved = weights.map((w, i) => {

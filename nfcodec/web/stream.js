@@ -1,6 +1,6 @@
-// The stream format of SPEC.md (sections 1, 2, 6 and 7) for versions 12 and 5, the ones nfcodec
-// writes, and versions 10 and 11 (12 without modelled grids, and without P-frame residuals):
-// preamble, record framing and CRC, header, I-frame and P-frame records, the index.
+// The stream format of SPEC.md (sections 1, 2, 6 and 7) for versions 13 and 5, the ones nfcodec
+// writes, and versions 10 to 12 (13 without modelled grids, P-frame residuals or B-frames):
+// preamble, record framing and CRC, header, I-frame, P-frame and B-frame records, the index.
 // Records come in as bytes; where the bytes come from is fetch.js's business.
 
 import { decode as unpackMsgpack } from "./vendor/msgpack/index.mjs";
@@ -13,16 +13,18 @@ export const MAGIC = [0x89, 0x4e, 0x46, 0x56, 0x0d, 0x0a, 0x1a, 0x0a];
 export const SYNC = [0x4e, 0x46, 0x52, 0x43];
 export const PREAMBLE_SIZE = 12;
 export const FOOTER_SIZE = 16;
-/** The versions this player reads: those nfcodec writes, and 10 and 11. */
-export const VERSIONS = [5, 10, 11, 12];
+/** The versions this player reads: those nfcodec writes, and 10 to 12. */
+export const VERSIONS = [5, 10, 11, 12, 13];
+/** The most frames a B-frame lies from either of its references (SPEC.md section 2.4). */
+export const MAX_BFRAME_DISTANCE = 16;
 const MAX_VALUES = 2 ** 24;
-const RECORD_KINDS = { 0: "iframe", 1: "pframe", 2: "index" };
+const RECORD_KINDS = { 0: "iframe", 1: "pframe", 2: "index", 3: "bframe" };
 
 /** The format version of a preamble; throws DamagedError for a file that is not a stream this player reads. */
 export function preambleVersion(bytes) {
   check(bytes.length >= PREAMBLE_SIZE && MAGIC.every((b, i) => bytes[i] === b), "not an .nfv stream");
   const version = new DataView(bytes.buffer, bytes.byteOffset, bytes.byteLength).getUint32(8, true);
-  check(VERSIONS.includes(version), `format version ${version}: this player reads versions 5, 10, 11 and 12`);
+  check(VERSIONS.includes(version), `format version ${version}: this player reads versions 5 and 10 to 13`);
   return version;
 }
 
@@ -120,7 +122,10 @@ export function recordKind(body) {
   return RECORD_KINDS[body[0]];
 }
 
-/** {frame, distance, rank} of a frame record's body (distance 0 for an I-frame), checked against the header. */
+/**
+ * {frame, distance, ahead, rank} of a frame record's body (distance 0 for an I-frame; ahead, a
+ * B-frame's distance to its later reference, 0 for the others), checked against the header.
+ */
 export function frameOf(header, body) {
   const kind = recordKind(body);
   check(kind !== "index", "the index where a frame was expected");
@@ -128,13 +133,17 @@ export function frameOf(header, body) {
   if (kind === "iframe") {
     check((body.length === 4 || (body.length === 5 && header.version >= 11)) && inRange(frame, 0, 2 ** 40)
       && body.slice(2).every((b) => b instanceof Uint8Array), "an I-frame record of the wrong form");
-    return { frame, distance: 0, rank: 0 };
+    return { frame, distance: 0, ahead: 0, rank: 0 };
   }
-  const [, , distance, rank] = body;
-  check(inRange(frame, 1, 2 ** 40) && inRange(distance, 1, frame) && inRange(rank, 0, header.rank), "a P-frame record out of range");
-  const elements = rank === 0 ? 4 : header.version >= 10 ? 5 : 6;
-  check(body.length === elements && body.slice(4).every((b) => b instanceof Uint8Array), "a P-frame record of the wrong form");
-  return { frame, distance, rank };
+  const bframe = kind === "bframe";
+  check(!bframe || header.version >= 13, "a B-frame in a stream of a version before 13");
+  const [distance, ahead, rank] = bframe ? body.slice(2, 5) : [body[2], 0, body[3]];
+  check(inRange(frame, 1, 2 ** 40) && inRange(distance, 1, bframe ? Math.min(frame, MAX_BFRAME_DISTANCE) : frame)
+    && (!bframe || inRange(ahead, 1, MAX_BFRAME_DISTANCE)) && inRange(rank, 0, header.rank), "a P-frame record out of range");
+  const elements = (rank === 0 ? 4 : header.version >= 10 ? 5 : 6) + (bframe ? 1 : 0);
+  check(body.length === elements && body.slice(elements - (rank === 0 ? 0 : header.version >= 10 ? 1 : 2)).every((b) => b instanceof Uint8Array),
+    "a P-frame record of the wrong form");
+  return { frame, distance, ahead, rank };
 }
 
 /** A tensor of integers q times `step`, as float32. */
@@ -193,7 +202,7 @@ function factorShapes(header, rank) {
  * 12, or null)}; rank 0 (a repeat) has no factors.
  */
 export function pframeUpdate(header, body) {
-  const rank = body[3];
+  const rank = body[0] === 3 ? body[4] : body[3];  // a B-frame's rank follows its two distances
   if (rank === 0) return { rank, ranks: [], motion: null, a: [], b: [], residual: null };
   const { ranks, shapes } = factorShapes(header, rank);
   const steps = header.steps.pframe;
@@ -202,7 +211,7 @@ export function pframeUpdate(header, body) {
   if (header.version === 5) {
     tensors = wholeWordTensors(body[4], body[5], shapes, steps);
   } else {
-    const data = body[4];
+    const data = body[body.length - 1];
     const all = [header.motion, ...shapes, ...(header.residual ? [header.residual] : [])];
     const [h, at] = leb128(data, 0, 3);
     const peak = Math.floor(h / 2);
@@ -260,13 +269,20 @@ export function parseIndex(header, body, headerEnd, indexOffset) {
     let t;
     [t, at] = leb128(bytes, at, 5);
     let distance = 1;
+    let ahead = 0;
     if (t % 2 === 0) {
       [distance, at] = leb128(bytes, at, 4);
-      check(distance !== 1, "an index entry of the wrong form");
+      if (header.version >= 13) {  // u = 2 x distance, + 1 for a B-frame, whose distance ahead follows
+        if (distance % 2 === 1) [ahead, at] = leb128(bytes, at, 1);
+        distance = Math.floor(distance / 2);
+        check(ahead === 0 || (distance >= 1 && distance <= MAX_BFRAME_DISTANCE && ahead >= 1 && ahead <= MAX_BFRAME_DISTANCE),
+          "a B-frame's index entry out of range");
+      }
+      check(distance !== 1 || ahead > 0, "an index entry of the wrong form");
     }
     const size = Math.floor(t / 2);
     check(size >= 1 && distance <= entries.length, `index entry ${entries.length} is out of range`);
-    entries.push({ offset, size, distance });
+    entries.push({ offset, size, distance, ahead });
     offset += size;
   }
   check(offset === indexOffset, "the index's records do not end where the index starts");

@@ -205,7 +205,9 @@ def encode_interrupted(monkeypatch, out: Path, settings: EncodeSettings, written
 
 
 @pytest.mark.parametrize("base,mode,keyint", [(TINY, "sequential", None), (TINY, "sequential", 2),
-                                              (TINY, "independent", 2), (LATENT, "sequential", 2)])
+                                              (TINY, "independent", 2), (LATENT, "sequential", 2),
+                                              (LATENT, "sequential", None), (replace(LATENT, adapt_bframes=False),
+                                                                              "sequential", None)])
 @pytest.mark.slow
 def test_resume_gives_the_bytes_of_an_uninterrupted_encode(tmp_path, monkeypatch, base, mode, keyint):
     settings = replace(base, mode=mode, keyint=keyint, seed=3)
@@ -392,7 +394,7 @@ def test_coded_streams_decode_to_the_networks_the_encoder_trained_against(tmp_pa
     h, w = synthetic_frames[0].shape[:2]
     with open(path, "wb") as file:
         encoder = Encoder(file, replace(TINY, rd_lambda=rd_lambda), width=w, height=h, fps=(24, 1), device="cpu")
-        reports = [encoder.encode(f) for f in synthetic_frames[:4]]
+        reports = [report for f in synthetic_frames[:4] for report in encoder.encode(f)]
         encoder.close()
     with nfcodec.open(path, device="cpu") as stream:
         assert stream.version == 5
@@ -408,7 +410,7 @@ def test_lambda_trades_bytes_for_quality(tmp_path, synthetic_frames):
         h, w = synthetic_frames[0].shape[:2]
         with open(path, "wb") as file:
             encoder = Encoder(file, replace(TINY, rd_lambda=rd_lambda), width=w, height=h, fps=(24, 1), device="cpu")
-            scores[rd_lambda] = np.mean([encoder.encode(f).psnr for f in synthetic_frames])
+            scores[rd_lambda] = np.mean([r.psnr for f in synthetic_frames for r in encoder.encode(f)])
             encoder.close()
         sizes[rd_lambda] = path.stat().st_size
     assert sizes[2e-2] < sizes[1e-3] < sizes[0.0]
@@ -428,11 +430,11 @@ def test_rate_control_reaches_its_target_with_the_fewest_bytes():
     # so every P-frame must train on top of it to reach the target. With rate control's 1 dB margin
     # that took about 145 of the 200 steps; 0.2 dB above the I-frame took all 200 on some CPUs.
     probe = Encoder(io.BytesIO(), plain, width=64, height=36, fps=(25, 1), device="cpu")
-    target = round(probe.encode(frames[0]).psnr + 0.05, 2)
+    target = round(probe.encode(frames[0])[0].psnr + 0.05, 2)
     settings = replace(plain, target_psnr=target)
     buffer = io.BytesIO()
     encoder = Encoder(buffer, settings, width=64, height=36, fps=(25, 1), device="cpu")
-    reports = [encoder.encode(f) for f in frames]
+    reports = [report for f in frames for report in encoder.encode(f)]
     encoder.close()
     assert [r.kind for r in reports] == ["iframe"] + ["pframe"] * 4 + ["iframe"]
     assert reports[0].psnr < target and all(r.psnr >= target for r in reports[1:5]), [r.psnr for r in reports]
@@ -501,12 +503,13 @@ def test_a_p_frame_climbs_every_eighth_frame_and_else_keeps_the_rank_before(tmp_
 
     frames = list(read_frames(str(BBB_CALM), (64, 36), 0, 2))
     with open(tmp_path / "a.nfv", "wb") as file:
-        encoder = Encoder(file, replace(LATENT, rd_lambda=1e-7), width=64, height=36, fps=(24, 1), device="cpu")
+        encoder = Encoder(file, replace(LATENT, rd_lambda=1e-7, bframes=0), width=64, height=36, fps=(24, 1),
+                          device="cpu")
         encoder.encode(frames[0])
         fitter = encoder.fitter
-        ladders = [fitter._ladder(frame) for frame in range(1, 2 * CLIMB_EVERY + 2)]
-        kept = encoder.encode(frames[1]).rank
-        after = [fitter._ladder(frame) for frame in (2, CLIMB_EVERY + 1)]
+        ladders = [fitter._ladder(frame, 1) for frame in range(1, 2 * CLIMB_EVERY + 2)]
+        kept = encoder.encode(frames[1])[0].rank
+        after = [fitter._ladder(frame, 1) for frame in (2, CLIMB_EVERY + 1)]
     climbs = [frame for frame, ladder in enumerate(ladders, 1) if ladder == (1, 4, 16)]
     assert climbs == [1, CLIMB_EVERY + 1, 2 * CLIMB_EVERY + 1] and all(ladder in ((1,), (1, 4, 16)) for ladder in ladders)
     assert kept > 1 and after == [(1, kept), (1, 4, 16)]
@@ -531,7 +534,7 @@ def test_a_p_frame_keeps_a_residual_of_its_finest_grid_where_that_costs_less(tmp
         return 10 ** (-report.psnr / 10) + 1e-6 / (64 * 36) * 8 * report.bytes, residual
 
     chosen, residual = encoded("chosen.nfv")
-    monkeypatch.setattr(FrameFitter, "_residual_options", lambda self, frame: (False,))
+    monkeypatch.setattr(FrameFitter, "_residual_options", lambda self, frame, distance: (False,))
     without, none = encoded("without.nfv")
     assert residual.shape == (36, 64) and np.count_nonzero(residual) > 0 and not np.any(none)
     assert chosen < without
@@ -548,7 +551,8 @@ def test_between_climbs_a_p_frame_fits_the_residual_choice_the_frame_before_kept
         encoder = Encoder(file, LATENT, width=64, height=36, fps=(24, 1), device="cpu")
         encoder.encode(frames[0])
         fitter = encoder.fitter
-        assert [fitter._residual_options(k) for k in (1, 2, CLIMB_EVERY + 1)] == [(False, True), (False,), (False, True)]
+        assert [fitter._residual_options(k, 1) for k in (1, 2, CLIMB_EVERY + 1)] == [(False, True), (False,), (False, True)]
+        assert [fitter._residual_options(k, 2) for k in (2, 4, CLIMB_EVERY + 2)] == [(False, True), (False,), (False, True)]
         shapes = fitter.plan.architecture.factor_shapes(1, 64, 36)
         half = len(shapes) // 2
         factors = [np.zeros(shape, np.float32) for shape in shapes]
@@ -556,9 +560,9 @@ def test_between_climbs_a_p_frame_fits_the_residual_choice_the_frame_before_kept
         residual = np.zeros((36, 64), np.float32)
         residual[3, 5] = 0.0625
         fitter.take(PFrame(1, 0, 1, factors[:half], factors[half:], list(fitter.plan.pframe_codes), motion, residual))
-        assert [fitter._residual_options(k) for k in (2, CLIMB_EVERY + 1)] == [(True,), (False, True)]
+        assert [fitter._residual_options(k, 1) for k in (2, CLIMB_EVERY + 1)] == [(True,), (False, True)]
         fitter.take(PFrame(2, 1, 1, factors[:half], factors[half:], list(fitter.plan.pframe_codes), motion, 0 * residual))
-        assert fitter._residual_options(3) == (False,)
+        assert fitter._residual_options(3, 1) == (False,)
 
 
 def test_rate_control_fits_p_frames_without_a_residual(tmp_path):

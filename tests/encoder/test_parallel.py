@@ -36,7 +36,8 @@ def encode(path: Path, jobs: int = 1, backend: str = "process", resume: bool = F
 
 
 @pytest.mark.parametrize("changes", [dict(mode="sequential", keyint=3), dict(mode="independent"),
-                                     dict(mode="sequential", keyint=2, target_psnr=30.0)])
+                                     dict(mode="sequential", keyint=2, target_psnr=30.0),
+                                     dict(preset="default", keyint=4), dict(preset="default", keyint=3, adapt_bframes=False)])
 def test_jobs_write_the_serial_bytes(tmp_path, changes):
     serial = encode(tmp_path / "serial.nfv", **changes)
     assert encode(tmp_path / "jobs.nfv", jobs=2, **changes) == serial

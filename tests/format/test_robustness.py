@@ -100,7 +100,7 @@ def test_seeking_starts_at_the_nearest_keyframe(micro, monkeypatch):
         read = []
         original = stream._reader.read_frame
         monkeypatch.setattr(stream._reader, "read_frame", lambda k: read.append(k) or original(k))
-        stream._cached = None
+        stream._recent.clear()
         np.testing.assert_array_equal(stream[5], reference[5])
         assert read == [3, 4, 5]
 
@@ -253,11 +253,14 @@ def test_damage_before_an_index_that_disagrees_costs_one_frame():
         assert len(stream) == 5 and list(stream.damaged) == [4] and stream.complete
 
 
-def test_a_non_seekable_source_is_read_front_to_back(micro):
+def test_a_non_seekable_source_is_read_front_to_back(micro, monkeypatch):
+    """A pipe's reader holds the records it scanned last, as many as a B-frame needs (here 2)."""
     frames = decode_all(Pipe(micro))
     np.testing.assert_array_equal(np.stack(frames), np.stack(decode_all(micro)))
+    monkeypatch.setattr("nfcodec.format.reader.MAX_BFRAME_DISTANCE", 1)
     with nfcodec.open(Pipe(micro), device="cpu") as stream:
-        stream[3]
+        stream[4]
+        np.testing.assert_array_equal(stream[3], frames[3])
         with pytest.raises(StreamError, match="non-seekable"):
             stream[1]
 

@@ -25,17 +25,19 @@ KEYINT = 10
 
 @pytest.fixture(scope="session")
 def web_streams(tmp_path_factory, synthetic_frames) -> dict[str, Path]:
-    """{name: path}: golden streams of versions 12, 11, 10 and 5, and fresh encodes of each preset and mode,
-    among them ``seek_keyint``, 50 frames of the default field with an I-frame every KEYINT."""
+    """{name: path}: golden streams of versions 13, 12, 11, 10 and 5, and fresh encodes of each preset and mode
+    (the default's with B-frames and without), among them ``seek_keyint``, 50 frames of the default field
+    without B-frames, with an I-frame every KEYINT."""
     folder = tmp_path_factory.mktemp("web_streams")
     streams = {}
-    for name in ("v12_default", "v12_moving", "v11_default", "v11_modelled",
+    for name in ("v13_default", "v13_bframes", "v12_default", "v12_moving", "v11_default", "v11_modelled",
                  "v10_default", "v10_moving", "v5_mlp_draft", "v5_latent"):
         streams[name] = Path(shutil.copy(GOLDEN / f"{name}.nfv", folder))
     small = [f[::2, ::2] for f in synthetic_frames]
     latent = replace(LATENT, iframe_iterations=20, pframe_iterations=2)
     encodes = {
-        "default_sequential": (latent, synthetic_frames, {}),
+        "default_sequential": (latent, synthetic_frames, {"adapt_bframes": False}),
+        "default_low_delay": (latent, synthetic_frames, {"bframes": 0}),
         "default_independent": (latent, synthetic_frames, {"mode": "independent"}),
         "draft_sequential": (TINY, synthetic_frames, {}),
         "mlp": (EncodeSettings(preset="mlp", **QUICK), small[:3], {}),
@@ -45,7 +47,7 @@ def web_streams(tmp_path_factory, synthetic_frames) -> dict[str, Path]:
     for name, (settings, frames, changes) in encodes.items():
         streams[name] = folder / f"{name}.nfv"
         encode_frames(streams[name], frames, settings, **changes)
-    streams["seek_keyint"] = fifty_frames(streams["default_sequential"], folder / "seek_keyint.nfv")
+    streams["seek_keyint"] = fifty_frames(streams["default_low_delay"], folder / "seek_keyint.nfv")
     return streams
 
 

@@ -119,8 +119,9 @@ def assert_within_tolerance(ours: np.ndarray, theirs: np.ndarray) -> None:
     assert (delta > 0).sum() <= np.ceil(delta.size * SPEC_SHARE), f"{(delta > 0).sum()} of {delta.size} pixels off by a level"
 
 
-@pytest.mark.parametrize("name", ["v12_default", "v12_moving", "v11_default", "v11_modelled", "v10_default",
-                                  "v10_moving", "v5_mlp_draft", "v5_latent", "default_sequential", "default_independent",
+@pytest.mark.parametrize("name", ["v13_default", "v13_bframes", "v12_default", "v12_moving", "v11_default",
+                                  "v11_modelled", "v10_default", "v10_moving", "v5_mlp_draft", "v5_latent",
+                                  "default_sequential", "default_low_delay", "default_independent",
                                   "draft_sequential", "mlp", "paper"])
 def test_the_page_renders_every_frame_as_nfcodec_does(page, server, web_streams, name):
     open_player(page, server, name)
@@ -163,19 +164,21 @@ def test_a_seek_to_the_last_frame_fetches_only_its_chain(page, server, web_strea
 
 
 def test_a_stream_still_being_written_plays_as_it_grows(page, server, web_streams):
+    """Frames 1 and 3 are B-frames (on frames 0 and 2, 2 and 4): each is shown once its later reference lands."""
     source = web_streams["default_sequential"].read_bytes()
     part = server.growing.with_name("live.nfv.part")
     with nfcodec.open(web_streams["default_sequential"], device="cpu") as stream:
         index = stream.index
         ends = [e.offset + e.size for e in index]
         expected = [stream.frame(k) for k in range(len(stream))]
+    assert [e.kind for e in index[:5]] == ["iframe", "bframe", "pframe", "bframe", "pframe"]
     part.write_bytes(source[: ends[1]])
     open_player(page, server, "live.nfv.part")
-    page.wait_for_function("() => document.querySelector('nfv-player').frameCount === 2")
+    page.wait_for_function("() => document.querySelector('nfv-player').frameCount === 1")
     with part.open("ab") as file:  # frames 2 and 3 land, the next one half written
         file.write(source[ends[1]: ends[3] + 7])
-    page.wait_for_function("() => document.querySelector('nfv-player').frameCount === 4", timeout=10_000)
-    assert_within_tolerance(shown_pixels(page, 3), expected[3])
+    page.wait_for_function("() => document.querySelector('nfv-player').frameCount === 3", timeout=10_000)
+    assert_within_tolerance(shown_pixels(page, 1), expected[1])
     with part.open("ab") as file:
         file.write(source[ends[3] + 7:])
     part.rename(server.growing)  # the encoder finished: index, footer, then the final name
@@ -185,8 +188,8 @@ def test_a_stream_still_being_written_plays_as_it_grows(page, server, web_stream
 
 
 def test_a_damaged_record_shows_the_last_good_frame_with_a_note(page, server, web_streams, tmp_path):
-    data = bytearray(web_streams["default_sequential"].read_bytes())
-    with nfcodec.open(web_streams["default_sequential"], device="cpu") as stream:
+    data = bytearray(web_streams["default_low_delay"].read_bytes())
+    with nfcodec.open(web_streams["default_low_delay"], device="cpu") as stream:
         entry = stream.index[3]
         last_good = stream.frame(2)
     data[entry.offset + entry.size - 3] ^= 0x10

@@ -1,4 +1,4 @@
-"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 12 and
+"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 13 and
 what they decode to. Run by hand only, never by the tests.
 
 These files were made with nfcodec 0.9.6's writers at commit bb0ba5b (the last commit whose
@@ -9,8 +9,8 @@ production code still wrote versions 1 to 8), by::
 
 Later commits' writers write versions 5 and 9 (then 10) only, so the streams of versions 1 to 9 come
 from bb0ba5b alone. The version 10 streams were made by nfcodec 0.9.8's writer at 4deba92, the
-first to write it, the version 11 streams by the writer after it, and the version 12 streams by the
-writer of nfcodec 0.9.8 after that, each by
+first to write it, the version 11 streams by the writer after it, the version 12 streams by the
+writer of nfcodec 0.9.8 after that, and the version 13 streams by the writer after that, each by
 ``python -m tests.format.golden.make_golden --current tests/format/golden`` (which makes the
 current version's streams only). Each
 stream ``NAME.nfv`` comes with ``NAME.npz``: ``frames`` (every frame as ``nfcodec.open(path)[k]``
@@ -34,7 +34,11 @@ The streams, by version (the versions that have both field kinds have one stream
   P-frames without motion; v11_default: a real encode with the default preset (its I-frame, too
   small for a model to pay, has predicted grids);
 - v12_moving: v11_moving's records, each P-frame with a residual of grid 0 (a clustered patch in
-  frame 1, none in frame 2); v12_default: a real encode with the default preset.
+  frame 1, none in frame 2); v12_default: a real encode with the default preset;
+- v13_bframes: v12_moving's records in five frames: frame 1's as a B-frame on frames 0 and 2,
+  frame 2's on frame 0 (distance 2), a repeat of the blend of frames 2 and 4 as B-frame 3, and
+  frame 1's again as frame 4 on frame 2; v13_default: 4 frames of a real encode with the default
+  preset (an I-frame, a B-frame, a P-frame at distance 2, the last frame a P-frame at distance 1).
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 import nfcodec
-from nfcodec.format import Architecture, Coding, Header, IFrame, LatentArchitecture, PFrame, StepCodes
+from nfcodec.format import Architecture, BFrame, Coding, Header, IFrame, LatentArchitecture, PFrame, StepCodes
 from nfcodec.format.records import Index, IndexEntry
 
 MLP = Architecture(frequencies=2, hidden_width=4, hidden_layers=1)
@@ -192,7 +196,7 @@ def checkerboard_model():
 
 
 def current() -> dict[str, bytes]:
-    """The version 12 streams, written by today's writer."""
+    """The version 13 streams, written by today's writer."""
     moving = with_steps(header(MOVING, LARGE))
     moving = replace(moving, steps=replace(moving.steps, pframe=moving.steps.pframe + (RESIDUAL,)))
     records = moving_frames(moving)
@@ -204,8 +208,18 @@ def current() -> dict[str, bytes]:
     patch[3:6, 4:9] = np.random.default_rng(12).integers(-6, 7, (3, 5)) * 2.0**-5
     records[1] = replace(records[1], residual=patch)
     records[2] = replace(records[2], residual=np.zeros(finest, np.float32))
-    return {"v12_moving": written(moving, records),
-            "v12_default": encoded("default", LARGE, 3, iframe_iterations=40, pframe_iterations=8)}
+    frame1, frame2 = records[1], records[2]
+    bframes = [records[0], BFrame(*astuple_shallow(replace(frame1, ref=0)), forward=2), replace(frame2, ref=0),
+               BFrame(3, 2, 0, [], [], forward=4), replace(frame1, frame=4, ref=2)]
+    return {"v13_bframes": written(moving, bframes),
+            "v13_default": encoded("default", LARGE, 4, iframe_iterations=40, pframe_iterations=8)}
+
+
+def astuple_shallow(record: PFrame) -> list:
+    """The fields of ``record`` in order, not copied (``dataclasses.astuple`` copies arrays deeply)."""
+    from dataclasses import fields
+
+    return [getattr(record, f.name) for f in fields(record)]
 
 
 def written(head: Header, records: list) -> bytes:
