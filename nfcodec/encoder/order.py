@@ -9,10 +9,10 @@ I-frame) or the clip ends are fitted as P-frames on the frame before, so no B-fr
 across an I-frame and every group is coded on its own, as :mod:`.jobs` needs.
 
 Whether a group has B-frames at all is tried on its first N + 1 frames after the I-frame: fitted
-both ways, the order of the lower cost (MSE + lambda x bits, the P-frames' lambda for every frame)
-is kept for the rest of the group (``adapt_bframes`` False: every group has B-frames). On the
-calm cartoon B-frames took 6 % fewer bytes, on the bikes clip's camera footage 19 % more for
-1.6 dB less (docs/notes.md#bframes).
+both ways, and B-frames kept for the rest of the group unless they cost more than
+:data:`BFRAME_MARGIN` times the low delay's (MSE + lambda x bits, the P-frames' lambda for every
+frame; ``adapt_bframes`` False: every group has B-frames). On the calm cartoon B-frames took 6 %
+fewer bytes, on the bikes clip's camera footage 19 % more for 1.6 dB less (docs/notes.md#bframes).
 """
 
 from __future__ import annotations
@@ -24,6 +24,12 @@ import numpy as np
 
 from ..format import BFrame, Header, IndexEntry, stored_with_size
 from .frames import FrameFitter, FrameRecord
+
+#: B-frames are kept where a group's trial finds them at most this many times the low delay's cost:
+#: their gain grows along a group. On the action sample at ``--lambda 1e-4`` they cost 1.016x over
+#: its first two frames and 1.008x over eight, and took 11 % fewer bytes over its 50; on the bikes
+#: clip they cost about 1.5x over two frames (docs/notes.md#bframes).
+BFRAME_MARGIN = 1.1
 
 
 @dataclass(frozen=True)
@@ -94,14 +100,14 @@ class FrameOrder:
         return sorted(fitted, key=lambda f: f.record.frame)
 
     def _tried(self, held: list[tuple[int, np.ndarray]]) -> list[Fitted]:
-        """The frames ``held`` fitted as P-frames and as a segment with B-frames, the cheaper kept (and
-        the group's order with it)."""
+        """The frames ``held`` fitted as P-frames and as a segment with B-frames, the segment kept unless
+        it costs more than :data:`BFRAME_MARGIN` times the P-frames (and the group's order with it)."""
         before = self.fitter.checkpoint()
         low_delay = [self._fit(frame, image) for frame, image in held]
         after = self.fitter.checkpoint()
         self.fitter.restore(before)
         segment = self._segment(held)
-        self._bidirectional = self._cost(segment) < self._cost(low_delay)
+        self._bidirectional = self._cost(segment) <= BFRAME_MARGIN * self._cost(low_delay)
         if not self._bidirectional:
             self.fitter.restore(after)
             return low_delay
