@@ -248,7 +248,9 @@ def _print_summary(output: str, summary: EncodeSummary) -> None:
     click.echo(
         f"{output}: {summary.frames} frames, {summary.total_bytes} bytes{resumed} "
         f"({len(summary.iframe_bytes)} I-frames, {_mean(summary.iframe_bytes)} B each; "
-        f"{len(summary.pframe_bytes)} P-frames, {_mean(summary.pframe_bytes)} B each); "
+        f"{len(summary.pframe_bytes)} P-frames, {_mean(summary.pframe_bytes)} B each"
+        + (f"; {len(summary.bframe_bytes)} B-frames, {_mean(summary.bframe_bytes)} B each" if summary.bframe_bytes else "")
+        + "); "
         f"PSNR mean {summary.mean_psnr:.2f} dB, min {summary.min_psnr:.2f} dB; "
         f"encoded in {summary.seconds:.1f} s ({summary.seconds / encoded:.2f} s/frame)",
         err=output == "<stdout>",

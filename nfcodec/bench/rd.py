@@ -43,7 +43,8 @@ class Point:
     psnr_mean: float
     psnr_min: float
     seconds: float
-    #: nfcodec only: bytes of I-frame and of P-frame records, frames decoded per second, and I-frames.
+    #: nfcodec only: bytes of I-frame and of P- and B-frame records (rd.csv's rows of ad0c0e8 count
+    #: P-frames alone), frames decoded per second, and I-frames.
     iframe_bytes: int | None = None
     pframe_bytes: int | None = None
     decode_fps: float | None = None
@@ -140,9 +141,10 @@ class Nfcodec:
         with open_stream(buffer, device=self.device) as stream:
             decoded = list(stream)
             decode_seconds = time.perf_counter() - began
-            kinds = {kind: sum(e.size for e in stream.index if e.kind == kind) for kind in ("iframe", "pframe")}
+            intra = sum(e.size for e in stream.index if e.kind == "iframe")
+            inter = sum(e.size for e in stream.index if e.kind != "iframe")  # P- and B-frames
             iframes = sum(e.kind == "iframe" for e in stream.index)
-        return Encoded(len(buffer.getvalue()), decoded, seconds, kinds["iframe"], kinds["pframe"], decode_seconds, iframes)
+        return Encoded(len(buffer.getvalue()), decoded, seconds, intra, inter, decode_seconds, iframes)
 
 
 def video_codec(name: str, mode: Literal["r", "w"]) -> VideoCodecContext:

@@ -11,8 +11,8 @@ across an I-frame and every group is coded on its own, as :mod:`.jobs` needs.
 Whether a group has B-frames at all is tried on its first N + 1 frames after the I-frame: fitted
 both ways, and B-frames kept for the rest of the group unless they cost more than
 :data:`BFRAME_MARGIN` times the low delay's (MSE + lambda x bits, the P-frames' lambda for every
-frame; ``adapt_bframes`` False: every group has B-frames). On the calm cartoon B-frames took 6 %
-fewer bytes, on the bikes clip's camera footage 19 % more for 1.6 dB less (docs/notes.md#bframes).
+frame; ``adapt_bframes`` False: every group has B-frames). On the action cartoon B-frames took
+10.5 % fewer bytes, on the bikes clip's camera footage 21 % more for 1.6 dB less (docs/notes.md#bframes).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from .frames import FrameFitter, FrameRecord
 
 #: B-frames are kept where a group's trial finds them at most this many times the low delay's cost:
 #: their gain grows along a group. On the action sample at ``--lambda 1e-4`` they cost 1.016x over
-#: its first two frames and 1.008x over eight, and took 11 % fewer bytes over its 50; on the bikes
+#: its first two frames and 1.008x over eight, and took 10.5 % fewer bytes over its 50; on the bikes
 #: clip they cost about 1.5x over two frames (docs/notes.md#bframes).
 BFRAME_MARGIN = 1.1
 

@@ -222,8 +222,8 @@ PRESETS: dict[str, Preset] = {
             # 4 x 4 blocks up to 1024 vectors (128x72: 576), larger blocks past that: on the bikes clip
             # at 320x136, 8 x 8 blocks took 58 % fewer P-frame bytes for 0.5 dB (docs/notes.md#release-0.9.8).
             motion_vectors=1024,
-            # One B-frame between P-frames, its rate weighed 2x: calm −6.0 % and action −11 % of bytes at equal
-            # PSNR (docs/notes.md#bframes).
+            # One B-frame between P-frames, its rate weighed 2x: calm −3.0 % and action −10.5 % of the frames'
+            # bytes (docs/notes.md#bframes).
             bframes=1,
         ),
         Preset(

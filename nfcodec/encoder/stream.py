@@ -226,6 +226,7 @@ class EncodeSummary:
     seconds: float
     resumed_at: int = 0
     already_finished: bool = False
+    bframe_bytes: list[int] = field(default_factory=list)
 
     @property
     def mean_psnr(self) -> float:
@@ -299,6 +300,7 @@ def encode_file(
         total_bytes=encoder.bytes_written,
         iframe_bytes=[r.bytes for r in reports if r.kind == IFrame.type],
         pframe_bytes=[r.bytes for r in reports if r.kind == PFrame.type],
+        bframe_bytes=[r.bytes for r in reports if r.kind == BFrame.type],
         psnr=[r.psnr for r in reports],
         seconds=time.perf_counter() - run.began,
         resumed_at=encoder.frames - len(reports),

@@ -85,3 +85,11 @@ def test_b_frames_need_a_moving_field_in_sequence_without_rate_control():
         EncodeSettings(adapt_bframes=1)
     header = EncodeSettings(bframes=0).to_header(32, 24, (24, 1))
     assert header.settings["bframes"] == 0 and EncodeSettings.from_header(header).bframe_count == 0
+
+
+def test_the_summary_counts_b_frames_apart(capsys):
+    from nfcodec.cli import _print_summary
+    from nfcodec.encoder import EncodeSummary
+
+    _print_summary("x.nfv", EncodeSummary(3, 900, [600], [200], [30.0, 31.0, 32.0], 1.0, bframe_bytes=[40]))
+    assert "1 I-frames, 600 B each; 1 P-frames, 200 B each; 1 B-frames, 40 B each); PSNR" in capsys.readouterr().out
