@@ -269,19 +269,19 @@ class Stream:
         pending = [k]
         frame = k
         while True:
+            entry = self._entry(frame)
+            if entry.kind == BFrame.type:  # checked before the cache, which may hold the B-frame
+                raise _Damage(pending[-2], CorruptRecordError(
+                    f"{self.name}: frame {pending[-2]} refers to frame {frame}, expected an I- or P-frame, found a B-frame"))
             if frame in self._recent:
                 weights = self._recent[frame]
                 break
-            entry = self._entry(frame)
             if entry.kind == IFrame.type:
                 try:
                     weights = self._keyframe(frame)
                 except CorruptRecordError as exc:
                     raise _Damage(frame, exc) from None
                 break
-            if entry.kind == BFrame.type:
-                raise _Damage(pending[-2], CorruptRecordError(
-                    f"{self.name}: frame {pending[-2]} refers to frame {frame}, expected an I- or P-frame, found a B-frame"))
             assert entry.ref is not None, "only an I-frame's entry has no reference"
             frame = entry.ref
             pending.append(frame)

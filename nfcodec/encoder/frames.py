@@ -187,7 +187,10 @@ class FrameFitter:
         if isinstance(stored, BFrame):
             return weights
         last = max(self._anchors, default=None)
-        self._anchors = ({} if last is None else {last: self._anchors[last]}) | {stored.frame: weights}
+        if isinstance(stored, IFrame) or last is None:  # no frame refers across an I-frame
+            self._anchors = {stored.frame: weights}
+        else:
+            self._anchors = {last: self._anchors[last], stored.frame: weights}
         if isinstance(stored, IFrame):
             self._key = (stored.frame, weights)
         self._kept = stored.rank if isinstance(stored, PFrame) and stored.rank else self.plan.ranks[0]

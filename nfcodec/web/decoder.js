@@ -161,13 +161,13 @@ export class NfvStream {
   /** Frame k's weights (field.js matrices); DamagedError when its chain passes a damaged record. */
   async weights(k) {
     if (!(k >= 0 && k < this.frames.length)) throw new RangeError(`frame ${k} of ${this.frames.length}`);
-    if (this.cache.has(k)) return this.cache.get(k);
+    if (this.cache.has(k)) return this.remember(k, this.cache.get(k));
     if (this.frames[k].ahead && !this.frames[k].damaged) return this.bframeWeights(k);
     const chain = this.chain(k);
     const start = chain.findIndex((f) => this.cache.has(f));
     const todo = start < 0 ? chain : chain.slice(0, start);
     await this.fetchRecords(todo);
-    let weights = start < 0 ? null : this.cache.get(chain[start]);
+    let weights = start < 0 ? null : this.remember(chain[start], this.cache.get(chain[start]));
     for (const f of todo.reverse()) {
       const body = this.body(f);
       try {
@@ -211,9 +211,12 @@ export class NfvStream {
     return new DamagedError(`frame ${k}: ${error.message}`);
   }
 
+  /** Keep frame k's weights as the latest used (the cache drops the least recently used); returns them. */
   remember(k, weights) {
+    this.cache.delete(k);
     this.cache.set(k, weights);
     while (this.cache.size > CACHED) this.cache.delete(this.cache.keys().next().value);
+    return weights;
   }
 
   /** Enter every whole record of the scanned bytes (SPEC.md section 6, "Scanning"). */

@@ -40,6 +40,16 @@ def test_a_frame_waits_for_the_p_frame_after_it_and_flush_writes_what_waits(synt
             ("iframe", None, None), ("bframe", 0, 2), ("pframe", 0, None), ("pframe", 2, None)]
 
 
+def test_an_i_frame_leaves_the_fitter_no_reference_before_it(synthetic_frames):
+    """A resume replays a group after a failed replay of more frames: nothing before its I-frame stays."""
+    encoder = Encoder(io.BytesIO(), replace(FIXED, keyint=3), width=32, height=24, fps=(24, 1), device="cpu")
+    for image in synthetic_frames[:3]:
+        encoder.encode(image)
+    assert sorted(encoder.fitter._anchors) == [0, 2]
+    encoder.encode(synthetic_frames[3])
+    assert sorted(encoder.fitter._anchors) == [3]
+
+
 def test_no_b_frame_refers_across_an_i_frame(tmp_path, synthetic_frames):
     encode_frames(tmp_path / "k.nfv", synthetic_frames, FIXED, keyint=3)
     assert kinds(tmp_path / "k.nfv") == [

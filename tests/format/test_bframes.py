@@ -112,3 +112,9 @@ def test_a_p_frame_on_a_b_frame_is_damaged():
     with nfcodec.open(io.BytesIO(hostile), device="cpu") as stream:
         with pytest.raises(CorruptRecordError, match="frame 4 refers to frame 3, expected an I- or P-frame, found a B-frame"):
             stream[4]
+    body[2] = 3  # on frame 1, a B-frame that does not depend on frame 4
+    hostile = reframe(data[: spans[-1][0]], spans[5], body)
+    with nfcodec.open(io.BytesIO(hostile), device="cpu") as stream:
+        stream[1]  # the B-frame decodes, and its weights are kept ...
+        with pytest.raises(CorruptRecordError, match="frame 4 refers to frame 1, expected an I- or P-frame, found a B-frame"):
+            stream[4]  # ... which changes nothing
