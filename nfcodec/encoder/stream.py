@@ -40,7 +40,7 @@ from ..media import Clip, fit_size
 from .estimate import EncodeEstimate, estimate_encode
 from .frames import FitProgress, FrameFitter, FrameRecord, FrameReport
 from .jobs import check_parallel, encode_parallel
-from .order import FrameOrder, group_order
+from .order import Fitted, FrameOrder, group_order
 from .settings import CLIP_KEYS, EncodeSettings
 
 
@@ -166,12 +166,16 @@ class Encoder:
         h, w = self.header.height, self.header.width
         if image.shape != (h, w, 3) or image.dtype != np.uint8:
             raise SettingsError(f"frame {self.shown}: expected a ({h}, {w}, 3) uint8 image, got {image.shape} {image.dtype}")
-        return [self.write(f.record, f.iterations, f.psnr, f.seconds) for f in self._order.push(image)]
+        return self._written(self._order.push(image))
 
     def flush(self) -> list[FrameReport]:
         """Fit and write the frames held for a P-frame that will not come (each a P-frame on the one
         before); their reports."""
-        return [self.write(f.record, f.iterations, f.psnr, f.seconds) for f in self._order.flush()]
+        return self._written(self._order.flush())
+
+    def _written(self, fitted: list[Fitted]) -> list[FrameReport]:
+        """Write the records of ``fitted``, in order; their reports."""
+        return [self.write(f.record, f.iterations, f.psnr, f.seconds) for f in fitted]
 
     def write(self, record: FrameRecord, iterations: int, psnr: float, seconds: float) -> FrameReport:
         """Write a record fitted elsewhere (a worker's, see :mod:`.jobs`) as the next frame."""
