@@ -104,7 +104,8 @@ def fit_full(
         then = switch.rate_of([w.detach() for w in packed.unpack()])
         return None if then is None else _field_loss(pixels, target, packed, then)
 
-    iterations = optimise([packed.flat], _field_loss(pixels, target, packed, rate), pixels,
+    noise = generator if schedule.noise else None
+    iterations = optimise([packed.flat], _field_loss(pixels, target, packed, rate, noise), pixels,
                           schedule.for_pixels(len(target)), generator, with_rounded_phase=rate is not None,
                           on_iteration=on_iteration, handover=None if switch is None else Handover(switch.iterations, switched))
     return [w.detach() for w in packed.unpack()], iterations
@@ -120,10 +121,12 @@ class RateSwitch:
     rate_of: Callable[[list[torch.Tensor]], Rate | None]
 
 
-def _field_loss(pixels: FramePixels, target: torch.Tensor, packed: Packed, rate: Rate | None) -> LossFunction:
-    """The loss of a fit of every matrix of a field, ``packed``, towards ``target`` (under ``rate``, when given)."""
+def _field_loss(pixels: FramePixels, target: torch.Tensor, packed: Packed, rate: Rate | None,
+                noise: torch.Generator | None = None) -> LossFunction:
+    """The loss of a fit of every matrix of a field, ``packed``, towards ``target`` (under ``rate``, when
+    given, its values seen with the ``noise`` it draws before the rounded phase)."""
     rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
-    return loss_function(_seen(packed, rated), lambda values, rows: pixels.colours(packed.unpack(values), rows),
+    return loss_function(_seen(packed, rated, noise), lambda values, rows: pixels.colours(packed.unpack(values), rows),
                          target, rated, pixels.width, split_for(pixels.fused), _grid_rows(pixels, packed, rate),
                          lambda values, rows, wanted: pixels.squared_error(packed.unpack(values), rows, wanted))
 
@@ -176,7 +179,8 @@ def fit_lora(
         tensors = packed.unpack(values)
         return pixels.adapted_squared_error(weights, update(tensors), rows, wanted, tensors[0] if moving else None)
 
-    loss_of = loss_function(_seen(packed, rated), colours, target, rated, pixels.width, errors=errors)
+    loss_of = loss_function(_seen(packed, rated, generator if schedule.noise else None), colours, target, rated,
+                            pixels.width, errors=errors)
     iterations = optimise([packed.flat], loss_of, pixels,
                      schedule.for_pixels(len(target)), generator, target_loss=target_loss,
                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
@@ -192,10 +196,10 @@ def _grid_rows(pixels: FramePixels, packed: Packed, rate: Rate | None) -> Callab
     return pixels.image_rows
 
 
-def _seen(packed: Packed, rated: RatedTensors | None) -> Callable[[bool], torch.Tensor]:
+def _seen(packed: Packed, rated: RatedTensors | None, noise: torch.Generator | None = None) -> Callable[[bool], torch.Tensor]:
     """``packed``'s values as its fit's loss sees them, ``rounding`` or not: as they are, or
-    through the rate term's :meth:`~.rate.RatedTensors.view`."""
-    return lambda rounding: packed.flat if rated is None else rated.view(packed.flat, rounding)
+    through the rate term's :meth:`~.rate.RatedTensors.view` (with the ``noise`` it draws, when given)."""
+    return lambda rounding: packed.flat if rated is None else rated.view(packed.flat, rounding, noise)
 
 
 class Packed:

@@ -55,6 +55,9 @@ class Schedule:
     #: The share of the rounded phase that a fit whose grids a context model codes (a version 11
     #: I-frame's) runs under the model's rate, once the model is fitted to the values the rest ended on.
     modelled: float = 0.0
+    #: Whether a fit under a rate term sees its values with noise of one step before the rounded
+    #: phase (:meth:`~.rate.RatedTensors.view`), as rounding will move them.
+    noise: bool = False
 
     def __post_init__(self) -> None:
         problems = []
@@ -196,13 +199,15 @@ PRESETS: dict[str, Preset] = {
             # first quarter ended: the bikes clip's BD-rate against libx264 +198.2 % where it was +211.0 %. Not on
             # batches: there the rounded phase ends on its first values, and so did the share under the model, for
             # 4 to 8 s more at 640x360 (docs/notes.md#modelled-phase).
+            # Both fits see their values with noise of one step before the rounded phase: the calm sample's RD
+            # points 8 to 14 % fewer bytes at equal PSNR (docs/notes.md#noise).
             _with_large(Schedule(lr=3e-2, max_iterations=2000, min_iterations=2000, rounded_phase=3.0, candidates=2, trial=0.15,
-                                 modelled=0.75), LARGE_BATCH, 0.6, modelled=0.0, iterations=1000),
+                                 modelled=0.75, noise=True), LARGE_BATCH, 0.6, modelled=0.0, iterations=1000),
             # P-frames: 200 iterations at 4e-2, with Adam's second moment over about 100 iterations (beta2 0.99). On
             # the bikes clip 100 at 2e-2 had stopped its factors short: 20 frames 29 554 B at 41.49 dB after 100 at
             # 4e-2, 31 220 B at 42.59 dB after 200; on the calm sample 4e-2 was 0.1 dB better than 2e-2 and 200
             # iterations the same as 100 (docs/notes.md#longer-fits).
-            _with_large(Schedule(lr=4e-2, max_iterations=200, min_iterations=200, beta2=0.99), LARGE_BATCH),
+            _with_large(Schedule(lr=4e-2, max_iterations=200, min_iterations=200, beta2=0.99, noise=True), LARGE_BATCH),
             "latent grids (7 levels) moved by 4 x 4-pixel motion, and a 2 x 16 MLP, rank 1 to 16 updates: the codec's field",
             # Rank 1, these grid and factor steps, and motion on 4 x 4 blocks of 2^-2 pixels (coded by
             # contexts since format 9) gave the lowest BD-rate on the calm sample (docs/notes.md#release-0.9.6).

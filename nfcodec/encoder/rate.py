@@ -187,9 +187,19 @@ class RatedTensors:
             rate.steps, rate.predicted, rate.contexts, shapes, device)
         self.runs = self.counts.to(torch.int64)  # each tensor's values lie together, in order
 
-    def view(self, flat: torch.Tensor, rounding: bool) -> torch.Tensor:
-        """``flat`` for the forward pass: as it is, or rounded to each value's grid in the rounded phase."""
-        return rounded(flat, self.steps) if rounding else flat
+    def view(self, flat: torch.Tensor, rounding: bool, noise: torch.Generator | None = None) -> torch.Tensor:
+        """``flat`` for the forward pass: rounded to each value's grid in the rounded phase; before it,
+        with a ``noise`` generator and a gradient to take, plus noise uniform over one step about each
+        value (Ballé et al.'s stand-in for rounding, as Cool-chic trains), else as it is.
+
+        Under the noise the fit sees, as it trains, what rounding will cost it, and finds values
+        that lose little to it: the calm sample's I-frame at ``--lambda 1e-3`` took 3 436 B at
+        34.85 dB where it had taken 4 020 B at 34.54 dB (docs/notes.md#noise)."""
+        if rounding:
+            return rounded(flat, self.steps)
+        if noise is None or not torch.is_grad_enabled():
+            return flat
+        return flat + (torch.rand(flat.shape, generator=noise, dtype=flat.dtype).to(flat.device) - 0.5) * self.steps
 
     def cost(self, flat: torch.Tensor) -> torch.Tensor:
         """The rate term of values ``flat`` seen through :meth:`view`: :func:`laplace_mass_bits` of each

@@ -131,6 +131,25 @@ def test_all_tensors_at_once_cost_what_each_alone_does(predicted, by_contexts):
         assert torch.allclose(together.grad, apart.grad, rtol=1e-4, atol=1e-7)
 
 
+def test_before_the_rounded_phase_a_fit_sees_noise_of_one_step_drawn_from_its_generator():
+    shapes = [(40, 60), (16, 8), (30,)]
+    steps = (0.01, 0.05, 0.002)
+    rated = Rate(steps, 1e-3).of(tuple(shapes), torch.device("cpu"))
+    flat = torch.cat([t.reshape(-1) for t in tensors_with_zeros(shapes, 0.01)]).requires_grad_()
+    seen = [rated.view(flat, False, torch.Generator().manual_seed(seed)) for seed in (7, 7, 8)]
+    assert torch.equal(seen[0], seen[1]) and not torch.equal(seen[0], seen[2])
+    moved = (seen[0] - flat).detach().split([math.prod(shape) for shape in shapes])
+    for offsets, step in zip(moved, steps):  # about half a step either way, each tensor on its own step
+        assert offsets.abs().max() <= step / 2 and offsets.abs().max() > 0.45 * step
+        assert abs(float(offsets.mean())) < 0.1 * step
+    seen[0].sum().backward()
+    assert torch.equal(flat.grad, torch.ones_like(flat))  # the noise is added, its gradient passes as it is
+    with torch.no_grad():  # a score of the values (a trial's, the early stop's) sees them as they are
+        assert torch.equal(rated.view(flat, False, torch.Generator().manual_seed(7)), flat)
+    assert torch.equal(rated.view(flat, False), flat)
+    assert torch.equal(rated.view(flat, True, torch.Generator()), rated.view(flat, True))  # rounded values: no noise
+
+
 def test_the_rate_on_rows_of_the_first_grid_estimates_the_whole_rate():
     shapes = [(40, 60), (20, 30), (16, 8), (3, 17)]
     rate = Rate((0.01, 0.02, 0.01, 0.004), 1e-3, 2)
