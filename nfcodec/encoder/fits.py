@@ -104,9 +104,10 @@ def fit_full(
         then = switch.rate_of([w.detach() for w in packed.unpack()])
         return None if then is None else _field_loss(pixels, target, packed, then)
 
+    schedule = schedule.for_pixels(len(target))
     noise = generator if schedule.noise else None
     iterations = optimise([packed.flat], _field_loss(pixels, target, packed, rate, noise), pixels,
-                          schedule.for_pixels(len(target)), generator, with_rounded_phase=rate is not None,
+                          schedule, generator, with_rounded_phase=rate is not None,
                           on_iteration=on_iteration, handover=None if switch is None else Handover(switch.iterations, switched))
     return [w.detach() for w in packed.unpack()], iterations
 
@@ -179,10 +180,10 @@ def fit_lora(
         tensors = packed.unpack(values)
         return pixels.adapted_squared_error(weights, update(tensors), rows, wanted, tensors[0] if moving else None)
 
+    schedule = schedule.for_pixels(len(target))
     loss_of = loss_function(_seen(packed, rated, generator if schedule.noise else None), colours, target, rated,
                             pixels.width, errors=errors)
-    iterations = optimise([packed.flat], loss_of, pixels,
-                     schedule.for_pixels(len(target)), generator, target_loss=target_loss,
+    iterations = optimise([packed.flat], loss_of, pixels, schedule, generator, target_loss=target_loss,
                      with_rounded_phase=rate is not None, on_iteration=on_iteration)
     tensors = [t.detach() for t in packed.unpack()]
     return update(tensors), tensors[0] if moving else None, iterations

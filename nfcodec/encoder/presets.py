@@ -170,10 +170,11 @@ def _with_large(schedule: Schedule, batch_size: int, rounded_phase: float | None
                 modelled: float | None = None, iterations: int | None = None) -> Schedule:
     """``schedule``, and the same on random batches of ``batch_size`` for frames of more pixels
     (with a rounded phase of ``rounded_phase``, its ``modelled`` share and a budget of ``iterations``,
-    all of them run, when given)."""
+    all of them run, when given), without noise: measured on frames under the batch size only
+    (docs/notes.md#noise)."""
     large = replace(schedule, batch_size=batch_size,
                     rounded_phase=schedule.rounded_phase if rounded_phase is None else rounded_phase,
-                    modelled=schedule.modelled if modelled is None else modelled)
+                    modelled=schedule.modelled if modelled is None else modelled, noise=False)
     if iterations is not None:
         large = replace(large, max_iterations=iterations, min_iterations=iterations)
     return replace(schedule, large=large)
@@ -199,8 +200,8 @@ PRESETS: dict[str, Preset] = {
             # first quarter ended: the bikes clip's BD-rate against libx264 +198.2 % where it was +211.0 %. Not on
             # batches: there the rounded phase ends on its first values, and so did the share under the model, for
             # 4 to 8 s more at 640x360 (docs/notes.md#modelled-phase).
-            # Both fits see their values with noise of one step before the rounded phase: the calm sample's RD
-            # points 8 to 14 % fewer bytes at equal PSNR (docs/notes.md#noise).
+            # Both fits see their values with noise of one step before the rounded phase (not on batches): the
+            # calm sample's RD points 8 to 14 % fewer bytes at equal PSNR (docs/notes.md#noise).
             _with_large(Schedule(lr=3e-2, max_iterations=2000, min_iterations=2000, rounded_phase=3.0, candidates=2, trial=0.15,
                                  modelled=0.75, noise=True), LARGE_BATCH, 0.6, modelled=0.0, iterations=1000),
             # P-frames: 200 iterations at 4e-2, with Adam's second moment over about 100 iterations (beta2 0.99). On

@@ -3,6 +3,7 @@ whole rows for the latent field past LARGE_BATCH pixels."""
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import subprocess
@@ -173,3 +174,24 @@ def test_the_presets_bound_every_fit_past_large_batch():
             large = schedule.for_pixels(1280 * 720)
             assert large.batch_size is not None and large.batch_size <= LARGE_BATCH, (name, large)
     assert PRESETS["default"].iframe.for_pixels(128 * 72).batch_size is None  # small frames: every pixel
+
+
+def test_the_default_fits_see_noise_on_every_pixel_and_none_on_batches(monkeypatch):
+    """Noise before the rounded phase was measured on frames under LARGE_BATCH only (docs/notes.md#noise)."""
+    import nfcodec.encoder.rate as rate
+
+    seen: list[bool] = []
+    view = rate.RatedTensors.view
+    monkeypatch.setattr(rate.RatedTensors, "view", lambda self, flat, rounding, noise=None: (
+        seen.append(noise is not None), view(self, flat, rounding, noise))[1])
+    preset = PRESETS["default"]
+    for width, height, noisy in ((64, 36, True), (320, 210, False)):
+        settings = EncodeSettings(iframe_iterations=2, pframe_iterations=2, bframes=0, rank=1)
+        encoder = Encoder(io.BytesIO(), settings, width=width, height=height, fps=(25, 1), device="cpu")
+        frames = list(read_frames(str(BBB_CALM), (width, height), 0, 2))
+        seen.clear()
+        for frame in frames:
+            encoder.encode(frame)
+        encoder.close()
+        assert seen and set(seen) == {noisy}, (width, height)
+    assert preset.iframe.noise and preset.pframe.noise and not PRESETS["draft"].pframe.noise
