@@ -200,8 +200,8 @@ PRESETS: dict[str, Preset] = {
             # first quarter ended: the bikes clip's BD-rate against libx264 +198.2 % where it was +211.0 %. Not on
             # batches: there the rounded phase ends on its first values, and so did the share under the model, for
             # 4 to 8 s more at 640x360 (docs/notes.md#modelled-phase).
-            # Both fits see their values with noise of one step before the rounded phase (not on batches): the
-            # calm sample's RD points 8 to 14 % fewer bytes at equal PSNR (docs/notes.md#noise).
+            # Both fits see their values with noise of one step before the rounded phase (not on batches): at
+            # --lambda 1e-3 to 1e-4, 1.6 to 15.8 % fewer bytes at equal PSNR on bikes, calm and action (docs/notes.md#noise).
             _with_large(Schedule(lr=3e-2, max_iterations=2000, min_iterations=2000, rounded_phase=3.0, candidates=2, trial=0.15,
                                  modelled=0.75, noise=True), LARGE_BATCH, 0.6, modelled=0.0, iterations=1000),
             # P-frames: 200 iterations at 4e-2, with Adam's second moment over about 100 iterations (beta2 0.99). On

@@ -193,8 +193,8 @@ class RatedTensors:
         value (Ballé et al.'s stand-in for rounding, as Cool-chic trains), else as it is.
 
         Under the noise the fit sees, as it trains, what rounding will cost it, and finds values
-        that lose little to it: the calm sample's I-frame at ``--lambda 1e-3`` took 3 436 B at
-        34.85 dB where it had taken 4 020 B at 34.54 dB (docs/notes.md#noise)."""
+        that lose little to it: at ``--lambda 1e-3`` the calm sample's I-frame took 3 400 B where it
+        had taken 4 020 B, and its 50 frames 31.94 dB where 31.55 (docs/notes.md#noise)."""
         if rounding:
             return rounded(flat, self.steps)
         if noise is None or not torch.is_grad_enabled():
