@@ -190,10 +190,10 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "default",
             LatentArchitecture(levels=7, hidden_width=16, hidden_layers=2, motion_block=4),
-            # I-frames: latents start at zero and need a large learning rate, so all iterations run; then 3 x as
+            # I-frames: latents start at zero and need a large learning rate, so all iterations run; then as
             # many on rounded values, which win back what rounding costs latents driven under half a step; first
             # two trials of 300 iterations, as one draw in four ended 2 to 4 dB low (docs/notes.md#release-0.9.4).
-            # 2 000 and 3 x where 1 000 and 1.5 x had run: the bikes clip's I-frame 11 952 B at 46.22 dB in place of
+            # 2 000 iterations and 3 x where 1 000 and 1.5 x had run: the bikes clip's I-frame 11 952 B at 46.22 dB in place of
             # 11 080 B at 44.38 dB (docs/notes.md#longer-fits). On row batches of LARGE_BATCH past it 1 000 and
             # 0.6 x, to keep a 720p I-frame within 3 minutes.
             # The last three quarters of the rounded phase run under the grids' context model, fitted to where the
@@ -202,7 +202,9 @@ PRESETS: dict[str, Preset] = {
             # 4 to 8 s more at 640x360 (docs/notes.md#modelled-phase).
             # Both fits see their values with noise of one step before the rounded phase (not on batches): at
             # --lambda 1e-3 to 1e-4, 1.6 to 15.8 % fewer bytes at equal PSNR on bikes, calm and action (docs/notes.md#noise).
-            _with_large(Schedule(lr=3e-2, max_iterations=2000, min_iterations=2000, rounded_phase=3.0, candidates=2, trial=0.15,
+            # After the noise a rounded phase of 1 x in place of 3 x: calm's and bikes' I-frames within 1 % of the
+            # bytes and 0.08 dB, their fits half as long (docs/notes.md#shorter-rounding).
+            _with_large(Schedule(lr=3e-2, max_iterations=2000, min_iterations=2000, rounded_phase=1.0, candidates=2, trial=0.15,
                                  modelled=0.75, noise=True), LARGE_BATCH, 0.6, modelled=0.0, iterations=1000),
             # P-frames: 200 iterations at 4e-2, with Adam's second moment over about 100 iterations (beta2 0.99). On
             # the bikes clip 100 at 2e-2 had stopped its factors short: 20 frames 29 554 B at 41.49 dB after 100 at

@@ -462,7 +462,7 @@ def test_a_rounded_phase_is_a_fraction_of_a_schedules_iterations():
     from nfcodec.encoder.presets import rounded_iterations
 
     assert rounded_iterations(150, Schedule(lr=1e-2, max_iterations=150)) == 15  # a tenth unless a schedule says otherwise
-    assert rounded_iterations(1000, PRESETS["default"].iframe) == 3000
+    assert rounded_iterations(1000, PRESETS["default"].iframe) == 1000
     assert rounded_iterations(1000, PRESETS["default"].iframe.for_pixels(1 << 17)) == 600
     assert PRESETS["default"].iframe.for_pixels(1 << 17).max_iterations == 1000  # a large frame's budget of its own
     assert rounded_iterations(3, Schedule(lr=1e-2, max_iterations=3)) == 1

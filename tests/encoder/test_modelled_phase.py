@@ -138,7 +138,7 @@ def test_the_phase_under_a_model_moves_the_grids_to_what_it_codes_in_fewer_bits(
 
 def test_the_default_i_frames_run_three_quarters_of_their_rounded_phase_under_the_model():
     iframe = PRESETS["default"].iframe
-    assert modelled_iterations(iframe) == 4500  # of the 6 000 after 2 000
+    assert modelled_iterations(iframe) == 1500  # of the 2 000 after 2 000
     assert modelled_iterations(iframe.for_pixels(1 << 20)) == 0, "on batches the rounded phase ends where it began"
     with pytest.raises(SettingsError, match="modelled must be a share"):
         Schedule(lr=1e-2, max_iterations=10, modelled=1.5)

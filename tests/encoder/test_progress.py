@@ -32,8 +32,8 @@ MAX_SILENCE_S = 5.0
 
 @pytest.mark.slow
 def test_a_real_encode_never_leaves_the_terminal_silent():
-    """An I-frame of the default preset on 800 steps runs 3440 with its two trials of 120 and its
-    rounded phase of 3 x 800, its context model's two draws of 1000 counted among them (5440):
+    """An I-frame of the default preset on 800 steps runs 1840 with its two trials of 120 and its
+    rounded phase of 800, its context model's two draws of 1000 counted among them (3840):
     its fits must report while they run, not only once the frame is done (the test takes about 20 s here)."""
     args = [sys.executable, "-m", "nfcodec", "encode", str(BBB_CALM), "-o", "-", "--frames", "2", "--iframe-steps", "800"]
     began = time.monotonic()
@@ -43,7 +43,7 @@ def test_a_real_encode_never_leaves_the_terminal_silent():
     assert proc.wait(timeout=300) == 0, arrivals
     lines = [line for _, line in arrivals]
     assert lines[0].startswith("nfcodec: estimate: about ")
-    steps = [line for line in lines if re.search(r"frame 1/2 I iteration \d+/5440 fit +\d+\.\d\d dB", line)]
+    steps = [line for line in lines if re.search(r"frame 1/2 I iteration \d+/3840 fit +\d+\.\d\d dB", line)]
     assert len(steps) >= 2, lines
     gaps = np.diff([t for t, _ in arrivals])
     assert max(gaps) <= MAX_SILENCE_S, list(zip(gaps, lines))
