@@ -75,8 +75,8 @@ TARGET_MARGIN_DB = 1.0
 SCENE_CUT_DB = 3.0
 #: Every this many frames of a group, from its first P-frame on, a P-frame climbs the ladder of
 #: ranks; the others try its first rank and the one the frame before kept (:meth:`FrameFitter._ladder`).
-#: 4 where it was 8, with the time the I-frames' shorter rounded phase saves: the calm sample's default
-#: 386.7 B a frame at 37.01 dB where 391.5 B at 36.92 (docs/notes.md#shorter-rounding).
+#: 4 where it was 8, with the time the I-frames' shorter rounded phase saves: the calm sample's BD-rate
+#: against libx264 +28.1 % where the shorter phase alone gave +30.8 % (docs/notes.md#shorter-rounding).
 CLIMB_EVERY = 4
 
 
