@@ -203,11 +203,12 @@ SPEC_VERSIONS = {3: (False,) * 9, 4: (False,) * 9,
                  10: (True, True, True, False, True, True, True, False, False),
                  11: (True, True, True, False, True, True, True, False, False),
                  12: (True, True, True, False, True, True, True, True, False),
-                 13: (True, True, True, False, True, True, True, True, True)}
+                 13: (True, True, True, False, True, True, True, True, True),
+                 14: (True, True, True, False, True, True, True, True, True)}  # 14: a B-frame's two motion grids
 
 
 class SpecStream:
-    """A version 3 to 13 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
+    """A version 3 to 14 stream parsed by SPEC.md alone: its own framing, msgpack bodies,
     priors, frequency tables, context model and rANS decoder in plain Python (slow, and exact),
     and the motion of section 4.1 in binary64."""
 
@@ -247,7 +248,8 @@ class SpecStream:
     def weights(self, frame: int) -> list[np.ndarray]:
         """Parameter matrices of ``frame`` by SPEC.md section 4, in numpy float32: an I-frame's, a
         P-frame's reference's plus its update (B @ A) / r_i (and a version 12 P-frame's residual R of
-        the first matrix after it), a B-frame's update added to the blend of its two references."""
+        the first matrix after it), a B-frame's update added to the blend of its two references
+        (from version 14 each moved by its own motion grid before the blend)."""
         if frame not in self._decoded:
             self._decoded[frame] = self._weights(frame)
         return self._decoded[frame]
@@ -269,7 +271,8 @@ class SpecStream:
             for ref in (frame - back, frame + ahead):
                 assert self.frames[ref][0] in (0, 1), "a B-frame refers to I- and P-frames only"
             a, b = np.float32(ahead / (back + ahead)), np.float32(back / (back + ahead))
-            weights = [x * a + y * b for x, y in zip(self.weights(frame - back), self.weights(frame + ahead))]
+            pair = (self.weights(frame - back), self.weights(frame + ahead))
+            weights = [x * a + y * b for x, y in zip(*pair)]
             rank = body[4]
         else:
             assert self.frames[frame - body[2]][0] in (0, 1), "a P-frame refers to an I- or P-frame"
@@ -280,17 +283,25 @@ class SpecStream:
         shapes = [(r, c) for r, (_, c) in zip(ranks, self.shapes)] + [(o, r) for r, (o, _) in zip(ranks, self.shapes)]
         flagged = bool(self.motion) and self._predicted_motion
         dense = bool(self.motion) and self._residual
-        factors = self._tensors(body, ([self.motion] if self.motion else []) + shapes
+        both = body[0] == 3 and bool(self.motion) and self.version >= 14  # two grids: each reference moved apart
+        grid = self.motion and ((2 * self.motion[0], self.motion[1]) if both else self.motion)
+        factors = self._tensors(body, ([grid] if grid else []) + shapes
                                 + ([self.shapes[0]] if dense else []), steps.get("pframe"),
                                 self._nibbles, self._packed, self._contexts, flagged)
         residual = factors.pop() if dense else None
         if self.motion:
             motion = factors.pop(0)
-            if flagged and _spec_leb128(body[-1], 0)[0] & 1:  # dy rows, then dx rows, each predicted alone
-                half, code = self.motion[0] // 2, steps["pframe"][0]
-                motion = np.concatenate([spec_unpredict(motion[:half], code), spec_unpredict(motion[half:], code)])
-            weights = [spec_warp(g, motion, self.header["width"], self.header["height"])
-                       for g in weights[:levels]] + weights[levels:]
+            if flagged and _spec_leb128(body[-1], 0)[0] & 1:  # each grid's dy rows, then its dx rows, each predicted alone
+                bands, code = len(motion) // (self.motion[0] // 2), steps["pframe"][0]
+                motion = np.concatenate([spec_unpredict(band, code) for band in np.split(motion, bands)])
+            size = (self.header["width"], self.header["height"])
+            if both:
+                half = self.motion[0]
+                moved = [[spec_warp(g, m, *size) for g in w[:levels]] + w[levels:]
+                         for w, m in zip(pair, (motion[:half], motion[half:]))]
+                weights = [x * a + y * b for x, y in zip(*moved)]
+            else:
+                weights = [spec_warp(g, motion, *size) for g in weights[:levels]] + weights[levels:]
         a, b = factors[:len(self.shapes)], factors[len(self.shapes):]
         weights = [w + (bb @ aa) / np.float32(r) for w, aa, bb, r in zip(weights, a, b, ranks)]
         if residual is not None:

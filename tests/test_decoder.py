@@ -58,7 +58,8 @@ def test_weights_accumulate_the_factors(tiny_stream, latent_stream):
 def _weights_accumulate_the_factors(tiny_stream) -> None:
     """Each matrix adds (B @ A) / r, r its own factors' rank (a latent grid's may be below the record's),
     after the record's motion has moved the reference's grids, and the finest grid its residual after that;
-    a B-frame's reference is the blend of its two, each weighed by the other's distance (SPEC.md section 4)."""
+    a B-frame's reference is the blend of its two, each weighed by the other's distance, each moved first
+    by its own half of the B-frame's motion (SPEC.md section 4)."""
     with nfcodec.open(tiny_stream, device="cpu") as stream:
         reader = stream._reader
         base = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
@@ -67,19 +68,25 @@ def _weights_accumulate_the_factors(tiny_stream) -> None:
         for k in sorted(range(1, len(stream)), key=lambda k: (records[k].type == "bframe", k)):  # P before B
             record = records[k]
             ref = expected[record.ref] if stream.mode == "sequential" else base
+            motion = None if record.motion is None else torch.from_numpy(record.motion)
+            levels = getattr(stream.header.architecture, "levels", 0)
             if record.type == "bframe":
                 back, ahead = k - record.ref, record.forward - k
                 a, b = torch.tensor(ahead / (back + ahead)), torch.tensor(back / (back + ahead))
-                ref = [x * a + y * b for x, y in zip(ref, expected[record.forward])]
-            if record.motion is not None:
-                levels = stream.header.architecture.levels
-                ref = moved(ref, torch.from_numpy(record.motion), levels, stream.width, stream.height)
+                pair = [ref, expected[record.forward]]
+                if motion is not None:
+                    half = len(motion) // 2
+                    pair = [moved(w, m, levels, stream.width, stream.height) for w, m in zip(pair, motion.split(half))]
+                    motion = None
+                ref = [x * a + y * b for x, y in zip(*pair)]
+            if motion is not None:
+                ref = moved(ref, motion, levels, stream.width, stream.height)
             matrices = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / a.shape[0]
                          for w, a, b in zip(ref, record.lora_A, record.lora_B)]
             if record.residual is not None:
                 matrices[0] = matrices[0] + torch.from_numpy(record.residual)
             expected[k] = matrices
-        assert stream.version != 13 or stream.mode != "sequential" or "bframe" in [r.type for r in records]
+        assert stream.version != 14 or stream.mode != "sequential" or "bframe" in [r.type for r in records]
         for k in range(1, len(stream)):
             assert all(torch.equal(g, e) for g, e in zip(stream.weights(k), expected[k])), k
 

@@ -15,7 +15,7 @@ from typing import cast
 
 import torch
 
-from ..field import FramePixels, LatentPixels, LoRA, init_lora
+from ..field import Blend, FramePixels, LatentPixels, LoRA, init_lora
 from .optimise import Handover, IterationCallback, LossFunction, loss_function, optimise, split_for
 from .presets import Schedule, most_iterations, trial_iterations
 from .rate import Rate, RatedTensors
@@ -135,7 +135,7 @@ def _field_loss(pixels: FramePixels, target: torch.Tensor, packed: Packed, rate:
 def fit_lora(
     pixels: FramePixels,
     target: torch.Tensor,
-    weights: list[torch.Tensor],
+    weights: list[torch.Tensor] | Blend,
     rank: int,
     schedule: Schedule,
     generator: torch.Generator,
@@ -155,14 +155,16 @@ def fit_lora(
     latent field's motion grid, the grids are warped by a motion grid trained along
     (first among the tensors ``rate`` iterations). With ``residual``, a dense update of matrix 0
     (the latent field's finest grid) is trained along from zero, last among the tensors ``rate``
-    sees. A starts at ``init_scale`` times LoRA's draw.
+    sees. A starts at ``init_scale`` times LoRA's draw. A B-frame's ``weights`` are the
+    :class:`~nfcodec.field.Blend` of its references, each moved by its half of the motion grid.
 
     Returns the factors (and the residual), the motion grid (None without one) and the number of
     iterations taken.
     """
-    lora = init_lora(weights, rank, generator, ranks, init_scale)
+    matrices = weights.matrices if isinstance(weights, Blend) else weights
+    lora = init_lora(matrices, rank, generator, ranks, init_scale)
     moving = 0 if motion is None else 1
-    dense = [torch.zeros_like(weights[0])] if residual else []
+    dense = [torch.zeros_like(matrices[0])] if residual else []
     packed = Packed(([] if motion is None else [motion]) + lora.parameters() + dense)
     rated = None if rate is None else rate.of(packed.shapes, packed.flat.device)
 

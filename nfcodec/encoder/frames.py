@@ -19,7 +19,7 @@ import torch
 
 from ..coding.context_model import ContextModel
 from ..coding.steps import quantised
-from ..field import LoRA, blend, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
+from ..field import Blend, LoRA, field_of, frame_extent, frame_pixels, rebuild, reproducible_threads, truncate, useful_threads
 from ..format import BFrame, Header, IFrame, PFrame, as_stored, residual_shape, stored_with_size
 from .context_fit import DRAWS, FEWEST_LATENTS, ITERATIONS, REFIT_ITERATIONS, fit_context_model, grid_bits
 from .fits import RateSwitch, fit_base, fit_lora
@@ -176,7 +176,7 @@ class FrameFitter:
         and the iterations its fit took: the ladder's first rank under the B-frames' rate
         (:attr:`~.plan.FitPlan.bframe_rate`), with a residual where the last P-frame kept one, or a
         repeat of the blend (rank 0), whichever costs less."""
-        reference = blend(self._anchors[ref], self._anchors[forward], frame - ref, forward - frame)
+        reference = Blend(self._anchors[ref], self._anchors[forward], frame - ref, forward - frame)
         record, iterations = self._cheapest_pframe(frame, ref, _target(image, self.device), image, reference,
                                                    self._reporter(frame, BFrame.type), forward)
         return cast(BFrame, record), iterations
@@ -221,13 +221,17 @@ class FrameFitter:
         """The field of ``weights`` at the stream size, as decoded frames show it."""
         return field_of(self.plan.architecture, weights, self._extent).render(self.plan.width, self.plan.height)
 
-    def _motion_start(self, reference: list[torch.Tensor], image: np.ndarray,
+    def _motion_start(self, reference: list[torch.Tensor] | Blend, image: np.ndarray,
                       shown: np.ndarray | None = None) -> torch.Tensor | None:
         """Where a P-frame's motion grid starts: the flow from the frame of the network
-        ``reference`` (``shown``, when already rendered) to ``image``; None for a field without motion."""
+        ``reference`` (``shown``, when already rendered) to ``image``; None for a field without motion.
+        A B-frame's two grids start from the flows from each of its references."""
         shape = self.plan.architecture.motion_shape(self.plan.width, self.plan.height)
         if shape is None:
             return None
+        if isinstance(reference, Blend):
+            flows = [estimate_motion(self._render(weights), image, shape) for weights in (reference.before, reference.after)]
+            return torch.from_numpy(np.concatenate(flows)).to(self.device)
         shown = self._render(reference) if shown is None else shown
         return torch.from_numpy(estimate_motion(shown, image, shape)).to(self.device)
 
@@ -287,7 +291,7 @@ class FrameFitter:
         iterations, as the tests run, would otherwise spend seconds on a model of grids still near zero)."""
         return min(ITERATIONS, most_iterations(self.plan.iframe.for_pixels(self.plan.pixels)))
 
-    def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor], schedule: Schedule,
+    def _fit_factors(self, target: torch.Tensor, reference: list[torch.Tensor] | Blend, schedule: Schedule,
                      generator: torch.Generator, motion: torch.Tensor | None, *, goal: float | None = None,
                      on_iteration: IterationCallback | None = None, rank: int | None = None,
                      residual: bool | None = None, rate: Rate | None = None) -> tuple[LoRA, torch.Tensor | None, int]:
@@ -301,7 +305,7 @@ class FrameFitter:
                         init_scale=self.plan.factor_init, residual=self.plan.residual if residual is None else residual)
 
     def _cheapest_pframe(self, frame: int, ref: int, target: torch.Tensor, image: np.ndarray,
-                         reference: list[torch.Tensor], on_iteration: IterationCallback | None,
+                         reference: list[torch.Tensor] | Blend, on_iteration: IterationCallback | None,
                          forward: int | None = None, distance: int = 1) -> tuple[PFrame, int]:
         """The P-frame of ``frame`` on ``reference`` fitted at the ranks of its :meth:`_ladder` in
         turn, each with and without a residual where :meth:`_residual_options` says, the one of the

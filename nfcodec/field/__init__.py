@@ -4,6 +4,7 @@ Each field kind is a module that registers a :class:`~nfcodec.field.kinds.FieldK
 under its header encoding name; importing this package registers them all.
 """
 
+from .blend import Blend, blend
 from .device import (
     DEVICES,
     available_cpus,
@@ -16,7 +17,7 @@ from .device import (
     useful_threads,
 )
 from .encoding import frame_extent, frequency_encoding, grid_features, pixel_grid
-from .frames import blend, rebuild
+from .frames import rebuild
 from .frequency import FrequencyKind, FrequencyPixels, NeuralField
 from .kinds import Field, FieldKind, FramePixels, encodings, field_of, frame_pixels, kind_named, kind_of, register
 from .latent import LatentField, LatentKind, LatentPixels, latent_features, moved, warp
@@ -25,6 +26,7 @@ from .network import init_weights, mlp, to_uint8
 from .sums import average, squared_error, total
 
 __all__ = [
+    "Blend",
     "DEVICES",
     "Field",
     "FieldKind",

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ..format import BFrame, Header, IFrame, PFrame
+from .blend import Blend
 from .kinds import kind_of
 from .lora import LoRA, merge
 
@@ -24,7 +25,9 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
     ``ref`` frame), its grids warped by its motion when it has one (which needs
     the stream's ``header``), plus its update B·A/r on every matrix and its residual, where
     it has one, on the first (version 12). A B-frame (version 13) starts from the
-    :func:`blend` of ``reference`` and ``forward`` (its ``forward`` frame's matrices). Raises
+    :func:`~.blend.blend` of ``reference`` and ``forward`` (its ``forward`` frame's matrices), moved
+    by its motion; in version 14 each of the two is moved by its own motion grid before they are
+    blended (:meth:`~.blend.Blend.moved`). Raises
     :class:`~nfcodec.errors.NonFiniteWeightsError`, naming ``where``, when
     the update makes a weight non-finite.
     """
@@ -32,27 +35,25 @@ def rebuild(record: IFrame | PFrame, reference: list[torch.Tensor] | None, devic
         return _tensors(record.matrices, device)
     if reference is None:
         raise ValueError(f"{where}: a P-frame needs the weights of its reference, frame {record.ref}")
+    if record.motion is not None and header is None:
+        raise ValueError(f"{where}: a P-frame with motion needs its stream's header")
+    motion = None if record.motion is None else torch.from_numpy(record.motion).to(device)
     if isinstance(record, BFrame):
         if forward is None:
             raise ValueError(f"{where}: a B-frame needs the weights of its later reference, frame {record.forward}")
-        reference = blend(reference, forward, record.frame - record.ref, record.forward - record.frame)
-    if record.motion is not None:
-        if header is None:
-            raise ValueError(f"{where}: a P-frame with motion needs its stream's header")
-        motion = torch.from_numpy(record.motion).to(device)
+        pair = Blend(reference, forward, record.frame - record.ref, record.forward - record.frame)
+        if motion is not None and header is not None and record.moves_each(header):
+            architecture, width, height = header.architecture, header.width, header.height
+            reference = pair.moved(lambda matrices, grid: kind_of(architecture).moved(matrices, grid, width, height),
+                                   motion)
+            motion = None
+        else:
+            reference = pair.matrices
+    if motion is not None and header is not None:
         reference = kind_of(header.architecture).moved(reference, motion, header.width, header.height)
     residual = None if record.residual is None else torch.from_numpy(record.residual).to(device)
     lora = LoRA(_tensors(record.lora_A, device), _tensors(record.lora_B, device), record.rank, residual)
     return merge(reference, lora, where)
-
-
-def blend(before: list[torch.Tensor], after: list[torch.Tensor], back: int, ahead: int) -> list[torch.Tensor]:
-    """The reference of a B-frame ``back`` frames after the network ``before`` and ``ahead``
-    frames before ``after``: each weight ``before`` x a + ``after`` x b, a = ahead / (back + ahead)
-    and b = back / (back + ahead) rounded to binary32, the nearer network weighed more, every
-    product and sum rounded to binary32 as SPEC.md's section 4 has it."""
-    a, b = (torch.tensor(v, dtype=torch.float32) for v in (ahead / (back + ahead), back / (back + ahead)))
-    return [torch.add(torch.mul(x, a.to(x.device)), torch.mul(y, b.to(y.device))) for x, y in zip(before, after)]
 
 
 def _tensors(arrays: list[np.ndarray], device: torch.device) -> list[torch.Tensor]:

@@ -11,6 +11,7 @@ import torch
 
 from ..errors import SettingsError
 from ..format import Architecture
+from .blend import Blend
 from .encoding import frequency_encoding, grid_features, pixel_grid
 from .kinds import FieldKind, register
 from .lora import LoRA, adapted_mlp
@@ -102,18 +103,19 @@ class FrequencyPixels:
         """The sum of squared errors of :meth:`colours` of ``rows`` against ``wanted`` (3, len(rows))."""
         return squared_error(self.colours(matrices, rows), wanted)
 
-    def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
+    def adapted(self, reference: list[torch.Tensor] | Blend, lora: LoRA, rows: torch.Tensor | None = None,
                 motion: torch.Tensor | None = None) -> torch.Tensor:
-        """RGB of pixels ``rows`` with ``lora`` on top of ``matrices``, without merging them
-        (this field has no motion grid: ``motion`` must be None)."""
+        """RGB of pixels ``rows`` with ``lora`` on top of the matrices of ``reference``, without merging
+        them (this field has no motion grid: ``motion`` must be None)."""
         if motion is not None:
             raise SettingsError(_NO_MOTION)
+        matrices = reference.matrices if isinstance(reference, Blend) else reference
         return adapted_mlp(matrices, lora, self.features if rows is None else self.features[rows])
 
-    def adapted_squared_error(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor, wanted: torch.Tensor,
-                              motion: torch.Tensor | None = None) -> torch.Tensor:
+    def adapted_squared_error(self, reference: list[torch.Tensor] | Blend, lora: LoRA, rows: torch.Tensor,
+                              wanted: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
         """The sum of squared errors of :meth:`adapted` of ``rows`` against ``wanted`` (3, len(rows))."""
-        return squared_error(self.adapted(matrices, lora, rows, motion), wanted)
+        return squared_error(self.adapted(reference, lora, rows, motion), wanted)
 
 
 _NO_MOTION = "the frequency-encoded field has no motion grid"

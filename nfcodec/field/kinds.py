@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ..errors import SettingsError
+from .blend import Blend
 from .lora import LoRA
 
 
@@ -92,12 +93,13 @@ class FramePixels(Protocol):
         """The sum of squared errors of :meth:`colours` of ``rows`` against ``wanted`` (3, len(rows): a
         channel per row), with its gradient in ``matrices``."""
 
-    def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
+    def adapted(self, reference: list[torch.Tensor] | Blend, lora: LoRA, rows: torch.Tensor | None = None,
                 motion: torch.Tensor | None = None) -> torch.Tensor:
-        """RGB of pixels ``rows`` with ``lora`` on top of ``matrices`` (moved by ``motion`` first, when given)."""
+        """RGB of pixels ``rows`` with ``lora`` on top of the matrices of ``reference`` (moved by
+        ``motion`` first, when given: a B-frame's :class:`~.blend.Blend` each of its two by its half)."""
 
-    def adapted_squared_error(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor, wanted: torch.Tensor,
-                              motion: torch.Tensor | None = None) -> torch.Tensor:
+    def adapted_squared_error(self, reference: list[torch.Tensor] | Blend, lora: LoRA, rows: torch.Tensor,
+                              wanted: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
         """The sum of squared errors of :meth:`adapted` of ``rows`` against ``wanted`` (3, len(rows)),
         with its gradient in the factors and the motion."""
 

@@ -20,6 +20,7 @@ import torch
 
 from ..errors import SettingsError
 from ..format import LatentArchitecture
+from .blend import Blend
 from .fused import MotionReaders, ReadLayout, fused_squared_error, kernel_available, moved_samples
 from .kinds import FieldKind, register
 from .lora import LoRA
@@ -561,34 +562,42 @@ class LatentPixels:
         return fused_squared_error(matrices[:levels], matrices[levels:], self.image_rows(rows), wanted,
                                    _read_layout(shapes, self.width, self.height), parts=_parts())
 
-    def adapted_squared_error(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor, wanted: torch.Tensor,
-                              motion: torch.Tensor | None = None) -> torch.Tensor:
+    def adapted_squared_error(self, reference: list[torch.Tensor] | Blend, lora: LoRA, rows: torch.Tensor,
+                              wanted: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
         """The sum of squared errors of :meth:`adapted` of ``rows`` (whole image rows) against
         ``wanted`` (3, len(rows)), with its gradient in the factors and the motion: where the kernels
         run (:attr:`fused`), the grids moved by ``warp.c`` (grid 0 at the batch's rows only) and the
         error made by the fused kernel, the batch's rows in two runs at once (P-frames are not split
         into terms: each term would warp again); else by torch's operators."""
         if not self.fused:
-            return squared_error(self.adapted(matrices, lora, rows, motion), wanted)
+            return squared_error(self.adapted(reference, lora, rows, motion), wanted)
         levels = self.architecture.levels
         image_rows = self.image_rows(rows)
+        matrices = reference.matrices if isinstance(reference, Blend) else reference
         layers = [m + lora.delta_weight(i) for i, m in enumerate(matrices) if i >= levels]
         if motion is None:
             grids = [m + lora.delta_weight(i) for i, m in enumerate(matrices[:levels])]
         else:
-            grids = self._moved_rows(matrices[:levels], lora, motion, image_rows)
+            grids = self._moved_rows(reference, lora, motion, image_rows)
         shapes = tuple(tuple(grid.shape) for grid in matrices[:levels])
         return fused_squared_error(grids, layers, image_rows, wanted, _read_layout(shapes, self.width, self.height),
                                    finest_picked=motion is not None, parts=2)
 
-    def _moved_rows(self, grids: list[torch.Tensor], lora: LoRA, motion: torch.Tensor,
+    def _moved_rows(self, reference: list[torch.Tensor] | Blend, lora: LoRA, motion: torch.Tensor,
                     image_rows: torch.Tensor) -> list[torch.Tensor]:
-        """The reference ``grids`` moved by ``motion`` (:func:`~nfcodec.field.fused.moved_samples`),
-        ``lora``'s updates added: grid 0 at ``image_rows`` only, as :meth:`adapted` moves it for a batch."""
-        shapes = tuple(tuple(grid.shape) for grid in grids)
-        samples = moved_samples(grids, motion, _motion_readers(shapes, motion.shape[0] // 2, motion.shape[1]),
-                                self.width, self.height, image_rows)
-        deltas = [lora.delta_rows(0, image_rows)] + [lora.delta_weight(i) for i in range(1, len(grids))]
+        """The grids of ``reference`` moved by ``motion`` (:func:`~nfcodec.field.fused.moved_samples`; a
+        :class:`~.blend.Blend`'s two each by its half, then blended), ``lora``'s updates added: grid 0 at
+        ``image_rows`` only, as :meth:`adapted` moves it for a batch."""
+        levels = self.architecture.levels
+
+        def move(matrices: list[torch.Tensor], grid: torch.Tensor) -> list[torch.Tensor]:
+            grids = matrices[:levels]
+            shapes = tuple(tuple(g.shape) for g in grids)
+            return [moved_samples(grids, grid, _motion_readers(shapes, grid.shape[0] // 2, grid.shape[1]),
+                                  self.width, self.height, image_rows)]
+
+        samples = (reference.moved(move, motion) if isinstance(reference, Blend) else move(reference, motion))[0]
+        deltas = [lora.delta_rows(0, image_rows)] + [lora.delta_weight(i) for i in range(1, levels)]
         return [part.view(delta.shape) + delta for part, delta in zip(samples.split([d.numel() for d in deltas]), deltas)]
 
     def image_rows(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -598,11 +607,13 @@ class LatentPixels:
                                 f"as LatentPixels.sample draws them; got {pixels.numel()} pixels")
         return pixels[::self.width] // self.width
 
-    def adapted(self, matrices: list[torch.Tensor], lora: LoRA, rows: torch.Tensor | None = None,
+    def adapted(self, reference: list[torch.Tensor] | Blend, lora: LoRA, rows: torch.Tensor | None = None,
                 motion: torch.Tensor | None = None) -> torch.Tensor:
-        """RGB of pixels ``rows`` with ``lora`` on top of ``matrices``, their grids first
-        warped by ``motion`` when given (merged: every matrix is small). On a batch of rows the
-        warp moves only those rows of grid 0, the only ones the batch reads."""
+        """RGB of pixels ``rows`` with ``lora`` on top of the matrices of ``reference``, their grids
+        first warped by ``motion`` when given (a :class:`~.blend.Blend`'s two networks each by its half
+        of the grid, then blended; merged: every matrix is small). On a batch of rows the warp moves
+        only those rows of grid 0, the only ones the batch reads."""
+        matrices = reference.matrices if isinstance(reference, Blend) else reference
         if motion is None:
             return self.colours([m + lora.delta_weight(i) for i, m in enumerate(matrices)], rows)
         levels = self.architecture.levels
@@ -610,7 +621,12 @@ class LatentPixels:
         deltas = [lora.delta_weight(i) for i in range(len(matrices))]
         if image_rows is not None:
             deltas[0] = _gather(deltas[0], 0, image_rows)
-        merged = [m + d for m, d in zip(moved(matrices, motion, levels, self.width, self.height, image_rows), deltas)]
+
+        def move(weights: list[torch.Tensor], grid: torch.Tensor) -> list[torch.Tensor]:
+            return moved(weights, grid, levels, self.width, self.height, image_rows)
+
+        base = reference.moved(move, motion) if isinstance(reference, Blend) else move(matrices, motion)
+        merged = [m + d for m, d in zip(base, deltas)]
         return mlp(merged[levels:], latent_features(merged[:levels], self.width, self.height, image_rows,
                                                     finest_picked=image_rows is not None))
 

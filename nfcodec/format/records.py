@@ -33,7 +33,8 @@ MAX_RANK = 4096
 #: Version 3 caps the values one frame record may hold (I-frame weights, or P-frame factors at the
 #: header's rank), since entropy-coded records no longer tie values to bytes.
 MAX_VALUES = 1 << 24
-#: A predicted motion grid (version 10) is predicted in two bands of rows: its dy rows, then its dx rows.
+#: A predicted motion grid (version 10) is predicted in two bands of rows: its dy rows, then its dx rows
+#: (a version 14 B-frame's two grids in four: each grid's dy rows, then its dx rows).
 MOTION_BANDS = 2
 #: Version 3 record kinds, the first element of every frame and index body (B-frames from version 13).
 IFRAME_KIND, PFRAME_KIND, INDEX_KIND, BFRAME_KIND = 0, 1, 2, 3
@@ -316,6 +317,12 @@ class PFrame:
         """The body's elements before its rank."""
         return [PFRAME_KIND, self.frame, self.frame - self.ref]
 
+    @classmethod
+    def motion_form(cls, header: Header, version: int) -> tuple[tuple[int, int] | None, int]:
+        """The shape of this kind of record's motion grid in a stream of ``header`` in format
+        ``version`` (None where the field has no motion) and the bands of rows it is predicted in."""
+        return header.architecture.motion_shape(header.width, header.height), MOTION_BANDS
+
     def to_body(self, header: Header) -> Any:
         """The body of this P-frame in a stream with ``header``, in the version it is written in."""
         row = features(written_version(header))
@@ -330,10 +337,14 @@ class PFrame:
             raise ValueError(f"frame {self.frame}: a P-frame of this stream has {'a' if residual else 'no'} residual "
                              f"of its first matrix, this record {'none' if residual else 'one'}")
         where = f"frame {self.frame}"
+        shape, bands = self.motion_form(header, row.version)
+        if self.motion is not None and self.motion.shape != shape:
+            raise ValueError(f"{where}: a {self.type} of this stream has a motion grid of {shape}, "
+                             f"this record one of {self.motion.shape}")
         if not (moves and row.predicted_motion):
             return head + _code(self.tensors(), self.steps, header, PFrame.type, where, packed=row.decay_codes)
         forms = [_code(self.tensors(), self.steps, header, PFrame.type, where, predicted=int(predict),
-                       packed=row.decay_codes, bands=MOTION_BANDS, flagged=predict) for predict in (False, True)]
+                       packed=row.decay_codes, bands=bands, flagged=predict) for predict in (False, True)]
         return head + min(forms, key=lambda form: len(form[0]))  # the motion grid as it is, or predicted: the shorter
 
     @classmethod
@@ -353,7 +364,7 @@ class PFrame:
                f"{len(obj) - len(body) + 1} elements for rank 0, {len(obj) - len(body) + 2} for a rank above 0")
         if rank == 0:
             return cls._repeat(frame, ref, shapes, forward)
-        motion_shape = header.architecture.motion_shape(header.width, header.height)
+        motion_shape, bands = cls.motion_form(header, version)
         coded = [] if motion_shape is None else [motion_shape]
         coded += header.architecture.factor_shapes(rank, header.width, header.height)
         residual = row.residual and motion_shape is not None
@@ -363,7 +374,7 @@ class PFrame:
         if row.decay_codes is not None:
             assert steps is not None  # headers with decay codes have step codes
             flagged = int(row.predicted_motion and motion_shape is not None)
-            tensors, codes = decode_packed(body[1], coded, steps, where, row.decay_codes, flagged, MOTION_BANDS)
+            tensors, codes = decode_packed(body[1], coded, steps, where, row.decay_codes, flagged, bands)
         else:
             tensors, codes = decode_tensors(body[1], body[2], coded, steps, where, row.pframe_decays == "nibbles")
         motion = tensors.pop(0) if motion_shape is not None else None
@@ -393,14 +404,30 @@ class PFrame:
 class BFrame(PFrame):
     """A bidirectional frame (version 13): a :class:`PFrame`'s update added to the blend of
     two networks, of frame ``ref`` before it and frame ``forward`` after it, each weighed by
-    how near it lies (SPEC.md, section 4). Both references are I- or P-frames, at most
-    :data:`MAX_BFRAME_DISTANCE` frames away; no frame refers to a B-frame."""
+    how near it lies (SPEC.md, section 4); in version 14 each network is moved by its own motion
+    grid before the blend (the record's ``motion`` holds both, ``ref``'s above ``forward``'s).
+    Both references are I- or P-frames, at most :data:`MAX_BFRAME_DISTANCE` frames away; no
+    frame refers to a B-frame."""
 
     type: ClassVar[str] = "bframe"
     forward: int = 0  #: the later reference, after ``frame``
 
     def references(self) -> tuple[int, ...]:
         return (self.ref, self.forward)
+
+    @classmethod
+    def motion_form(cls, header: Header, version: int) -> tuple[tuple[int, int] | None, int]:
+        """In version 14 two motion grids, one above the other: the first moves ``ref``, the second
+        ``forward``; before it one, which moves their blend."""
+        shape, bands = super().motion_form(header, version)
+        if shape is None or not features(version).bframe_motions:
+            return shape, bands
+        return (2 * shape[0], shape[1]), 2 * bands
+
+    def moves_each(self, header: Header) -> bool:
+        """Whether this B-frame's motion moves each reference apart (version 14's two grids), not their blend."""
+        shape = header.architecture.motion_shape(header.width, header.height)
+        return self.motion is not None and shape is not None and self.motion.shape[0] == 2 * shape[0]
 
     def _head(self) -> list:
         return [BFRAME_KIND, self.frame, self.frame - self.ref, self.forward - self.frame]

@@ -1,7 +1,7 @@
 """What each format version has, one row a version (SPEC.md, section 8): the readers ask this
 table by name (``features(version).predicted_grids``) instead of comparing version numbers.
 
-The writer writes the current versions only: 13 for the latent field with motion, 5 for every
+The writer writes the current versions only: 14 for the latent field with motion, 5 for every
 field without motion (:func:`written_version`). A new version is one new row here, the
 code that reads and writes its new feature, and its golden stream (tests/format/golden).
 """
@@ -67,6 +67,8 @@ class Features:
     residual: bool = False
     #: Whether a frame may be a B-frame: an update of the blend of an earlier and a later frame (version 13).
     bframes: bool = False
+    #: Whether a B-frame's motion grid is two, one moving each reference before the blend (version 14).
+    bframe_motions: bool = False
 
     @property
     def value_cap(self) -> bool:
@@ -92,15 +94,16 @@ class Features:
 
 def _row(version: int, head: str, body: str, coding: str | None, latent: bool, motion: bool, steps: bool,
          predicted: bool, decays: str | None, index: str, predicted_motion: bool = False,
-         modelled_grids: bool = False, residual: bool = False, bframes: bool = False) -> Features:
+         modelled_grids: bool = False, residual: bool = False, bframes: bool = False,
+         bframe_motions: bool = False) -> Features:
     return Features(version, head, body, coding, latent, motion, steps, predicted, decays, index, predicted_motion,
-                    modelled_grids, residual, bframes)
+                    modelled_grids, residual, bframes, bframe_motions)
 
 
 #: Every version this reader reads, and what it has.
 TABLE: dict[int, Features] = {row.version: row for row in (
     #    version head      body     coding    latent motion steps  predicted decays      index  predicted motion,
-    #    modelled grids, residual, B-frames
+    #    modelled grids, residual, B-frames, a B-frame's two motion grids
     _row(1, "u32", "map", "dtype", False, False, False, False, None, "map"),
     _row(2, "u32", "map", "coding", False, False, False, False, None, "map"),
     _row(3, "leb128", "array", None, False, False, False, False, "own", "rows"),
@@ -114,11 +117,12 @@ TABLE: dict[int, Features] = {row.version: row for row in (
     _row(11, "leb128", "array", None, True, True, True, True, "contexts", "folded", True, True),
     _row(12, "leb128", "array", None, True, True, True, True, "contexts", "folded", True, True, True),
     _row(13, "leb128", "array", None, True, True, True, True, "contexts", "kinds", True, True, True, True),
+    _row(14, "leb128", "array", None, True, True, True, True, "contexts", "kinds", True, True, True, True, True),
 )}
 #: The versions this reader reads.
 READABLE_VERSIONS = tuple(TABLE)
 #: The newest version: what a stream of the latent field with motion is written in.
-VERSION = 13
+VERSION = 14
 #: What a stream of a field without motion is written in (the mlp, draft and paper presets).
 STILL_VERSION = 5
 
@@ -135,7 +139,7 @@ WRITTEN_VERSIONS = (STILL_VERSION, VERSION)
 def written_version(header: HeaderForm) -> int:
     """The version a stream with ``header`` is written in: the newest whose header has its form
     (a coding or none, step codes or none, a step code for a P-frame's residual or none) and that
-    asks for motion only if it has motion. The writer writes 13 (the latent field with motion) and 5
+    asks for motion only if it has motion. The writer writes 14 (the latent field with motion) and 5
     (any field without); a header read from an older stream may say 2, 4, 11 or 12, which
     :class:`~.writer.StreamWriter` refuses."""
     moves = header.architecture.motion_shape(header.width, header.height) is not None

@@ -5,7 +5,7 @@
 
 import { DamagedError, leb128 } from "./coding.js";
 import { HttpSource } from "./fetch.js";
-import { applyUpdate, blend } from "./field.js";
+import { applyUpdate, blend, blendMoved } from "./field.js";
 import {
   FOOTER_SIZE, PREAMBLE_SIZE, SYNC, frameOf, iframeWeights, parseHeader, parseIndex, pframeUpdate, preambleVersion,
   readRecord, recordKind,
@@ -180,7 +180,10 @@ export class NfvStream {
     return weights;
   }
 
-  /** B-frame k's weights: its update added to the blend of its two references' (SPEC.md section 4). */
+  /**
+   * B-frame k's weights: its update added to the blend of its two references' (SPEC.md section 4),
+   * in version 14 each moved by its own motion grid before the blend.
+   */
   async bframeWeights(k) {
     const { distance, ahead } = this.frames[k];
     const refs = [k - distance, k + ahead];
@@ -195,7 +198,13 @@ export class NfvStream {
     const body = this.body(k);
     let weights;
     try {
-      weights = applyUpdate(this.header, blend(before, after, distance, ahead), pframeUpdate(this.header, body));
+      const update = pframeUpdate(this.header, body);
+      if (this.header.version >= 14 && update.motion) {  // each reference moved by its own grid, then blended
+        weights = applyUpdate(this.header, blendMoved(this.header, before, after, distance, ahead, update.motion),
+          { ...update, motion: null });
+      } else {
+        weights = applyUpdate(this.header, blend(before, after, distance, ahead), update);
+      }
     } catch (error) {
       throw this.damage(k, error);
     }

@@ -87,10 +87,12 @@ export function warp(grid, motion, m, n, width, height) {
   return { rows, cols, data: out };
 }
 
-/**
- * The weights of a P-frame from its reference's `weights` and its `update` (SPEC.md section 4), as new arrays:
- * moved, plus B·A/r, plus a version 12 residual on grid 0.
- */
+/** `weights` with their grids moved by a (2m, n) `motion` grid (SPEC.md 4.1), the layers as they are. */
+export function moveGrids(header, weights, motion) {
+  const [rows2, cols] = header.motion;
+  return weights.map((w, i) => (i >= header.levels ? w : warp(w, motion, rows2 / 2, cols, header.width, header.height)));
+}
+
 /**
  * A B-frame's reference (SPEC.md section 4): each weight before x a + after x b, a = ahead /
  * (back + ahead) and b = back / (back + ahead) rounded to binary32, every product and sum too.
@@ -106,13 +108,23 @@ export function blend(before, after, back, ahead) {
   });
 }
 
+/**
+ * A version 14 B-frame's reference (SPEC.md section 4): `before` moved by the upper half of `motion`
+ * and `after` by the lower half, then blended.
+ */
+export function blendMoved(header, before, after, back, ahead, motion) {
+  const half = motion.length / 2;
+  return blend(moveGrids(header, before, motion.subarray(0, half)), moveGrids(header, after, motion.subarray(half)),
+    back, ahead);
+}
+
+/**
+ * The weights of a P-frame from its reference's `weights` and its `update` (SPEC.md section 4), as new arrays:
+ * moved, plus B·A/r, plus a version 12 residual on grid 0.
+ */
 export function applyUpdate(header, weights, update) {
   if (update.rank === 0) return weights;
-  const moved = weights.map((w, i) => {
-    if (!update.motion || i >= header.levels) return w;
-    const [rows2, cols] = header.motion;
-    return warp(w, update.motion, rows2 / 2, cols, header.width, header.height);
-  });
+  const moved = update.motion ? moveGrids(header, weights, update.motion) : weights;
   return moved.map((w, i) => {
     const r = update.ranks[i];
     const a = update.a[i];

@@ -1,5 +1,6 @@
-// The stream format of SPEC.md (sections 1, 2, 6 and 7) for versions 13 and 5, the ones nfcodec
-// writes, and versions 10 to 12 (13 without modelled grids, P-frame residuals or B-frames):
+// The stream format of SPEC.md (sections 1, 2, 6 and 7) for versions 14 and 5, the ones nfcodec
+// writes, and versions 10 to 13 (14 without modelled grids, P-frame residuals, B-frames or a
+// B-frame's two motion grids):
 // preamble, record framing and CRC, header, I-frame, P-frame and B-frame records, the index.
 // Records come in as bytes; where the bytes come from is fetch.js's business.
 
@@ -13,8 +14,8 @@ export const MAGIC = [0x89, 0x4e, 0x46, 0x56, 0x0d, 0x0a, 0x1a, 0x0a];
 export const SYNC = [0x4e, 0x46, 0x52, 0x43];
 export const PREAMBLE_SIZE = 12;
 export const FOOTER_SIZE = 16;
-/** The versions this player reads: those nfcodec writes, and 10 to 12. */
-export const VERSIONS = [5, 10, 11, 12, 13];
+/** The versions this player reads: those nfcodec writes, and 10 to 13. */
+export const VERSIONS = [5, 10, 11, 12, 13, 14];
 /** The most frames a B-frame lies from either of its references (SPEC.md section 2.4). */
 export const MAX_BFRAME_DISTANCE = 16;
 const MAX_VALUES = 2 ** 24;
@@ -24,7 +25,7 @@ const RECORD_KINDS = { 0: "iframe", 1: "pframe", 2: "index", 3: "bframe" };
 export function preambleVersion(bytes) {
   check(bytes.length >= PREAMBLE_SIZE && MAGIC.every((b, i) => bytes[i] === b), "not an .nfv stream");
   const version = new DataView(bytes.buffer, bytes.byteOffset, bytes.byteLength).getUint32(8, true);
-  check(VERSIONS.includes(version), `format version ${version}: this player reads versions 5 and 10 to 13`);
+  check(VERSIONS.includes(version), `format version ${version}: this player reads versions 5 and 10 to 14`);
   return version;
 }
 
@@ -198,11 +199,13 @@ function factorShapes(header, rank) {
 
 /**
  * A P-frame record's update (SPEC.md 2.4 and 2.5): {rank, ranks, motion (Float32Array of the
- * (2m, n) grid, or null), a, b (Float32Arrays), residual (Float32Array of grid 0's shape, version
- * 12, or null)}; rank 0 (a repeat) has no factors.
+ * (2m, n) grid, a version 14 B-frame's two such grids one above the other, or null), a, b
+ * (Float32Arrays), residual (Float32Array of grid 0's shape, version 12, or null)}; rank 0 (a
+ * repeat) has no factors.
  */
 export function pframeUpdate(header, body) {
   const rank = body[0] === 3 ? body[4] : body[3];  // a B-frame's rank follows its two distances
+  const grids = body[0] === 3 && header.version >= 14 ? 2 : 1;  // a version 14 B-frame moves each reference
   if (rank === 0) return { rank, ranks: [], motion: null, a: [], b: [], residual: null };
   const { ranks, shapes } = factorShapes(header, rank);
   const steps = header.steps.pframe;
@@ -212,7 +215,7 @@ export function pframeUpdate(header, body) {
     tensors = wholeWordTensors(body[4], body[5], shapes, steps);
   } else {
     const data = body[body.length - 1];
-    const all = [header.motion, ...shapes, ...(header.residual ? [header.residual] : [])];
+    const all = [[grids * header.motion[0], header.motion[1]], ...shapes, ...(header.residual ? [header.residual] : [])];
     const [h, at] = leb128(data, 0, 3);
     const peak = Math.floor(h / 2);
     predicted = h % 2 === 1;
@@ -229,11 +232,10 @@ export function pframeUpdate(header, body) {
   let motion = null;
   if (header.motion) {
     const { q, step } = tensors.shift();
-    if (predicted) {
+    if (predicted) {  // each grid's dy rows, then its dx rows, predicted apart
       const [rows2, cols] = header.motion;
-      const half = (rows2 / 2) * cols;
-      unpredict(q.subarray(0, half), rows2 / 2, cols);
-      unpredict(q.subarray(half), rows2 / 2, cols);
+      const band = (rows2 / 2) * cols;
+      for (let at = 0; at < q.length; at += band) unpredict(q.subarray(at, at + band), rows2 / 2, cols);
     }
     motion = scaled(q, step);
   }

@@ -1,4 +1,5 @@
-"""B-frames (format 13): their records, the index of kinds, and how a reader checks their references."""
+"""B-frames (format 13; two motion grids, format 14): their records, the index of kinds, how a reader
+checks their references, and the rule that rebuilds them."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import torch
 
 import nfcodec
 from nfcodec.errors import CorruptRecordError
+from nfcodec.field import blend, kind_of, rebuild
 from nfcodec.format import BFrame, PFrame, StreamReader, as_stored
 from nfcodec.format.records import Index, IndexEntry
 from nfcodec.testing import Pipe, SpecStream, body_of, records, reframe
@@ -20,11 +22,14 @@ from .test_format import V7, _written, make_moving_stream
 
 def bframe_stream(second_reference: int = 2) -> bytes:
     """make_moving_stream's records in five frames: 0 the I-frame, 1 a B-frame on frames 0 and
-    ``second_reference``, 2 a P-frame on frame 0, 3 a B-frame on frames 2 and 4 that repeats their
-    blend (rank 0), 4 a P-frame on frame 2."""
+    ``second_reference`` (frame 1's motion grid to move frame 0, its negation to move the other),
+    2 a P-frame on frame 0, 3 a B-frame on frames 2 and 4 that repeats their blend (rank 0), 4 a
+    P-frame on frame 2."""
     _, written = make_moving_stream()
     iframe, p1, p2 = written[:3]
-    frames = [iframe, BFrame(*_fields(replace(p1, ref=0)), forward=second_reference), replace(p2, frame=2, ref=0),
+    both = np.concatenate([p1.motion, -p1.motion])
+    frames = [iframe, BFrame(*_fields(replace(p1, ref=0, motion=both)), forward=second_reference),
+              replace(p2, frame=2, ref=0),
               BFrame(3, 2, 0, [], [], forward=4), replace(p1, frame=4, ref=2)]
     return _written(V7, frames)
 
@@ -75,6 +80,33 @@ def test_b_frames_decode_to_the_blend_of_their_references_plus_their_update_in_a
     for k in range(5):
         for got, want in zip(spec.weights(k), forward[k]):
             np.testing.assert_allclose(got, want.numpy(), rtol=0, atol=1e-5)
+
+
+def test_a_b_frame_moves_each_reference_by_its_own_grid_before_the_blend():
+    """Version 14: content that moves across the three frames lands in both references at its place
+    in the B-frame, where moving their blend would keep two half-strength copies."""
+    data = bframe_stream()
+    header = StreamReader(io.BytesIO(data), "mem").header
+    with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
+        record = StreamReader(io.BytesIO(data), "mem").read_frame(1)
+        before, after, got = stream.weights(0), stream.weights(2), stream.weights(1)
+    half = len(record.motion) // 2
+    kind = kind_of(header.architecture)
+    moved = [kind.moved(w, torch.from_numpy(m), header.width, header.height)
+             for w, m in ((before, record.motion[:half]), (after, record.motion[half:]))]
+    update = replace(record, motion=None)
+    want = rebuild(PFrame(*_fields(update)), blend(*moved, 1, 1), torch.device("cpu"))
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    old = rebuild(PFrame(*_fields(replace(record, motion=record.motion[:half]))), blend(before, after, 1, 1),
+                  torch.device("cpu"), header=header)
+    assert not all(torch.equal(a, b) for a, b in zip(got, old))
+
+
+def test_a_version_14_b_frame_needs_both_motion_grids():
+    _, written = make_moving_stream()
+    one = BFrame(*_fields(replace(written[1], ref=0)), forward=2)
+    with pytest.raises(ValueError, match="a bframe of this stream has a motion grid of"):
+        one.to_body(V7)
 
 
 def test_a_pipe_decodes_a_b_frame_from_the_records_it_holds():

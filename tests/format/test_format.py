@@ -566,7 +566,7 @@ def test_version_5_codes_every_record_on_the_header_steps_under_one_peak():
         assert peak > 0 and len(priors) == offset + len(steps)
     with pytest.raises(ValueError, match="differ from the stream's"):
         IFrame(0, written[0].matrices, [CODES[1]] * 2).to_body(V5)
-    with pytest.raises(ValueError, match="writes versions 5 and 13 only"):
+    with pytest.raises(ValueError, match="writes versions 5 and 14 only"):
         StreamWriter(io.BytesIO(), V3)
 
 
@@ -698,9 +698,9 @@ def test_moving_pframes_warp_the_reference_grids_before_the_update():
     from nfcodec.testing import SpecStream
 
     data, written = make_moving_stream()
-    assert struct.unpack("<I", data[8:12]) == (13,)
+    assert struct.unpack("<I", data[8:12]) == (14,)
     reader = StreamReader(io.BytesIO(data), "mem")
-    assert reader.complete and reader.header == V7 and reader.header.version == 13
+    assert reader.complete and reader.header == V7 and reader.header.version == 14
     expected = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
     spec = SpecStream(data)
     with nfcodec.open(io.BytesIO(data), device="cpu") as stream:
@@ -1004,16 +1004,17 @@ def test_a_frequency_field_in_versions_6_and_7_is_a_damaged_header(version):
 def test_the_version_table_says_what_each_version_has():
     from nfcodec.format import READABLE_VERSIONS, WRITTEN_VERSIONS, written_version
 
-    assert READABLE_VERSIONS == tuple(range(1, 14)) and WRITTEN_VERSIONS == (5, 13)
-    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9, 10, 11, 12, 13]
-    assert [v for v in READABLE_VERSIONS if features(v).predicted_motion] == [10, 11, 12, 13]
-    assert [v for v in READABLE_VERSIONS if features(v).modelled_grids] == [11, 12, 13]
-    assert [v for v in READABLE_VERSIONS if features(v).residual] == [12, 13]
-    assert [v for v in READABLE_VERSIONS if features(v).bframes] == [13]
+    assert READABLE_VERSIONS == tuple(range(1, 15)) and WRITTEN_VERSIONS == (5, 14)
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_grids] == [7, 8, 9, 10, 11, 12, 13, 14]
+    assert [v for v in READABLE_VERSIONS if features(v).predicted_motion] == [10, 11, 12, 13, 14]
+    assert [v for v in READABLE_VERSIONS if features(v).modelled_grids] == [11, 12, 13, 14]
+    assert [v for v in READABLE_VERSIONS if features(v).residual] == [12, 13, 14]
+    assert [v for v in READABLE_VERSIONS if features(v).bframes] == [13, 14]
+    assert [v for v in READABLE_VERSIONS if features(v).bframe_motions] == [14]
     assert [v for v in READABLE_VERSIONS if features(v).body == "map"] == [1, 2]
-    assert [features(v).decay_codes for v in (7, 8, 9, 10, 11, 12, 13)] == ([None, entropy.PLAIN_CODES]
-                                                                           + [entropy.CONTEXT_CODES] * 5)
-    assert [written_version(h) for h in (HEADER, V3, V5, V7, V11, replace(V7, steps=None))] == [2, 4, 5, 13, 11, 4]
+    assert [features(v).decay_codes for v in (7, 8, 9, 10, 11, 12, 13, 14)] == ([None, entropy.PLAIN_CODES]
+                                                                               + [entropy.CONTEXT_CODES] * 6)
+    assert [written_version(h) for h in (HEADER, V3, V5, V7, V11, replace(V7, steps=None))] == [2, 4, 5, 14, 11, 4]
 
 
 def test_a_pframe_codes_its_motion_grid_predicted_where_that_is_shorter():

@@ -33,7 +33,7 @@ def expected(name: str) -> tuple[np.ndarray, list[list[np.ndarray]]]:
 
 def test_every_readable_version_has_golden_streams():
     assert {version_of(name) for name in STREAMS} == set(READABLE_VERSIONS) == set(range(1, VERSION + 1))
-    assert sum((GOLDEN / f"{name}{ext}").stat().st_size for name in STREAMS for ext in (".nfv", ".npz")) < 240_000
+    assert sum((GOLDEN / f"{name}{ext}").stat().st_size for name in STREAMS for ext in (".nfv", ".npz")) < 260_000
 
 
 @pytest.mark.parametrize("name", STREAMS)

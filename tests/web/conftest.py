@@ -25,13 +25,13 @@ KEYINT = 10
 
 @pytest.fixture(scope="session")
 def web_streams(tmp_path_factory, synthetic_frames) -> dict[str, Path]:
-    """{name: path}: golden streams of versions 13, 12, 11, 10 and 5, and fresh encodes of each preset and mode
+    """{name: path}: golden streams of versions 14 to 10 and 5, and fresh encodes of each preset and mode
     (the default's with B-frames and without), among them ``seek_keyint``, 50 frames of the default field
     without B-frames, with an I-frame every KEYINT."""
     folder = tmp_path_factory.mktemp("web_streams")
     streams = {}
-    for name in ("v13_default", "v13_bframes", "v12_default", "v12_moving", "v11_default", "v11_modelled",
-                 "v10_default", "v10_moving", "v5_mlp_draft", "v5_latent"):
+    for name in ("v14_default", "v14_bframes", "v13_default", "v13_bframes", "v12_default", "v12_moving",
+                 "v11_default", "v11_modelled", "v10_default", "v10_moving", "v5_mlp_draft", "v5_latent"):
         streams[name] = Path(shutil.copy(GOLDEN / f"{name}.nfv", folder))
     small = [f[::2, ::2] for f in synthetic_frames]
     latent = replace(LATENT, iframe_iterations=20, pframe_iterations=2)

@@ -119,10 +119,10 @@ def assert_within_tolerance(ours: np.ndarray, theirs: np.ndarray) -> None:
     assert (delta > 0).sum() <= np.ceil(delta.size * SPEC_SHARE), f"{(delta > 0).sum()} of {delta.size} pixels off by a level"
 
 
-@pytest.mark.parametrize("name", ["v13_default", "v13_bframes", "v12_default", "v12_moving", "v11_default",
-                                  "v11_modelled", "v10_default", "v10_moving", "v5_mlp_draft", "v5_latent",
-                                  "default_sequential", "default_low_delay", "default_independent",
-                                  "draft_sequential", "mlp", "paper"])
+@pytest.mark.parametrize("name", ["v14_default", "v14_bframes", "v13_default", "v13_bframes", "v12_default",
+                                  "v12_moving", "v11_default", "v11_modelled", "v10_default", "v10_moving",
+                                  "v5_mlp_draft", "v5_latent", "default_sequential", "default_low_delay",
+                                  "default_independent", "draft_sequential", "mlp", "paper"])
 def test_the_page_renders_every_frame_as_nfcodec_does(page, server, web_streams, name):
     open_player(page, server, name)
     with nfcodec.open(web_streams[name], device="cpu") as stream:

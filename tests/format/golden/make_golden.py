@@ -1,4 +1,4 @@
-"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 13 and
+"""Makes the golden streams of tests/format/golden: small streams of every format version 1 to 14 and
 what they decode to. Run by hand only, never by the tests.
 
 These files were made with nfcodec 0.9.6's writers at commit bb0ba5b (the last commit whose
@@ -10,7 +10,8 @@ production code still wrote versions 1 to 8), by::
 Later commits' writers write versions 5 and 9 (then 10) only, so the streams of versions 1 to 9 come
 from bb0ba5b alone. The version 10 streams were made by nfcodec 0.9.8's writer at 4deba92, the
 first to write it, the version 11 streams by the writer after it, the version 12 streams by the
-writer of nfcodec 0.9.8 after that, and the version 13 streams by the writer after that, each by
+writer of nfcodec 0.9.8 after that, the version 13 streams by the writer after that, and the version
+14 streams by the writer after that, each by
 ``python -m tests.format.golden.make_golden --current tests/format/golden`` (which makes the
 current version's streams only). Each
 stream ``NAME.nfv`` comes with ``NAME.npz``: ``frames`` (every frame as ``nfcodec.open(path)[k]``
@@ -38,7 +39,10 @@ The streams, by version (the versions that have both field kinds have one stream
 - v13_bframes: v12_moving's records in five frames: frame 1's as a B-frame on frames 0 and 2,
   frame 2's on frame 0 (distance 2), a repeat of the blend of frames 2 and 4 as B-frame 3, and
   frame 1's again as frame 4 on frame 2; v13_default: 4 frames of a real encode with the default
-  preset (an I-frame, a B-frame, a P-frame at distance 2, the last frame a P-frame at distance 1).
+  preset (an I-frame, a B-frame, a P-frame at distance 2, the last frame a P-frame at distance 1);
+- v14_bframes: v13_bframes's records, B-frame 1 with two motion grids (frame 1's, to move frame 0,
+  and its negation, to move frame 2); v14_default: 4 frames of a real encode with the default preset
+  (an I-frame, a B-frame that repeats the blend, then P-frames at distances 2 and 1).
 """
 
 from __future__ import annotations
@@ -196,7 +200,7 @@ def checkerboard_model():
 
 
 def current() -> dict[str, bytes]:
-    """The version 13 streams, written by today's writer."""
+    """The version 14 streams, written by today's writer."""
     moving = with_steps(header(MOVING, LARGE))
     moving = replace(moving, steps=replace(moving.steps, pframe=moving.steps.pframe + (RESIDUAL,)))
     records = moving_frames(moving)
@@ -209,10 +213,11 @@ def current() -> dict[str, bytes]:
     records[1] = replace(records[1], residual=patch)
     records[2] = replace(records[2], residual=np.zeros(finest, np.float32))
     frame1, frame2 = records[1], records[2]
-    bframes = [records[0], BFrame(*astuple_shallow(replace(frame1, ref=0)), forward=2), replace(frame2, ref=0),
-               BFrame(3, 2, 0, [], [], forward=4), replace(frame1, frame=4, ref=2)]
-    return {"v13_bframes": written(moving, bframes),
-            "v13_default": encoded("default", LARGE, 4, iframe_iterations=40, pframe_iterations=8)}
+    both = np.concatenate([frame1.motion, -frame1.motion])
+    bframes = [records[0], BFrame(*astuple_shallow(replace(frame1, ref=0, motion=both)), forward=2),
+               replace(frame2, ref=0), BFrame(3, 2, 0, [], [], forward=4), replace(frame1, frame=4, ref=2)]
+    return {"v14_bframes": written(moving, bframes),
+            "v14_default": encoded("default", LARGE, 4, iframe_iterations=40, pframe_iterations=8)}
 
 
 def astuple_shallow(record: PFrame) -> list:
