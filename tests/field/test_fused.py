@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nfcodec.field import LatentPixels, LoRA, available_cpus, fused, init_lora, squared_error
+from nfcodec.field import Blend, LatentPixels, LoRA, available_cpus, fused, init_lora, squared_error
 from nfcodec.field.latent import _motion_readers, _read_layout, warp
 from nfcodec.format import LatentArchitecture
 
@@ -212,6 +212,26 @@ def test_a_p_frame_s_error_by_the_kernels_is_torch_s_and_the_same_on_one_thread_
     if available_cpus() >= 2:
         on_two = p_frame_error(pixels, matrices, lora, motion, rows, wanted, torch_only=False, threads=2)
         assert torch.equal(value, on_two[0]) and all(torch.equal(a, b) for a, b in zip(grads, on_two[1]))
+
+
+@needs_kernel
+def test_a_b_frame_s_error_by_the_kernels_is_torch_s_each_reference_moved_by_its_own_grid():
+    """Version 14: the fit of a B-frame trains its two motion grids through the warps of its two references."""
+    pixels, before, lora, first, rows, wanted = p_frame_case(320, 180, 1, seed=7)
+    _, after, _, second, _, _ = p_frame_case(320, 180, 1, seed=8)
+    reference = Blend(before, after, 1, 2)
+    motion = torch.cat([first, second]).detach().requires_grad_()
+    expected, expected_grads = p_frame_error(pixels, reference, lora, motion, rows, wanted, torch_only=True)
+    value, grads = p_frame_error(pixels, reference, lora, motion, rows, wanted, torch_only=False)
+    assert torch.allclose(value, expected, rtol=1e-5)
+    for got, want in zip(grads, expected_grads):
+        assert torch.allclose(got, want, rtol=1e-3, atol=1e-4 * float(want.abs().amax()))
+    half = len(motion) // 2
+    assert float(grads[0][:half].abs().max()) > 0 and float(grads[0][half:].abs().max()) > 0
+    with torch.no_grad():  # not format 13's blend moved by the first grid
+        each = pixels.adapted(reference, lora, rows, motion)
+        once = pixels.adapted(reference.matrices, lora, rows, first)
+    assert float((each - once).abs().max()) > 0.05
 
 
 @needs_kernel
