@@ -40,9 +40,10 @@ The streams, by version (the versions that have both field kinds have one stream
   frame 2's on frame 0 (distance 2), a repeat of the blend of frames 2 and 4 as B-frame 3, and
   frame 1's again as frame 4 on frame 2; v13_default: 4 frames of a real encode with the default
   preset (an I-frame, a B-frame, a P-frame at distance 2, the last frame a P-frame at distance 1);
-- v14_bframes: v13_bframes's records, B-frame 1 with two motion grids (frame 1's, to move frame 0,
-  and its negation, to move frame 2); v14_default: 4 frames of a real encode with the default preset
-  (an I-frame, a B-frame that repeats the blend, then P-frames at distances 2 and 1).
+- v14_bframes: v13_bframes's records, B-frame 1 with two motion grids (frame 2's pan, to move frame
+  0, and its negation, to move frame 2), which the writer codes predicted; v14_default: 4 frames
+  of a real encode with the default preset (an I-frame, a B-frame that repeats the blend, then
+  P-frames at distances 2 and 1).
 """
 
 from __future__ import annotations
@@ -213,7 +214,7 @@ def current() -> dict[str, bytes]:
     records[1] = replace(records[1], residual=patch)
     records[2] = replace(records[2], residual=np.zeros(finest, np.float32))
     frame1, frame2 = records[1], records[2]
-    both = np.concatenate([frame1.motion, -frame1.motion])
+    both = np.concatenate([pan, -pan]).astype(np.float32)  # smooth: the writer codes it predicted, in four bands
     bframes = [records[0], BFrame(*astuple_shallow(replace(frame1, ref=0, motion=both)), forward=2),
                replace(frame2, ref=0), BFrame(3, 2, 0, [], [], forward=4), replace(frame1, frame=4, ref=2)]
     return {"v14_bframes": written(moving, bframes),
