@@ -15,7 +15,7 @@ from typing import cast
 
 import torch
 
-from ..field import Blend, FramePixels, LatentPixels, LoRA, init_lora
+from ..field import Blend, FramePixels, LatentPixels, LoRA, init_lora, matrices_of
 from .optimise import Handover, IterationCallback, LossFunction, loss_function, optimise, split_for
 from .presets import Schedule, most_iterations, trial_iterations
 from .rate import Rate, RatedTensors
@@ -161,7 +161,7 @@ def fit_lora(
     Returns the factors (and the residual), the motion grid (None without one) and the number of
     iterations taken.
     """
-    matrices = weights.matrices if isinstance(weights, Blend) else weights
+    matrices = matrices_of(weights)
     lora = init_lora(matrices, rank, generator, ranks, init_scale)
     moving = 0 if motion is None else 1
     dense = [torch.zeros_like(matrices[0])] if residual else []

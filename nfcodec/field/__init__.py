@@ -4,7 +4,7 @@ Each field kind is a module that registers a :class:`~nfcodec.field.kinds.FieldK
 under its header encoding name; importing this package registers them all.
 """
 
-from .blend import Blend, blend
+from .blend import Blend, blend, matrices_of
 from .device import (
     DEVICES,
     available_cpus,
@@ -55,6 +55,7 @@ __all__ = [
     "kind_named",
     "kind_of",
     "latent_features",
+    "matrices_of",
     "merge",
     "mlp",
     "moved",

@@ -35,3 +35,15 @@ class Blend:
         the lower half, each by ``move``."""
         half = motion.shape[0] // 2
         return blend(move(self.before, motion[:half]), move(self.after, motion[half:]), self.back, self.ahead)
+
+
+def matrices_of(reference: list[torch.Tensor] | Blend) -> list[torch.Tensor]:
+    """The matrices an update is added to where nothing moves them: a :class:`Blend`'s blend, or a
+    P-frame's ``reference`` itself."""
+    return reference.matrices if isinstance(reference, Blend) else reference
+
+
+def moved_reference(reference: list[torch.Tensor] | Blend, move: Move, motion: torch.Tensor) -> list[torch.Tensor]:
+    """``reference`` moved by ``motion`` through ``move``: a :class:`Blend`'s two networks each by its
+    half of the grid, then blended (:meth:`Blend.moved`), a P-frame's reference by the whole grid."""
+    return reference.moved(move, motion) if isinstance(reference, Blend) else move(reference, motion)

@@ -11,7 +11,7 @@ import torch
 
 from ..errors import SettingsError
 from ..format import Architecture
-from .blend import Blend
+from .blend import Blend, matrices_of
 from .encoding import frequency_encoding, grid_features, pixel_grid
 from .kinds import FieldKind, register
 from .lora import LoRA, adapted_mlp
@@ -109,7 +109,7 @@ class FrequencyPixels:
         them (this field has no motion grid: ``motion`` must be None)."""
         if motion is not None:
             raise SettingsError(_NO_MOTION)
-        matrices = reference.matrices if isinstance(reference, Blend) else reference
+        matrices = matrices_of(reference)
         return adapted_mlp(matrices, lora, self.features if rows is None else self.features[rows])
 
     def adapted_squared_error(self, reference: list[torch.Tensor] | Blend, lora: LoRA, rows: torch.Tensor,

@@ -20,7 +20,7 @@ import torch
 
 from ..errors import SettingsError
 from ..format import LatentArchitecture
-from .blend import Blend
+from .blend import Blend, matrices_of, moved_reference
 from .fused import MotionReaders, ReadLayout, fused_squared_error, kernel_available, moved_samples
 from .kinds import FieldKind, register
 from .lora import LoRA
@@ -573,7 +573,7 @@ class LatentPixels:
             return squared_error(self.adapted(reference, lora, rows, motion), wanted)
         levels = self.architecture.levels
         image_rows = self.image_rows(rows)
-        matrices = reference.matrices if isinstance(reference, Blend) else reference
+        matrices = matrices_of(reference)
         layers = [m + lora.delta_weight(i) for i, m in enumerate(matrices) if i >= levels]
         if motion is None:
             grids = [m + lora.delta_weight(i) for i, m in enumerate(matrices[:levels])]
@@ -596,7 +596,7 @@ class LatentPixels:
             return [moved_samples(grids, grid, _motion_readers(shapes, grid.shape[0] // 2, grid.shape[1]),
                                   self.width, self.height, image_rows)]
 
-        samples = (reference.moved(move, motion) if isinstance(reference, Blend) else move(reference, motion))[0]
+        samples = moved_reference(reference, move, motion)[0]
         deltas = [lora.delta_rows(0, image_rows)] + [lora.delta_weight(i) for i in range(1, levels)]
         return [part.view(delta.shape) + delta for part, delta in zip(samples.split([d.numel() for d in deltas]), deltas)]
 
@@ -613,7 +613,7 @@ class LatentPixels:
         first warped by ``motion`` when given (a :class:`~.blend.Blend`'s two networks each by its half
         of the grid, then blended; merged: every matrix is small). On a batch of rows the warp moves
         only those rows of grid 0, the only ones the batch reads."""
-        matrices = reference.matrices if isinstance(reference, Blend) else reference
+        matrices = matrices_of(reference)
         if motion is None:
             return self.colours([m + lora.delta_weight(i) for i, m in enumerate(matrices)], rows)
         levels = self.architecture.levels
@@ -625,7 +625,7 @@ class LatentPixels:
         def move(weights: list[torch.Tensor], grid: torch.Tensor) -> list[torch.Tensor]:
             return moved(weights, grid, levels, self.width, self.height, image_rows)
 
-        base = reference.moved(move, motion) if isinstance(reference, Blend) else move(matrices, motion)
+        base = moved_reference(reference, move, motion)
         merged = [m + d for m, d in zip(base, deltas)]
         return mlp(merged[levels:], latent_features(merged[:levels], self.width, self.height, image_rows,
                                                     finest_picked=image_rows is not None))
