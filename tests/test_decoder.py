@@ -59,7 +59,7 @@ def _weights_accumulate_the_factors(tiny_stream) -> None:
     """Each matrix adds (B @ A) / r, r its own factors' rank (a latent grid's may be below the record's),
     after the record's motion has moved the reference's grids, and the finest grid its residual after that;
     a B-frame's reference is the blend of its two, each weighed by the other's distance, each moved first
-    by its own half of the B-frame's motion (SPEC.md section 4)."""
+    by its own half of the B-frame's motion (SPEC.md section 4); a repeat (rank 0) is its reference as it is."""
     with nfcodec.open(tiny_stream, device="cpu") as stream:
         reader = stream._reader
         base = [torch.from_numpy(w) for w in reader.read_frame(0).matrices]
@@ -81,8 +81,8 @@ def _weights_accumulate_the_factors(tiny_stream) -> None:
                 ref = [x * a + y * b for x, y in zip(*pair)]
             if motion is not None:
                 ref = moved(ref, motion, levels, stream.width, stream.height)
-            matrices = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / a.shape[0]
-                         for w, a, b in zip(ref, record.lora_A, record.lora_B)]
+            matrices = [w + (torch.from_numpy(b) @ torch.from_numpy(a)) / a.shape[0] if record.rank else w
+                        for w, a, b in zip(ref, record.lora_A, record.lora_B)]  # rank 0: a repeat of ref
             if record.residual is not None:
                 matrices[0] = matrices[0] + torch.from_numpy(record.residual)
             expected[k] = matrices

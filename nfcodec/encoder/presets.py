@@ -129,7 +129,7 @@ class Preset:
     motion_vectors: int | None = None
     residual_step: int = step_code(2**-4)
     bframes: int = 0
-    bframe_rd_lambda_scale: float = 2.0
+    bframe_rd_lambda_scale: float = 3.0
 
     @property
     def cap(self) -> int:
@@ -230,8 +230,9 @@ PRESETS: dict[str, Preset] = {
             # 4 x 4 blocks up to 1024 vectors (128x72: 576), larger blocks past that: on the bikes clip
             # at 320x136, 8 x 8 blocks took 58 % fewer P-frame bytes for 0.5 dB (docs/notes.md#release-0.9.8).
             motion_vectors=1024,
-            # One B-frame between P-frames, its rate weighed 2x: calm −3.0 % and action −10.5 % of the frames'
-            # bytes (docs/notes.md#bframes).
+            # One B-frame between P-frames: calm −3.0 % and action −10.5 % of the frames' bytes (docs/notes.md#bframes).
+            # Its rate weighs 3x (2x before format 14's two motion grids): BD-rate −1.1 % on calm, −0.5 % on action,
+            # bikes the same streams (docs/notes.md#bframe-lambda).
             bframes=1,
         ),
         Preset(
