@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from itertools import islice
-
 import cv2
 import numpy as np
 import pytest
@@ -11,7 +9,8 @@ import pytest
 from nfcodec.encoder import motion
 from nfcodec.encoder.motion import estimate_motion, moved_error
 from nfcodec.media import read_frames
-from tests.conftest import BBB_CALM
+
+from ..conftest import BBB_CALM
 
 
 def blocks_of(grid: np.ndarray) -> np.ndarray:
@@ -31,8 +30,8 @@ def test_a_shifted_texture_gives_the_shift_with_the_sign_the_grid_stores():
 
 
 def test_the_grid_kept_is_the_closest_of_every_window_on_moving_cartoon_frames(monkeypatch):
-    frames = list(islice(read_frames(str(BBB_CALM)), 31))
-    reference, target, shape = frames[28], frames[30], (2 * 18, 32)
+    reference, _, target = read_frames(str(BBB_CALM), start=28, count=3)
+    shape = (2 * 18, 32)
     kept = moved_error(reference, target, blocks_of(estimate_motion(reference, target, shape)))
     alone = {}
     for window in motion.WINDOWS:
