@@ -28,8 +28,9 @@ from .frames import FrameFitter, FrameRecord
 #: B-frames are kept where a group's trial finds them at most this many times the low delay's cost:
 #: their gain grows along a group. On the action sample at ``--lambda 1e-4`` they cost 1.016x over
 #: its first two frames and 1.008x over eight, and took 10.5 % fewer bytes over its 50; on the bikes
-#: clip they cost about 1.5x over two frames (docs/notes.md#bframes).
-BFRAME_MARGIN = 1.1
+#: clip they cost about 1.5x over two frames, and 1.095x at ``--lambda 1e-5``, where they wrote the
+#: same bytes for 0.25 dB less: 1.1 let that through (docs/notes.md#bframes, #bframe-margin).
+BFRAME_MARGIN = 1.05
 
 
 @dataclass(frozen=True)

@@ -59,10 +59,10 @@ def test_no_b_frame_refers_across_an_i_frame(tmp_path, synthetic_frames):
     assert [k for k, _, _ in kinds(tmp_path / "k4.nfv")] == ["iframe", "pframe"] * 2
 
 
-@pytest.mark.parametrize("costs, bidirectional", [((1.2, 1.0), False), ((1.05, 1.0), True), ((0.5, 1.0), True)])
+@pytest.mark.parametrize("costs, bidirectional", [((1.08, 1.0), False), ((1.03, 1.0), True), ((0.5, 1.0), True)])
 def test_each_group_keeps_b_frames_unless_its_first_frames_cost_more_with_them(tmp_path, synthetic_frames, monkeypatch,
                                                                                costs, bidirectional):
-    """The trial's streams: with B-frames over BFRAME_MARGIN (1.1) times the low delay's cost, the
+    """The trial's streams: with B-frames over BFRAME_MARGIN (1.05) times the low delay's cost, the
     records of an encode without B-frames; else those of an encode that gives every group B-frames."""
     costs = iter(costs * 2)  # each group's: the B-frames', then the low delay's
     real = FrameOrder._cost
