@@ -38,4 +38,4 @@ def test_the_grid_kept_is_the_closest_of_every_window_on_moving_cartoon_frames(m
         monkeypatch.setattr(motion, "WINDOWS", (window,))
         alone[window] = moved_error(reference, target, blocks_of(estimate_motion(reference, target, shape)))
     assert kept == min(alone.values())
-    assert kept < alone[9]  # the one window of 0.9.8: the bunny's arm moves, and 5 pixels follow it closer
+    assert kept < alone[9]  # the one window before c4d8a28: the bunny's arm moves, and 5 pixels follow it closer
